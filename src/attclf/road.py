@@ -1,0 +1,272 @@
+"""Roads: a curvature profile ``kappa(s)`` and the centerline it draws.
+
+A road is a piecewise-linear curvature profile over arc length: constant pieces are
+circular arcs (or straights), linear pieces are clothoid transitions. The centerline
+``(x(s), y(s), phi(s))`` follows by integrating ``phi' = kappa``, ``x' = cos(phi)``,
+``y' = sin(phi)`` from the origin, heading east.
+
+Curvilinear coordinates are those of :mod:`attclf.dynamics`: ``d`` is measured along the
+left normal ``n = (-sin(phi), cos(phi))`` and ``mu = psi - phi`` is wrapped to ``(-pi, pi]``.
+
+Beyond ``[0, length]`` the road continues with its end curvature (a straight, for roads made
+by :meth:`Road.random`), so a car that drives past the end still has a well-defined road.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    """How :meth:`Road.random` draws roads.
+
+    Attributes:
+        length: total arc length [m].
+        width: road width [m]; the lane is the whole road (the car drives on its centre).
+        kappa_gentle: range of ``|kappa|`` for gentle curves [1/m].
+        kappa_sharp: range of ``|kappa|`` for sharp curves [1/m].
+        segment_length: range of the length of one straight or arc [m].
+        transition_length: range of the length of a clothoid transition [m].
+        lead_in: straight at the start [m], where episodes begin.
+        weights: relative frequency of straight, gentle, sharp and S-bend segments.
+        grid_step: spacing of the centerline table [m].
+    """
+
+    length: float = 500.0
+    width: float = 4.0
+    kappa_gentle: tuple[float, float] = (0.005, 0.03)
+    kappa_sharp: tuple[float, float] = (0.04, 0.1)
+    segment_length: tuple[float, float] = (20.0, 60.0)
+    transition_length: tuple[float, float] = (5.0, 25.0)
+    lead_in: float = 10.0
+    weights: tuple[float, float, float, float] = (0.25, 0.35, 0.2, 0.2)
+    grid_step: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not self.length > 0 or not self.width > 0 or not self.grid_step > 0:
+            raise ValueError(f"RoadConfig needs positive length, width and grid_step, got {self}")
+        for name in ("kappa_gentle", "kappa_sharp", "segment_length", "transition_length"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"RoadConfig.{name} must be an ordered non-negative range, got {(lo, hi)}")
+        if len(self.weights) != 4 or min(self.weights) < 0 or sum(self.weights) <= 0:
+            raise ValueError(f"RoadConfig.weights must be 4 non-negative numbers, got {self.weights}")
+
+
+def wrap_angle(a):
+    """Wrap angles [rad] to ``(-pi, pi]``; numpy arrays or torch tensors."""
+    if isinstance(a, Tensor):
+        return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+    return np.remainder(np.asarray(a) + math.pi, 2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True, eq=False)
+class Road:
+    """A road from curvature knots ``(s_k, kappa_k)``, linearly interpolated in between.
+
+    Attributes:
+        knots_s: increasing arc lengths, first 0, last the road length [m], shape ``(K,)``.
+        knots_kappa: curvature at the knots [1/m], shape ``(K,)``.
+        width: road width [m].
+        grid_step: spacing of the centerline table [m].
+    """
+
+    knots_s: np.ndarray
+    knots_kappa: np.ndarray
+    width: float = 4.0
+    grid_step: float = 0.05
+    _grid: dict = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        ks = np.asarray(self.knots_s, dtype=np.float64)
+        kk = np.asarray(self.knots_kappa, dtype=np.float64)
+        if ks.ndim != 1 or ks.shape != kk.shape or ks.size < 2:
+            raise ValueError(f"Road needs 1-D knots of equal length >= 2, got {ks.shape} and {kk.shape}")
+        if not (np.all(np.isfinite(ks)) and np.all(np.isfinite(kk))):
+            raise ValueError("Road knots must be finite")
+        if ks[0] != 0 or np.any(np.diff(ks) <= 0):
+            raise ValueError(f"Road knots_s must start at 0 and increase strictly, got {ks}")
+        if not self.width > 0:
+            raise ValueError(f"Road width must be positive, got {self.width!r}")
+        object.__setattr__(self, "knots_s", ks)
+        object.__setattr__(self, "knots_kappa", kk)
+        object.__setattr__(self, "_grid", self._integrate())
+
+    # -- construction -----------------------------------------------------------------------
+
+    @classmethod
+    def straight(cls, length: float = 500.0, width: float = 4.0) -> "Road":
+        return cls(np.array([0.0, length]), np.zeros(2), width)
+
+    @classmethod
+    def arc(cls, kappa: float, length: float = 500.0, width: float = 4.0) -> "Road":
+        """A road of constant curvature ``kappa`` [1/m]."""
+        return cls(np.array([0.0, length]), np.full(2, float(kappa)), width)
+
+    @classmethod
+    def random(cls, seed: int, config: RoadConfig = RoadConfig()) -> "Road":
+        """Draw a road: a lead-in straight, then straights, gentle and sharp curves and
+        S-bends joined by clothoid transitions, ending on a straight."""
+        rng = np.random.default_rng(seed)
+        c = config
+        s, kappa = [0.0, c.lead_in], [0.0, 0.0]
+        weights = np.asarray(c.weights, dtype=np.float64) / sum(c.weights)
+
+        def ramp_to(target: float) -> None:
+            s.append(s[-1] + rng.uniform(*c.transition_length))
+            kappa.append(target)
+
+        def hold(length: float) -> None:
+            s.append(s[-1] + length)
+            kappa.append(kappa[-1])
+
+        while s[-1] < c.length:
+            kind = rng.choice(4, p=weights)
+            sign = rng.choice([-1.0, 1.0])
+            if kind == 0:
+                ramp_to(0.0)
+                hold(rng.uniform(*c.segment_length))
+            elif kind in (1, 2):
+                rng_k = c.kappa_gentle if kind == 1 else c.kappa_sharp
+                ramp_to(sign * rng.uniform(*rng_k))
+                # A sharp curve is kept short so its total turn stays below about 180 deg.
+                arc_len = rng.uniform(*c.segment_length)
+                hold(min(arc_len, 0.9 * math.pi / max(abs(kappa[-1]), 1e-9)))
+            else:
+                k = rng.uniform(c.kappa_gentle[1], c.kappa_sharp[0] + 0.5 * (c.kappa_sharp[1] - c.kappa_sharp[0]))
+                for sgn in (sign, -sign):
+                    ramp_to(sgn * k)
+                    hold(min(rng.uniform(*c.segment_length), 0.5 * math.pi / k))
+        ramp_to(0.0)
+        hold(max(c.segment_length[0], 1.0))
+        # Trim to the requested length; the last knot's curvature continues beyond it.
+        ks, kk = np.asarray(s), np.asarray(kappa)
+        if ks[-1] > c.length:
+            end_kappa = np.interp(c.length, ks, kk)
+            keep = ks < c.length
+            ks = np.append(ks[keep], c.length)
+            kk = np.append(kk[keep], end_kappa)
+        return cls(ks, kk, c.width, c.grid_step)
+
+    # -- geometry ---------------------------------------------------------------------------
+
+    @property
+    def length(self) -> float:
+        return float(self.knots_s[-1])
+
+    def _integrate(self) -> dict:
+        n = int(math.ceil(self.length / self.grid_step)) + 1
+        s = np.linspace(0.0, self.length, n)
+        kappa = np.interp(s, self.knots_s, self.knots_kappa)
+        ds = np.diff(s)
+        # kappa is linear on each grid cell (knots fall on cells at grid_step resolution),
+        # so the trapezoid rule integrates phi exactly up to knot placement.
+        phi = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+        # Midpoint heading with a second-order correction integrates arcs to O(ds^3).
+        phi_mid = 0.5 * (phi[1:] + phi[:-1])
+        x = np.concatenate([[0.0], np.cumsum(np.cos(phi_mid) * ds)])
+        y = np.concatenate([[0.0], np.cumsum(np.sin(phi_mid) * ds)])
+        return {"s": s, "kappa": kappa, "phi": phi, "x": x, "y": y,
+                "torch": {}}
+
+    def grid(self) -> dict[str, np.ndarray]:
+        """The centerline table: arrays ``s, kappa, phi, x, y`` of shape ``(N,)``."""
+        return {k: v for k, v in self._grid.items() if k != "torch"}
+
+    def _torch_grid(self, like: Tensor) -> dict[str, Tensor]:
+        key = (like.dtype, like.device)
+        cache = self._grid["torch"]
+        if key not in cache:
+            cache[key] = {k: torch.as_tensor(self._grid[k], dtype=like.dtype, device=like.device)
+                          for k in ("s", "kappa", "phi", "x", "y")}
+            cache[key]["knots_s"] = torch.as_tensor(self.knots_s, dtype=like.dtype, device=like.device)
+            cache[key]["knots_kappa"] = torch.as_tensor(self.knots_kappa, dtype=like.dtype, device=like.device)
+        return cache[key]
+
+    def kappa(self, s: Tensor) -> Tensor:
+        """Curvature [1/m] at arc length ``s`` [m], any shape; torch, differentiable in ``s``."""
+        s = torch.as_tensor(s)
+        if not s.is_floating_point():
+            s = s.to(torch.get_default_dtype())
+        g = self._torch_grid(s)
+        ks, kk = g["knots_s"], g["knots_kappa"]
+        i = torch.clamp(torch.searchsorted(ks, s.detach().contiguous(), right=True) - 1, 0, ks.numel() - 2)
+        t = (s - ks[i]) / (ks[i + 1] - ks[i])
+        t = torch.clamp(t, 0.0, 1.0)
+        return kk[i] + t * (kk[i + 1] - kk[i])
+
+    def kappa_np(self, s) -> np.ndarray:
+        """Curvature [1/m] at ``s`` [m], numpy."""
+        return np.interp(np.asarray(s, dtype=np.float64), self.knots_s, self.knots_kappa)
+
+    def centerline(self, s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Centerline ``(x, y, phi)`` [m, m, rad] at arc length ``s`` [m]; torch, any shape.
+
+        Beyond the ends the road continues as a circular arc of the end curvature.
+        """
+        s = torch.as_tensor(s)
+        if not s.is_floating_point():
+            s = s.to(torch.get_default_dtype())
+        g = self._torch_grid(s)
+        gs = g["s"]
+        i = torch.clamp(torch.searchsorted(gs, s.detach().contiguous(), right=True) - 1, 0, gs.numel() - 1)
+        t = s - gs[i]
+        k0 = g["kappa"][i]
+        phi0 = g["phi"][i]
+        phi = phi0 + k0 * t
+        # Chord of an arc of curvature k0 and length t: heading at its middle, length
+        # t*sinc(k0*t/2); exact for arcs and straights, so extrapolation is exact too.
+        half = 0.5 * k0 * t
+        chord = t * torch.where(half.abs() > 1e-6, torch.sin(half) / torch.where(half == 0, 1.0, half),
+                                1.0 - half**2 / 6)
+        x = g["x"][i] + chord * torch.cos(phi0 + half)
+        y = g["y"][i] + chord * torch.sin(phi0 + half)
+        return x, y, phi
+
+    def to_world(self, s: Tensor, d: Tensor, mu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Curvilinear ``(s, d, mu)`` to world ``(X, Y, psi)``; torch, broadcasting."""
+        xc, yc, phi = self.centerline(s)
+        return xc - d * torch.sin(phi), yc + d * torch.cos(phi), wrap_angle(phi + mu)
+
+    def to_curvilinear(self, X, Y, psi, s_hint=None, window: float = 30.0):
+        """World ``(X, Y, psi)`` to curvilinear ``(s, d, mu)``; numpy arrays of any equal shape.
+
+        The closest centerline point is searched over the whole road, or within
+        ``s_hint +- window`` [m] when a hint is given (needed where the road passes near
+        itself). Returns numpy arrays ``(s, d, mu)``.
+        """
+        X, Y, psi = (np.asarray(a, dtype=np.float64) for a in (X, Y, psi))
+        shape = np.broadcast(X, Y, psi).shape
+        X, Y, psi = (np.array(np.broadcast_to(a, shape)).ravel() for a in (X, Y, psi))
+        g = self._grid
+        gs, gx, gy = g["s"], g["x"], g["y"]
+        out_s = np.empty(X.size)
+        hints = None if s_hint is None else np.broadcast_to(np.asarray(s_hint, dtype=np.float64), shape).ravel()
+        for j in range(X.size):
+            if hints is None:
+                lo, hi = 0, gs.size
+            else:
+                lo = max(0, int(np.searchsorted(gs, hints[j] - window)))
+                hi = min(gs.size, int(np.searchsorted(gs, hints[j] + window)) + 1)
+            k = lo + int(np.argmin((gx[lo:hi] - X[j]) ** 2 + (gy[lo:hi] - Y[j]) ** 2))
+            out_s[j] = gs[k]
+        # Newton refinement on the orthogonality condition (p - c(s)) . t(s) = 0.
+        s_t = torch.as_tensor(out_s)
+        Xt, Yt = torch.as_tensor(X), torch.as_tensor(Y)
+        for _ in range(4):
+            xc, yc, phi = self.centerline(s_t)
+            ex, ey = Xt - xc, Yt - yc
+            along = ex * torch.cos(phi) + ey * torch.sin(phi)
+            lateral = -ex * torch.sin(phi) + ey * torch.cos(phi)
+            kappa = self.kappa(s_t)
+            s_t = s_t + along / (1 - kappa * lateral)
+        xc, yc, phi = self.centerline(s_t)
+        d = -(Xt - xc) * torch.sin(phi) + (Yt - yc) * torch.cos(phi)
+        mu = wrap_angle(torch.as_tensor(psi) - phi)
+        return tuple(a.numpy().reshape(shape) for a in (s_t, d, mu))
