@@ -206,3 +206,25 @@ def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: Veh
     k3 = xdot(x + 0.5 * dt * k2)
     k4 = xdot(x + dt * k3)
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),
+               check: bool = True) -> Tensor:
+    """Advance the *car* (not the model) by ``dt``: :func:`rk4_step` plus its physical limits.
+
+    The steering column has a mechanical stop at ``|delta| = delta_max`` and the speed stays
+    in ``[v_min, v_max]`` (no reversing, a governed top speed). These are properties of the
+    plant, not of the control: the commanded ``u`` is applied as given and the state is held
+    at the stop, exactly as a rack hitting its end stop would. Controllers that respect the
+    bounds never touch the stops.
+
+    Args:
+        x: state ``(..., 5)``; u: control ``(..., 2)``; dt [s]; kappa_fn as in :func:`rk4_step`.
+
+    Returns:
+        the next state ``(..., 5)``.
+    """
+    nxt = rk4_step(x, u, dt, kappa_fn, params, check)
+    delta = torch.clamp(nxt[..., DELTA], -params.delta_max, params.delta_max)
+    v = torch.clamp(nxt[..., V], params.v_min, params.v_max)
+    return torch.cat((nxt[..., :V], v.unsqueeze(-1), delta.unsqueeze(-1)), dim=-1)
