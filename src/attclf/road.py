@@ -168,10 +168,13 @@ class Road:
         # kappa is linear on each grid cell (knots fall on cells at grid_step resolution),
         # so the trapezoid rule integrates phi exactly up to knot placement.
         phi = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
-        # Midpoint heading with a second-order correction integrates arcs to O(ds^3).
+        # Each cell as a circular arc: chord ds*sinc(dphi/2) at the mid heading, exact for
+        # arcs and straights, so long roads accumulate no drift there.
+        dphi = np.diff(phi)
         phi_mid = 0.5 * (phi[1:] + phi[:-1])
-        x = np.concatenate([[0.0], np.cumsum(np.cos(phi_mid) * ds)])
-        y = np.concatenate([[0.0], np.cumsum(np.sin(phi_mid) * ds)])
+        chord = ds * np.sinc(dphi / (2 * np.pi))
+        x = np.concatenate([[0.0], np.cumsum(np.cos(phi_mid) * chord)])
+        y = np.concatenate([[0.0], np.cumsum(np.sin(phi_mid) * chord)])
         return {"s": s, "kappa": kappa, "phi": phi, "x": x, "y": y,
                 "torch": {}}
 
