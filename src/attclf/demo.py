@@ -1,0 +1,139 @@
+"""``attclf demo``: the classical CLF-QP lane keeper, closed loop on state, on random roads.
+
+Prints mean and max |d| per road and the per-step controller time, and writes
+``<output>/clf_qp_demo.png`` (d(t), mu(t), u(t) and the roads with the driven paths) and
+``<output>/clf_qp_demo.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.control.clf_qp import CLFQPConfig, CLFQPController
+from attclf.dynamics import VehicleParams
+from attclf.road import Road, RoadConfig
+from attclf.rollout import Trajectory, rollout
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The CLF-QP demo.
+
+    Attributes:
+        roads: number of random roads.
+        seed: seed of the first road; road i uses seed + i.
+        steps: control steps per run.
+        dt: control period [s].
+        d0_max: largest initial lateral offset |d0| [m].
+        mu0_max: largest initial heading error |mu0| [rad].
+        v0: initial speed [m/s].
+        output: folder for the plot and the JSON summary.
+        controller: the CLF-QP parameters.
+    """
+
+    roads: int = 5
+    seed: int = 0
+    steps: int = 300
+    dt: float = 0.1
+    d0_max: float = 1.5
+    mu0_max: float = 0.3
+    v0: float = 8.0
+    output: str = "runs/demo"
+    controller: CLFQPConfig = field(default_factory=CLFQPConfig)
+
+    def __post_init__(self) -> None:
+        if self.roads < 1 or self.steps < 1 or not self.dt > 0:
+            raise ValueError(f"DemoConfig needs roads >= 1, steps >= 1, dt > 0; got {self.roads}, {self.steps}, {self.dt}")
+
+
+def initial_state(rng: np.random.Generator, cfg: DemoConfig) -> np.ndarray:
+    """``(s, d, mu, v, delta)`` with ``d, mu`` uniform in the configured ranges."""
+    return np.array([0.0, rng.uniform(-cfg.d0_max, cfg.d0_max), rng.uniform(-cfg.mu0_max, cfg.mu0_max),
+                     cfg.v0, 0.0])
+
+
+def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    ax_d, ax_mu, ax_road, ax_ua, ax_uw, ax_k = axes.ravel()
+    for i, (road, tr) in enumerate(runs):
+        c = f"C{i}"
+        ax_d.plot(tr.t, tr.x[:, 1], c, lw=1)
+        ax_mu.plot(tr.t, tr.x[:, 2], c, lw=1)
+        ax_ua.plot(tr.t[:-1], tr.u[:, 0], c, lw=1)
+        ax_uw.plot(tr.t[:-1], tr.u[:, 1], c, lw=1)
+        ax_k.plot(tr.t, tr.kappa, c, lw=1)
+        g = road.grid()
+        ax_road.plot(g["x"], g["y"], color=c, lw=3, alpha=0.25)
+        X, Y, _ = road.to_world(torch.as_tensor(tr.x[:, 0]), torch.as_tensor(tr.x[:, 1]), torch.as_tensor(tr.x[:, 2]))
+        ax_road.plot(X.numpy(), Y.numpy(), c, lw=1)
+    for ax, title, unit in ((ax_d, "lateral offset d", "m"), (ax_mu, "heading error mu", "rad"),
+                            (ax_ua, "acceleration u_a", "m/s^2"), (ax_uw, "steering rate u_omega", "rad/s"),
+                            (ax_k, "road curvature kappa", "1/m")):
+        ax.set_title(title)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+    ax_road.set_title("roads (wide) and driven paths")
+    ax_road.set_aspect("equal")
+    ax_road.set_xlabel("x [m]")
+    ax_road.set_ylabel("y [m]")
+    fig.suptitle("CLF-QP lane keeping, state known")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(cfg: DemoConfig) -> dict:
+    torch.set_num_threads(1)
+    params = VehicleParams()
+    rng = np.random.default_rng(cfg.seed)
+    controller = CLFQPController(cfg.controller, params)
+    runs, rows = [], []
+    for i in range(cfg.roads):
+        road = Road.random(cfg.seed + i, RoadConfig())
+        tr = rollout(controller, road, initial_state(rng, cfg), cfg.steps, cfg.dt, params)
+        runs.append((road, tr))
+        abs_d = np.abs(tr.x[1:, 1])
+        rows.append({"road_seed": cfg.seed + i, "d0": float(tr.x[0, 1]), "mu0": float(tr.x[0, 2]),
+                     "steps": int(len(tr.u)), "mean_abs_d": float(abs_d.mean()), "max_abs_d": float(abs_d.max()),
+                     "step_ms_median": float(np.median(tr.step_ms)),
+                     "step_ms_p95": float(np.percentile(tr.step_ms, 95))})
+    all_d = np.concatenate([np.abs(tr.x[1:, 1]) for _, tr in runs])
+    all_ms = np.concatenate([tr.step_ms for _, tr in runs])
+    summary = {"config": asdict(cfg), "roads": rows, "mean_abs_d": float(all_d.mean()),
+               "max_abs_d": float(all_d.max()), "step_ms_median": float(np.median(all_ms)),
+               "step_ms_p95": float(np.percentile(all_ms, 95))}
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    plot(runs, out / "clf_qp_demo.png")
+    (out / "clf_qp_demo.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="attclf demo", description=__doc__)
+    add_dataclass_args(parser, DemoConfig)
+    cfg = dataclass_from_args(parser.parse_args(argv), DemoConfig)
+    s = run(cfg)
+    print(f"CLF-QP lane keeping, {cfg.roads} random roads x {cfg.steps} steps at dt = {cfg.dt} s (state known)")
+    print(f"{'road':>5} {'d0 [m]':>8} {'mu0 [rad]':>10} {'steps':>6} {'mean|d| [m]':>12} {'max|d| [m]':>11} "
+          f"{'ms/step':>8}")
+    for r in s["roads"]:
+        print(f"{r['road_seed']:>5} {r['d0']:>8.3f} {r['mu0']:>10.3f} {r['steps']:>6} {r['mean_abs_d']:>12.4f} "
+              f"{r['max_abs_d']:>11.4f} {r['step_ms_median']:>8.3f}")
+    print(f"all: mean |d| = {s['mean_abs_d']:.4f} m, max |d| = {s['max_abs_d']:.4f} m, controller "
+          f"{s['step_ms_median']:.3f} ms/step median, {s['step_ms_p95']:.3f} ms p95")
+    print(f"wrote {Path(cfg.output) / 'clf_qp_demo.png'} and {Path(cfg.output) / 'clf_qp_demo.json'}")
+    return 0
