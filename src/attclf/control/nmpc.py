@@ -1,0 +1,426 @@
+"""The NMPC expert: the controller that labels every training frame (paper Sec. 5).
+
+At each step it solves, warm-started from the previous solution,
+
+    min   sum_{k<N} dt * [ w_d d_k^2 + w_mu mu_k^2 + w_v (v_k - v_target)^2
+                          + w_u_a u_a,k^2 + w_u_omega u_omega,k^2
+                          + w_du_a ((u_a,k - u_a,k-1)/dt)^2 + w_du_omega ((u_omega,k - u_omega,k-1)/dt)^2 ]
+          + wN_d d_N^2 + wN_mu mu_N^2 + wN_v (v_N - v_target)^2
+    s.t.  x_0 = x(t),  x_{k+1} = RK4(x_k, u_k)            (multiple shooting, eq. 12)
+          |u_a| <= u_a_max, |u_omega| <= u_omega_max, |delta_k| <= delta_max, v_min <= v_k <= v_max
+          1 - d_k kappa(s_k) >= singularity_margin          (k = 1..N)
+
+with ``u_{-1}`` the control applied last step and ``kappa(s_k)`` the road curvature at the
+*predicted* ``s_k``, interpolated from a table of the road ahead (:mod:`casadi_model`).
+Weights multiply ``dt`` so the same config means the same continuous-time cost at any ``dt``.
+
+The cost is a sum of squares of functions *linear* in the decision variables, so its Hessian is
+constant: the Gauss-Newton Hessian of the SQP variants is that constant matrix (the curvature
+of the dynamics is dropped), built once. Every solve that does not converge is a *failure*:
+it is counted, the controller falls back to the next control of the last good plan (or, with
+none left, gentle braking and zero steering rate), and :attr:`NMPCController.last_status`
+says so, so that a dataset never stores an unflagged failed label.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+
+from attclf.control.base import Observation
+from attclf.control.casadi_model import kappa_table, rk4
+from attclf.dynamics import CONTROL_DIM, DELTA, STATE_DIM, U_A, U_OMEGA, D, MU, S, V, VehicleParams
+
+SolverName = Literal["sqp-qrqp", "sqp-hpipm", "ipopt"]
+FallbackName = Literal["none", "shifted_plan", "safe_default"]
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """The NMPC expert's problem and solver.
+
+    Attributes:
+        N: horizon length in steps; the horizon is ``N * dt`` [s].
+        dt: control and prediction step [s]; must match the step the controller is run at.
+        v_target: speed to hold [m/s].
+        w_d: stage weight on the lateral offset d [1/(m^2 s)].
+        w_mu: stage weight on the heading error mu [1/(rad^2 s)].
+        w_v: stage weight on the speed error [s/m^2].
+        w_u_a: stage weight on u_a.
+        w_u_omega: stage weight on u_omega.
+        w_du_a: stage weight on the rate of u_a.
+        w_du_omega: stage weight on the rate of u_omega.
+        wN_d: terminal weight on d [1/m^2].
+        wN_mu: terminal weight on mu [1/rad^2].
+        wN_v: terminal weight on the speed error [s^2/m^2].
+        kappa_step: spacing of the curvature tables the road ahead is given as [m].
+        kappa_margin: how far [m] the predicted ``s`` of a step may move from the guess its
+            curvature window was placed on; a solution outside is re-solved on new windows.
+        solver: ``sqp-qrqp`` (SQP, Gauss-Newton Hessian, CasADi's sparse active-set QP qrqp),
+            ``sqp-hpipm`` (the same SQP with the interior-point OCP QP solver HPIPM) or
+            ``ipopt`` (exact Hessian, warm-started primal and dual).
+        max_iter: most SQP (or IPOPT) iterations per step; more is a failure.
+        tol: primal and dual convergence tolerance of the SQP (``tol`` of IPOPT).
+        warm_start: start each solve from the previous plan, shifted by one step.
+        brake_decel: the safe default's deceleration [m/s^2], used when a solve fails and no
+            plan is left to follow.
+    """
+
+    N: int = 20
+    dt: float = 0.1
+    v_target: float = 8.0
+    w_d: float = 100.0
+    w_mu: float = 5.0
+    w_v: float = 1.0
+    w_u_a: float = 0.05
+    w_u_omega: float = 0.5
+    w_du_a: float = 0.01
+    w_du_omega: float = 0.01
+    wN_d: float = 100.0
+    wN_mu: float = 5.0
+    wN_v: float = 1.0
+    kappa_step: float = 0.5
+    kappa_margin: float = 1.0
+    solver: SolverName = "sqp-qrqp"
+    max_iter: int = 30
+    tol: float = 1e-6
+    warm_start: bool = True
+    brake_decel: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.N, int) and self.N >= 1):
+            raise ValueError(f"NMPCConfig.N must be an integer >= 1, got {self.N!r}")
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"NMPCConfig.max_iter must be an integer >= 1, got {self.max_iter!r}")
+        for name in ("dt", "kappa_step", "kappa_margin", "tol"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"NMPCConfig.{name} must be positive and finite, got {value!r}")
+        for name in ("w_d", "w_mu", "w_v", "w_u_a", "w_u_omega", "w_du_a", "w_du_omega", "wN_d", "wN_mu",
+                     "wN_v", "brake_decel"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"NMPCConfig.{name} must be non-negative and finite, got {value!r}")
+        if not (self.w_u_a > 0 and self.w_u_omega > 0):
+            # A zero control weight leaves the QP's Hessian singular in u wherever a bound is inactive.
+            raise ValueError(f"NMPCConfig needs w_u_a > 0 and w_u_omega > 0, got {self.w_u_a!r}, {self.w_u_omega!r}")
+        if not math.isfinite(self.v_target):
+            raise ValueError(f"NMPCConfig.v_target must be finite, got {self.v_target!r}")
+        if self.solver not in ("sqp-qrqp", "sqp-hpipm", "ipopt"):
+            raise ValueError(f"NMPCConfig.solver must be 'sqp-qrqp', 'sqp-hpipm' or 'ipopt', got {self.solver!r}")
+
+    @property
+    def horizon(self) -> float:
+        """``N * dt`` [s]."""
+        return self.N * self.dt
+
+
+@dataclass(frozen=True)
+class NMPCStatus:
+    """What happened in one :meth:`NMPCController.act` call; the label's status in a dataset.
+
+    Attributes:
+        success: the solver converged and its first control was applied.
+        return_status: the solver's own status string (e.g. ``Solve_Succeeded``,
+            ``Maximum_Iterations_Exceeded``), or the exception text when it raised.
+        iterations: SQP (or IPOPT) iterations of this solve.
+        solve_ms: wall time of the solver call [ms].
+        step_ms: wall time of the whole step, parameter packing included [ms].
+        fallback: ``none`` (the solution was used), ``shifted_plan`` (the next control of the
+            last good plan) or ``safe_default`` (gentle braking, zero steering rate).
+        cost: objective value of the returned iterate (nan when the solver raised).
+    """
+
+    success: bool
+    return_status: str
+    iterations: int
+    solve_ms: float
+    step_ms: float
+    fallback: FallbackName
+    cost: float
+
+
+@dataclass
+class NMPCCounters:
+    """Step and failure counts.
+
+    Attributes:
+        steps: calls of ``act``.
+        failures: steps whose solve did not converge.
+        shifted_plan: failures answered with the shifted previous plan.
+        safe_default: failures answered with the safe default action.
+    """
+
+    steps: int = 0
+    failures: int = 0
+    shifted_plan: int = 0
+    safe_default: int = 0
+
+    def add(self, status: NMPCStatus) -> None:
+        self.steps += 1
+        self.failures += int(not status.success)
+        self.shifted_plan += int(status.fallback == "shifted_plan")
+        self.safe_default += int(status.fallback == "safe_default")
+
+
+@dataclass
+class _Plan:
+    """A converged solution ``X (N+1, 5)``, ``U (N, 2)`` and its multipliers, ``used`` steps ago."""
+
+    X: np.ndarray
+    U: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    used: int = 0
+
+
+@dataclass
+class _Problem:
+    solver: ca.Function
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    window: int
+
+
+# Decision vector layout w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N): stage-interleaved,
+# so the KKT matrix is banded; x_0 is pinned to x(t) by its bounds. Constraints g, per k:
+# the shooting gap x_{k+1} - RK4(x_k, u_k) (5), then the singularity margin at x_{k+1} (1).
+_NXU = STATE_DIM + CONTROL_DIM
+_NG_STAGE = STATE_DIM + 1
+_P_HEAD = CONTROL_DIM + 1
+_WINDOW_ATTEMPTS = 3
+
+
+def _split(w: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decision vector ``(n_w,)`` to ``X (N+1, 5)``, ``U (N, 2)``."""
+    body = w[: N * _NXU].reshape(N, _NXU)
+    X = np.vstack((body[:, :STATE_DIM], w[N * _NXU:][None, :]))
+    return X, body[:, STATE_DIM:].copy()
+
+
+def _join(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    return np.concatenate((np.hstack((X[:-1], U)).ravel(), X[-1]))
+
+
+def _window_size(cfg: NMPCConfig, params: VehicleParams) -> int:
+    # One step of the fastest car (sdot exceeds v by 1/(1 - d kappa) <= 1.25 on a 4 m road with
+    # |kappa| <= 0.1), plus the margin
+    # on both sides that the solution may move away from the guess the window was placed on.
+    reach = 1.3 * params.v_max * cfg.dt + 2 * cfg.kappa_margin
+    return int(math.ceil(reach / cfg.kappa_step)) + 2
+
+
+def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
+    N, dt = cfg.N, cfg.dt
+    m = _window_size(cfg, params)
+    w = ca.SX.sym("w", N * _NXU + STATE_DIM)
+    # p = (u_prev (2), v_target, origins (N), tables (N*m)): step k looks the
+    # curvature up in its own window of m samples, kappa(origin_k + j*h), j < m.
+    p = ca.SX.sym("p", _P_HEAD + N + N * m)
+    u_prev, v_ref = p[:CONTROL_DIM], p[CONTROL_DIM]
+    origins = p[_P_HEAD:_P_HEAD + N]
+    tables = p[_P_HEAD + N:]
+
+    xs = [w[k * _NXU:k * _NXU + STATE_DIM] for k in range(N + 1)]
+    us = [w[k * _NXU + STATE_DIM:(k + 1) * _NXU] for k in range(N)]
+    residuals = []  # r with cost = sum r^2; each r is linear in w
+    g = []
+    u_last = u_prev
+    sq = math.sqrt(dt)
+    for k in range(N):
+        x, u = xs[k], us[k]
+
+        def kappa_fn(s, k=k):
+            return kappa_table(s, origins[k], cfg.kappa_step, tables[k * m:(k + 1) * m])
+
+        residuals += [sq * math.sqrt(cfg.w_d) * x[D], sq * math.sqrt(cfg.w_mu) * x[MU],
+                      sq * math.sqrt(cfg.w_v) * (x[V] - v_ref),
+                      sq * math.sqrt(cfg.w_u_a) * u[U_A], sq * math.sqrt(cfg.w_u_omega) * u[U_OMEGA],
+                      sq * math.sqrt(cfg.w_du_a) * (u[U_A] - u_last[U_A]) / dt,
+                      sq * math.sqrt(cfg.w_du_omega) * (u[U_OMEGA] - u_last[U_OMEGA]) / dt]
+        u_last = u
+        nxt = xs[k + 1]
+        g.append(nxt - rk4(x, u, dt, kappa_fn, params))
+        g.append(1 - nxt[D] * kappa_fn(nxt[S]))
+    xN = xs[N]
+    residuals += [math.sqrt(cfg.wN_d) * xN[D], math.sqrt(cfg.wN_mu) * xN[MU],
+                  math.sqrt(cfg.wN_v) * (xN[V] - v_ref)]
+    r = ca.vertcat(*residuals)
+    f = ca.sumsqr(r)
+    g = ca.vertcat(*g)
+
+    inf = np.inf
+    x_lo = np.array([-inf, -inf, -inf, params.v_min, -params.delta_max])
+    x_hi = np.array([inf, inf, inf, params.v_max, params.delta_max])
+    u_lo = np.array([-params.u_a_max, -params.u_omega_max])
+    u_hi = -u_lo
+    # x_0's bounds are set to x(t) at each step (see act).
+    lbx = np.concatenate([np.concatenate((x_lo, u_lo)) for k in range(N)] + [x_lo])
+    ubx = np.concatenate([np.concatenate((x_hi, u_hi)) for k in range(N)] + [x_hi])
+    lbg = np.tile(np.r_[np.zeros(STATE_DIM), params.singularity_margin], N)
+    ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf], N)
+
+    nlp = {"x": w, "p": p, "f": f, "g": g}
+    common = {"print_time": False}
+    if cfg.solver == "ipopt":
+        opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
+                                    "warm_start_init_point": "yes" if cfg.warm_start else "no",
+                                    "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
+                                    "warm_start_slack_bound_push": 1e-9, "mu_init": 1e-3 if cfg.warm_start else 0.1}}
+        solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+    else:
+        # Gauss-Newton: Hessian of the Lagrangian ~ lam_f * 2 J_r' J_r, constant here.
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+        J = ca.jacobian(r, w)
+        H = lam_f * 2 * ca.mtimes(J.T, J)
+        hess = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [H],
+                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+        qp = "qrqp" if cfg.solver == "sqp-qrqp" else "hpipm"
+        qp_opts = ({"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+                   if qp == "qrqp" else {"error_on_fail": False, "hpipm": {"mode": "speed", "iter_max": 50}})
+        opts = {**common, "qpsol": qp, "qpsol_options": qp_opts, "hess_lag": hess,
+                "max_iter": cfg.max_iter, "tol_pr": cfg.tol, "tol_du": cfg.tol,
+                "print_header": False, "print_iteration": False, "print_status": False,
+                "error_on_fail": False}
+        solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
+    return _Problem(solver, lbx, ubx, lbg, ubg, m)
+
+
+class NMPCController:
+    """The NMPC expert behind :class:`attclf.control.Controller`.
+
+    Needs the privileged road preview ``obs.road``. Build once (the CasADi problem is built
+    in ``__init__``), ``reset()`` per episode, ``act(obs)`` once every ``config.dt`` seconds.
+
+    Attributes:
+        config, params: the problem.
+        last_status: :class:`NMPCStatus` of the last ``act`` (``None`` before the first).
+        counters: :class:`NMPCCounters` since the last ``reset()``.
+        total_counters: :class:`NMPCCounters` since construction.
+        last_plan: ``(X (N+1, 5), U (N, 2))`` of the last converged solve, or ``None``.
+    """
+
+    def __init__(self, config: NMPCConfig = NMPCConfig(), params: VehicleParams = VehicleParams()) -> None:
+        self.config, self.params = config, params
+        self._problem = _build(config, params)
+        self.total_counters = NMPCCounters()
+        self.reset()
+
+    def reset(self) -> None:
+        self._plan: _Plan | None = None
+        self._u_prev = np.zeros(CONTROL_DIM)
+        self.counters = NMPCCounters()
+        self.last_status: NMPCStatus | None = None
+
+    @property
+    def last_plan(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return None if self._plan is None else (self._plan.X.copy(), self._plan.U.copy())
+
+    # -- one step ---------------------------------------------------------------------------
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """The first control of the optimal plan, shape ``(2,)`` [m/s^2, rad/s]; see :attr:`last_status`."""
+        t0 = time.perf_counter()
+        if obs.road is None:
+            raise ValueError("NMPCController needs the road preview: Observation.road is None")
+        x = np.asarray(obs.state, dtype=np.float64)
+        if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"Observation.state must be a finite (5,) state, got {obs.state!r}")
+        pb, cfg = self._problem, self.config
+        w0, lam_x0, lam_g0 = self._initial_guess(x)
+        # Pinning x_0 by bounds rather than an equality row keeps the QP in the OCP form HPIPM
+        # reads, and a measured state on the steering stop can never make the problem infeasible.
+        lbx, ubx = pb.lbx.copy(), pb.ubx.copy()
+        lbx[:STATE_DIM] = ubx[:STATE_DIM] = x
+        iterations, solve_ms, sol = 0, 0.0, None
+        status_text, cost, success = "not solved", float("nan"), False
+        # Each step's curvature window sits on the guess; if the solution's s leaves its
+        # window the model saw the wrong road there, so solve again on windows moved to it.
+        for attempt in range(_WINDOW_ATTEMPTS):
+            origins = self._window_origins(_split(w0, cfg.N)[0][:, S])
+            p = np.concatenate((self._u_prev, [cfg.v_target], origins,
+                                obs.road.kappa_np(origins[:, None] + cfg.kappa_step * np.arange(pb.window)).ravel()))
+            args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": pb.lbg, "ubg": pb.ubg}
+            if lam_x0 is not None:
+                args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            t1 = time.perf_counter()
+            try:
+                sol = pb.solver(**args)
+                stats = pb.solver.stats()
+                success = bool(stats.get("success", False))
+                status_text = str(stats.get("return_status", "unknown"))
+                iterations += int(stats.get("iter_count", 0))
+                cost = float(sol["f"])
+            except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. nan in a function)
+                sol, success, status_text, cost = None, False, f"exception: {err}", float("nan")
+            solve_ms += (time.perf_counter() - t1) * 1e3
+            if not success:
+                break
+            w = np.asarray(sol["x"]).ravel()
+            if not np.all(np.isfinite(w)):
+                success, status_text = False, "non-finite solution"
+                break
+            if self._inside_windows(_split(w, cfg.N)[0][:, S], origins):
+                break
+            success, status_text = False, "curvature window exceeded"
+            w0, lam_x0, lam_g0 = w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        if success:
+            X, U = _split(w, cfg.N)
+            self._plan = _Plan(X, U, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            u, fallback = U[0].copy(), "none"
+        else:
+            u, fallback = self._fallback(x)
+        self._u_prev = u
+        status = NMPCStatus(success, status_text, iterations, solve_ms, (time.perf_counter() - t0) * 1e3,
+                            fallback, cost)
+        self.last_status = status
+        self.counters.add(status)
+        self.total_counters.add(status)
+        return u
+
+    def _window_origins(self, s_guess: np.ndarray) -> np.ndarray:
+        """Origins ``(N,)`` [m] of the steps' curvature windows, on a road-fixed grid of
+        ``kappa_step`` so that a window's samples do not move between solves."""
+        h = self.config.kappa_step
+        return np.floor((s_guess[:-1] - self.config.kappa_margin) / h) * h
+
+    def _inside_windows(self, s: np.ndarray, origins: np.ndarray) -> bool:
+        """Whether each step's ``s_k .. s_{k+1}`` lies within its window ``(N,)``."""
+        top = origins + self.config.kappa_step * (self._problem.window - 1)
+        return bool(np.all(s[:-1] >= origins) and np.all(s[1:] <= top))
+
+    def _fallback(self, x: np.ndarray) -> tuple[np.ndarray, FallbackName]:
+        """The next control of the last good plan, else brake gently with zero steering rate."""
+        plan = self._plan
+        if plan is not None and plan.used + 1 < self.config.N:
+            plan.used += 1
+            return plan.U[plan.used].copy(), "shifted_plan"
+        self._plan = None
+        brake = -min(self.config.brake_decel, self.params.u_a_max) if x[V] > self.params.v_min else 0.0
+        return np.array([brake, 0.0]), "safe_default"
+
+    def _initial_guess(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Shift the last good plan (and its multipliers) by the steps since it was made;
+        with none, a cold start coasting straight along the road at the current speed."""
+        N, dt = self.config.N, self.config.dt
+        plan = self._plan
+        if plan is None or not self.config.warm_start:
+            X = np.tile(x, (N + 1, 1))
+            X[:, S] = x[S] + x[V] * dt * np.arange(N + 1)
+            return _join(X, np.zeros((N, CONTROL_DIM))), None, None
+        shift = plan.used + 1
+        idx_x = np.minimum(np.arange(N + 1) + shift, N)
+        idx_u = np.minimum(np.arange(N) + shift, N - 1)
+        X, U = plan.X[idx_x].copy(), plan.U[idx_u]
+        X[0] = x
+        lam_X, lam_U = _split(plan.lam_x, N)
+        lam_x = _join(lam_X[idx_x], lam_U[idx_u])
+        lam_g = plan.lam_g.reshape(N, _NG_STAGE)[idx_u].ravel()
+        return _join(X, U), lam_x, lam_g
