@@ -128,7 +128,9 @@ class NMPCStatus:
         success: the solver converged and its first control was applied.
         return_status: the solver's own status string (e.g. ``Solve_Succeeded``,
             ``Maximum_Iterations_Exceeded``), or the exception text when it raised.
-        iterations: SQP (or IPOPT) iterations of this solve.
+        iterations: SQP (or IPOPT) iterations of this step, over all its solves.
+        solves: solver calls of this step: 1, or more when the solution left its curvature
+            windows and was solved again on moved windows.
         solve_ms: wall time of the solver call [ms].
         step_ms: wall time of the whole step, parameter packing included [ms].
         fallback: ``none`` (the solution was used), ``shifted_plan`` (the next control of the
@@ -139,6 +141,7 @@ class NMPCStatus:
     success: bool
     return_status: str
     iterations: int
+    solves: int
     solve_ms: float
     step_ms: float
     fallback: FallbackName
@@ -343,7 +346,9 @@ class NMPCController:
         status_text, cost, success = "not solved", float("nan"), False
         # Each step's curvature window sits on the guess; if the solution's s leaves its
         # window the model saw the wrong road there, so solve again on windows moved to it.
-        for attempt in range(_WINDOW_ATTEMPTS):
+        solves = 0
+        for _ in range(_WINDOW_ATTEMPTS):
+            solves += 1
             origins = self._window_origins(_split(w0, cfg.N)[0][:, S])
             p = np.concatenate((self._u_prev, [cfg.v_target], origins,
                                 obs.road.kappa_np(origins[:, None] + cfg.kappa_step * np.arange(pb.window)).ravel()))
@@ -374,11 +379,12 @@ class NMPCController:
         if success:
             X, U = _split(w, cfg.N)
             self._plan = _Plan(X, U, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            self._origins = origins
             u, fallback = U[0].copy(), "none"
         else:
             u, fallback = self._fallback(x)
         self._u_prev = u
-        status = NMPCStatus(success, status_text, iterations, solve_ms, (time.perf_counter() - t0) * 1e3,
+        status = NMPCStatus(success, status_text, iterations, solves, solve_ms, (time.perf_counter() - t0) * 1e3,
                             fallback, cost)
         self.last_status = status
         self.counters.add(status)

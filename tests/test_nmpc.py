@@ -1,0 +1,157 @@
+"""NMPC expert: the CasADi model equals the torch model, closed-loop convergence, failure
+flagging and fallback, config validation, dt = 1/30 s."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+
+from attclf.control.base import Controller, Observation
+from attclf.control.casadi_model import derivative_function, rk4_function
+from attclf.control.nmpc import NMPCConfig, NMPCController, NMPCStatus
+from attclf.dynamics import VehicleParams, derivative, rk4_step
+from attclf.road import Road
+from attclf.rollout import rollout
+
+PARAMS = VehicleParams()
+
+
+def _random_states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    x = np.column_stack([rng.uniform(0, 50, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-0.5, 0.5, n),
+                         rng.uniform(0, 15, n), rng.uniform(-0.75, 0.75, n)])
+    u = np.column_stack([rng.uniform(-7, 7, n), rng.uniform(-1, 1, n)])
+    kappa = rng.uniform(-0.1, 0.1, n)
+    return x, u, kappa
+
+
+def test_casadi_derivative_matches_torch():
+    rng = np.random.default_rng(0)
+    x, u, kappa = _random_states(rng, 200)
+    f = derivative_function(PARAMS)
+    ours = np.array(f.map(len(x))(x.T, u.T, kappa)).T
+    ref = derivative(torch.as_tensor(x), torch.as_tensor(u), torch.as_tensor(kappa), PARAMS).numpy()
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
+
+
+def test_casadi_rk4_matches_torch_on_the_same_curvature():
+    # A road whose knots are the table's samples: then road.kappa is exactly the table's
+    # piecewise-linear interpolation and the two RK4 steps must agree to rounding.
+    rng = np.random.default_rng(1)
+    h, m, dt = 0.5, 12, 0.1
+    F = rk4_function(PARAMS, dt, m, h)
+    for _ in range(20):
+        x, u, _ = _random_states(rng, 1)
+        origin = 10.0 + h * rng.integers(0, 20)
+        x[0, 0] = origin + rng.uniform(0.0, 2.0)
+        table = rng.uniform(-0.1, 0.1, m)
+        knots = np.concatenate(([0.0], origin + h * np.arange(m), [origin + h * m + 100.0]))
+        road = Road(knots, np.concatenate(([table[0]], table, [table[-1]])))
+        ours = np.array(F(x[0], u[0], origin, table)).ravel()
+        ref = rk4_step(torch.as_tensor(x[0]), torch.as_tensor(u[0]), dt, road.kappa, PARAMS).numpy()
+        np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
+
+
+def test_is_a_controller_and_converges_to_the_lane_centre():
+    ctrl = NMPCController()
+    assert isinstance(ctrl, Controller)
+    traj = rollout(ctrl, Road.random(3), np.array([0.0, 1.0, 0.1, 8.0, 0.0]), steps=100, dt=0.1)
+    assert len(traj.u) == 100
+    assert abs(traj.x[-1, 1]) < 0.05
+    assert abs(traj.x[-1, 3] - 8.0) < 0.2
+    assert ctrl.counters.failures == 0 and ctrl.counters.steps == 100
+    assert ctrl.last_status.success and ctrl.last_status.fallback == "none"
+    assert np.all(np.abs(traj.u[:, 0]) <= PARAMS.u_a_max + 1e-6)
+    assert np.all(np.abs(traj.u[:, 1]) <= PARAMS.u_omega_max + 1e-6)
+    assert np.all(np.abs(traj.x[:, 4]) <= PARAMS.delta_max + 1e-6)
+
+
+def test_dt_one_thirtieth_works():
+    ctrl = NMPCController(NMPCConfig(dt=1 / 30, N=60))
+    traj = rollout(ctrl, Road.arc(0.02), np.array([0.0, 0.5, 0.0, 8.0, 0.0]), steps=150, dt=1 / 30)
+    assert ctrl.counters.failures == 0
+    assert abs(traj.x[-1, 1]) < 0.05
+
+
+def _obs(x, road):
+    return Observation(state=np.asarray(x, dtype=np.float64), kappa=float(road.kappa_np(x[0])), road=road)
+
+
+def test_failure_is_flagged_and_falls_back_to_the_shifted_plan():
+    road = Road.random(5)
+    good = NMPCController()
+    x = np.array([0.0, 0.8, 0.1, 8.0, 0.0])
+    u0 = good.act(_obs(x, road))
+    assert good.last_status.success
+    _, plan_u = good.last_plan
+    np.testing.assert_array_equal(u0, plan_u[0])
+    # The same controller state, but one SQP iteration: from a big jump it cannot converge.
+    weak = NMPCController(NMPCConfig(max_iter=1))
+    weak._plan, weak._u_prev = good._plan, good._u_prev
+    jumped = np.array([0.8, -1.2, -0.3, 8.0, 0.0])
+    u1 = weak.act(_obs(jumped, road))
+    status = weak.last_status
+    assert isinstance(status, NMPCStatus)
+    assert not status.success and status.fallback == "shifted_plan"
+    assert status.iterations >= 1 and status.return_status != "Solve_Succeeded"
+    np.testing.assert_array_equal(u1, plan_u[1])
+    u2 = weak.act(_obs(jumped + np.array([0.8, 0, 0, 0, 0]), road))
+    if not weak.last_status.success:
+        np.testing.assert_array_equal(u2, plan_u[2])
+    assert weak.counters.failures >= 1
+    assert weak.counters.failures == weak.counters.shifted_plan + weak.counters.safe_default
+
+
+def test_failure_without_a_plan_brakes_gently():
+    road = Road.straight()
+    weak = NMPCController(NMPCConfig(max_iter=1, brake_decel=1.5))
+    u = weak.act(_obs(np.array([0.0, 1.5, 0.3, 8.0, 0.0]), road))
+    assert not weak.last_status.success
+    assert weak.last_status.fallback == "safe_default"
+    np.testing.assert_array_equal(u, [-1.5, 0.0])
+    assert weak.counters.safe_default == 1 and weak.total_counters.safe_default == 1
+    weak.reset()
+    assert weak.counters.steps == 0 and weak.total_counters.steps == 1 and weak.last_status is None
+
+
+def test_infeasible_start_is_a_failure():
+    # Steering beyond its bound by more than one step of steering rate can recover: infeasible.
+    road = Road.straight()
+    ctrl = NMPCController()
+    ctrl.act(_obs(np.array([0.0, 0.0, 0.0, 8.0, 0.95]), road))
+    assert not ctrl.last_status.success and ctrl.last_status.fallback == "safe_default"
+
+
+def test_observation_without_road_is_an_error():
+    with pytest.raises(ValueError, match="road"):
+        NMPCController(NMPCConfig(N=5)).act(Observation(state=np.zeros(5), kappa=0.0))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("N", 0, "N must be an integer"), ("N", 2.5, "N must be an integer"), ("dt", 0.0, "dt"),
+    ("dt", float("nan"), "dt"), ("w_d", -1.0, "w_d"), ("w_u_a", 0.0, "w_u_a > 0"),
+    ("max_iter", 0, "max_iter"), ("kappa_step", -0.5, "kappa_step"), ("solver", "osqp", "solver"),
+    ("v_target", float("inf"), "v_target"),
+])
+def test_config_validation(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(NMPCConfig(), **{field: value})
+
+
+def test_plans_stay_inside_their_curvature_windows():
+    # A tiny margin forces re-solves on moved windows; accepted plans must lie inside them.
+    ctrl = NMPCController(NMPCConfig(kappa_margin=0.05, kappa_step=0.5))
+    road = Road.random(2)
+    x = np.array([0.0, 1.0, 0.2, 6.0, 0.0])
+    solves = []
+    for _ in range(10):
+        ctrl.act(_obs(x, road))
+        assert ctrl.last_status.success
+        solves.append(ctrl.last_status.solves)
+        X, _ = ctrl.last_plan
+        assert ctrl._inside_windows(X[:, 0], ctrl._origins)
+        x = X[1]
+    assert max(solves) >= 2  # the cold start moved off its windows and was solved again
