@@ -1,0 +1,489 @@
+"""Exact, batched, differentiable solver for small dense QPs.
+
+Solves, for every batch element independently,
+
+    min_z  0.5 z' Q z + p' z    s.t.  G z <= h,          Q (n, n) positive definite,
+
+which is the form of the paper's CLF-QP (eq. 3, with the slack variable of the relaxed CLF
+constraint as one more entry of ``z``). Sizes are small (the project uses n = 3, m = 5; the
+solver is meant for n <= 4, m <= 10), so instead of iterating we enumerate every candidate
+active set at once and pick the one that satisfies the KKT conditions:
+
+1. ``Q^{-1}`` by Gauss-Jordan elimination (no pivoting: Q is positive definite; a pivot that
+   is not clearly positive means it is not).
+2. Dual LCP: with ``M = G Q^{-1} G'`` and ``c = h + G Q^{-1} p`` the optimum is
+   ``z = -Q^{-1}(p + G' lam)`` where ``w = M lam + c >= 0, lam >= 0, lam' w = 0``. Rows are
+   scaled to unit ``Q^{-1}``-norm, so ``diag(M) = 1`` and all tolerances are relative.
+3. Every subset S of at most ``min(m, n)`` rows is a principal pivot of the LCP tableau
+   ``[M | c]``. Subsets form a tree (S + {j}, j > max S), so each tree level is one batched
+   rank-one update of its parents' tableaus; the last column of a node's tableau holds
+   ``lam_S`` on S and ``w`` off S, so the node is a solution iff that column is >= 0. A pivot
+   (Schur complement) near zero means the rows of S are linearly dependent: the node and its
+   subtree are discarded, which is what handles duplicate and parallel rows.
+4. The node with the smallest violation wins (ties within round-off go to the smallest S, so
+   a row that is active with zero multiplier stays out of S). ``lam`` and ``z`` follow in
+   closed form from that node.
+
+Gradients come from implicit differentiation of the KKT system of the chosen active set S
+(rows of S as equalities), solved exactly with the same Schur complement; they are correct
+wherever S is locally constant, and a valid one-sided derivative where it is degenerate.
+
+Everything runs in float64 (float32 inputs are converted once and results converted back),
+as tensor ops over the batch in a "batch last" layout that keeps the inner loops contiguous;
+the device follows the inputs. The only host synchronisation is one check that every
+problem was solved; failures are then diagnosed on the host (cold path).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from scipy.optimize import linprog
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+__all__ = [
+    "InfeasibleQPError",
+    "QPError",
+    "QPInputError",
+    "QPLayer",
+    "QPSolution",
+    "QPSolverError",
+    "solve_qp",
+    "solve_qp_full",
+]
+
+# Schur complement of the row-normalised M below this: the rows of S are linearly dependent
+# (angle between a row and the span of the others below ~1e-6 rad in the Q^{-1} metric).
+_PIVOT_TOL = 1e-12
+# Q is not positive definite if an elimination pivot is below this times |Q_jj|.
+_Q_PIVOT_TOL = 1e-12
+# Candidate violations below this (relative) count as exact, so the smallest S wins a tie.
+_TIE_TOL = 1e-10
+# The best candidate's violation must be below this (relative), else the problem failed.
+_ACCEPT_TOL = 1e-8
+# Beyond this many candidate active sets the enumeration is the wrong method.
+_MAX_CANDIDATES = 20_000
+# Infeasibility is confirmed when no point violates every (normalised) row by less than this.
+_INFEASIBLE_MARGIN = 1e-9
+_MAX_LISTED = 10
+
+
+class QPError(ValueError):
+    """Base class of the solver's errors; ``indices`` are the offending batch indices."""
+
+    def __init__(self, message: str, indices: tuple[int, ...] = ()) -> None:
+        super().__init__(message)
+        self.indices = tuple(indices)
+
+
+class QPInputError(QPError):
+    """Mis-shaped, non-finite or otherwise invalid inputs (e.g. Q not positive definite)."""
+
+
+class InfeasibleQPError(QPError):
+    """No z satisfies ``G z <= h`` (confirmed by a linear program)."""
+
+
+class QPSolverError(QPError):
+    """The problem is feasible but no candidate active set passed the KKT check."""
+
+
+class QPSolution(NamedTuple):
+    """Solution of a batch of QPs.
+
+    Attributes:
+        z: minimiser, ``(B, n)`` (``(n,)`` for unbatched inputs).
+        lam: multipliers of ``G z <= h``, ``(B, m)``; zero off the active set.
+        active: ``(B, m)`` bool, the active set S used for the solution and its gradient:
+            linearly independent rows with ``G_S z = h_S``. A row that is active with zero
+            multiplier is normally not in S.
+    """
+
+    z: Tensor
+    lam: Tensor
+    active: Tensor
+
+
+def solve_qp(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> Tensor:
+    """Solve ``min 0.5 z'Qz + p'z  s.t.  G z <= h`` for a batch of small QPs.
+
+    Args:
+        Q: ``(B, n, n)`` or ``(n, n)``, positive definite (only its symmetric part is used).
+        p: ``(B, n)`` or ``(n,)``.
+        G: ``(B, m, n)`` or ``(m, n)``.
+        h: ``(B, m)`` or ``(m,)``.
+        Unbatched arguments broadcast against batched ones; all share dtype (float32 or
+        float64) and device.
+
+    Returns:
+        z, ``(B, n)``, or ``(n,)`` if every argument is unbatched; differentiable w.r.t. all
+        four inputs.
+
+    Raises:
+        QPInputError: bad shapes, dtypes, non-finite values, Q not positive definite.
+        InfeasibleQPError: some problems have no feasible point (``.indices`` names them).
+        QPSolverError: numerical failure on a feasible problem.
+    """
+    return solve_qp_full(Q, p, G, h).z
+
+
+def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
+    """Like :func:`solve_qp` but also returns the multipliers and the active set."""
+    Q, p, G, h, batched = _broadcast(Q, p, G, h)
+    z, lam, active = _QPFunction.apply(Q, p, G, h)
+    if not batched:
+        return QPSolution(z[0], lam[0], active[0])
+    return QPSolution(z, lam, active)
+
+
+class QPLayer(nn.Module):
+    """A QP layer for fixed sizes ``n`` (variables) and ``m`` (rows), cvxpylayers style.
+
+    Built once (which also builds the candidate tables); ``forward(Q, p, G, h)`` takes only
+    tensors, with or without a batch dimension, and returns z (or a :class:`QPSolution` when
+    ``return_multipliers``).
+    """
+
+    def __init__(self, n: int, m: int, return_multipliers: bool = False) -> None:
+        super().__init__()
+        if n < 1 or m < 1:
+            raise QPInputError(f"QPLayer needs n >= 1 and m >= 1, got n={n}, m={m}")
+        _check_candidate_count(m, n)
+        self.n, self.m, self.return_multipliers = n, m, return_multipliers
+
+    def forward(self, Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> Tensor | QPSolution:
+        if G.shape[-2:] != (self.m, self.n):
+            raise QPInputError(
+                f"G: this layer was built for m={self.m}, n={self.n}, so G must have shape "
+                f"(m, n) = ({self.m}, {self.n}) or (B, {self.m}, {self.n}); got {tuple(G.shape)}"
+            )
+        sol = solve_qp_full(Q, p, G, h)
+        return sol if self.return_multipliers else sol.z
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}, m={self.m}"
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def _broadcast(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
+    """Validate shapes/dtypes and broadcast to ``(B, n, n), (B, n), (B, m, n), (B, m)``."""
+    args = {"Q": Q, "p": p, "G": G, "h": h}
+    for name, x in args.items():
+        if not isinstance(x, Tensor):
+            raise QPInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.dtype not in (torch.float32, torch.float64):
+            raise QPInputError(f"{name} must be float32 or float64, got {x.dtype}")
+    if len({x.dtype for x in args.values()}) > 1 or len({x.device for x in args.values()}) > 1:
+        desc = ", ".join(f"{k}: {x.dtype} on {x.device}" for k, x in args.items())
+        raise QPInputError(f"Q, p, G, h must share dtype and device, got {desc}")
+    if Q.ndim not in (2, 3) or Q.shape[-1] != Q.shape[-2] or Q.shape[-1] == 0:
+        raise QPInputError(f"Q: expected shape (n, n) or (B, n, n) with n >= 1, got {tuple(Q.shape)}")
+    n = Q.shape[-1]
+    src = f"n={n} from Q {tuple(Q.shape)}"
+    if p.ndim not in (1, 2) or p.shape[-1] != n:
+        raise QPInputError(f"p: expected shape ({n},) or (B, {n}) ({src}), got {tuple(p.shape)}")
+    if G.ndim not in (2, 3) or G.shape[-1] != n or G.shape[-2] == 0:
+        raise QPInputError(
+            f"G: expected shape (m, {n}) or (B, m, {n}) with m >= 1 ({src}), got {tuple(G.shape)}"
+        )
+    m = G.shape[-2]
+    if h.ndim not in (1, 2) or h.shape[-1] != m:
+        raise QPInputError(
+            f"h: expected shape ({m},) or (B, {m}) (m={m} from G {tuple(G.shape)}), got {tuple(h.shape)}"
+        )
+    _check_candidate_count(m, n)
+    batch_shapes = [x.shape[:-2] if k in "QG" else x.shape[:-1] for k, x in args.items()]
+    try:
+        (B,) = torch.broadcast_shapes(*batch_shapes) or (None,)
+    except RuntimeError:
+        desc = ", ".join(f"{k} {tuple(x.shape)}" for k, x in args.items())
+        raise QPInputError(f"batch sizes do not broadcast: {desc}") from None
+    batched = B is not None
+    B = B if batched else 1
+    return (Q.expand(B, n, n), p.expand(B, n), G.expand(B, m, n), h.expand(B, m), batched)
+
+
+def _check_candidate_count(m: int, n: int) -> None:
+    count = sum(math.comb(m, k) for k in range(min(m, n) + 1))
+    if count > _MAX_CANDIDATES:
+        raise QPInputError(
+            f"m={m} rows and n={n} variables give {count} candidate active sets "
+            f"(limit {_MAX_CANDIDATES}); this solver is for small QPs, use an iterative one"
+        )
+
+
+# --------------------------------------------------------------------------- candidate tree
+
+
+@dataclass(frozen=True)
+class _Level:
+    """Nodes of one tree level (subsets of one size k >= 1), in breadth-first order."""
+
+    parent: Tensor  # (N,) long: index of the parent node within level k - 1
+    row: Tensor  # (N,) long: the row j added to the parent's subset
+    col: Tensor  # (N,) long: column of j in the parent's tableau (= j - (k - 1))
+    unit: Tensor  # (N, m, 1) float64: one-hot of j
+    arange: Tensor  # (N,) long
+
+
+@dataclass(frozen=True)
+class _Tree:
+    levels: tuple[_Level, ...]
+    active: Tensor  # (N_total, m) bool: rows of each node's subset, nodes ordered by size
+    subset: Tensor  # (N_total, kmax) long: the subset's rows, padded with 0
+    in_subset: Tensor  # (N_total, kmax) bool: which entries of ``subset`` are real
+
+
+@functools.lru_cache(maxsize=64)
+def _tree(m: int, kmax: int, device: torch.device) -> _Tree:
+    """All subsets of at most ``kmax`` of ``m`` rows, as a tree S -> S + {j}, j > max S."""
+    sets: list[tuple[int, ...]] = [()]
+    level_sets = [[()]]
+    levels = []
+    for k in range(1, kmax + 1):
+        parent, row, children = [], [], []
+        for i, s in enumerate(level_sets[-1]):
+            for j in range(s[-1] + 1 if s else 0, m):
+                parent.append(i)
+                row.append(j)
+                children.append(s + (j,))
+        level_sets.append(children)
+        sets += children
+        row_t = torch.tensor(row, device=device)
+        levels.append(
+            _Level(
+                parent=torch.tensor(parent, device=device),
+                row=row_t,
+                col=row_t - (k - 1),
+                unit=torch.nn.functional.one_hot(row_t, m).to(torch.float64)[:, :, None],
+                arange=torch.arange(len(row), device=device),
+            )
+        )
+    active = torch.zeros(len(sets), m, dtype=torch.bool)
+    subset = torch.zeros(len(sets), kmax, dtype=torch.long)
+    in_subset = torch.zeros(len(sets), kmax, dtype=torch.bool)
+    for i, s in enumerate(sets):
+        active[i, list(s)] = True
+        subset[i, : len(s)] = torch.tensor(s, dtype=torch.long)
+        in_subset[i, : len(s)] = True
+    return _Tree(tuple(levels), active.to(device), subset.to(device), in_subset.to(device))
+
+
+# --------------------------------------------------------------------------- numerics
+# Internal tensors are float64 in "batch last" layout: a batch of (r, c) matrices is (r, c, B).
+
+
+def _gauss_jordan_(aug: Tensor, min_pivot: Tensor | None = None) -> Tensor | None:
+    """Gauss-Jordan elimination without pivoting, in place: ``aug = [A | R] -> [I | A^{-1} R]``.
+
+    Args:
+        aug: ``(k, w, *batch)`` with ``A = aug[:, :k]`` symmetric positive definite.
+        min_pivot: ``(k, *batch)``; if given, returns ``(*batch)`` bool, whether every pivot
+            exceeded it (for SPD A the pivots are the Schur complements, so this is the
+            positive-definiteness test).
+    """
+    ok = None
+    for j in range(aug.shape[0]):
+        piv = aug[j, j]
+        if min_pivot is not None:
+            ok_j = piv > min_pivot[j]
+            ok = ok_j if ok is None else ok & ok_j
+        r = aug[j] / piv
+        aug -= aug[:, j, None] * r
+        aug[j] = r
+    return ok
+
+
+def _soa(x: Tensor, *dims: int) -> Tensor:
+    """Batch-first input to contiguous float64, batch last."""
+    return x.permute(*dims).to(torch.float64, memory_format=torch.contiguous_format)
+
+
+class _QPFunction(torch.autograd.Function):
+    """Batch-first ``(Q, p, G, h) -> (z, lam, active)``; see the module docstring."""
+
+    @staticmethod
+    def forward(ctx, Q: Tensor, p: Tensor, G: Tensor, h: Tensor):  # type: ignore[override]
+        B, m, n = G.shape
+        kmax = min(m, n)
+        tree = _tree(m, kmax, G.device)
+        Qt, pt, Gt, ht = _soa(Q, 1, 2, 0), _soa(p, 1, 0), _soa(G, 1, 2, 0), _soa(h, 1, 0)
+        finite = torch.isfinite(Qt.sum((0, 1)) + pt.sum(0) + Gt.sum((0, 1)) + ht.sum(0))
+
+        # Q^{-1} [I | G' | p] in one elimination of the symmetric part of Q.
+        Qs = 0.5 * (Qt + Qt.transpose(0, 1))
+        eye = torch.eye(n, dtype=torch.float64, device=Qt.device)[:, :, None].expand(n, n, B)
+        aug = torch.cat([Qs, eye, Gt.transpose(0, 1), pt[:, None]], 1)
+        q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * Qs.diagonal(0, 0, 1).T.abs())
+        Qinv, Y, q = aug[:, n : 2 * n], aug[:, 2 * n : 2 * n + m], aug[:, -1]  # Y = Q^{-1} G'
+
+        # Dual LCP data with rows scaled to unit Q^{-1}-norm (zero rows keep scale 1).
+        M = (Gt[:, :, None] * Y[None]).sum(1)
+        c = ht + (Gt * q[None]).sum(1)
+        d = M.diagonal(0, 0, 1).T
+        s = torch.where(d > 0, d.rsqrt(), torch.ones_like(d))
+        Mn = M * s[:, None] * s[None]
+        cn = c * s
+
+        best, viol_best, C = _enumerate(Mn, cn, tree)
+        scale = 1 + cn.abs().amax(0)
+        solved = finite & q_ok & (viol_best <= _ACCEPT_TOL * scale)
+        if not bool(solved.all()):
+            _diagnose(Q, p, G, h, finite, q_ok, solved)
+
+        ar = torch.arange(B, device=G.device)
+        active_t = tree.active[best].T  # (m, B)
+        lam_t = torch.where(active_t, C[best, :, ar].T, 0.0) * s
+        z_t = -(q + (Y * lam_t[None]).sum(1))
+
+        ctx.save_for_backward(Qinv, Y, Mn, s, z_t, lam_t, tree.subset[best].T, tree.in_subset[best].T)
+        ctx.input_dtype = Q.dtype
+        active = active_t.T.contiguous()
+        ctx.mark_non_differentiable(active)
+        dtype = Q.dtype
+        return z_t.T.to(dtype, memory_format=torch.contiguous_format), lam_t.T.to(
+            dtype, memory_format=torch.contiguous_format
+        ), active
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gz: Tensor | None, glam: Tensor | None, _gactive: Tensor | None):  # type: ignore[override]
+        # Implicit differentiation of the KKT system of the active set S (rows of S as
+        # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
+        # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z').
+        Qinv, Y, Mn, s, z, lam, subset, in_subset = ctx.saved_tensors
+        n, m, B = Y.shape
+        gz_t = _soa(gz, 1, 0) if gz is not None else torch.zeros_like(z)
+        r = (Y * gz_t[:, None]).sum(0)  # G Q^{-1} gz, (m, B)
+        if glam is not None:
+            r = r - _soa(glam, 1, 0)
+
+        # Schur complement system M_SS vlam = r_S, in normalised rows; pads are identity rows.
+        mask = in_subset.to(torch.float64)
+        ar = torch.arange(B, device=Y.device)
+        k = subset.shape[0]
+        Mss = Mn[subset[:, None], subset[None], ar] * (mask[:, None] * mask[None])
+        Mss += torch.diag_embed((1 - mask).T).permute(1, 2, 0)
+        rhs = (s * r).gather(0, subset) * mask
+        aug = torch.cat([Mss, rhs[:, None]], 1)
+        _gauss_jordan_(aug)
+        v = torch.zeros_like(r).scatter_add_(0, subset, aug[:, k] * mask) * s
+
+        vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
+        gQ = -0.5 * (vz[:, None] * z[None] + z[:, None] * vz[None])
+        gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
+        dtype = ctx.input_dtype
+        return (
+            gQ.permute(2, 0, 1).to(dtype),
+            (-vz).T.to(dtype),
+            gG.permute(2, 0, 1).to(dtype),
+            v.T.to(dtype),
+        )
+
+
+def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Tensor]:
+    """Principal pivoting of ``[Mn | cn]`` over the candidate tree.
+
+    Args:
+        Mn: ``(m, m, B)`` row-normalised ``G Q^{-1} G'``; cn: ``(m, B)``.
+
+    Returns:
+        best: ``(B,)`` node index of the chosen subset; viol: ``(B,)`` its violation
+        ``max(-lam_S, -w)``; C: ``(N_total, m, B)`` every node's basic solution (``lam`` on S,
+        ``w`` off S).
+    """
+    T = torch.cat([Mn, cn[:, None]], 1)[None]  # (1, m, m + 1, B): tableau of S = {}
+    ok = torch.ones(1, cn.shape[1], dtype=torch.bool, device=cn.device)
+    cols, oks = [cn[None]], [ok]
+    for k, lev in enumerate(tree.levels, 1):
+        # Pivot on row j: w_j and lam_j swap roles. Row j becomes -row_j / piv (hence the
+        # one-hot added to the column), others row_i - T_ij row_j / piv. Columns of rows
+        # already in S are never pivoted again, so only columns >= k (and c) are kept.
+        colj = T[lev.parent, :, lev.col]  # (N, m, B)
+        piv = colj[lev.arange, lev.row]  # (N, B)
+        ok = ok[lev.parent] & (piv > _PIVOT_TOL)
+        u = colj + lev.unit
+        if k < len(tree.levels):
+            rj = T[lev.parent, lev.row, 1:] / piv[:, None]
+            T = T[:, :, 1:].index_select(0, lev.parent)
+            T.addcmul_(u[:, :, None], rj[:, None], value=-1)
+            cols.append(T[:, :, -1])
+        else:  # leaves only need their basic solution
+            rj = T[lev.parent, lev.row, -1] / piv
+            cols.append(torch.addcmul(T[lev.parent, :, -1], u, rj[:, None], value=-1))
+        oks.append(ok)
+    C = torch.cat(cols)
+    viol = (-C.amin(1)).masked_fill_(~torch.cat(oks), math.inf)
+    scale = 1 + cn.abs().amax(0)
+    best = torch.maximum(viol, _TIE_TOL * scale).argmin(0)  # first minimum = smallest S
+    return best, viol.gather(0, best[None])[0], C
+
+
+# --------------------------------------------------------------------------- cold path
+
+
+def _diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, finite: Tensor, q_ok: Tensor, solved: Tensor) -> None:
+    """Raise the error that explains why ``solved`` is False somewhere (host-side)."""
+    bad_finite = [
+        f"{name} at batch indices {_fmt(_nonzero(~torch.isfinite(x).flatten(1).all(1)))}"
+        for name, x in (("Q", Q), ("p", p), ("G", G), ("h", h))
+        if not bool(torch.isfinite(x).all())
+    ]
+    if bad_finite:
+        raise QPInputError("non-finite values in " + "; ".join(bad_finite), _nonzero(~finite))
+    bad_q = _nonzero(~q_ok)
+    if bad_q:
+        raise QPInputError(
+            f"Q is not positive definite (or numerically singular) at batch indices {_fmt(bad_q)}",
+            bad_q,
+        )
+    infeasible, margins, failed = [], [], []
+    for i in _nonzero(~solved):
+        margin = _infeasibility_margin(G[i].detach().cpu().double().numpy(), h[i].detach().cpu().double().numpy())
+        if margin is not None and margin > _INFEASIBLE_MARGIN:
+            infeasible.append(i)
+            margins.append(margin)
+        else:
+            failed.append(i)
+    if infeasible:
+        also = f"; numerical failure at batch indices {_fmt(failed)}" if failed else ""
+        raise InfeasibleQPError(
+            f"QP infeasible at batch indices {_fmt(infeasible)}: no z satisfies G z <= h "
+            f"(smallest possible largest violation of a unit-norm row: {_fmt(margins)}){also}",
+            tuple(infeasible),
+        )
+    raise QPSolverError(
+        f"no candidate active set passed the KKT check at batch indices {_fmt(failed)} "
+        "(feasible problems; nearly dependent rows or extreme scaling?)",
+        tuple(failed),
+    )
+
+
+def _infeasibility_margin(G: np.ndarray, h: np.ndarray) -> float | None:
+    """``min_z max_i (g_i z - h_i) / |g_i|`` clipped at -1, by linprog; None if it fails."""
+    norms = np.linalg.norm(G, axis=1)
+    norms[norms == 0] = 1.0
+    m, n = G.shape
+    A = np.hstack([G / norms[:, None], -np.ones((m, 1))])
+    cost = np.zeros(n + 1)
+    cost[-1] = 1.0
+    res = linprog(cost, A_ub=A, b_ub=h / norms, bounds=[(None, None)] * n + [(-1.0, None)], method="highs")
+    return float(res.x[-1]) if res.status == 0 else None
+
+
+def _nonzero(mask: Tensor) -> tuple[int, ...]:
+    return tuple(int(i) for i in torch.nonzero(mask.cpu()).flatten())
+
+
+def _fmt(values: list | tuple) -> str:
+    shown = ", ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in values[:_MAX_LISTED])
+    more = f", ... ({len(values)} in all)" if len(values) > _MAX_LISTED else ""
+    return f"[{shown}{more}]"
