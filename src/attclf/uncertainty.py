@@ -70,6 +70,8 @@ Prior = Callable[[Tensor], Tensor]
 """An unnormalized density over controls: ``u (P, 2) -> (P,)``, non-negative, pointwise."""
 
 _DEFAULT_QP = CLFQPConfig()
+# Eigenvalue ratio below which a sample covariance is singular (std ratio 1e-6).
+_COND_TOL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,10 @@ class UncertaintyConfig:
         probes: probing points of eq. 11: the control samples ("samples") or a grid over the
             actuator box ("grid").
         grid_size: grid points along (u_a, u_omega); with dims="omega" only the second is used.
+        grid_extent: what the grid spans: the samples' range padded by 3 kernel standard
+            deviations, within the actuator box ("support"), or the whole actuator box ("box";
+            a fixed grid, but one that misses the density when a kernel is narrower than the
+            grid spacing, which happens for u_a: its samples often spread by ~1e-4 m/s^2).
         singularity: what to do with state samples where 1 - d*kappa is below the margin:
             redraw them ("resample", a truncated Gaussian) or raise ("raise").
         max_resample_rounds: redraw rounds before giving up with an error.
@@ -95,6 +101,7 @@ class UncertaintyConfig:
     dims: Literal["joint", "omega"] = "joint"
     probes: Literal["samples", "grid"] = "samples"
     grid_size: tuple[int, int] = (29, 101)
+    grid_extent: Literal["support", "box"] = "support"
     singularity: Literal["resample", "raise"] = "resample"
     max_resample_rounds: int = 20
     degenerate_tol: float = 1e-9
@@ -109,6 +116,8 @@ class UncertaintyConfig:
             raise ValueError(f"UncertaintyConfig.probes must be 'samples' or 'grid', got {self.probes!r}")
         if (len(self.grid_size) != 2 or not all(isinstance(n, int) and n >= 2 for n in self.grid_size)):
             raise ValueError(f"UncertaintyConfig.grid_size must be two ints >= 2, got {self.grid_size!r}")
+        if self.grid_extent not in ("support", "box"):
+            raise ValueError(f"UncertaintyConfig.grid_extent must be 'support' or 'box', got {self.grid_extent!r}")
         if self.singularity not in ("resample", "raise"):
             raise ValueError(f"UncertaintyConfig.singularity must be 'resample' or 'raise', got {self.singularity!r}")
         if not (isinstance(self.max_resample_rounds, int) and self.max_resample_rounds >= 1):
@@ -223,22 +232,52 @@ def _bounds(params: VehicleParams, dtype: torch.dtype, device: torch.device) -> 
     return torch.tensor([params.u_a_max, params.u_omega_max], dtype=dtype, device=device)
 
 
+def _grid_axis(controls: Tensor, dim: int, num: int, cfg: UncertaintyConfig, bound: float) -> Tensor:
+    """Grid ``(B, num)`` along control ``dim``: the box, or the samples' range padded by three
+    kernel standard deviations (Scott factor times the sample std) and kept inside the box."""
+    B, N = controls.shape[:2]
+    if cfg.grid_extent == "box":
+        return torch.linspace(-bound, bound, num, dtype=controls.dtype, device=controls.device).expand(B, num)
+    base = torch.linspace(0.0, 1.0, num, dtype=controls.dtype, device=controls.device)
+    x = controls[..., dim]
+    k = len(cfg.kde_dims)
+    pad = 3 * x.std(-1, keepdim=True) * N ** (-1.0 / (k + 4)) if N >= 2 else x.new_zeros(B, 1)
+    lo = torch.clamp(x.min(-1, keepdim=True).values - pad, min=-bound)
+    hi = torch.clamp(x.max(-1, keepdim=True).values + pad, max=bound)
+    return lo + (hi - lo) * base
+
+
 def _base_probes(controls: Tensor, cfg: UncertaintyConfig, params: VehicleParams) -> Tensor:
     """Probes ``(B, P, 2)`` before any degenerate projection."""
     B = controls.shape[0]
     if cfg.probes == "samples":
         probes = controls.clone()
-    elif cfg.dims == "joint":
-        probes = control_grid(cfg.grid_size, params, controls.dtype).to(controls.device).expand(B, -1, -1).clone()
     else:
-        uw = torch.linspace(-params.u_omega_max, params.u_omega_max, cfg.grid_size[1],
-                            dtype=controls.dtype, device=controls.device)
-        probes = torch.zeros(B, uw.shape[0], CONTROL_DIM, dtype=controls.dtype, device=controls.device)
-        probes[..., U_OMEGA] = uw
+        uw = _grid_axis(controls, U_OMEGA, cfg.grid_size[1], cfg, params.u_omega_max)  # (B, nw)
+        if cfg.dims == "joint":
+            ua = _grid_axis(controls, U_A, cfg.grid_size[0], cfg, params.u_a_max)  # (B, na)
+            na, nw = ua.shape[1], uw.shape[1]
+            # u_omega varies fastest, as in control_grid.
+            probes = torch.stack((ua.unsqueeze(-1).expand(B, na, nw), uw.unsqueeze(1).expand(B, na, nw)), dim=-1)
+            probes = probes.reshape(B, na * nw, CONTROL_DIM)
+        else:
+            probes = torch.zeros(B, uw.shape[1], CONTROL_DIM, dtype=controls.dtype, device=controls.device)
+            probes[..., U_OMEGA] = uw
     if cfg.dims == "omega":
         # The 1-D KDE says nothing about u_a; the samples' mean is its least-squares estimate.
         probes[..., U_A] = controls[..., U_A].mean(-1, keepdim=True)
     return probes
+
+
+def _full_rank(evals: Tensor, tol: float) -> Tensor:
+    """Which eigenvalues ``(..., k)`` of a bound-normalized sample covariance count as nonzero.
+
+    Absolute: standard deviation above ``tol``. Relative: eigenvalues below ``_COND_TOL``
+    times the largest are round-off (an eigensolver resolves a 2x2 covariance only to about
+    1e-16 of its largest eigenvalue, so two exactly collinear samples can show ~1e-17).
+    """
+    top = evals.max(-1, keepdim=True).values
+    return (evals.clamp(min=0).sqrt() > tol) & (evals > _COND_TOL * top)
 
 
 def _degenerate_log_density(kde_samples: Tensor, kde_probes: Tensor, scale: Tensor,
@@ -259,7 +298,7 @@ def _degenerate_log_density(kde_samples: Tensor, kde_probes: Tensor, scale: Tens
         # Rank decision in bound-normalized units, so u_a [m/s^2] and u_omega [rad/s] compare.
         z = (kde_samples - mean) / scale
         evals, evecs_n = torch.linalg.eigh(z.T @ z / (n - 1))
-        keep = evals.clamp(min=0).sqrt() > tol
+        keep = _full_rank(evals, tol)
         rank = int(keep.sum())
         evecs = evecs_n[:, keep] * scale.unsqueeze(-1)  # back to control units
         evecs = evecs / evecs.norm(dim=0, keepdim=True) if rank else evecs
@@ -320,7 +359,7 @@ def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior |
         centered = (kde_samples - kde_samples.mean(-2, keepdim=True)) / bounds[dims]
         cn = centered.transpose(-1, -2) @ centered / (N - 1)
         evals = torch.linalg.eigvalsh(cn) if k > 1 else cn[..., 0]
-        regular = (evals.clamp(min=0).sqrt() > 10 * cfg.degenerate_tol).all(-1)
+        regular = _full_rank(evals, 10 * cfg.degenerate_tol).all(-1)
         if bool(regular.all()):
             log_density = kde_log_density(kde_samples, kde_probes, kcov)
             kernel_cov = kcov
