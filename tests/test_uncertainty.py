@@ -205,16 +205,34 @@ def test_deterministic_under_a_seed():
     assert torch.equal(a.state_samples, b.state_samples) and torch.equal(a.u, b.u)
     assert not torch.equal(a.state_samples, c.state_samples)
     prop = UncertaintyPropagation(cfg)
-    heads = SimpleNamespace(d_mean=MEAN[:1], mu_mean=MEAN[1:2], kappa_mean=MEAN[2:], d_logvar=LOG_VAR[:1],
-                            mu_logvar=LOG_VAR[1:2], kappa_logvar=LOG_VAR[2:], k1=torch.tensor([0.8], dtype=F64),
-                            k2=torch.tensor([0.5], dtype=F64), c1=torch.tensor([1.0], dtype=F64),
-                            v=torch.tensor([8.0], dtype=F64), delta=torch.tensor([0.02], dtype=F64),
-                            u_ref=ARGS["u_ref"].unsqueeze(0))
-    first = prop(heads).u
-    second = prop(heads).u  # the generator moved on
+    f32 = lambda x: torch.tensor(float(x), dtype=torch.float32).reshape(1, 1)  # noqa: E731  (a control step's heads)
+    heads = SimpleNamespace(d_mean=f32(MEAN[0]), mu_mean=f32(MEAN[1]), kappa_mean=f32(MEAN[2]), d_logvar=f32(LOG_VAR[0]),
+                            mu_logvar=f32(LOG_VAR[1]), kappa_logvar=f32(LOG_VAR[2]), k1=f32(0.8), k2=f32(0.5),
+                            c1=f32(1.0), v=f32(8.0), delta=f32(0.02), u_ref=ARGS["u_ref"].float().reshape(1, 1, 2))
+    first = prop.control(heads)
+    second = prop.control(heads)  # the generator moved on
     prop.reset()
-    assert torch.equal(prop(heads).u, first)
-    assert first.shape == (1, 2) and not torch.equal(first, second)
+    assert torch.equal(prop.control(heads), first)
+    assert first.shape == (1, 1, 2) and first.dtype == torch.float32 and not torch.equal(first, second)
+    assert prop.last.control_samples.shape == (1, 50, 2)
+    with pytest.raises(ValueError, match="k1"):
+        prop(SimpleNamespace(**(vars(heads) | {"k1": None})))
+
+
+def test_wrapper_on_the_policy_heads():
+    policies = pytest.importorskip("attclf.policies")
+    torch.manual_seed(0)
+    net = policies.build_policy(policies.PolicyConfig(kind="att_clf_image")).eval()
+    bc = net.config.backbone
+    image = torch.randint(0, 255, (1, 1, 3, bc.height, bc.width), dtype=torch.uint8)
+    inputs = policies.PolicyInputs(sensors=torch.tensor([[[8.0, 0.01]]]), image=image)
+    with torch.inference_mode():
+        heads, _ = net.heads(inputs)
+        plain = net.control(heads)
+        prop = UncertaintyPropagation(UncertaintyConfig(num_samples=1), clf=net.config.clf)
+        torch.testing.assert_close(prop.control(heads), plain, rtol=1e-5, atol=1e-6)
+        u = UncertaintyPropagation(UncertaintyConfig(num_samples=20), clf=net.config.clf).control(heads)
+    assert u.shape == plain.shape and torch.isfinite(u).all()
 
 
 def test_propagate_picks_a_qp_solution_and_is_sensible():

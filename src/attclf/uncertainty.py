@@ -569,51 +569,66 @@ class UncertaintyPropagation:
     """Stateful wrapper for the policies: owns a seeded generator and the QP constants.
 
     ``prop(heads)`` takes any object with the attributes ``d_mean, d_logvar, mu_mean,
-    mu_logvar, kappa_mean, kappa_logvar, k1, k2, c1, v, delta, u_ref`` (tensors, batch ``(B,)``
-    or ``(B, 1)``; ``u_ref (B, 2)``), e.g. the policies' head output, and returns a
-    :class:`PropagationResult` (batched). Field names can be remapped with ``fields``.
+    mu_logvar, kappa_mean, kappa_logvar, k1, k2, c1, v, delta`` (tensors of one leading shape
+    ``(...)``, e.g. ``(1, 1)`` at a control step) and ``u_ref (..., 2)`` -- the fields of
+    :class:`attclf.policies.heads.HeadOutputs` -- and returns a :class:`PropagationResult`
+    batched over the flattened leading dimensions. :meth:`control` returns just ``u (..., 2)``.
 
     Args:
         cfg: propagation options (``cfg.seed`` seeds the generator).
         prior: unnormalized control density, uniform if None.
-        eps, H, slack_weight: CLF-QP constants (E2E-CLF: its fixed ones; att-CLF: its own).
+        clf: CLF-QP constants ``eps, H_a, H_omega, slack_weight`` (its k1, k2, c1 are not
+            used: attention comes from the heads; E2E-CLF's heads carry its fixed ones).
         params: vehicle parameters.
-        fields: ``{our_name: their_attribute}`` for heads that name things differently.
+        dtype: precision of sampling, QP and KDE (the network may be float32).
     """
 
     FIELDS = ("d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean", "kappa_logvar",
               "k1", "k2", "c1", "v", "delta", "u_ref")
 
     def __init__(self, cfg: UncertaintyConfig = UncertaintyConfig(), prior: Prior | None = None, *,
-                 eps: Tensor | float = _DEFAULT_QP.eps,
-                 H: tuple[float, float] | Tensor = (_DEFAULT_QP.H_a, _DEFAULT_QP.H_omega),
-                 slack_weight: float | Tensor = _DEFAULT_QP.slack_weight,
-                 params: VehicleParams = VehicleParams(), fields: dict[str, str] | None = None) -> None:
-        self.cfg, self.prior, self.params = cfg, prior, params
-        self.eps, self.H, self.slack_weight = eps, H, slack_weight
-        self.fields = {name: name for name in self.FIELDS} | dict(fields or {})
-        unknown = set(self.fields) - set(self.FIELDS)
-        if unknown:
-            raise ValueError(f"unknown field names {sorted(unknown)}; expected a subset of {self.FIELDS}")
+                 clf: CLFQPConfig = _DEFAULT_QP, params: VehicleParams = VehicleParams(),
+                 dtype: torch.dtype = torch.float64) -> None:
+        self.cfg, self.prior, self.clf, self.params, self.dtype = cfg, prior, clf, params, dtype
         self.generator = torch.Generator()
+        self.last: PropagationResult | None = None
         self.reset()
 
     def reset(self) -> None:
         """Reseed, so an episode replays exactly."""
         self.generator.manual_seed(self.cfg.seed)
+        self.last = None
 
     def __call__(self, heads: Any, **overrides: Any) -> PropagationResult:
-        """``overrides`` replace head fields by name (e.g. fixed ``k1=0.8`` for E2E-CLF, or
-        ``v``/``delta`` from the car's sensors)."""
-        get = lambda name: overrides[name] if name in overrides else getattr(heads, self.fields[name])  # noqa: E731
-        col = lambda t: t.squeeze(-1) if isinstance(t, Tensor) and t.ndim == 2 and t.shape[-1] == 1 else t  # noqa: E731
-        mean = torch.stack([col(get(n)) for n in ("d_mean", "mu_mean", "kappa_mean")], dim=-1)
-        log_var = torch.stack([col(get(n)) for n in ("d_logvar", "mu_logvar", "kappa_logvar")], dim=-1)
-        if mean.ndim == 1:
-            mean, log_var = mean.unsqueeze(0), log_var.unsqueeze(0)
-        return propagate(mean, log_var, col(get("v")), col(get("delta")), col(get("k1")), col(get("k2")),
-                         col(get("c1")), get("u_ref"), self.cfg, self.generator, prior=self.prior, eps=self.eps,
-                         H=self.H, slack_weight=self.slack_weight, params=self.params)
+        """``overrides`` replace head fields by name (e.g. ``k1=0.8``)."""
+        values = {}
+        for name in self.FIELDS:
+            value = overrides[name] if name in overrides else getattr(heads, name, None)
+            if value is None:
+                raise ValueError(f"uncertainty propagation needs head output {name!r}, which is missing or None")
+            t = torch.as_tensor(value).to(self.dtype)
+            values[name] = t.reshape(-1, CONTROL_DIM) if name == "u_ref" else t.reshape(-1)
+        B = values["u_ref"].shape[0]
+        for name, t in values.items():
+            if t.shape[0] != B and t.numel() != 1:
+                raise ValueError(f"head output {name!r} has {t.shape[0]} frames, u_ref has {B}")
+        mean = torch.stack([values[n].expand(B) for n in ("d_mean", "mu_mean", "kappa_mean")], dim=-1)
+        log_var = torch.stack([values[n].expand(B) for n in ("d_logvar", "mu_logvar", "kappa_logvar")], dim=-1)
+        c = self.clf
+        self.last = propagate(mean, log_var, values["v"].expand(B), values["delta"].expand(B), values["k1"].expand(B),
+                              values["k2"].expand(B), values["c1"].expand(B), values["u_ref"], self.cfg,
+                              self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
+                              slack_weight=c.slack_weight, params=self.params)
+        return self.last
+
+    def control(self, heads: Any, **overrides: Any) -> Tensor:
+        """``u (..., 2)`` over the heads' leading dimensions, in the dtype of ``heads.d_mean``;
+        the full result stays in :attr:`last` (for plotting)."""
+        ref = overrides.get("d_mean", getattr(heads, "d_mean", None))
+        u = self(heads, **overrides).u
+        if isinstance(ref, Tensor):
+            return u.to(ref.dtype).reshape(*ref.shape, CONTROL_DIM)
+        return u
 
 
 # --------------------------------------------------------------------------- Fig. 4b
