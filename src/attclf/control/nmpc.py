@@ -67,6 +67,8 @@ class NMPCConfig:
         max_iter: most SQP (or IPOPT) iterations per step; more is a failure.
         tol: primal and dual convergence tolerance of the SQP (``tol`` of IPOPT).
         warm_start: start each solve from the previous plan, shifted by one step.
+        jit: compile the problem's functions to C at build time (needs a C compiler on the
+            PATH; a few seconds once, about halves the step time).
         brake_decel: the safe default's deceleration [m/s^2], used when a solve fails and no
             plan is left to follow.
     """
@@ -90,6 +92,7 @@ class NMPCConfig:
     max_iter: int = 30
     tol: float = 1e-6
     warm_start: bool = True
+    jit: bool = False
     brake_decel: float = 1.0
 
     def __post_init__(self) -> None:
@@ -271,7 +274,11 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
     ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf], N)
 
     nlp = {"x": w, "p": p, "f": f, "g": g}
-    common = {"print_time": False}
+    common: dict = {"print_time": False}
+    if cfg.jit:
+        # Compiles the NLP's functions (mostly the constraint Jacobian) to C with the system
+        # compiler; CasADi's SX virtual machine is otherwise about half the solve time.
+        common.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False})
     if cfg.solver == "ipopt":
         opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
                                     "warm_start_init_point": "yes" if cfg.warm_start else "no",
