@@ -206,10 +206,12 @@ def kde_log_density(samples: Tensor, points: Tensor, kernel_cov: Tensor | None =
     L = torch.linalg.cholesky(kernel_cov)
     # Whiten both sets with L^{-1} so the kernel becomes isotropic; distances are then taken
     # as explicit differences, not |a|^2 + |b|^2 - 2ab, to keep scipy's round-off.
-    ws = torch.linalg.solve_triangular(L, samples.transpose(-1, -2), upper=False).transpose(-1, -2)
-    wp = torch.linalg.solve_triangular(L, points.transpose(-1, -2), upper=False).transpose(-1, -2)
+    eye = torch.eye(k, dtype=L.dtype, device=L.device).expand_as(L)
+    Linv_t = torch.linalg.solve_triangular(L, eye, upper=False).transpose(-1, -2)
+    ws = samples @ Linv_t
+    wp = ws if points is samples else points @ Linv_t
     d2 = ((wp.unsqueeze(-2) - ws.unsqueeze(-3)) ** 2).sum(-1)  # (..., P, N)
-    log_norm = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + 0.5 * k * math.log(2 * math.pi) + math.log(n)
+    log_norm = torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1) + (0.5 * k * math.log(2 * math.pi) + math.log(n))
     return torch.logsumexp(-0.5 * d2, dim=-1) - log_norm.unsqueeze(-1)
 
 
@@ -251,7 +253,7 @@ def _base_probes(controls: Tensor, cfg: UncertaintyConfig, params: VehicleParams
     """Probes ``(B, P, 2)`` before any degenerate projection."""
     B = controls.shape[0]
     if cfg.probes == "samples":
-        probes = controls.clone()
+        probes = controls.clone() if cfg.dims == "omega" else controls
     else:
         uw = _grid_axis(controls, U_OMEGA, cfg.grid_size[1], cfg, params.u_omega_max)  # (B, nw)
         if cfg.dims == "joint":
@@ -346,7 +348,11 @@ def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior |
     bounds = _bounds(params, controls.dtype, controls.device)
     probes = _base_probes(controls, cfg, params)
     P, k = probes.shape[1], len(dims)
-    kde_samples, kde_probes = controls[..., dims], probes[..., dims]
+    kde_samples = controls if k == CONTROL_DIM else controls[..., dims]
+    if cfg.probes == "samples" and k == CONTROL_DIM:
+        kde_probes = kde_samples  # same tensor: kde_log_density whitens it once
+    else:
+        kde_probes = probes[..., dims]
 
     log_density = controls.new_empty(B, P)
     kernel_cov = controls.new_zeros(B, k, k)
@@ -367,7 +373,10 @@ def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior |
             idx = regular.nonzero().squeeze(-1)
             log_density[idx] = kde_log_density(kde_samples[idx], kde_probes[idx], kcov[idx])
             kernel_cov[idx] = kcov[idx]
-    for b in (~regular).nonzero().squeeze(-1).tolist():
+    irregular = (~regular).nonzero().squeeze(-1).tolist()
+    if irregular and probes is controls:
+        probes = controls.clone()  # projection below must not write into the QP solutions
+    for b in irregular:
         logp, proj, kc, r = _degenerate_log_density(kde_samples[b], kde_probes[b], bounds[dims], cfg.degenerate_tol)
         log_density[b], kernel_cov[b], rank[b] = logp, kc, r
         probes[b, :, dims] = proj
@@ -532,6 +541,9 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
     _check_finite("log_var (d, mu, kappa)", log_var_b)
     v_b, delta_b = (_per_batch(n, x, B, dtype, device) for n, x in (("v", v), ("delta", delta)))
     k1_b, k2_b, c1_b = (_per_batch(n, x, B, dtype, device) for n, x in (("k1", k1), ("k2", k2), ("c1", c1)))
+    for name, a in (("k1", k1_b), ("k2", k2_b), ("c1", c1_b)):
+        if not bool((a > 0).all()):
+            raise ValueError(f"attention {name} must be positive (Sec. 4.1), got min {float(a.min()):.4g}")
     u_ref_b = torch.as_tensor(u_ref, dtype=dtype, device=device)
     u_ref_b = u_ref_b.expand(B, CONTROL_DIM) if u_ref_b.shape == (CONTROL_DIM,) else u_ref_b
     if u_ref_b.shape != (B, CONTROL_DIM):
@@ -549,7 +561,9 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
     flat = states.reshape(B * N, 3)
     x = torch.zeros(B * N, STATE_DIM, dtype=dtype, device=device)
     x[:, D], x[:, MU], x[:, V_IDX], x[:, DELTA] = flat[:, SD], flat[:, SMU], rep(v_b), rep(delta_b)
-    terms = lane_keeping_clf(x, flat[:, SKAPPA], rep(k1_b), rep(k2_b), rep(c1_b), params)
+    # The singularity margin was enforced by sample_states and attention checked on the B
+    # values above, so the B*N-sized re-check inside lane_keeping_clf is skipped.
+    terms = lane_keeping_clf(x, flat[:, SKAPPA], rep(k1_b), rep(k2_b), rep(c1_b), params, check=False)
     Q, p, G, h = clf_qp_matrices(terms, rep(u_ref_b), eps_t, params, H, slack_weight)
     controls = solve_qp(Q, p, G, h)[:, :CONTROL_DIM].reshape(B, N, CONTROL_DIM)
 
