@@ -1,0 +1,18 @@
+"""Learned lane-keeping policies (Sec. 5.2): CNN+LSTM backbone, heads, the att-CLF QP layer.
+
+See ``docs/policies.md``.
+"""
+
+from attclf.policies.att_clf_qp import att_clf_qp, qp_control
+from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, auto_strides
+from attclf.policies.heads import HeadConfig, HeadOutputs, MultiHeadMLP, StateScaling
+from attclf.policies.policies import (IMAGE_KINDS, POLICY_KINDS, AttCLFImage, AttCLFState, E2ECLF, LearnedPolicy,
+                                      PolicyConfig, PolicyInputs, PolicyKind, PolicyNet, PolicyOutput, VE2E,
+                                      build_policy, policy_inputs)
+
+__all__ = [
+    "att_clf_qp", "qp_control", "CNNLSTM", "BackboneConfig", "ConvEncoder", "auto_strides", "HeadConfig",
+    "HeadOutputs", "MultiHeadMLP", "StateScaling", "IMAGE_KINDS", "POLICY_KINDS", "AttCLFImage", "AttCLFState",
+    "E2ECLF", "LearnedPolicy", "PolicyConfig", "PolicyInputs", "PolicyKind", "PolicyNet", "PolicyOutput", "VE2E",
+    "build_policy", "policy_inputs",
+]

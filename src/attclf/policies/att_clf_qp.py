@@ -1,0 +1,97 @@
+"""The att-CLF QP layer shared by every QP policy (E2E-CLF, att-CLF image, att-CLF state).
+
+One function, :func:`att_clf_qp`, turns a state estimate, the stability attention and a
+reference control into the car's control:
+
+    V = (d + k1 xi1)^2 + c1 (mu + k2 xi2)^2                        (Sec. 5.2)
+    min  0.5 |u - u_ref|_H^2 + 0.5 w slack^2
+    s.t. LfV + LgV u + eps V <= slack,  |u_a| <= 7,  |u_omega| <= 1  (eq. 3 with eq. 9)
+
+built from :func:`attclf.clf.lane_keeping_clf` and :func:`attclf.control.clf_qp.clf_qp_matrices`
+and solved by :func:`attclf.qp.solve_qp` (exact, differentiable, batched). Issue 6's uncertainty
+propagation calls the same function on N sampled states at once.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from attclf.clf import lane_keeping_clf
+from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
+from attclf.dynamics import VehicleParams
+from attclf.policies.heads import HeadOutputs
+from attclf.qp import solve_qp
+
+
+def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
+               k1: Tensor | float, k2: Tensor | float, c1: Tensor | float, u_ref: Tensor,
+               clf: CLFQPConfig = CLFQPConfig(), params: VehicleParams = VehicleParams(),
+               dtype: torch.dtype = torch.float64, check: bool = True) -> tuple[Tensor, Tensor]:
+    """Solve the att-CLF QP for a batch of frames.
+
+    Args:
+        d [m], mu [rad], v [m/s], delta [rad], kappa [1/m]: the state the QP uses, ``(...)``.
+        k1, k2 [s], c1: attention, ``(...)`` or floats, positive.
+        u_ref: reference control ``(..., 2)`` [m/s^2, rad/s].
+        clf: ``eps`` (decay rate), ``H_a``, ``H_omega`` (cost weights) and ``slack_weight``.
+        params: actuator bounds and geometry.
+        dtype: precision of the CLF terms and the QP (the network stays float32).
+        check: validate attention positivity and the curvilinear singularity (raises).
+
+    Returns:
+        ``u (..., 2)`` in the dtype of ``d`` and the CLF ``slack (...)``; differentiable w.r.t.
+        every tensor argument.
+    """
+    lead, out_dtype = d.shape, d.dtype
+    n = d.numel()
+
+    def flat(t: Tensor | float) -> Tensor | float:
+        return t.reshape(n).to(dtype) if isinstance(t, Tensor) else float(t)
+
+    d_, mu_, v_, delta_, kappa_ = (flat(t) for t in (d, mu, v, delta, kappa))
+    k1_, k2_, c1_ = flat(k1), flat(k2), flat(c1)
+    if check:
+        _check(d_, kappa_, k1_, k2_, c1_, params)
+    x = torch.stack((torch.zeros_like(d_), d_, mu_, v_, delta_), dim=-1)  # s does not enter V
+    terms = lane_keeping_clf(x, kappa_, k1_, k2_, c1_, params, check=False)
+    Q, p, G, h = clf_qp_matrices(terms, u_ref.reshape(n, 2).to(dtype), clf.eps, params,
+                                 (clf.H_a, clf.H_omega), clf.slack_weight)
+    z = solve_qp(Q, p, G, h)
+    return z[:, :2].to(out_dtype).reshape(*lead, 2), z[:, 2].to(out_dtype).reshape(lead)
+
+
+def _check(d: Tensor, kappa: Tensor, k1: Tensor | float, k2: Tensor | float, c1: Tensor | float,
+           params: VehicleParams) -> None:
+    # lane_keeping_clf's own check syncs once per quantity; one fused test keeps the
+    # batch-1 control step fast, and only a failing batch pays for the diagnosis.
+    with torch.no_grad():
+        denom = 1 - d * kappa
+        bad = denom < params.singularity_margin
+        for a in (k1, k2, c1):
+            bad = bad | ~(torch.as_tensor(a) > 0)
+        if not bool(bad.any()):
+            return
+        if bool((denom < params.singularity_margin).any()):
+            i = int(denom.argmin())
+            raise ValueError(f"att-CLF QP: 1 - d*kappa = {float(denom[i]):.4g} (d = {float(d[i]):.4g} m, "
+                             f"kappa = {float(kappa[i]):.4g} 1/m, frame {i}) is below the singularity margin "
+                             f"{params.singularity_margin}")
+        for name, a in (("k1", k1), ("k2", k2), ("c1", c1)):
+            a = torch.as_tensor(a)
+            if not bool((a > 0).all()):
+                raise ValueError(f"att-CLF QP: attention {name} must be positive and finite (Sec. 4.1), "
+                                 f"got min {float(a.min()):.4g}")
+
+
+def qp_control(heads: HeadOutputs, clf: CLFQPConfig = CLFQPConfig(), params: VehicleParams = VehicleParams(),
+               dtype: torch.dtype = torch.float64, check: bool = True) -> tuple[Tensor, Tensor]:
+    """:func:`att_clf_qp` on a :class:`HeadOutputs` (needs d_mean, mu_mean, kappa_mean, k1, k2, c1, u_ref).
+
+    Returns ``u (..., 2)`` and ``slack (...)`` over the heads' leading dimensions.
+    """
+    missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
+    if missing:
+        raise ValueError(f"the att-CLF QP needs head outputs {missing}, which are None")
+    return att_clf_qp(heads.d_mean, heads.mu_mean, heads.v, heads.delta, heads.kappa_mean, heads.k1, heads.k2, heads.c1,
+                      heads.u_ref, clf, params, dtype, check)

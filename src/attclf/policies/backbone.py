@@ -1,0 +1,150 @@
+"""The paper's vision backbone (Sec. 5.2, "Model & Learning"): 5-layer CNN + 64-unit LSTM.
+
+``image (B, T, 3, H, W) uint8 -> features (B, T, lstm_hidden)``, with the LSTM state carried
+across calls so a controller can feed one frame at a time.
+
+The CNN is five 3x3 convolutions with channels (24, 36, 48, 64, 64), each followed by group
+norm and a ReLU, then global average pooling. Strides are not given in the paper (they depend
+on the input size), so :func:`auto_strides` picks them: stride 2 while the feature map stays at
+least ``min_feature`` pixels on its short side, stride 1 after that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+PAPER_CHANNELS = (24, 36, 48, 64, 64)
+
+LSTMState = tuple[Tensor, Tensor]
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """CNN + LSTM feature extractor.
+
+    Attributes:
+        height: input image height [px] (the camera's; default images are 64 x 160).
+        width: input image width [px].
+        crop_top: rows removed from the top of every frame before the CNN [px] (sky carries
+            no lane information; the paper used a region of interest).
+        channels: output channels of the five 3x3 convolutions.
+        strides: stride of each convolution; empty means "choose from the input size".
+        min_feature: smallest short side of a feature map that auto strides still halve [px].
+        groups: group-norm groups (must divide every channel count).
+        lstm_hidden: LSTM hidden units.
+    """
+
+    height: int = 64
+    width: int = 160
+    crop_top: int = 0
+    channels: tuple[int, ...] = PAPER_CHANNELS
+    strides: tuple[int, ...] = ()
+    min_feature: int = 4
+    groups: int = 4
+    lstm_hidden: int = 64
+
+    def __post_init__(self) -> None:
+        if not (8 <= self.height <= 1024 and 8 <= self.width <= 2048):
+            raise ValueError(f"BackboneConfig needs 8 <= height <= 1024 and 8 <= width <= 2048, "
+                             f"got {self.height} x {self.width}")
+        if not 0 <= self.crop_top <= self.height - 8:
+            raise ValueError(f"BackboneConfig.crop_top must be in [0, height - 8], got {self.crop_top}")
+        if len(self.channels) < 1 or any(c < 1 for c in self.channels):
+            raise ValueError(f"BackboneConfig.channels must be positive, got {self.channels}")
+        if self.strides and (len(self.strides) != len(self.channels) or any(s not in (1, 2, 3, 4) for s in self.strides)):
+            raise ValueError(f"BackboneConfig.strides needs one stride in 1..4 per layer "
+                             f"({len(self.channels)} layers), got {self.strides}")
+        if self.min_feature < 1:
+            raise ValueError(f"BackboneConfig.min_feature must be >= 1, got {self.min_feature}")
+        if self.groups < 1 or any(c % self.groups for c in self.channels):
+            raise ValueError(f"BackboneConfig.groups={self.groups} must divide every channel count {self.channels}")
+        if self.lstm_hidden < 1:
+            raise ValueError(f"BackboneConfig.lstm_hidden must be >= 1, got {self.lstm_hidden}")
+
+    @property
+    def input_height(self) -> int:
+        """Rows the CNN sees after the crop [px]."""
+        return self.height - self.crop_top
+
+    def resolved_strides(self) -> tuple[int, ...]:
+        return self.strides or auto_strides(self.input_height, self.width, len(self.channels), self.min_feature)
+
+
+def _conv_out(n: int, stride: int) -> int:
+    # kernel 3, padding 1
+    return (n - 1) // stride + 1
+
+
+def auto_strides(height: int, width: int, layers: int = 5, min_feature: int = 4) -> tuple[int, ...]:
+    """Stride 2 for each layer whose output keeps ``min(h, w) >= min_feature``, then stride 1.
+
+    64 x 160 -> (2, 2, 2, 2, 1): maps 32x80, 16x40, 8x20, 4x10, 4x10.
+    200 x 320 -> (2, 2, 2, 2, 2): 100x160 ... 7x10.
+    """
+    strides, h, w = [], height, width
+    for _ in range(layers):
+        s = 2 if min(_conv_out(h, 2), _conv_out(w, 2)) >= min_feature else 1
+        h, w = _conv_out(h, s), _conv_out(w, s)
+        strides.append(s)
+    return tuple(strides)
+
+
+class ConvEncoder(nn.Module):
+    """``image (N, 3, H, W) uint8 -> (N, channels[-1])`` float32.
+
+    Pixels are scaled to ``[-0.5, 0.5]`` inside the module so training and deployment cannot
+    disagree on preprocessing. Runs in channels-last layout: on CPU that is 1.5-3x faster for
+    these small convolutions.
+    """
+
+    def __init__(self, config: BackboneConfig) -> None:
+        super().__init__()
+        self.config = config
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c_out, s in zip(config.channels, config.resolved_strides()):
+            layers += [nn.Conv2d(c_in, c_out, 3, s, 1), nn.GroupNorm(config.groups, c_out), nn.ReLU(inplace=True)]
+            c_in = c_out
+        self.layers = nn.Sequential(*layers)
+        self.out_dim = c_in
+        self.to(memory_format=torch.channels_last)
+
+    def forward(self, image: Tensor) -> Tensor:
+        cfg = self.config
+        if image.dtype != torch.uint8 or image.ndim != 4 or tuple(image.shape[1:]) != (3, cfg.height, cfg.width):
+            raise ValueError(f"image must be uint8 (N, 3, {cfg.height}, {cfg.width}), got "
+                             f"{image.dtype} {tuple(image.shape)}")
+        x = image[:, :, cfg.crop_top:] if cfg.crop_top else image
+        x = x.contiguous(memory_format=torch.channels_last).to(torch.float32).mul_(1.0 / 255).sub_(0.5)
+        return self.layers(x).mean(dim=(2, 3))
+
+
+class CNNLSTM(nn.Module):
+    """``image (B, T, 3, H, W) uint8 -> features (B, T, lstm_hidden)`` and the new LSTM state.
+
+    Over a training window the LSTM starts from zeros (truncated back-propagation through
+    time over the window); a controller passes the returned state back in at the next frame.
+    """
+
+    def __init__(self, config: BackboneConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = ConvEncoder(config)
+        self.lstm = nn.LSTM(self.encoder.out_dim, config.lstm_hidden, batch_first=True)
+        self.out_dim = config.lstm_hidden
+
+    def forward(self, image: Tensor, hidden: LSTMState | None = None) -> tuple[Tensor, LSTMState]:
+        if image.ndim != 5:
+            raise ValueError(f"image must be (B, T, 3, H, W), got {tuple(image.shape)}")
+        B, T = image.shape[:2]
+        feats = self.encoder(image.reshape(B * T, *image.shape[2:])).reshape(B, T, -1)
+        out, hidden = self.lstm(feats, hidden)
+        return out, hidden
+
+
+def num_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+

@@ -1,0 +1,157 @@
+"""Policy checkpoints: one ``torch.save`` dict of plain types, loadable with ``weights_only=True``.
+
+Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 1``)::
+
+    format, format_version   what this file is
+    kind                     policy kind (v_e2e, e2e_clf, att_clf_image, att_clf_state)
+    policy_config            dataclasses.asdict(PolicyConfig)
+    train_config             dataclasses.asdict(TrainConfig), or None
+    code_version             {"attclf": __version__, "git_commit": str | None}
+    model                    state_dict
+    optimizer                optimizer state_dict, or None
+    epoch                    epochs completed
+    global_step              optimizer steps taken
+    best_val                 best validation loss so far
+    history                  one dict of metrics per completed epoch
+    rng                      {"torch": ByteTensor}: the global torch RNG after ``epoch``
+
+Loading checks the format, the version and that the stored config builds a network whose
+parameters match the stored ones; anything else is a :class:`CheckpointError` naming the
+mismatch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import typing
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import attclf
+from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, PolicyNet, build_policy
+
+FORMAT = "attclf-policy"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """The file is not a policy checkpoint this version of attclf can load."""
+
+
+def code_version() -> dict[str, str | None]:
+    """``{"attclf": __version__, "git_commit": HEAD or None}`` (None outside a git checkout)."""
+    commit = None
+    try:
+        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(attclf.__file__).parent, capture_output=True,
+                             text=True, timeout=5)
+        if res.returncode == 0:
+            commit = res.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"attclf": attclf.__version__, "git_commit": commit}
+
+
+def config_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Rebuild dataclass ``cls`` from ``dataclasses.asdict`` output (tuples from lists,
+    nested dataclasses recursively). Unknown or missing fields raise :class:`CheckpointError`."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{where}: expected a dict of fields, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise CheckpointError(f"{where}: fields {unknown} are not known to this version of attclf "
+                              f"({attclf.__version__})")
+    kwargs = {}
+    for name in names & set(data):
+        tp, value = hints[name], data[name]
+        if dataclasses.is_dataclass(tp):
+            value = config_from_dict(tp, value, f"{where}.{name}")
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: stored config is not valid here: {exc}") from exc
+
+
+def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Optimizer | None = None, *,
+                    train_config: Any = None, epoch: int = 0, global_step: int = 0,
+                    best_val: float = float("inf"), history: list[dict] | None = None) -> None:
+    """Write a checkpoint atomically (a crash mid-write leaves the previous file intact)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": net.kind,
+        "policy_config": dataclasses.asdict(net.config),
+        "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
+        "code_version": code_version(),
+        "model": net.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "epoch": int(epoch), "global_step": int(global_step), "best_val": float(best_val),
+        "history": list(history or []),
+        "rng": {"torch": torch.get_rng_state()},
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read and validate a checkpoint; adds ``"config"`` (the rebuilt :class:`PolicyConfig`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means "not ours"
+        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint: {exc}") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
+    if ckpt.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint format version {ckpt.get('format_version')!r}; this attclf "
+                              f"({attclf.__version__}) reads version {FORMAT_VERSION}")
+    for key in ("kind", "policy_config", "model", "epoch", "rng"):
+        if key not in ckpt:
+            raise CheckpointError(f"{path} lacks the entry {key!r}")
+    if ckpt["kind"] not in POLICY_KINDS:
+        raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {POLICY_KINDS}")
+    config = config_from_dict(PolicyConfig, ckpt["policy_config"], "policy_config")
+    if config.kind != ckpt["kind"]:
+        raise CheckpointError(f"{path}: kind {ckpt['kind']!r} disagrees with its config's kind {config.kind!r}")
+    ckpt["config"] = config
+    return ckpt
+
+
+def load_state(net: PolicyNet, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """``net.load_state_dict`` with a message that names missing, extra and mis-shaped entries."""
+    own = net.state_dict()
+    missing = sorted(set(own) - set(state))
+    extra = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or extra or shapes:
+        raise CheckpointError(
+            f"{source} does not fit a {net.kind!r} network built from its config: missing {missing[:5]}, "
+            f"unexpected {extra[:5]}, shape mismatch {[(k, tuple(state[k].shape), tuple(own[k].shape)) for k in shapes[:5]]}")
+    net.load_state_dict(state)
+
+
+def load_net(path: str | Path, kind: str | None = None) -> PolicyNet:
+    """The trained network of a checkpoint (eval mode). ``kind`` asserts the expected policy."""
+    ckpt = load_checkpoint(path)
+    if kind is not None and ckpt["kind"] != kind:
+        raise CheckpointError(f"{path} holds a {ckpt['kind']!r} policy, expected {kind!r}")
+    net = build_policy(ckpt["config"])
+    load_state(net, ckpt["model"], str(path))
+    return net.eval()
+
+
+def load_controller(path: str | Path, kind: str | None = None) -> LearnedPolicy:
+    """A :class:`LearnedPolicy` (the ``Controller`` interface) from a checkpoint."""
+    return LearnedPolicy(load_net(path, kind))

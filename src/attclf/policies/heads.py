@@ -1,0 +1,240 @@
+"""Independent MLP heads and the maps from their raw outputs to physical quantities.
+
+Sec. 5.2: "independent MLP heads of hidden size (32, 32) for different outputs u_a, u_omega
+and intermediate estimates v, delta, d, mu, kappa, k1, k2, c1". :class:`MultiHeadMLP` keeps
+the heads independent (no weight is shared between two heads) but evaluates all of them with
+one batched matmul per layer: ten separate ``nn.Sequential`` would cost ~30 tiny kernel calls a
+step, which at batch 1 on a CPU is most of the time budget.
+
+Every head predicts in *standardized* units (``(q - offset) / scale`` from
+:class:`StateScaling`), so one learning rate suits d [m], mu [rad] and kappa [1/m] alike; the
+decoders below turn raw outputs into physical units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class StateScaling:
+    """``(offset, scale)`` per state quantity: heads predict ``(q - offset) / scale``.
+
+    Attributes:
+        d: lateral offset [m].
+        mu: heading error [rad].
+        v: speed [m/s].
+        delta: steering angle [rad].
+        kappa: road curvature [1/m].
+    """
+
+    d: tuple[float, float] = (0.0, 1.0)
+    mu: tuple[float, float] = (0.0, 0.2)
+    v: tuple[float, float] = (8.0, 2.0)
+    delta: tuple[float, float] = (0.0, 0.2)
+    kappa: tuple[float, float] = (0.0, 0.05)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            offset, scale = getattr(self, f.name)
+            if not (math.isfinite(offset) and math.isfinite(scale) and scale > 0):
+                raise ValueError(f"StateScaling.{f.name} needs a finite offset and a positive scale, "
+                                 f"got {getattr(self, f.name)!r}")
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Output heads.
+
+    Attributes:
+        hidden: hidden sizes of every head's MLP (the paper: 32, 32).
+        attention_floor: lower bound of k1, k2 [s] and c1: ``floor + softplus(raw)``, so the
+            att-CLF of Sec. 4.1 is valid (positive attention) for any network output.
+        logvar_range: bounds of the standardized log-variance of the Gaussian heads; keeps
+            ``exp(-logvar)`` in the negative log-likelihood finite early in training.
+        scaling: standardization of the state quantities.
+    """
+
+    hidden: tuple[int, ...] = (32, 32)
+    attention_floor: float = 0.05
+    logvar_range: tuple[float, float] = (-12.0, 4.0)
+    scaling: StateScaling = dataclasses.field(default_factory=StateScaling)
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"HeadConfig.hidden must be positive sizes, got {self.hidden}")
+        if not (math.isfinite(self.attention_floor) and self.attention_floor > 0):
+            raise ValueError(f"HeadConfig.attention_floor must be positive, got {self.attention_floor}")
+        lo, hi = self.logvar_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ValueError(f"HeadConfig.logvar_range must be finite and ordered, got {self.logvar_range}")
+
+
+def softplus_inverse(y: float) -> float:
+    """``x`` with ``softplus(x) = y``, for ``y > 0``."""
+    if not y > 0:
+        raise ValueError(f"softplus_inverse needs y > 0, got {y}")
+    return y + math.log(-math.expm1(-y))
+
+
+class MultiHeadMLP(nn.Module):
+    """Independent MLPs ``in_dim -> hidden... -> size_k``, one per named head.
+
+    ``forward(x (..., in_dim)) -> {name: (..., size_k)}``. Head ``k``'s weights are slice ``k``
+    of stacked tensors; the first layer of all heads is one ``Linear(in_dim, H*hidden[0])``
+    (block ``k`` of its output feeds only head ``k``).
+    """
+
+    def __init__(self, in_dim: int, heads: Mapping[str, int], hidden: tuple[int, ...] = (32, 32)) -> None:
+        super().__init__()
+        if not heads or any(s < 1 for s in heads.values()):
+            raise ValueError(f"MultiHeadMLP needs at least one head of positive size, got {dict(heads)}")
+        self.names = tuple(heads)
+        self.sizes = tuple(int(s) for s in heads.values())
+        n, out = len(self.names), max(self.sizes)
+        self.hidden = tuple(hidden)
+        self.first = nn.Linear(in_dim, n * hidden[0])
+        dims = list(hidden) + [out]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for d_in, d_out in zip(dims[:-1], dims[1:]):
+            bound = 1 / math.sqrt(d_in)  # nn.Linear's default init, per head
+            self.weights.append(nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        lead, n = x.shape[:-1], len(self.names)
+        h = F.relu(self.first(x.reshape(-1, x.shape[-1])))          # (N, n*h0)
+        h = h.reshape(-1, n, self.hidden[0]).transpose(0, 1)          # (n, N, h0)
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, W)
+            if i < last:
+                h = F.relu(h)
+        return {name: h[k, :, :size].reshape(*lead, size) for k, (name, size) in enumerate(zip(self.names, self.sizes))}
+
+    @torch.no_grad()
+    def set_output_bias(self, name: str, values: Tensor | list[float]) -> None:
+        """Start head ``name`` at the raw output ``values`` (its last-layer weights shrunk so
+        the output is close to ``values`` for any input)."""
+        k = self.names.index(name)
+        v = torch.as_tensor(values, dtype=self.biases[-1].dtype)
+        self.biases[-1][k, 0, : self.sizes[k]] = v
+        self.weights[-1][k].mul_(0.1)
+
+
+# ----------------------------------------------------------------------------- decoders
+
+
+def bounded(raw: Tensor, bound: Tensor | float) -> Tensor:
+    """``bound * tanh(raw)``: a control inside the actuator box by construction."""
+    return bound * torch.tanh(raw)
+
+
+def gaussian(raw: Tensor, scale: tuple[float, float], logvar_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """Raw ``(..., 2)`` -> ``(mean, logvar)`` ``(...)`` in physical units (Kendall & Gal 2017).
+
+    The standardized log-variance is squashed into ``logvar_range`` with a sigmoid; the
+    physical one adds ``2 log scale``.
+    """
+    offset, s = scale
+    lo, hi = logvar_range
+    mean = offset + s * raw[..., 0]
+    logvar = lo + (hi - lo) * torch.sigmoid(raw[..., 1]) + 2 * math.log(s)
+    return mean, logvar
+
+
+def gaussian_init(logvar_range: tuple[float, float], logvar0: float = 0.0) -> list[float]:
+    """Raw output that decodes to mean = offset and standardized logvar ``logvar0``."""
+    lo, hi = logvar_range
+    frac = min(max((logvar0 - lo) / (hi - lo), 1e-3), 1 - 1e-3)
+    return [0.0, math.log(frac / (1 - frac))]
+
+
+def affine(raw: Tensor, scale: tuple[float, float]) -> Tensor:
+    """Raw ``(..., 1)`` -> ``offset + scale * raw`` ``(...)``."""
+    return scale[0] + scale[1] * raw[..., 0]
+
+
+def standardize(q: Tensor, scale: tuple[float, float]) -> Tensor:
+    return (q - scale[0]) / scale[1]
+
+
+def positive(raw: Tensor, floor: float) -> Tensor:
+    """Raw ``(..., 1)`` -> ``floor + softplus(raw)`` ``(...)``: attention > 0 by construction."""
+    return floor + F.softplus(raw[..., 0])
+
+
+# ------------------------------------------------------------------------- head outputs
+
+
+@dataclass
+class HeadOutputs:
+    """What a policy network says at each frame, before any QP.
+
+    All tensors share leading dimensions ``(...)``: ``(B, T)`` from a training window, ``(1, 1)``
+    from a control step. Fields a policy does not have are ``None``.
+
+    Attributes:
+        v: speed the QP uses [m/s]; the car's own sensor (never an estimate).
+        delta: steering angle the QP uses [rad]; the car's own sensor.
+        d_mean: lateral offset [m] the QP uses: the Gaussian mean (image policies) or the true
+            value (state policy).
+        d_logvar: log-variance of the ``d`` estimate [log m^2]; image policies with state heads.
+        mu_mean: heading error [rad], as ``d_mean``.
+        mu_logvar: log-variance of ``mu`` [log rad^2].
+        kappa_mean: road curvature [1/m], as ``d_mean``.
+        kappa_logvar: log-variance of ``kappa`` [log m^-2].
+        v_hat: the network's auxiliary speed estimate [m/s] (trained, not used by the QP).
+        delta_hat: the auxiliary steering estimate [rad].
+        k1: attention gain on d' [s], positive.
+        k2: attention gain on mu' [s], positive.
+        c1: attention weight on the heading term, positive.
+        u_ref: reference control ``(..., 2)`` [m/s^2, rad/s] of the QP cost.
+        u_direct: the control of a policy without QP (V-E2E) ``(..., 2)``.
+    """
+
+    v: Tensor
+    delta: Tensor
+    d_mean: Tensor | None = None
+    d_logvar: Tensor | None = None
+    mu_mean: Tensor | None = None
+    mu_logvar: Tensor | None = None
+    kappa_mean: Tensor | None = None
+    kappa_logvar: Tensor | None = None
+    v_hat: Tensor | None = None
+    delta_hat: Tensor | None = None
+    k1: Tensor | None = None
+    k2: Tensor | None = None
+    c1: Tensor | None = None
+    u_ref: Tensor | None = None
+    u_direct: Tensor | None = None
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> "HeadOutputs":
+        """Apply ``fn`` to every present tensor (for ``u_ref``/``u_direct`` to the leading
+        dimensions only: ``fn`` sees them with the last axis moved first)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            t = getattr(self, f.name)
+            if t is None:
+                out[f.name] = None
+            elif f.name in ("u_ref", "u_direct"):
+                out[f.name] = torch.stack([fn(t[..., i]) for i in range(t.shape[-1])], dim=-1)
+            else:
+                out[f.name] = fn(t)
+        return HeadOutputs(**out)
+
+    def flatten(self) -> "HeadOutputs":
+        """Leading dimensions merged into one ``(N,)``."""
+        return self.map(lambda t: t.reshape(-1))
+
+    @property
+    def lead_shape(self) -> torch.Size:
+        return self.v.shape

@@ -1,0 +1,96 @@
+"""Imitation losses of Sec. 5.2, masked by the dataset's ``valid`` flags.
+
+* control: L2 between the policy's control (the QP output for CLF policies) and the expert's,
+  each component divided by its actuator bound so u_a [m/s^2] (bound 7) does not drown
+  u_omega [rad/s] (bound 1);
+* state: the Gaussian negative log-likelihood of Kendall & Gal (2017) for d, mu, kappa,
+  ``0.5 (exp(-s) (y - m)^2 + s)`` with ``s`` the log-variance, in standardized units;
+* auxiliary: L2 on the v, delta estimates, standardized.
+
+Every term is a mean over valid frames (and over its components). Frames with ``valid =
+False`` contribute nothing and their (possibly NaN) labels never enter an arithmetic op.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from attclf.dynamics import VehicleParams
+from attclf.policies.heads import HeadOutputs, StateScaling
+from attclf.policies.policies import PolicyOutput
+
+# Columns of the dataset's state (s, d, mu, v, delta, kappa).
+_D, _MU, _V, _DELTA, _KAPPA = 1, 2, 3, 4, 5
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the imitation loss terms.
+
+    Attributes:
+        control: weight of the control L2 (through the QP for CLF policies).
+        nll: weight of the Gaussian negative log-likelihood of d, mu, kappa.
+        aux: weight of the auxiliary L2 on v, delta.
+    """
+
+    control: float = 1.0
+    nll: float = 1.0
+    aux: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("control", "nll", "aux"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"LossConfig.{name} must be finite and >= 0, got {value!r}")
+
+
+def _masked_mean(per_frame: Tensor, mask: Tensor) -> Tensor:
+    return torch.where(mask, per_frame, 0.0).sum() / mask.sum().clamp(min=1)
+
+
+def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig = LossConfig(),
+                   scaling: StateScaling = StateScaling(), params: VehicleParams = VehicleParams()
+                   ) -> dict[str, Tensor]:
+    """Loss terms for one batch.
+
+    Args:
+        out: the policy's output, ``u (B, T, 2)`` and its heads.
+        batch: ``state (B, T, 6)``, ``control (B, T, 2)``, ``valid (B, T)`` (dataset schema).
+
+    Returns:
+        scalar tensors ``loss`` (the weighted sum) and ``control``, plus ``nll`` and ``aux``
+        where the policy has those heads; all means over valid frames.
+    """
+    valid = batch["valid"].to(torch.bool)
+    state, target = batch["state"], batch["control"]
+    if valid.shape != out.u.shape[:-1] or target.shape != out.u.shape:
+        raise ValueError(f"batch valid {tuple(valid.shape)} / control {tuple(target.shape)} do not match the "
+                         f"policy's control {tuple(out.u.shape)}")
+    u_max = torch.tensor([params.u_a_max, params.u_omega_max], dtype=out.u.dtype, device=out.u.device)
+    target = torch.where(valid.unsqueeze(-1), target.to(out.u.dtype), 0.0)
+    terms = {"control": _masked_mean((((out.u - target) / u_max) ** 2).mean(-1), valid)}
+    loss = cfg.control * terms["control"]
+    h: HeadOutputs = out.heads
+    if h.d_logvar is not None:
+        nll = 0.0
+        for name, col in (("d", _D), ("mu", _MU), ("kappa", _KAPPA)):
+            offset, scale = getattr(scaling, name)
+            mean, logvar = getattr(h, name + "_mean"), getattr(h, name + "_logvar")
+            s = logvar - 2 * math.log(scale)
+            r = (state[..., col].to(mean.dtype) - mean) / scale
+            nll = nll + 0.5 * (torch.exp(-s) * r**2 + s)
+        terms["nll"] = _masked_mean(nll / 3, valid)
+        loss = loss + cfg.nll * terms["nll"]
+    if h.v_hat is not None:
+        aux = 0.0
+        for name, col, est in (("v", _V, h.v_hat), ("delta", _DELTA, h.delta_hat)):
+            scale = getattr(scaling, name)[1]
+            aux = aux + ((state[..., col].to(est.dtype) - est) / scale) ** 2
+        terms["aux"] = _masked_mean(aux / 2, valid)
+        loss = loss + cfg.aux * terms["aux"]
+    terms["loss"] = loss
+    return terms

@@ -1,0 +1,323 @@
+"""The four learned policies of the paper's Table 1 and their :class:`Controller` wrapper.
+
+===================  =======================  ==========================================
+kind                 input                    control
+===================  =======================  ==========================================
+``v_e2e``            image, (v, delta)         CNN+LSTM -> ``u`` directly (tanh-bounded)
+``e2e_clf``          image, (v, delta)         estimated d, mu, kappa -> CLF-QP, fixed k1, k2, c1
+``att_clf_image``    image, (v, delta)         estimated d, mu, kappa + attention + u_ref -> att-CLF QP
+``att_clf_state``    true (d, mu, v, delta,    MLP -> attention + u_ref -> att-CLF QP
+                     kappa)
+===================  =======================  ==========================================
+
+State-source decision (used identically in training and evaluation): the QP of every image
+policy uses the network's own estimates of ``d, mu, kappa`` (Gaussian means) and the car's
+own sensors for ``v, delta`` (wheel encoders and the steering feedback of a real car, the
+true values of the dataset / ``obs.state`` here). The ``v, delta`` heads only carry the
+auxiliary L2 loss of Sec. 5.2. The image policies never see the true ``d, mu, kappa`` or the
+road; :func:`policy_inputs` is the single place that decides what each policy sees.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal, NamedTuple, get_args
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from attclf.control.base import Observation
+from attclf.control.clf_qp import CLFQPConfig, speed_reference
+from attclf.dynamics import VehicleParams
+from attclf.policies.att_clf_qp import qp_control
+from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
+from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian,
+                                   gaussian_init, positive, softplus_inverse, standardize)
+
+PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
+POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
+IMAGE_KINDS = ("v_e2e", "e2e_clf", "att_clf_image")
+
+# Columns of the dataset's state (s, d, mu, v, delta, kappa), docs/dataset_schema.md.
+_S, _D, _MU, _V, _DELTA, _KAPPA = range(6)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """One learned policy.
+
+    Attributes:
+        kind: which policy: v_e2e, e2e_clf, att_clf_image or att_clf_state.
+        backbone: the CNN+LSTM (image policies).
+        heads: the MLP heads and output maps.
+        clf: QP settings: eps, H_a, H_omega and slack_weight for every QP policy; k1, k2, c1,
+            v_target and k_v are E2E-CLF's fixed CLF and also the att-CLF's initial attention.
+        vehicle: actuator bounds (the box of V-E2E's output and of every QP) and geometry.
+        qp_dtype: precision of the CLF terms and the QP.
+        check: validate attention and the curvilinear singularity at every QP (a clear
+            error instead of a wrong control; costs a few microseconds).
+    """
+
+    kind: PolicyKind = "att_clf_image"
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    heads: HeadConfig = field(default_factory=HeadConfig)
+    clf: CLFQPConfig = field(default_factory=CLFQPConfig)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    qp_dtype: Literal["float32", "float64"] = "float64"
+    check: bool = True
+
+    def __post_init__(self) -> None:
+        if self.kind not in POLICY_KINDS:
+            raise ValueError(f"PolicyConfig.kind must be one of {POLICY_KINDS}, got {self.kind!r}")
+        if self.qp_dtype not in ("float32", "float64"):
+            raise ValueError(f"PolicyConfig.qp_dtype must be float32 or float64, got {self.qp_dtype!r}")
+
+    @property
+    def uses_image(self) -> bool:
+        return self.kind in IMAGE_KINDS
+
+
+@dataclass
+class PolicyInputs:
+    """What a policy network is fed, leading dimensions ``(B, T)``.
+
+    Attributes:
+        image: ``(B, T, 3, H, W)`` uint8, image policies only.
+        sensors: ``(B, T, 2)`` = ``(v, delta)`` [m/s, rad], the car's own sensors.
+        state: ``(B, T, 5)`` = ``(d, mu, v, delta, kappa)``, the state policy only.
+    """
+
+    sensors: Tensor
+    image: Tensor | None = None
+    state: Tensor | None = None
+
+
+def policy_inputs(kind: str, state6: Tensor, image: Tensor | None) -> PolicyInputs:
+    """Select what policy ``kind`` may see from the full state and the camera.
+
+    Args:
+        state6: ``(B, T, 6)`` = ``(s, d, mu, v, delta, kappa)`` (dataset order).
+        image: ``(B, T, 3, H, W)`` uint8 or ``None``.
+    """
+    sensors = state6[..., [_V, _DELTA]].to(torch.float32)
+    if kind == "att_clf_state":
+        return PolicyInputs(sensors=sensors, state=state6[..., [_D, _MU, _V, _DELTA, _KAPPA]].to(torch.float32))
+    if image is None:
+        raise ValueError(f"policy {kind!r} needs camera images, got none")
+    return PolicyInputs(sensors=sensors, image=image)
+
+
+class PolicyOutput(NamedTuple):
+    """``u (B, T, 2)`` [m/s^2, rad/s], the head outputs, the new LSTM state (or ``None``)."""
+
+    u: Tensor
+    heads: HeadOutputs
+    hidden: LSTMState | None
+
+
+class PolicyNet(nn.Module):
+    """Base of the four policies: ``forward(inputs, hidden) -> PolicyOutput``.
+
+    Subclasses define :meth:`heads` (network -> :class:`HeadOutputs`) and :meth:`control`
+    (head outputs -> ``u``); splitting the two lets uncertainty propagation (issue 6) sample
+    the Gaussian heads and re-run only the QP.
+    """
+
+    head_sizes: dict[str, int] = {}
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.qp_dtype = getattr(torch, config.qp_dtype)
+        params = config.vehicle
+        self.register_buffer("u_max", torch.tensor([params.u_a_max, params.u_omega_max]), persistent=False)
+
+    @property
+    def kind(self) -> str:
+        return self.config.kind
+
+    def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState | None]:
+        raise NotImplementedError
+
+    def control(self, heads: HeadOutputs) -> Tensor:
+        """``u (..., 2)`` from the head outputs (through the QP for the CLF policies)."""
+        u, _ = qp_control(heads, self.config.clf, self.config.vehicle, self.qp_dtype, self.config.check)
+        return u
+
+    def forward(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> PolicyOutput:
+        heads, hidden = self.heads(inputs, hidden)
+        return PolicyOutput(self.control(heads), heads, hidden)
+
+    def _init_outputs(self, mlp: MultiHeadMLP) -> None:
+        cfg = self.config
+        floor = cfg.heads.attention_floor
+        # Attention starts at the classical CLF-QP's fixed values, so an untrained att-CLF
+        # is that controller (with the network's u_ref) rather than an arbitrary one.
+        for name, value in (("k1", cfg.clf.k1), ("k2", cfg.clf.k2), ("c1", cfg.clf.c1)):
+            if name in mlp.names:
+                mlp.set_output_bias(name, [softplus_inverse(max(value - floor, 1e-3))])
+        for name in ("d", "mu", "kappa"):
+            if name in mlp.names:
+                mlp.set_output_bias(name, gaussian_init(cfg.heads.logvar_range))
+
+    def _decode(self, raw: dict[str, Tensor], sensors: Tensor) -> HeadOutputs:
+        cfg = self.config.heads
+        sc = cfg.scaling
+        out = HeadOutputs(v=sensors[..., 0], delta=sensors[..., 1])
+        if "u_a" in raw:
+            u = bounded(torch.cat((raw["u_a"], raw["u_omega"]), dim=-1), self.u_max)
+            if self.kind == "v_e2e":
+                out.u_direct = u
+            else:
+                out.u_ref = u
+        for name in ("d", "mu", "kappa"):
+            if name in raw:
+                mean, logvar = gaussian(raw[name], getattr(sc, name), cfg.logvar_range)
+                setattr(out, name + "_mean", mean)
+                setattr(out, name + "_logvar", logvar)
+        if "v" in raw:
+            out.v_hat = affine(raw["v"], sc.v)
+            out.delta_hat = affine(raw["delta"], sc.delta)
+        for name in ("k1", "k2", "c1"):
+            if name in raw:
+                setattr(out, name, positive(raw[name], cfg.attention_floor))
+        return out
+
+
+class _ImagePolicy(PolicyNet):
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__(config)
+        self.backbone = CNNLSTM(config.backbone)
+        self.mlp = MultiHeadMLP(self.backbone.out_dim, self.head_sizes, config.heads.hidden)
+        self._init_outputs(self.mlp)
+
+    def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
+        if inputs.image is None:
+            raise ValueError(f"policy {self.kind!r} needs inputs.image")
+        feats, hidden = self.backbone(inputs.image, hidden)
+        return self._decode(self.mlp(feats), inputs.sensors), hidden
+
+
+class VE2E(_ImagePolicy):
+    """V-E2E (Amini et al. 2021): CNN+LSTM straight to ``u``, bounded to the actuator box."""
+
+    head_sizes = {"u_a": 1, "u_omega": 1}
+
+    def control(self, heads: HeadOutputs) -> Tensor:
+        return heads.u_direct
+
+
+class E2ECLF(_ImagePolicy):
+    """E2E-CLF: CNN+LSTM estimates d, mu, kappa; the CLF-QP with the fixed ``clf`` parameters
+    and the speed-holding reference of the classical CLF-QP (no learned attention or u_ref)."""
+
+    head_sizes = {"v": 1, "delta": 1, "d": 2, "mu": 2, "kappa": 2}
+
+    def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
+        out, hidden = super().heads(inputs, hidden)
+        c = self.config.clf
+        out.k1, out.k2, out.c1 = (torch.full_like(out.d_mean, value) for value in (c.k1, c.k2, c.c1))
+        out.u_ref = speed_reference(out.v, c.v_target, c.k_v, self.config.vehicle)
+        return out, hidden
+
+
+class AttCLFImage(_ImagePolicy):
+    """att-CLF from images: CNN+LSTM estimates d, mu, kappa, the attention k1, k2, c1 and
+    u_ref; the att-CLF QP gives ``u``."""
+
+    head_sizes = {"u_a": 1, "u_omega": 1, "v": 1, "delta": 1, "d": 2, "mu": 2, "kappa": 2,
+                  "k1": 1, "k2": 1, "c1": 1}
+
+
+class AttCLFState(PolicyNet):
+    """att-CLF from the true state: an MLP ``(d, mu, v, delta, kappa) -> (k1, k2, c1, u_ref)``
+    (no LSTM: the state is Markov), then the att-CLF QP on the same true state."""
+
+    head_sizes = {"u_a": 1, "u_omega": 1, "k1": 1, "k2": 1, "c1": 1}
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__(config)
+        self.mlp = MultiHeadMLP(5, self.head_sizes, config.heads.hidden)
+        self._init_outputs(self.mlp)
+
+    def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, None]:
+        if inputs.state is None:
+            raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
+        sc = self.config.heads.scaling
+        s = inputs.state
+        z = torch.stack([standardize(s[..., i], getattr(sc, name))
+                         for i, name in enumerate(("d", "mu", "v", "delta", "kappa"))], dim=-1)
+        out = self._decode(self.mlp(z), s[..., 2:4])
+        out.d_mean, out.mu_mean, out.kappa_mean = s[..., 0], s[..., 1], s[..., 4]
+        return out, None
+
+
+_CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "att_clf_image": AttCLFImage,
+                                        "att_clf_state": AttCLFState}
+
+
+def build_policy(config: PolicyConfig) -> PolicyNet:
+    """The network for ``config.kind`` (parameters drawn from torch's global RNG)."""
+    return _CLASSES[config.kind](config)
+
+
+class LearnedPolicy:
+    """A trained :class:`PolicyNet` behind the :class:`attclf.control.Controller` interface.
+
+    ``act(obs)`` feeds one frame: image policies read ``obs.image (H, W, 3) uint8`` and the
+    sensors ``obs.state[3:5] = (v, delta)`` only; the state policy reads ``obs.state`` and
+    ``obs.kappa``. The LSTM memory persists until :meth:`reset`. Runs the float32 network under
+    ``torch.inference_mode``; set ``torch.set_num_threads(1)`` for batch-1 speed.
+
+    Attributes:
+        last_heads: the :class:`HeadOutputs` of the last step, leading shape ``(1, 1)``.
+        last_step_ms: wall time of the last :meth:`act` [ms].
+    """
+
+    def __init__(self, net: PolicyNet) -> None:
+        self.net = net.eval()
+        self.kind = net.kind
+        self._hidden: LSTMState | None = None
+        self.last_heads: HeadOutputs | None = None
+        self.last_step_ms = float("nan")
+
+    def reset(self) -> None:
+        self._hidden = None
+        self.last_heads = None
+        self.last_step_ms = float("nan")
+
+    def inputs(self, obs: Observation) -> PolicyInputs:
+        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs``."""
+        st = np.asarray(obs.state, dtype=np.float32)
+        if st.shape != (5,):
+            raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
+        state6 = torch.from_numpy(np.append(st, np.float32(obs.kappa))).reshape(1, 1, 6)
+        if self.kind not in IMAGE_KINDS:
+            return policy_inputs(self.kind, state6, None)
+        if obs.image is None:
+            raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
+        bc = self.net.config.backbone
+        if obs.image.dtype != np.uint8 or obs.image.shape != (bc.height, bc.width, 3):
+            raise ValueError(f"obs.image must be uint8 ({bc.height}, {bc.width}, 3) for this policy, got "
+                             f"{obs.image.dtype} {obs.image.shape}")
+        # HWC -> CHW as a view: exactly the channels-last layout the CNN runs in.
+        image = torch.from_numpy(obs.image).permute(2, 0, 1).reshape(1, 1, 3, bc.height, bc.width)
+        return policy_inputs(self.kind, state6, image)
+
+    def observe(self, obs: Observation) -> HeadOutputs:
+        """Feed one frame, advance the LSTM memory and return the head outputs ``(1, 1)``."""
+        with torch.inference_mode():
+            heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
+        self.last_heads = heads
+        return heads
+
+    def act(self, obs: Observation) -> np.ndarray:
+        t0 = time.perf_counter()
+        heads = self.observe(obs)
+        with torch.inference_mode():
+            u = self.net.control(heads)
+        out = u.reshape(2).to(torch.float64).numpy()
+        self.last_step_ms = (time.perf_counter() - t0) * 1e3
+        return out

@@ -1,0 +1,230 @@
+"""Policies: shapes, construction guarantees, the shared QP, gradients, Controller conformance."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from attclf.control.base import Controller, Observation
+from attclf.control.clf_qp import CLFQPConfig, CLFQPController
+from attclf.policies import (POLICY_KINDS, BackboneConfig, HeadOutputs, LearnedPolicy, MultiHeadMLP, PolicyConfig,
+                             att_clf_qp, auto_strides, build_policy, policy_inputs, qp_control)
+from attclf.policies.losses import imitation_loss
+
+H, W = 16, 32
+
+
+def tiny(kind: str, **kw) -> PolicyConfig:
+    return PolicyConfig(kind=kind, backbone=BackboneConfig(height=H, width=W), **kw)
+
+
+def batch(B: int = 2, T: int = 3, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    state = torch.zeros(B, T, 6)
+    state[..., 1] = torch.rand(B, T, generator=g) * 2 - 1          # d [m]
+    state[..., 2] = (torch.rand(B, T, generator=g) - 0.5) * 0.4    # mu [rad]
+    state[..., 3] = 7 + 2 * torch.rand(B, T, generator=g)          # v [m/s]
+    state[..., 4] = (torch.rand(B, T, generator=g) - 0.5) * 0.2    # delta [rad]
+    state[..., 5] = (torch.rand(B, T, generator=g) - 0.5) * 0.06   # kappa [1/m]
+    return {"image": torch.randint(0, 256, (B, T, 3, H, W), generator=g, dtype=torch.uint8), "state": state,
+            "control": torch.randn(B, T, 2, generator=g) * 0.3, "valid": torch.ones(B, T, dtype=torch.bool)}
+
+
+def obs(d=0.3, mu=0.05, v=8.0, delta=0.02, kappa=0.01, seed=0) -> Observation:
+    img = np.random.default_rng(seed).integers(0, 256, (H, W, 3), dtype=np.uint8)
+    return Observation(state=np.array([0.0, d, mu, v, delta]), kappa=kappa, image=img)
+
+
+def test_auto_strides_follow_the_input_size():
+    assert auto_strides(64, 160) == (2, 2, 2, 2, 1)
+    assert auto_strides(200, 320) == (2, 2, 2, 2, 2)
+    assert auto_strides(16, 32) == (2, 2, 1, 1, 1)
+    assert BackboneConfig(strides=(1, 2, 1, 2, 1)).resolved_strides() == (1, 2, 1, 2, 1)
+    with pytest.raises(ValueError, match="groups"):
+        BackboneConfig(groups=5)
+    with pytest.raises(ValueError, match="strides"):
+        BackboneConfig(strides=(2, 2))
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_shapes_and_heads(kind):
+    torch.manual_seed(0)
+    net = build_policy(tiny(kind))
+    b = batch()
+    out = net(policy_inputs(kind, b["state"], b["image"]))
+    assert out.u.shape == (2, 3, 2) and out.u.dtype == torch.float32 and torch.isfinite(out.u).all()
+    h = out.heads
+    assert h.v.shape == (2, 3)
+    assert torch.equal(h.v, b["state"][..., 3]) and torch.equal(h.delta, b["state"][..., 4])  # sensors
+    has = {f.name for f in dataclasses.fields(h) if getattr(h, f.name) is not None}
+    expected = {
+        "v_e2e": {"v", "delta", "u_direct"},
+        "e2e_clf": {"v", "delta", "d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean", "kappa_logvar",
+                    "v_hat", "delta_hat", "k1", "k2", "c1", "u_ref"},
+        "att_clf_image": {"v", "delta", "d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean",
+                          "kappa_logvar", "v_hat", "delta_hat", "k1", "k2", "c1", "u_ref"},
+        "att_clf_state": {"v", "delta", "d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref"},
+    }[kind]
+    assert has == expected
+    if kind == "att_clf_state":  # the state policy's QP runs on the true state
+        assert torch.equal(h.d_mean, b["state"][..., 1]) and torch.equal(h.kappa_mean, b["state"][..., 5])
+    if kind != "v_e2e":
+        assert out.hidden is None if kind == "att_clf_state" else out.hidden[0].shape == (1, 2, 64)
+
+
+def _saturate_last_layer(net, value: float) -> None:
+    with torch.no_grad():
+        net.mlp.weights[-1].zero_()
+        net.mlp.biases[-1].fill_(value)
+
+
+@pytest.mark.parametrize("value", [-60.0, 60.0])
+def test_outputs_bounded_and_attention_positive_by_construction(value):
+    b = batch()
+    net = build_policy(tiny("v_e2e"))
+    _saturate_last_layer(net, value)
+    u = net(policy_inputs("v_e2e", b["state"], b["image"])).u
+    assert (u[..., 0].abs() <= 7.0).all() and (u[..., 1].abs() <= 1.0).all()
+    net = build_policy(tiny("att_clf_image"))
+    _saturate_last_layer(net, value)
+    with torch.no_grad():  # keep the state means sane: only attention and u_ref are pushed to extremes
+        for name in ("d", "mu", "kappa", "v", "delta"):
+            net.mlp.biases[-1][net.mlp.names.index(name)].zero_()
+    out = net(policy_inputs("att_clf_image", b["state"], b["image"]))
+    floor = net.config.heads.attention_floor
+    for name in ("k1", "k2", "c1"):
+        assert (getattr(out.heads, name) >= floor).all()
+    assert torch.isfinite(out.u).all()
+    assert (out.u[..., 0].abs() <= 7.0 + 1e-5).all() and (out.u[..., 1].abs() <= 1.0 + 1e-5).all()
+
+
+def test_untrained_att_clf_starts_at_the_classical_attention():
+    clf = CLFQPConfig()
+    b = batch()
+    for kind in ("att_clf_image", "att_clf_state", "e2e_clf"):
+        torch.manual_seed(1)
+        h = build_policy(tiny(kind)).heads(policy_inputs(kind, b["state"], b["image"]))[0]
+        tol = 0.0 if kind == "e2e_clf" else 0.15  # att-CLF: bias at the value, weights shrunk
+        for name in ("k1", "k2", "c1"):
+            assert torch.allclose(getattr(h, name), torch.full_like(h.v, getattr(clf, name)), atol=tol), (kind, name)
+
+
+def test_shared_qp_reproduces_the_classical_clf_qp():
+    """E2E-CLF's QP on its estimate == CLFQPController on that state (one QP, one place)."""
+    b = batch(B=3, T=2)
+    net = build_policy(tiny("e2e_clf"))
+    out = net(policy_inputs("e2e_clf", b["state"], b["image"]))
+    h = out.heads.flatten()
+    x = torch.stack((torch.zeros_like(h.v), h.d_mean, h.mu_mean, h.v, h.delta), dim=-1).double()
+    u_classic = CLFQPController(CLFQPConfig()).control(x.detach(), h.kappa_mean.double().detach())
+    assert torch.allclose(out.u.reshape(-1, 2).double(), u_classic, atol=1e-5)
+
+
+def test_qp_checks_the_singularity_and_attention():
+    one = torch.ones(1, dtype=torch.float64)
+    args = dict(mu=0 * one, v=8 * one, delta=0 * one, u_ref=torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="singularity"):
+        att_clf_qp(d=10 * one, kappa=0.1 * one, k1=one, k2=one, c1=one, **args)
+    with pytest.raises(ValueError, match="k2"):
+        att_clf_qp(d=one, kappa=0 * one, k1=one, k2=-one, c1=one, **args)
+    with pytest.raises(ValueError, match="needs head outputs"):
+        qp_control(HeadOutputs(v=one, delta=one))
+
+
+def test_qp_layer_gradcheck_float64():
+    """d u / d (d, mu, kappa, k1, k2, c1, u_ref) through the exact QP, where the CLF row binds."""
+    t = lambda *a: torch.tensor(a, dtype=torch.float64, requires_grad=True)  # noqa: E731
+    d, mu, kappa = t(0.9, -0.4), t(0.1, 0.05), t(0.01, -0.02)
+    k1, k2, c1 = t(0.8, 1.1), t(0.5, 0.3), t(1.0, 2.0)
+    u_ref = torch.tensor([[0.1, 0.0], [0.0, 0.05]], dtype=torch.float64, requires_grad=True)
+    v, delta = torch.tensor([8.0, 7.5], dtype=torch.float64), torch.tensor([0.0, 0.05], dtype=torch.float64)
+    u, slack = att_clf_qp(d, mu, v, delta, kappa, k1, k2, c1, u_ref)
+    torch.autograd.gradcheck(lambda *a: att_clf_qp(a[0], a[1], v, delta, *a[2:])[0], (d, mu, kappa, k1, k2, c1, u_ref),
+                             eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["att_clf_image", "att_clf_state"])
+def test_gradients_reach_the_attention_heads_through_the_qp(kind):
+    torch.manual_seed(0)
+    net = build_policy(tiny(kind))
+    b = batch(B=4, T=2)
+    b["state"][..., 1] = 1.2  # far off-centre: the CLF row is active, so attention matters
+    out = net(policy_inputs(kind, b["state"], b["image"]))
+    for name in ("k1", "k2", "c1"):
+        getattr(out.heads, name).retain_grad()
+    imitation_loss(out, b)["control"].backward()
+    for name in ("k1", "k2", "c1"):
+        g = getattr(out.heads, name).grad
+        assert g is not None and g.abs().max() > 0, name
+        k = net.mlp.names.index(name)
+        assert net.mlp.weights[-1].grad[k].abs().max() > 0, name
+    if kind == "att_clf_image":
+        assert any(p.grad is not None and p.grad.abs().max() > 0 for p in net.backbone.encoder.parameters())
+
+
+def test_heads_are_independent():
+    torch.manual_seed(0)
+    mlp = MultiHeadMLP(6, {"a": 1, "b": 2, "c": 1})
+    out = mlp(torch.randn(5, 6))
+    assert out["a"].shape == (5, 1) and out["b"].shape == (5, 2)
+    out["b"].sum().backward()
+    for k, name in enumerate(mlp.names):
+        for W in mlp.weights:
+            assert (W.grad[k].abs().sum() > 0) == (name == "b")
+    block = mlp.first.weight.grad.reshape(3, 32, 6).abs().sum((1, 2))
+    assert block[1] > 0 and block[0] == 0 and block[2] == 0
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_controller_conformance(kind):
+    torch.manual_seed(0)
+    pol = LearnedPolicy(build_policy(tiny(kind)))
+    assert isinstance(pol, Controller)
+    pol.reset()
+    u = pol.act(obs())
+    assert u.shape == (2,) and u.dtype == np.float64 and np.isfinite(u).all()
+    assert abs(u[0]) <= 7 and abs(u[1]) <= 1
+    assert pol.last_heads.v.shape == (1, 1) and pol.last_step_ms > 0
+    if kind == "att_clf_state":
+        assert not np.allclose(pol.act(obs(d=1.0, kappa=0.03)), u)  # it reads the true state
+        return
+    # Image policies see only the image and (v, delta): the true d, mu, kappa and the road don't matter.
+    pol.reset()
+    u_other = pol.act(dataclasses.replace(obs(d=-1.0, mu=0.2, kappa=-0.05), road=object()))
+    assert np.array_equal(u, u_other)
+    # LSTM memory: the second step depends on the first until reset().
+    pol.reset()
+    pol.act(obs(seed=1))
+    u_after = pol.act(obs())
+    pol.reset()
+    assert not np.array_equal(u_after, u) and np.array_equal(pol.act(obs()), u)
+    with pytest.raises(ValueError, match="obs.image"):
+        pol.act(Observation(state=np.zeros(5), kappa=0.0, image=np.zeros((H + 1, W, 3), np.uint8)))
+
+
+def test_step_by_step_equals_the_window():
+    """The controller carries the LSTM state exactly as the training forward over a window."""
+    torch.manual_seed(0)
+    net = build_policy(tiny("att_clf_image"))
+    b = batch(B=1, T=4)
+    with torch.no_grad():
+        u_window = net(policy_inputs("att_clf_image", b["state"], b["image"])).u[0]
+    pol = LearnedPolicy(net)
+    pol.reset()
+    for t in range(4):
+        st = b["state"][0, t].double().numpy()
+        o = Observation(state=st[:5], kappa=float(st[5]), image=b["image"][0, t].permute(1, 2, 0).numpy())
+        assert np.allclose(pol.act(o), u_window[t].numpy(), atol=1e-5)
+
+
+def test_head_outputs_feed_uncertainty_propagation():
+    unc = pytest.importorskip("attclf.uncertainty")
+    torch.manual_seed(0)
+    pol = LearnedPolicy(build_policy(tiny("att_clf_image")))
+    pol.reset()
+    heads = pol.observe(obs()).flatten()
+    res = unc.UncertaintyPropagation(unc.UncertaintyConfig(num_samples=8))(heads)
+    assert res.u.shape == (1, 2) and torch.isfinite(res.u).all()
