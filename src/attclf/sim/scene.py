@@ -1,0 +1,352 @@
+"""Randomized scenes: lighting, weather, season, road markings, roadside objects, camera effects.
+
+A :class:`Scene` is drawn once per episode from a seed (:func:`draw_scene`) and is fixed
+for the episode. It holds
+
+* ``params``: named physical parameters (colours in linear [0, 1] units, angles in rad,
+  lengths in m) that the renderer reads, packed into one float32 vector;
+* ``objects``: roadside objects (trees, conifers, poles, buildings, fence panels) placed in
+  road coordinates and converted to world coordinates, sorted by arc length;
+* ``factors``: the categorical choices (time of day, weather, season, centre-line style,
+  environment, glare) for ``info`` and for stratifying evaluations.
+
+The lateral layout (metres, left positive, lane centre at 0): the ego lane is ``[-2, 2]``.
+A two-lane road has the centre line at ``l = +2`` and the oncoming lane ``[2, 6]``; a
+single-lane road is just ``[-2, 2]``. Edge lines sit on the road edges, shoulders and verges
+lie beyond. Lane-edge line positions follow ``road.width`` (the ego lane is the whole
+``road.width``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from attclf.road import Road
+
+TIMES = ("day", "dusk", "night")
+WEATHERS = ("clear", "overcast", "fog", "rain")
+SEASONS = ("summer", "autumn", "winter")
+CENTER_STYLES = ("solid", "dashed", "double", "faded", "none", "single_lane")
+ENVIRONMENTS = ("rural", "forest", "suburban", "open")
+# Object types; the renderer draws each from its quad with a type-specific silhouette.
+TREE, CONIFER, POLE, BUILDING, FENCE = range(5)
+
+# Packed parameter vector: (name, size). The renderer slices it by name.
+PARAM_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("sun_el", 1), ("sun_az", 1), ("sun_rgb", 3), ("amb_rgb", 3), ("sky_zenith", 3), ("sky_horizon", 3),
+    ("sun_disc", 1), ("glare", 1), ("headlights", 1), ("fog_density", 1), ("fog_rgb", 3),
+    ("cloud_amp", 1), ("cloud_phase", 2),
+    ("asphalt_rgb", 3), ("patch_rgb", 3), ("shoulder_rgb", 3), ("verge_rgb", 3), ("edge_rgb", 3), ("center_rgb", 3),
+    ("edge_c", 1), ("edge_e", 1), ("edge_hw", 1), ("edge_alpha", 1),
+    ("center_c", 1), ("center_dd", 1), ("center_hw", 1), ("center_alpha", 1),
+    ("dash_period", 1), ("dash_duty", 1), ("dash_phase", 1),
+    ("shoulder_w", 1), ("tex_asphalt", 1), ("tex_verge", 1), ("tex_phase", 3),
+    ("patch_prob", 1), ("patch_seed", 1), ("wet", 1), ("snow", 1),
+    ("shadow_strength", 1), ("shadow_period", 1), ("shadow_duty", 1), ("shadow_shear", 1), ("shadow_phase", 1),
+    ("exposure", 1), ("noise_std", 1), ("blur", 1), ("vignette", 1), ("noise_seed", 1),
+    ("hill_el", 1), ("hill_amp", 1), ("hill_phase", 3), ("hill_rgb", 3),
+)
+PARAM_SLICES: dict[str, slice] = {}
+_o = 0
+for _name, _n in PARAM_LAYOUT:
+    PARAM_SLICES[_name] = slice(_o, _o + _n)
+    _o += _n
+PARAM_DIM = _o
+
+# Object record columns (float32): world base centre, facade direction (zero for
+# billboards that always face the camera), size, type and two colours (main, trunk).
+OBJ_FIELDS = ("s", "x", "y", "dir_x", "dir_y", "half_w", "height", "type", "r1", "g1", "b1", "r2", "g2", "b2")
+OBJ_DIM = len(OBJ_FIELDS)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """How scenes are drawn.
+
+    Attributes:
+        randomize: draw every factor at random; ``False`` gives one fixed clear summer noon
+            scene with dashed centre line and no camera effects (tests, debugging).
+        p_time: probabilities of day, dusk, night.
+        p_weather: probabilities of clear, overcast, fog, rain.
+        p_season: probabilities of summer, autumn, winter.
+        p_center: probabilities of centre-line styles solid, dashed, double, faded, none,
+            single_lane.
+        p_environment: probabilities of rural, forest, suburban, open roadsides.
+        glare: the sun-glare scenario: low sun ahead of the car in the field of view, snow on
+            the roadside, strong bloom (the paper's real-car failure case).
+        p_glare: probability of the glare scenario when ``glare`` is off.
+        object_density: scale on the number of roadside objects (0 removes them).
+        camera_effects: draw exposure, noise, blur and vignetting (off: clean images).
+    """
+
+    randomize: bool = True
+    p_time: tuple[float, float, float] = (0.6, 0.25, 0.15)
+    p_weather: tuple[float, float, float, float] = (0.45, 0.25, 0.15, 0.15)
+    p_season: tuple[float, float, float] = (0.45, 0.3, 0.25)
+    p_center: tuple[float, float, float, float, float, float] = (0.15, 0.35, 0.15, 0.12, 0.1, 0.13)
+    p_environment: tuple[float, float, float, float] = (0.35, 0.25, 0.25, 0.15)
+    glare: bool = False
+    p_glare: float = 0.0
+    object_density: float = 1.0
+    camera_effects: bool = True
+
+    def __post_init__(self) -> None:
+        for name, n in (("p_time", 3), ("p_weather", 4), ("p_season", 3), ("p_center", 6), ("p_environment", 4)):
+            p = getattr(self, name)
+            if len(p) != n or min(p) < 0 or not sum(p) > 0:
+                raise ValueError(f"SceneConfig.{name} must be {n} non-negative weights with a positive sum, got {p!r}")
+        if not 0.0 <= self.p_glare <= 1.0:
+            raise ValueError(f"SceneConfig.p_glare must be in [0, 1], got {self.p_glare!r}")
+        if not (math.isfinite(self.object_density) and self.object_density >= 0):
+            raise ValueError(f"SceneConfig.object_density must be >= 0, got {self.object_density!r}")
+
+
+@dataclass(eq=False)
+class Scene:
+    """One drawn scene.
+
+    Attributes:
+        seed: the seed it was drawn from.
+        factors: categorical choices, e.g. ``{"time": "dusk", "weather": "fog", ...}``.
+        values: every parameter by name (floats or tuples), for ``info``.
+        params: packed parameters ``(PARAM_DIM,)`` float32.
+        objects: roadside objects ``(N, OBJ_DIM)`` float32 sorted by ``s``.
+    """
+
+    seed: int
+    factors: dict
+    values: dict
+    params: torch.Tensor
+    objects: torch.Tensor
+    _obj_s: torch.Tensor = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._obj_s = self.objects[:, 0].contiguous()
+
+    def describe(self) -> dict:
+        """Factors and parameters as plain Python values (for ``info`` and logs)."""
+        return {"seed": self.seed, **self.factors, **self.values, "n_objects": int(self.objects.shape[0])}
+
+
+def _choice(rng: np.random.Generator, names, p):
+    p = np.asarray(p, dtype=np.float64)
+    return names[int(rng.choice(len(names), p=p / p.sum()))]
+
+
+def _jitter(rng, rgb, amount):
+    return tuple(float(np.clip(c * (1 + rng.uniform(-amount, amount)), 0, 1)) for c in rgb)
+
+
+def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), heading: float = 0.0) -> Scene:
+    """Draw a scene for ``road``.
+
+    Args:
+        seed: any integer; the same seed, road and config give the same scene.
+        road: the road the objects are placed along.
+        config: factor probabilities and scenario switches.
+        heading: world heading [rad] of the road where the episode starts; the glare scenario
+            puts the sun ahead of it.
+    """
+    rng = np.random.default_rng(seed)
+    c = config
+    if c.randomize:
+        time_ = _choice(rng, TIMES, c.p_time)
+        weather = _choice(rng, WEATHERS, c.p_weather)
+        season = _choice(rng, SEASONS, c.p_season)
+        center = _choice(rng, CENTER_STYLES, c.p_center)
+        environment = _choice(rng, ENVIRONMENTS, c.p_environment)
+        glare = c.glare or bool(rng.uniform() < c.p_glare)
+    else:
+        time_, weather, season, center, environment, glare = "day", "clear", "summer", "dashed", "rural", c.glare
+    if glare:
+        # The paper's failure case: low winter sun straight ahead, snow on the roadside.
+        time_, weather, season = "day", "clear", "winter"
+    u = rng.uniform if c.randomize else (lambda lo, hi, *a: 0.5 * (lo + hi))
+    v: dict = {}
+
+    # -- light and sky ----------------------------------------------------------------------
+    if time_ == "day":
+        v["sun_el"] = u(0.03, 0.12) if glare else u(0.35, 1.2)
+        v["sun_rgb"] = (1.0, 0.96, 0.88)
+        v["amb_rgb"] = (0.42, 0.46, 0.52)
+        v["sky_zenith"] = _jitter(rng, (0.22, 0.42, 0.85), 0.15)
+        v["sky_horizon"] = _jitter(rng, (0.70, 0.80, 0.92), 0.08)
+        v["headlights"] = 0.0
+    elif time_ == "dusk":
+        v["sun_el"] = u(0.0, 0.12)
+        v["sun_rgb"] = _jitter(rng, (1.0, 0.55, 0.28), 0.15)
+        v["amb_rgb"] = (0.22, 0.22, 0.32)
+        v["sky_zenith"] = _jitter(rng, (0.12, 0.16, 0.38), 0.2)
+        v["sky_horizon"] = _jitter(rng, (0.95, 0.55, 0.35), 0.15)
+        v["headlights"] = u(0.0, 0.6)
+    else:
+        v["sun_el"] = u(-0.6, -0.2)
+        v["sun_rgb"] = (0.0, 0.0, 0.0)
+        v["amb_rgb"] = _jitter(rng, (0.03, 0.035, 0.05), 0.3)
+        v["sky_zenith"] = (0.01, 0.012, 0.03)
+        v["sky_horizon"] = _jitter(rng, (0.05, 0.05, 0.08), 0.4)
+        v["headlights"] = u(0.8, 1.3)
+    v["sun_az"] = heading + (u(-0.35, 0.35) if glare else u(-math.pi, math.pi))
+    v["sun_disc"] = 1.0 if time_ != "night" else 0.0
+    v["glare"] = u(1.2, 2.2) if glare else 0.0
+    v["cloud_amp"] = u(0.0, 0.12)
+    v["cloud_phase"] = (u(0, 6.3), u(0, 6.3))
+    v["fog_density"] = 0.0
+    v["wet"] = u(0.0, 0.5) if rng.uniform() < 0.2 else 0.0
+    if weather in ("overcast", "fog", "rain"):
+        grey = u(0.55, 0.8) * (0.15 if time_ == "night" else (0.5 if time_ == "dusk" else 1.0))
+        v["sky_zenith"] = (grey * 0.92, grey * 0.95, grey)
+        v["sky_horizon"] = (grey * 1.05, grey * 1.06, grey * 1.08)
+        v["amb_rgb"] = tuple(a + 0.6 * grey * 0.5 for a in v["amb_rgb"])
+        v["sun_rgb"] = tuple(0.12 * s for s in v["sun_rgb"])
+        v["sun_disc"] = 0.0
+        v["cloud_amp"] = u(0.0, 0.05)
+    if weather == "fog":
+        v["fog_density"] = u(0.015, 0.06)
+    if weather == "rain":
+        v["wet"] = u(0.6, 1.0)
+    v["fog_rgb"] = v["sky_horizon"]
+
+    # -- ground -----------------------------------------------------------------------------
+    grey = u(0.16, 0.36)
+    tint = u(-0.03, 0.03)
+    wet_dark = 1 - 0.45 * v["wet"]
+    v["asphalt_rgb"] = tuple(wet_dark * x for x in (grey + tint, grey, grey - tint))
+    patch_gain = u(0.6, 1.4)
+    v["patch_rgb"] = tuple(x * patch_gain for x in v["asphalt_rgb"])
+    v["patch_prob"] = u(0.0, 0.45) if rng.uniform() < 0.6 else 0.0
+    v["patch_seed"] = u(0.0, 100.0)
+    v["snow"] = u(0.6, 1.0) if (season == "winter" and (glare or rng.uniform() < 0.6)) else 0.0
+    verge = {"summer": (0.20, 0.36, 0.10), "autumn": (0.40, 0.33, 0.14), "winter": (0.30, 0.28, 0.22)}[season]
+    verge = _jitter(rng, verge, 0.2)
+    if v["snow"] > 0:
+        verge = tuple((1 - v["snow"]) * a + v["snow"] * b for a, b in zip(verge, (0.92, 0.94, 0.97)))
+    v["verge_rgb"] = verge
+    shoulder_kind = rng.integers(3) if c.randomize else 0
+    v["shoulder_rgb"] = [(0.45, 0.42, 0.37), v["asphalt_rgb"], tuple(0.7 * x + 0.1 for x in verge)][shoulder_kind]
+    if v["snow"] > 0.8:
+        v["shoulder_rgb"] = tuple(0.5 * a + 0.5 * b for a, b in zip(v["shoulder_rgb"], verge))
+    v["shoulder_w"] = u(0.3, 2.0)
+    v["tex_asphalt"] = u(0.04, 0.14)
+    v["tex_verge"] = u(0.1, 0.35)
+    v["tex_phase"] = (u(0, 6.3), u(0, 6.3), u(0, 6.3))
+
+    # -- markings ---------------------------------------------------------------------------
+    half = 0.5 * road.width
+    white = _jitter(rng, (0.88, 0.88, 0.85), 0.05)
+    yellow = _jitter(rng, (0.85, 0.65, 0.12), 0.1)
+    v["edge_rgb"] = white
+    v["center_rgb"] = yellow if (rng.uniform() < 0.6 or not c.randomize) else white
+    v["edge_hw"] = u(0.05, 0.1)
+    v["edge_alpha"] = (u(0.35, 1.0) if rng.uniform() < 0.85 else 0.0) if c.randomize else 1.0
+    if center == "single_lane":
+        v["edge_c"], v["edge_e"] = 0.0, half
+    else:
+        v["edge_c"], v["edge_e"] = half, 2 * half
+    v["center_c"] = half
+    v["center_dd"] = u(0.1, 0.15) if center == "double" else 0.0
+    v["center_hw"] = u(0.05, 0.09)
+    v["center_alpha"] = {"solid": 1.0, "dashed": 1.0, "double": 1.0, "faded": u(0.15, 0.45),
+                         "none": 0.0, "single_lane": 0.0}[center]
+    dashed = center == "dashed" or (center == "faded" and rng.uniform() < 0.5)
+    v["dash_period"] = u(8.0, 14.0)
+    v["dash_duty"] = u(0.25, 0.45) if dashed else 1.0
+    v["dash_phase"] = u(0.0, 1.0)
+
+    # -- shadows and camera -----------------------------------------------------------------
+    sunny = weather == "clear" and time_ != "night"
+    v["shadow_strength"] = u(0.4, 0.8) if (sunny and (rng.uniform() < 0.6 or not c.randomize)) else 0.0
+    v["shadow_period"] = u(6.0, 25.0)
+    v["shadow_duty"] = u(0.15, 0.5)
+    v["shadow_shear"] = u(-1.5, 1.5)
+    v["shadow_phase"] = u(0.0, 1.0)
+    fx = c.camera_effects and c.randomize
+    v["exposure"] = (u(0.75, 1.35) if fx else 1.0) * (1.6 if time_ == "night" else 1.0)
+    v["noise_std"] = u(0.0, 0.03) if fx else 0.0
+    v["blur"] = (u(0.2, 1.0) if rng.uniform() < 0.35 else 0.0) if fx else 0.0
+    v["vignette"] = u(0.0, 0.35) if fx else 0.0
+    v["noise_seed"] = float(rng.integers(0, 997))
+    v["hill_el"] = u(-0.01, 0.04)
+    v["hill_amp"] = u(0.0, 0.06) if environment != "forest" else u(0.02, 0.05)
+    v["hill_phase"] = (u(0, 6.3), u(0, 6.3), u(0, 6.3))
+    hill = _jitter(rng, (0.30, 0.38, 0.30) if season != "winter" else (0.7, 0.72, 0.76), 0.15)
+    # Distant hills take on the sky's haze colour.
+    v["hill_rgb"] = tuple(0.55 * a + 0.45 * b for a, b in zip(hill, v["sky_horizon"]))
+    if time_ == "night":
+        v["hill_rgb"] = tuple(0.5 * x for x in v["sky_horizon"])
+
+    params = torch.zeros(PARAM_DIM, dtype=torch.float32)
+    for name, n in PARAM_LAYOUT:
+        params[PARAM_SLICES[name]] = torch.as_tensor(v[name], dtype=torch.float32).reshape(n)
+    objects = _draw_objects(rng, road, environment, season, v, c.object_density, c.randomize)
+    factors = {"time": time_, "weather": weather, "season": season, "center_line": center,
+               "environment": environment, "glare": glare}
+    values = {k: (float(x) if np.isscalar(x) else tuple(float(y) for y in x)) for k, x in v.items()}
+    return Scene(seed=int(seed), factors=factors, values=values, params=params, objects=objects)
+
+
+def _draw_objects(rng, road: Road, environment: str, season: str, v: dict, density: float,
+                  randomize: bool) -> torch.Tensor:
+    """Roadside objects along both sides of ``road`` as ``(N, OBJ_DIM)`` float32, sorted by s."""
+    rows: list[list[float]] = []
+    if density <= 0:
+        return torch.zeros((0, OBJ_DIM), dtype=torch.float32)
+    # (mean gap [m], type weights tree, conifer, pole, building, fence) per environment
+    gap, weights = {"rural": (14.0, (0.45, 0.2, 0.25, 0.02, 0.08)),
+                    "forest": (6.0, (0.35, 0.6, 0.05, 0.0, 0.0)),
+                    "suburban": (12.0, (0.3, 0.05, 0.2, 0.3, 0.15)),
+                    "open": (30.0, (0.3, 0.1, 0.5, 0.1, 0.0))}[environment]
+    weights = np.asarray(weights) / sum(weights)
+    road_left = road.width * (1.5 if v["edge_c"] > 0 else 0.5)
+    road_right = -0.5 * road.width
+    clear = v["shoulder_w"] + 1.0
+    leaf = {"summer": (0.14, 0.30, 0.09), "autumn": (0.62, 0.36, 0.08), "winter": (0.33, 0.28, 0.24)}[season]
+    snowy = v["snow"] > 0
+    for side in (1.0, -1.0):
+        s = -30.0 + rng.exponential(gap / density)
+        while s < road.length + 60.0:
+            kind = int(rng.choice(5, p=weights))
+            edge = road_left if side > 0 else road_right
+            if kind == FENCE:
+                # A fence is a run of straight panels along the road.
+                lat = edge + side * (clear + rng.uniform(0.5, 3.0))
+                colour = _jitter(rng, (0.42, 0.34, 0.24) if rng.uniform() < 0.6 else (0.6, 0.6, 0.6), 0.2)
+                for _ in range(int(rng.integers(4, 16))):
+                    rows.append([s + 1.5, lat, 1.0, 1.5, rng.uniform(1.0, 1.5), FENCE, *colour, *colour])
+                    s += 3.0
+            else:
+                if kind == TREE:
+                    lat, hw, h = rng.uniform(1.0, 12.0), rng.uniform(1.2, 3.0), rng.uniform(4.0, 11.0)
+                    main = _jitter(rng, leaf, 0.25)
+                    trunk = (0.25, 0.18, 0.12)
+                elif kind == CONIFER:
+                    lat, hw, h = rng.uniform(1.0, 15.0), rng.uniform(1.0, 2.2), rng.uniform(5.0, 16.0)
+                    main = _jitter(rng, (0.07, 0.18, 0.08) if not snowy else (0.45, 0.5, 0.5), 0.25)
+                    trunk = (0.22, 0.16, 0.11)
+                elif kind == POLE:
+                    lat, hw, h = rng.uniform(0.3, 2.5), rng.uniform(0.1, 0.16), rng.uniform(6.0, 10.0)
+                    main = trunk = _jitter(rng, (0.35, 0.28, 0.22) if rng.uniform() < 0.5 else (0.55, 0.55, 0.55), 0.1)
+                else:
+                    lat, hw, h = rng.uniform(5.0, 20.0), rng.uniform(4.0, 12.0), rng.uniform(4.0, 12.0)
+                    main = _jitter(rng, [(0.55, 0.5, 0.45), (0.6, 0.3, 0.22), (0.75, 0.75, 0.7),
+                                         (0.35, 0.38, 0.45)][int(rng.integers(4))], 0.15)
+                    trunk = tuple(0.6 * x for x in main)
+                lat = edge + side * (clear + lat + (hw if kind == BUILDING else 0.3))
+                rows.append([s, lat, 1.0 if kind == BUILDING else 0.0, hw, h, kind, *main, *trunk])
+            s += rng.exponential(gap / density) + 1.0
+    if not rows:
+        return torch.zeros((0, OBJ_DIM), dtype=torch.float32)
+    a = np.asarray(rows, dtype=np.float64)
+    a = a[np.argsort(a[:, 0], kind="stable")]
+    st = torch.as_tensor(a[:, 0])
+    x, y, phi = road.to_world(st, torch.as_tensor(a[:, 1]), torch.zeros_like(st))
+    facade = torch.as_tensor(a[:, 2])
+    out = np.zeros((a.shape[0], OBJ_DIM))
+    out[:, 0], out[:, 1], out[:, 2] = a[:, 0], x.numpy(), y.numpy()
+    out[:, 3], out[:, 4] = (facade * torch.cos(phi)).numpy(), (facade * torch.sin(phi)).numpy()
+    out[:, 5:] = a[:, 3:]
+    return torch.as_tensor(out, dtype=torch.float32)
