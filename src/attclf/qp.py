@@ -225,70 +225,92 @@ def _check_candidate_count(m: int, n: int) -> None:
 
 @dataclass(frozen=True)
 class _Level:
-    """Nodes of one tree level (subsets of one size k >= 1), in breadth-first order."""
+    """How one tree level (subsets of size k >= 1) is computed from level k - 1.
 
-    parent: Tensor  # (N,) long: index of the parent node within level k - 1
-    row: Tensor  # (N,) long: the row j added to the parent's subset
-    col: Tensor  # (N,) long: column of j in the parent's tableau (= j - (k - 1))
-    unit: Tensor  # (N, m, 1) float64: one-hot of j
-    arange: Tensor  # (N,) long
+    The parent level's tableaus, ``(N_parent, m, w, B)`` viewed as ``(N_parent * m * w, B)``,
+    are read with one ``index_select`` of ``gather``, laid out as ``[rest | col | row | piv]``:
+    the kept columns ``1:`` of every parent row (only the last column, c, for the leaves),
+    the pivot column, the pivot row's kept part and the pivot.
+    """
+
+    gather: Tensor  # (L,) long
+    rest_shape: tuple[int, ...]  # (N, m, w - 1) or, for the leaves, (N, m)
+    row_shape: tuple[int, ...]  # (N, w - 1) or (N,)
+    unit: Tensor  # (N, m, 1) float64: one-hot of the pivot row
 
 
 @dataclass(frozen=True)
 class _Tree:
     levels: tuple[_Level, ...]
     active: Tensor  # (N_total, m) bool: rows of each node's subset, nodes ordered by size
-    subset: Tensor  # (N_total, kmax) long: the subset's rows, padded with 0
-    in_subset: Tensor  # (N_total, kmax) bool: which entries of ``subset`` are real
+    subset: Tensor  # (N_total, kmax) long: the subset's rows, padded with m
+    block: Tensor  # (N_total, kmax * kmax) long: flat index of M_SS in M (m*m: 1, m*m+1: 0)
 
 
 @functools.lru_cache(maxsize=64)
 def _tree(m: int, kmax: int, device: torch.device) -> _Tree:
-    """All subsets of at most ``kmax`` of ``m`` rows, as a tree S -> S + {j}, j > max S."""
+    """All subsets of at most ``kmax`` of ``m`` rows, as a tree S -> S + {j}, j > max S.
+
+    Level k's tableaus keep the columns of rows k..m-1 and c: a child only pivots on rows
+    after its parent's last one, so columns of earlier rows are never read again.
+    """
     sets: list[tuple[int, ...]] = [()]
-    level_sets = [[()]]
+    parents: list[tuple[int, ...]] = [()]
     levels = []
     for k in range(1, kmax + 1):
-        parent, row, children = [], [], []
-        for i, s in enumerate(level_sets[-1]):
+        w = m - k + 2  # parent tableau width: rows k-1..m-1, then c
+        leaf = k == kmax
+        rest, col, row, piv, unit, children = [], [], [], [], [], []
+        for a, s in enumerate(parents):
             for j in range(s[-1] + 1 if s else 0, m):
-                parent.append(i)
-                row.append(j)
+                base = a * m * w
+                jc = j - (k - 1)
+                rest += [base + i * w + w - 1 for i in range(m)] if leaf else [
+                    base + i * w + c for i in range(m) for c in range(1, w)
+                ]
+                col += [base + i * w + jc for i in range(m)]
+                row += [base + j * w + w - 1] if leaf else [base + j * w + c for c in range(1, w)]
+                piv.append(base + j * w + jc)
+                unit.append([float(i == j) for i in range(m)])
                 children.append(s + (j,))
-        level_sets.append(children)
-        sets += children
-        row_t = torch.tensor(row, device=device)
+        N = len(children)
+        unit_t = torch.tensor(unit, dtype=torch.float64, device=device)
         levels.append(
             _Level(
-                parent=torch.tensor(parent, device=device),
-                row=row_t,
-                col=row_t - (k - 1),
-                unit=torch.nn.functional.one_hot(row_t, m).to(torch.float64)[:, :, None],
-                arange=torch.arange(len(row), device=device),
+                gather=torch.tensor(rest + col + row + piv, device=device),
+                rest_shape=(N, m) if leaf else (N, m, w - 1),
+                row_shape=(N,) if leaf else (N, w - 1),
+                unit=unit_t[:, :, None],
             )
         )
+        sets += children
+        parents = children
     active = torch.zeros(len(sets), m, dtype=torch.bool)
-    subset = torch.zeros(len(sets), kmax, dtype=torch.long)
-    in_subset = torch.zeros(len(sets), kmax, dtype=torch.bool)
+    subset = torch.full((len(sets), kmax), m, dtype=torch.long)
+    block = torch.full((len(sets), kmax, kmax), m * m + 1, dtype=torch.long)
     for i, s in enumerate(sets):
         active[i, list(s)] = True
         subset[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-        in_subset[i, : len(s)] = True
-    return _Tree(tuple(levels), active.to(device), subset.to(device), in_subset.to(device))
+        block[i].diagonal()[:] = m * m
+        for a, ra in enumerate(s):
+            for b, rb in enumerate(s):
+                block[i, a, b] = ra * m + rb
+    return _Tree(tuple(levels), active.to(device), subset.to(device), block.flatten(1).to(device))
 
 
 # --------------------------------------------------------------------------- numerics
-# Internal tensors are float64 in "batch last" layout: a batch of (r, c) matrices is (r, c, B).
+# Internal tensors are float64 in "batch last" layout: a batch of (r, c) matrices is (r, c, B),
+# so every elementwise op runs over contiguous batch rows.
 
 
 def _gauss_jordan_(aug: Tensor, min_pivot: Tensor | None = None) -> Tensor | None:
     """Gauss-Jordan elimination without pivoting, in place: ``aug = [A | R] -> [I | A^{-1} R]``.
 
     Args:
-        aug: ``(k, w, *batch)`` with ``A = aug[:, :k]`` symmetric positive definite.
-        min_pivot: ``(k, *batch)``; if given, returns ``(*batch)`` bool, whether every pivot
-            exceeded it (for SPD A the pivots are the Schur complements, so this is the
-            positive-definiteness test).
+        aug: ``(k, w, B)`` with ``A = aug[:, :k]`` symmetric positive definite.
+        min_pivot: ``(k, B)``; if given, returns ``(B,)`` bool, whether every pivot exceeded
+            it (for symmetric A the pivots are the Schur complements, so this is the
+            positive-definiteness test that Cholesky would do).
     """
     ok = None
     for j in range(aug.shape[0]):
@@ -302,129 +324,122 @@ def _gauss_jordan_(aug: Tensor, min_pivot: Tensor | None = None) -> Tensor | Non
     return ok
 
 
-def _soa(x: Tensor, *dims: int) -> Tensor:
-    """Batch-first input to contiguous float64, batch last."""
-    return x.permute(*dims).to(torch.float64, memory_format=torch.contiguous_format)
-
-
 class _QPFunction(torch.autograd.Function):
     """Batch-first ``(Q, p, G, h) -> (z, lam, active)``; see the module docstring."""
 
     @staticmethod
     def forward(ctx, Q: Tensor, p: Tensor, G: Tensor, h: Tensor):  # type: ignore[override]
         B, m, n = G.shape
-        kmax = min(m, n)
-        tree = _tree(m, kmax, G.device)
-        Qt, pt, Gt, ht = _soa(Q, 1, 2, 0), _soa(p, 1, 0), _soa(G, 1, 2, 0), _soa(h, 1, 0)
-        finite = torch.isfinite(Qt.sum((0, 1)) + pt.sum(0) + Gt.sum((0, 1)) + ht.sum(0))
+        f64 = torch.float64
+        tree = _tree(m, min(m, n), G.device)
 
-        # Q^{-1} [I | G' | p] in one elimination of the symmetric part of Q.
-        Qs = 0.5 * (Qt + Qt.transpose(0, 1))
-        eye = torch.eye(n, dtype=torch.float64, device=Qt.device)[:, :, None].expand(n, n, B)
-        aug = torch.cat([Qs, eye, Gt.transpose(0, 1), pt[:, None]], 1)
-        q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * Qs.diagonal(0, 0, 1).T.abs())
-        Qinv, Y, q = aug[:, n : 2 * n], aug[:, 2 * n : 2 * n + m], aug[:, -1]  # Y = Q^{-1} G'
+        # [Q_sym | I | G' | p] -> Q^{-1} [I | G' | p] in one elimination.
+        eye = torch.eye(n, dtype=Q.dtype, device=Q.device).expand(B, n, n)
+        aug = torch.cat([0.5 * (Q + Q.mT), eye, G.mT, p[..., None]], -1)
+        aug = aug.permute(1, 2, 0).to(f64, memory_format=torch.contiguous_format)
+        ht = h.T.to(f64, memory_format=torch.contiguous_format)
+        finite = (aug.sum((0, 1)) + ht.sum(0)).isfinite()
+        U = aug[:, 2 * n :].clone()  # [G' | p], (n, m + 1, B)
+        q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * aug[:, :n].diagonal(0, 0, 1).T.abs())
+        Qinv, V = aug[:, n : 2 * n], aug[:, 2 * n :]  # V = Q^{-1} [G' | p]
 
-        # Dual LCP data with rows scaled to unit Q^{-1}-norm (zero rows keep scale 1).
-        M = (Gt[:, :, None] * Y[None]).sum(1)
-        c = ht + (Gt * q[None]).sum(1)
-        d = M.diagonal(0, 0, 1).T
-        s = torch.where(d > 0, d.rsqrt(), torch.ones_like(d))
-        Mn = M * s[:, None] * s[None]
-        cn = c * s
+        # Dual LCP data M = G Q^{-1} G', c = h + G Q^{-1} p, rows scaled to unit
+        # Q^{-1}-norm (zero rows keep scale 1).
+        W = (U[:, :, None] * V[:, None]).sum(0)  # [G; p'] Q^{-1} [G' p], (m + 1, m + 1, B)
+        d = W[:m].diagonal(0, 0, 1).T
+        s = torch.where(d > 0, d, 1.0).rsqrt()
+        Mn = W[:m, :m] * (s[:, None] * s[None])
+        cn = (ht + W[:m, m]) * s
 
-        best, viol_best, C = _enumerate(Mn, cn, tree)
-        scale = 1 + cn.abs().amax(0)
+        best, viol_best, C, scale = _enumerate(Mn, cn, tree)
         solved = finite & q_ok & (viol_best <= _ACCEPT_TOL * scale)
         if not bool(solved.all()):
             _diagnose(Q, p, G, h, finite, q_ok, solved)
 
-        ar = torch.arange(B, device=G.device)
-        active_t = tree.active[best].T  # (m, B)
-        lam_t = torch.where(active_t, C[best, :, ar].T, 0.0) * s
-        z_t = -(q + (Y * lam_t[None]).sum(1))
+        active = tree.active.index_select(0, best)  # (B, m)
+        lam_t = C.gather(0, best.expand(m, B)[None])[0] * active.T * s
+        z_t = -(V[:, m] + (V[:, :m] * lam_t[None]).sum(1))
 
-        ctx.save_for_backward(Qinv, Y, Mn, s, z_t, lam_t, tree.subset[best].T, tree.in_subset[best].T)
-        ctx.input_dtype = Q.dtype
-        active = active_t.T.contiguous()
+        ctx.save_for_backward(Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
+        ctx.tree = tree
         ctx.mark_non_differentiable(active)
-        dtype = Q.dtype
-        return z_t.T.to(dtype, memory_format=torch.contiguous_format), lam_t.T.to(
-            dtype, memory_format=torch.contiguous_format
-        ), active
+        cf = torch.contiguous_format
+        return z_t.T.to(Q.dtype, memory_format=cf), lam_t.T.to(Q.dtype, memory_format=cf), active
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz: Tensor | None, glam: Tensor | None, _gactive: Tensor | None):  # type: ignore[override]
+    def backward(ctx, gz: Tensor, glam: Tensor, _gactive: Tensor):  # type: ignore[override]
         # Implicit differentiation of the KKT system of the active set S (rows of S as
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
-        # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z').
-        Qinv, Y, Mn, s, z, lam, subset, in_subset = ctx.saved_tensors
+        # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
+        # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
+        Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
+        tree: _Tree = ctx.tree
         n, m, B = Y.shape
-        gz_t = _soa(gz, 1, 0) if gz is not None else torch.zeros_like(z)
-        r = (Y * gz_t[:, None]).sum(0)  # G Q^{-1} gz, (m, B)
-        if glam is not None:
-            r = r - _soa(glam, 1, 0)
+        f64, cf = torch.float64, torch.contiguous_format
+        gz_t = gz.T.to(f64, memory_format=cf)
+        r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
 
-        # Schur complement system M_SS vlam = r_S, in normalised rows; pads are identity rows.
-        mask = in_subset.to(torch.float64)
-        ar = torch.arange(B, device=Y.device)
-        k = subset.shape[0]
-        Mss = Mn[subset[:, None], subset[None], ar] * (mask[:, None] * mask[None])
-        Mss += torch.diag_embed((1 - mask).T).permute(1, 2, 0)
-        rhs = (s * r).gather(0, subset) * mask
+        # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
+        k = tree.subset.shape[1]
+        zero = torch.zeros(1, B, dtype=f64, device=Y.device)
+        Mext = torch.cat([Mn.reshape(m * m, B), zero + 1, zero])
+        Mss = Mext.gather(0, tree.block.index_select(0, best).T).view(k, k, B)
+        subset = tree.subset.index_select(0, best).T  # (k, B)
+        rhs = torch.cat([r, zero]).gather(0, subset)
         aug = torch.cat([Mss, rhs[:, None]], 1)
         _gauss_jordan_(aug)
-        v = torch.zeros_like(r).scatter_add_(0, subset, aug[:, k] * mask) * s
+        v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
+        v = v[:m] * s
 
         vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
-        gQ = -0.5 * (vz[:, None] * z[None] + z[:, None] * vz[None])
+        vzz = vz[:, None] * z[None]
+        gQ = -0.5 * (vzz + vzz.transpose(0, 1))
         gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
-        dtype = ctx.input_dtype
-        return (
-            gQ.permute(2, 0, 1).to(dtype),
-            (-vz).T.to(dtype),
-            gG.permute(2, 0, 1).to(dtype),
-            v.T.to(dtype),
-        )
+        dtype = gz.dtype
+        return gQ.permute(2, 0, 1).to(dtype), -vz.T.to(dtype), gG.permute(2, 0, 1).to(dtype), v.T.to(dtype)
 
 
-def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Tensor]:
-    """Principal pivoting of ``[Mn | cn]`` over the candidate tree.
+def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Principal pivoting of the LCP tableau ``[Mn | cn]`` over the candidate tree.
+
+    Pivoting on row j swaps the roles of ``w_j`` and ``lam_j``: row j becomes
+    ``-row_j / piv``, every other row i becomes ``row_i - T_ij row_j / piv`` (hence the one-hot
+    added to the pivot column). A pivot at or below ``_PIVOT_TOL`` (dependent rows) is
+    replaced by NaN, which poisons the node and its whole subtree.
 
     Args:
         Mn: ``(m, m, B)`` row-normalised ``G Q^{-1} G'``; cn: ``(m, B)``.
 
     Returns:
-        best: ``(B,)`` node index of the chosen subset; viol: ``(B,)`` its violation
-        ``max(-lam_S, -w)``; C: ``(N_total, m, B)`` every node's basic solution (``lam`` on S,
-        ``w`` off S).
+        best: ``(B,)`` chosen node; viol: ``(B,)`` its violation ``max(-lam_S, -w)``;
+        C: ``(N_total, m, B)`` every node's basic solution (``lam`` on S, ``w`` off S);
+        scale: ``(B,)`` the scale of the tolerances.
     """
-    T = torch.cat([Mn, cn[:, None]], 1)[None]  # (1, m, m + 1, B): tableau of S = {}
-    ok = torch.ones(1, cn.shape[1], dtype=torch.bool, device=cn.device)
-    cols, oks = [cn[None]], [ok]
-    for k, lev in enumerate(tree.levels, 1):
-        # Pivot on row j: w_j and lam_j swap roles. Row j becomes -row_j / piv (hence the
-        # one-hot added to the column), others row_i - T_ij row_j / piv. Columns of rows
-        # already in S are never pivoted again, so only columns >= k (and c) are kept.
-        colj = T[lev.parent, :, lev.col]  # (N, m, B)
-        piv = colj[lev.arange, lev.row]  # (N, B)
-        ok = ok[lev.parent] & (piv > _PIVOT_TOL)
+    m, B = cn.shape
+    T = torch.cat([Mn, cn[:, None]], 1)  # tableau of S = {}: (1, m, m + 1, B) flattened
+    cols = [cn[None]]
+    for lev in tree.levels:
+        g = T.reshape(-1, B).index_select(0, lev.gather)
+        n_rest, n_row = math.prod(lev.rest_shape), math.prod(lev.row_shape)
+        N = lev.unit.shape[0]
+        rest = g[:n_rest].view(*lev.rest_shape, B)
+        colj = g[n_rest : n_rest + N * m].view(N, m, B)
+        rowj = g[n_rest + N * m : n_rest + N * m + n_row].view(*lev.row_shape, B)
+        piv = g[n_rest + N * m + n_row :]
+        piv = torch.where(piv > _PIVOT_TOL, piv, math.nan)
         u = colj + lev.unit
-        if k < len(tree.levels):
-            rj = T[lev.parent, lev.row, 1:] / piv[:, None]
-            T = T[:, :, 1:].index_select(0, lev.parent)
-            T.addcmul_(u[:, :, None], rj[:, None], value=-1)
+        if rest.ndim == 3:  # leaves: only the basic solution
+            T = rest.addcmul_(u, (rowj / piv)[:, None], value=-1)
+            cols.append(T)
+        else:
+            T = rest.addcmul_(u[:, :, None], (rowj / piv[:, None])[:, None], value=-1)
             cols.append(T[:, :, -1])
-        else:  # leaves only need their basic solution
-            rj = T[lev.parent, lev.row, -1] / piv
-            cols.append(torch.addcmul(T[lev.parent, :, -1], u, rj[:, None], value=-1))
-        oks.append(ok)
     C = torch.cat(cols)
-    viol = (-C.amin(1)).masked_fill_(~torch.cat(oks), math.inf)
-    scale = 1 + cn.abs().amax(0)
-    best = torch.maximum(viol, _TIE_TOL * scale).argmin(0)  # first minimum = smallest S
-    return best, viol.gather(0, best[None])[0], C
+    viol = C.amin(1).neg_().nan_to_num_(nan=math.inf)
+    scale = cn.abs().amax(0).add_(1)
+    best = torch.clamp(viol, min=_TIE_TOL * scale).argmin(0)  # first minimum = smallest S
+    return best, viol.gather(0, best[None])[0], C, scale
 
 
 # --------------------------------------------------------------------------- cold path
