@@ -13,6 +13,7 @@ The paper (2080Ti GPU): 28 / 43 / 50 ms for 1 / 10 / 50 samples. Run:
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -24,7 +25,8 @@ SAMPLE_COUNTS = (1, 10, 50, 200)
 
 
 def timeit(fn, repeats: int, warmup: int = 10) -> tuple[float, float]:
-    """Median and 90th percentile wall time [ms]."""
+    """Median and minimum wall time [ms] (the minimum is the number least disturbed by other
+    processes on a shared machine; the median is the typical step)."""
     for _ in range(warmup):
         fn()
     times = []
@@ -33,7 +35,7 @@ def timeit(fn, repeats: int, warmup: int = 10) -> tuple[float, float]:
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     times.sort()
-    return statistics.median(times), times[int(0.9 * (len(times) - 1))]
+    return statistics.median(times), times[0]
 
 
 def bench_propagate(cfg: UncertaintyConfig, repeats: int) -> tuple[float, float]:
@@ -90,12 +92,13 @@ def main() -> None:
         rows.append(row)
 
     cols = [c for c in rows[0] if c != "N"]
-    print("uncertainty propagation, one CPU thread, float64 QP; median [p90] ms per step")
+    print("uncertainty propagation, one CPU thread, float64 QP; median [min] ms per step")
     print("  samples:    propagate, joint KDE, probes = the N samples (default)")
     print("  omega-grid: propagate, KDE on u_omega, 101-point grid")
     print("  joint-grid: propagate, joint KDE, 29x101 grid")
     print("  policy:     att-CLF image policy step (CNN, LSTM, heads, N QPs, KDE, argmax), default options")
     header = f"{'N':>5} | " + " | ".join(f"{c:>17}" for c in cols)
+    print(f"(machine load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
     print(header)
     print("-" * len(header))
     for row in rows:
