@@ -1,0 +1,183 @@
+"""Training: learning happens, masking, exact resume, determinism, checkpoint errors, CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from attclf.policies import BackboneConfig, PolicyConfig, build_policy, policy_inputs
+from attclf.policies.attention import attention_profile, plot_attention_profile
+from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_controller, load_net, save_checkpoint
+from attclf.policies.losses import imitation_loss
+from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
+from attclf.train import TrainConfig, fit, main, parse_config
+
+H, W = 16, 32
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Tiny tensors: one thread is faster, and with two it collapses when the other core is busy.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+SYN = SyntheticConfig(episodes=6, episode_len=24, seq_len=4, window_stride=4, height=H, width=W)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_splits(SYN, val_episodes=2)
+
+
+def cfg(tmp_path, kind="att_clf_image", **kw) -> TrainConfig:
+    base = dict(policy=PolicyConfig(kind=kind, backbone=BackboneConfig(height=H, width=W)), seq_len=4,
+                epochs=2, batch_size=4, output=str(tmp_path / kind), progress=False, synthetic=SYN, max_batches=2,
+                val_max_batches=1, threads=1)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_dataset_follows_the_schema():
+    ds = SyntheticLaneDataset(dataclasses.replace(SYN, invalid_fraction=0.3))
+    item = ds[1]
+    assert item["image"].shape == (4, 3, H, W) and item["image"].dtype == torch.uint8
+    assert item["state"].shape == (4, 6) and item["state"].dtype == torch.float32
+    assert item["control"].shape == (4, 2) and item["valid"].shape == (4,) and item["valid"].dtype == torch.bool
+    assert item["episode"].shape == () and item["step"].tolist() == [4, 5, 6, 7]
+    assert (ds.control[ds.valid].abs() <= torch.tensor([7.0, 1.0])).all()
+
+
+def test_state_policy_learns_the_expert(tmp_path, data):
+    """att-CLF (state) on the synthetic expert: validation control loss drops well below the
+    untrained network's."""
+    train, val = data
+    c = cfg(tmp_path, "att_clf_state", epochs=3, batch_size=2, max_batches=0, val_max_batches=0, lr=3e-3)
+    res = fit(c, train, val)
+    first, last = res.history[0]["val_control"], res.history[-1]["val_control"]
+    torch.manual_seed(c.seed)
+    untrained = build_policy(c.policy)
+    from attclf.train import evaluate_loss
+
+    u0 = evaluate_loss(untrained, val, c)["control"]
+    assert last < 0.5 * u0 and last < first, (u0, first, last)
+
+
+def test_image_policy_loss_goes_down(tmp_path, data):
+    """A few Adam steps on one batch of the att-CLF (image): every loss term decreases."""
+    train, _ = data
+    torch.manual_seed(0)
+    net = build_policy(cfg(tmp_path).policy)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    b = torch.utils.data.default_collate([train[i] for i in range(4)])
+    losses = []
+    for _ in range(12):
+        terms = imitation_loss(net(policy_inputs(net.kind, b["state"], b["image"])), b)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        losses.append({k: float(v.detach()) for k, v in terms.items()})
+    for k in ("loss", "control", "nll", "aux"):
+        assert losses[-1][k] < losses[0][k], (k, losses[0][k], losses[-1][k])
+
+
+def test_invalid_frames_are_masked(data):
+    train, _ = data
+    b = torch.utils.data.default_collate([train[i] for i in range(2)])
+    b["valid"][0, 1:3] = False
+    torch.manual_seed(0)
+    net = build_policy(PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W)))
+    out = net(policy_inputs(net.kind, b["state"], b["image"]))
+    ref = imitation_loss(out, b)
+    b2 = {k: v.clone() for k, v in b.items()}
+    b2["control"][0, 1:3] = float("nan")
+    b2["state"][0, 1:3, 1:] = 1e6
+    other = imitation_loss(out, b2)
+    for k in ref:
+        assert torch.isfinite(other[k]) and torch.equal(ref[k], other[k]), k
+    other["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_resume_is_exact_and_same_seed_same_result(tmp_path, data):
+    train, val = data
+    full = fit(cfg(tmp_path / "a"), train, val)
+    first = fit(cfg(tmp_path / "b", epochs=1), train, val)
+    assert first.history[0] == {**full.history[0], "train_s": first.history[0]["train_s"],
+                                "samples_per_s": first.history[0]["samples_per_s"]}
+    resumed = fit(cfg(tmp_path / "b", resume=True), train, val)
+    assert len(resumed.history) == 2
+    strip = lambda h: {k: v for k, v in h.items() if k not in ("train_s", "samples_per_s")}  # noqa: E731
+    assert [strip(h) for h in resumed.history] == [strip(h) for h in full.history]
+    sa, sb = full.net.state_dict(), resumed.net.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    ckpt = load_checkpoint(tmp_path / "b" / "att_clf_image" / "last.pt")
+    assert ckpt["epoch"] == 2 and ckpt["kind"] == "att_clf_image" and ckpt["code_version"]["attclf"]
+    assert ckpt["train_config"]["lr"] == 1e-3 and ckpt["config"] == resumed.net.config
+    assert (tmp_path / "b" / "att_clf_image" / "best.pt").exists()
+    lines = (tmp_path / "b" / "att_clf_image" / "metrics.jsonl").read_text().splitlines()
+    assert sum(json.loads(line)["kind"] == "epoch" for line in lines) == 2
+    with pytest.raises(FileExistsError, match="resume"):
+        fit(cfg(tmp_path / "b"), train, val)
+    with pytest.raises(CheckpointError, match="lr"):
+        fit(cfg(tmp_path / "b", resume=True, epochs=3, lr=5e-4), train, val)
+
+
+def test_incompatible_checkpoints_error_clearly(tmp_path):
+    net = build_policy(PolicyConfig(kind="att_clf_state"))
+    path = tmp_path / "p.pt"
+    save_checkpoint(path, net)
+    assert isinstance(load_controller(path, kind="att_clf_state").act.__self__.net, type(net))
+    with pytest.raises(CheckpointError, match="expected 'v_e2e'"):
+        load_net(path, kind="v_e2e")
+    ckpt = torch.load(path, weights_only=True)
+    for change, message in (
+        ({"format_version": 99}, "format version 99"),
+        ({"format": "something"}, "not an attclf policy checkpoint"),
+        ({"policy_config": {**ckpt["policy_config"], "new_field": 1}}, "new_field"),
+        ({"policy_config": {**ckpt["policy_config"],
+                            "heads": {**ckpt["policy_config"]["heads"], "hidden": [16, 16]}}}, "shape mismatch"),
+        ({"kind": "v_e2e"}, "disagrees"),
+    ):
+        bad = tmp_path / "bad.pt"
+        torch.save({**ckpt, **change}, bad)
+        with pytest.raises(CheckpointError, match=message):
+            load_net(bad)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        load_net(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_net(tmp_path / "missing.pt")
+
+
+def test_attention_profile(tmp_path, data):
+    _, val = data
+    torch.manual_seed(0)
+    net = build_policy(PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W)))
+    prof = attention_profile(net, val, bins=4)
+    assert prof.d.shape == prof.values["k1"].shape and prof.bin_count.sum() == prof.d.size
+    assert (prof.values["c1"] > 0).all() and len(prof.summary()["k2"]) == 4
+    plot_attention_profile(prof, tmp_path / "att.png")
+    assert (tmp_path / "att.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="no attention"):
+        attention_profile(build_policy(PolicyConfig(kind="v_e2e")), val)
+
+
+def test_cli_presets_and_flags(tmp_path):
+    paper = parse_config(["--preset", "paper"])
+    assert (paper.policy.backbone.height, paper.policy.backbone.width) == (200, 320)
+    demo = parse_config(["--lr", "0.01", "--policy.kind", "v_e2e", "--policy.heads.hidden", "16", "16"])
+    assert demo.lr == 0.01 and demo.policy.kind == "v_e2e" and demo.policy.heads.hidden == (16, 16)
+    assert demo.epochs == parse_config([]).epochs
+    with pytest.raises(SystemExit):
+        parse_config(["--policy.kind", "nope"])
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    out = tmp_path / "cli"
+    argv = ["--data", "synthetic", "--output", str(out), "--epochs", "1", "--batch-size", "4", "--seq-len", "4",
+            "--max-batches", "2", "--threads", "1", "--progress", "false", "--policy.kind", "att_clf_state",
+            "--synthetic.episodes", "4", "--synthetic.episode-len", "12"]
+    assert main(argv) == 0
+    assert (out / "best.pt").exists() and (out / "attention_profile.png").exists() and (out / "history.csv").exists()
