@@ -1,0 +1,100 @@
+"""Policy speed: per-step inference at batch 1 on one CPU thread, and training throughput.
+
+    .venv/bin/python benchmarks/bench_policies.py [--steps 300] [--train-steps 5] [--threads-train 2]
+
+Inference: ``LearnedPolicy.act(obs)`` (the Controller call evaluation makes: numpy in,
+float32 network under ``torch.inference_mode``, QP, numpy out) on 64 x 160 frames, median and
+90th percentile over ``--steps`` calls after a warm-up, for the QP in float64 and float32.
+Targets (issue 5): att-CLF (image) <= 2.5 ms, V-E2E <= 2 ms, att-CLF (state) <= 0.5 ms.
+
+Training: optimizer steps (forward, loss, backward, Adam) on batches of 8 windows x 8 frames
+of the synthetic dataset; throughput in frames per second.
+
+Timings on a shared machine vary with its load: the script prints the load average next to
+the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+from attclf.control.base import Observation
+from attclf.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, build_policy, policy_inputs
+from attclf.policies.losses import imitation_loss
+from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset
+
+TARGET_MS = {"v_e2e": 2.0, "e2e_clf": None, "att_clf_image": 2.5, "att_clf_state": 0.5}
+
+
+def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDataset) -> tuple[float, float]:
+    torch.manual_seed(0)
+    pol = LearnedPolicy(build_policy(PolicyConfig(kind=kind, qp_dtype=qp_dtype)))
+    frames = data.image[0].permute(0, 2, 3, 1).numpy()          # (L, H, W, 3)
+    states = data.state[0].double().numpy()
+    obs = [Observation(state=states[t, :5], kappa=float(states[t, 5]), image=np.ascontiguousarray(frames[t]))
+           for t in range(len(frames))]
+    pol.reset()
+    for t in range(30):
+        pol.act(obs[t % len(obs)])
+    times = []
+    for t in range(steps):
+        t0 = time.perf_counter()
+        pol.act(obs[t % len(obs)])
+        times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times)), float(np.percentile(times, 90))
+
+
+def bench_training(kind: str, steps: int, data: SyntheticLaneDataset, batch: int = 8) -> float:
+    torch.manual_seed(0)
+    net = build_policy(PolicyConfig(kind=kind))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    b = torch.utils.data.default_collate([data[i] for i in range(batch)])
+
+    def step() -> None:
+        terms = imitation_loss(net(policy_inputs(kind, b["state"], b["image"])), b)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        opt.step()
+
+    step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return steps * b["valid"].numel() / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300, help="timed control steps per policy")
+    ap.add_argument("--train-steps", type=int, default=5, help="timed optimizer steps per policy")
+    ap.add_argument("--threads-train", type=int, default=2, help="torch threads for the training benchmark")
+    args = ap.parse_args()
+    data = SyntheticLaneDataset(SyntheticConfig(episodes=8, episode_len=64, seq_len=8, window_stride=8))
+
+    torch.set_num_threads(1)
+    rows = []
+    for kind in POLICY_KINDS:
+        f64 = bench_inference(kind, "float64", args.steps, data)
+        f32 = bench_inference(kind, "float32", args.steps, data)
+        rows.append([kind, f64, f32])
+    torch.set_num_threads(args.threads_train)
+    for row in rows:
+        row.append(bench_training(row[0], args.train_steps, data))
+
+    print(f"\npolicy speed, 64x160 frames, inference at batch 1 on 1 thread, training on {args.threads_train} "
+          f"threads (batch 8 x 8 frames); load average {os.getloadavg()[0]:.2f}")
+    print(f"{'policy':<15} {'infer ms (QP f64) med/p90':>26} {'infer ms (QP f32) med/p90':>26} {'target':>7} "
+          f"{'train frames/s':>15}")
+    for kind, f64, f32, thr in rows:
+        target = TARGET_MS[kind]
+        print(f"{kind:<15} {f64[0]:>15.2f} / {f64[1]:<8.2f} {f32[0]:>15.2f} / {f32[1]:<8.2f} "
+              f"{(f'{target:.1f}' if target else '-'):>7} {thr:>15.0f}")
+
+
+if __name__ == "__main__":
+    main()
