@@ -22,6 +22,7 @@ Noise is a hash of (pixel, frame, scene), so frames are reproducible without RNG
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import torch.nn.functional as F
@@ -96,7 +97,8 @@ class Renderer:
 
     # -- public -----------------------------------------------------------------------------
 
-    chunk = 8  # poses per inner pass: keeps the working set in cache (about 3x faster than 64)
+    chunk = 16  # poses per inner pass: keeps the working set in cache (about 2x faster than 64)
+    threads: int | None = None  # chunk-parallel workers; None: torch.get_num_threads()
 
     def render(self, roads: list[Road], scenes: list[Scene], s: Tensor, d: Tensor, mu: Tensor,
                frame: Tensor | None = None) -> Tensor:
@@ -121,9 +123,27 @@ class Renderer:
             raise ValueError(f"render got non-finite poses: s={s.tolist()}, d={d.tolist()}, mu={mu.tolist()}")
         frame = torch.zeros(B) if frame is None else torch.as_tensor(frame, dtype=torch.float32).reshape(B)
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
-        for lo in range(0, B, self.chunk):
+
+        def work(lo: int) -> None:
             hi = min(B, lo + self.chunk)
             out[lo:hi] = self._render_chunk(roads[lo:hi], scenes[lo:hi], s[lo:hi], d[lo:hi], mu[lo:hi], frame[lo:hi])
+
+        # Ops here are small (one chunk): torch's intra-op threading only adds barrier waits,
+        # so each op runs single-threaded and the threads (torch.get_num_threads() unless
+        # ``self.threads`` says otherwise) take whole chunks instead.
+        workers = self.threads or torch.get_num_threads()
+        starts = list(range(0, B, self.chunk))
+        prev = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            if workers > 1 and len(starts) > 1:
+                with ThreadPoolExecutor(max_workers=min(workers, len(starts))) as pool:
+                    list(pool.map(work, starts))
+            else:
+                for lo in starts:
+                    work(lo)
+        finally:
+            torch.set_num_threads(prev)
         return out
 
     def _render_chunk(self, roads, scenes, s, d, mu, frame) -> Tensor:

@@ -1,0 +1,287 @@
+"""The batched lane-keeping plant shared by the single and the vectorized environment.
+
+``LaneKeepingCore`` holds ``n`` cars, each on its own road with its own scene, steps them with
+the curvilinear bicycle (:func:`attclf.dynamics.rk4_step`, eq. 12) and renders all of them in
+one :meth:`attclf.sim.render.Renderer.render` call.
+
+Plant properties (physical, documented, not input clamps): the steering has a mechanical
+stop at ``|delta| = delta_max`` and the speed stays in ``[v_min, v_max]`` (the car neither
+reverses nor exceeds its top speed); after each integration step the state is held at those
+limits and ``info["at_steering_stop"]`` says when the stop is reached. Actions are checked
+against the action box, never clipped beyond 1e-6 (see :func:`check_actions`).
+
+Optional imperfections (all off by default): first-order actuator lag on ``u``, Gaussian
+process noise on ``(d, mu, v, delta)`` after each step, Gaussian sensor noise on the observed
+``v`` and ``delta``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, rk4_step
+from attclf.road import Road, RoadConfig
+from attclf.sim.camera import CameraConfig
+from attclf.sim.render import Renderer
+from attclf.sim.scene import Scene, SceneConfig, draw_scene
+
+ACTION_TOL = 1e-6
+_ROAD_CACHE: "OrderedDict[tuple, Road]" = OrderedDict()
+_ROAD_CACHE_SIZE = 128
+
+
+def cached_road(seed: int, config: RoadConfig) -> Road:
+    """``Road.random(seed, config)``, memoised: the same seed gives the same object, so its
+    render field is built once and ``info["road"]`` compares equal across identical resets."""
+    key = (seed, config)
+    road = _ROAD_CACHE.get(key)
+    if road is None:
+        road = _ROAD_CACHE[key] = Road.random(seed, config)
+        if len(_ROAD_CACHE) > _ROAD_CACHE_SIZE:
+            _ROAD_CACHE.popitem(last=False)
+    else:
+        _ROAD_CACHE.move_to_end(key)
+    return road
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Lane-keeping environment.
+
+    Attributes:
+        camera: front camera (image size, field of view, mounting).
+        scene: scene randomization and scenarios (e.g. ``scene.glare``).
+        road: how roads are drawn.
+        vehicle: vehicle geometry and bounds (the action box is ``|u_a| <= u_a_max``,
+            ``|u_omega| <= u_omega_max``).
+        dt: control period [s].
+        max_steps: episode length before truncation.
+        intervention: instead of ending the episode when the car leaves the lane, put it
+            back on the lane centre (d = mu = delta = 0) and count an intervention.
+        d0_max: initial lateral offset drawn in ``[-d0_max, d0_max]`` [m].
+        mu0_max: initial heading error drawn in ``[-mu0_max, mu0_max]`` [rad].
+        v0: mean initial speed [m/s].
+        v0_jitter: initial speed drawn in ``v0 +- v0_jitter`` [m/s].
+        s0_max: initial arc length drawn in ``[0, s0_max]`` [m].
+        render: render camera images (off: ``image`` is all zeros, for state-only runs).
+        actuator_lag: time constant of a first-order lag on both controls [s]; 0 = none.
+        process_noise: std of Gaussian noise added to ``(d, mu, v, delta)`` each step
+            [m, rad, m/s, rad].
+        sensor_noise: std of Gaussian noise on the observed ``(v, delta)`` [m/s, rad].
+    """
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    road: RoadConfig = field(default_factory=RoadConfig)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    dt: float = 0.1
+    max_steps: int = 300
+    intervention: bool = False
+    d0_max: float = 1.5
+    mu0_max: float = 0.3
+    v0: float = 8.0
+    v0_jitter: float = 0.5
+    s0_max: float = 20.0
+    render: bool = True
+    actuator_lag: float = 0.0
+    process_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    sensor_noise: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ValueError(f"EnvConfig.dt must be positive, got {self.dt!r}")
+        if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise ValueError(f"EnvConfig.max_steps must be a positive int, got {self.max_steps!r}")
+        half = 0.5 * self.road.width
+        if not 0 <= self.d0_max < half:
+            raise ValueError(f"EnvConfig.d0_max must be in [0, {half}) (inside the lane), got {self.d0_max!r}")
+        if not 0 <= self.mu0_max < math.pi / 2:
+            raise ValueError(f"EnvConfig.mu0_max must be in [0, pi/2), got {self.mu0_max!r}")
+        vp = self.vehicle
+        if not (vp.v_min <= self.v0 - self.v0_jitter and self.v0 + self.v0_jitter <= vp.v_max and self.v0_jitter >= 0):
+            raise ValueError(f"EnvConfig initial speed {self.v0!r} +- {self.v0_jitter!r} must lie in "
+                             f"[{vp.v_min}, {vp.v_max}]")
+        if not 0 <= self.s0_max < self.road.length:
+            raise ValueError(f"EnvConfig.s0_max must be in [0, road length), got {self.s0_max!r}")
+        if not (self.actuator_lag >= 0 and math.isfinite(self.actuator_lag)):
+            raise ValueError(f"EnvConfig.actuator_lag must be >= 0, got {self.actuator_lag!r}")
+        for name, n in (("process_noise", 4), ("sensor_noise", 2)):
+            val = getattr(self, name)
+            if len(val) != n or any(not (x >= 0 and math.isfinite(x)) for x in val):
+                raise ValueError(f"EnvConfig.{name} must be {n} non-negative stds, got {val!r}")
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return np.array([self.vehicle.u_a_max, self.vehicle.u_omega_max])
+
+
+def check_actions(u, n: int, high: np.ndarray) -> np.ndarray:
+    """Validate actions ``(n, 2)`` against the box ``[-high, high]``; returns float64 ``(n, 2)``.
+
+    Values within ``ACTION_TOL`` outside the box (float round-off) are moved onto it; anything
+    else raises ``ValueError`` naming the value.
+    """
+    arr = np.asarray(u, dtype=np.float64)
+    if arr.shape != (n, CONTROL_DIM):
+        want = f"({CONTROL_DIM},)" if n == 1 else f"({n}, {CONTROL_DIM})"
+        raise ValueError(f"action must have shape {want} (u_a [m/s^2], u_omega [rad/s]), got shape "
+                         f"{tuple(np.shape(u))}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"action must be finite, got {arr.tolist()}")
+    over = np.abs(arr) > high + ACTION_TOL
+    if over.any():
+        i, j = np.argwhere(over)[0]
+        name = ("u_a", "u_omega")[j]
+        raise ValueError(f"action {name} = {arr[i, j]!r} is outside the action box [-{high[j]}, {high[j]}]"
+                         + (f" (car {i})" if n > 1 else ""))
+    return np.clip(arr, -high, high)
+
+
+class LaneKeepingCore:
+    """``n`` cars with their roads, scenes, states and random streams.
+
+    Attributes:
+        x: states ``(n, 5)`` float64 ``(s, d, mu, v, delta)``.
+        u_applied: controls acting on the plant ``(n, 2)`` (differs from the command under lag).
+        roads, scenes: per car.
+        steps, interventions: per-car counters.
+    """
+
+    def __init__(self, n: int, config: EnvConfig = EnvConfig(), renderer: Renderer | None = None) -> None:
+        if n < 1:
+            raise ValueError(f"need at least one car, got {n}")
+        self.n, self.config = n, config
+        self.renderer = renderer if renderer is not None else (Renderer(config.camera) if config.render else None)
+        self.x = np.zeros((n, STATE_DIM))
+        self.u_applied = np.zeros((n, CONTROL_DIM))
+        self.roads: list[Road | None] = [None] * n
+        self.scenes: list[Scene | None] = [None] * n
+        self.scene_info: list[dict] = [{}] * n
+        self.rngs = [np.random.default_rng() for _ in range(n)]
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.interventions = np.zeros(n, dtype=np.int64)
+        self.at_stop = np.zeros(n, dtype=bool)
+        self.sensed = np.zeros((n, 2))
+        self.high = config.action_high
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def reset_car(self, i: int, rng: np.random.Generator, options: dict | None = None) -> None:
+        """Start car ``i``'s episode; ``options`` may fix ``road``, ``road_seed``, ``scene``,
+        ``scene_seed``, ``state`` (full ``x``) or any of ``s, d, mu, v, delta``."""
+        c, opts = self.config, dict(options or {})
+        unknown = set(opts) - {"road", "road_seed", "scene", "scene_seed", "state", "s", "d", "mu", "v", "delta"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}")
+        self.rngs[i] = rng
+        road_seed = int(opts.get("road_seed", rng.integers(2**31)))
+        scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
+        road = opts.get("road") or cached_road(road_seed, c.road)
+        if "state" in opts:
+            x = np.asarray(opts["state"], dtype=np.float64).reshape(-1)
+            if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
+                raise ValueError(f"reset option state must be 5 finite numbers (s, d, mu, v, delta), got {opts['state']!r}")
+        else:
+            x = np.array([rng.uniform(0, c.s0_max), rng.uniform(-c.d0_max, c.d0_max), rng.uniform(-c.mu0_max, c.mu0_max),
+                          rng.uniform(c.v0 - c.v0_jitter, c.v0 + c.v0_jitter), 0.0])
+            for k, name in enumerate(("s", "d", "mu", "v", "delta")):
+                if name in opts:
+                    x[k] = float(opts[name])
+        vp = c.vehicle
+        if abs(x[DELTA]) > vp.delta_max or not vp.v_min <= x[V] <= vp.v_max:
+            raise ValueError(f"initial state {x.tolist()} violates |delta| <= {vp.delta_max} or v in [{vp.v_min}, {vp.v_max}]")
+        heading = float(road.centerline(torch.tensor(x[S], dtype=torch.float64))[2])
+        scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
+        self.roads[i], self.scenes[i], self.x[i] = road, scene, x
+        self.scene_info[i] = scene.describe()
+        self.u_applied[i] = 0.0
+        self.steps[i] = 0
+        self.interventions[i] = 0
+        self.at_stop[i] = False
+        self._sense(np.array([i]))
+
+    # -- stepping ---------------------------------------------------------------------------
+
+    def step(self, u: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply validated controls ``u (n, 2)`` to the cars in ``active`` (default all).
+
+        Returns ``(reward, terminated, intervened)``, each ``(n,)``.
+        """
+        c, vp = self.config, self.config.vehicle
+        idx = np.arange(self.n) if active is None else np.flatnonzero(active)
+        if c.actuator_lag > 0:
+            alpha = 1 - math.exp(-c.dt / c.actuator_lag)
+            self.u_applied[idx] += alpha * (u[idx] - self.u_applied[idx])
+        else:
+            self.u_applied[idx] = u[idx]
+        xs = torch.as_tensor(self.x[idx])
+        us = torch.as_tensor(self.u_applied[idx])
+        roads = [self.roads[i] for i in idx]
+
+        def kappa_fn(s: torch.Tensor) -> torch.Tensor:
+            return torch.stack([r.kappa(s[k]) for k, r in enumerate(roads)])
+
+        x_new = rk4_step(xs, us, c.dt, kappa_fn, vp).numpy()
+        if any(c.process_noise):
+            for k, i in enumerate(idx):
+                x_new[k, 1:] += self.rngs[i].normal(0.0, 1.0, 4) * np.asarray(c.process_noise)
+        # Plant limits: steering stop and speed range (physical, see module docstring).
+        self.at_stop[idx] = np.abs(x_new[:, DELTA]) >= vp.delta_max
+        x_new[:, DELTA] = np.clip(x_new[:, DELTA], -vp.delta_max, vp.delta_max)
+        x_new[:, V] = np.clip(x_new[:, V], vp.v_min, vp.v_max)
+        self.x[idx] = x_new
+        self.steps[idx] += 1
+        half = 0.5 * c.road.width
+        off = np.zeros(self.n, dtype=bool)
+        off[idx] = np.abs(self.x[idx, D]) > half
+        intervened = np.zeros(self.n, dtype=bool)
+        if c.intervention and off.any():
+            # The safety driver puts the car back on the lane centre, aligned, wheel straight.
+            self.x[off, D] = 0.0
+            self.x[off, MU] = 0.0
+            self.x[off, DELTA] = 0.0
+            self.u_applied[off] = 0.0
+            self.interventions[off] += 1
+            intervened, off = off, np.zeros(self.n, dtype=bool)
+        reward = np.zeros(self.n)
+        reward[idx] = 1.0 - (np.clip(self.x[idx, D], -half, half) / half) ** 2
+        self._sense(idx)
+        return reward, off, intervened
+
+    def _sense(self, idx: np.ndarray) -> None:
+        sv, sd = self.config.sensor_noise
+        for i in idx:
+            noise = self.rngs[i].normal(0.0, 1.0, 2) * (sv, sd) if (sv or sd) else np.zeros(2)
+            self.sensed[i] = self.x[i, [V, DELTA]] + noise
+
+    # -- observations -----------------------------------------------------------------------
+
+    def kappa(self) -> np.ndarray:
+        return np.array([float(r.kappa(torch.tensor(x[S], dtype=torch.float64))) for r, x in zip(self.roads, self.x)])
+
+    def states(self, kappa: np.ndarray) -> np.ndarray:
+        """Observed ``(d, mu, v, delta, kappa)`` ``(n, 5)`` float32 (``v, delta`` with sensor noise)."""
+        return np.stack([self.x[:, D], self.x[:, MU], self.sensed[:, 0], self.sensed[:, 1], kappa], axis=1).astype(np.float32)
+
+    def images(self) -> np.ndarray:
+        H, W = self.config.camera.height, self.config.camera.width
+        if self.renderer is None:
+            return np.zeros((self.n, H, W, 3), dtype=np.uint8)
+        x = torch.as_tensor(self.x)
+        frames = torch.as_tensor(self.steps, dtype=torch.float32)
+        return self.renderer.render(self.roads, self.scenes, x[:, S], x[:, D], x[:, MU], frames).numpy()
+
+    def info(self, i: int, kappa: float) -> dict:
+        """Ground truth of car ``i``."""
+        x = self.x[i]
+        r = self.roads[i]
+        X, Y, psi = (float(a) for a in r.to_world(*(torch.tensor(v, dtype=torch.float64) for v in x[:3])))
+        return {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
+                "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
+                "interventions": int(self.interventions[i]), "u_applied": self.u_applied[i].copy(),
+                "at_steering_stop": bool(self.at_stop[i]), "scene": dict(self.scene_info[i]), "road": r}

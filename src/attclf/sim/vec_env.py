@@ -1,0 +1,97 @@
+"""``LaneKeepingVecEnv``: many cars stepped together and rendered in one call.
+
+A :class:`gymnasium.vector.VectorEnv` with ``NEXT_STEP`` autoreset (gymnasium's default):
+when a car's episode ends, the next :meth:`step` starts a new episode for it, ignores its
+action and returns its first observation with reward 0. ``reset(options={"reset_mask": m})``
+restarts only the cars where ``m`` is true.
+
+Observations are batched: ``image (n, H, W, 3)`` uint8 and ``state (n, 5)`` float32. ``infos``
+holds arrays over cars (``s``, ``x (n, 5)``, ``kappa``, ``world_pose (n, 3)``, ``t``, ``step``,
+``interventions``, ``u_applied``, ``at_steering_stop``) plus the lists ``scene`` and ``road``.
+
+Usage::
+
+    env = LaneKeepingVecEnv(64, EnvConfig(intervention=True))
+    obs, infos = env.reset(seed=0)
+    obs, reward, terminated, truncated, infos = env.step(np.zeros((64, 2)))
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from attclf.sim.core import EnvConfig, LaneKeepingCore, check_actions
+from attclf.sim.env import action_space, observation_space
+
+_ARRAY_KEYS = ("s", "x", "kappa", "world_pose", "t", "step", "interventions", "u_applied", "at_steering_stop")
+
+
+class LaneKeepingVecEnv(VectorEnv):
+    """``num_envs`` independent lane-keeping cars (see the module docstring)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int, config: EnvConfig | None = None) -> None:
+        self.config = config = config or EnvConfig()
+        self.num_envs = num_envs
+        self.single_observation_space = observation_space(config)
+        self.single_action_space = action_space(config)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.core = LaneKeepingCore(num_envs, config)
+        self._seed_rng = np.random.default_rng()
+        self._needs_reset = np.zeros(num_envs, dtype=bool)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+        """Reset all cars (or those in ``options["reset_mask"]``).
+
+        ``seed``: one int (car ``i`` gets a stream derived from ``(seed, i)``) or one per car.
+        ``options``: ``reset_mask`` and per-car options under ``per_env`` (a list of dicts
+        as for :meth:`LaneKeepingEnv.reset`).
+        """
+        opts = dict(options or {})
+        mask = np.asarray(opts.pop("reset_mask", np.ones(self.num_envs, dtype=bool)), dtype=bool)
+        per_env = opts.pop("per_env", None) or [None] * self.num_envs
+        if opts:
+            raise ValueError(f"unknown vector reset options {sorted(opts)}")
+        if mask.shape != (self.num_envs,) or len(per_env) != self.num_envs:
+            raise ValueError(f"reset_mask and per_env must have {self.num_envs} entries")
+        if isinstance(seed, (list, tuple, np.ndarray)):
+            seeds = [int(x) for x in seed]
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"need {self.num_envs} seeds, got {len(seeds)}")
+            rngs = [np.random.default_rng(x) for x in seeds]
+        elif seed is not None:
+            self._seed_rng = np.random.default_rng(seed)
+            rngs = [np.random.default_rng([int(seed), i]) for i in range(self.num_envs)]
+        else:
+            rngs = [np.random.default_rng(self._seed_rng.integers(2**63)) for _ in range(self.num_envs)]
+        for i in np.flatnonzero(mask):
+            self.core.reset_car(int(i), rngs[i], per_env[i])
+        self._needs_reset[mask] = False
+        return self._observe()
+
+    def step(self, actions):
+        u = check_actions(actions, self.num_envs, self.config.action_high)
+        restart = self._needs_reset.copy()
+        for i in np.flatnonzero(restart):
+            self.core.reset_car(int(i), np.random.default_rng(self._seed_rng.integers(2**63)))
+        reward, terminated, _ = self.core.step(u, active=~restart)
+        truncated = (self.core.steps >= self.config.max_steps) & ~terminated
+        reward[restart] = 0.0
+        terminated[restart] = False
+        truncated[restart] = False
+        self._needs_reset = terminated | truncated
+        obs, infos = self._observe()
+        return obs, reward, terminated, truncated, infos
+
+    def _observe(self):
+        kappa = self.core.kappa()
+        obs = {"image": self.core.images(), "state": self.core.states(kappa)}
+        per = [self.core.info(i, float(kappa[i])) for i in range(self.num_envs)]
+        infos = {k: np.stack([p[k] for p in per]) for k in _ARRAY_KEYS}
+        infos["scene"] = [p["scene"] for p in per]
+        infos["road"] = [p["road"] for p in per]
+        return obs, infos
