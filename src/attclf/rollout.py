@@ -65,3 +65,41 @@ def rollout(controller: Controller, road: Road, x0: np.ndarray, steps: int = 300
     n = len(xs)
     return Trajectory(t=np.arange(n) * dt, x=np.stack(xs), u=np.stack(us).reshape(-1, 2),
                       kappa=np.asarray(ks), step_ms=np.asarray(ms))
+
+
+class MultiRoadCurvature:
+    """``kappa(s)`` for a batch of cars, car ``b`` on ``roads[b]``: maps ``s (B,)`` to ``(B,)``."""
+
+    def __init__(self, roads: list[Road]) -> None:
+        self.roads = roads
+
+    def __call__(self, s: torch.Tensor) -> torch.Tensor:
+        if s.shape != (len(self.roads),):
+            raise ValueError(f"expected s of shape ({len(self.roads)},), got {tuple(s.shape)}")
+        return torch.stack([road.kappa(s[b]) for b, road in enumerate(self.roads)])
+
+
+def rollout_batch(control_fn, roads: list[Road], x0: torch.Tensor, steps: int = 300, dt: float = 0.1,
+                  params: VehicleParams = VehicleParams()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Many cars at once, car ``b`` on ``roads[b]``, with a batched state-feedback law.
+
+    Args:
+        control_fn: ``(x (B, 5), kappa (B,)) -> u (B, 2)``.
+        roads: one road per car.
+        x0: initial states ``(B, 5)``.
+
+    Returns:
+        states ``(steps+1, B, 5)`` and controls ``(steps, B, 2)``. A car that leaves the road
+        keeps being simulated; callers decide what an off-road step means.
+    """
+    if x0.ndim != 2 or x0.shape != (len(roads), 5):
+        raise ValueError(f"x0 must have shape ({len(roads)}, 5), got {tuple(x0.shape)}")
+    kappa_fn = MultiRoadCurvature(roads)
+    xs, us = [x0], []
+    x = x0
+    for _ in range(steps):
+        u = control_fn(x, kappa_fn(x[:, S]))
+        x = plant_step(x, u, dt, kappa_fn, params)
+        xs.append(x)
+        us.append(u)
+    return torch.stack(xs), torch.stack(us)

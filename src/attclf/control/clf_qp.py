@@ -44,10 +44,12 @@ class CLFQPConfig:
         slack_weight: quadratic penalty on the CLF slack.
     """
 
-    k1: float = 0.8
-    k2: float = 0.5
-    c1: float = 1.0
-    eps: float = 1.0
+    # Chosen by scripts/tune_clf_qp.py (grid over k1, k2, c1, eps; 8 roads x 300 steps):
+    # within 1% of the best mean |d| and the smoothest steering rate of the top five.
+    k1: float = 0.5
+    k2: float = 0.1
+    c1: float = 0.3
+    eps: float = 2.0
     v_target: float = 8.0
     k_v: float = 1.0
     H_a: float = 1.0
