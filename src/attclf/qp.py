@@ -324,6 +324,11 @@ def _gauss_jordan_(aug: Tensor, min_pivot: Tensor | None = None) -> Tensor | Non
     return ok
 
 
+def _relayout(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``x`` as a contiguous tensor of ``dtype`` in one copy (``Tensor.to`` keeps strides)."""
+    return torch.empty(x.shape, dtype=dtype, device=x.device).copy_(x)
+
+
 class _QPFunction(torch.autograd.Function):
     """Batch-first ``(Q, p, G, h) -> (z, lam, active)``; see the module docstring."""
 
@@ -336,8 +341,8 @@ class _QPFunction(torch.autograd.Function):
         # [Q_sym | I | G' | p] -> Q^{-1} [I | G' | p] in one elimination.
         eye = torch.eye(n, dtype=Q.dtype, device=Q.device).expand(B, n, n)
         aug = torch.cat([0.5 * (Q + Q.mT), eye, G.mT, p[..., None]], -1)
-        aug = aug.permute(1, 2, 0).to(f64, memory_format=torch.contiguous_format)
-        ht = h.T.to(f64, memory_format=torch.contiguous_format)
+        aug = _relayout(aug.permute(1, 2, 0), f64)
+        ht = _relayout(h.T, f64)
         finite = (aug.sum((0, 1)) + ht.sum(0)).isfinite()
         U = aug[:, 2 * n :].clone()  # [G' | p], (n, m + 1, B)
         q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * aug[:, :n].diagonal(0, 0, 1).T.abs())
@@ -363,8 +368,7 @@ class _QPFunction(torch.autograd.Function):
         ctx.save_for_backward(Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
         ctx.tree = tree
         ctx.mark_non_differentiable(active)
-        cf = torch.contiguous_format
-        return z_t.T.to(Q.dtype, memory_format=cf), lam_t.T.to(Q.dtype, memory_format=cf), active
+        return _relayout(z_t.T, Q.dtype), _relayout(lam_t.T, Q.dtype), active
 
     @staticmethod
     @once_differentiable
@@ -376,8 +380,8 @@ class _QPFunction(torch.autograd.Function):
         Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
         tree: _Tree = ctx.tree
         n, m, B = Y.shape
-        f64, cf = torch.float64, torch.contiguous_format
-        gz_t = gz.T.to(f64, memory_format=cf)
+        f64 = torch.float64
+        gz_t = _relayout(gz.T, f64)
         r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
 
         # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
@@ -397,7 +401,8 @@ class _QPFunction(torch.autograd.Function):
         gQ = -0.5 * (vzz + vzz.transpose(0, 1))
         gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
         dtype = gz.dtype
-        return gQ.permute(2, 0, 1).to(dtype), -vz.T.to(dtype), gG.permute(2, 0, 1).to(dtype), v.T.to(dtype)
+        return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
+                _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
 
 
 def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -1,0 +1,178 @@
+"""Speed and accuracy of attclf.qp against qpth, proxsuite and cvxpylayers on the att-CLF QP.
+
+The problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
+m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from random
+lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
+of repeated calls. "wrong" counts problems (out of N_CHECK) with max |z - z_clarabel| > 1e-4.
+
+    .venv/bin/python benchmarks/bench_qp.py
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from attclf.clf import lane_keeping_clf
+from attclf.control.clf_qp import clf_qp_matrices, speed_reference
+from attclf.dynamics import VehicleParams
+from attclf.qp import solve_qp
+
+BATCHES = (1, 50, 1024)
+N_CHECK = 1000
+WRONG_TOL = 1e-4
+CVXPYLAYERS_MAX_BATCH = 50  # ~1 s per batch-1024 call: too slow to time repeatedly
+
+
+def att_clf_problems(B: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Random lane-keeping states -> the CLF-QP matrices (Q, p, G, h), float64."""
+    g = torch.Generator().manual_seed(seed)
+    u = lambda lo, hi, *shape: lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    x = torch.stack([torch.zeros(B, dtype=torch.float64), u(-1.5, 1.5, B), u(-0.3, 0.3, B),
+                     u(5, 12, B), u(-0.3, 0.3, B)], -1)
+    params = VehicleParams()
+    terms = lane_keeping_clf(x, u(-0.1, 0.1, B), u(0.2, 3, B), u(0.2, 3, B), u(0.2, 3, B), params)
+    u_ref = speed_reference(x[:, 3], v_target=8.0, k_v=1.0, params=params)
+    u_ref = torch.where(torch.rand(B, 1, generator=g) < 0.5, u_ref, torch.zeros_like(u_ref))
+    return tuple(t.detach().contiguous() for t in clf_qp_matrices(terms, u_ref, eps=1.0, params=params))
+
+
+def clarabel_reference(Q, p, G, h) -> np.ndarray:
+    out = []
+    for Qi, pi, Gi, hi in zip(*(t.numpy() for t in (Q, p, G, h))):
+        for equilibrate in (True, False):  # default equilibration stalls on a few of these
+            s = clarabel.DefaultSettings()
+            s.verbose, s.equilibrate_enable = False, equilibrate
+            s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-10
+            sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(Qi)), pi, sp.csc_matrix(Gi), hi,
+                                         [clarabel.NonnegativeConeT(len(hi))], s).solve()
+            if str(sol.status) == "Solved":
+                break
+        assert str(sol.status) == "Solved", sol.status
+        out.append(sol.x)
+    return np.array(out)
+
+
+# --------------------------------------------------------------------------- solvers
+
+
+def ours(Q, p, G, h):
+    return solve_qp(Q, p, G, h)
+
+
+def make_qpth():
+    from qpth.qp import QPFunction
+
+    # verbose=-1 silences qpth's "inaccurate solution" warnings; we count wrong answers instead.
+    fn = QPFunction(verbose=-1, check_Q_spd=False)
+    empty = torch.Tensor().double()
+    return lambda Q, p, G, h: fn(Q, p, G, h, empty, empty)
+
+
+def make_proxsuite():
+    from proxsuite.torch.qplayer import QPFunction
+
+    # The default rho/mu_backward = 1e-6 give visibly wrong gradients; 1e-9 matches ours.
+    fn = QPFunction(eps=1e-9, rho_backward=1e-9, mu_backward=1e-9)
+    empty = torch.Tensor().double()
+
+    def solve(Q, p, G, h):
+        lower = torch.full_like(h, -1e20)
+        return fn(Q, p, empty, empty, G, lower, h)[0]
+
+    return solve
+
+
+def make_cvxpylayers():
+    import cvxpy as cp
+    from cvxpylayers.torch import CvxpyLayer
+
+    z = cp.Variable(3)
+    L, p, G, h = cp.Parameter((3, 3)), cp.Parameter(3), cp.Parameter((5, 3)), cp.Parameter(5)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(L @ z) + p @ z), [G @ z <= h])
+    layer = CvxpyLayer(prob, parameters=[L, p, G, h], variables=[z])
+    # Q = L'L with L = chol(Q)' keeps the problem DPP; the factorisation is part of the cost.
+    return lambda Q, p, G, h: layer(torch.linalg.cholesky(Q).mT, p, G, h)[0]
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def median_ms(fn, reps: int) -> float:
+    fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def time_solver(solve, B: int, backward: bool) -> float:
+    args = att_clf_problems(B, seed=B)
+    if backward:
+        args = tuple(a.clone().requires_grad_() for a in args)
+        w = torch.randn(B, 3, dtype=torch.float64)
+        run = lambda: (solve(*args) * w).sum().backward()  # noqa: E731
+    else:
+        run = lambda: solve(*args)  # noqa: E731
+    with torch.no_grad() if not backward else torch.enable_grad():
+        first = time.perf_counter()
+        run()
+        once = time.perf_counter() - first
+    reps = int(np.clip(0.5 / max(once, 1e-5), 5, 200))  # ~0.5 s per cell
+    with torch.no_grad() if not backward else torch.enable_grad():
+        return median_ms(run, reps)
+
+
+def count_wrong(solve, args, ref) -> int:
+    with torch.no_grad():
+        z = solve(*args).numpy()
+    return int((~(np.abs(z - ref).max(1) <= WRONG_TOL)).sum())
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore")
+    solvers = {"attclf.qp": ours}
+    for name, make in (("qpth", make_qpth), ("proxsuite", make_proxsuite), ("cvxpylayers", make_cvxpylayers)):
+        try:
+            solvers[name] = make()
+        except Exception as exc:  # an optional dependency missing or broken: say so, go on
+            print(f"{name}: unavailable ({type(exc).__name__}: {exc})")
+
+    check = att_clf_problems(N_CHECK, seed=12345)
+    ref = clarabel_reference(*check)
+    wrong = {name: count_wrong(solve, check, ref) for name, solve in solvers.items()}
+
+    rows = []
+    base: dict[tuple[int, bool], float] = {}
+    for name, solve in solvers.items():
+        cells = []
+        for backward in (False, True):
+            for B in BATCHES:
+                if name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH:
+                    cells.append("skipped")
+                    continue
+                t = time_solver(solve, B, backward)
+                if name == "attclf.qp":
+                    base[(B, backward)] = t
+                ratio = t / base[(B, backward)]
+                cells.append(f"{t:.3f}" if name == "attclf.qp" else f"{t:.3f} ({ratio:.1f}x)")
+        rows.append([name, *cells, f"{wrong[name]}/{N_CHECK}"])
+
+    head = ["solver"] + [f"{'fwd+bwd' if bw else 'fwd'} B={B}" for bw in (False, True) for B in BATCHES]
+    head.append(f"wrong (>{WRONG_TOL:g})")
+    print(f"att-CLF QP (n=3, m=5), float64, 1 thread, median ms (ratio to attclf.qp); torch {torch.__version__}")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    for r in [head, ["-" * w for w in widths], *rows]:
+        print(" | ".join(c.ljust(w) for c, w in zip(r, widths)))
+
+
+if __name__ == "__main__":
+    main()
