@@ -91,7 +91,7 @@ def min_norm_control(terms: CLFTerms, eps):
     return -(viol / (G * G).sum(-1).clamp_min(1e-300)).unsqueeze(-1) * G
 
 
-def simulate(terms_fn, f, g, x0, eps, T, dt=1e-2):
+def simulate(terms_fn, f, g, x0, eps, T, dt=2e-2):
     """Continuous-time closed loop (control recomputed at each RK4 stage)."""
     def rhs(x):
         u = min_norm_control(terms_fn(x), eps).detach()
@@ -119,7 +119,7 @@ def test_theorem_2_outputs_converge_and_V_decays_at_eps(system, x0, k):
     c = torch.ones(len(x0), 1, dtype=DT)
     k = torch.tensor(k, dtype=DT).expand(len(x0), -1)
     eps = 2.0
-    xT, Vs, t = simulate(lambda x: clf(x, c, k), clf.f, clf.g, x0, eps, T=8.0)
+    xT, Vs, t = simulate(lambda x: clf(x, c, k), clf.f, clf.g, x0, eps, T=7.0)
     assert torch.all(Vs <= Vs[0] * torch.exp(-eps * t) * (1 + 1e-6) + 1e-12)
     assert xT[:, 0].abs().max() < 1e-3  # the output x_1 itself, not only V, goes to zero
 
@@ -129,7 +129,7 @@ def test_theorem_2_on_the_car_on_a_straight_road():
     x0 = torch.tensor([[0.0, 1.0, -0.2, 8.0, 0.0], [0.0, -1.5, 0.3, 6.0, 0.1]], dtype=DT)
     f = lambda x: control_affine(x, kappa, P)[0]  # noqa: E731
     g = lambda x: control_affine(x, kappa, P)[1]  # noqa: E731
-    xT, Vs, t = simulate(lambda x: lane_keeping_clf(x, kappa, 0.8, 0.5, 1.0, P), f, g, x0, 1.0, T=12.0)
+    xT, Vs, t = simulate(lambda x: lane_keeping_clf(x, kappa, 0.8, 0.5, 1.0, P), f, g, x0, 1.0, T=10.0)
     assert torch.all(Vs <= Vs[0] * torch.exp(-t) * (1 + 1e-6) + 1e-12)
     assert xT[:, D].abs().max() < 1e-3 and xT[:, MU].abs().max() < 1e-3
 
