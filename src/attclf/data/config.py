@@ -1,0 +1,160 @@
+"""Typed configuration of ``attclf generate`` and its presets."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from attclf.control.nmpc import NMPCConfig
+from attclf.data.schema import EVAL_SEED_START
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Disturbances injected into the executed action, so the data show recoveries.
+
+    Every step the executed action is the expert's control plus Gaussian noise; now and then
+    a *disturbance* starts: for a few steps a constant offset is added on top. The label is
+    always the expert's control at the state reached, never the executed action.
+
+    Attributes:
+        p_start: probability per step that a disturbance starts (when none is running).
+        duration: shortest and longest disturbance [steps], drawn uniformly.
+        u_a_amp: largest acceleration offset of a disturbance [m/s^2], drawn uniformly in
+            ``[-u_a_amp, u_a_amp]``.
+        u_omega_amp: largest steering-rate offset of a disturbance [rad/s].
+        noise_std: std of the per-step Gaussian noise on ``(u_a, u_omega)`` [m/s^2, rad/s].
+        warmup: steps at the start of an episode without disturbance (the perturbed start
+            already is one).
+    """
+
+    p_start: float = 0.04
+    duration: tuple[int, int] = (3, 10)
+    u_a_amp: float = 2.0
+    u_omega_amp: float = 0.6
+    noise_std: tuple[float, float] = (0.1, 0.03)
+    warmup: int = 10
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p_start <= 1.0:
+            raise ValueError(f"DisturbanceConfig.p_start must be in [0, 1], got {self.p_start!r}")
+        lo, hi = self.duration
+        if not (isinstance(lo, int) and isinstance(hi, int) and 1 <= lo <= hi):
+            raise ValueError(f"DisturbanceConfig.duration must be integers 1 <= lo <= hi, got {self.duration!r}")
+        for name in ("u_a_amp", "u_omega_amp"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"DisturbanceConfig.{name} must be >= 0, got {v!r}")
+        if len(self.noise_std) != 2 or any(not (math.isfinite(s) and s >= 0) for s in self.noise_std):
+            raise ValueError(f"DisturbanceConfig.noise_std must be two stds >= 0, got {self.noise_std!r}")
+        if self.warmup < 0:
+            raise ValueError(f"DisturbanceConfig.warmup must be >= 0, got {self.warmup!r}")
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Guided dataset generation (paper Sec. 5.1).
+
+    Episode ``e`` (``0 <= e < episodes``) has seed ``seed + e``; its road is
+    ``Road.random(seed + e)``, its scene ``draw_scene(seed + e, ...)``, its start and its
+    disturbances come from the same seed. Training seeds must stay below 1_000_000
+    (evaluation's seeds start there).
+
+    Attributes:
+        preset: the preset the other values started from (recorded in the manifest).
+        output: dataset folder (manifest + one HDF5 file per chunk of episodes).
+        episodes: number of episodes.
+        steps: frames per episode (fewer when the car leaves the road).
+        episodes_per_chunk: episodes driven together in one worker (one batched render) and
+            committed together as one file; the unit of work and of resumption.
+        workers: worker processes (each builds its own NMPC once).
+        seed: seed of episode 0.
+        height: camera image height [px].
+        width: camera image width [px].
+        d0_max: initial lateral offset drawn in ``[-d0_max, d0_max]`` [m].
+        mu0_max: initial heading error drawn in ``[-mu0_max, mu0_max]`` [rad].
+        v0: mean initial speed [m/s] (also the expert's target speed).
+        v0_jitter: initial speed drawn in ``v0 +- v0_jitter`` [m/s].
+        randomize_scene: draw random scenes (off: one fixed clear scene).
+        split: expected shares of the train, val and test splits (by episode seed hash).
+        compression: HDF5 filter of the image dataset (``gzip`` or ``lzf``).
+        compression_level: gzip level (1-9; ignored by lzf).
+        image_chunk: frames per HDF5 chunk of the image dataset.
+        progress: show a tqdm progress bar.
+        disturbance: injected action disturbances.
+        nmpc: the expert (its ``dt`` is the control period of the simulation).
+    """
+
+    preset: Literal["demo", "paper", "tiny"] = "demo"
+    output: str = "data/demo"
+    episodes: int = 100
+    steps: int = 100
+    episodes_per_chunk: int = 5
+    workers: int = 2
+    seed: int = 0
+    height: int = 64
+    width: int = 160
+    d0_max: float = 1.5
+    mu0_max: float = 0.3
+    v0: float = 8.0
+    v0_jitter: float = 0.5
+    randomize_scene: bool = True
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    compression: Literal["gzip", "lzf"] = "gzip"
+    compression_level: int = 1
+    image_chunk: int = 64
+    progress: bool = True
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    nmpc: NMPCConfig = field(default_factory=NMPCConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "episodes_per_chunk", "workers", "image_chunk"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"GenerateConfig.{name} must be an integer >= 1, got {v!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed and self.seed + self.episodes <= EVAL_SEED_START):
+            raise ValueError(f"GenerateConfig: episode seeds [{self.seed}, {self.seed + self.episodes}) must lie in "
+                             f"[0, {EVAL_SEED_START}); seeds from {EVAL_SEED_START} up are evaluation's")
+        if len(self.split) != 3 or min(self.split) < 0 or not math.isclose(sum(self.split), 1.0, abs_tol=1e-9):
+            raise ValueError(f"GenerateConfig.split must be three shares >= 0 summing to 1, got {self.split!r}")
+        if self.compression not in ("gzip", "lzf"):
+            raise ValueError(f"GenerateConfig.compression must be 'gzip' or 'lzf', got {self.compression!r}")
+        if not 1 <= self.compression_level <= 9:
+            raise ValueError(f"GenerateConfig.compression_level must be in 1..9, got {self.compression_level!r}")
+        if not self.output:
+            raise ValueError("GenerateConfig.output must name a folder")
+        if not math.isclose(self.nmpc.v_target, self.v0):
+            raise ValueError(f"GenerateConfig: the expert's v_target {self.nmpc.v_target!r} differs from v0 {self.v0!r}")
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.episodes // self.episodes_per_chunk)
+
+    def chunk_episodes(self, chunk: int) -> range:
+        """Episode indices of chunk ``chunk``."""
+        lo = chunk * self.episodes_per_chunk
+        return range(lo, min(lo + self.episodes_per_chunk, self.episodes))
+
+
+# Fields that may change between a run and its resumption without changing any frame.
+RESUME_MAY_CHANGE = frozenset({"workers", "progress", "output", "preset"})
+
+
+def demo_preset() -> GenerateConfig:
+    """About 10k frames (100 episodes x 100 steps, 64 x 160 images) in a few minutes on 2 cores."""
+    return GenerateConfig(preset="demo", output="data/demo", episodes=100, steps=100, episodes_per_chunk=5)
+
+
+def paper_preset() -> GenerateConfig:
+    """About 200k frames, the paper's scale: 700 episodes x 300 steps (30 s each)."""
+    return GenerateConfig(preset="paper", output="data/paper", episodes=700, steps=300, episodes_per_chunk=5)
+
+
+def tiny_preset() -> GenerateConfig:
+    """Seconds: 4 short episodes with small images, for tests and smoke runs."""
+    return GenerateConfig(preset="tiny", output="data/tiny", episodes=4, steps=12, episodes_per_chunk=1, workers=1,
+                          height=16, width=32, image_chunk=8)
+
+
+PRESETS = {"demo": demo_preset, "paper": paper_preset, "tiny": tiny_preset}
