@@ -214,6 +214,9 @@ class LaneKeepingCore:
         """
         c, vp = self.config, self.config.vehicle
         idx = np.arange(self.n) if active is None else np.flatnonzero(active)
+        if idx.size == 0:
+            zeros = np.zeros(self.n, dtype=bool)
+            return np.zeros(self.n), zeros, zeros.copy()
         if c.actuator_lag > 0:
             alpha = 1 - math.exp(-c.dt / c.actuator_lag)
             self.u_applied[idx] += alpha * (u[idx] - self.u_applied[idx])

@@ -226,7 +226,7 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     if v["snow"] > 0:
         verge = tuple((1 - v["snow"]) * a + v["snow"] * b for a, b in zip(verge, (0.92, 0.94, 0.97)))
     v["verge_rgb"] = verge
-    shoulder_kind = rng.integers(3) if c.randomize else 0
+    shoulder_kind = rng.integers(3) if c.randomize else 1
     v["shoulder_rgb"] = [(0.45, 0.42, 0.37), v["asphalt_rgb"], tuple(0.7 * x + 0.1 for x in verge)][shoulder_kind]
     if v["snow"] > 0.8:
         v["shoulder_rgb"] = tuple(0.5 * a + 0.5 * b for a, b in zip(v["shoulder_rgb"], verge))

@@ -1,0 +1,51 @@
+"""Scene randomization, the glare scenario and the contact-sheet command."""
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from attclf.road import Road
+from attclf.sim.camera import CameraConfig
+from attclf.sim.contact_sheet import main as contact_sheet
+from attclf.sim.render import Renderer
+from attclf.sim.scene import CENTER_STYLES, TIMES, SceneConfig, draw_scene
+
+
+def test_same_seed_same_scene_and_factors_vary():
+    road = Road.random(0)
+    a, b = draw_scene(4, road), draw_scene(4, road)
+    assert torch.equal(a.params, b.params) and torch.equal(a.objects, b.objects)
+    scenes = [draw_scene(k, road) for k in range(60)]
+    assert {s.factors["time"] for s in scenes} == set(TIMES)
+    assert len({s.factors["center_line"] for s in scenes}) >= 5
+    assert set(s.factors["center_line"] for s in scenes) <= set(CENTER_STYLES)
+
+
+def test_glare_puts_a_low_sun_ahead_and_washes_out_the_image():
+    road = Road.straight()
+    glare = draw_scene(1, road, SceneConfig(glare=True), heading=0.0)
+    assert glare.factors["glare"] and glare.factors["season"] == "winter"
+    assert glare.values["sun_el"] < 0.15 and abs(glare.values["sun_az"]) < 0.4
+    plain = draw_scene(1, road, SceneConfig(randomize=False))
+    rend = Renderer(CameraConfig(height=32, width=80))
+    z = torch.zeros(1)
+    img_g = rend.render([road], [glare], torch.tensor([10.0]), z, z)[0].numpy()
+    img_p = rend.render([road], [plain], torch.tensor([10.0]), z, z)[0].numpy()
+    saturated = lambda im: float((im.min(axis=-1) >= 250).mean())  # noqa: E731
+    assert saturated(img_g) > 0.05 and saturated(img_g) > 5 * saturated(img_p)
+
+
+def test_scene_config_validation():
+    with pytest.raises(ValueError, match="p_time"):
+        SceneConfig(p_time=(1.0, -1.0, 0.0))
+
+
+def test_contact_sheet_command(tmp_path, capsys):
+    out = tmp_path / "sheet.png"
+    rc = contact_sheet(["--out", str(out), "--rows", "2", "--cols", "2", "--scale", "1",
+                        "--camera.height", "24", "--camera.width", "60"])
+    assert rc == 0
+    img = iio.imread(out)
+    assert img.shape == (2 * 24 + 2, 2 * 60 + 2, 3) and np.ptp(img) > 50
+    assert "glare=True" in capsys.readouterr().out
