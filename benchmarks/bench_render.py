@@ -1,0 +1,54 @@
+"""Renderer throughput: frames/s at 64x160 and 128x320, batch 1 and 64, one and two threads.
+
+Each cell renders random roads, scenes and poses (8 distinct roads per batch, as in data
+generation) and reports the best of several timed calls after a warm-up. Wall-clock time:
+on a shared machine other load lowers the numbers.
+
+    .venv/bin/python benchmarks/bench_render.py
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from attclf.road import Road
+from attclf.sim.camera import CameraConfig
+from attclf.sim.render import Renderer
+from attclf.sim.scene import draw_scene
+
+
+def bench(size: tuple[int, int], batch: int, threads: int, roads, scenes, seconds: float = 1.5) -> float:
+    torch.set_num_threads(threads)
+    rend = Renderer(CameraConfig(height=size[0], width=size[1]))
+    rng = np.random.default_rng(0)
+    rr = [roads[k % len(roads)] for k in range(batch)]
+    ss = [scenes[k % len(scenes)] for k in range(batch)]
+    s = torch.tensor(rng.uniform(10, 300, batch))
+    d = torch.tensor(rng.uniform(-1.5, 1.5, batch))
+    mu = torch.tensor(rng.uniform(-0.3, 0.3, batch))
+    rend.render(rr, ss, s, d, mu)  # warm-up: builds the road fields
+    best, spent = float("inf"), 0.0
+    while spent < seconds or best == float("inf"):
+        t = time.perf_counter()
+        rend.render(rr, ss, s, d, mu)
+        dt = time.perf_counter() - t
+        best, spent = min(best, dt), spent + dt
+    return batch / best
+
+
+def main() -> None:
+    roads = [Road.random(k) for k in range(8)]
+    scenes = [draw_scene(k, roads[k]) for k in range(8)]
+    print(f"{'image':>8} {'batch':>6} {'threads':>8} {'frames/s':>10}")
+    for size in ((64, 160), (128, 320)):
+        for batch in (1, 64):
+            for threads in (1, 2):
+                fps = bench(size, batch, threads, roads, scenes)
+                print(f"{size[0]}x{size[1]:<4} {batch:>6} {threads:>8} {fps:>10.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
