@@ -1,0 +1,108 @@
+"""The held-out evaluation suite: which episodes, how long, in which scenario.
+
+Episode ``i`` of a suite is ``LaneKeepingEnv.reset(seed=suite.seed + i)``: that one seed fixes
+the road, the scene and the initial pose ``(s0, d0, mu0, v0)``, so every controller drives
+exactly the same episodes whether or not the camera is rendered. Training data uses episode
+seeds from 0 upward; the default suite starts at ``HELDOUT_SEED = 1_000_000`` so the two never
+share a seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import sys
+from dataclasses import dataclass
+from typing import Literal, get_args
+
+from attclf.sim.core import EnvConfig
+
+HELDOUT_SEED = 1_000_000
+
+Scenario = Literal["normal", "sun-glare", "imperfect"]
+SCENARIOS: tuple[str, ...] = get_args(Scenario)
+
+# Plant imperfections of the "imperfect" scenario: a steering/throttle lag, small process
+# noise on (d, mu, v, delta) and sensor noise on (v, delta). Not from the paper (its real car
+# has no stated values); chosen as "clearly there, not dominant" and fixed so results compare.
+IMPERFECT = dict(actuator_lag=0.1, process_noise=(0.005, 0.002, 0.02, 0.002), sensor_noise=(0.05, 0.005))
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    """A fixed, named suite of held-out closed-loop episodes.
+
+    Attributes:
+        name: the suite's name, stored in the results (change it when you change the suite).
+        episodes: number of episodes; episode i uses seed ``seed + i``.
+        seed: seed of the first episode (training uses seeds from 0 upward).
+        steps: control steps per episode (intervention mode: every episode runs all of them).
+        scenario: normal (random scenes), sun-glare (every scene with the low sun ahead, snow,
+            bloom), imperfect (random scenes plus actuator lag, process and sensor noise).
+        d0_max: initial lateral offset drawn in [-d0_max, d0_max] [m].
+        mu0_max: initial heading error drawn in [-mu0_max, mu0_max] [rad].
+        v0: mean initial speed [m/s] (drawn in v0 +- 0.5).
+    """
+
+    name: str = "heldout-v1"
+    episodes: int = 100
+    seed: int = HELDOUT_SEED
+    steps: int = 300
+    scenario: Scenario = "normal"
+    d0_max: float = 1.5
+    mu0_max: float = 0.3
+    v0: float = 8.0
+
+    def __post_init__(self) -> None:
+        if not self.name or not isinstance(self.name, str):
+            raise ValueError(f"SuiteConfig.name must be a non-empty string, got {self.name!r}")
+        if not (isinstance(self.episodes, int) and self.episodes >= 1):
+            raise ValueError(f"SuiteConfig.episodes must be an int >= 1 (an empty suite measures nothing), "
+                             f"got {self.episodes!r}")
+        if not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ValueError(f"SuiteConfig.steps must be an int >= 1, got {self.steps!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ValueError(f"SuiteConfig.seed must be an int >= 0, got {self.seed!r}")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"SuiteConfig.scenario must be one of {SCENARIOS}, got {self.scenario!r}")
+        # EnvConfig checks the pose ranges against the lane and the speed range.
+        self.env_config(render=False)
+
+    @property
+    def seeds(self) -> list[int]:
+        """Episode seeds ``seed, seed + 1, ..., seed + episodes - 1``."""
+        return [self.seed + i for i in range(self.episodes)]
+
+    @property
+    def overlaps_training(self) -> bool:
+        """Whether the suite's seeds may coincide with training episode seeds (0 upward)."""
+        return self.seed < HELDOUT_SEED
+
+    def env_config(self, render: bool) -> EnvConfig:
+        """The environment of this suite; ``render=False`` for controllers that never look."""
+        base = EnvConfig()
+        kwargs: dict = dict(max_steps=self.steps, intervention=True, d0_max=self.d0_max, mu0_max=self.mu0_max,
+                            v0=self.v0, render=render)
+        if self.scenario == "sun-glare":
+            kwargs["scene"] = dataclasses.replace(base.scene, glare=True)
+        elif self.scenario == "imperfect":
+            kwargs.update(IMPERFECT)
+        return dataclasses.replace(base, **kwargs)
+
+    def describe(self) -> dict:
+        """The ``suite`` block of results.json (without versions)."""
+        env = self.env_config(render=False)
+        return {"name": self.name, "episodes": self.episodes, "seed": self.seed, "seeds": f"seed + i, i < {self.episodes}",
+                "steps": self.steps, "dt": env.dt, "scenario": self.scenario, "d0_max": self.d0_max,
+                "mu0_max": self.mu0_max, "v0": self.v0, "lane_width": env.road.width}
+
+
+def versions() -> dict[str, str | None]:
+    """``{"attclf", "git", "torch", "python"}`` of the running code."""
+    import torch
+
+    from attclf.policies.checkpoint import code_version
+
+    code = code_version()
+    return {"attclf": code["attclf"], "git": code["git_commit"], "torch": torch.__version__,
+            "python": platform.python_version() or sys.version.split()[0]}
