@@ -87,3 +87,14 @@ def test_bad_knots_raise(knots):
 def test_wrap_angle():
     np.testing.assert_allclose(wrap_angle(np.array([3 * math.pi / 2, -3 * math.pi / 2, 0.1])),
                                [-math.pi / 2, math.pi / 2, 0.1])
+
+
+def test_random_roads_never_come_close_to_themselves():
+    # A crossing would put a second road section in the camera's view.
+    for seed in range(15):
+        assert Road.random(seed).self_clearance() >= RoadConfig().min_clearance
+
+
+def test_self_clearance_detects_a_loop():
+    loop = Road.arc(0.1, 80.0)  # 80 m on a 10 m radius: more than a full circle
+    assert loop.self_clearance() < 1.0

@@ -75,7 +75,8 @@ def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
         ax_uw.plot(tr.t[:-1], tr.u[:, 1], c, lw=1)
         ax_k.plot(tr.t, tr.kappa, c, lw=1)
         g = road.grid()
-        ax_road.plot(g["x"], g["y"], color=c, lw=3, alpha=0.25)
+        shown = g["s"] <= tr.x[-1, 0] + 20.0
+        ax_road.plot(g["x"][shown], g["y"][shown], color=c, lw=6, alpha=0.25)
         X, Y, _ = road.to_world(torch.as_tensor(tr.x[:, 0]), torch.as_tensor(tr.x[:, 1]), torch.as_tensor(tr.x[:, 2]))
         ax_road.plot(X.numpy(), Y.numpy(), c, lw=1)
     for ax, title, unit in ((ax_d, "lateral offset d", "m"), (ax_mu, "heading error mu", "rad"),
@@ -85,7 +86,7 @@ def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
         ax.set_xlabel("t [s]")
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
-    ax_road.set_title("roads (wide) and driven paths")
+    ax_road.set_title("roads (wide band) and driven paths")
     ax_road.set_aspect("equal")
     ax_road.set_xlabel("x [m]")
     ax_road.set_ylabel("y [m]")

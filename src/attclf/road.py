@@ -36,6 +36,9 @@ class RoadConfig:
         lead_in: straight at the start [m], where episodes begin.
         weights: relative frequency of straight, gentle, sharp and S-bend segments.
         grid_step: spacing of the centerline table [m].
+        min_clearance: smallest distance between road sections more than 40 m of arc length
+            apart [m]; roads closer to themselves are redrawn.
+        max_attempts: draws before giving up on a self-avoiding road.
     """
 
     length: float = 500.0
@@ -47,8 +50,12 @@ class RoadConfig:
     lead_in: float = 10.0
     weights: tuple[float, float, float, float] = (0.25, 0.35, 0.2, 0.2)
     grid_step: float = 0.05
+    min_clearance: float = 15.0
+    max_attempts: int = 200
 
     def __post_init__(self) -> None:
+        if self.min_clearance < 0 or self.max_attempts < 1:
+            raise ValueError(f"RoadConfig needs min_clearance >= 0 and max_attempts >= 1, got {self}")
         if not self.length > 0 or not self.width > 0 or not self.grid_step > 0:
             raise ValueError(f"RoadConfig needs positive length, width and grid_step, got {self}")
         for name in ("kappa_gentle", "kappa_sharp", "segment_length", "transition_length"):
@@ -112,32 +119,57 @@ class Road:
     @classmethod
     def random(cls, seed: int, config: RoadConfig = RoadConfig()) -> "Road":
         """Draw a road: a lead-in straight, then straights, gentle and sharp curves and
-        S-bends joined by clothoid transitions, ending on a straight."""
+        S-bends joined by clothoid transitions, ending on a straight.
+
+        Curves turn back towards the initial heading once the road has turned more than
+        60 degrees, and a road that comes within ``config.min_clearance`` of itself is
+        redrawn (from the same seed's stream), so roads never cross themselves: a crossing
+        would put a second road section in the camera's view.
+        """
         rng = np.random.default_rng(seed)
-        c = config
+        for _ in range(config.max_attempts):
+            road = cls._draw(rng, config)
+            if road.self_clearance() >= config.min_clearance:
+                return road
+        raise RuntimeError(f"no self-avoiding road after {config.max_attempts} draws for seed {seed}; "
+                           f"loosen RoadConfig (length {config.length}, kappa_sharp {config.kappa_sharp})")
+
+    @classmethod
+    def _draw(cls, rng: np.random.Generator, c: RoadConfig) -> "Road":
         s, kappa = [0.0, c.lead_in], [0.0, 0.0]
+        heading = 0.0
         weights = np.asarray(c.weights, dtype=np.float64) / sum(c.weights)
 
         def ramp_to(target: float) -> None:
-            s.append(s[-1] + rng.uniform(*c.transition_length))
+            nonlocal heading
+            length = rng.uniform(*c.transition_length)
+            heading += 0.5 * (kappa[-1] + target) * length
+            s.append(s[-1] + length)
             kappa.append(target)
 
         def hold(length: float) -> None:
+            nonlocal heading
+            heading += kappa[-1] * length
             s.append(s[-1] + length)
             kappa.append(kappa[-1])
 
+        def turn_sign() -> float:
+            if abs(heading) > math.pi / 3:
+                return -math.copysign(1.0, heading)
+            return float(rng.choice([-1.0, 1.0]))
+
         while s[-1] < c.length:
             kind = rng.choice(4, p=weights)
-            sign = rng.choice([-1.0, 1.0])
+            sign = turn_sign()
             if kind == 0:
                 ramp_to(0.0)
                 hold(rng.uniform(*c.segment_length))
             elif kind in (1, 2):
                 rng_k = c.kappa_gentle if kind == 1 else c.kappa_sharp
                 ramp_to(sign * rng.uniform(*rng_k))
-                # A sharp curve is kept short so its total turn stays below about 180 deg.
+                # A sharp curve is kept short so its total turn stays below about 120 deg.
                 arc_len = rng.uniform(*c.segment_length)
-                hold(min(arc_len, 0.9 * math.pi / max(abs(kappa[-1]), 1e-9)))
+                hold(min(arc_len, 0.66 * math.pi / max(abs(kappa[-1]), 1e-9)))
             else:
                 k = rng.uniform(c.kappa_gentle[1], c.kappa_sharp[0] + 0.5 * (c.kappa_sharp[1] - c.kappa_sharp[0]))
                 for sgn in (sign, -sign):
@@ -153,6 +185,16 @@ class Road:
             ks = np.append(ks[keep], c.length)
             kk = np.append(kk[keep], end_kappa)
         return cls(ks, kk, c.width, c.grid_step)
+
+    def self_clearance(self, separation: float = 40.0, step: float = 1.0) -> float:
+        """Smallest distance [m] between two centerline points more than ``separation`` [m]
+        of arc length apart (inf for a road shorter than that)."""
+        g = self._grid
+        stride = max(1, int(round(step / self.grid_step)))
+        s, x, y = g["s"][::stride], g["x"][::stride], g["y"][::stride]
+        dist = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+        far = np.abs(s[:, None] - s[None, :]) > separation
+        return float(dist[far].min()) if far.any() else math.inf
 
     # -- geometry ---------------------------------------------------------------------------
 
