@@ -1,0 +1,115 @@
+"""Tables, figures and a self-contained ``report.html`` for a run folder (issue 7).
+
+Public API:
+
+* :func:`write_report` ``(run_dir, embed=False) -> Path``: everything below, into the run folder.
+* :func:`table1_text` ``(run_dir) -> str``: Table 1 for the terminal (``attclf reproduce`` prints it).
+* :func:`table1`, :func:`table2`, :func:`check_claims`, :func:`claims_table`: the tables as
+  :class:`Table` objects (``to_markdown()``, ``to_text()``, ``to_html()``) from parsed results.
+* :func:`main` ``(argv) -> int``: ``python -m attclf.report RUN_DIR [--embed]``.
+
+Written into the run folder: ``table1.md``, ``table2.md``, ``claims.md``, ``deviation_curve.png``,
+``robustness.png``, ``training_curves.png``, ``report.html``. Read from it (all optional; what is
+absent is listed in the report): see :mod:`attclf.reporting.run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from attclf.reporting import figures
+from attclf.reporting.html import Page, render
+from attclf.reporting.run import ATTENTION_PROFILE, UNCERTAINTY_DENSITY, RunFolder, load_run
+from attclf.reporting.tables import ClaimRow, Table, check_claims, claims_table, metrics_table, table1, table2
+
+__all__ = ["ClaimRow", "Table", "check_claims", "claims_table", "load_run", "main", "table1", "table1_text",
+           "table2", "write_report"]
+
+TABLE1_MD = "table1.md"
+TABLE2_MD = "table2.md"
+CLAIMS_MD = "claims.md"
+DEVIATION_CURVE = "deviation_curve.png"
+ROBUSTNESS = "robustness.png"
+TRAINING_CURVES = "training_curves.png"
+REPORT_HTML = "report.html"
+
+
+def table1_text(run_dir: str | Path) -> str:
+    """Table 1 of ``run_dir/results.json`` as fixed-width text (paper column beside ours)."""
+    return table1(load_run(run_dir).results).to_text()
+
+
+def _generated(run: RunFolder, name: str, made: Path | None, what: str) -> str | None:
+    """The relative path of a figure we just drew; a stale file from an earlier run is removed
+    when the data for it is gone, so the report never shows a figure its numbers do not back."""
+    path = run.root / name
+    if made is None:
+        path.unlink(missing_ok=True)
+        run.missing.append(f"{name} (not drawn: {what})")
+        return None
+    return name
+
+
+def write_report(run_dir: str | Path, embed: bool = False) -> Path:
+    """Write the tables, figures and ``report.html`` of a run folder.
+
+    Args:
+        run_dir: a folder as written by ``attclf reproduce`` (any subset of its artefacts).
+        embed: inline every image into the HTML as a base64 data URI (a single portable file)
+            instead of referencing it by relative path.
+
+    Returns:
+        The path of ``report.html``.
+
+    Raises:
+        FileNotFoundError: ``run_dir`` is not a folder. Absent or unreadable artefacts are not
+            errors; they are listed under "Missing artefacts".
+    """
+    run = load_run(run_dir)
+    root = run.root
+    t1 = table1(run.results)
+    t2 = table2(run.results, run.results_glare)
+    claims = check_claims(run.results, run.results_glare)
+    metrics = [metrics_table(res, title, key) for res, title, key in (
+        (run.results, "All metrics: normal scenario", "metrics-normal"),
+        (run.results_glare, "All metrics: sun glare", "metrics-glare")) if res is not None]
+
+    (root / TABLE1_MD).write_text(t1.to_markdown())
+    (root / TABLE2_MD).write_text(t2[0].to_markdown() + "\n" + t2[1].to_markdown())
+    (root / CLAIMS_MD).write_text(claims_table(claims).to_markdown())
+
+    figs: dict[str, str | None] = {
+        "deviation_curve": _generated(run, DEVIATION_CURVE, figures.plot_deviation_curves(
+            run.controllers(), root / DEVIATION_CURVE), "no deviation_curve in results.json"),
+        "robustness": _generated(run, ROBUSTNESS, figures.plot_robustness(
+            run.controllers(), run.controllers(glare=True), root / ROBUSTNESS), "no robustness controllers"),
+        "training_curves": _generated(run, TRAINING_CURVES, figures.plot_training_curves(
+            run.histories, root / TRAINING_CURVES), "no training history"),
+        "attention_profile": ATTENTION_PROFILE if run.has(ATTENTION_PROFILE) else None,
+        "uncertainty_density": UNCERTAINTY_DENSITY if run.has(UNCERTAINTY_DENSITY) else None,
+    }
+    out = root / REPORT_HTML
+    out.write_text(render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
+                               figures=figs, embed=embed)), encoding="utf-8")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``attclf report RUN_DIR [--embed]``: write the report and print Table 1 and its path."""
+    parser = argparse.ArgumentParser(prog="attclf report", description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path, help="run folder, e.g. runs/demo")
+    parser.add_argument("--embed", action="store_true",
+                        help="inline the images into report.html (one portable file)")
+    args = parser.parse_args(argv)
+    if not args.run_dir.is_dir():
+        parser.error(f"run folder {str(args.run_dir)!r} does not exist or is not a folder")
+    path = write_report(args.run_dir, embed=args.embed)
+    print(table1_text(args.run_dir))
+    print(f"report: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""Figures of the report (matplotlib, Agg): deviation curves (Fig. 3 right), the robustness
+bars (Table 2 / Fig. 6) and training curves. Each returns the saved path, or None when the data
+for it is absent, so a partial run gives a partial report instead of an error.
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from attclf.reporting.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
+from attclf.reporting.run import History
+
+DPI = 120
+# numpy 2 renamed trapz; the project allows numpy >= 1.24.
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _style(name: str) -> dict[str, Any]:
+    """Same colour per method in every figure; dashed for state-based, solid for image-based."""
+    names = [m.name for m in METHODS]
+    i = names.index(name) if name in names else len(names) + zlib.crc32(name.encode()) % 3
+    obs = METHOD_BY_NAME[name].observation if name in METHOD_BY_NAME else "image"
+    return {"color": f"C{i % 10}", "linestyle": "--" if obs == "state" else "-"}
+
+
+def _curve(ctrl: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    curve = ctrl.get("deviation_curve") or {}
+    try:
+        lam = np.asarray(curve["lambda_m"], dtype=float)
+        p = np.asarray(curve["p"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        return None
+    if lam.ndim != 1 or lam.shape != p.shape or lam.size < 2:
+        return None
+    return lam, p
+
+
+def deviation_auc(ctrl: dict[str, Any]) -> float | None:
+    """``deviation_auc`` as recorded, else the trapezoid area of the recorded curve."""
+    auc = ctrl.get("deviation_auc")
+    if isinstance(auc, (int, float)) and np.isfinite(auc):
+        return float(auc)
+    c = _curve(ctrl)
+    return None if c is None else float(_trapezoid(c[1], c[0]))
+
+
+def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) -> Path | None:
+    """P(|d| < lambda) against lambda for every controller with a recorded curve, the area
+    under it in the legend (the paper's Fig. 3 right). None if no controller has a curve."""
+    order = [m.name for m in METHODS] + [n for n in controllers if n not in METHOD_BY_NAME]
+    curves = [(n, c) for n in order if n in controllers and (c := _curve(controllers[n])) is not None]
+    if not curves:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), constrained_layout=True)
+    for name, (lam, p) in curves:
+        auc = deviation_auc(controllers[name])
+        ax.plot(lam, p, lw=2, label=f"{label(name)} (AUC {auc:.3f})" if auc is not None else label(name),
+                **_style(name))
+    ax.set_xlabel(r"threshold $\lambda$ [m]")
+    ax.set_ylabel(r"$P(|d| < \lambda)$")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title("Deviation from the lane centre (larger area is better)")
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _value(ctrl: dict[str, Any] | None, key: str, sub: str | None = None) -> float:
+    src = (ctrl or {}).get(sub) or {} if sub else (ctrl or {})
+    v = src.get(key) if isinstance(src, dict) else None
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) else np.nan
+
+
+def plot_robustness(normal: dict[str, dict[str, Any]], glare: dict[str, dict[str, Any]], path: Path) -> Path | None:
+    """Grouped bars (normal vs sun glare) of interventions per episode, mean deviation and
+    steering total variation for V-E2E and att-CLF (image) without / with UP. None if neither
+    scenario has any of these controllers."""
+    names = list(ROBUSTNESS_METHODS)
+    if not any(n in normal or n in glare for n in names):
+        return None
+    panels = [("interventions_per_episode", None, "interventions / episode"),
+              ("mean_deviation_m", None, "mean deviation [m]"),
+              ("steering_tv", "smoothness", "steering total variation [rad]")]
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6), constrained_layout=True)
+    x = np.arange(len(names))
+    w = 0.38
+    for ax, (key, sub, ylabel) in zip(axes, panels):
+        for k, (scen, ctrls, hatch) in enumerate((("normal", normal, ""), ("sun glare", glare, "//"))):
+            vals = np.array([_value(ctrls.get(n), key, sub) for n in names])
+            bars = ax.bar(x + (k - 0.5) * w, np.nan_to_num(vals), w, label=scen, hatch=hatch,
+                          color=[_style(n)["color"] for n in names], alpha=0.55 if k else 0.95,
+                          edgecolor="black", linewidth=0.6)
+            for b, v in zip(bars, vals):
+                # An absent number must not read as a measured zero.
+                ax.annotate("n/a" if np.isnan(v) else f"{v:.2f}", (b.get_x() + b.get_width() / 2, b.get_height()),
+                            ha="center", va="bottom", fontsize=7, xytext=(0, 1), textcoords="offset points")
+        ax.set_xticks(x, [label(n).replace(" + UP", "\n+ UP") for n in names], fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.grid(axis="y", alpha=0.3)
+        ax.margins(y=0.15)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Robustness: normal vs sun-glare scenes (plain bars: normal, hatched: glare)", fontsize=10)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_training_curves(histories: dict[str, History], path: Path) -> Path | None:
+    """One panel per policy (training and validation loss per epoch, log scale), plus one panel
+    comparing the validation control L2 (``val_control``), the one term every policy's loss
+    shares. None if there is no history."""
+    if not histories:
+        return None
+    plt = _plt()
+    kinds = list(histories)
+    share = any("val_control" in r for h in histories.values() for r in h)
+    n = len(kinds) + int(share)
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.1 * rows), constrained_layout=True, squeeze=False)
+    flat = list(axes.ravel())
+    for ax, kind in zip(flat, kinds):
+        hist = histories[kind]
+        ep = [r["epoch"] for r in hist]
+        for key, style in (("train_loss", "o-"), ("val_loss", "s--")):
+            pts = [(e, r[key]) for e, r in zip(ep, hist) if key in r]
+            if pts:
+                ax.plot(*zip(*pts), style, ms=3, label=key.replace("_loss", ""))
+        if all(r.get(k, 1.0) > 0 for r in hist for k in ("train_loss", "val_loss")):
+            ax.set_yscale("log")
+        ax.set_title(kind.replace("_", "-"))
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("loss")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if share:
+        ax = flat[len(kinds)]
+        for kind in kinds:
+            pts = [(r["epoch"], r["val_control"]) for r in histories[kind] if "val_control" in r]
+            if pts:
+                ax.plot(*zip(*pts), "o-", ms=3, label=kind.replace("_", "-"))
+        ax.set_title("validation control L2 (shared term)")
+        ax.set_xlabel("epoch")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path

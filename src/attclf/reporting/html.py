@@ -1,0 +1,298 @@
+"""``report.html``: one self-contained page (inline CSS, no scripts, no network).
+
+Figures are referenced by relative path inside the run folder (the folder is the unit you copy)
+or, with ``embed=True``, inlined as base64 data URIs so the HTML file alone is enough. A figure
+that is absent is drawn as a labelled placeholder, never as a broken image.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import mimetypes
+import re
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+from attclf.reporting.run import RunFolder
+from attclf.reporting.tables import ClaimRow, Table
+
+e = html.escape
+
+CSS = """
+:root { --fg:#1d2330; --muted:#5b6475; --line:#d9dee7; --band:#f5f7fa; --accent:#2457a6;
+        --yes:#1f7a3a; --yes-bg:#e3f4e8; --no:#a32020; --no-bg:#fbe6e6; --na:#6b6b6b; --na-bg:#efefef; }
+* { box-sizing: border-box; }
+body { margin:0; font:15px/1.5 -apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,"DejaVu Sans",sans-serif;
+       color:var(--fg); background:#fff; }
+main { max-width:1180px; margin:0 auto; padding:28px 32px 64px; }
+header { border-bottom:3px solid var(--accent); margin-bottom:8px; padding-bottom:10px; }
+h1 { font-size:26px; margin:0 0 4px; }
+h2 { font-size:20px; margin:36px 0 10px; padding-bottom:4px; border-bottom:1px solid var(--line); }
+h3 { font-size:16px; margin:18px 0 6px; }
+.sub { color:var(--muted); margin:0; }
+nav { margin:14px 0 0; font-size:14px; }
+nav a { color:var(--accent); text-decoration:none; margin-right:14px; white-space:nowrap; }
+p { margin:6px 0 10px; }
+code { font:13px/1.4 "DejaVu Sans Mono",Menlo,Consolas,monospace; background:var(--band); padding:1px 4px; border-radius:3px; }
+table { border-collapse:collapse; margin:8px 0 4px; font-size:14px; width:auto; max-width:100%; }
+caption { text-align:left; font-weight:600; padding:0 0 6px; font-size:15px; }
+th, td { border-bottom:1px solid var(--line); padding:5px 10px; vertical-align:top; }
+th { background:var(--band); text-align:left; font-weight:600; border-bottom:2px solid #b9c1cf; }
+td.paper, th.paper { color:var(--muted); font-style:italic; }
+td.num { text-align:right; font-variant-numeric:tabular-nums; white-space:nowrap; }
+tbody tr:nth-child(even) td { background:#fafbfc; }
+ul.notes { margin:2px 0 14px; padding-left:18px; color:var(--muted); font-size:13px; }
+.kv td:first-child { color:var(--muted); white-space:nowrap; }
+.verdict { font-weight:600; border-radius:3px; padding:1px 8px; white-space:nowrap; }
+td.yes .verdict { color:var(--yes); background:var(--yes-bg); }
+td.no .verdict { color:var(--no); background:var(--no-bg); }
+td.na .verdict { color:var(--na); background:var(--na-bg); }
+figure { margin:10px 0 18px; }
+figure img, figure video { max-width:100%; height:auto; border:1px solid var(--line); border-radius:4px; background:#fff; }
+figcaption { color:var(--muted); font-size:13px; margin-top:4px; }
+.grid { display:grid; grid-template-columns:repeat(auto-fill,minmax(260px,1fr)); gap:14px; }
+.grid figure { margin:0; }
+.placeholder { border:2px dashed #c4cad6; border-radius:6px; padding:18px; color:var(--muted);
+               background:var(--band); font-size:14px; }
+.missing li { font-family:"DejaVu Sans Mono",Menlo,Consolas,monospace; font-size:13px; }
+.ok { color:var(--yes); }
+.notes-md { background:var(--band); border-left:4px solid var(--accent); padding:8px 16px; border-radius:0 4px 4px 0; }
+footer { margin-top:40px; color:var(--muted); font-size:12px; border-top:1px solid var(--line); padding-top:8px; }
+"""
+
+
+@dataclass
+class Page:
+    """What :func:`render` needs; paths are relative to the run folder.
+
+    Attributes:
+        run: the loaded run folder.
+        table1, metrics, table2: the tables (``metrics``: one per scenario present).
+        claims: the claims rows.
+        figures: ``{figure key: relative path or None}`` for the generated and found figures.
+        embed: inline images as data URIs instead of relative paths.
+    """
+
+    run: RunFolder
+    table1: Table
+    metrics: list[Table]
+    table2: tuple[Table, Table]
+    claims: list[ClaimRow]
+    figures: dict[str, str | None] = field(default_factory=dict)
+    embed: bool = False
+
+
+def _src(run: RunFolder, rel: str, embed: bool) -> str:
+    if embed:
+        mime = mimetypes.guess_type(rel)[0] or "application/octet-stream"
+        return f"data:{mime};base64," + base64.b64encode((run.root / rel).read_bytes()).decode("ascii")
+    return quote(rel)
+
+
+def _figure(run: RunFolder, rel: str | None, caption: str, embed: bool, what: str) -> str:
+    if rel is None or not run.has(rel):
+        return f'<div class="placeholder">Missing: {e(what)} (<code>{e(rel or "not generated")}</code>).</div>'
+    src = e(_src(run, rel, embed))
+    if rel.lower().endswith((".mp4", ".webm")):
+        media = f'<video src="{src}" controls loop muted></video>'
+    else:
+        media = f'<img src="{src}" alt="{e(caption)}" loading="lazy">'
+    return f"<figure>{media}<figcaption>{e(caption)}</figcaption></figure>"
+
+
+def _inline_md(text: str) -> str:
+    s = e(text)
+    s = re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
+    s = re.sub(r"\*\*([^*]+)\*\*", r"<strong>\1</strong>", s)
+    s = re.sub(r"(?<![*\w])\*([^*]+)\*(?!\w)", r"<em>\1</em>", s)
+    return s
+
+
+def markdown_to_html(text: str) -> str:
+    """A small Markdown subset for ``notes.md``: ``#`` headings, ``-``/``*``/``1.`` lists,
+    paragraphs, fenced code, inline code, bold, italics. Everything is escaped first, so notes
+    cannot inject markup."""
+    out: list[str] = []
+    para: list[str] = []
+    list_tag: str | None = None
+    fence: list[str] | None = None
+
+    def flush() -> None:
+        nonlocal list_tag
+        if para:
+            out.append("<p>" + " ".join(_inline_md(p) for p in para) + "</p>")
+            para.clear()
+        if list_tag:
+            out.append(f"</{list_tag}>")
+            list_tag = None
+
+    for line in text.splitlines():
+        if fence is not None:
+            if line.strip().startswith("```"):
+                out.append("<pre><code>" + e("\n".join(fence)) + "</code></pre>")
+                fence = None
+            else:
+                fence.append(line)
+            continue
+        s = line.strip()
+        if s.startswith("```"):
+            flush()
+            fence = []
+        elif not s:
+            flush()
+        elif m := re.match(r"(#{1,4})\s+(.*)", s):
+            flush()
+            level = min(len(m.group(1)) + 2, 6)  # notes sit under an <h2>
+            out.append(f"<h{level}>{_inline_md(m.group(2))}</h{level}>")
+        elif m := re.match(r"([-*]|\d+\.)\s+(.*)", s):
+            tag = "ol" if m.group(1)[0].isdigit() else "ul"
+            if para:
+                out.append("<p>" + " ".join(_inline_md(p) for p in para) + "</p>")
+                para.clear()
+            if list_tag != tag:
+                if list_tag:
+                    out.append(f"</{list_tag}>")
+                out.append(f"<{tag}>")
+                list_tag = tag
+            out.append(f"<li>{_inline_md(m.group(2))}</li>")
+        else:
+            if list_tag:
+                flush()
+            para.append(s)
+    if fence is not None:
+        out.append("<pre><code>" + e("\n".join(fence)) + "</code></pre>")
+    flush()
+    return "\n".join(out)
+
+
+_SUITE_KEYS = ("name", "scenario", "episodes", "seed", "steps", "dt")
+
+
+def _suite_rows(results: dict[str, Any] | None) -> dict[str, str]:
+    """``{row label: value}`` of one results file's suite definition (empty when absent)."""
+    if results is None:
+        return {}
+    suite = results.get("suite") or {}
+    rows = {k: str(suite[k]) for k in _SUITE_KEYS if k in suite}
+    rows |= {k: str(v) for k, v in suite.items() if k not in _SUITE_KEYS and k != "versions"}
+    seeds = sorted({ep["seed"] for c in (results.get("controllers") or {}).values() if isinstance(c, dict)
+                    for ep in (c.get("episodes") or []) if isinstance(ep, dict) and isinstance(ep.get("seed"), int)})
+    if seeds:
+        contiguous = seeds == list(range(seeds[0], seeds[-1] + 1))
+        rows["episode seeds"] = (f"{seeds[0]} … {seeds[-1]} ({len(seeds)} seeds, "
+                                 + ("contiguous)" if contiguous else "not contiguous)"))
+    versions = suite.get("versions") or {}
+    if isinstance(versions, dict):
+        rows |= {f"version: {k}": str(v) for k, v in versions.items()}
+    return rows
+
+
+def _suites(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> str:
+    """Both suite definitions side by side (rows: the union of their fields)."""
+    a, b = _suite_rows(normal), _suite_rows(glare)
+    keys = list(a) + [k for k in b if k not in a]
+    if not keys:
+        return '<div class="placeholder">No suite definition (no results file).</div>'
+    dash = "—"
+    body = "".join(f"<tr><td>{e(k)}</td><td>{e(a.get(k, dash))}</td><td>{e(b.get(k, dash))}</td></tr>"
+                   for k in keys)
+    head = ("<th></th><th>normal (<code>results.json</code>)</th>"
+            "<th>sun glare (<code>results_sun-glare.json</code>)</th>")
+    return f'<table class="kv"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _claims_html(table: Table) -> str:
+    """The claims table with the verdict cell coloured (yes / no / not measured)."""
+    verdicts = {"yes": "yes", "no": "no"}
+    col = table.headers.index("Holds")
+    raw = table.to_html(lambda i, j, c: (verdicts.get(c, "na") if j == col else ""))
+    # Wrap the verdict text in a badge; the text stays, colour is only a second cue.
+    return re.sub(r'(<td class="(?:yes|no|na)">)([^<]*)(</td>)', r'\1<span class="verdict">\2</span>\3', raw)
+
+
+SECTIONS = [("suite", "Suite"), ("table1", "Table 1"), ("deviation", "Deviation curves"),
+            ("metrics", "All metrics"), ("robustness", "Robustness"), ("training", "Training"),
+            ("attention", "Attention"), ("uncertainty", "Uncertainty"), ("frames", "Frames"),
+            ("drives", "Drives"), ("claims", "Claims"), ("notes", "Notes"), ("missing", "Missing")]
+
+
+def render(page: Page) -> str:
+    """The whole HTML document as a string."""
+    from attclf.reporting.tables import claims_table
+
+    run, fig, emb = page.run, page.figures, page.embed
+    parts: list[str] = []
+    add = parts.append
+    add('<h2 id="suite">Evaluation suite</h2>')
+    add(_suites(run.results, run.results_glare))
+
+    add('<h2 id="table1">Comparison with the paper</h2>')
+    add(page.table1.to_html())
+    add('<h2 id="deviation">Deviation curves (paper Fig. 3, right)</h2>')
+    add(_figure(run, fig.get("deviation_curve"), "P(|d| < λ) for every method; the legend gives the "
+                "area under each curve.", emb, "deviation curves (no controller recorded a deviation_curve)"))
+    add('<h2 id="metrics">All metrics</h2>')
+    parts += [t.to_html() for t in page.metrics] or ['<div class="placeholder">No results.</div>']
+
+    add('<h2 id="robustness">Robustness study (paper Table 2, Fig. 6)</h2>')
+    add(page.table2[0].to_html())
+    add(page.table2[1].to_html())
+    add(_figure(run, fig.get("robustness"), "Normal (plain) vs sun glare (hatched): interventions, mean "
+                "deviation, steering total variation.", emb, "robustness figure"))
+
+    add('<h2 id="training">Training curves</h2>')
+    add(_figure(run, fig.get("training_curves"), "Training and validation loss per epoch for each policy "
+                "(totals differ in their terms across policies; the last panel compares the shared control L2).",
+                emb, "training curves (no training history)"))
+    add('<h2 id="attention">Attention profile (paper Fig. 4a)</h2>')
+    add(_figure(run, fig.get("attention_profile"), "att-CLF attention k1, k2, c1 against the lateral offset d.",
+                emb, "attention profile"))
+    add('<h2 id="uncertainty">Uncertainty propagation (paper Fig. 4b)</h2>')
+    add(_figure(run, fig.get("uncertainty_density"), "State samples and the density they induce over the "
+                "steering rate u_ω.", emb, "uncertainty density"))
+
+    add('<h2 id="frames">Sample camera frames</h2>')
+    if run.frames:
+        add('<div class="grid">' + "".join(_figure(run, f, Path(f).stem, emb, f) for f in run.frames) + "</div>")
+    else:
+        add('<div class="placeholder">Missing: sample frames (<code>frames/*.png</code>).</div>')
+    add('<h2 id="drives">Drives</h2>')
+    if run.drives:
+        add('<div class="grid">' + "".join(_figure(run, f, Path(f).stem, emb, f) for f in run.drives) + "</div>")
+    else:
+        add('<div class="placeholder">Missing: drive animations (<code>drives/*.gif</code>).</div>')
+
+    add('<h2 id="claims">Reading the results: the paper\'s claims on our simulator</h2>')
+    counts = [sum(r.holds is v for r in page.claims) for v in (True, False, None)]
+    add(f"<p><strong>{counts[0]}</strong> of {len(page.claims)} claims hold on our numbers, "
+        f"<strong>{counts[1]}</strong> do not, {counts[2]} not measured.</p>")
+    add(_claims_html(claims_table(page.claims)))
+    add('<h2 id="notes">Notes</h2>')
+    if run.notes and run.notes.strip():
+        add('<div class="notes-md">' + markdown_to_html(run.notes) + "</div>")
+    else:
+        add('<div class="placeholder">No <code>notes.md</code> in the run folder.</div>')
+    add('<h2 id="missing">Missing artefacts</h2>')
+    if run.missing:
+        add('<ul class="missing">' + "".join(f"<li>{e(m)}</li>" for m in run.missing) + "</ul>")
+    else:
+        add('<p class="ok">Nothing is missing.</p>')
+
+    nav = "".join(f'<a href="#{k}">{e(v)}</a>' for k, v in SECTIONS)
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>attclf report: {e(run.root.name)}</title><style>{CSS}</style></head><body><main>"
+        "<header><h1>att-CLF reproduction report</h1>"
+        f'<p class="sub">Run folder <code>{e(run.root.name)}</code> · generated {e(stamp)} · '
+        "paper: <em>Learning Stability Attention in Vision-based End-to-end Driving Policies</em> (L4DC 2023)</p>"
+        f"<nav>{nav}</nav></header>"
+        + "\n".join(parts)
+        + '<footer>Generated by <code>attclf.report</code>; regenerate with '
+        f"<code>python -m attclf.report {e(str(run.root))}</code>.</footer></main></body></html>\n"
+    )

@@ -1,0 +1,179 @@
+"""Reading a run folder: every artefact is optional, and what is absent is recorded, not raised.
+
+Layout (what ``attclf reproduce`` writes; see ``docs/report.md``)::
+
+    results.json                normal scenario, all methods (``attclf evaluate`` format)
+    results_sun-glare.json      the robustness suite (V-E2E, att-CLF (image) with/without UP)
+    train/<kind>/history.csv    per-epoch training history (or history.json, or metrics.jsonl)
+    attention_profile.png       Fig. 4a  (attclf.policies.attention.plot_attention_profile)
+    uncertainty_density.png     Fig. 4b  (attclf.uncertainty.plot_propagation)
+    frames/*.png                sample camera frames
+    drives/*.gif                animated drives (MP4 also accepted)
+    notes.md                    free-text notes, rendered into the report
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from attclf.reporting.paper import METHODS, ROBUSTNESS_METHODS
+
+RESULTS = "results.json"
+RESULTS_GLARE = "results_sun-glare.json"
+ATTENTION_PROFILE = "attention_profile.png"
+UNCERTAINTY_DENSITY = "uncertainty_density.png"
+NOTES = "notes.md"
+TRAIN_DIR = "train"
+FRAMES_DIR = "frames"
+DRIVES_DIR = "drives"
+# The four trained policies (attclf.policies POLICY_KINDS), in the paper's order.
+POLICY_KINDS: tuple[str, ...] = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
+
+History = list[dict[str, float]]
+
+
+@dataclass
+class RunFolder:
+    """What was found in a run folder.
+
+    Attributes:
+        root: the run folder.
+        results: ``results.json`` parsed, or None.
+        results_glare: ``results_sun-glare.json`` parsed, or None.
+        histories: ``{policy kind: per-epoch records}`` (each record: ``epoch``, ``train_loss``,
+            ``val_loss``, ... as numbers).
+        frames, drives: image / animation files, relative to ``root``.
+        notes: the text of ``notes.md``, or None.
+        missing: one human-readable line per expected artefact that is absent or unreadable.
+    """
+
+    root: Path
+    results: dict[str, Any] | None = None
+    results_glare: dict[str, Any] | None = None
+    histories: dict[str, History] = field(default_factory=dict)
+    frames: list[str] = field(default_factory=list)
+    drives: list[str] = field(default_factory=list)
+    notes: str | None = None
+    missing: list[str] = field(default_factory=list)
+
+    def controllers(self, glare: bool = False) -> dict[str, dict[str, Any]]:
+        """``controllers`` of the normal (or sun-glare) results; empty when that file is absent."""
+        res = self.results_glare if glare else self.results
+        return dict((res or {}).get("controllers") or {})
+
+    def has(self, rel: str) -> bool:
+        """Whether ``rel`` (relative to the run folder) is a file."""
+        return (self.root / rel).is_file()
+
+
+def _read_results(path: Path, missing: list[str]) -> dict[str, Any] | None:
+    if not path.is_file():
+        missing.append(f"{path.name} (not found)")
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        # A half-written file from an interrupted run must not take the whole report down.
+        missing.append(f"{path.name} (unreadable: {exc})")
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("controllers"), dict):
+        missing.append(f"{path.name} (no 'controllers' object)")
+        return None
+    return data
+
+
+def _number(value: Any) -> float | None:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _clean(records: list[dict[str, Any]]) -> History:
+    """Keep numeric fields only (CSV gives strings, empty cells for absent terms)."""
+    out: History = []
+    for rec in records:
+        row = {k: x for k, v in rec.items() if (x := _number(v)) is not None}
+        if "epoch" in row:
+            out.append(row)
+    return out
+
+
+def read_history(folder: Path) -> History | None:
+    """Per-epoch records of one training folder, from ``history.csv``, ``history.json`` (a list
+    of records or a dict of columns) or the ``epoch`` records of ``metrics.jsonl``; None if none
+    of them is there."""
+    if (p := folder / "history.csv").is_file():
+        with p.open(newline="") as f:
+            return _clean(list(csv.DictReader(f)))
+    if (p := folder / "history.json").is_file():
+        data = json.loads(p.read_text())
+        if isinstance(data, dict) and isinstance(data.get("history"), list):
+            data = data["history"]
+        if isinstance(data, dict):
+            n = max((len(v) for v in data.values() if isinstance(v, list)), default=0)
+            data = [{k: v[i] for k, v in data.items() if isinstance(v, list) and i < len(v)} for i in range(n)]
+        return _clean(list(data))
+    if (p := folder / "metrics.jsonl").is_file():
+        recs = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+        return _clean([r for r in recs if r.get("kind") == "epoch"])
+    return None
+
+
+def _files(root: Path, sub: str, suffixes: tuple[str, ...]) -> list[str]:
+    folder = root / sub
+    if not folder.is_dir():
+        return []
+    return sorted(p.relative_to(root).as_posix() for p in folder.iterdir()
+                  if p.is_file() and p.suffix.lower() in suffixes)
+
+
+def load_run(run_dir: str | Path) -> RunFolder:
+    """Read what there is in ``run_dir``; raises only when ``run_dir`` itself is not a folder."""
+    root = Path(run_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"run folder {str(root)!r} does not exist or is not a folder")
+    run = RunFolder(root=root)
+    run.results = _read_results(root / RESULTS, run.missing)
+    run.results_glare = _read_results(root / RESULTS_GLARE, run.missing)
+    for res, fname, names in ((run.results, RESULTS, [m.name for m in METHODS]),
+                              (run.results_glare, RESULTS_GLARE, list(ROBUSTNESS_METHODS))):
+        if res is not None:
+            run.missing += [f"{fname}: controller {n!r} (not evaluated)" for n in names
+                            if n not in res["controllers"]]
+
+    train = root / TRAIN_DIR
+    kinds = list(POLICY_KINDS)
+    if train.is_dir():
+        kinds += sorted(p.name for p in train.iterdir() if p.is_dir() and p.name not in POLICY_KINDS)
+    for kind in kinds:
+        try:
+            hist = read_history(train / kind)
+        except (OSError, ValueError, TypeError) as exc:
+            run.missing.append(f"{TRAIN_DIR}/{kind}/history (unreadable: {exc})")
+            continue
+        if hist is None:
+            run.missing.append(f"{TRAIN_DIR}/{kind}/history.csv (not found)")
+        elif not hist:
+            run.missing.append(f"{TRAIN_DIR}/{kind}/history (no epoch records)")
+        else:
+            run.histories[kind] = hist
+
+    for rel in (ATTENTION_PROFILE, UNCERTAINTY_DENSITY):
+        if not run.has(rel):
+            run.missing.append(f"{rel} (not found)")
+    run.frames = _files(root, FRAMES_DIR, (".png", ".jpg", ".jpeg"))
+    if not run.frames:
+        run.missing.append(f"{FRAMES_DIR}/*.png (no sample frames)")
+    run.drives = _files(root, DRIVES_DIR, (".gif", ".mp4", ".webm"))
+    if not run.drives:
+        run.missing.append(f"{DRIVES_DIR}/*.gif (no drives)")
+    if (p := root / NOTES).is_file():
+        run.notes = p.read_text()
+    return run

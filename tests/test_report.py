@@ -1,0 +1,311 @@
+"""Report layer: tables (Markdown / text, paper column), the claims check on crafted numbers,
+figures, report.html (every image exists, missing artefacts listed) and a headless-Chromium
+render of the page."""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from attclf.report import (check_claims, claims_table, main, table1, table1_text, table2, write_report)
+from attclf.reporting.html import markdown_to_html
+from attclf.reporting.run import load_run
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+# Our numbers for the fake run: the image-based order holds, the state-based one fails
+# (att-CLF (state) worse than CLF), UP helps under glare.
+DEV = {"nmpc": 0.012, "clf": 0.140, "att-clf-state": 0.160, "v-e2e": 0.50, "e2e-clf": 0.30,
+       "att-clf-image": 0.20, "att-clf-image+up": 0.19}
+MS = {"nmpc": 41.3, "clf": 0.412, "att-clf-state": 1.87, "v-e2e": 1.2, "e2e-clf": 3.3,
+      "att-clf-image": 3.4, "att-clf-image+up": 12.5}
+OBS = {"nmpc": "state", "clf": "state", "att-clf-state": "state"}
+
+
+def _controller(name: str, dev: float, interventions: float, tv: float, seed0: int = 1000) -> dict:
+    lam = np.linspace(0, 2, 41)
+    p = 1 - np.exp(-lam / dev)
+    eps = [{"seed": seed0 + i, "mean_abs_d": dev * (1 + 0.1 * (i - 1)), "max_abs_d": 3 * dev,
+            "interventions": int(round(interventions)) + (i % 2), "steps": 300} for i in range(3)]
+    return {"observation": OBS.get(name, "image"), "mean_deviation_m": dev,
+            "interventions_per_episode": interventions, "off_lane_rate": 0.02,
+            "inference_ms_median": MS[name], "inference_ms_p95": 1.3 * MS[name],
+            "deviation_curve": {"lambda_m": lam.tolist(), "p": p.tolist()},
+            "deviation_auc": float(np.trapz(p, lam)),
+            "smoothness": {"mean_abs_du_omega": 0.05 * tv, "mean_abs_du_a": 0.1, "steering_tv": tv},
+            "episodes": eps}
+
+
+def _suite(scenario: str) -> dict:
+    return {"name": "heldout-v1", "episodes": 3, "seed": 1000, "steps": 300, "dt": 0.1, "scenario": scenario,
+            "versions": {"attclf": "0.1.0", "torch": "2.13.0", "machine": "2-core CPU"}}
+
+
+def _results() -> dict:
+    return {"suite": _suite("normal"),
+            "controllers": {n: _controller(n, d, 1.0 if "att" in n else 3.0, 2.0) for n, d in DEV.items()}}
+
+
+def _glare() -> dict:
+    c = {"v-e2e": _controller("v-e2e", 0.9, 5.0, 6.0),
+         "att-clf-image": _controller("att-clf-image", 0.7, 2.0, 5.0),
+         "att-clf-image+up": _controller("att-clf-image+up", 0.5, 1.0, 3.0)}
+    return {"suite": _suite("sun-glare"), "controllers": c}
+
+
+def _png(path: Path, color: tuple[int, int, int]) -> None:
+    import imageio.v3 as iio
+
+    img = np.zeros((60, 100, 3), np.uint8)
+    img[:] = color
+    img[20:40, 30:70] = 255
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, img)
+
+
+def make_fake_run(root: Path) -> Path:
+    """Write a complete fake run folder at ``root``."""
+    root.mkdir(parents=True)
+    (root / "results.json").write_text(json.dumps(_results()))
+    (root / "results_sun-glare.json").write_text(json.dumps(_glare()))
+    for kind in ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image"):
+        d = root / "train" / kind
+        d.mkdir(parents=True)
+        lines = ["epoch,step,train_loss,val_loss,train_control,val_control"]
+        lines += [f"{e},{10 * e},{1 / e},{1.2 / e},{0.5 / e},{0.6 / e}" for e in range(1, 6)]
+        (d / "history.csv").write_text("\n".join(lines) + "\n")
+    _png(root / "attention_profile.png", (40, 90, 160))
+    _png(root / "uncertainty_density.png", (160, 90, 40))
+    _png(root / "frames" / "v-e2e_0000.png", (30, 120, 30))
+    _png(root / "frames" / "att-clf-image_0000.png", (90, 90, 90))
+    import imageio.v3 as iio
+
+    (root / "drives").mkdir()
+    iio.imwrite(root / "drives" / "att-clf-image.gif",
+                np.stack([np.full((40, 60, 3), 40 * i, np.uint8) for i in range(4)]), loop=0)
+    (root / "notes.md").write_text("# Findings\n\nThe **state** order fails: see `claims.md`.\n\n"
+                                   "- item one\n- item <b>two</b>\n")
+    return root
+
+
+@pytest.fixture
+def run_dir(tmp_path: Path) -> Path:
+    """A complete fake run folder."""
+    return make_fake_run(tmp_path / "demo")
+
+
+def _img_srcs(html_text: str) -> list[str]:
+    return re.findall(r'<(?:img|video)[^>]*\ssrc="([^"]+)"', html_text)
+
+
+# ---------------------------------------------------------------------------- tables
+
+
+def test_table1_markdown_has_ours_and_paper():
+    md = table1(_results()).to_markdown()
+    header = md.splitlines()[2]
+    assert "Mean dev. [m]" in header and "Paper [m]" in header and "Paper [ms]" in header
+    row = next(line for line in md.splitlines() if line.startswith("| NMPC "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells == ["NMPC", "State", "0.012", "0.011", "41.3", "53.7", "818"]
+    row = next(line for line in md.splitlines() if line.startswith("| att-CLF (image) |"))
+    assert [c.strip() for c in row.strip("|").split("|")] == ["att-CLF (image)", "Image", "0.200", "0.218",
+                                                              "3.40", "4.42", "32.0"]
+    assert "| CLF | State | 0.140 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
+    assert "2080Ti" in md
+
+
+def test_table1_without_results_shows_paper_and_dashes():
+    t = table1(None)
+    md = t.to_markdown()
+    assert "| V-E2E | Image | — | 0.573 | — | — | 2.00 |" in md
+    text = t.to_text()
+    assert "Table 1" in text and "0.573" in text
+
+
+def test_unknown_controller_gets_a_row():
+    res = _results()
+    res["controllers"]["my-policy"] = _controller("clf", 0.3, 1.0, 1.0)
+    md = table1(res).to_markdown()
+    assert "| my-policy |" in md
+
+
+def test_table2_robustness():
+    a, b = table2(_results(), _glare())
+    md = a.to_markdown()
+    row = next(line for line in md.splitlines() if line.startswith("| att-CLF (image) |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # interventions: mean, then sd over the 3 episodes (1, 2, 1 normal)
+    assert cells[1].startswith("1.00 ± 0.58") and cells[3] == "1.6 ± 0.4"
+    assert cells[5].startswith("0.700 ±") and cells[7] == "1.29"
+    assert "| att-CLF (image) + UP |" in md
+    assert "steering TV glare [rad]" in b.to_markdown()
+    # glare file absent: our glare cells are missing, not an error
+    a2, _ = table2(_results(), None)
+    assert "—" in a2.to_markdown()
+
+
+# ---------------------------------------------------------------------------- claims
+
+
+def test_claims_on_crafted_numbers():
+    rows = {r.claim: r for r in check_claims(_results(), _glare())}
+    image = rows["mean deviation: att-CLF (image) < E2E-CLF < V-E2E"]
+    assert image.holds is True and image.ours == "0.200 < 0.300 < 0.500" and image.verdict == "yes"
+    state = rows["mean deviation: NMPC < att-CLF (state) < CLF"]
+    assert state.holds is False and state.verdict == "no"
+    assert "NMPC < CLF < att-CLF (state)" in state.detail
+    r = rows["mean deviation ratio att-CLF (state) / CLF"]
+    assert r.holds is False and r.ours.startswith("1.14") and r.paper.startswith("0.57")
+    r = rows["mean deviation ratio att-CLF (image) / E2E-CLF"]
+    assert r.ours.startswith("0.67") and r.holds is False and "less than in the paper" in r.detail
+    r = rows["mean deviation ratio att-CLF (image) / V-E2E"]
+    assert r.ours.startswith("0.40") and r.holds is False
+    up = next(r for c, r in rows.items() if c.startswith("uncertainty propagation lowers"))
+    assert up.holds is True and up.ours == "0.500 m vs 0.700 m"
+    fewer = next(r for c, r in rows.items() if "fewer interventions" in c and "normal" in c)
+    assert fewer.holds is True and fewer.paper.startswith("1.6 vs 4.0")
+
+
+def test_claims_ratio_that_holds_and_not_measured():
+    res = _results()
+    res["controllers"]["att-clf-state"]["mean_deviation_m"] = 0.07  # 0.07 / 0.14 = 0.50 <= 0.57
+    rows = check_claims(res, None)
+    r = next(r for r in rows if r.claim == "mean deviation ratio att-CLF (state) / CLF")
+    assert r.holds is True and r.ours.startswith("0.50")
+    glare_rows = [r for r in rows if "glare" in r.claim]
+    assert glare_rows and all(r.holds is None and r.ours == "not measured" for r in glare_rows)
+    del res["controllers"]["nmpc"]
+    r = check_claims(res, None)[0]
+    assert r.verdict == "not measured" and "NMPC" in r.detail
+    assert all(r.holds is None for r in check_claims(None, None))
+    md = claims_table(rows).to_markdown()
+    assert "| Claim | Paper | Ours | Holds | Remark |" in md and "not measured" in md
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def test_write_report_full(run_dir: Path):
+    out = write_report(run_dir)
+    assert out == run_dir / "report.html"
+    for name in ("table1.md", "table2.md", "claims.md", "deviation_curve.png", "robustness.png",
+                 "training_curves.png"):
+        assert (run_dir / name).is_file(), name
+    html_text = out.read_text()
+    srcs = _img_srcs(html_text)
+    assert len(srcs) == 8  # 3 drawn, 2 given figures, 2 frames, 1 drive
+    for src in srcs:
+        assert (run_dir / src).is_file(), src
+    for needle in ("Table 1", "0.218", "heldout-v1", "1000 … 1002", "torch", "Claims", "Missing artefacts",
+                   "Nothing is missing", "att-CLF (image) + UP"):
+        assert needle in html_text, needle
+    # notes.md rendered, and escaped
+    assert "<strong>state</strong>" in html_text and "&lt;b&gt;two&lt;/b&gt;" in html_text
+    assert "<b>two</b>" not in html_text
+    assert '<td class="no"><span class="verdict">no</span></td>' in html_text
+    assert "http://" not in html_text and "https://" not in html_text  # nothing fetched from the network
+    assert (run_dir / "table1.md").read_text() == table1(json.loads((run_dir / "results.json").read_text())).to_markdown()
+
+
+def test_write_report_embedded(run_dir: Path):
+    html_text = write_report(run_dir, embed=True).read_text()
+    srcs = _img_srcs(html_text)
+    assert srcs and all(s.startswith("data:image/") for s in srcs)
+
+
+def test_partial_run_lists_missing(tmp_path: Path):
+    root = tmp_path / "partial"
+    root.mkdir()
+    res = _results()
+    del res["controllers"]["nmpc"]
+    for c in res["controllers"].values():
+        del c["deviation_curve"]
+    (root / "results.json").write_text(json.dumps(res))
+    (root / "deviation_curve.png").write_bytes(b"stale")  # from an earlier run: must not be shown
+    html_text = write_report(root).read_text()
+    missing = load_run(root).missing
+    assert "results_sun-glare.json (not found)" in missing
+    assert "results.json: controller 'nmpc' (not evaluated)" in missing
+    assert any("attention_profile.png" in m for m in missing)
+    assert any(m.startswith("train/v_e2e/history") for m in missing)
+    for needle in ("results_sun-glare.json (not found)", "deviation_curve.png (not drawn",
+                   "no sample frames", "no drives", "not measured", "Missing: attention profile"):
+        assert needle in html_text, needle
+    assert not (root / "deviation_curve.png").exists()
+    for src in _img_srcs(html_text):
+        assert (root / src).is_file(), src
+
+
+def test_empty_and_corrupt_run(tmp_path: Path):
+    root = tmp_path / "empty"
+    root.mkdir()
+    html_text = write_report(root).read_text()
+    assert "results.json (not found)" in html_text and _img_srcs(html_text) == []
+    (root / "results.json").write_text('{"controllers": {')  # interrupted write
+    assert "results.json (unreadable" in write_report(root).read_text()
+    with pytest.raises(FileNotFoundError, match="nope"):
+        write_report(tmp_path / "nope")
+
+
+def test_history_json_and_metrics_jsonl(tmp_path: Path):
+    root = tmp_path / "r"
+    (root / "train" / "v_e2e").mkdir(parents=True)
+    (root / "train" / "v_e2e" / "history.json").write_text(json.dumps({"epoch": [1, 2], "train_loss": [1.0, 0.5],
+                                                                       "val_loss": [1.1, 0.7]}))
+    (root / "train" / "e2e_clf").mkdir()
+    (root / "train" / "e2e_clf" / "metrics.jsonl").write_text(
+        json.dumps({"kind": "train_step", "step": 1, "loss": 2.0}) + "\n"
+        + json.dumps({"kind": "epoch", "step": 5, "epoch": 1, "train_loss": 1.0, "val_loss": 1.5}) + "\n")
+    run = load_run(root)
+    assert run.histories["v_e2e"] == [{"epoch": 1, "train_loss": 1.0, "val_loss": 1.1},
+                                      {"epoch": 2, "train_loss": 0.5, "val_loss": 0.7}]
+    assert run.histories["e2e_clf"][0]["val_loss"] == 1.5
+    write_report(root)
+    assert (root / "training_curves.png").is_file()
+
+
+def test_markdown_subset():
+    out = markdown_to_html("## Title\ntext `code` *it*\n\n1. a\n2. b\n\n```\n<x>\n```\n")
+    assert "<h4>Title</h4>" in out and "<code>code</code>" in out and "<em>it</em>" in out
+    assert "<ol>" in out and "<li>b</li>" in out and "<pre><code>&lt;x&gt;</code></pre>" in out
+
+
+def test_main_prints_table(run_dir: Path, capsys):
+    assert main([str(run_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "Table 1" in out and "att-CLF (image)" in out and "report.html" in out
+    assert table1_text(run_dir) in out
+    with pytest.raises(SystemExit):
+        main([str(run_dir / "absent")])
+
+
+# ---------------------------------------------------------------------------- browser
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium test needs /usr/bin/chromium "
+                    "(Debian: apt-get install chromium)")
+def test_report_renders_in_headless_chromium(run_dir: Path, tmp_path: Path):
+    from PIL import Image
+
+    html_path = write_report(run_dir)
+    shot = tmp_path / "shot.png"
+    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           "--hide-scrollbars", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
+           "--window-size=1280,2000", html_path.resolve().as_uri()]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=90)
+    assert shot.is_file(), f"no screenshot; chromium rc={proc.returncode}\n{proc.stderr[-2000:]}"
+    img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.int16)
+    assert img.shape[:2] == (2000, 1280)
+    # Not blank: many distinct colours (text, tables, figures) and a fair share of non-white pixels.
+    colours = np.unique(img.reshape(-1, 3), axis=0)
+    assert len(colours) > 50
+    assert (img.min(axis=2) < 200).mean() > 0.02
