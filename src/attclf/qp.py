@@ -200,15 +200,16 @@ def _broadcast(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tens
             f"h: expected shape ({m},) or (B, {m}) (m={m} from G {tuple(G.shape)}), got {tuple(h.shape)}"
         )
     _check_candidate_count(m, n)
-    batch_shapes = [x.shape[:-2] if k in "QG" else x.shape[:-1] for k, x in args.items()]
-    try:
-        (B,) = torch.broadcast_shapes(*batch_shapes) or (None,)
-    except RuntimeError:
+    sizes = {x.shape[0] for k, x in args.items() if x.ndim == (3 if k in "QG" else 2)}
+    if len(sizes - {1}) > 1:
         desc = ", ".join(f"{k} {tuple(x.shape)}" for k, x in args.items())
-        raise QPInputError(f"batch sizes do not broadcast: {desc}") from None
-    batched = B is not None
-    B = B if batched else 1
-    return (Q.expand(B, n, n), p.expand(B, n), G.expand(B, m, n), h.expand(B, m), batched)
+        raise QPInputError(f"batch sizes do not broadcast: {desc}")
+    batched = bool(sizes)
+    B = max(sizes, default=1)
+    # expand only where needed: every expand is one more autograd node in the backward pass
+    shapes = {"Q": (B, n, n), "p": (B, n), "G": (B, m, n), "h": (B, m)}
+    Q, p, G, h = (x if x.shape == shapes[k] else x.expand(shapes[k]) for k, x in args.items())
+    return Q, p, G, h, batched
 
 
 def _check_candidate_count(m: int, n: int) -> None:
@@ -237,6 +238,7 @@ class _Level:
     rest_shape: tuple[int, ...]  # (N, m, w - 1) or, for the leaves, (N, m)
     row_shape: tuple[int, ...]  # (N, w - 1) or (N,)
     unit: Tensor  # (N, m, 1) float64: one-hot of the pivot row
+    sizes: tuple[int, int, int, int]  # lengths of the four parts of ``gather``
 
 
 @dataclass(frozen=True)
@@ -281,6 +283,7 @@ def _tree(m: int, kmax: int, device: torch.device) -> _Tree:
                 rest_shape=(N, m) if leaf else (N, m, w - 1),
                 row_shape=(N,) if leaf else (N, w - 1),
                 unit=unit_t[:, :, None],
+                sizes=(len(rest), len(col), len(row), len(piv)),
             )
         )
         sets += children
@@ -314,13 +317,14 @@ def _gauss_jordan_(aug: Tensor, min_pivot: Tensor | None = None) -> Tensor | Non
     """
     ok = None
     for j in range(aug.shape[0]):
-        piv = aug[j, j]
+        row = aug[j]
+        piv = row[j]
         if min_pivot is not None:
             ok_j = piv > min_pivot[j]
-            ok = ok_j if ok is None else ok & ok_j
-        r = aug[j] / piv
-        aug -= aug[:, j, None] * r
-        aug[j] = r
+            ok = ok_j if ok is None else ok.logical_and_(ok_j)
+        r = row / piv
+        aug.sub_(aug[:, j : j + 1] * r)
+        row.copy_(r)
     return ok
 
 
@@ -338,19 +342,12 @@ class _QPFunction(torch.autograd.Function):
         f64 = torch.float64
         tree = _tree(m, min(m, n), G.device)
 
-        # [Q_sym | I | G' | p] -> Q^{-1} [I | G' | p] in one elimination.
-        eye = torch.eye(n, dtype=Q.dtype, device=Q.device).expand(B, n, n)
-        aug = torch.cat([0.5 * (Q + Q.mT), eye, G.mT, p[..., None]], -1)
-        aug = _relayout(aug.permute(1, 2, 0), f64)
-        ht = _relayout(h.T, f64)
-        finite = (aug.sum((0, 1)) + ht.sum(0)).isfinite()
-        U = aug[:, 2 * n :].clone()  # [G' | p], (n, m + 1, B)
-        q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * aug[:, :n].diagonal(0, 0, 1).T.abs())
-        Qinv, V = aug[:, n : 2 * n], aug[:, 2 * n :]  # V = Q^{-1} [G' | p]
+        Qinv, V, W, finite, q_ok = _factor(Q, p, G)
+        ht = h.T.to(f64)  # (m, B); strided, read once
+        finite = finite & ht.sum(0).isfinite()
 
         # Dual LCP data M = G Q^{-1} G', c = h + G Q^{-1} p, rows scaled to unit
         # Q^{-1}-norm (zero rows keep scale 1).
-        W = (U[:, :, None] * V[:, None]).sum(0)  # [G; p'] Q^{-1} [G' p], (m + 1, m + 1, B)
         d = W[:m].diagonal(0, 0, 1).T
         s = torch.where(d > 0, d, 1.0).rsqrt()
         Mn = W[:m, :m] * (s[:, None] * s[None])
@@ -405,6 +402,36 @@ class _QPFunction(torch.autograd.Function):
                 _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
 
 
+def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """``Q^{-1}``, ``V = Q^{-1} [G' | p]`` and ``W = [G; p'] Q^{-1} [G' | p]``, batch last.
+
+    Returns ``Qinv (n, n, B)``, ``V (n, m + 1, B)``, ``W (m + 1, m + 1, B)``, and ``(B,)``
+    flags: inputs finite, Q positive definite (every elimination pivot above
+    ``_Q_PIVOT_TOL |Q_jj|``). Batched LAPACK calls cost ~1 us per matrix on CPU, so the
+    elimination is elementwise over the whole batch instead.
+    """
+    B, m, n = G.shape
+    f64 = torch.float64
+    eye = torch.eye(n, dtype=Q.dtype, device=Q.device).expand(B, n, n)
+    Qs = 0.5 * (Q + Q.mT)
+    aug = _relayout(torch.cat([Qs, eye, G.mT, p[..., None]], -1).permute(1, 2, 0), f64)
+    finite = aug.sum((0, 1)).isfinite()
+    U = aug[:, 2 * n :].clone()  # [G' | p]
+    q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * aug[:, :n].diagonal(0, 0, 1).T.abs())
+    V = aug[:, 2 * n :]
+    W = U[0, :, None] * V[0, None]
+    for l in range(1, n):
+        W.addcmul_(U[l, :, None], V[l, None])
+    return aug[:, n : 2 * n], V, W, finite, q_ok
+
+
+def _select(C: Tensor, viol: Tensor, cn: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pick the node with the smallest violation ``viol (N, B)``."""
+    scale = cn.abs().amax(0).add_(1)
+    best = torch.clamp(viol, min=_TIE_TOL * scale).argmin(0)  # first minimum = smallest S
+    return best, viol.gather(0, best[None])[0], C, scale
+
+
 def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Principal pivoting of the LCP tableau ``[Mn | cn]`` over the candidate tree.
 
@@ -425,13 +452,8 @@ def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Ten
     T = torch.cat([Mn, cn[:, None]], 1)  # tableau of S = {}: (1, m, m + 1, B) flattened
     cols = [cn[None]]
     for lev in tree.levels:
-        g = T.reshape(-1, B).index_select(0, lev.gather)
-        n_rest, n_row = math.prod(lev.rest_shape), math.prod(lev.row_shape)
-        N = lev.unit.shape[0]
-        rest = g[:n_rest].view(*lev.rest_shape, B)
-        colj = g[n_rest : n_rest + N * m].view(N, m, B)
-        rowj = g[n_rest + N * m : n_rest + N * m + n_row].view(*lev.row_shape, B)
-        piv = g[n_rest + N * m + n_row :]
+        rest, colj, rowj, piv = T.reshape(-1, B).index_select(0, lev.gather).split(lev.sizes)
+        rest, colj, rowj = rest.view(*lev.rest_shape, B), colj.view(*lev.unit.shape[:2], B), rowj.view(*lev.row_shape, B)
         piv = torch.where(piv > _PIVOT_TOL, piv, math.nan)
         u = colj + lev.unit
         if rest.ndim == 3:  # leaves: only the basic solution
@@ -441,10 +463,7 @@ def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Ten
             T = rest.addcmul_(u[:, :, None], (rowj / piv[:, None])[:, None], value=-1)
             cols.append(T[:, :, -1])
     C = torch.cat(cols)
-    viol = C.amin(1).neg_().nan_to_num_(nan=math.inf)
-    scale = cn.abs().amax(0).add_(1)
-    best = torch.clamp(viol, min=_TIE_TOL * scale).argmin(0)  # first minimum = smallest S
-    return best, viol.gather(0, best[None])[0], C, scale
+    return _select(C, C.amin(1).neg_().nan_to_num_(nan=math.inf), cn)
 
 
 # --------------------------------------------------------------------------- cold path
