@@ -1,0 +1,52 @@
+"""attclf drive: a short drive becomes a readable GIF; frames carry the gauges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from attclf import drive as drive_mod
+from attclf.drive import drive, render_frame
+from attclf.evaluation import EvaluationError, parse_controllers
+from attclf.policies import PolicyConfig, build_policy
+from attclf.policies.checkpoint import save_checkpoint
+
+
+def test_drive_writes_a_readable_gif(tmp_path):
+    import imageio.v3 as iio
+
+    path = drive("clf", seed=1_000_003, steps=6, path=tmp_path / "clf.gif", scale=2)
+    frames = iio.imread(path)
+    assert frames.shape[0] == 6 and frames.shape[2] == 2 * 160 and frames.shape[1] > 2 * 64
+    assert frames.std() > 5  # a picture, not a blank
+
+
+def test_drive_an_att_clf_with_attention_and_cli(tmp_path, capsys):
+    import imageio.v3 as iio
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "att.pt"
+    save_checkpoint(ckpt, build_policy(PolicyConfig(kind="att_clf_image")))
+    out = tmp_path / "att.gif"
+    assert drive_mod.main(["--controller", "att-clf-image", "--checkpoint", str(ckpt), "--steps", "4",
+                           "--frame-stride", "2", "--scenario", "sun-glare", "--output", str(out)]) == 0
+    assert iio.imread(out).shape[0] == 2 and "wrote" in capsys.readouterr().out
+
+
+def test_frame_layout_and_bad_input(tmp_path):
+    image = np.full((64, 160, 3), 100, dtype=np.uint8)
+    state = np.array([0.0, 0.3, -0.05, 8.0, 0.0])
+    plain = render_frame(image, 3, state, np.array([0.1, -0.2]), 1.0, 0)
+    att = render_frame(image, 3, state, np.array([0.1, -0.2]), 1.0, 1, intervened=True, attention=(0.5, 0.1, 0.3),
+                       estimate=(0.25, -0.04))
+    assert plain.shape == att.shape and plain.shape[:2][1] == 480 and plain.dtype == np.uint8
+    assert not np.array_equal(plain, att)
+    assert (plain[20:190, 20:460] == 100).all()  # camera pixels untouched below the title band
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        with pytest.raises(EvaluationError, match="imageio-ffmpeg"):
+            drive(parse_controllers(["clf"])[0], steps=2, path=tmp_path / "x.mp4")
+    with pytest.raises(ValueError, match=".gif or .mp4"):
+        drive("clf", steps=2, path=tmp_path / "x.avi")

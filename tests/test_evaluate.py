@@ -1,0 +1,175 @@
+"""attclf evaluate: metrics on known data, a tiny suite, JSON layout, errors before work,
+determinism, resume, learned policies (untrained tiny checkpoints) with and without UP."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from attclf import evaluate as cli
+from attclf.evaluation import (ControllerSpec, EvaluationError, SuiteConfig, deviation_auc, deviation_curve,
+                               evaluate_controllers, parse_controllers, read_results, step_deviation, summarize,
+                               write_results)
+from attclf.evaluation import runner
+from attclf.policies import PolicyConfig, build_policy
+from attclf.policies.checkpoint import save_checkpoint
+
+TINY = SuiteConfig(episodes=2, steps=20)
+TIMING = ("inference_ms_median", "inference_ms_p95")
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    paths = {}
+    for kind in ("att_clf_state", "att_clf_image"):
+        torch.manual_seed(0)
+        paths[kind] = root / f"{kind}.pt"
+        save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind)))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def clf_results():
+    return evaluate_controllers(parse_controllers(["clf"]), TINY, workers=1, progress=False, record_episodes=1)
+
+
+def no_work(*args, **kwargs):
+    raise AssertionError("an episode ran although the input was bad")
+
+
+# ----------------------------------------------------------------------------- metrics
+
+def test_deviation_curve_and_auc_on_known_values():
+    p = deviation_curve([0.0, 0.5, 1.0, 1.5], [0.0, 0.5, 1.0, 1.25, 2.0])
+    np.testing.assert_allclose(p, [0.0, 0.25, 0.5, 0.75, 1.0])  # strict "<": |d| = lambda is not below
+    lam = np.linspace(0, 2, 2001)
+    assert deviation_auc(lam, np.ones_like(lam)) == pytest.approx(1.0)
+    # AUC = 1 - E[min(|d|, 2)] / 2 on a fine grid: |d| uniform on [0, 1] -> 1 - 0.25.
+    d = np.linspace(0, 1, 10_001)
+    assert deviation_auc(lam, deviation_curve(d, lam)) == pytest.approx(0.75, abs=1e-3)
+    with pytest.raises(ValueError):
+        deviation_curve([], lam)
+    with pytest.raises(ValueError):
+        deviation_auc([0.0], [1.0])
+
+
+def test_interventions_count_as_half_the_lane_and_summary():
+    np.testing.assert_allclose(step_deviation([0.1, -0.0, -0.3], [False, True, False], 4.0), [0.1, 2.0, 0.3])
+    smooth = {"mean_abs_du_omega": 0.1, "mean_abs_du_a": 0.0, "steering_tv": 1.0}
+    eps = [{"seed": 5, "abs_d": [0.1, 2.0, 0.3], "step_ms": [1.0, 2.0, 3.0], "interventions": 1, "smoothness": smooth},
+           {"seed": 6, "abs_d": [0.2, 0.2, 0.2], "step_ms": [1.0, 1.0, 1.0], "interventions": 0, "smoothness": smooth}]
+    s = summarize(eps)
+    assert s["mean_deviation_m"] == pytest.approx(3.0 / 6)
+    assert s["interventions_per_episode"] == 0.5 and s["off_lane_rate"] == 0.5
+    assert s["inference_ms_median"] == 1.0
+    assert s["episodes"][0] == {"seed": 5, "mean_abs_d": pytest.approx(0.8), "max_abs_d": 2.0, "interventions": 1,
+                                "steps": 3, "smoothness": smooth, "scene": {}}
+    assert len(s["deviation_curve"]["lambda_m"]) == 101 and s["deviation_curve"]["p"][-1] == pytest.approx(5 / 6)
+
+
+# ----------------------------------------------------------------------------- a tiny suite
+
+def test_tiny_suite_json_layout(clf_results, tmp_path):
+    r = read_results(write_results(tmp_path / "r.json", clf_results))
+    assert r == json.loads(json.dumps(clf_results))
+    s = r["suite"]
+    assert {"name", "episodes", "seed", "steps", "dt", "scenario", "versions"} <= set(s)
+    assert (s["episodes"], s["seed"], s["steps"], s["scenario"]) == (2, 1_000_000, 20, "normal")
+    assert set(s["versions"]) == {"attclf", "git", "torch", "python"}
+    c = r["controllers"]["clf"]
+    assert {"observation", "mean_deviation_m", "interventions_per_episode", "off_lane_rate", "inference_ms_median",
+            "inference_ms_p95", "deviation_curve", "deviation_auc", "smoothness", "episodes"} <= set(c)
+    assert c["observation"] == "state" and 0 <= c["deviation_auc"] <= 1
+    assert [e["seed"] for e in c["episodes"]] == [1_000_000, 1_000_001] and all(e["steps"] == 20 for e in c["episodes"])
+    assert c["mean_deviation_m"] == pytest.approx(np.mean([e["mean_abs_d"] for e in c["episodes"]]))
+    assert set(c["smoothness"]) == {"mean_abs_du_omega", "mean_abs_du_a", "steering_tv"}
+    assert 0 < c["inference_ms_median"] <= c["inference_ms_p95"]
+    (traj,) = c["trajectories"]
+    assert traj["seed"] == 1_000_000 and len(traj["d"]) == len(traj["u_omega"]) == 20 and traj["k1"] is None
+    assert abs(traj["d"][0]) <= 1.5 and abs(traj["mu"][0]) <= 0.3
+
+
+def test_same_suite_twice_gives_the_same_metrics(clf_results):
+    again = evaluate_controllers(parse_controllers(["clf"]), TINY, workers=1, progress=False, record_episodes=1)
+
+    def strip(r):
+        c = dict(r["controllers"]["clf"])
+        for k in TIMING:
+            c.pop(k)
+        return c
+
+    assert strip(again) == strip(clf_results)
+
+
+def test_resume_reuses_finished_episodes(tmp_path, monkeypatch):
+    partial = tmp_path / "r.json.partial.jsonl"
+    first = evaluate_controllers(parse_controllers(["clf"]), SuiteConfig(episodes=2, steps=5), workers=1,
+                                 progress=False, partial_path=partial)
+    assert len(partial.read_text().splitlines()) == 2
+    with partial.open("a") as f:
+        f.write('{"key": "cut short by a cra')  # an interrupted write
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    again = evaluate_controllers(parse_controllers(["clf"]), SuiteConfig(episodes=2, steps=5), workers=1,
+                                 progress=False, partial_path=partial)
+    assert again["controllers"] == first["controllers"]
+
+
+def test_cli_writes_results_and_removes_the_sidecar(tmp_path, capsys):
+    out = tmp_path / "results.json"
+    assert cli.main(["--controller", "clf", "--episodes", "1", "--steps", "5", "--workers", "1", "--progress", "false",
+                     "--output", str(out)]) == 0
+    assert read_results(out)["controllers"]["clf"]["episodes"][0]["steps"] == 5
+    assert not (tmp_path / "results.json.partial.jsonl").exists()
+    assert "mean|d|" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- bad input
+
+@pytest.mark.parametrize("argv, match", [
+    (["--controller", "pid"], "unknown controller 'pid'"),
+    (["--controller", "att-clf-state"], "needs a checkpoint"),
+    (["--controller", "clf", "--episodes", "0"], "episodes must be an int >= 1"),
+    (["--controller", "clf", "--controller", "clf"], "more than once"),
+    (["--controller", "att-clf-state", "--checkpoint", "/nonexistent/x.pt"], "no checkpoint at"),
+    (["--controller", "v-e2e+up", "--checkpoint", "/x.pt"], "uncertainty propagation needs"),
+    (["--controller", "clf", "--checkpoint", "/x.pt"], "only allowed with exactly one learned"),
+])
+def test_bad_input_fails_before_any_work(argv, match, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    out = tmp_path / "r.json"
+    assert cli.main(argv + ["--output", str(out), "--progress", "false"]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_wrong_kind_checkpoint_fails_before_any_work(checkpoints, monkeypatch):
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    specs = parse_controllers(["clf", "att-clf-image"], [f"att-clf-image={checkpoints['att_clf_state']}"])
+    with pytest.raises(EvaluationError, match="holds a 'att_clf_state' policy, expected 'att_clf_image'"):
+        evaluate_controllers(specs, TINY, workers=1, progress=False)
+    with pytest.raises(EvaluationError, match="record_episodes"):
+        evaluate_controllers(parse_controllers(["clf"]), TINY, workers=1, record_episodes=3)
+    with pytest.raises(EvaluationError, match="unknown controller"):
+        ControllerSpec(name="x", base="x")
+
+
+# ----------------------------------------------------------------------------- learned policies
+
+def test_learned_policies_with_and_without_uncertainty(checkpoints):
+    specs = parse_controllers(["att-clf-state", "att-clf-image", "att-clf-image+up4"],
+                              [f"att-clf-state={checkpoints['att_clf_state']}",
+                               f"att-clf-image={checkpoints['att_clf_image']}"])
+    assert specs[2].uncertainty_samples == 4 and specs[2].checkpoint == specs[1].checkpoint
+    r = evaluate_controllers(specs, SuiteConfig(episodes=1, steps=6), workers=1, progress=False, record_episodes=1)
+    c = r["controllers"]
+    assert [c[n]["observation"] for n in c] == ["state", "image", "image"]
+    for name in c:
+        traj = c[name]["trajectories"][0]
+        assert len(traj["k1"]) == 6 and all(k > 0 for k in traj["k1"])
+        assert np.isfinite(c[name]["mean_deviation_m"])
+    assert c["att-clf-image"]["trajectories"][0]["d_hat"] is not None
+    assert c["att-clf-state"]["trajectories"][0]["d_hat"] is None
