@@ -10,6 +10,7 @@ import torch
 
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy, policy_inputs
 from attclf.policies.attention import attention_profile, plot_attention_profile
+from attclf.policies.curves import plot_training_curves
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_controller, load_net, save_checkpoint
 from attclf.policies.losses import imitation_loss
 from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
@@ -181,3 +182,5 @@ def test_cli_presets_and_flags(tmp_path):
             "--synthetic.episodes", "4", "--synthetic.episode-len", "12"]
     assert main(argv) == 0
     assert (out / "best.pt").exists() and (out / "attention_profile.png").exists() and (out / "history.csv").exists()
+    plot_training_curves({"att_clf_state": out}, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 1000

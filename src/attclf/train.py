@@ -62,7 +62,8 @@ class TrainConfig:
         log_every: optimizer steps between step-level log records.
         progress: show tqdm progress bars.
         resume: continue from ``<output>/last.pt`` (it must exist and match this config).
-        synthetic: the synthetic dataset, when ``data`` is ``synthetic``.
+        synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
+            and width are taken from seq_len and the backbone).
     """
 
     policy: PolicyConfig = field(default_factory=PolicyConfig)

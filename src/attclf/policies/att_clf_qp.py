@@ -45,43 +45,40 @@ def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
     """
     lead, out_dtype = d.shape, d.dtype
     n = d.numel()
-
-    def flat(t: Tensor | float) -> Tensor | float:
-        return t.reshape(n).to(dtype) if isinstance(t, Tensor) else float(t)
-
-    d_, mu_, v_, delta_, kappa_ = (flat(t) for t in (d, mu, v, delta, kappa))
-    k1_, k2_, c1_ = flat(k1), flat(k2), flat(c1)
+    # Pack every per-frame input into one (n, 10) tensor: one dtype cast and one validity
+    # sync instead of one each per input (at batch 1 the per-op overhead is the cost).
+    cols = [t if isinstance(t, Tensor) else torch.full_like(d, float(t))
+            for t in (d, mu, v, delta, kappa, k1, k2, c1)]
+    packed = torch.cat([torch.stack(cols, dim=-1).reshape(n, 8), u_ref.reshape(n, 2)], dim=-1).to(dtype)
+    d_, mu_, v_, delta_, kappa_, k1_, k2_, c1_ = packed[:, :8].unbind(-1)
     if check:
-        _check(d_, kappa_, k1_, k2_, c1_, params)
+        _check(d_, kappa_, packed[:, 5:8], params)
     x = torch.stack((torch.zeros_like(d_), d_, mu_, v_, delta_), dim=-1)  # s does not enter V
     terms = lane_keeping_clf(x, kappa_, k1_, k2_, c1_, params, check=False)
-    Q, p, G, h = clf_qp_matrices(terms, u_ref.reshape(n, 2).to(dtype), clf.eps, params,
-                                 (clf.H_a, clf.H_omega), clf.slack_weight)
+    Q, p, G, h = clf_qp_matrices(terms, packed[:, 8:], clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
     z = solve_qp(Q, p, G, h)
     return z[:, :2].to(out_dtype).reshape(*lead, 2), z[:, 2].to(out_dtype).reshape(lead)
 
 
-def _check(d: Tensor, kappa: Tensor, k1: Tensor | float, k2: Tensor | float, c1: Tensor | float,
-           params: VehicleParams) -> None:
-    # lane_keeping_clf's own check syncs once per quantity; one fused test keeps the
-    # batch-1 control step fast, and only a failing batch pays for the diagnosis.
+def _check(d: Tensor, kappa: Tensor, attention: Tensor, params: VehicleParams) -> None:
+    """Raise a clear error for the singularity ``1 - d*kappa < margin`` or non-positive
+    attention ``(n, 3) = (k1, k2, c1)``; one host sync when everything is fine."""
     with torch.no_grad():
         denom = 1 - d * kappa
-        bad = denom < params.singularity_margin
-        for a in (k1, k2, c1):
-            bad = bad | ~(torch.as_tensor(a) > 0)
-        if not bool(bad.any()):
+        worst = torch.minimum(denom.min() - params.singularity_margin, attention.min())
+        if bool(worst > 0):  # NaN compares False and is diagnosed below
             return
-        if bool((denom < params.singularity_margin).any()):
-            i = int(denom.argmin())
+        if not bool((denom >= params.singularity_margin).all()):
+            i = int(torch.nan_to_num(denom, nan=-float("inf")).argmin())
             raise ValueError(f"att-CLF QP: 1 - d*kappa = {float(denom[i]):.4g} (d = {float(d[i]):.4g} m, "
                              f"kappa = {float(kappa[i]):.4g} 1/m, frame {i}) is below the singularity margin "
                              f"{params.singularity_margin}")
-        for name, a in (("k1", k1), ("k2", k2), ("c1", c1)):
-            a = torch.as_tensor(a)
+        for k, name in enumerate(("k1", "k2", "c1")):
+            a = attention[:, k]
             if not bool((a > 0).all()):
                 raise ValueError(f"att-CLF QP: attention {name} must be positive and finite (Sec. 4.1), "
                                  f"got min {float(a.min()):.4g}")
+        raise ValueError("att-CLF QP: non-finite state or attention input")
 
 
 def qp_control(heads: HeadOutputs, clf: CLFQPConfig = CLFQPConfig(), params: VehicleParams = VehicleParams(),

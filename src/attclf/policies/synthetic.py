@@ -116,8 +116,10 @@ class SyntheticLaneDataset(Dataset):
         self.control = torch.stack(controls, 1).to(torch.float32)        # (E, L, 2)
         st = self.state.numpy()
         brightness = rng.uniform(0.7, 1.2, size=E).repeat(L)
-        self.image = torch.from_numpy(render(st[..., 1].ravel(), st[..., 2].ravel(), st[..., 5].ravel(),
-                                             cfg.height, cfg.width, brightness)).reshape(E, L, 3, cfg.height, cfg.width)
+        self.image = torch.empty(E, L, 3, cfg.height, cfg.width, dtype=torch.uint8)
+        for e in range(E):  # one episode at a time: render's float buffers are 4x the frames' size
+            self.image[e] = torch.from_numpy(render(st[e, :, 1], st[e, :, 2], st[e, :, 5], cfg.height, cfg.width,
+                                                    brightness[e * L:(e + 1) * L]))
         self.valid = torch.from_numpy(rng.uniform(size=(E, L)) >= cfg.invalid_fraction)
         self.control[~self.valid] = float("nan")
         self.windows = [(e, t) for e in range(E) for t in range(0, L - cfg.seq_len + 1, cfg.window_stride)]
