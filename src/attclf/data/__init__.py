@@ -20,8 +20,8 @@ __all__ = ["D", "DELTA", "EVAL_SEED_START", "FORMAT_VERSION", "KAPPA", "MU", "PR
 
 
 def generate(cfg: GenerateConfig):
-    """Generate or resume the dataset of ``cfg``; returns a :class:`~attclf.data.generate.GenerateSummary`."""
-    from attclf.data.generate import generate as _generate
+    """Generate or resume the dataset of ``cfg``; returns a :class:`~attclf.data.generation.GenerateSummary`."""
+    from attclf.data.generation import generate as _generate
 
     return _generate(cfg)
 

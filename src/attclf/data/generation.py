@@ -198,7 +198,9 @@ def _jsonable(v: Any) -> Any:
 
 def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: int, elapsed_s: float) -> ChunkResult:
     """Write one chunk atomically: ``path.tmp``, flush, fsync, rename to ``path``."""
-    tmp = path.with_name(path.name + TMP_SUFFIX)
+    # A name of its own per process: an orphaned worker of a killed run can never write into
+    # the file the resumed run is writing (both would commit identical content anyway).
+    tmp = path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
     n = int(arrays["state"].shape[0])
     comp = {"compression": cfg.compression}
     if cfg.compression == "gzip":
@@ -236,12 +238,16 @@ _WORKER: dict[str, Any] = {}
 
 
 class _Counter:
-    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``) or a local one."""
+    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``); also where a worker
+    notices that its parent was killed, and stops instead of finishing orphaned work."""
 
     def __init__(self, value: Any = None) -> None:
         self.value = value
+        self.parent = os.getppid()
 
     def add(self, n: int) -> None:
+        if os.getppid() != self.parent:
+            os._exit(1)
         with self.value.get_lock():
             self.value.value += n
 
