@@ -97,7 +97,9 @@ def make_cvxpylayers():
     prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(L @ z) + p @ z), [G @ z <= h])
     layer = CvxpyLayer(prob, parameters=[L, p, G, h], variables=[z])
     # Q = L'L with L = chol(Q)' keeps the problem DPP; the factorisation is part of the cost.
-    return lambda Q, p, G, h: layer(torch.linalg.cholesky(Q).mT, p, G, h)[0]
+    # Its default SCS is both slower and less accurate here (43/200 wrong vs 4/200).
+    args = {"solve_method": "Clarabel"}
+    return lambda Q, p, G, h: layer(torch.linalg.cholesky(Q).mT, p, G, h, solver_args=args)[0]
 
 
 # --------------------------------------------------------------------------- timing
