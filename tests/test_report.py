@@ -38,7 +38,7 @@ def _controller(name: str, dev: float, interventions: float, tv: float, seed0: i
             "interventions_per_episode": interventions, "off_lane_rate": 0.02,
             "inference_ms_median": MS[name], "inference_ms_p95": 1.3 * MS[name],
             "deviation_curve": {"lambda_m": lam.tolist(), "p": p.tolist()},
-            "deviation_auc": float(np.trapz(p, lam)),
+            "deviation_auc": float(np.trapz(p, lam) / 2.0),
             "smoothness": {"mean_abs_du_omega": 0.05 * tv, "mean_abs_du_a": 0.1, "steering_tv": tv},
             "episodes": eps}
 
@@ -99,6 +99,15 @@ def make_fake_run(root: Path) -> Path:
 def run_dir(tmp_path: Path) -> Path:
     """A complete fake run folder."""
     return make_fake_run(tmp_path / "demo")
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A complete fake run folder with its report written once (drawing the figures is the slow
+    part of these tests); tests that use it only read it."""
+    root = make_fake_run(tmp_path_factory.mktemp("written") / "demo")
+    write_report(root)
+    return root
 
 
 def _img_srcs(html_text: str) -> list[str]:
@@ -193,9 +202,8 @@ def test_claims_ratio_that_holds_and_not_measured():
 # ---------------------------------------------------------------------------- report
 
 
-def test_write_report_full(run_dir: Path):
-    out = write_report(run_dir)
-    assert out == run_dir / "report.html"
+def test_write_report_full(written: Path):
+    run_dir, out = written, written / "report.html"
     for name in ("table1.md", "table2.md", "claims.md", "deviation_curve.png", "robustness.png",
                  "training_curves.png"):
         assert (run_dir / name).is_file(), name
@@ -292,10 +300,10 @@ def test_main_prints_table(run_dir: Path, capsys):
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium test needs /usr/bin/chromium "
                     "(Debian: apt-get install chromium)")
-def test_report_renders_in_headless_chromium(run_dir: Path, tmp_path: Path):
+def test_report_renders_in_headless_chromium(written: Path, tmp_path: Path):
     from PIL import Image
 
-    html_path = write_report(run_dir)
+    html_path = written / "report.html"
     shot = tmp_path / "shot.png"
     cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
            "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -303,9 +311,25 @@ def test_report_renders_in_headless_chromium(run_dir: Path, tmp_path: Path):
            "--window-size=1280,2000", html_path.resolve().as_uri()]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=90)
     assert shot.is_file(), f"no screenshot; chromium rc={proc.returncode}\n{proc.stderr[-2000:]}"
-    img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.int16)
+    img = np.asarray(Image.open(shot).convert("RGB"), dtype=np.int32)
     assert img.shape[:2] == (2000, 1280)
     # Not blank: many distinct colours (text, tables, figures) and a fair share of non-white pixels.
-    colours = np.unique(img.reshape(-1, 3), axis=0)
-    assert len(colours) > 50
+    packed = (img[..., 0] << 16) | (img[..., 1] << 8) | img[..., 2]  # 1-D unique is fast, axis=0 is not
+    assert len(np.unique(packed)) > 50
     assert (img.min(axis=2) < 200).mean() > 0.02
+    # Our stylesheet was applied (not an error page): the header rule in the accent colour #2457a6.
+    assert (packed == (0x24 << 16 | 0x57 << 8 | 0xA6)).sum() > 1000
+
+
+def test_labels_and_auc_fallback():
+    from attclf.reporting.figures import deviation_auc
+    from attclf.reporting.paper import label
+
+    assert label("att-clf-image+up") == "att-CLF (image) + UP"
+    assert label("e2e-clf+up10") == "E2E-CLF + UP (10)"
+    assert label("mystery") == "mystery"
+    lam = np.linspace(0, 2, 101)
+    # P = 1 everywhere: normalized area 1; recorded value wins when present
+    assert deviation_auc({"deviation_curve": {"lambda_m": lam.tolist(), "p": [1.0] * 101}}) == pytest.approx(1.0)
+    assert deviation_auc({"deviation_auc": 0.25, "deviation_curve": {"lambda_m": [0, 1], "p": [1, 1]}}) == 0.25
+    assert deviation_auc({"deviation_curve": {"lambda_m": [0, 1], "p": [1]}}) is None

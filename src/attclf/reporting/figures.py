@@ -49,12 +49,15 @@ def _curve(ctrl: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def deviation_auc(ctrl: dict[str, Any]) -> float | None:
-    """``deviation_auc`` as recorded, else the trapezoid area of the recorded curve."""
+    """``deviation_auc`` as recorded, else the area under the recorded curve divided by its
+    lambda range (the definition of docs/evaluation.md: in [0, 1], 1 = always on the centre line)."""
     auc = ctrl.get("deviation_auc")
-    if isinstance(auc, (int, float)) and np.isfinite(auc):
+    if isinstance(auc, (int, float)) and not isinstance(auc, bool) and np.isfinite(auc):
         return float(auc)
     c = _curve(ctrl)
-    return None if c is None else float(_trapezoid(c[1], c[0]))
+    if c is None or c[0][-1] <= c[0][0]:
+        return None
+    return float(_trapezoid(c[1], c[0]) / (c[0][-1] - c[0][0]))
 
 
 def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) -> Path | None:
@@ -76,7 +79,7 @@ def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) ->
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    ax.set_title("Deviation from the lane centre (larger area is better)")
+    ax.set_title("Deviation from the lane centre (AUC: area / range of $\\lambda$; larger is better)", fontsize=10)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

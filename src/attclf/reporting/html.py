@@ -178,7 +178,7 @@ def _suite_rows(results: dict[str, Any] | None) -> dict[str, str]:
         return {}
     suite = results.get("suite") or {}
     rows = {k: str(suite[k]) for k in _SUITE_KEYS if k in suite}
-    rows |= {k: str(v) for k, v in suite.items() if k not in _SUITE_KEYS and k != "versions"}
+    rows |= {k: "—" if v is None else str(v) for k, v in suite.items() if k not in _SUITE_KEYS and k != "versions"}
     seeds = sorted({ep["seed"] for c in (results.get("controllers") or {}).values() if isinstance(c, dict)
                     for ep in (c.get("episodes") or []) if isinstance(ep, dict) and isinstance(ep.get("seed"), int)})
     if seeds:
@@ -187,7 +187,7 @@ def _suite_rows(results: dict[str, Any] | None) -> dict[str, str]:
                                  + ("contiguous)" if contiguous else "not contiguous)"))
     versions = suite.get("versions") or {}
     if isinstance(versions, dict):
-        rows |= {f"version: {k}": str(v) for k, v in versions.items()}
+        rows |= {f"version: {k}": "—" if v is None else str(v) for k, v in versions.items()}
     return rows
 
 

@@ -7,6 +7,7 @@ Ryzen 7 3800X, VISTA, 100 episodes; Table 2 and Sec. 5.4: the real car, 3 trials
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 
@@ -52,7 +53,15 @@ PAPER_GLARE_DEVIATION: dict[str, str] = {"att-clf-image": "1.29", "att-clf-image
 PAPER_HARDWARE = "NVIDIA 2080Ti GPU + AMD Ryzen 7 3800X"
 
 
+_UP = re.compile(r"^(?P<base>.+)\+up(?P<n>\d*)$")
+
+
 def label(name: str) -> str:
-    """The display label of controller ``name`` (the name itself for controllers we do not know)."""
-    m = METHOD_BY_NAME.get(name)
-    return m.label if m else name
+    """The display label of controller ``name``: the paper's name; ``<base>+upN`` (uncertainty
+    propagation with N samples, docs/evaluation.md) becomes ``<base label> + UP (N)``; the name
+    itself for controllers we do not know."""
+    if (m := METHOD_BY_NAME.get(name)) is not None:
+        return m.label
+    if (up := _UP.match(name)) and up["base"] in METHOD_BY_NAME:
+        return f"{METHOD_BY_NAME[up['base']].label} + UP" + (f" ({up['n']})" if up["n"] else "")
+    return name

@@ -171,7 +171,9 @@ def load_run(run_dir: str | Path) -> RunFolder:
     run.frames = _files(root, FRAMES_DIR, (".png", ".jpg", ".jpeg"))
     if not run.frames:
         run.missing.append(f"{FRAMES_DIR}/*.png (no sample frames)")
-    run.drives = _files(root, DRIVES_DIR, (".gif", ".mp4", ".webm"))
+    # attclf drive's default name is drive_<controller>.gif; accept those at the top level too.
+    run.drives = _files(root, DRIVES_DIR, (".gif", ".mp4", ".webm")) + sorted(
+        p.name for p in root.glob("drive*") if p.is_file() and p.suffix.lower() in (".gif", ".mp4", ".webm"))
     if not run.drives:
         run.missing.append(f"{DRIVES_DIR}/*.gif (no drives)")
     if (p := root / NOTES).is_file():

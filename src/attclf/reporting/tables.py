@@ -193,7 +193,7 @@ def table1(results: dict[str, Any] | None) -> Table:
                      fmt_ms(m.paper_inference_ms) if m else MISSING])
     notes = [f"paper: VISTA, 100 episodes of at most 300 steps, on an {PAPER_HARDWARE} "
              "(the paper prints seconds; here milliseconds)",
-             _suite_line(results) + "; inference = per-step time of the controller alone, on this machine's CPU",
+             _suite_line(results) + "; inference = per-step time of the controller alone, on the CPU the suite ran on (no GPU)",
              f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation"]
     return Table("Table 1: mean lane deviation and inference time",
                  ["Method", "Obs.", "Mean dev. [m]", "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]",
@@ -215,8 +215,12 @@ def metrics_table(results: dict[str, Any] | None, title: str, key: str) -> Table
                      fmt(c.get("interventions_per_episode"), 2), fmt_pct(c.get("off_lane_rate")),
                      fmt_ms(c.get("inference_ms_median")), fmt_ms(c.get("inference_ms_p95")),
                      str(len(c.get("episodes") or [])) if c.get("episodes") else MISSING])
-    return Table(title, ["Method", "Mean dev. [m]", "Dev. AUC", "Interv./ep.", "Off-lane", "Infer. median [ms]",
-                         "Infer. p95 [ms]", "Episodes"], rows, [_suite_line(results)], key=key)
+    return Table(title, ["Method", "Mean dev. [m]", "Dev. AUC", "Interv./ep.", "Episodes off lane",
+                         "Infer. median [ms]", "Infer. p95 [ms]", "Episodes"], rows,
+                 [_suite_line(results),
+                  "a step that ends in an intervention counts as |d| = 2 m (half the lane) in the deviation "
+                  "metrics; AUC = area under P(|d| < λ) divided by the λ range (1 = always centred); "
+                  "episodes off lane = share of episodes with at least one intervention"], key=key)
 
 
 # ---------------------------------------------------------------------------- Table 2
@@ -249,7 +253,8 @@ def table2(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> tuple
               ["Method", "Interv./ep. normal", "Interv./ep. glare", "Paper interv. (car)",
                "Mean dev. normal [m]", "Mean dev. glare [m]", "Paper dev. (car) [m]", "Paper dev. (sun) [m]"],
               rows_a,
-              ["ours: mean ± sd over episodes (the mean deviation is over all steps, the sd over episode means)",
+              ["ours: mean ± sd over episodes (the mean deviation is over all steps, the sd over episode means); "
+               "a step that ends in an intervention counts as |d| = 2 m",
                "paper: the real car, 3 trials, mean ± sd over trials; 'sun' = the trials most corrupted by "
                "sunlight (Sec. 5.4), att-CLF without / with UP",
                "normal: " + _suite_line(normal).removeprefix("ours: "),
