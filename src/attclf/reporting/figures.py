@@ -76,7 +76,11 @@ def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) ->
     ax.set_xlabel(r"threshold $\lambda$ [m]")
     ax.set_ylabel(r"$P(|d| < \lambda)$")
     ax.set_ylim(0, 1.02)
-    ax.set_xlim(left=0)
+    # Good controllers saturate within centimetres; cut the flat tail where every curve has
+    # reached 0.995 (never below 0.5 m) so the differences stay visible.
+    lam_max = max(float(lam[-1]) for _, (lam, _) in curves)
+    reach = [float(lam[np.argmax(p >= 0.995)]) if (p >= 0.995).any() else float(lam[-1]) for _, (lam, p) in curves]
+    ax.set_xlim(0, min(lam_max, max(0.5, np.ceil(max(reach) / 0.25) * 0.25)))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     ax.set_title("Deviation from the lane centre (AUC: area / range of $\\lambda$; larger is better)", fontsize=10)

@@ -303,7 +303,9 @@ def _order_claim(ctrls: Controllers, names: tuple[str, ...], paper: str) -> Clai
     vals = [_metric(ctrls, n, "mean_deviation_m") for n in names]
     if any(v is None for v in vals):
         absent = ", ".join(label(n) for n, v in zip(names, vals) if v is None)
-        return ClaimRow(claim, paper, NOT_MEASURED, None, f"no mean deviation for {absent}")
+        have = ", ".join(f"{label(n)} {v:.3f}" for n, v in zip(names, vals) if v is not None)
+        return ClaimRow(claim, paper, NOT_MEASURED, None,
+                        f"no mean deviation for {absent}" + (f" (measured: {have})" if have else ""))
     ours = " < ".join(f"{v:.3f}" for v in vals) if all(a < b for a, b in zip(vals, vals[1:])) \
         else ", ".join(f"{label(n)} {v:.3f}" for n, v in zip(names, vals))
     holds = all(a < b for a, b in zip(vals, vals[1:]))
