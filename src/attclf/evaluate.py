@@ -60,7 +60,7 @@ def evaluate(specs: list[ControllerSpec], suite: SuiteConfig, cfg: EvaluateConfi
     if not cfg.resume and partial.exists():
         partial.unlink()
     results = evaluate_controllers(specs, suite, workers=cfg.workers, progress=cfg.progress,
-                                   record_episodes=min(cfg.record_episodes, suite.episodes), partial_path=partial)
+                                   record_episodes=cfg.record_episodes, partial_path=partial)
     write_results(cfg.output, results)
     partial.unlink(missing_ok=True)
     return results
