@@ -4,10 +4,8 @@ render of the page."""
 
 from __future__ import annotations
 
-import copy
 import json
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
