@@ -352,3 +352,37 @@ def test_numerical_failure_is_reported(monkeypatch):
     with pytest.raises(QPSolverError, match=r"indices \[0\]"):
         solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), torch.ones(1, 2, dtype=F64),
                  torch.ones(1, dtype=F64))
+
+
+# --------------------------------------------------------------------------- NumPy forward
+
+
+@pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (3, 8), (4, 10)])
+def test_numpy_and_torch_forwards_agree(n, m, monkeypatch):
+    """Small CPU batches take the NumPy forward; it must pick the same active set and
+    solution as the torch forward (which the rest of this file checks against Clarabel)."""
+    gen = torch.Generator().manual_seed(100 * n + m)
+    Q, p, G, h = random_problems(gen, 16, n, m)
+    Gd = torch.cat([G[:8], G[:8, :1].expand(8, m, n)], 0)  # duplicate rows: dependent sets
+    hd = (Gd @ torch.randn(16, n, 1, generator=gen, dtype=F64))[..., 0] + 0.1
+    for args in ((Q, p, G, h), (Q, p, Gd, hd)):
+        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 16)
+        a = solve_qp_full(*args)
+        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 0)
+        b = solve_qp_full(*args)
+        assert torch.equal(a.active, b.active)
+        torch.testing.assert_close(a.z, b.z, rtol=0, atol=1e-12)
+        torch.testing.assert_close(a.lam, b.lam, rtol=1e-10, atol=1e-10)
+        assert_kkt(*args, a)
+
+
+def test_numpy_forward_gradients_and_errors(monkeypatch):
+    monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 16)
+    gen = torch.Generator().manual_seed(7)
+    Q, p, G, h = (x.requires_grad_(True) for x in random_problems(gen, 2, 3, 5))
+    assert torch.autograd.gradcheck(solve_qp, (Q, p, G, h))
+    G1 = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
+    with pytest.raises(InfeasibleQPError):
+        solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.tensor([-1.0, -1.0], dtype=F64))
+    with pytest.raises(QPInputError, match="positive definite"):
+        solve_qp(-torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.ones(2, dtype=F64))

@@ -30,7 +30,9 @@ wherever S is locally constant, and a valid one-sided derivative where it is deg
 
 Everything runs in float64 (float32 inputs are converted once and results converted back),
 as tensor ops over the batch in a "batch last" layout that keeps the inner loops contiguous;
-the device follows the inputs. The only host synchronisation is one check that every
+the device follows the inputs. CPU batches of at most ``NUMPY_MAX_BATCH`` run the same
+forward arithmetic in NumPy, whose per-op overhead is several times lower than torch's on
+tiny arrays (a control step is batch 1); the backward is shared. The only host synchronisation is one check that every
 problem was solved; failures are then diagnosed on the host (cold path).
 """
 
@@ -72,6 +74,9 @@ _MAX_CANDIDATES = 20_000
 # Infeasibility is confirmed when no point violates every (normalised) row by less than this.
 _INFEASIBLE_MARGIN = 1e-9
 _MAX_LISTED = 10
+# CPU batches up to this size take the NumPy forward: the same algorithm, but a NumPy op on
+# a few numbers costs ~1 us against ~5-10 us for torch, and a control step is batch 1.
+NUMPY_MAX_BATCH = 16
 
 
 class QPError(ValueError):
@@ -333,34 +338,117 @@ def _relayout(x: Tensor, dtype: torch.dtype) -> Tensor:
     return torch.empty(x.shape, dtype=dtype, device=x.device).copy_(x)
 
 
+def _forward_torch(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") -> tuple[Tensor, ...]:
+    """The solve, batch last: ``Qinv (n, n, B)``, ``V (n, m + 1, B)``, ``Mn (m, m, B)``,
+    ``s (m, B)``, ``z (n, B)``, ``lam (m, B)``, ``best (B,)``. Raises on unsolved problems."""
+    B, m, n = G.shape
+    Qinv, V, W, finite, q_ok = _factor(Q, p, G)
+    ht = h.T.to(torch.float64)  # (m, B); strided, read once
+    finite = finite & ht.sum(0).isfinite()
+
+    # Dual LCP data M = G Q^{-1} G', c = h + G Q^{-1} p, rows scaled to unit
+    # Q^{-1}-norm (zero rows keep scale 1).
+    d = W[:m].diagonal(0, 0, 1).T
+    s = torch.where(d > 0, d, 1.0).rsqrt()
+    Mn = W[:m, :m] * (s[:, None] * s[None])
+    cn = (ht + W[:m, m]) * s
+
+    best, viol_best, C, scale = _enumerate(Mn, cn, tree)
+    solved = finite & q_ok & (viol_best <= _ACCEPT_TOL * scale)
+    if not bool(solved.all()):
+        _diagnose(Q, p, G, h, finite, q_ok, solved)
+
+    active = tree.active.index_select(0, best)  # (B, m)
+    lam_t = C.gather(0, best.expand(m, B)[None])[0] * active.T * s
+    z_t = -(V[:, m] + (V[:, :m] * lam_t[None]).sum(1))
+    return Qinv, V, Mn, s, z_t, lam_t, best
+
+
+_NUMPY_TREES: dict[tuple[int, int], tuple] = {}
+
+
+def _numpy_tree(tree: "_Tree") -> tuple:
+    """The tree's index tables as NumPy arrays (they depend only on m and kmax)."""
+    key = (tree.active.shape[1], tree.subset.shape[1])
+    if key not in _NUMPY_TREES:
+        levels = tuple((lev.gather.cpu().numpy(), lev.rest_shape, lev.row_shape, lev.unit.cpu().numpy(),
+                        lev.sizes) for lev in tree.levels)
+        _NUMPY_TREES[key] = (levels, tree.active.cpu().numpy())
+    return _NUMPY_TREES[key]
+
+
+def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") -> tuple:
+    """:func:`_forward_torch` in NumPy for small CPU batches, step for step the same
+    arithmetic; returns torch tensors plus ``ok`` (False: some problem was not solved)."""
+    B, m, n = G.shape
+    levels, active_np = _numpy_tree(tree)
+    Qn, pn, Gn, hn = (x.detach().numpy().astype(np.float64, copy=False) for x in (Q, p, G, h))
+    Qs = 0.5 * (Qn + Qn.transpose(0, 2, 1))
+    aug = np.concatenate([Qs, np.broadcast_to(np.eye(n), (B, n, n)), Gn.transpose(0, 2, 1), pn[..., None]],
+                         -1).transpose(1, 2, 0).copy()
+    if not np.isfinite(aug.sum()) or not np.isfinite(hn.sum()):
+        return (None,) * 7 + (False,)
+    U = aug[:, 2 * n:].copy()
+    min_pivot = _Q_PIVOT_TOL * np.abs(np.diagonal(aug[:, :n], 0, 0, 1).T)
+    for j in range(n):
+        piv = aug[j, j]
+        if not np.all(piv > min_pivot[j]):
+            return (None,) * 7 + (False,)
+        r = aug[j] / piv
+        aug -= aug[:, j:j + 1] * r
+        aug[j] = r
+    V = aug[:, 2 * n:]
+    W = np.einsum("lib,ljb->ijb", U, V)
+    d = np.diagonal(W[:m, :m], 0, 0, 1).T
+    s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
+    Mn = W[:m, :m] * (s[:, None] * s[None])
+    cn = (hn.T + W[:m, m]) * s
+
+    T = np.concatenate([Mn, cn[:, None]], 1)
+    cols = [cn[None]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for gather, rest_shape, row_shape, unit, sizes in levels:
+            flat = T.reshape(-1, B)[gather]
+            a, b, c = sizes[0], sizes[0] + sizes[1], sizes[0] + sizes[1] + sizes[2]
+            rest = flat[:a].reshape(*rest_shape, B)
+            colj = flat[a:b].reshape(*unit.shape[:2], B)
+            rowj = flat[b:c].reshape(*row_shape, B)
+            piv = flat[c:]
+            piv = np.where(piv > _PIVOT_TOL, piv, np.nan)
+            u = colj + unit
+            if rest.ndim == 3:
+                T = rest - u * (rowj / piv)[:, None]
+                cols.append(T)
+            else:
+                T = rest - u[:, :, None] * (rowj / piv[:, None])[:, None]
+                cols.append(T[:, :, -1])
+        C = np.concatenate(cols)
+        viol = np.nan_to_num(-C.min(1), nan=np.inf)
+    scale = np.abs(cn).max(0) + 1
+    best = np.maximum(viol, _TIE_TOL * scale).argmin(0)
+    idx = np.arange(B)
+    if not np.all(viol[best, idx] <= _ACCEPT_TOL * scale):
+        return (None,) * 7 + (False,)
+    lam = C[best, :, idx].T * active_np[best].T * s
+    z = -(V[:, m] + np.einsum("nmb,mb->nb", V[:, :m], lam))
+    to = torch.from_numpy
+    return to(aug[:, n:2 * n].copy()), to(V.copy()), to(Mn), to(s), to(z), to(lam), to(best), True
+
+
 class _QPFunction(torch.autograd.Function):
     """Batch-first ``(Q, p, G, h) -> (z, lam, active)``; see the module docstring."""
 
     @staticmethod
     def forward(ctx, Q: Tensor, p: Tensor, G: Tensor, h: Tensor):  # type: ignore[override]
         B, m, n = G.shape
-        f64 = torch.float64
         tree = _tree(m, min(m, n), G.device)
-
-        Qinv, V, W, finite, q_ok = _factor(Q, p, G)
-        ht = h.T.to(f64)  # (m, B); strided, read once
-        finite = finite & ht.sum(0).isfinite()
-
-        # Dual LCP data M = G Q^{-1} G', c = h + G Q^{-1} p, rows scaled to unit
-        # Q^{-1}-norm (zero rows keep scale 1).
-        d = W[:m].diagonal(0, 0, 1).T
-        s = torch.where(d > 0, d, 1.0).rsqrt()
-        Mn = W[:m, :m] * (s[:, None] * s[None])
-        cn = (ht + W[:m, m]) * s
-
-        best, viol_best, C, scale = _enumerate(Mn, cn, tree)
-        solved = finite & q_ok & (viol_best <= _ACCEPT_TOL * scale)
-        if not bool(solved.all()):
-            _diagnose(Q, p, G, h, finite, q_ok, solved)
-
+        if G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
+            Qinv, V, Mn, s, z_t, lam_t, best, ok = _forward_numpy(Q, p, G, h, tree)
+            if not ok:  # the torch path decides, and diagnoses what it cannot solve
+                Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
+        else:
+            Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
         active = tree.active.index_select(0, best)  # (B, m)
-        lam_t = C.gather(0, best.expand(m, B)[None])[0] * active.T * s
-        z_t = -(V[:, m] + (V[:, :m] * lam_t[None]).sum(1))
 
         ctx.save_for_backward(Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
         ctx.tree = tree
