@@ -173,3 +173,13 @@ def test_learned_policies_with_and_without_uncertainty(checkpoints):
         assert np.isfinite(c[name]["mean_deviation_m"])
     assert c["att-clf-image"]["trajectories"][0]["d_hat"] is not None
     assert c["att-clf-state"]["trajectories"][0]["d_hat"] is None
+
+
+def test_suite_seeds_are_disjoint_from_training_seeds():
+    from attclf.evaluation import HELDOUT_SEED
+    from attclf.evaluation.runner import episode_options
+
+    assert SuiteConfig().seeds[0] == HELDOUT_SEED and not SuiteConfig().overlaps_training
+    assert episode_options(HELDOUT_SEED + 3) == {"road_seed": HELDOUT_SEED + 3, "scene_seed": HELDOUT_SEED + 3}
+    data_config = pytest.importorskip("attclf.data.config")
+    assert data_config.EVAL_SEED_START == HELDOUT_SEED

@@ -40,9 +40,17 @@ def make_env(suite: SuiteConfig, render: bool):
     return LaneKeepingEnv(suite.env_config(render=render))
 
 
+def episode_options(seed: int) -> dict:
+    """Reset options of episode ``seed``: road and scene seeds are the episode seed itself, as in
+    data generation (``attclf.data``), so a suite starting at ``HELDOUT_SEED`` never meets a
+    training road or scene (``env.reset(seed=...)`` alone would draw them from a 31-bit stream)."""
+    return {"road_seed": int(seed), "scene_seed": int(seed)}
+
+
 def run_episode(controller, env, seed: int, record: bool = False, on_step: StepHook | None = None,
                 warmup: bool = False) -> dict:
-    """One closed-loop episode of ``env.config.max_steps`` steps from ``env.reset(seed=seed)``.
+    """One closed-loop episode of ``env.config.max_steps`` steps from ``env.reset(seed=seed)``
+    with road and scene seeds ``seed`` (:func:`episode_options`).
 
     Args:
         controller: any :class:`attclf.control.Controller`; ``reset()`` is called here (and
@@ -65,7 +73,7 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
 
     cfg = env.config
     measured = any(cfg.sensor_noise)  # with sensor noise, controllers see the noisy v, delta
-    obs, info = env.reset(seed=int(seed))
+    obs, info = env.reset(seed=int(seed), options=episode_options(seed))
     if warmup:
         controller.reset()
         controller.act(to_observation(obs, info, measured))

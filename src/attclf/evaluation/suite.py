@@ -1,10 +1,11 @@
 """The held-out evaluation suite: which episodes, how long, in which scenario.
 
-Episode ``i`` of a suite is ``LaneKeepingEnv.reset(seed=suite.seed + i)``: that one seed fixes
-the road, the scene and the initial pose ``(s0, d0, mu0, v0)``, so every controller drives
-exactly the same episodes whether or not the camera is rendered. Training data uses episode
-seeds from 0 upward; the default suite starts at ``HELDOUT_SEED = 1_000_000`` so the two never
-share a seed.
+Episode ``i`` of a suite has seed ``e = suite.seed + i``: ``LaneKeepingEnv.reset(seed=e)`` with
+road seed and scene seed ``e`` (the convention of data generation, ``attclf.data``), so that one
+seed fixes the road ``Road.random(e)``, the scene and the initial pose ``(s0, d0, mu0, v0)``, and
+every controller drives exactly the same episodes whether or not the camera is rendered.
+Training data uses seeds in ``[0, 1_000_000)``; the default suite starts at
+``HELDOUT_SEED = 1_000_000``, so no suite road or scene is a training one.
 """
 
 from __future__ import annotations
