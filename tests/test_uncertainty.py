@@ -11,7 +11,7 @@ import scipy.stats
 import torch
 
 from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import clf_qp_matrices
+from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
 from attclf.dynamics import CurvilinearSingularityError
 from attclf.qp import solve_qp
 from attclf.smoothness import control_smoothness
@@ -44,7 +44,9 @@ def run(cfg: UncertaintyConfig, seed: int = 0, **kw):
 def plain_qp(mean: torch.Tensor) -> torch.Tensor:
     x = torch.tensor([[0.0, float(mean[0]), float(mean[1]), ARGS["v"], ARGS["delta"]]], dtype=F64)
     terms = lane_keeping_clf(x, mean[2:3], ARGS["k1"], ARGS["k2"], ARGS["c1"])
-    return solve_qp(*clf_qp_matrices(terms, ARGS["u_ref"].unsqueeze(0), 1.0))[0, :2]
+    c = CLFQPConfig()  # propagate's defaults: the CLF baseline's constants
+    return solve_qp(*clf_qp_matrices(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
+                                     slack_weight=c.slack_weight))[0, :2]
 
 
 # --------------------------------------------------------------------------- KDE vs scipy
