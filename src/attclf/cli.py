@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("attclf.evaluate:main", "closed-loop evaluation of controllers over a fixed suite"),
     "reproduce": ("attclf.reproduce:main", "data, training, evaluation and report in one run"),
     "drive": ("attclf.drive:main", "one closed-loop drive saved as a video"),
+    "report": ("attclf.report:main", "tables, figures and report.html for a run folder"),
 }
 
 
