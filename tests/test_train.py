@@ -55,7 +55,7 @@ def test_state_policy_learns_the_expert(tmp_path, data):
     """att-CLF (state) on the synthetic expert: validation control loss drops well below the
     untrained network's."""
     train, val = data
-    c = cfg(tmp_path, "att_clf_state", epochs=3, batch_size=2, max_batches=0, val_max_batches=0, lr=3e-3)
+    c = cfg(tmp_path, "att_clf_state", epochs=4, batch_size=2, max_batches=0, val_max_batches=0, lr=3e-3)
     res = fit(c, train, val)
     first, last = res.history[0]["val_control"], res.history[-1]["val_control"]
     torch.manual_seed(c.seed)
@@ -168,10 +168,12 @@ def test_attention_profile(tmp_path, data):
 
 def test_cli_presets_and_flags(tmp_path):
     paper = parse_config(["--preset", "paper"])
-    assert (paper.policy.backbone.height, paper.policy.backbone.width) == (200, 320)
+    assert (paper.data, paper.seq_len, paper.batch_size, paper.epochs) == ("data/paper", 16, 32, 30)
     demo = parse_config(["--lr", "0.01", "--policy.kind", "v_e2e", "--policy.heads.hidden", "16", "16"])
     assert demo.lr == 0.01 and demo.policy.kind == "v_e2e" and demo.policy.heads.hidden == (16, 16)
     assert demo.epochs == parse_config([]).epochs
+    big = parse_config(["--policy.backbone.height", "200", "--policy.backbone.width", "320"])
+    assert (big.policy.backbone.height, big.policy.backbone.width) == (200, 320)
     with pytest.raises(SystemExit):
         parse_config(["--policy.kind", "nope"])
     with pytest.raises(ValueError, match="batch_size"):
@@ -184,3 +186,20 @@ def test_cli_presets_and_flags(tmp_path):
     assert (out / "best.pt").exists() and (out / "attention_profile.png").exists() and (out / "history.csv").exists()
     plot_training_curves({"att_clf_state": out}, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 1000
+
+
+def test_data_flag_opens_the_sequence_dataset(monkeypatch):
+    """``--data PATH`` reads attclf.data.SequenceDataset's train and val splits."""
+    import attclf.data
+
+    calls = []
+
+    class Fake:
+        def __init__(self, path, split, seq_len):
+            calls.append((path, split, seq_len))
+
+    monkeypatch.setattr(attclf.data, "SequenceDataset", Fake)
+    from attclf.train import open_datasets
+
+    open_datasets(TrainConfig(data="some/folder", seq_len=5))
+    assert calls == [("some/folder", "train", 5), ("some/folder", "val", 5)]

@@ -31,7 +31,6 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from attclf.config import add_dataclass_args, dataclass_from_args
-from attclf.policies.backbone import BackboneConfig
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from attclf.policies.losses import LossConfig, imitation_loss
 from attclf.policies.policies import PolicyConfig, PolicyNet, build_policy, policy_inputs
@@ -45,8 +44,8 @@ class TrainConfig:
     Attributes:
         policy: the network and its QP.
         loss: weights of the loss terms.
-        data: dataset folder written by ``attclf generate``, or ``synthetic`` for the built-in
-            synthetic dataset (tests, benchmarks).
+        data: dataset folder written by ``attclf generate`` (its demo preset writes
+            ``data/demo``), or ``synthetic`` for the built-in synthetic dataset (tests, benchmarks).
         output: run folder (checkpoints, logs).
         seq_len: frames per training window (truncated BPTT length).
         epochs: passes over the training set.
@@ -68,7 +67,7 @@ class TrainConfig:
 
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    data: str = "synthetic"
+    data: str = "data/demo"
     output: str = "runs/train"
     seq_len: int = 8
     epochs: int = 4
@@ -104,15 +103,15 @@ class TrainConfig:
 
 def demo_preset() -> TrainConfig:
     """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU."""
-    return TrainConfig(output="runs/train-demo", seq_len=8, epochs=4, batch_size=8,
+    return TrainConfig(data="data/demo", output="runs/train-demo", seq_len=8, epochs=4, batch_size=8,
                        synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
 
 
 def paper_preset() -> TrainConfig:
-    """The paper's scale: 200 x 320 frames (VISTA's size after resizing), longer windows,
-    bigger batches, many epochs over a ~200k-frame dataset. Hours on a CPU, meant for a GPU."""
-    policy = PolicyConfig(backbone=BackboneConfig(height=200, width=320))
-    return TrainConfig(policy=policy, output="runs/train-paper", seq_len=16, epochs=30, batch_size=32,
+    """The paper's scale: the ~200k-frame dataset of ``attclf generate --preset paper``
+    (64 x 160 frames; for 200 x 320 data set ``--policy.backbone.height/width``), longer
+    windows, bigger batches, many epochs. Hours on a CPU."""
+    return TrainConfig(data="data/paper", output="runs/train-paper", seq_len=16, epochs=30, batch_size=32,
                        num_workers=4, log_every=50)
 
 
