@@ -16,7 +16,7 @@ from attclf.policies.checkpoint import save_checkpoint
 def test_drive_writes_a_readable_gif(tmp_path):
     import imageio.v3 as iio
 
-    path = drive("clf", seed=1_000_003, steps=6, path=tmp_path / "clf.gif", scale=2)
+    path = drive("clf", seed=1_000_003, steps=6, path=tmp_path / "clf.gif", scale=2, frame_stride=1)
     frames = iio.imread(path)
     assert frames.shape[0] == 6 and frames.shape[2] == 2 * 160 and frames.shape[1] > 2 * 64
     assert frames.std() > 5  # a picture, not a blank

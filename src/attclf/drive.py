@@ -42,7 +42,8 @@ class DriveConfig:
         steps: control steps.
         output: video path (.gif; .mp4 needs imageio-ffmpeg).
         scale: integer upscaling of the camera image (2-3 keeps files small).
-        frame_stride: keep every k-th frame (the video still plays in real time).
+        frame_stride: keep every k-th frame (the video still plays in real time; 300 steps at
+            scale 2, stride 2 are about 3.6 MB, at scale 3, stride 1 about 12 MB).
         uncertainty: samples N of uncertainty propagation for a bare "+up" suffix.
     """
 
@@ -50,8 +51,8 @@ class DriveConfig:
     scenario: Scenario = "normal"
     steps: int = 300
     output: str = "drive.gif"
-    scale: int = 3
-    frame_stride: int = 1
+    scale: int = 2
+    frame_stride: int = 2
     uncertainty: int = DEFAULT_UP_SAMPLES
 
     def __post_init__(self) -> None:
@@ -104,7 +105,7 @@ def render_frame(image: np.ndarray, scale: int, state: np.ndarray, u: np.ndarray
         draw.rectangle((0, 0, W - 1, H - 1), outline=_RED, width=max(2, scale))
     _, d, mu, v, _ = (float(x) for x in state)
     draw.rectangle((0, 0, W - 1, 13), fill=_BG)  # keeps the title readable over a bright sky
-    draw.text((4, 1), f"{title} | t = {t:.1f} s | v = {v:.1f} m/s | interventions: {interventions}", fill=_WHITE)
+    draw.text((4, 1), f"{title} | {t:.1f} s | {v:.1f} m/s | interventions {interventions}", fill=_WHITE)
     col_w = W // 2
     bw = max(40, col_w - 100)
     y0 = H + 4
@@ -124,7 +125,7 @@ def render_frame(image: np.ndarray, scale: int, state: np.ndarray, u: np.ndarray
 
 
 def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = "normal", steps: int = 300,
-          path: str | Path = "drive.gif", scale: int = 3, frame_stride: int = 1) -> Path:
+          path: str | Path = "drive.gif", scale: int = 2, frame_stride: int = 2) -> Path:
     """Drive ``spec`` for ``steps`` steps in the episode ``seed`` of ``scenario``; save a video.
 
     The episode is the suite's (intervention mode, same seeding), so seed ``1000000 + i`` is
@@ -164,7 +165,7 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
         k, image, info, u, att, est = counter["last"]
         if k % frame_stride == 0:
             frames.append(render_frame(image, cfg.scale, info["x"], u, info["t"], counter["interventions"]
-                                       + int(intervened), intervened, att, est, title=f"{spec.name} | seed {seed}"))
+                                       + int(intervened), intervened, att, est, title=spec.name))
 
     try:
         env = make_env(suite, render=True)
