@@ -183,3 +183,13 @@ def test_suite_seeds_are_disjoint_from_training_seeds():
     assert episode_options(HELDOUT_SEED + 3) == {"road_seed": HELDOUT_SEED + 3, "scene_seed": HELDOUT_SEED + 3}
     data_config = pytest.importorskip("attclf.data.config")
     assert data_config.EVAL_SEED_START == HELDOUT_SEED
+
+
+def test_process_pool_gives_the_same_metrics_as_one_process():
+    suite = SuiteConfig(episodes=2, steps=8)
+    one = evaluate_controllers(parse_controllers(["clf"]), suite, workers=1, progress=False)
+    two = evaluate_controllers(parse_controllers(["clf"]), suite, workers=2, progress=False)
+    for r in (one, two):
+        for k in TIMING:
+            r["controllers"]["clf"].pop(k)
+    assert one["controllers"] == two["controllers"]
