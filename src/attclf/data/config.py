@@ -147,8 +147,10 @@ def demo_preset() -> GenerateConfig:
 
 
 def paper_preset() -> GenerateConfig:
-    """About 200k frames, the paper's scale: 700 episodes x 300 steps (30 s each)."""
-    return GenerateConfig(preset="paper", output="data/paper", episodes=700, steps=300, episodes_per_chunk=5)
+    """About 200k frames, the paper's scale: 700 episodes x 300 steps (30 s each), 200 x 320
+    images (VISTA's size after resizing, what ``attclf train --preset paper`` expects)."""
+    return GenerateConfig(preset="paper", output="data/paper", episodes=700, steps=300, episodes_per_chunk=5,
+                          height=200, width=320, image_chunk=16)
 
 
 def tiny_preset() -> GenerateConfig:

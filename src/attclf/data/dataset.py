@@ -15,6 +15,12 @@ from attclf.data.schema import (CHUNK_GLOB, SPLITS, DatasetError, chunk_name, ep
                                 read_manifest, split_of)
 
 
+# At most _MAX_OPEN chunk files open per process, each with a _CHUNK_CACHE-byte HDF5 chunk cache
+# (a few image chunks): bounded memory however many files a paper-size dataset has.
+_MAX_OPEN = 16
+_CHUNK_CACHE = 8 << 20
+
+
 def _resolve(path_or_paths: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[list[Path], tuple[float, ...]]:
     """Chunk files and split shares of one dataset folder, one chunk file, or a list of them."""
     items = [path_or_paths] if isinstance(path_or_paths, (str, os.PathLike)) else list(path_or_paths)
@@ -120,9 +126,13 @@ class SequenceDataset(Dataset):
         # h5py handles must not cross a fork (DataLoader workers): reopen in each process.
         if os.getpid() != self._pid:
             self._handles, self._pid = {}, os.getpid()
-        f = self._handles.get(fi)
+        f = self._handles.pop(fi, None)
         if f is None:
-            f = self._handles[fi] = open_chunk(self.files[fi])
+            f = open_chunk(self.files[fi], rdcc_nbytes=_CHUNK_CACHE)
+            if len(self._handles) >= _MAX_OPEN:
+                oldest = next(iter(self._handles))
+                self._handles.pop(oldest).close()
+        self._handles[fi] = f  # re-inserted last: dict order is the LRU order
         return f
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:

@@ -99,7 +99,7 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-def open_chunk(path: Path, rdcc_nbytes: int = 1 << 26) -> h5py.File:
+def open_chunk(path: Path, rdcc_nbytes: int = 8 << 20) -> h5py.File:
     """Open a chunk file read-only and check it is complete and of this format.
 
     ``rdcc_nbytes``: HDF5's chunk cache per dataset [bytes]; the default holds several image
