@@ -2,7 +2,7 @@
 
 The unit of work is a *chunk*: ``episodes_per_chunk`` consecutive episodes driven side by side
 in one :class:`~attclf.sim.core.LaneKeepingCore` (so one renderer call draws all their frames)
-and written together as ``chunk-NNNNNN.h5``. A chunk is written to ``*.h5.tmp``, flushed,
+and written together as ``chunk-NNNNNN.h5``. A chunk is written to ``*.h5.<pid>.tmp``, flushed,
 fsynced and then renamed into place, so a chunk file either exists complete or not at all; a
 restart skips chunks whose file exists and discards ``*.tmp`` leftovers. A chunk's content is
 a function of the config and the chunk index alone (not of the worker or of what ran before),
