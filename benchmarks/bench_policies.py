@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_policies.py [--steps 300] [--train-steps 5] [--threads-train 2]
 
 Inference: ``LearnedPolicy.act(obs)`` (the Controller call evaluation makes: numpy in,
-float32 network under ``torch.inference_mode``, QP, numpy out) on 64 x 160 frames, median and
+float32 network under ``torch.inference_mode``, QP, numpy out) on 64 x 160 frames, minimum, median and
 90th percentile over ``--steps`` calls after a warm-up, for the QP in float64 and float32.
 Targets (issue 5): att-CLF (image) <= 2.5 ms, V-E2E <= 2 ms, att-CLF (state) <= 0.5 ms.
 
@@ -31,7 +31,7 @@ from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset
 TARGET_MS = {"v_e2e": 2.0, "e2e_clf": None, "att_clf_image": 2.5, "att_clf_state": 0.5}
 
 
-def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDataset) -> tuple[float, float]:
+def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDataset) -> tuple[float, float, float]:
     torch.manual_seed(0)
     pol = LearnedPolicy(build_policy(PolicyConfig(kind=kind, qp_dtype=qp_dtype)))
     frames = data.image[0].permute(0, 2, 3, 1).numpy()          # (L, H, W, 3)
@@ -46,7 +46,7 @@ def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDat
         t0 = time.perf_counter()
         pol.act(obs[t % len(obs)])
         times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(times)), float(np.percentile(times, 90))
+    return float(np.min(times)), float(np.median(times)), float(np.percentile(times, 90))
 
 
 def bench_training(kind: str, steps: int, data: SyntheticLaneDataset, batch: int = 8) -> float:
@@ -88,12 +88,12 @@ def main() -> None:
 
     print(f"\npolicy speed, 64x160 frames, inference at batch 1 on 1 thread, training on {args.threads_train} "
           f"threads (batch 8 x 8 frames); load average {os.getloadavg()[0]:.2f}")
-    print(f"{'policy':<15} {'infer ms (QP f64) med/p90':>26} {'infer ms (QP f32) med/p90':>26} {'target':>7} "
+    print(f"{'policy':<15} {'ms/step, QP f64 min/med/p90':>28} {'ms/step, QP f32 min/med/p90':>28} {'target':>7} "
           f"{'train frames/s':>15}")
     for kind, f64, f32, thr in rows:
         target = TARGET_MS[kind]
-        print(f"{kind:<15} {f64[0]:>15.2f} / {f64[1]:<8.2f} {f32[0]:>15.2f} / {f32[1]:<8.2f} "
-              f"{(f'{target:.1f}' if target else '-'):>7} {thr:>15.0f}")
+        cell = lambda t: f"{t[0]:.2f} / {t[1]:.2f} / {t[2]:.2f}"  # noqa: E731
+        print(f"{kind:<15} {cell(f64):>28} {cell(f32):>28} {(f'{target:.1f}' if target else '-'):>7} {thr:>15.0f}")
 
 
 if __name__ == "__main__":
