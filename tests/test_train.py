@@ -169,6 +169,7 @@ def test_attention_profile(tmp_path, data):
 def test_cli_presets_and_flags(tmp_path):
     paper = parse_config(["--preset", "paper"])
     assert (paper.data, paper.seq_len, paper.batch_size, paper.epochs) == ("data/paper", 16, 32, 30)
+    assert (paper.policy.backbone.height, paper.policy.backbone.width) == (200, 320)  # attclf generate --preset paper
     demo = parse_config(["--lr", "0.01", "--policy.kind", "v_e2e", "--policy.heads.hidden", "16", "16"])
     assert demo.lr == 0.01 and demo.policy.kind == "v_e2e" and demo.policy.heads.hidden == (16, 16)
     assert demo.epochs == parse_config([]).epochs

@@ -31,6 +31,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.policies.backbone import BackboneConfig
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from attclf.policies.losses import LossConfig, imitation_loss
 from attclf.policies.policies import PolicyConfig, PolicyNet, build_policy, policy_inputs
@@ -108,11 +109,12 @@ def demo_preset() -> TrainConfig:
 
 
 def paper_preset() -> TrainConfig:
-    """The paper's scale: the ~200k-frame dataset of ``attclf generate --preset paper``
-    (64 x 160 frames; for 200 x 320 data set ``--policy.backbone.height/width``), longer
-    windows, bigger batches, many epochs. Hours on a CPU."""
-    return TrainConfig(data="data/paper", output="runs/train-paper", seq_len=16, epochs=30, batch_size=32,
-                       num_workers=4, log_every=50)
+    """The paper's scale: the ~200k-frame dataset of ``attclf generate --preset paper`` at
+    200 x 320 (VISTA's frame size after resizing), longer windows, bigger batches, many
+    epochs. Hours on a CPU."""
+    policy = PolicyConfig(backbone=BackboneConfig(height=200, width=320))
+    return TrainConfig(policy=policy, data="data/paper", output="runs/train-paper", seq_len=16, epochs=30,
+                       batch_size=32, num_workers=4, log_every=50)
 
 
 PRESETS = {"demo": demo_preset, "paper": paper_preset}
