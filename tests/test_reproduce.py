@@ -1,0 +1,39 @@
+"""``attclf reproduce --preset tiny``: every stage end to end, then a resumed run."""
+
+import json
+
+import pytest
+
+from attclf.reproduce import NORMAL_METHODS, ReproduceConfig, Stages, main
+
+
+def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--preset", "tiny", "--output", str(out), "--workers", "0", "--drive-steps", "6",
+            "--uncertainty-samples", "8"]
+    assert main(args) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["controllers"]) == set(NORMAL_METHODS)
+    glare = json.loads((out / "results_sun-glare.json").read_text())
+    assert glare["suite"]["scenario"] == "sun-glare"
+    for name in ("report.html", "table1.md", "attention_profile.png", "uncertainty_density.png",
+                 "deviation_curve.png", "drives/att-clf-image.gif", "frames/sun-glare.png"):
+        assert (out / name).exists(), name
+    html = (out / "report.html").read_text()
+    assert "Table 1" in html
+    capsys.readouterr()
+
+    # A second run finds every stage done and redoes none of them.
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("done earlier, skipped") == 9
+
+
+def test_a_run_folder_refuses_another_config(tmp_path):
+    Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "demo"}, "done": {}}))
+    with pytest.raises(ValueError, match="another config"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    (tmp_path / "stages.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupted"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
