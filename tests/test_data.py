@@ -205,3 +205,13 @@ def test_train_opens_generated_data(reference: Path) -> None:
     train_set, val_set = open_datasets(TrainConfig(data=str(reference), seq_len=4))
     assert isinstance(train_set, SequenceDataset) and train_set.split == "train" and val_set.split == "val"
     assert len(train_set) > 0
+
+
+def test_items_without_images_are_the_same_items_minus_the_frames(reference: Path) -> None:
+    full = SequenceDataset(reference, split="all", seq_len=4)
+    bare = SequenceDataset(reference, split="all", seq_len=4, images=False)
+    assert len(full) == len(bare)
+    a, b = full[1], bare[1]
+    assert "image" not in b and set(a) - set(b) == {"image"}
+    for key in b:
+        assert torch.equal(a[key].nan_to_num(), b[key].nan_to_num())

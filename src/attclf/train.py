@@ -141,8 +141,9 @@ def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
     except ImportError as exc:
         raise RuntimeError(f"--data {cfg.data!r} needs attclf.data.SequenceDataset, which this checkout "
                            f"lacks ({exc}); use --data synthetic") from exc
-    return (SequenceDataset(cfg.data, split="train", seq_len=cfg.seq_len),
-            SequenceDataset(cfg.data, split="val", seq_len=cfg.seq_len))
+    images = cfg.policy.uses_image
+    return (SequenceDataset(cfg.data, split="train", seq_len=cfg.seq_len, images=images),
+            SequenceDataset(cfg.data, split="val", seq_len=cfg.seq_len, images=images))
 
 
 def _check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:

@@ -80,7 +80,8 @@ class GenerateConfig:
         split: expected shares of the train, val and test splits (by episode seed hash).
         compression: HDF5 filter of the image dataset (``gzip`` or ``lzf``).
         compression_level: gzip level (1-9; ignored by lzf).
-        image_chunk: frames per HDF5 chunk of the image dataset.
+        image_chunk: frames per HDF5 chunk of the image dataset (about one training window, so
+            a shuffled window decompresses little it does not use).
         progress: show a tqdm progress bar.
         disturbance: injected action disturbances.
         nmpc: the expert (its ``dt`` is the control period of the simulation).
@@ -103,7 +104,7 @@ class GenerateConfig:
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)
     compression: Literal["gzip", "lzf"] = "gzip"
     compression_level: int = 1
-    image_chunk: int = 64
+    image_chunk: int = 16
     progress: bool = True
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     nmpc: NMPCConfig = field(default_factory=NMPCConfig)

@@ -67,6 +67,8 @@ class SequenceDataset(Dataset):
             ``seq_len`` give no window.
         split_shares: override the train/val/test shares (default: the folder's manifest, or
             (0.8, 0.1, 0.1) for bare chunk files).
+        images: read the camera frames; ``False`` leaves out the ``image`` key (a state policy
+            trains several times faster without decompressing frames it never sees).
 
     Items: ``image (T, 3, H, W)`` uint8, ``state (T, 6)`` float32 ``(s, d, mu, v, delta, kappa)``,
     ``control (T, 2)`` float32 (NaN where ``valid`` is false, so an unmasked loss shows it),
@@ -75,7 +77,7 @@ class SequenceDataset(Dataset):
 
     def __init__(self, path_or_paths: str | os.PathLike | Sequence[str | os.PathLike], split: str = "train",
                  seq_len: int = 8, stride: int | None = None,
-                 split_shares: tuple[float, float, float] | None = None) -> None:
+                 split_shares: tuple[float, float, float] | None = None, images: bool = True) -> None:
         if split not in (*SPLITS, "all"):
             raise ValueError(f"split must be one of {SPLITS + ('all',)}, got {split!r}")
         if not (isinstance(seq_len, int) and seq_len >= 1):
@@ -85,7 +87,7 @@ class SequenceDataset(Dataset):
             raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
         self.files, shares = _resolve(path_or_paths)
         self.split_shares = tuple(split_shares) if split_shares is not None else shares
-        self.split, self.seq_len, self.stride = split, seq_len, stride
+        self.split, self.seq_len, self.stride, self.images = split, seq_len, stride, images
         # (file index, first row, episode id) per window; episodes_by_split for inspection.
         windows: list[tuple[int, int, int]] = []
         self.episodes: dict[int, str] = {}
@@ -142,7 +144,7 @@ class SequenceDataset(Dataset):
         f = self._file(fi)
         sl = slice(row, row + self.seq_len)
         try:
-            image = f["image"][sl]
+            image = f["image"][sl] if self.images else None
             state = f["state"][sl]
             control = f["control"][sl]
             valid = f["valid"][sl]
@@ -154,9 +156,12 @@ class SequenceDataset(Dataset):
         if not np.all(episode == eid):
             raise DatasetError(f"{self.files[fi]}: rows {row}..{row + self.seq_len - 1} are not all episode {eid}")
         control = np.where(valid[:, None], control, np.float32(np.nan)).astype(np.float32)
-        return {"image": torch.from_numpy(np.ascontiguousarray(image)), "state": torch.from_numpy(state),
-                "control": torch.from_numpy(control), "valid": torch.from_numpy(valid.astype(bool)),
-                "episode": torch.tensor(eid, dtype=torch.int64), "step": torch.from_numpy(step.astype(np.int64))}
+        item = {"state": torch.from_numpy(state), "control": torch.from_numpy(control),
+                "valid": torch.from_numpy(valid.astype(bool)), "episode": torch.tensor(eid, dtype=torch.int64),
+                "step": torch.from_numpy(step.astype(np.int64))}
+        if image is not None:
+            item["image"] = torch.from_numpy(np.ascontiguousarray(image))
+        return item
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
