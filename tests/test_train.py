@@ -196,11 +196,15 @@ def test_data_flag_opens_the_sequence_dataset(monkeypatch):
     calls = []
 
     class Fake:
-        def __init__(self, path, split, seq_len):
-            calls.append((path, split, seq_len))
+        def __init__(self, path, split, seq_len, images):
+            calls.append((path, split, seq_len, images))
 
     monkeypatch.setattr(attclf.data, "SequenceDataset", Fake)
     from attclf.train import open_datasets
 
     open_datasets(TrainConfig(data="some/folder", seq_len=5))
-    assert calls == [("some/folder", "train", 5), ("some/folder", "val", 5)]
+    assert calls == [("some/folder", "train", 5, True), ("some/folder", "val", 5, True)]
+    calls.clear()
+    # The state policy never sees frames, so they are not decompressed for it.
+    open_datasets(TrainConfig(data="some/folder", seq_len=5, policy=PolicyConfig(kind="att_clf_state")))
+    assert calls == [("some/folder", "train", 5, False), ("some/folder", "val", 5, False)]

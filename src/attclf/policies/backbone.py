@@ -34,6 +34,9 @@ class BackboneConfig:
         strides: stride of each convolution; empty means "choose from the input size".
         min_feature: smallest short side of a feature map that auto strides still halve [px].
         groups: group-norm groups (must divide every channel count).
+        pool: rows and columns of the average pooling after the last convolution. A global
+            average (1, 1) throws away *where* the lane lines are, which is what the lateral
+            offset is (the networks then learn nothing about d); a coarse grid keeps it.
         lstm_hidden: LSTM hidden units.
     """
 
@@ -44,6 +47,7 @@ class BackboneConfig:
     strides: tuple[int, ...] = ()
     min_feature: int = 4
     groups: int = 4
+    pool: tuple[int, int] = (2, 5)
     lstm_hidden: int = 64
 
     def __post_init__(self) -> None:
@@ -61,6 +65,8 @@ class BackboneConfig:
             raise ValueError(f"BackboneConfig.min_feature must be >= 1, got {self.min_feature}")
         if self.groups < 1 or any(c % self.groups for c in self.channels):
             raise ValueError(f"BackboneConfig.groups={self.groups} must divide every channel count {self.channels}")
+        if len(self.pool) != 2 or min(self.pool) < 1:
+            raise ValueError(f"BackboneConfig.pool must be two positive sizes, got {self.pool}")
         if self.lstm_hidden < 1:
             raise ValueError(f"BackboneConfig.lstm_hidden must be >= 1, got {self.lstm_hidden}")
 
@@ -93,7 +99,7 @@ def auto_strides(height: int, width: int, layers: int = 5, min_feature: int = 4)
 
 
 class ConvEncoder(nn.Module):
-    """``image (N, 3, H, W) uint8 -> (N, channels[-1])`` float32.
+    """``image (N, 3, H, W) uint8 -> (N, channels[-1] * pool[0] * pool[1])`` float32.
 
     Pixels are scaled to ``[-0.5, 0.5]`` inside the module so training and deployment cannot
     disagree on preprocessing. Runs in channels-last layout: on CPU that is 1.5-3x faster for
@@ -109,7 +115,8 @@ class ConvEncoder(nn.Module):
             layers += [nn.Conv2d(c_in, c_out, 3, s, 1), nn.GroupNorm(config.groups, c_out), nn.ReLU(inplace=True)]
             c_in = c_out
         self.layers = nn.Sequential(*layers)
-        self.out_dim = c_in
+        self.pool = nn.AdaptiveAvgPool2d(config.pool)
+        self.out_dim = c_in * config.pool[0] * config.pool[1]
         self.to(memory_format=torch.channels_last)
 
     def forward(self, image: Tensor) -> Tensor:
@@ -119,7 +126,7 @@ class ConvEncoder(nn.Module):
                              f"{image.dtype} {tuple(image.shape)}")
         x = image[:, :, cfg.crop_top:] if cfg.crop_top else image
         x = x.contiguous(memory_format=torch.channels_last).to(torch.float32).mul_(1.0 / 255).sub_(0.5)
-        return self.layers(x).mean(dim=(2, 3))
+        return self.pool(self.layers(x)).flatten(1)
 
 
 class CNNLSTM(nn.Module):
