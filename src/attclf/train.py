@@ -104,7 +104,7 @@ class TrainConfig:
 
 def demo_preset() -> TrainConfig:
     """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU."""
-    return TrainConfig(data="data/demo", output="runs/train-demo", seq_len=8, epochs=4, batch_size=8,
+    return TrainConfig(data="data/demo", output="runs/train-demo", seq_len=8, epochs=3, batch_size=8,
                        synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
 
 
