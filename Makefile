@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
 
+# The paper's comparison end to end (data, four policies, seven methods, report): ~15 min.
 demo: $(STAMP)
-	$(VENV)/bin/attclf demo
+	$(VENV)/bin/attclf reproduce --preset demo
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done

@@ -16,7 +16,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert set(results["controllers"]) == set(NORMAL_METHODS)
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
-    for name in ("report.html", "table1.md", "attention_profile.png", "uncertainty_density.png",
+    for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "uncertainty_density.png",
                  "deviation_curve.png", "drives/att-clf-image.gif", "frames/sun-glare.png"):
         assert (out / name).exists(), name
     html = (out / "report.html").read_text()

@@ -188,6 +188,8 @@ def stage_figures(cfg: ReproduceConfig) -> dict:
     plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
                            title="att-CLF (image): attention against lateral offset d (validation set)")
     _uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
+    perception = {k: perception_quality(load_net(run / "train" / k / "best.pt"), val) for k in ("e2e_clf", "att_clf_image")}
+    (run / "notes.md").write_text(notes(perception))
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)
@@ -206,6 +208,50 @@ def stage_figures(cfg: ReproduceConfig) -> dict:
             drive(spec, steps=cfg.drive_steps, path=drives / f"{spec.name}.gif")
             videos += 1
     return {"videos": videos}
+
+
+def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[str, float]]:
+    """How well an image policy's state heads see the road: correlation and RMSE of the
+    estimated ``d, mu, kappa`` against the truth over (up to ``max_windows``) windows."""
+    from attclf.policies import policy_inputs
+
+    est, true = {k: [] for k in ("d", "mu", "kappa")}, {k: [] for k in ("d", "mu", "kappa")}
+    cols = {"d": 1, "mu": 2, "kappa": 5}
+    with torch.inference_mode():
+        for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
+            item = dataset[i]
+            heads, _ = net.heads(policy_inputs(net.kind, item["state"][None], item["image"][None]), None)
+            for k in est:
+                est[k].append(getattr(heads, f"{k}_mean")[0].double())
+                true[k].append(item["state"][:, cols[k]].double())
+    out = {}
+    for k in est:
+        e, x = torch.cat(est[k]), torch.cat(true[k])
+        corr = float(torch.corrcoef(torch.stack((e, x)))[0, 1]) if e.std() > 0 and x.std() > 0 else 0.0
+        out[k] = {"corr": corr, "rmse": float((e - x).pow(2).mean().sqrt()), "std": float(x.std())}
+    return out
+
+
+def notes(perception: dict[str, dict[str, dict[str, float]]]) -> str:
+    """``notes.md`` for the report: what to keep in mind when reading this run's numbers."""
+    lines = ["**Reading this run**", "",
+             "Perception of the image policies on the validation set (estimate vs truth):", "",
+             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) |", "|---|---:|---:|---:|---:|---:|"]
+    for kind, q in perception.items():
+        lines.append(f"| {CONTROLLER_OF[kind]} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
+                     f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} |")
+    lines.append("")
+    blind = [CONTROLLER_OF[k] for k, q in perception.items() if q["d"]["corr"] < 0.5]
+    if blind:
+        lines += [f"- {', '.join(blind)} did not learn to see the lane (corr(d) < 0.5): at this scale the "
+                  "image-based comparisons rank policies that cannot perceive, and say nothing for or "
+                  "against stability attention. The `paper` preset (200k frames, 30 epochs) is the test "
+                  "of those claims.", ""]
+    lines += ["- On a curve the paper's lane-keeping CLF has no zero: steady cornering needs mu = -beta, so "
+              "V >= c1 beta^2 and the QP's slack absorbs it (tests/test_clf.py).",
+              "- Inference times are one CPU thread of a 2-core machine; the paper's are a 2080Ti GPU.",
+              "- The paper's interventions and glare numbers are from its real car; ours from the simulator."]
+    return "\n".join(lines) + "\n"
 
 
 def _uncertainty_figure(net, dataset, path: Path, samples: int) -> None:
