@@ -103,8 +103,16 @@ class TrainConfig:
 
 
 def demo_preset() -> TrainConfig:
-    """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU."""
-    return TrainConfig(data="data/demo", output="runs/train-demo", seq_len=8, epochs=3, batch_size=8,
+    """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU.
+
+    Two departures from the paper's settings, both for the short CPU budget: the sky above
+    the horizon (rows 0-19 of 64) is cropped, like the paper's region of interest, and Adam
+    runs at 3e-3 (1e-3 in the paper). In a probe on demo frames (a CNN regressing d, 500
+    steps of 32) 3e-3 explained about half of d's variance where 1e-3 explained a fifth.
+    """
+    policy = PolicyConfig(backbone=BackboneConfig(crop_top=20))
+    return TrainConfig(policy=policy, data="data/demo", output="runs/train-demo", seq_len=8, epochs=3,
+                       batch_size=8, lr=3e-3,
                        synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
 
 
@@ -112,7 +120,7 @@ def paper_preset() -> TrainConfig:
     """The paper's scale: the ~200k-frame dataset of ``attclf generate --preset paper`` at
     200 x 320 (VISTA's frame size after resizing), longer windows, bigger batches, many
     epochs. Hours on a CPU."""
-    policy = PolicyConfig(backbone=BackboneConfig(height=200, width=320))
+    policy = PolicyConfig(backbone=BackboneConfig(height=200, width=320, crop_top=60))  # sky: rows 0-59
     return TrainConfig(policy=policy, data="data/paper", output="runs/train-paper", seq_len=16, epochs=30,
                        batch_size=32, num_workers=4, log_every=50)
 

@@ -29,10 +29,12 @@ class DisturbanceConfig:
             already is one).
     """
 
-    p_start: float = 0.04
-    duration: tuple[int, int] = (3, 10)
+    # Strong enough that the data cover the recoveries the evaluation starts from: with these
+    # the demo data's mean |d| is about 0.11 m (p95 0.50 m), twice that of (0.04, (3, 10), 0.6).
+    p_start: float = 0.1
+    duration: tuple[int, int] = (5, 15)
     u_a_amp: float = 2.0
-    u_omega_amp: float = 0.6
+    u_omega_amp: float = 0.8
     noise_std: tuple[float, float] = (0.1, 0.03)
     warmup: int = 10
 
