@@ -187,17 +187,28 @@ class PolicyNet(nn.Module):
 
 
 class _ImagePolicy(PolicyNet):
+    """CNN+LSTM features plus the car's own sensors ``(v, delta)`` into the heads.
+
+    The expert's control is a steering *rate*: which rate is right depends on the current
+    steering angle, which no camera frame shows. Without the sensors V-E2E and the reference
+    control can only learn the mean label (they did: constant outputs, half the CNN features
+    dead); the QP policies see ``(v, delta)`` through the CLF anyway.
+    """
+
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
         self.backbone = CNNLSTM(config.backbone)
-        self.mlp = MultiHeadMLP(self.backbone.out_dim, self.head_sizes, config.heads.hidden)
+        self.mlp = MultiHeadMLP(self.backbone.out_dim + 2, self.head_sizes, config.heads.hidden)
         self._init_outputs(self.mlp)
 
     def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
         if inputs.image is None:
             raise ValueError(f"policy {self.kind!r} needs inputs.image")
         feats, hidden = self.backbone(inputs.image, hidden)
-        return self._decode(self.mlp(feats), inputs.sensors), hidden
+        sc = self.config.heads.scaling
+        sensors = torch.stack((standardize(inputs.sensors[..., 0], sc.v), standardize(inputs.sensors[..., 1], sc.delta)),
+                              dim=-1)
+        return self._decode(self.mlp(torch.cat((feats, sensors), dim=-1)), inputs.sensors), hidden
 
 
 class VE2E(_ImagePolicy):
