@@ -111,7 +111,7 @@ def demo_preset() -> TrainConfig:
     steps of 32) 3e-3 explained about half of d's variance where 1e-3 explained a fifth.
     """
     policy = PolicyConfig(backbone=BackboneConfig(crop_top=20))
-    return TrainConfig(policy=policy, data="data/demo", output="runs/train-demo", seq_len=8, epochs=3,
+    return TrainConfig(policy=policy, data="data/demo", output="runs/train-demo", seq_len=8, epochs=6,
                        batch_size=8, lr=3e-3,
                        synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
 
