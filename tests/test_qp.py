@@ -386,3 +386,19 @@ def test_numpy_forward_gradients_and_errors(monkeypatch):
         solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.tensor([-1.0, -1.0], dtype=F64))
     with pytest.raises(QPInputError, match="positive definite"):
         solve_qp(-torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.ones(2, dtype=F64))
+
+
+@pytest.mark.parametrize("n, m", [(2, 4), (3, 5), (4, 10)])
+def test_numpy_and_torch_backwards_agree(n, m, monkeypatch):
+    gen = torch.Generator().manual_seed(10 * n + m)
+    base = random_problems(gen, 8, n, m)
+    wz, wl = torch.randn(8, n, generator=gen, dtype=F64), torch.randn(8, m, generator=gen, dtype=F64)
+    grads = []
+    for limit in (16, 0):
+        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", limit)
+        args = [x.clone().requires_grad_(True) for x in base]
+        sol = solve_qp_full(*args)
+        ((sol.z * wz).sum() + (sol.lam * wl).sum()).backward()
+        grads.append([a.grad for a in args])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)

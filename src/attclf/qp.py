@@ -31,8 +31,9 @@ wherever S is locally constant, and a valid one-sided derivative where it is deg
 Everything runs in float64 (float32 inputs are converted once and results converted back),
 as tensor ops over the batch in a "batch last" layout that keeps the inner loops contiguous;
 the device follows the inputs. CPU batches of at most ``NUMPY_MAX_BATCH`` run the same
-forward arithmetic in NumPy, whose per-op overhead is several times lower than torch's on
-tiny arrays (a control step is batch 1); the backward is shared. The only host synchronisation is one check that every
+arithmetic (forward and backward) in NumPy, whose per-op overhead is several times lower than
+torch's on tiny arrays (a control step is batch 1); without gradients they skip the autograd
+node altogether. The only host synchronisation is one check that every
 problem was solved; failures are then diagnosed on the host (cold path).
 """
 
@@ -141,7 +142,12 @@ def solve_qp(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> Tensor:
 def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
     """Like :func:`solve_qp` but also returns the multipliers and the active set."""
     Q, p, G, h, batched = _broadcast(Q, p, G, h)
-    z, lam, active = _QPFunction.apply(Q, p, G, h)
+    B, m, n = G.shape
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (Q, p, G, h))
+    if not needs_grad and G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
+        z, lam, active = _solve_numpy_no_grad(Q, p, G, h)  # a control step: no autograd node
+    else:
+        z, lam, active = _QPFunction.apply(Q, p, G, h)
     if not batched:
         return QPSolution(z[0], lam[0], active[0])
     return QPSolution(z, lam, active)
@@ -377,7 +383,7 @@ def _numpy_tree(tree: "_Tree") -> tuple:
     return _NUMPY_TREES[key]
 
 
-def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") -> tuple:
+def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree", need_backward: bool = True) -> tuple:
     """:func:`_forward_torch` in NumPy for small CPU batches, step for step the same
     arithmetic; returns torch tensors plus ``ok`` (False: some problem was not solved)."""
     B, m, n = G.shape
@@ -432,7 +438,20 @@ def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") ->
     lam = C[best, :, idx].T * active_np[best].T * s
     z = -(V[:, m] + np.einsum("nmb,mb->nb", V[:, :m], lam))
     to = torch.from_numpy
+    if not need_backward:
+        return None, None, None, None, to(z), to(lam), to(best), True
     return to(aug[:, n:2 * n].copy()), to(V.copy()), to(Mn), to(s), to(z), to(lam), to(best), True
+
+
+def _solve_numpy_no_grad(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_forward_numpy` without the autograd bookkeeping, batch first."""
+    B, m, n = G.shape
+    tree = _tree(m, min(m, n), G.device)
+    *_, z_t, lam_t, best, ok = _forward_numpy(Q, p, G, h, tree, need_backward=False)
+    if not ok:
+        *_, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
+    return (z_t.T.to(Q.dtype).contiguous(), lam_t.T.to(Q.dtype).contiguous(),
+            tree.active.index_select(0, best))
 
 
 class _QPFunction(torch.autograd.Function):
@@ -464,6 +483,8 @@ class _QPFunction(torch.autograd.Function):
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
         Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
         tree: _Tree = ctx.tree
+        if Y.device.type == "cpu" and Y.shape[2] <= NUMPY_MAX_BATCH:
+            return _backward_numpy(Qinv, Y, Mn, s, z, lam, best, tree, gz, glam)
         n, m, B = Y.shape
         f64 = torch.float64
         gz_t = _relayout(gz.T, f64)
@@ -488,6 +509,44 @@ class _QPFunction(torch.autograd.Function):
         dtype = gz.dtype
         return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
                 _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
+
+
+def _backward_numpy(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor,
+                    tree: "_Tree", gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:meth:`_QPFunction.backward` in NumPy for small CPU batches (same arithmetic)."""
+    Qinv, Y, Mn, s, z, lam = (x.numpy() for x in (Qinv, Y, Mn, s, z, lam))
+    best = best.numpy()
+    n, m, B = Y.shape
+    key = (m, tree.subset.shape[1])
+    if key not in _NUMPY_BLOCKS:
+        _NUMPY_BLOCKS[key] = (tree.subset.cpu().numpy(), tree.block.cpu().numpy())
+    subset_all, block_all = _NUMPY_BLOCKS[key]
+    k = subset_all.shape[1]
+    gz_t = gz.detach().numpy().astype(np.float64).T
+    r = ((Y * gz_t[:, None]).sum(0) - glam.detach().numpy().astype(np.float64).T) * s
+    Mext = np.concatenate([Mn.reshape(m * m, B), np.ones((1, B)), np.zeros((1, B))])
+    cols = np.arange(B)
+    Mss = Mext[block_all[best].T, cols].reshape(k, k, B)
+    subset = subset_all[best].T  # (k, B)
+    rhs = np.concatenate([r, np.zeros((1, B))])[subset, cols]
+    aug = np.concatenate([Mss, rhs[:, None]], 1)
+    for j in range(k):
+        row = aug[j] / aug[j, j]
+        aug -= aug[:, j:j + 1] * row
+        aug[j] = row
+    v = np.zeros((m + 1, B))
+    np.add.at(v, (subset, np.broadcast_to(cols, subset.shape)), aug[:, k])
+    v = v[:m] * s
+    vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
+    vzz = vz[:, None] * z[None]
+    gQ = -0.5 * (vzz + vzz.transpose(1, 0, 2))
+    gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
+    dtype = gz.dtype
+    to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(dtype)  # noqa: E731
+    return to(gQ.transpose(2, 0, 1)), to(-vz.T), to(gG.transpose(2, 0, 1)), to(v.T)
+
+
+_NUMPY_BLOCKS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
