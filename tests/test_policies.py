@@ -17,15 +17,6 @@ from attclf.policies.losses import imitation_loss
 H, W = 16, 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny tensors: one thread is faster, and with two it collapses when the other core is busy.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny(kind: str, **kw) -> PolicyConfig:
     return PolicyConfig(kind=kind, backbone=BackboneConfig(height=H, width=W), **kw)
 

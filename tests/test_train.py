@@ -19,13 +19,6 @@ from attclf.train import TrainConfig, fit, main, parse_config
 H, W = 16, 32
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny tensors: one thread is faster, and with two it collapses when the other core is busy.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 SYN = SyntheticConfig(episodes=6, episode_len=24, seq_len=4, window_stride=4, height=H, width=W)
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import casadi as ca
@@ -34,7 +34,7 @@ import numpy as np
 
 from attclf.control.base import Observation
 from attclf.control.casadi_model import kappa_table, rk4
-from attclf.dynamics import CONTROL_DIM, DELTA, STATE_DIM, U_A, U_OMEGA, D, MU, S, V, VehicleParams
+from attclf.dynamics import CONTROL_DIM, STATE_DIM, U_A, U_OMEGA, D, MU, S, V, VehicleParams
 
 SolverName = Literal["sqp-qrqp", "sqp-hpipm", "ipopt"]
 FallbackName = Literal["none", "shifted_plan", "safe_default"]

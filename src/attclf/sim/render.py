@@ -25,13 +25,12 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from attclf.road import Road
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.field import road_field
-from attclf.sim.scene import BUILDING, CONIFER, FENCE, OBJ_DIM, PARAM_SLICES, POLE, TREE, Scene
+from attclf.sim.scene import CONIFER, FENCE, OBJ_DIM, PARAM_SLICES, TREE, Scene
 
 # Roadside objects considered per pose (a window in s) and drawn per column.
 _OBJ_WINDOW = 32
