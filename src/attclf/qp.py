@@ -374,12 +374,13 @@ _NUMPY_TREES: dict[tuple[int, int], tuple] = {}
 
 
 def _numpy_tree(tree: "_Tree") -> tuple:
-    """The tree's index tables as NumPy arrays (they depend only on m and kmax)."""
+    """The tree's tables as NumPy arrays (they depend only on m and kmax): levels, active,
+    subset, block."""
     key = (tree.active.shape[1], tree.subset.shape[1])
     if key not in _NUMPY_TREES:
         levels = tuple((lev.gather.cpu().numpy(), lev.rest_shape, lev.row_shape, lev.unit.cpu().numpy(),
                         lev.sizes) for lev in tree.levels)
-        _NUMPY_TREES[key] = (levels, tree.active.cpu().numpy())
+        _NUMPY_TREES[key] = (levels, tree.active.cpu().numpy(), tree.subset.cpu().numpy(), tree.block.cpu().numpy())
     return _NUMPY_TREES[key]
 
 
@@ -387,7 +388,7 @@ def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree", ne
     """:func:`_forward_torch` in NumPy for small CPU batches, step for step the same
     arithmetic; returns torch tensors plus ``ok`` (False: some problem was not solved)."""
     B, m, n = G.shape
-    levels, active_np = _numpy_tree(tree)
+    levels, active_np, _, _ = _numpy_tree(tree)
     Qn, pn, Gn, hn = (x.detach().numpy().astype(np.float64, copy=False) for x in (Q, p, G, h))
     Qs = 0.5 * (Qn + Qn.transpose(0, 2, 1))
     aug = np.concatenate([Qs, np.broadcast_to(np.eye(n), (B, n, n)), Gn.transpose(0, 2, 1), pn[..., None]],
@@ -517,10 +518,7 @@ def _backward_numpy(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, l
     Qinv, Y, Mn, s, z, lam = (x.numpy() for x in (Qinv, Y, Mn, s, z, lam))
     best = best.numpy()
     n, m, B = Y.shape
-    key = (m, tree.subset.shape[1])
-    if key not in _NUMPY_BLOCKS:
-        _NUMPY_BLOCKS[key] = (tree.subset.cpu().numpy(), tree.block.cpu().numpy())
-    subset_all, block_all = _NUMPY_BLOCKS[key]
+    _, _, subset_all, block_all = _numpy_tree(tree)
     k = subset_all.shape[1]
     gz_t = gz.detach().numpy().astype(np.float64).T
     r = ((Y * gz_t[:, None]).sum(0) - glam.detach().numpy().astype(np.float64).T) * s
@@ -544,9 +542,6 @@ def _backward_numpy(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, l
     dtype = gz.dtype
     to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(dtype)  # noqa: E731
     return to(gQ.transpose(2, 0, 1)), to(-vz.T), to(gG.transpose(2, 0, 1)), to(v.T)
-
-
-_NUMPY_BLOCKS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
 
 def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

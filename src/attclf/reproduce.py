@@ -132,7 +132,6 @@ def stage_data(cfg: ReproduceConfig) -> dict:
 
 
 def train_config(cfg: ReproduceConfig, kind: str):
-    from attclf.policies import PolicyConfig
     from attclf.train import PRESETS
 
     if cfg.preset == "tiny":  # two optimizer steps
@@ -142,7 +141,6 @@ def train_config(cfg: ReproduceConfig, kind: str):
     out = cfg.run_dir / "train" / kind
     t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
                 seed=cfg.seed, resume=(out / "last.pt").exists())
-    assert isinstance(t.policy, PolicyConfig)
     return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
 
 
@@ -267,13 +265,12 @@ def _uncertainty_figure(net, dataset, path: Path, samples: int) -> None:
             var = float(heads.d_logvar[0, -1])
             if var > best_var:
                 best, best_var = heads, var
-    h = {k: (float(v.reshape(-1, *v.shape[2:])[-1].reshape(-1)[0]) if k != "u_ref" else v[0, -1].double())
-         for k, v in vars(best).items() if isinstance(v, torch.Tensor)}
-    f64 = torch.float64
-    mean = torch.tensor([h["d_mean"], h["mu_mean"], h["kappa_mean"]], dtype=f64)
-    log_var = torch.tensor([h["d_logvar"], h["mu_logvar"], h["kappa_logvar"]], dtype=f64)
+    # Head outputs are (1, T, ...): the last frame of the window.
+    h = {k: v[0, -1].double() for k, v in vars(best).items() if isinstance(v, torch.Tensor)}
+    mean = torch.stack([h["d_mean"], h["mu_mean"], h["kappa_mean"]])
+    log_var = torch.stack([h["d_logvar"], h["mu_logvar"], h["kappa_logvar"]])
     c = net.config.clf
-    result = propagate(mean, log_var, h["v"], h["delta"], h["k1"], h["k2"], h["c1"], h["u_ref"],
+    result = propagate(mean, log_var, *(float(h[k]) for k in ("v", "delta", "k1", "k2", "c1")), h["u_ref"],
                        UncertaintyConfig(num_samples=max(samples, 100)), torch.Generator().manual_seed(0),
                        eps=c.eps, H=(c.H_a, c.H_omega), slack_weight=c.slack_weight, params=net.config.vehicle)
     plot_propagation(result, path)

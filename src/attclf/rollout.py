@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from attclf.control.base import Controller, Observation
-from attclf.dynamics import S, VehicleParams, plant_step
+from attclf.dynamics import D, S, VehicleParams, plant_step
 from attclf.road import Road
 
 
@@ -60,7 +60,7 @@ def rollout(controller: Controller, road: Road, x0: np.ndarray, steps: int = 300
         xs.append(x.numpy().copy())
         us.append(u)
         ks.append(road.kappa_np(xs[-1][S]))
-        if abs(xs[-1][1]) > road.width / 2:
+        if abs(xs[-1][D]) > road.width / 2:
             break
     n = len(xs)
     return Trajectory(t=np.arange(n) * dt, x=np.stack(xs), u=np.stack(us).reshape(-1, 2),

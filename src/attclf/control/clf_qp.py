@@ -23,6 +23,7 @@ from attclf.clf import CLFTerms, lane_keeping_clf
 from attclf.control.base import Observation
 from attclf.dynamics import V as V_IDX
 from attclf.dynamics import VehicleParams
+from attclf.qp import solve_qp
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -125,8 +126,6 @@ class CLFQPController:
 
     def control(self, x: Tensor, kappa: Tensor) -> Tensor:
         """Batched control ``(B, 2)`` for states ``x (B, 5)`` and curvatures ``kappa (B,)``."""
-        from attclf.qp import solve_qp
-
         c = self.config
         terms = lane_keeping_clf(x, kappa, c.k1, c.k2, c.c1, self.params)
         u_ref = speed_reference(x[..., V_IDX], c.v_target, c.k_v, self.params)
