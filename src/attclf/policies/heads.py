@@ -110,15 +110,22 @@ class MultiHeadMLP(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
+        h = self.packed(x)
+        return {name: h[k, ..., :size] for k, (name, size) in enumerate(zip(self.names, self.sizes))}
+
+    def packed(self, x: Tensor) -> Tensor:
+        """All heads' raw outputs as one tensor ``(n_heads, ..., max size)``: head ``k`` is
+        ``[k, ..., :size_k]`` (the columns past its size are unused). Slicing this instead of
+        building the dict saves ~2 tensor ops per head at a control step."""
         lead, n = x.shape[:-1], len(self.names)
-        h = F.relu(self.first(x.reshape(-1, x.shape[-1])))          # (N, n*h0)
-        h = h.reshape(-1, n, self.hidden[0]).transpose(0, 1)          # (n, N, h0)
+        h = F.linear(x.reshape(-1, x.shape[-1]), self.first.weight, self.first.bias).relu_()  # (N, n*h0)
+        h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
         last = len(self.weights) - 1
         for i, (W, b) in enumerate(zip(self.weights, self.biases)):
             h = torch.baddbmm(b, h, W)
             if i < last:
-                h = F.relu(h)
-        return {name: h[k, :, :size].reshape(*lead, size) for k, (name, size) in enumerate(zip(self.names, self.sizes))}
+                h = h.relu_()
+        return h.view(n, *lead, h.shape[-1])
 
     @torch.no_grad()
     def set_output_bias(self, name: str, values: Tensor | list[float]) -> None:

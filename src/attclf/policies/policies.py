@@ -20,12 +20,14 @@ road; :func:`policy_inputs` is the single place that decides what each policy se
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, get_args
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from attclf.control.base import Observation
@@ -33,8 +35,7 @@ from attclf.control.clf_qp import CLFQPConfig, speed_reference
 from attclf.dynamics import VehicleParams
 from attclf.policies.att_clf_qp import qp_control
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian,
-                                   gaussian_init, positive, softplus_inverse, standardize)
+from attclf.policies.heads import HeadConfig, HeadOutputs, MultiHeadMLP, gaussian_init, softplus_inverse
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
@@ -133,6 +134,7 @@ class PolicyNet(nn.Module):
         self.qp_dtype = getattr(torch, config.qp_dtype)
         params = config.vehicle
         self.register_buffer("u_max", torch.tensor([params.u_a_max, params.u_omega_max]), persistent=False)
+        self._init_decoder()
 
     @property
     def kind(self) -> str:
@@ -162,28 +164,63 @@ class PolicyNet(nn.Module):
             if name in mlp.names:
                 mlp.set_output_bias(name, gaussian_init(cfg.heads.logvar_range))
 
-    def _decode(self, raw: dict[str, Tensor], sensors: Tensor) -> HeadOutputs:
+    # Head groups decoded together, in the order the heads are stacked in ``head_sizes``
+    # (each policy's heads of one group are consecutive, so a group is a slice of the
+    # packed MLP output and its decoding is one or two tensor ops, not one or two per head).
+    _GROUPS = (("control", ("u_a", "u_omega")), ("aux", ("v", "delta")), ("gauss", ("d", "mu", "kappa")),
+               ("attention", ("k1", "k2", "c1")))
+
+    def _init_decoder(self) -> None:
         cfg = self.config.heads
-        sc = cfg.scaling
-        out = HeadOutputs(v=sensors[..., 0], delta=sensors[..., 1])
-        if "u_a" in raw:
-            u = bounded(torch.cat((raw["u_a"], raw["u_omega"]), dim=-1), self.u_max)
+        sc, (lo, hi) = cfg.scaling, cfg.logvar_range
+        names = tuple(self.head_sizes)
+        self._slices: dict[str, slice] = {}
+        for group, members in self._GROUPS:
+            if members[0] not in names:
+                continue
+            a = names.index(members[0])
+            if names[a:a + len(members)] != members:
+                raise AssertionError(f"{type(self).__name__}.head_sizes must list {members} consecutively")
+            self._slices[group] = slice(a, a + len(members))
+        col = lambda values: torch.tensor(values, dtype=torch.float32).view(-1, 1, 1)  # noqa: E731  (k, B, T)
+        self.register_buffer("_u_bound", self.u_max.view(2, 1, 1).clone(), persistent=False)
+        self.register_buffer("_aux_offset", col([sc.v[0], sc.delta[0]]), persistent=False)
+        self.register_buffer("_aux_scale", col([sc.v[1], sc.delta[1]]), persistent=False)
+        gs = [getattr(sc, n) for n in ("d", "mu", "kappa")]
+        self.register_buffer("_mean_offset", col([g[0] for g in gs]), persistent=False)
+        self.register_buffer("_mean_scale", col([g[1] for g in gs]), persistent=False)
+        self.register_buffer("_logvar_offset", col([lo + 2 * math.log(g[1]) for g in gs]), persistent=False)
+        self._logvar_span = hi - lo
+        self.register_buffer("_sensor_offset", torch.tensor([sc.v[0], sc.delta[0]]), persistent=False)
+        self.register_buffer("_sensor_scale", torch.tensor([sc.v[1], sc.delta[1]]), persistent=False)
+
+    def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
+        """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
+        :class:`HeadOutputs` in physical units (the maps of :mod:`attclf.policies.heads`:
+        ``bounded``, ``affine``, ``gaussian``, ``positive``)."""
+        v, delta = sensors.unbind(-1)
+        out = HeadOutputs(v=v, delta=delta)
+        sl = self._slices
+        if "control" in sl:
+            u = (self._u_bound * torch.tanh(raw[sl["control"], ..., 0])).movedim(0, -1)  # bounded
             if self.kind == "v_e2e":
                 out.u_direct = u
             else:
                 out.u_ref = u
-        for name in ("d", "mu", "kappa"):
-            if name in raw:
-                mean, logvar = gaussian(raw[name], getattr(sc, name), cfg.logvar_range)
-                setattr(out, name + "_mean", mean)
-                setattr(out, name + "_logvar", logvar)
-        if "v" in raw:
-            out.v_hat = affine(raw["v"], sc.v)
-            out.delta_hat = affine(raw["delta"], sc.delta)
-        for name in ("k1", "k2", "c1"):
-            if name in raw:
-                setattr(out, name, positive(raw[name], cfg.attention_floor))
+        if "aux" in sl:  # affine
+            out.v_hat, out.delta_hat = torch.addcmul(self._aux_offset, self._aux_scale, raw[sl["aux"], ..., 0]).unbind(0)
+        if "gauss" in sl:  # gaussian: mean, and the log-variance squashed into logvar_range
+            g = raw[sl["gauss"]]
+            out.d_mean, out.mu_mean, out.kappa_mean = torch.addcmul(self._mean_offset, self._mean_scale,
+                                                                    g[..., 0]).unbind(0)
+            out.d_logvar, out.mu_logvar, out.kappa_logvar = torch.add(
+                self._logvar_offset, torch.sigmoid(g[..., 1]), alpha=self._logvar_span).unbind(0)
+        if "attention" in sl:  # positive
+            out.k1, out.k2, out.c1 = F.softplus(raw[sl["attention"], ..., 0]).add_(self.config.heads.attention_floor).unbind(0)
         return out
+
+    def _standardized_sensors(self, sensors: Tensor) -> Tensor:
+        return (sensors - self._sensor_offset) / self._sensor_scale
 
 
 class _ImagePolicy(PolicyNet):
@@ -205,10 +242,8 @@ class _ImagePolicy(PolicyNet):
         if inputs.image is None:
             raise ValueError(f"policy {self.kind!r} needs inputs.image")
         feats, hidden = self.backbone(inputs.image, hidden)
-        sc = self.config.heads.scaling
-        sensors = torch.stack((standardize(inputs.sensors[..., 0], sc.v), standardize(inputs.sensors[..., 1], sc.delta)),
-                              dim=-1)
-        return self._decode(self.mlp(torch.cat((feats, sensors), dim=-1)), inputs.sensors), hidden
+        x = torch.cat((feats, self._standardized_sensors(inputs.sensors)), dim=-1)
+        return self._decode(self.mlp.packed(x), inputs.sensors), hidden
 
 
 class VE2E(_ImagePolicy):
@@ -252,16 +287,17 @@ class AttCLFState(PolicyNet):
         super().__init__(config)
         self.mlp = MultiHeadMLP(5, self.head_sizes, config.heads.hidden)
         self._init_outputs(self.mlp)
+        sc = [getattr(config.heads.scaling, n) for n in ("d", "mu", "v", "delta", "kappa")]
+        self.register_buffer("_state_offset", torch.tensor([o for o, _ in sc]), persistent=False)
+        self.register_buffer("_state_scale", torch.tensor([c for _, c in sc]), persistent=False)
 
     def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, None]:
         if inputs.state is None:
             raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
-        sc = self.config.heads.scaling
         s = inputs.state
-        z = torch.stack([standardize(s[..., i], getattr(sc, name))
-                         for i, name in enumerate(("d", "mu", "v", "delta", "kappa"))], dim=-1)
-        out = self._decode(self.mlp(z), s[..., 2:4])
-        out.d_mean, out.mu_mean, out.kappa_mean = s[..., 0], s[..., 1], s[..., 4]
+        z = (s - self._state_offset) / self._state_scale
+        out = self._decode(self.mlp.packed(z), s[..., 2:4])
+        out.d_mean, out.mu_mean, _, _, out.kappa_mean = s.unbind(-1)
         return out, None
 
 
@@ -300,13 +336,15 @@ class LearnedPolicy:
         self.last_step_ms = float("nan")
 
     def inputs(self, obs: Observation) -> PolicyInputs:
-        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs``."""
-        st = np.asarray(obs.state, dtype=np.float32)
+        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs`` (what
+        :func:`policy_inputs` selects, built directly from the observation)."""
+        st = np.array(obs.state, dtype=np.float32)  # a copy: the tensors below are views of it
         if st.shape != (5,):
             raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
-        state6 = torch.from_numpy(np.append(st, np.float32(obs.kappa))).reshape(1, 1, 6)
         if self.kind not in IMAGE_KINDS:
-            return policy_inputs(self.kind, state6, None)
+            state = torch.from_numpy(np.append(st[1:], np.float32(obs.kappa))).view(1, 1, 5)  # (d, mu, v, delta, kappa)
+            return PolicyInputs(sensors=state[..., 2:4], state=state)
+        sensors = torch.from_numpy(st[_V:_DELTA + 1]).view(1, 1, 2)  # obs.state = (s, d, mu, v, delta)
         if obs.image is None:
             raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
         bc = self.net.config.backbone
@@ -314,8 +352,8 @@ class LearnedPolicy:
             raise ValueError(f"obs.image must be uint8 ({bc.height}, {bc.width}, 3) for this policy, got "
                              f"{obs.image.dtype} {obs.image.shape}")
         # HWC -> CHW as a view: exactly the channels-last layout the CNN runs in.
-        image = torch.from_numpy(obs.image).permute(2, 0, 1).reshape(1, 1, 3, bc.height, bc.width)
-        return policy_inputs(self.kind, state6, image)
+        image = torch.from_numpy(obs.image).permute(2, 0, 1).view(1, 1, 3, bc.height, bc.width)
+        return PolicyInputs(sensors=sensors, image=image)
 
     def observe(self, obs: Observation) -> HeadOutputs:
         """Feed one frame, advance the LSTM memory and return the head outputs ``(1, 1)``."""
@@ -326,9 +364,10 @@ class LearnedPolicy:
 
     def act(self, obs: Observation) -> np.ndarray:
         t0 = time.perf_counter()
-        heads = self.observe(obs)
         with torch.inference_mode():
+            heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
             u = self.net.control(heads)
+        self.last_heads = heads
         out = u.reshape(2).to(torch.float64).numpy()
         self.last_step_ms = (time.perf_counter() - t0) * 1e3
         return out
