@@ -402,3 +402,106 @@ def test_numpy_and_torch_backwards_agree(n, m, monkeypatch):
         grads.append([a.grad for a in args])
     for a, b in zip(*grads):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- scalar (batch-1) path
+
+
+def _batched_only(monkeypatch):
+    """Force the torch path: no scalar path, no NumPy path."""
+    monkeypatch.setattr(qp, "_solve_scalar", lambda *args: None)
+    monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 0)
+
+
+def _scalar_calls(monkeypatch) -> list:
+    """Record every call of the scalar forward (to prove the scalar path was taken)."""
+    calls, inner = [], qp.qp_scalar.forward
+
+    def counted(*args):
+        calls.append(1)
+        return inner(*args)
+
+    monkeypatch.setattr(qp.qp_scalar, "forward", counted)
+    return calls
+
+
+def _one_at_a_time_problems(gen, n, m):
+    Q, p, G, h = random_problems(gen, 12, n, m)
+    Gd = torch.cat([G[:6], G[:6, :1].expand(6, m, n)], 0)  # duplicate rows: dependent sets
+    hd = (Gd @ torch.randn(12, n, 1, generator=gen, dtype=F64))[..., 0] + 0.1
+    probs = [(Q[i], p[i], G[i], h[i]) for i in range(12)] + [(Q[i], p[i], Gd[i], hd[i]) for i in range(12)]
+    for trial in range(12):  # zero multipliers on active rows and optima on vertices
+        G1 = torch.randn(m, n, generator=gen, dtype=F64)
+        active = torch.zeros(m, dtype=torch.bool)
+        active[torch.randperm(m, generator=gen)[: min(m, n)]] = True
+        lam = torch.where(active, torch.rand(m, generator=gen, dtype=F64), 0.0)
+        lam[active.nonzero()[0]] = 0.0
+        Q1, p1, h1, _ = problem_from_kkt(gen, n, G1, lam if trial % 2 else torch.zeros(m, dtype=F64), active)
+        probs.append((Q1, p1, G1, h1))
+    return probs
+
+
+@pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (3, 8), (4, 10)])
+def test_scalar_and_batched_forwards_agree(n, m, monkeypatch):
+    """Batch 1 runs on Python floats: same active set and solution as the torch path."""
+    gen = torch.Generator().manual_seed(1000 + 10 * n + m)
+    probs = _one_at_a_time_problems(gen, n, m)
+    calls = _scalar_calls(monkeypatch)
+    scalar = [solve_qp_full(*args) for args in probs]
+    assert len(calls) == len(probs)
+    _batched_only(monkeypatch)
+    for args, a in zip(probs, scalar):
+        b = solve_qp_full(*args)
+        assert torch.equal(a.active, b.active)
+        torch.testing.assert_close(a.z, b.z, rtol=0, atol=1e-12)
+        torch.testing.assert_close(a.lam, b.lam, rtol=1e-10, atol=1e-10)
+        assert_kkt(*(x[None] for x in args), type(a)(a.z[None], a.lam[None], a.active[None]))
+
+
+@pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (4, 10)])
+def test_scalar_and_batched_backwards_agree(n, m, monkeypatch):
+    gen = torch.Generator().manual_seed(2000 + 10 * n + m)
+    probs = _one_at_a_time_problems(gen, n, m)
+    weights = [(torch.randn(n, generator=gen, dtype=F64), torch.randn(m, generator=gen, dtype=F64)) for _ in probs]
+
+    def grads(args, wz, wl):
+        args = [x.clone().requires_grad_(True) for x in args]
+        sol = solve_qp_full(*args)
+        ((sol.z * wz).sum() + (sol.lam * wl).sum()).backward()
+        return [x.grad for x in args]
+
+    calls = _scalar_calls(monkeypatch)
+    scalar = [grads(args, *w) for args, w in zip(probs, weights)]
+    assert len(calls) == len(probs)
+    _batched_only(monkeypatch)
+    for args, w, a in zip(probs, weights, scalar):
+        for ga, gb in zip(a, grads(args, *w)):
+            torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-10)
+
+
+def test_scalar_gradcheck_and_float32():
+    gen = torch.Generator().manual_seed(11)
+    for _ in range(3):
+        args = [x.requires_grad_() for x in nondegenerate(gen, 3, 5)]
+        assert torch.autograd.gradcheck(lambda *a: tuple(solve_qp_full(*a)[:2]), args, atol=1e-6, rtol=1e-5)
+    args32 = [x.detach().float().requires_grad_() for x in args]
+    z32 = solve_qp(*args32)
+    assert z32.dtype == torch.float32 and z32.shape == (3,)
+    torch.testing.assert_close(z32, solve_qp(*(x.detach().double() for x in args32)).float())
+    z32.sum().backward()
+    assert all(x.grad.dtype == torch.float32 and x.grad.shape == x.shape for x in args32)
+
+
+def test_scalar_path_errors():
+    """Batch-1 failures fall back to the batched path, which names what is wrong."""
+    eye, zero = torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64)
+    G = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
+    for grad in (False, True):
+        Q = eye.clone().requires_grad_(grad)
+        with pytest.raises(InfeasibleQPError) as err:
+            solve_qp(Q, zero, G, torch.tensor([-1.0, -1.0], dtype=F64))
+        assert err.value.indices == (0,)
+        with pytest.raises(QPInputError, match="positive definite"):
+            solve_qp(-Q, zero, G, torch.ones(2, dtype=F64))
+        with pytest.raises(QPInputError, match="non-finite values in h"):
+            solve_qp(Q, zero, G, torch.tensor([1.0, float("nan")], dtype=F64))

@@ -32,8 +32,8 @@ Everything runs in float64 (float32 inputs are converted once and results conver
 as tensor ops over the batch in a "batch last" layout that keeps the inner loops contiguous;
 the device follows the inputs. CPU batches of at most ``NUMPY_MAX_BATCH`` run the same
 arithmetic (forward and backward) in NumPy, whose per-op overhead is several times lower than
-torch's on tiny arrays (a control step is batch 1); without gradients they skip the autograd
-node altogether. The only host synchronisation is one check that every
+torch's on tiny arrays, and a single problem (a control step) runs it on Python floats
+(:mod:`attclf.qp_scalar`); without gradients they skip the autograd node altogether. The only host synchronisation is one check that every
 problem was solved; failures are then diagnosed on the host (cold path).
 """
 
@@ -49,6 +49,8 @@ import torch
 from scipy.optimize import linprog
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
+
+from attclf import qp_scalar
 
 __all__ = [
     "InfeasibleQPError",
@@ -75,9 +77,10 @@ _MAX_CANDIDATES = 20_000
 # Infeasibility is confirmed when no point violates every (normalised) row by less than this.
 _INFEASIBLE_MARGIN = 1e-9
 _MAX_LISTED = 10
-# CPU batches up to this size take the NumPy forward: the same algorithm, but a NumPy op on
-# a few numbers costs ~1 us against ~5-10 us for torch, and a control step is batch 1.
-NUMPY_MAX_BATCH = 16
+# CPU batches up to this size take the NumPy path, and batch 1 plain Python floats
+# (attclf.qp_scalar): the same algorithm, but a NumPy op on a few numbers costs ~1 us against
+# ~5-10 us for torch (a control step is batch 1). Measured crossover: between 64 and 200.
+NUMPY_MAX_BATCH = 64
 
 
 class QPError(ValueError):
@@ -144,10 +147,14 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
     Q, p, G, h, batched = _broadcast(Q, p, G, h)
     B, m, n = G.shape
     needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (Q, p, G, h))
-    if not needs_grad and G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
-        z, lam, active = _solve_numpy_no_grad(Q, p, G, h)  # a control step: no autograd node
-    else:
-        z, lam, active = _QPFunction.apply(Q, p, G, h)
+    out = None
+    if not needs_grad and G.device.type == "cpu":  # a control step: no autograd node
+        if B == 1:
+            sol = _solve_scalar(Q, p, G, h)
+            out = None if sol is None else _scalar_tensors(sol, Q.dtype)
+        if out is None and B <= NUMPY_MAX_BATCH:
+            out = _solve_numpy_no_grad(Q, p, G, h)
+    z, lam, active = _QPFunction.apply(Q, p, G, h) if out is None else out
     if not batched:
         return QPSolution(z[0], lam[0], active[0])
     return QPSolution(z, lam, active)
@@ -455,12 +462,38 @@ def _solve_numpy_no_grad(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Te
             tree.active.index_select(0, best))
 
 
+def _solve_scalar(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> qp_scalar.ScalarSolution | None:
+    """The batch-1 problem on Python floats (:mod:`attclf.qp_scalar`); None if it failed."""
+    tol = qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
+    # Tensor.tolist() then [0]: indexing a tensor first costs more than the conversion.
+    return qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], tol)
+
+
+def _scalar_tensors(sol: qp_scalar.ScalarSolution, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """``z (1, n)``, ``lam (1, m)``, ``active (1, m)`` of a scalar solution."""
+    active = [False] * len(sol.lam)
+    for i in sol.subset:
+        active[i] = True
+    # through NumPy: torch.tensor(list) costs several times more than np.array + from_numpy
+    np_dtype = np.float64 if dtype == torch.float64 else np.float32
+    return (torch.from_numpy(np.array([sol.z], dtype=np_dtype)), torch.from_numpy(np.array([sol.lam], dtype=np_dtype)),
+            torch.from_numpy(np.array([active])))
+
+
 class _QPFunction(torch.autograd.Function):
     """Batch-first ``(Q, p, G, h) -> (z, lam, active)``; see the module docstring."""
 
     @staticmethod
     def forward(ctx, Q: Tensor, p: Tensor, G: Tensor, h: Tensor):  # type: ignore[override]
         B, m, n = G.shape
+        ctx.scalar = None
+        if B == 1 and G.device.type == "cpu":
+            sol = _solve_scalar(Q, p, G, h)
+            if sol is not None:
+                ctx.scalar = sol
+                z, lam, active = _scalar_tensors(sol, Q.dtype)
+                ctx.mark_non_differentiable(active)
+                return z, lam, active
         tree = _tree(m, min(m, n), G.device)
         if G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
             Qinv, V, Mn, s, z_t, lam_t, best, ok = _forward_numpy(Q, p, G, h, tree)
@@ -482,6 +515,10 @@ class _QPFunction(torch.autograd.Function):
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
+        if ctx.scalar is not None:
+            grads = qp_scalar.backward(ctx.scalar, gz.tolist()[0], glam.tolist()[0])
+            np_dtype = np.float64 if gz.dtype == torch.float64 else np.float32
+            return tuple(torch.from_numpy(np.array([g], dtype=np_dtype)) for g in grads)
         Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
         tree: _Tree = ctx.tree
         if Y.device.type == "cpu" and Y.shape[2] <= NUMPY_MAX_BATCH:
@@ -570,7 +607,9 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Te
 def _select(C: Tensor, viol: Tensor, cn: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pick the node with the smallest violation ``viol (N, B)``."""
     scale = cn.abs().amax(0).add_(1)
-    best = torch.clamp(viol, min=_TIE_TOL * scale).argmin(0)  # first minimum = smallest S
+    # torch.min(dim) is ~2x faster than argmin on CPU and also returns the first minimum
+    # (= the smallest S)
+    best = torch.clamp(viol, min=_TIE_TOL * scale).min(0).indices
     return best, viol.gather(0, best[None])[0], C, scale
 
 
