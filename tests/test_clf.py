@@ -157,3 +157,22 @@ def test_attention_must_be_positive():
         double_integrator()(torch.zeros(1, 2, dtype=DT), torch.zeros(1, 1, dtype=DT), torch.ones(1, 1, dtype=DT))
     with pytest.raises(ValueError, match="shape"):
         double_integrator()(torch.zeros(1, 2, dtype=DT), torch.ones(1, 2, dtype=DT), torch.ones(1, 1, dtype=DT))
+
+
+def test_lane_keeping_terms_on_numpy_and_floats_match_torch():
+    """One closed form, three namespaces: torch (autograd), NumPy (batches), floats (a step)."""
+    import numpy as np
+
+    from attclf.clf import lane_keeping_terms
+    from attclf.dynamics import DELTA, MATH_OPS, NUMPY_OPS, V
+
+    x, kappa, att = random_batch(50, seed=4)
+    ref = lane_keeping_clf(x, kappa, att[:, 0], att[:, 1], att[:, 2], P)
+    cols = [x[:, D], x[:, MU], x[:, V], x[:, DELTA], kappa, att[:, 0], att[:, 1], att[:, 2]]
+    V_, LfV, Lv, Ld = lane_keeping_terms(*(c.numpy() for c in cols), params=P, ops=NUMPY_OPS)
+    for ours, theirs in ((V_, ref.V), (LfV, ref.LfV), (Lv, ref.LgV[:, 0]), (Ld, ref.LgV[:, 1])):
+        np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-13, atol=1e-13)
+    for i in range(5):
+        terms = lane_keeping_terms(*(float(c[i]) for c in cols), params=P, ops=MATH_OPS)
+        assert all(isinstance(t, float) for t in terms)
+        np.testing.assert_allclose(terms, [ref.V[i], ref.LfV[i], *ref.LgV[i]], rtol=1e-13, atol=1e-13)

@@ -505,3 +505,21 @@ def test_scalar_path_errors():
             solve_qp(-Q, zero, G, torch.ones(2, dtype=F64))
         with pytest.raises(QPInputError, match="non-finite values in h"):
             solve_qp(Q, zero, G, torch.tensor([1.0, float("nan")], dtype=F64))
+
+
+def test_solve_qp_arrays_matches_solve_qp():
+    """The NumPy entry point (batch 1 on floats, small batches in NumPy, big ones as tensors)."""
+    gen = torch.Generator().manual_seed(12)
+    for B in (1, 7, qp.NUMPY_MAX_BATCH + 1):
+        args = att_clf_problems(gen, B)
+        z = qp.solve_qp_arrays(*(x.numpy() for x in args))
+        assert isinstance(z, np.ndarray) and z.shape == (B, 3)
+        np.testing.assert_allclose(z, solve_qp(*args).numpy(), rtol=0, atol=1e-12)
+    G = np.array([[[1.0, 0.0], [-1.0, 0.0]]])
+    with pytest.raises(InfeasibleQPError):
+        qp.solve_qp_arrays(np.eye(2)[None], np.zeros((1, 2)), G, -np.ones((1, 2)))
+    with pytest.raises(QPInputError, match="h: expected shape"):
+        qp.solve_qp_arrays(np.eye(2)[None], np.zeros((1, 2)), G, np.ones((1, 3)))
+    with pytest.raises(QPInputError, match="non-finite"):
+        qp.solve_qp_arrays(np.eye(2)[None].repeat(3, 0), np.zeros((3, 2)), G.repeat(3, 0),
+                           np.array([[1.0, 1.0], [1.0, np.nan], [1.0, 1.0]]))

@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from attclf.dynamics import DELTA, MU, STATE_DIM, D, V, VehicleParams, slip_angle
+from attclf.dynamics import DELTA, MU, STATE_DIM, TORCH_OPS, D, V, VehicleParams, slip_angle
 
 
 @dataclass
@@ -93,12 +93,26 @@ def lane_keeping_clf(x: Tensor, kappa: Tensor | float, k1: Tensor | float, k2: T
         if denom_min < params.singularity_margin:
             raise ValueError(f"1 - d*kappa = {denom_min:.4g} is below the singularity margin")
 
+    V_, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params)
+    return CLFTerms(V_, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
+
+
+def lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params: VehicleParams = VehicleParams(), ops=TORCH_OPS):
+    """:func:`lane_keeping_clf` component-wise over any math namespace ``ops``.
+
+    The same closed form runs on torch tensors (``TORCH_OPS``, the differentiable path), NumPy
+    arrays (``NUMPY_OPS``) and Python floats (``MATH_OPS``, a single control step, where each
+    NumPy or torch call would cost more than the arithmetic). No checks: callers validate.
+
+    Returns:
+        ``(V, LfV, LgV_v, LgV_delta)``, each of the broadcast shape of the inputs.
+    """
     a = params.l_r / params.wheelbase
-    beta = slip_angle(delta, params)
-    tan_d = torch.tan(delta)
-    dbeta = a / torch.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
-    sin_mb, cos_mb = torch.sin(mu + beta), torch.cos(mu + beta)
-    sin_b, cos_b = torch.sin(beta), torch.cos(beta)
+    beta = slip_angle(delta, params, ops)
+    tan_d = ops.tan(delta)
+    dbeta = a / ops.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
+    sin_mb, cos_mb = ops.sin(mu + beta), ops.cos(mu + beta)
+    sin_b, cos_b = ops.sin(beta), ops.cos(beta)
     inv_D = 1 / (1 - d * kappa)
 
     xi1 = v * sin_mb
@@ -120,12 +134,9 @@ def lane_keeping_clf(x: Tensor, kappa: Tensor | float, k1: Tensor | float, k2: T
     de1_f = xi1 + k1 * dxi1_dmu * xi2
     de2_f = xi2 + k2 * (dxi2_dd * xi1 + dxi2_dmu * xi2)
     LfV = 2 * e1 * de1_f + 2 * c1 * e2 * de2_f
-    LgV = torch.stack(
-        (2 * e1 * k1 * dxi1_dv + 2 * c1 * e2 * k2 * dxi2_dv,
-         2 * e1 * k1 * dxi1_ddelta + 2 * c1 * e2 * k2 * dxi2_ddelta),
-        dim=-1,
-    )
-    return CLFTerms(V_, LfV, LgV)
+    LgV_v = 2 * e1 * k1 * dxi1_dv + 2 * c1 * e2 * k2 * dxi2_dv
+    LgV_delta = 2 * e1 * k1 * dxi1_ddelta + 2 * c1 * e2 * k2 * dxi2_ddelta
+    return V_, LfV, LgV_v, LgV_delta
 
 
 VectorField = Callable[[Tensor], Tensor]

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -91,6 +92,9 @@ class VehicleParams:
 
 
 TORCH_OPS = SimpleNamespace(sin=torch.sin, cos=torch.cos, tan=torch.tan, atan=torch.atan)
+NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, tan=np.tan, atan=np.arctan)
+# Python floats: a single control step, where even NumPy's per-call overhead dominates.
+MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, tan=math.tan, atan=math.atan)
 
 
 def slip_angle(delta, params: VehicleParams, ops=TORCH_OPS):

@@ -60,6 +60,7 @@ __all__ = [
     "QPSolution",
     "QPSolverError",
     "solve_qp",
+    "solve_qp_arrays",
     "solve_qp_full",
 ]
 
@@ -158,6 +159,32 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
     if not batched:
         return QPSolution(z[0], lam[0], active[0])
     return QPSolution(z, lam, active)
+
+
+def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """:func:`solve_qp` for NumPy arrays, without gradients: the control-step entry point.
+
+    Takes batched float arrays ``Q (B, n, n)``, ``p (B, n)``, ``G (B, m, n)``, ``h (B, m)``
+    and returns ``z (B, n)`` float64. Batch 1 runs on Python floats, small batches in NumPy,
+    others (and every failure, to name its cause) through the tensor path, so the answers,
+    the checks and the errors are those of :func:`solve_qp`.
+    """
+    Q, p, G, h = (np.asarray(x, dtype=np.float64) for x in (Q, p, G, h))
+    B, m, n = G.shape if G.ndim == 3 else (0, 0, 0)
+    if B and m and n and (Q.shape, p.shape, h.shape) == ((B, n, n), (B, n), (B, m)):  # else: errors below
+        _check_candidate_count(m, n)
+        if B == 1:
+            tol = qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
+            sol = qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], tol)
+            if sol is not None:
+                return np.array([sol.z])
+        elif B <= NUMPY_MAX_BATCH:
+            *_, z_t, _, _, ok = _forward_numpy(Q, p, G, h, _tree(m, min(m, n), torch.device("cpu")),
+                                               need_backward=False)
+            if ok:
+                return z_t.numpy().T.copy()
+    with torch.no_grad():
+        return solve_qp(*(torch.from_numpy(np.array(x)) for x in (Q, p, G, h))).numpy()  # copies: inputs may be read-only views
 
 
 class QPLayer(nn.Module):
@@ -391,12 +418,17 @@ def _numpy_tree(tree: "_Tree") -> tuple:
     return _NUMPY_TREES[key]
 
 
-def _forward_numpy(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree", need_backward: bool = True) -> tuple:
-    """:func:`_forward_torch` in NumPy for small CPU batches, step for step the same
-    arithmetic; returns torch tensors plus ``ok`` (False: some problem was not solved)."""
-    B, m, n = G.shape
+def _arrays(*xs: Tensor) -> list[np.ndarray]:
+    return [x.detach().numpy().astype(np.float64, copy=False) for x in xs]
+
+
+def _forward_numpy(Qn: np.ndarray, pn: np.ndarray, Gn: np.ndarray, hn: np.ndarray, tree: "_Tree",
+                   need_backward: bool = True) -> tuple:
+    """:func:`_forward_torch` in NumPy for small CPU batches (float64 arrays, batch first),
+    step for step the same arithmetic; returns torch tensors plus ``ok`` (False: some
+    problem was not solved)."""
+    B, m, n = Gn.shape
     levels, active_np, _, _ = _numpy_tree(tree)
-    Qn, pn, Gn, hn = (x.detach().numpy().astype(np.float64, copy=False) for x in (Q, p, G, h))
     Qs = 0.5 * (Qn + Qn.transpose(0, 2, 1))
     aug = np.concatenate([Qs, np.broadcast_to(np.eye(n), (B, n, n)), Gn.transpose(0, 2, 1), pn[..., None]],
                          -1).transpose(1, 2, 0).copy()
@@ -455,7 +487,7 @@ def _solve_numpy_no_grad(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Te
     """:func:`_forward_numpy` without the autograd bookkeeping, batch first."""
     B, m, n = G.shape
     tree = _tree(m, min(m, n), G.device)
-    *_, z_t, lam_t, best, ok = _forward_numpy(Q, p, G, h, tree, need_backward=False)
+    *_, z_t, lam_t, best, ok = _forward_numpy(*_arrays(Q, p, G, h), tree, need_backward=False)
     if not ok:
         *_, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
     return (z_t.T.to(Q.dtype).contiguous(), lam_t.T.to(Q.dtype).contiguous(),
@@ -496,7 +528,7 @@ class _QPFunction(torch.autograd.Function):
                 return z, lam, active
         tree = _tree(m, min(m, n), G.device)
         if G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
-            Qinv, V, Mn, s, z_t, lam_t, best, ok = _forward_numpy(Q, p, G, h, tree)
+            Qinv, V, Mn, s, z_t, lam_t, best, ok = _forward_numpy(*_arrays(Q, p, G, h), tree)
             if not ok:  # the torch path decides, and diagnoses what it cannot solve
                 Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
         else:

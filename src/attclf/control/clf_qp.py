@@ -108,6 +108,44 @@ def clf_qp_matrices(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float,
     return Q, p, G, h
 
 
+def clf_qp_arrays(V: np.ndarray, LfV: np.ndarray, LgV: np.ndarray, u_ref: np.ndarray, eps: float | np.ndarray,
+                  params: VehicleParams = VehicleParams(), H: tuple[float, float] = (1.0, 1.0),
+                  slack_weight: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`clf_qp_matrices` on NumPy arrays (no gradients), for :func:`attclf.qp.solve_qp_arrays`.
+
+    Args:
+        V, LfV: ``(B,)``; LgV: ``(B, 2)``; u_ref: ``(B, 2)``; eps: float or ``(B,)``;
+        H and slack_weight: floats.
+
+    Returns:
+        ``Q (B, 3, 3)``, ``p (B, 3)``, ``G (B, 5, 3)``, ``h (B, 5)``, float64; Q is a read-only
+        broadcast view.
+    """
+    B = V.shape[0]
+    Q = np.broadcast_to(np.diag([H[0], H[1], slack_weight]).astype(np.float64), (B, 3, 3))
+    p = np.zeros((B, 3))
+    p[:, :2] = -np.asarray(H) * u_ref
+    G = np.zeros((B, NUM_ROWS, NUM_VARIABLES))
+    G[:, 0, :2], G[:, 0, 2] = LgV, -1.0
+    G[:, 1:, :2] = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+    h = np.empty((B, NUM_ROWS))
+    h[:, 0] = -LfV - eps * V
+    h[:, 1:] = (params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max)
+    return Q, p, G, h
+
+
+def clf_qp_lists(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[float, float], eps: float,
+                 params: VehicleParams = VehicleParams(), H: tuple[float, float] = (1.0, 1.0),
+                 slack_weight: float = 100.0) -> tuple[list, list, list, list]:
+    """One problem of :func:`clf_qp_matrices` as nested lists of floats (a single control
+    step, for :func:`attclf.qp_scalar.forward`): ``Q (3, 3)``, ``p (3,)``, ``G (5, 3)``, ``h (5,)``."""
+    Q = [[H[0], 0.0, 0.0], [0.0, H[1], 0.0], [0.0, 0.0, slack_weight]]
+    p = [-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0]
+    G = [[LgV[0], LgV[1], -1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]
+    h = [-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max]
+    return Q, p, G, h
+
+
 class CLFQPController:
     """The classical CLF-QP lane keeper: fixed ``k1, k2, c1, eps``, state known.
 

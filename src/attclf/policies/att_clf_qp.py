@@ -14,14 +14,16 @@ propagation calls the same function on N sampled states at once.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
-from attclf.dynamics import VehicleParams
+from attclf import qp, qp_scalar
+from attclf.clf import lane_keeping_clf, lane_keeping_terms
+from attclf.control.clf_qp import CLFQPConfig, clf_qp_arrays, clf_qp_lists, clf_qp_matrices
+from attclf.dynamics import MATH_OPS, NUMPY_OPS, VehicleParams
 from attclf.policies.heads import HeadOutputs
-from attclf.qp import solve_qp
+from attclf.qp import NUMPY_MAX_BATCH, solve_qp, solve_qp_arrays
 
 
 def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
@@ -50,6 +52,10 @@ def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
     cols = [t if isinstance(t, Tensor) else torch.full_like(d, float(t))
             for t in (d, mu, v, delta, kappa, k1, k2, c1)]
     packed = torch.cat([torch.stack(cols, dim=-1).reshape(n, 8), u_ref.reshape(n, 2)], dim=-1).to(dtype)
+    if (dtype == torch.float64 and packed.device.type == "cpu" and n <= NUMPY_MAX_BATCH
+            and not (torch.is_grad_enabled() and packed.requires_grad)):
+        u = _solve_without_grad(packed, clf, params, check)
+        return u[:, :2].to(out_dtype).reshape(*lead, 2), u[:, 2].to(out_dtype).reshape(lead)
     d_, mu_, v_, delta_, kappa_, k1_, k2_, c1_ = packed[:, :8].unbind(-1)
     if check:
         _check(d_, kappa_, packed[:, 5:8], params)
@@ -58,6 +64,31 @@ def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
     Q, p, G, h = clf_qp_matrices(terms, packed[:, 8:], clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
     z = solve_qp(Q, p, G, h)
     return z[:, :2].to(out_dtype).reshape(*lead, 2), z[:, 2].to(out_dtype).reshape(lead)
+
+
+def _solve_without_grad(packed: Tensor, clf: CLFQPConfig, params: VehicleParams, check: bool) -> Tensor:
+    """The same QP for a control step (no gradients, small CPU batch) in plain floats (one
+    frame) or NumPy (a few, e.g. uncertainty samples): at these sizes each torch op costs
+    more than its arithmetic. ``packed (n, 10)`` float64 -> ``z (n, 3)``."""
+    a = packed.numpy()
+    if check:
+        denom, attention = 1 - a[:, 0] * a[:, 4], a[:, 5:8]
+        if not (denom.min() >= params.singularity_margin and attention.min() > 0 and np.isfinite(a).all()):
+            _check(packed[:, 0], packed[:, 4], packed[:, 5:8], params)  # raises the detailed error
+    H = (clf.H_a, clf.H_omega)
+    if a.shape[0] == 1:
+        d, mu, v, delta, kappa, k1, k2, c1, u_a, u_omega = a[0].tolist()
+        V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
+        Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), (u_a, u_omega), clf.eps, params, H, clf.slack_weight)
+        tol = qp_scalar.Tolerances(qp._PIVOT_TOL, qp._Q_PIVOT_TOL, qp._TIE_TOL, qp._ACCEPT_TOL)
+        sol = qp_scalar.forward(Q, p, G, h, tol)
+        if sol is not None:
+            return torch.from_numpy(np.array([sol.z]))
+        Q, p, G, h = ([x] for x in (Q, p, G, h))  # the array path names the failure
+    else:
+        V, LfV, Lv, Ld = lane_keeping_terms(*a[:, :8].T, params, NUMPY_OPS)
+        Q, p, G, h = clf_qp_arrays(V, LfV, np.stack((Lv, Ld), -1), a[:, 8:], clf.eps, params, H, clf.slack_weight)
+    return torch.from_numpy(solve_qp_arrays(np.asarray(Q), np.asarray(p), np.asarray(G), np.asarray(h)))
 
 
 def _check(d: Tensor, kappa: Tensor, attention: Tensor, params: VehicleParams) -> None:
