@@ -30,3 +30,24 @@ def test_list_matrices_equal_torch_matrices():
     ours = clf_qp_lists(float(V), float(LfV), LgV[0].tolist(), u_ref[0].tolist(), 1.5, params, (2.0, 3.0), 50.0)
     for a, b in zip(ours, ref):
         np.testing.assert_array_equal(np.array(a), b[0].numpy())
+
+
+def test_controller_step_on_floats_equals_the_batched_control():
+    import pytest
+
+    from attclf.control.base import Observation
+    from attclf.control.clf_qp import CLFQPController
+
+    ctrl = CLFQPController()
+    g = torch.Generator().manual_seed(1)
+    lo, hi = torch.tensor([0.0, -1.5, -0.3, 3.0, -0.4]), torch.tensor([50.0, 1.5, 0.3, 14.0, 0.4])
+    for _ in range(20):
+        x = (lo + (hi - lo) * torch.rand(5, generator=g)).double()
+        kappa = float(0.2 * torch.rand(1, generator=g) - 0.1)
+        u = ctrl.act(Observation(state=x.numpy(), kappa=kappa))
+        slack = ctrl.last_slack
+        ref = ctrl.control(x[None], torch.tensor([kappa], dtype=torch.float64))[0]
+        np.testing.assert_allclose(u, ref.numpy(), rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(slack, ctrl.last_slack, rtol=1e-9, atol=1e-10)
+    with pytest.raises(ValueError, match="singularity"):
+        ctrl.act(Observation(state=np.array([0.0, 11.0, 0.0, 8.0, 0.0]), kappa=0.1))

@@ -19,10 +19,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.clf import CLFTerms, lane_keeping_clf
+from attclf import qp, qp_scalar
+from attclf.clf import CLFTerms, lane_keeping_clf, lane_keeping_terms
 from attclf.control.base import Observation
+from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.dynamics import V as V_IDX
-from attclf.dynamics import VehicleParams
 from attclf.qp import solve_qp
 
 NUM_VARIABLES = 3
@@ -146,6 +147,23 @@ def clf_qp_lists(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[fl
     return Q, p, G, h
 
 
+def clf_qp_step(d: float, mu: float, v: float, delta: float, kappa: float, k1: float, k2: float, c1: float,
+                u_ref: tuple[float, float], config: CLFQPConfig, params: VehicleParams) -> list[float] | None:
+    """The CLF-QP of one frame on Python floats: ``z = (u_a, u_omega, slack)``.
+
+    A control step solves one QP of a few dozen numbers, where every torch or NumPy call
+    costs more than the arithmetic. Inputs in the units of :func:`attclf.clf.lane_keeping_clf`;
+    no checks (callers validate). Returns None when the QP was not solved: the tensor path
+    (:func:`attclf.qp.solve_qp`) then names the cause.
+    """
+    V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
+    Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), u_ref, config.eps, params, (config.H_a, config.H_omega),
+                              config.slack_weight)
+    tol = qp_scalar.Tolerances(qp._PIVOT_TOL, qp._Q_PIVOT_TOL, qp._TIE_TOL, qp._ACCEPT_TOL)
+    sol = qp_scalar.forward(Q, p, G, h, tol)
+    return None if sol is None else sol.z
+
+
 class CLFQPController:
     """The classical CLF-QP lane keeper: fixed ``k1, k2, c1, eps``, state known.
 
@@ -174,8 +192,18 @@ class CLFQPController:
 
     def act(self, obs: Observation) -> np.ndarray:
         t0 = time.perf_counter()
-        x = torch.as_tensor(np.asarray(obs.state, dtype=np.float64), dtype=self.dtype).unsqueeze(0)
-        kappa = torch.tensor([obs.kappa], dtype=self.dtype)
-        u = self.control(x, kappa)[0].to(torch.float64).numpy()
+        state = np.asarray(obs.state, dtype=np.float64)
+        z = None
+        c, P = self.config, self.params
+        if self.dtype == torch.float64 and state.shape == (5,) and np.isfinite(state).all():
+            _, d, mu, v, delta = state.tolist()
+            kappa = float(obs.kappa)
+            if 1 - d * kappa >= P.singularity_margin:  # else the tensor path raises
+                u_ref = (min(max(c.k_v * (c.v_target - v), -P.u_a_max), P.u_a_max), 0.0)  # speed_reference
+                z = clf_qp_step(d, mu, v, delta, kappa, c.k1, c.k2, c.c1, u_ref, c, P)
+        if z is None:  # the tensor path: checks and names whatever went wrong
+            x = torch.as_tensor(state, dtype=self.dtype).unsqueeze(0)
+            z = self.control(x, torch.tensor([obs.kappa], dtype=self.dtype))[0].tolist() + [self.last_slack]
+        self.last_slack = z[2]
         self.last_solve_ms = (time.perf_counter() - t0) * 1e3
-        return u
+        return np.array(z[:2])

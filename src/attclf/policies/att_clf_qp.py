@@ -18,10 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf import qp, qp_scalar
 from attclf.clf import lane_keeping_clf, lane_keeping_terms
-from attclf.control.clf_qp import CLFQPConfig, clf_qp_arrays, clf_qp_lists, clf_qp_matrices
-from attclf.dynamics import MATH_OPS, NUMPY_OPS, VehicleParams
+from attclf.control.clf_qp import CLFQPConfig, clf_qp_arrays, clf_qp_matrices, clf_qp_step
+from attclf.dynamics import NUMPY_OPS, VehicleParams
 from attclf.policies.heads import HeadOutputs
 from attclf.qp import NUMPY_MAX_BATCH, solve_qp, solve_qp_arrays
 
@@ -77,18 +76,13 @@ def _solve_without_grad(packed: Tensor, clf: CLFQPConfig, params: VehicleParams,
             _check(packed[:, 0], packed[:, 4], packed[:, 5:8], params)  # raises the detailed error
     H = (clf.H_a, clf.H_omega)
     if a.shape[0] == 1:
-        d, mu, v, delta, kappa, k1, k2, c1, u_a, u_omega = a[0].tolist()
-        V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
-        Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), (u_a, u_omega), clf.eps, params, H, clf.slack_weight)
-        tol = qp_scalar.Tolerances(qp._PIVOT_TOL, qp._Q_PIVOT_TOL, qp._TIE_TOL, qp._ACCEPT_TOL)
-        sol = qp_scalar.forward(Q, p, G, h, tol)
-        if sol is not None:
-            return torch.from_numpy(np.array([sol.z]))
-        Q, p, G, h = ([x] for x in (Q, p, G, h))  # the array path names the failure
-    else:
-        V, LfV, Lv, Ld = lane_keeping_terms(*a[:, :8].T, params, NUMPY_OPS)
-        Q, p, G, h = clf_qp_arrays(V, LfV, np.stack((Lv, Ld), -1), a[:, 8:], clf.eps, params, H, clf.slack_weight)
-    return torch.from_numpy(solve_qp_arrays(np.asarray(Q), np.asarray(p), np.asarray(G), np.asarray(h)))
+        *state, u_a, u_omega = a[0].tolist()
+        z = clf_qp_step(*state, (u_a, u_omega), clf, params)
+        if z is not None:
+            return torch.from_numpy(np.array([z]))
+    V, LfV, Lv, Ld = lane_keeping_terms(*a[:, :8].T, params, NUMPY_OPS)
+    Q, p, G, h = clf_qp_arrays(V, LfV, np.stack((Lv, Ld), -1), a[:, 8:], clf.eps, params, H, clf.slack_weight)
+    return torch.from_numpy(solve_qp_arrays(Q, p, G, h))  # names the failure if there is one
 
 
 def _check(d: Tensor, kappa: Tensor, attention: Tensor, params: VehicleParams) -> None:
