@@ -16,7 +16,12 @@ Per frame, with everything that depends only on the camera precomputed:
 4. **Camera**: sun glow and glare bloom, exposure, vignetting, blur, sensor noise.
 
 All per-frame work is a few dozen tensor ops over the batch; nothing loops over pixels.
-Noise is a hash of (pixel, frame, scene), so frames are reproducible without RNG state.
+Speed (CPU, memory-bound): every full-image elementwise pass costs about the same, so the
+code counts passes. Colour terms are small matmuls over single-channel maps (a 3-channel
+broadcast pass costs three); terms that only some scenes have (shadows, wet road, snow
+sparkle, glare, blur, single-lane edges) run on the frames that have them; hashes of
+integer cells are table lookups; sensor noise is a window into a fixed noise bank.
+Noise is a function of (pixel, frame, scene), so frames are reproducible without RNG state.
 """
 
 from __future__ import annotations
@@ -24,13 +29,14 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from attclf.road import Road
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.field import road_field
-from attclf.sim.scene import CONIFER, FENCE, OBJ_DIM, PARAM_SLICES, TREE, Scene
+from attclf.sim.scene import CONIFER, FENCE, OBJ_DIM, PARAM_LAYOUT, PARAM_SLICES, TREE, Scene
 
 # Roadside objects considered per pose (a window in s) and drawn per column.
 _OBJ_WINDOW = 32
@@ -38,6 +44,10 @@ _OBJ_LAYERS = 2
 _OBJ_BEHIND = 15.0  # [m] objects this far behind the car's s still enter the window
 # Fixed texture frequencies (along s, across l) [rad/m]; scenes vary amplitude and phase.
 _TEX = ((0.9, 1.7), (0.23, -0.61), (2.9, 0.4))
+_PATCH_CELL = 6.0  # [m] patch cells along s
+_PATCH_PAD = 16  # patch cells before s = 0 in the per-chunk table
+_SHADOW_OFF = 4096  # shadow band index offset in the band table (bands -4096..4095)
+_NOISE_SPAN = 1 << 16  # noise-bank window offsets per frame
 
 
 def _frac(x: Tensor) -> Tensor:
@@ -47,6 +57,28 @@ def _frac(x: Tensor) -> Tensor:
 def _hash(x: Tensor) -> Tensor:
     """Cheap deterministic pseudo-random value in [0, 1) per element of ``x``."""
     return _frac(torch.sin(x) * 43758.5453)
+
+
+# Shadow gaps: which band (integer cell of the band coordinate) is left out, as a table.
+_SHADOW_GAP = ((_hash(torch.arange(-_SHADOW_OFF, _SHADOW_OFF, dtype=torch.float32) * 3.7) - 0.35) * 1e4).clamp(0, 1)
+
+
+class _Params:
+    """Scene parameters of a batch: ``p[name]`` is ``(B, 1)`` for scalars, ``(B, n)`` else."""
+
+    def __init__(self, P: Tensor) -> None:
+        self.P = P
+        cols = P.T.unsqueeze(-1).unbind(0)  # one op for all (B, 1) column views
+        self._v = {name: (cols[PARAM_SLICES[name].start] if n == 1 else P[:, PARAM_SLICES[name]])
+                   for name, n in PARAM_LAYOUT}
+        self.np = P.numpy()
+
+    def __getitem__(self, name: str) -> Tensor:
+        return self._v[name]
+
+    def rows(self, name: str, pred=lambda x: x > 0) -> np.ndarray:
+        """Batch indices where the scalar parameter ``name`` satisfies ``pred``."""
+        return np.flatnonzero(pred(self.np[:, PARAM_SLICES[name].start]))
 
 
 class Renderer:
@@ -62,41 +94,64 @@ class Renderer:
         self.field_cell = field_cell
         H, W = cam.shape
         self.H, self.W, self.hr = H, W, cam.horizon_row
+        self._init_ground(cam)
+        self._init_sky(cam)
+        self.rays = cam.rays.reshape(-1, 3)
+        v = torch.arange(H, dtype=torch.float32) + 0.5
+        self.row_v = v[:, None]
+        self.col_u = torch.arange(W, dtype=torch.float32) + 0.5
+        yy, xx = torch.meshgrid(v / H - 0.5, self.col_u / W - 0.5, indexing="ij")
+        self.vig = (xx**2 + yy**2).reshape(-1) * 2.0
+        # Sensor noise bank: uniform noise with unit variance (3.46 = sqrt(12)) in 8-bit units;
+        # a frame reads H*W consecutive values from an offset hashed from (frame, scene).
+        gen = torch.Generator().manual_seed(20230601)
+        bank = (torch.rand(H * W + _NOISE_SPAN, generator=gen) - 0.5) * (3.46 * 255.0)
+        self._noise = bank.as_strided((_NOISE_SPAN, H * W), (1, 1))
+        self._half = torch.tensor(0.5)
+        self._one = torch.tensor(1.0)
+
+    def _init_ground(self, cam: Camera) -> None:
+        """Per ground pixel ``(Pg,)`` float32 maps that depend on the camera only."""
         gp = cam.ground_points()
         self.g_xy1 = torch.stack([gp["x"], gp["y"], torch.ones_like(gp["x"])], dim=-1).reshape(-1, 3).float()
         dist = gp["dist"].reshape(-1)
         self.g_dist = dist.float()
         fp = gp["footprint"].reshape(-1).clamp(min=1e-3)
         self.g_inv_fp = (1.0 / fp).float()
+        self.g_neg_inv_fp = -self.g_inv_fp
         # Texture amplitude fades once a pixel covers more than a texture period (anti-alias).
         self.g_tex_att = torch.stack([(1 - fp * max(abs(a), abs(b)) / 3.0).clamp(0, 1) for a, b in _TEX]).float()
-        # Far rows (beyond max_range, cut there) fade into the horizon haze.
+        # Far rows (beyond max_range, cut there) fade into the horizon haze: at most this
+        # share of the surface is left there, whatever the fog.
         rmax = cam.config.max_range
-        self.g_far = ((dist - 0.6 * rmax) / (0.4 * rmax)).clamp(0, 1).float()
+        self.g_near = (1 - ((dist - 0.6 * rmax) / (0.4 * rmax)).clamp(0, 1)).float()
         gx, gy = gp["x"].reshape(-1), gp["y"].reshape(-1)
         # Low-beam pattern on the ground: bright 5-40 m ahead, +-25 deg, falling off with range.
         ang = torch.atan2(gy, gx)
         beam = torch.exp(-(ang / 0.45) ** 2) * (gx / 6.0).clamp(0, 1) * torch.exp(-((gx - 6.0).clamp(min=0) / 25.0))
         self.g_beam = (1.6 * beam).float()
-        self._beam_rgb = torch.tensor([1.0, 0.97, 0.9])[None, :, None]
+        self._beam_rgb = torch.tensor([1.0, 0.97, 0.9])
         self.g_spec_range = (dist / 40.0).clamp(0, 1).float()
         self.g_az = ang.float()
-        self.rays = cam.rays.reshape(-1, 3)
+
+    def _init_sky(self, cam: Camera) -> None:
+        """Per sky row / column maps; cloud rows as a basis (angle sums, see :meth:`_sky`)."""
+        hr, W = self.hr, self.W
         elev = torch.asin(cam.rays[:, W // 2, 2].clamp(-1, 1))
-        self.sky_elev = elev[: self.hr].float()
-        self.sky_t = (elev[: self.hr].clamp(min=0) / (math.pi / 2)).sqrt().float()
-        self.col_az = torch.atan2(cam.rays[self.hr - 1 if self.hr > 0 else 0, :, 1],
-                                  cam.rays[self.hr - 1 if self.hr > 0 else 0, :, 0]).float()
-        v = torch.arange(H, dtype=torch.float32) + 0.5
-        self.row_v = v[:, None]
-        self.col_u = torch.arange(W, dtype=torch.float32) + 0.5
-        yy, xx = torch.meshgrid(v / H - 0.5, self.col_u / W - 0.5, indexing="ij")
-        self.vig = (xx**2 + yy**2).reshape(-1) * 2.0
-        self.pix_id = torch.arange(H * W, dtype=torch.float32) * 0.7071 + 1.0
+        self.sky_elev = elev[:hr].float()
+        self.sky_t = (elev[:hr].clamp(min=0) / (math.pi / 2)).sqrt().float()
+        r = cam.rays[hr - 1 if hr > 0 else 0]
+        self.col_az = torch.atan2(r[:, 1], r[:, 0]).float()
+        el = self.sky_elev[:, None]
+        # sin(3 az + 9 el + a) + sin(7 az - 17 el + b) with the angle-sum identity: rows carry
+        # cos/sin of the elevation terms (and the fade towards the zenith), columns the rest.
+        fade = (1 - self.sky_t)[:, None]
+        self.cloud_rows = torch.cat([torch.cos(9 * el), torch.sin(9 * el), torch.cos(17 * el), -torch.sin(17 * el)],
+                                    dim=1) * fade  # (hr, 4)
 
     # -- public -----------------------------------------------------------------------------
 
-    chunk = 16  # poses per inner pass: keeps the working set in cache (about 2x faster than 64)
+    chunk = 16  # poses per inner pass: keeps the working set in cache
     threads: int | None = None  # chunk-parallel workers; None: torch.get_num_threads()
 
     def render(self, roads: list[Road], scenes: list[Scene], s: Tensor, d: Tensor, mu: Tensor,
@@ -122,10 +177,27 @@ class Renderer:
             raise ValueError(f"render got non-finite poses: s={s.tolist()}, d={d.tolist()}, mu={mu.tolist()}")
         frame = torch.zeros(B) if frame is None else torch.as_tensor(frame, dtype=torch.float32).reshape(B)
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
+        # Whole-batch work once (not per chunk): world poses per road, object windows.
+        X, Y, psi = (torch.empty(B, dtype=torch.float64) for _ in range(3))
+        groups = _group(roads)
+        for road, idx in groups:
+            X[idx], Y[idx], psi[idx] = road.to_world(s[idx], d[idx], mu[idx])
+        fo = self.camera.config.forward_offset
+        pose = torch.stack([X, Y, psi, X + fo * torch.cos(psi), Y + fo * torch.sin(psi)], dim=1)
+        P = torch.stack([sc.params for sc in scenes])
+        obj, valid = _object_windows(scenes, s)
+        # Poses sorted by road, so that each road's poses in a chunk are one slice.
+        perm = torch.cat([idx for _, idx in groups])
+        permuted = bool((perm != torch.arange(B)).any())
+        if permuted:
+            order = perm.tolist()
+            roads, scenes = [roads[i] for i in order], [scenes[i] for i in order]
+            pose, P, obj, valid, frame = pose[perm], P[perm], obj[perm], valid[perm], frame[perm]
 
         def work(lo: int) -> None:
             hi = min(B, lo + self.chunk)
-            out[lo:hi] = self._render_chunk(roads[lo:hi], scenes[lo:hi], s[lo:hi], d[lo:hi], mu[lo:hi], frame[lo:hi])
+            out[lo:hi] = self._render_chunk(roads[lo:hi], _Params(P[lo:hi]), pose[lo:hi], obj[lo:hi], valid[lo:hi],
+                                            frame[lo:hi])
 
         # Ops here are small (one chunk): torch's intra-op threading only adds barrier waits,
         # so each op runs single-threaded and the threads (torch.get_num_threads() unless
@@ -143,143 +215,215 @@ class Renderer:
                     work(lo)
         finally:
             torch.set_num_threads(prev)
+        if permuted:  # (index_select of flat rows: indexing a 4-D uint8 tensor is far slower)
+            out = out.view(B, -1).index_select(0, torch.argsort(perm)).view(B, self.H, self.W, 3)
         return out
 
-    def _render_chunk(self, roads, scenes, s, d, mu, frame) -> Tensor:
-        B = len(roads)
-        P = torch.stack([sc.params for sc in scenes])  # (B, PARAM_DIM)
-        groups = _group(roads)
-        X, Y, psi = (torch.empty(B, dtype=torch.float64) for _ in range(3))
-        for road, idx in groups:
-            X[idx], Y[idx], psi[idx] = road.to_world(s[idx], d[idx], mu[idx])
-        fo = self.camera.config.forward_offset
-        pose = {"X": X, "Y": Y, "psi": psi, "Xc": X + fo * torch.cos(psi), "Yc": Y + fo * torch.sin(psi)}
-        img = torch.empty(B, 3, self.H, self.W)
-        el, az = P[:, PARAM_SLICES["sun_el"]], P[:, PARAM_SLICES["sun_az"]] - psi[:, None].float()
+    def _render_chunk(self, roads, p: _Params, pose: Tensor, obj: Tensor, valid: Tensor, frame: Tensor) -> Tensor:
+        B, H, W, hr = len(roads), self.H, self.W, self.hr
+        psi = pose[:, 2].float()
+        img = torch.empty(B, 3, H, W)
+        el, az = p["sun_el"], p["sun_az"] - psi[:, None]
         sun = torch.cat([torch.cos(el) * torch.cos(az), torch.cos(el) * torch.sin(az), torch.sin(el)], dim=1)
-        cos_sun = sun @ self.rays.T  # (B, H*W): cosine of the angle between pixel ray and sun
-        if self.hr > 0:
-            img[:, :, : self.hr] = self._sky(P, psi.float(), cos_sun[:, : self.hr * self.W])
-        if self.hr < self.H:
-            img[:, :, self.hr:] = self._ground(P, groups, pose, az)
-        self._objects(img, P, scenes, s, pose)
-        return self._camera_effects(img, P, cos_sun, frame)
+        # Cosine of the angle between pixel ray and sun: the sky needs its rows, glare all.
+        glare = p.rows("glare")
+        n_cos = H * W if glare.size else hr * W
+        cos_sun = sun @ self.rays[:n_cos].T  # (B, n_cos)
+        if hr > 0:
+            img[:, :, :hr] = self._sky(p, psi, cos_sun[:, : hr * W])
+        if hr < H:
+            img[:, :, hr:] = self._ground(p, roads, pose, az).view(B, 3, H - hr, W)
+        self._objects(img, p, pose, obj, valid)
+        return self._camera_effects(img, p, cos_sun, glare, frame)
 
     # -- stages (channels first: per-pixel masks broadcast over an outer colour axis) --------
 
-    def _sky(self, P: Tensor, psi: Tensor, cos_sun: Tensor) -> Tensor:
-        B, hr, W = P.shape[0], self.hr, self.W
-        p = lambda name: P[:, PARAM_SLICES[name]]  # noqa: E731
+    def _sky(self, p: _Params, psi: Tensor, cos_sun: Tensor) -> Tensor:
+        """Sky rows ``(B, 3, hr, W)``; ``cos_sun (B, hr*W)``."""
+        B, hr, W = p.P.shape[0], self.hr, self.W
         t = self.sky_t[None, None, :, None]
-        hor = p("sky_horizon")[:, :, None, None]
-        sky = hor + t * (p("sky_zenith")[:, :, None, None] - hor)  # (B, 3, hr, 1)
+        hor = p["sky_horizon"][:, :, None, None]
+        sky = torch.lerp(hor, p["sky_zenith"][:, :, None, None], t)  # (B, 3, hr, 1)
         az_w = self.col_az[None, :] + psi[:, None]  # (B, W) world azimuth of each column
-        el = self.sky_elev[None, :, None]
-        ph = p("cloud_phase")
-        clouds = p("cloud_amp")[:, :, None] * (torch.sin(3 * az_w[:, None, :] + 9 * el + ph[:, 0:1, None])
-                                               + torch.sin(7 * az_w[:, None, :] - 17 * el + ph[:, 1:2, None]))
-        sky = sky + (clouds.clamp(min=0) * (1 - self.sky_t[None, :, None]))[:, None]
-        sky = sky + (p("sun_disc") * _sun_glow(cos_sun)).view(B, 1, hr, W) * p("sun_rgb")[:, :, None, None]
+        ph = p["cloud_phase"]
+        a3, a7 = 3 * az_w + ph[:, 0:1], 7 * az_w + ph[:, 1:2]
+        cols = torch.stack([torch.sin(a3), torch.cos(a3), torch.sin(a7), torch.cos(a7)], dim=1)  # (B, 4, W)
+        clouds = torch.matmul(self.cloud_rows, cols.mul_(p["cloud_amp"][:, :, None])).clamp_(min=0)  # (B, hr, W)
+        out = sky + clouds[:, None]
+        glow = np.flatnonzero((p.np[:, PARAM_SLICES["sun_disc"].start] > 0) & (cos_sun.amax(dim=1) > 0.95).numpy())
+        if glow.size:
+            g = torch.from_numpy(glow)
+            rgb = (p["sun_disc"] * p["sun_rgb"])[g]
+            out[g] += torch.bmm(rgb[:, :, None], _sun_glow(cos_sun[g])[:, None]).view(-1, 3, hr, W)
         # Hills: a silhouette at the horizon whose height is periodic in world azimuth.
-        hp = p("hill_phase")
-        top = p("hill_el") + p("hill_amp") * (torch.sin(2 * az_w + hp[:, 0:1]) + 0.5 * torch.sin(5 * az_w + hp[:, 1:2])
-                                               + 0.25 * torch.sin(13 * az_w + hp[:, 2:3]))
-        hill = ((top[:, None, :] - el) * 400.0).clamp(0, 1)[:, None]  # (B, 1, hr, W)
-        hill_rgb = (p("hill_rgb") * (0.6 + 0.4 * p("sun_disc")))[:, :, None, None]
-        return torch.lerp(sky, hill_rgb.expand_as(sky), hill)
+        hp = p["hill_phase"]
+        top = p["hill_el"] + p["hill_amp"] * (torch.sin(2 * az_w + hp[:, 0:1]) + 0.5 * torch.sin(5 * az_w + hp[:, 1:2])
+                                              + 0.25 * torch.sin(13 * az_w + hp[:, 2:3]))
+        hill = torch.sub(top[:, None, :], self.sky_elev[None, :, None]).mul_(400.0).clamp_(0, 1)[:, None]  # (B,1,hr,W)
+        hill_rgb = (p["hill_rgb"] * (0.6 + 0.4 * p["sun_disc"]))[:, :, None, None]
+        return out.lerp_(hill_rgb.expand_as(out), hill)
 
-    def _ground(self, P: Tensor, groups, pose: dict, sun_az: Tensor) -> Tensor:
-        B = P.shape[0]
-        p = lambda name: P[:, PARAM_SLICES[name]]  # noqa: E731
-        Pg = self.g_xy1.shape[0]
-        s = torch.empty(B, Pg)
-        lat = torch.empty(B, Pg)
-        absl = torch.empty(B, Pg)
-        for road, idx in groups:
-            fld = road_field(road, self.field_cell)
-            ax, bx, ay, by = fld.world_to_grid()
-            psi, X, Y = pose["psi"][idx], pose["X"][idx], pose["Y"][idx]
-            c, sn = torch.cos(psi), torch.sin(psi)
-            A = torch.stack([torch.stack([ax * c, ay * sn], -1), torch.stack([-ax * sn, ay * c], -1),
-                             torch.stack([ax * X + bx, ay * Y + by], -1)], dim=1).float()  # (n, 3, 2)
-            grid = torch.matmul(self.g_xy1, A)  # (n, Pg, 2)
-            s[idx], lat[idx], absl[idx] = fld.sample_raw(grid)
-        inv_fp = self.g_inv_fp
+    def _sample_field(self, roads, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``s, l, |l|`` ``(B, Pg)`` [m] of every ground pixel's ground point."""
+        B, Pg = len(roads), self.g_xy1.shape[0]
+        groups = _group(roads)
+        fields = [road_field(road, self.field_cell) for road, _ in groups]
+        # Per pose, car frame -> the field's normalised grid coordinates: (B, 3, 2) affine maps.
+        coef = torch.empty(B, 4, dtype=torch.float64)
+        for fld, (_, idx) in zip(fields, groups):
+            coef[idx] = torch.tensor(fld.world_to_grid(), dtype=torch.float64)
+        ax, bx, ay, by = coef.unbind(1)
+        X, Y, psi = pose[:, 0], pose[:, 1], pose[:, 2]
+        c, sn = torch.cos(psi), torch.sin(psi)
+        A = torch.stack([ax * c, ay * sn, -ax * sn, ay * c, ax * X + bx, ay * Y + by], dim=1).view(B, 3, 2).float()
+        grid = torch.matmul(self.g_xy1, A)  # (B, Pg, 2)
+        if len(groups) == 1:
+            return fields[0].sample_raw(grid)
+        out = torch.empty(3, B, Pg)
+        for fld, (_, idx) in zip(fields, groups):
+            lo, hi = int(idx[0]), int(idx[-1]) + 1
+            if hi - lo == idx.numel():  # contiguous (render() sorts poses by road)
+                for ch, x in zip(out, fld.sample_raw(grid[lo:hi])):
+                    ch[lo:hi] = x
+            else:
+                for ch, x in zip(out, fld.sample_raw(grid[idx])):
+                    ch.index_copy_(0, idx, x)
+        return out[0], out[1], out[2]
+
+    def _ground(self, p: _Params, roads, pose: Tensor, sun_az: Tensor) -> Tensor:
+        """Ground pixels ``(B, 3, Pg)``; ``sun_az (B, 1)`` sun azimuth in the car frame."""
+        B = p.P.shape[0]
+        s, lat, absl = self._sample_field(roads, pose)
+        inv_fp, neg_inv_fp = self.g_inv_fp, self.g_neg_inv_fp
 
         def dist_to(c: Tensor) -> Tensor:
             # |l - c|, made safe against the signed-l jump at medial axes: |l - c| >= |l| - |c|
             # holds exactly wherever the field is smooth, and far points keep their true |l|.
-            return torch.maximum((lat - c).abs_(), absl - c.abs())
+            return torch.maximum(torch.sub(lat, c).abs_(), absl - c.abs())
 
-        def line(dist: Tensor, hw: Tensor, alpha: Tensor) -> Tensor:
+        def line(dist: Tensor, hw: Tensor, alpha: Tensor, out: Tensor) -> None:
             # Box filter of a line of half-width hw over the pixel footprint: covered fraction.
-            return ((hw - dist).mul_(inv_fp).add_(0.5).clamp_(0, 1)).mul_((2 * hw * inv_fp).clamp_(max=1).mul_(alpha))
+            fade = torch.mul(inv_fp, 2 * hw).clamp_(max=1).mul_(alpha)
+            dist.sub_(hw).mul_(neg_inv_fp).add_(0.5).clamp_(0, 1)
+            torch.mul(dist, fade, out=out)
 
-        a_e = dist_to(p("edge_c"))
-        edge = line((a_e - p("edge_e")).abs_(), p("edge_hw"), p("edge_alpha"))
-        cen = line((dist_to(p("center_c")) - p("center_dd")).abs_(), p("center_hw"), p("center_alpha"))
-        dash = ((p("dash_duty") - _frac(s / p("dash_period") + p("dash_phase"))) * 30.0).clamp_(0, 1)
-        cen = cen * (dash + (p("dash_duty") >= 1).float())
-        cen = cen.clamp_(max=1)
-        road_e = p("edge_e") + 0.25
-        asp = ((road_e - a_e).mul_(inv_fp).add_(0.5)).clamp_(0, 1)
-        sh = ((road_e + p("shoulder_w") - a_e).mul_(inv_fp).add_(0.5)).clamp_(0, 1)
-        cell = torch.floor(s * (1 / 6.0))
-        patch = ((p("patch_prob") - _hash(cell * 12.9898 + p("patch_seed"))) * 1e4).clamp_(0, 1)
-        patch = patch * ((1.5 - (lat - (_hash(cell * 4.1414 + 7.0) * 6 - 2)).abs_()) * inv_fp).clamp_(0, 1) * asp
-        lines = edge + cen
-        w = torch.stack([1 - sh, sh - asp, (asp - patch) * (1 - lines), patch * (1 - lines), edge, cen], dim=1)
-        C = torch.stack([p("verge_rgb"), p("shoulder_rgb"), p("asphalt_rgb"), p("patch_rgb"),
-                         p("edge_rgb"), p("center_rgb")], dim=2)  # (B, 3, 6)
-        albedo = torch.bmm(C, w)  # (B, 3, Pg)
+        # Weights of the surface colours (verge, shoulder, asphalt, edge, centre, patch).
+        patches = p.rows("patch_prob")
+        w = torch.empty(B, 6 if patches.size else 5, s.shape[1])
+        # The centre line sits at l = w/2, and so does the edge of a two-lane road: one
+        # distance serves both; single-lane roads (edge at l = 0) get theirs on their rows.
+        d_half = dist_to(p["center_c"])
+        a_e = d_half.clone()
+        single = p.rows("edge_c", lambda x: x == 0)
+        if single.size:
+            g = torch.from_numpy(single)
+            a_e[g] = torch.maximum(lat[g].abs(), absl[g])
+        line(torch.sub(a_e, p["edge_e"]).abs_(), p["edge_hw"], p["edge_alpha"], w[:, 3])
+        cen = w[:, 4]
+        line(d_half.sub_(p["center_dd"]).abs_(), p["center_hw"], p["center_alpha"], cen)
+        if (p.np[:, PARAM_SLICES["dash_duty"].start] < 1).any():
+            dash = torch.addcdiv(p["dash_phase"], s, p["dash_period"]).remainder_(1.0)
+            dash.sub_(p["dash_duty"]).mul_(-30.0).clamp_(0, 1).add_((p["dash_duty"] >= 1).float())
+            cen.mul_(dash).clamp_(max=1)
+        road_e = p["edge_e"] + 0.25
+        asp = torch.sub(a_e, road_e).mul_(neg_inv_fp).add_(0.5).clamp_(0, 1)
+        sh = a_e.sub_(road_e + p["shoulder_w"]).mul_(neg_inv_fp).add_(0.5).clamp_(0, 1)
+        nl = torch.add(w[:, 3], cen).neg_().add_(1)  # 1 - lines
+        torch.add(self._one, sh, alpha=-1, out=w[:, 0])
+        torch.sub(sh, asp, out=w[:, 1])
+        if patches.size:
+            patch = self._patches(p, roads, s, lat, asp)
+            torch.sub(asp, patch, out=w[:, 2]).mul_(nl)
+            torch.mul(patch, nl, out=w[:, 5])
+        else:
+            torch.mul(asp, nl, out=w[:, 2])
+        names = ("verge_rgb", "shoulder_rgb", "asphalt_rgb", "edge_rgb", "center_rgb", "patch_rgb")[: w.shape[1]]
+        albedo = torch.bmm(torch.stack([p[n] for n in names], dim=2), w)  # (B, 3, Pg)
         # Texture: a few sinusoids in (s, l), faded where a pixel spans a period.
-        ph = p("tex_phase")
-        tex = sum(self.g_tex_att[k] * torch.sin(s * fs + lat * fl + ph[:, k:k + 1]) for k, (fs, fl) in enumerate(_TEX))
-        amp = p("tex_verge") + asp * (p("tex_asphalt") - p("tex_verge"))
-        shade = 1 + amp * tex * (1 - lines)
-        # Shadow bands across the road (trees, poles beside it), blobby edges, random gaps.
-        q = (s + lat * p("shadow_shear")) / p("shadow_period") + p("shadow_phase") + 0.06 * torch.sin(1.3 * lat + 0.5 * s)
-        band = ((p("shadow_duty") - (_frac(q) - 0.5).abs_() * 2) * 8).clamp_(0, 1)
-        band = band * ((_hash(torch.floor(q) * 3.7) - 0.35) * 1e4).clamp_(0, 1)
-        sun_up = torch.sin(p("sun_el")).clamp(min=0) + 0.15 * (p("sun_el") > 0).float()
-        direct = (1 - band * p("shadow_strength")) * sun_up  # (B, Pg)
-        beam = p("headlights") * self.g_beam
-        fog = 1 - torch.exp(-(p("fog_density") + 0.002) * self.g_dist)
-        keep = 1 - torch.maximum(fog, self.g_far)  # share of the surface left after fog
-        # Wet asphalt mirrors the sky and the sun in a streak below it; snow sparkles in glare.
-        dz = (self.g_az - sun_az) * (1 / 0.12)
-        streak = (1 - dz * dz).clamp_(min=0)
-        spec = p("wet") * asp * (0.25 + streak * p("sun_disc") * 1.5) * self.g_spec_range
-        sparkle = ((_hash(s * 17.31 + lat * 41.7) - 0.97) * 1e4).clamp_(0, 1) * (1 - sh) * (p("snow") * p("glare"))
-        # Colour terms as small matmuls over single-channel maps: broadcasting per-pixel maps
-        # against 3 colour channels one term at a time costs far more on CPU.
-        light = torch.bmm(torch.stack([p("amb_rgb"), p("sun_rgb"), self._beam_rgb[:, :, 0].expand(B, 3)], dim=2),
-                          torch.stack([torch.ones_like(direct), direct, beam], dim=1))
-        emit = torch.bmm(torch.stack([p("sky_horizon"), p("sun_rgb"), p("fog_rgb")], dim=2),
-                         torch.stack([spec * keep, sparkle * keep, 1 - keep], dim=1))
-        col = albedo.mul_(light).mul_((shade * keep)[:, None]).add_(emit)
-        return col.view(B, 3, self.H - self.hr, self.W)
+        ph = p["tex_phase"]
+        tex = None
+        for k, (fs, fl) in enumerate(_TEX):
+            arg = torch.add(ph[:, k:k + 1], s, alpha=fs).add_(lat, alpha=fl).sin_()
+            tex = arg.mul_(self.g_tex_att[k]) if tex is None else tex.addcmul_(arg, self.g_tex_att[k])
+        amp = torch.addcmul(p["tex_verge"], asp, p["tex_asphalt"] - p["tex_verge"])
+        shade = tex.mul_(amp).mul_(nl).add_(1)
+        # Fog: share of the surface left (keep), the rest is fog colour.
+        keep = torch.mul(self.g_dist, -(p["fog_density"] + 0.002)).exp_()
+        torch.minimum(keep, self.g_near, out=keep)
+        # Light = ambient + sun * direct + headlights, times shade and fog, as one matmul of
+        # per-scene colours with single-channel maps; shadows and headlights where present.
+        sun_up = torch.sin(p["sun_el"]).clamp(min=0) + 0.15 * (p["sun_el"] > 0).float()
+        sun = p["sun_rgb"] * sun_up
+        shadows, lights = p.rows("shadow_strength"), p.rows("headlights")
+        L = [p["amb_rgb"] + sun]
+        F = [torch.mul(shade, keep)]
+        if shadows.size:
+            L.append(-sun * p["shadow_strength"])
+            F.append(self._shadow_bands(p, shadows, s, lat, F[0]))
+        if lights.size:
+            L.append(self._beam_rgb * p["headlights"])
+            F.append(torch.mul(F[0], self.g_beam))
+        col = albedo.mul_(torch.bmm(torch.stack(L, dim=2), torch.stack(F, dim=1)))
+        # Emission: fog; wet asphalt mirrors the sky and the sun in a streak below it; snow
+        # sparkles in glare.
+        E, G = [p["fog_rgb"]], [torch.add(self._one, keep, alpha=-1)]
+        wet = p.rows("wet")
+        if wet.size:
+            g = torch.from_numpy(wet)
+            dz = torch.sub(self.g_az, sun_az[g]).mul_(1 / 0.12)
+            streak = dz.mul_(dz).neg_().add_(1).clamp_(min=0)
+            spec = torch.zeros_like(keep)
+            spec[g] = streak.mul_(1.5 * p["sun_disc"][g]).add_(0.25).mul_(asp[g]).mul_(keep[g]).mul_(self.g_spec_range)
+            E.append(p["sky_horizon"] * p["wet"])
+            G.append(spec)
+        sparkly = np.intersect1d(p.rows("snow"), p.rows("glare"))
+        if sparkly.size:
+            g = torch.from_numpy(sparkly)
+            spark = _hash(torch.mul(s[g], 17.31).add_(lat[g], alpha=41.7)).sub_(0.97).mul_(1e4).clamp_(0, 1)
+            sp = torch.zeros_like(keep)
+            sp[g] = spark.mul_(w[g, 0]).mul_(keep[g])
+            E.append(p["sun_rgb"] * (p["snow"] * p["glare"]))
+            G.append(sp)
+        return col.baddbmm_(torch.stack(E, dim=2), torch.stack(G, dim=1))
 
-    def _objects(self, img: Tensor, P: Tensor, scenes: list[Scene], s: Tensor, pose: dict) -> None:
-        B, J, W = len(scenes), _OBJ_WINDOW, self.W
-        obj = torch.zeros(B, J, OBJ_DIM)
-        valid = torch.zeros(B, J)
-        for b, sc in enumerate(scenes):
-            n = sc.objects.shape[0]
-            if n == 0:
-                continue
-            start = int(torch.searchsorted(sc._obj_s, torch.tensor([float(s[b]) - _OBJ_BEHIND])))
-            take = sc.objects[start:start + J]
-            obj[b, : take.shape[0]] = take
-            valid[b, : take.shape[0]] = 1.0
+    def _patches(self, p: _Params, roads, s: Tensor, lat: Tensor, asp: Tensor) -> Tensor:
+        """Asphalt patches ``(B, Pg)`` in [0, 1]: per 6 m cell along s, present with the
+        scene's probability, a 3 m wide strip at a hashed lateral offset."""
+        n = int(math.ceil(max(r.length for r in roads) / _PATCH_CELL)) + 2 * _PATCH_PAD
+        cell = torch.arange(n, dtype=torch.float32) - _PATCH_PAD
+        on = ((p["patch_prob"] - _hash(cell * 12.9898 + p["patch_seed"])) * 1e4).clamp_(0, 1)  # (B, n)
+        centre = _hash(cell * 4.1414 + 7.0) * 6 - 2  # (n,) lateral centre [m]
+        idx = torch.mul(s, 1 / _PATCH_CELL).add_(_PATCH_PAD).long().clamp_(0, n - 1)
+        strip = torch.sub(lat, centre[idx]).abs_().sub_(1.5).mul_(self.g_neg_inv_fp).clamp_(0, 1)
+        return strip.mul_(torch.gather(on, 1, idx)).mul_(asp)
+
+    def _shadow_bands(self, p: _Params, rows: np.ndarray, s: Tensor, lat: Tensor, sk: Tensor) -> Tensor:
+        """Shadow bands across the road (trees, poles beside it), blobby edges, random gaps,
+        times ``sk``; ``(B, Pg)``, zero outside ``rows``."""
+        g = torch.from_numpy(rows)
+        pick = lambda name: p[name][g]  # noqa: E731
+        sg, lg = s[g], lat[g]
+        q = torch.addcmul(sg, lg, pick("shadow_shear"))
+        q = torch.addcdiv(pick("shadow_phase"), q, pick("shadow_period"))
+        q.add_(torch.mul(lg, 1.3).add_(sg, alpha=0.5).sin_(), alpha=0.06)
+        cell = torch.floor(q)
+        band = q.sub_(cell).sub_(0.5).abs_().mul_(-16.0).add_(8 * pick("shadow_duty")).clamp_(0, 1)
+        band.mul_(_SHADOW_GAP[cell.add_(_SHADOW_OFF).long().clamp_(0, 2 * _SHADOW_OFF - 1)])
+        out = torch.zeros_like(sk)
+        out[g] = band.mul_(sk[g])
+        return out
+
+    def _objects(self, img: Tensor, p: _Params, pose: Tensor, obj: Tensor, valid: Tensor) -> None:
+        """Draw the two nearest roadside objects per column into ``img (B, 3, H, W)``."""
+        B, W = obj.shape[0], self.W
         if not bool(valid.any()):
             return
         cam = self.camera
         cp, sp = math.cos(math.radians(cam.config.pitch_deg)), math.sin(math.radians(cam.config.pitch_deg))
         hcam = cam.config.mount_height
-        psi = pose["psi"].float()[:, None]
+        psi = pose[:, 2].float()[:, None]
         c, sn = torch.cos(psi), torch.sin(psi)
-        rx, ry = obj[..., 1] - pose["Xc"].float()[:, None], obj[..., 2] - pose["Yc"].float()[:, None]
+        rx, ry = obj[..., 1] - pose[:, 3].float()[:, None], obj[..., 2] - pose[:, 4].float()[:, None]
         fw, lf = rx * c + ry * sn, -rx * sn + ry * c  # car-frame offsets from the camera (B, J)
         hw, height = obj[..., 5], obj[..., 6]
         dfx, dfy = obj[..., 3] * c + obj[..., 4] * sn, -obj[..., 3] * sn + obj[..., 4] * c
@@ -289,9 +433,10 @@ class Renderer:
         ex = torch.where(billboard, -lf / rng, dfx) * hw
         ey = torch.where(billboard, fw / rng, dfy) * hw
         near = 0.3
+        zoff = (0.5 * height - hcam) * sp
 
         def zmid(f_):  # depth of the quad's mid height [m]
-            return f_ * cp - (0.5 * height - hcam) * sp
+            return f_ * cp - zoff
 
         f1, l1, f2, l2 = fw - ex, lf - ey, fw + ex, lf + ey
         z1, z2 = zmid(f1), zmid(f2)
@@ -300,29 +445,30 @@ class Renderer:
         t2 = ((near - z2) / (z1 - z2)).clamp(0, 1).nan_to_num(0.0) * (z2 < near)
         f1, l1, f2, l2 = f1 + t1 * (f2 - f1), l1 + t1 * (l2 - l1), f2 + t2 * (f1 - f2), l2 + t2 * (l1 - l2)
         z1, z2 = zmid(f1), zmid(f2)
-        valid = valid * ((z1 >= near * 0.99) & (z2 >= near * 0.99) & (torch.minimum(z1, z2) < cam.config.max_range)).float()
+        ok_obj = (valid > 0) & (z1 >= near * 0.99) & (z2 >= near * 0.99) & (torch.minimum(z1, z2) < cam.config.max_range)
 
-        def proj(f_, l_):
-            u = cam.cx - cam.fx * l_ / zmid(f_)
+        def proj(f_, l_, z_):
+            u = cam.cx - cam.fx * l_ / z_
             v_top = cam.cy + cam.fy * (-f_ * sp - (height - hcam) * cp) / (f_ * cp - (height - hcam) * sp).clamp(min=0.05)
             v_bot = cam.cy + cam.fy * (-f_ * sp + hcam * cp) / (f_ * cp + hcam * sp).clamp(min=0.05)
-            return u, 1.0 / zmid(f_), v_top, v_bot
+            return u, 1.0 / z_, v_top, v_bot
 
-        u1, iz1, ta, ba = proj(f1, l1)
-        u2, iz2, tb, bb = proj(f2, l2)
-        u = self.col_u[None, None, :]
-        lo = (torch.minimum(u1, u2) - 0.5)[..., None]
+        u1, iz1, ta, ba = proj(f1, l1, z1)
+        u2, iz2, tb, bb = proj(f2, l2, z2)
+        # Per column (B, J, W): which quads cover it and their inverse depth there.
+        u = self.col_u
+        inf = torch.tensor(float("inf"))
+        lo = torch.where(ok_obj, torch.minimum(u1, u2) - 0.5, inf)[..., None]
         hi = (torch.maximum(u1, u2) + 0.5)[..., None]
-        cover = ((u - lo) * 1e3).clamp_(0, 1) * ((hi - u) * 1e3).clamp_(0, 1) * valid[..., None]  # (B, J, W)
         du = u2 - u1
         inv_du = 1.0 / torch.where(du.abs() < 1e-6, torch.ones_like(du), du)
-        a = ((u - u1[..., None]) * inv_du[..., None]).clamp_(0, 1)
-        iz = iz1[..., None] + a * (iz2 - iz1)[..., None]
-        key = (iz + 1.0) * cover - 1.0  # uncovered columns: -1
+        a = torch.sub(u, u1[..., None]).mul_(inv_du[..., None]).clamp_(0, 1)
+        iz = torch.addcmul(iz1[..., None], a, (iz2 - iz1)[..., None])
+        key = torch.where((u > lo) & (u < hi), iz, -1.0)  # uncovered columns: -1
         # The two nearest covering quads per column (topk is slow on CPU; two max passes).
         k0v, k0 = key.max(dim=1)
-        key2 = key - torch.zeros_like(key).scatter_(1, k0[:, None], 1e9)
-        k1v, k1 = key2.max(dim=1)
+        key.scatter_(1, k0[:, None], -2.0)
+        k1v, k1 = key.max(dim=1)
         kidx = torch.stack([k0, k1], dim=1)  # nearest first, (B, K, W)
         kval = torch.stack([k0v, k1v], dim=1)
 
@@ -347,61 +493,85 @@ class Renderer:
         trunk = (is_t & (x.abs() < 0.16)) | (is_c & (x.abs() < 0.12))
         lo2 = torch.where(trunk, torch.where(is_t, 0.6 * one, 0.8 * one), torch.where(rail, 0.5 * one, one))
         hi2 = torch.where(rail, 0.62 * one, one)
-        ok = (kval > 0).float()
         span = bot - top
         # Colour per layer and column: albedo, light, headlights on near objects, fog by depth.
-        p = lambda name: P[:, PARAM_SLICES[name]]  # noqa: E731
         idx3 = kidx[:, None].expand(-1, 3, -1, -1)  # (B, 3, K, W)
         main = torch.gather(obj[..., 8:11].transpose(1, 2)[..., None].expand(-1, -1, -1, W), 2, idx3)
         trunk_c = torch.gather(obj[..., 11:14].transpose(1, 2)[..., None].expand(-1, -1, -1, W), 2, idx3)
         depth = 1.0 / iz_k.clamp(min=1e-4)
         lateral = torch.gather(lf[..., None].expand(-1, -1, W), 1, kidx)
         in_beam = (1 - (lateral / (0.45 * depth + 1.0)) ** 2).clamp(min=0)
-        sun_up = torch.sin(p("sun_el")).clamp(min=0) * 0.8 + 0.1 * (p("sun_el") > 0).float()
-        light = (p("amb_rgb") + sun_up * p("sun_rgb"))[:, :, None, None]
-        light = light + (p("headlights")[:, :, None] * 1.2 * torch.exp(-depth / 15.0) * in_beam)[:, None]
-        fog = (1 - torch.exp(-(p("fog_density")[:, :, None] + 0.002) * depth))[:, None]
-        fog_rgb = p("fog_rgb")[:, :, None, None]
+        sun_up = torch.sin(p["sun_el"]).clamp(min=0) * 0.8 + 0.1 * (p["sun_el"] > 0).float()
+        light = (p["amb_rgb"] + sun_up * p["sun_rgb"])[:, :, None, None]
+        light = light + (p["headlights"][:, :, None] * 1.2 * torch.exp(-depth / 15.0) * in_beam)[:, None]
+        fog = (1 - torch.exp(-(p["fog_density"][:, :, None] + 0.002) * depth))[:, None]
+        fog_rgb = p["fog_rgb"][:, :, None, None]
         col1 = torch.lerp(main * light, fog_rgb.expand_as(main), fog)  # (B, 3, K, W)
         col2 = torch.lerp(trunk_c * light, fog_rgb.expand_as(main), fog)
-        vK = self.row_v[None] * 4.0  # (1, H, 1); 4 = edge sharpness [1/px]
+        # Row intervals [a, b] (x4 = edge sharpness [1/px]); layers not drawn get empty ones.
+        drawn = kval > 0
+        r1a = torch.where(drawn, top + lo1 * span, inf) * 4.0
+        r2a = torch.where(drawn, top + lo2 * span, inf) * 4.0
+        r1b = torch.maximum((top + hi1 * span) * 4.0, r1a)
+        r2b = torch.maximum((top + hi2 * span) * 4.0, r2a)
+        vK = self.row_v[None] * 4.0  # (1, H, 1)
         for k in (1, 0):  # far layer first
-            r1a, r1b = (top + lo1 * span)[:, k, None] * 4.0, (top + hi1 * span)[:, k, None] * 4.0
-            r2a, r2b = (top + lo2 * span)[:, k, None] * 4.0, (top + hi2 * span)[:, k, None] * 4.0
-            m1 = (vK - r1a).clamp_(0, 1).mul_((r1b - vK).clamp_(0, 1)).mul_(ok[:, k, None])
-            m2 = (vK - r2a).clamp_(0, 1).mul_((r2b - vK).clamp_(0, 1)).mul_(ok[:, k, None])
+            m1 = _box(vK, r1a[:, k, None], r1b[:, k, None])  # (B, H, W)
+            m2 = _box(vK, r2a[:, k, None], r2b[:, k, None])
             c1, c2 = col1[:, :, k, None], col2[:, :, k, None]  # (B, 3, 1, W)
-            colour = c2 + m1[:, None] * (c1 - c2)
-            img.lerp_(colour, (m1 + m2).clamp_(max=1)[:, None])
+            colour = torch.addcmul(c2, m1[:, None], c1 - c2)
+            img.lerp_(colour, m1.add_(m2).clamp_(max=1)[:, None])
 
-    def _camera_effects(self, img: Tensor, P: Tensor, cos_sun: Tensor, frame: Tensor) -> Tensor:
+    def _camera_effects(self, img: Tensor, p: _Params, cos_sun: Tensor, glare: np.ndarray, frame: Tensor) -> Tensor:
+        """Glare, blur, exposure, vignetting, display curve and noise on ``img (B, 3, H, W)``;
+        returns ``(B, H, W, 3)`` float32 in [0.5, 255.5] (truncated to uint8 by the caller)."""
         B, _, H, W = img.shape
-        p = lambda name: P[:, PARAM_SLICES[name]]  # noqa: E731
         flat = img.view(B, 3, H * W)
-        glare = p("glare")
-        if bool((glare > 0).any()):
+        if glare.size:
             # Glare: bloom and a veil around the sun that also covers the ground and objects.
-            x = (cos_sun - 0.9).clamp_(min=0) * 10
-            veil = (cos_sun - 0.2).clamp_(min=0) * 1.25
-            bloom = glare * (1.5 * x * x + 0.35 * veil * veil)
-            flat += bloom[:, None] * p("sun_rgb")[:, :, None]
-        blur = p("blur")[:, 0]
-        sel = (blur > 0).nonzero()[:, 0]
-        if sel.numel():
-            x = img[sel]
+            g = torch.from_numpy(glare)
+            c = cos_sun[g]
+            x = (c - 0.9).clamp_(min=0) * 10
+            veil = (c - 0.2).clamp_(min=0) * 1.25
+            bloom = x.mul_(x).mul_(1.5).addcmul_(veil, veil, value=0.35)
+            flat[g] += torch.bmm((p["glare"] * p["sun_rgb"])[g][:, :, None], bloom[:, None])
+        blur = p.rows("blur")
+        if blur.size:
+            # A 3x3 box blur (separable; border rows and columns blur along the border only),
+            # mixed in by the scene's blur amount. Slices and in-place sums: far cheaper on
+            # CPU than avg_pool2d or a depthwise conv2d at these sizes.
+            g = torch.from_numpy(blur)
+            x = img[g]
             soft = x.clone()
-            soft[:, :, 1:-1] = (x[:, :, :-2] + x[:, :, 1:-1] + x[:, :, 2:]) * (1 / 3)
+            soft[:, :, 1:-1].add_(x[:, :, :-2]).add_(x[:, :, 2:]).mul_(1 / 3)
             soft2 = soft.clone()
-            soft2[..., 1:-1] = (soft[..., :-2] + soft[..., 1:-1] + soft[..., 2:]) * (1 / 3)
-            img[sel] = torch.lerp(x, soft2, blur[sel][:, None, None, None])
-        gain = p("exposure") * (1 - p("vignette") * self.vig)
+            soft2[..., 1:-1].add_(soft[..., :-2]).add_(soft[..., 2:]).mul_(1 / 3)
+            img[g] = x.lerp_(soft2, p["blur"][g][:, :, None, None])
+        gain = torch.mul(self.vig, -p["vignette"]).add_(1).mul_(p["exposure"])
         flat.mul_(gain[:, None])
         # Display transfer: a sqrt curve (about gamma 1/2) keeps dark scenes legible; sensor
         # noise is added after it so its visible strength does not depend on brightness.
         flat.clamp_(0, 1).sqrt_()
-        noise = (_hash(self.pix_id * 1.618 + frame[:, None] * 3.1 + p("noise_seed") * 0.37) - 0.5) * (3.46 * p("noise_std"))
-        flat.add_(noise[:, None]).clamp_(0, 1).mul_(255.0).add_(0.5)
-        return img.permute(0, 2, 3, 1).to(torch.uint8)
+        # clamp(x + n, 0, 1) * 255 + 0.5, as one pass: 255 x + (255 n + 0.5) clamped.
+        noise = torch.addcmul(self._half, self._noise[_noise_offsets(frame, p["noise_seed"][:, 0])], p["noise_std"])
+        # Written channels-last straight away: transposing afterwards costs a pass of its own.
+        y = torch.empty(B, H * W, 3)
+        torch.add(noise[:, None], flat, alpha=255.0, out=y.transpose(1, 2))
+        return y.clamp_(0.5, 255.5).view(B, H, W, 3)
+
+
+def _box(v: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """Coverage of the rows ``v (1, H, 1)`` by intervals ``[a, b]`` ``(B, 1, W)``, ``b >= a``,
+    each edge ramped over one unit: ``clamp(v - a) - clamp(v - b)`` -> ``(B, H, W)``."""
+    m = torch.sub(v, a).clamp_(0, 1)
+    return m.sub_(torch.sub(v, b).clamp_(0, 1))
+
+
+def _noise_offsets(frame: Tensor, seed: Tensor) -> Tensor:
+    """Noise-bank window per frame ``(B,)`` int64: an integer hash of (frame, scene seed)."""
+    k = frame.long() * 1_000_003 + seed.long() * 7_919 + 12_345
+    k = (k ^ (k >> 7)) * 2_654_435_761
+    return (k ^ (k >> 13)) % _NOISE_SPAN
 
 
 def _sun_glow(cos_sun: Tensor) -> Tensor:
@@ -410,6 +580,24 @@ def _sun_glow(cos_sun: Tensor) -> Tensor:
     halo = (cos_sun - 0.95).clamp(min=0) * 20
     disc = (cos_sun - 0.9995).clamp(min=0) * 2000
     return 0.6 * halo * halo + 3.0 * disc.clamp(max=1)
+
+
+def _object_windows(scenes: list[Scene], s: Tensor) -> tuple[Tensor, Tensor]:
+    """Per pose, the scene's objects from ``_OBJ_BEHIND`` m behind ``s`` on: ``(B, J, OBJ_DIM)``
+    records and ``(B, J)`` validity (NumPy per pose: far cheaper than small torch ops)."""
+    B, J = len(scenes), _OBJ_WINDOW
+    obj = np.zeros((B, J, OBJ_DIM), dtype=np.float32)
+    valid = np.zeros((B, J), dtype=np.float32)
+    s_np = s.numpy()
+    for b, sc in enumerate(scenes):
+        arr = sc.objects_np
+        if arr.shape[0] == 0:
+            continue
+        start = int(np.searchsorted(arr[:, 0], np.float32(s_np[b] - _OBJ_BEHIND)))
+        take = arr[start:start + J]
+        obj[b, : take.shape[0]] = take
+        valid[b, : take.shape[0]] = 1.0
+    return torch.from_numpy(obj), torch.from_numpy(valid)
 
 
 def _group(roads: list[Road]) -> list[tuple[Road, Tensor]]:

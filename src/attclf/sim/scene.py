@@ -122,10 +122,12 @@ class Scene:
     values: dict
     params: torch.Tensor
     objects: torch.Tensor
-    _obj_s: torch.Tensor = field(init=False, repr=False)
+    objects_np: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._obj_s = self.objects[:, 0].contiguous()
+        # The renderer slices a window of objects per frame; NumPy slicing is far cheaper
+        # than small torch ops.
+        self.objects_np = self.objects.numpy()
 
     def describe(self) -> dict:
         """Factors and parameters as plain Python values (for ``info`` and logs)."""
