@@ -116,54 +116,52 @@ def _normalised_lcp(U: Matrix, V: Matrix, h: list[float]) -> tuple[Matrix, list[
 def _enumerate(Mn: Matrix, cn: list[float], kmax: int, tol: Tolerances) -> tuple[tuple[int, ...], list[float]] | None:
     """Principal pivoting of ``[Mn | cn]`` over the subsets of at most ``kmax`` rows.
 
-    Only the tableau columns a visited node reads are computed (memoised): node ``S + {j}``
-    needs column j (its pivot column) and the last column of S's tableau, and a column of
-    S's tableau follows from two columns of its parent's, with the batched path's arithmetic.
+    Tableaus are kept as columns. A node ``S + {j}`` is checked through its basic-solution
+    column alone (``m`` operations from two columns of S's tableau); its own tableau is built
+    only if it can have children, and only with the columns of rows after j (the only ones
+    its descendants read) and the last one. The arithmetic is the batched path's.
 
     Returns the chosen subset S and its basic solution column (``lam_S`` on S, ``w`` off S,
     both in normalised rows), or None if no subset passes the acceptance tolerance.
     """
     m = len(cn)
-    scale = max(abs(c) for c in cn) + 1
+    scale = max(map(abs, cn)) + 1
     tie, accept = tol.tie * scale, tol.accept * scale
     best_viol, best = -min(cn), ((), cn)
     if best_viol <= tie:
         return best if best_viol <= accept else None
-    columns: dict[tuple[tuple[int, ...], int], list[float]] = {((), m): cn}
-
-    def pivoted(Tj: list[float], Ta: list[float], a: int) -> list[float]:
-        """Column ``Tj`` of a tableau after pivoting on row a (``Ta``: its column a)."""
-        r = Tj[a] / Ta[a]
-        col = [tj - ta * r for tj, ta in zip(Tj, Ta)]
-        col[a] = Tj[a] - (Ta[a] + 1) * r  # the pivot row swaps w_a and lam_a
-        return col
-
-    def column(S: tuple[int, ...], j: int) -> list[float]:
-        """Column j (m: the last one) of the tableau of S, ``(m,)``."""
-        key = (S, j)
-        if key not in columns:
-            columns[key] = pivoted(column(S[:-1], j), column(S[:-1], S[-1]), S[-1]) if S else [row[j] for row in Mn]
-        return columns[key]
-
+    tableaus: dict[tuple[int, ...], list] = {(): [list(col) for col in zip(*Mn)] + [cn]}
     level: list[tuple[int, ...]] = [()]
-    for _ in range(kmax):
+    for k in range(kmax):
         children = []
         for S in level:
-            last = columns[(S, m)]
+            T = tableaus.pop(S)
+            last = T[m]
             for j in range(S[-1] + 1 if S else 0, m):
-                Tj = column(S, j)
-                if not Tj[j] > tol.pivot:  # dependent rows: the node and its subtree are out
+                Tj = T[j]
+                piv = Tj[j]
+                if not piv > tol.pivot:  # dependent rows: the node and its subtree are out
                     continue
                 child = S + (j,)
-                basic = columns[(child, m)] = pivoted(last, Tj, j)
+                basic = _pivoted(last, Tj, j, piv)
                 viol = -min(basic)
                 if viol <= tie:
                     return (child, basic) if viol <= accept else None
                 if viol < best_viol:
                     best_viol, best = viol, (child, basic)
-                children.append(child)
+                if k < kmax - 1 and j < m - 1:
+                    tableaus[child] = [None] * (j + 1) + [_pivoted(T[c], Tj, j, piv) for c in range(j + 1, m)] + [basic]
+                    children.append(child)
         level = children
     return best if best_viol <= accept else None
+
+
+def _pivoted(Tc: list[float], Tj: list[float], j: int, piv: float) -> list[float]:
+    """Column ``Tc`` of a tableau after pivoting on row j (``Tj``: its column j, ``piv = Tj[j]``)."""
+    r = Tc[j] / piv
+    col = [a - b * r for a, b in zip(Tc, Tj)]
+    col[j] = Tc[j] - (piv + 1) * r  # the pivot row swaps w_j and lam_j
+    return col
 
 
 def backward(sol: ScalarSolution, gz: list[float], glam: list[float]) -> tuple[Matrix, list[float], Matrix, list[float]]:
