@@ -35,18 +35,18 @@ as ``num_resampled``), or the call raises (``singularity="raise"``). Nothing is 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from attclf.clf import lane_keeping_clf
 from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
-from attclf.dynamics import CONTROL_DIM, DELTA, MU, STATE_DIM, U_A, U_OMEGA, CurvilinearSingularityError, D
-from attclf.dynamics import V as V_IDX
-from attclf.dynamics import VehicleParams
+from attclf.dynamics import CONTROL_DIM, U_A, U_OMEGA, CurvilinearSingularityError, VehicleParams
 
 __all__ = [
     "Prior",
@@ -228,62 +228,135 @@ def control_grid(grid_size: tuple[int, int], params: VehicleParams = VehiclePara
 
 
 # --------------------------------------------------------------------------- argmax (eq. 11)
+#
+# Everything below runs in NumPy: the arrays are tiny (N <= a few hundred samples, k <= 2),
+# where a NumPy op costs ~1 us against ~5-10 us for torch; a control step is batch 1 and
+# never needs gradients. The public functions take and return tensors; the only gradient
+# kept is the one that matters (the chosen sample's QP solution, see most_likely_control).
 
 
-def _bounds(params: VehicleParams, dtype: torch.dtype, device: torch.device) -> Tensor:
-    return torch.tensor([params.u_a_max, params.u_omega_max], dtype=dtype, device=device)
+def _np_scott_cov(x: np.ndarray) -> np.ndarray:
+    """:func:`scott_kernel_covariance` for ``(B, N, k)`` NumPy arrays."""
+    n, k = x.shape[-2:]
+    c = x - x.sum(-2, keepdims=True) / n
+    return (np.swapaxes(c, -1, -2) @ c) * (n ** (-2.0 / (k + 4)) / (n - 1))
 
 
-def _grid_axis(controls: Tensor, dim: int, num: int, cfg: UncertaintyConfig, bound: float) -> Tensor:
-    """Grid ``(B, num)`` along control ``dim``: the box, or the samples' range padded by three
-    kernel standard deviations (Scott factor times the sample std) and kept inside the box."""
-    B, N = controls.shape[:2]
-    if cfg.grid_extent == "box":
-        return torch.linspace(-bound, bound, num, dtype=controls.dtype, device=controls.device).expand(B, num)
-    base = torch.linspace(0.0, 1.0, num, dtype=controls.dtype, device=controls.device)
-    x = controls[..., dim]
-    k = len(cfg.kde_dims)
-    pad = 3 * x.std(-1, keepdim=True) * N ** (-1.0 / (k + 4)) if N >= 2 else x.new_zeros(B, 1)
-    lo = torch.clamp(x.min(-1, keepdim=True).values - pad, min=-bound)
-    hi = torch.clamp(x.max(-1, keepdim=True).values + pad, max=bound)
-    return lo + (hi - lo) * base
+def _np_chol_inv(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(L^{-T}, log det L)`` of ``cov (B, k, k)``, k in {1, 2}, closed form (the 2x2
+    Cholesky is what LAPACK computes; no per-call LAPACK overhead)."""
+    B, k = cov.shape[:2]
+    if B == 1:  # a control step: Python floats, a few ns per operation
+        a = math.sqrt(cov[0, 0, 0])
+        if k == 1:
+            return np.array([[[1.0 / a]]], cov.dtype), np.array([math.log(a)], cov.dtype)
+        c = cov[0, 1, 0] / a
+        b = math.sqrt(cov[0, 1, 1] - c * c)
+        return np.array([[[1.0 / a, -c / (a * b)], [0.0, 1.0 / b]]], cov.dtype), np.array([math.log(a) + math.log(b)], cov.dtype)
+    if k == 1:
+        a = np.sqrt(cov[:, 0, 0])
+        return (1.0 / a)[:, None, None], np.log(a)
+    a = np.sqrt(cov[:, 0, 0])
+    c = cov[:, 1, 0] / a
+    b = np.sqrt(cov[:, 1, 1] - c * c)
+    linv_t = np.zeros_like(cov)  # L^{-1} = [[1/a, 0], [-c/(a b), 1/b]], transposed
+    linv_t[:, 0, 0] = 1.0 / a
+    linv_t[:, 0, 1] = -c / (a * b)
+    linv_t[:, 1, 1] = 1.0 / b
+    return linv_t, np.log(a) + np.log(b)
 
 
-def _base_probes(controls: Tensor, cfg: UncertaintyConfig, params: VehicleParams) -> Tensor:
-    """Probes ``(B, P, 2)`` before any degenerate projection."""
-    B = controls.shape[0]
-    if cfg.probes == "samples":
-        probes = controls.clone() if cfg.dims == "omega" else controls
-    else:
-        uw = _grid_axis(controls, U_OMEGA, cfg.grid_size[1], cfg, params.u_omega_max)  # (B, nw)
-        if cfg.dims == "joint":
-            ua = _grid_axis(controls, U_A, cfg.grid_size[0], cfg, params.u_a_max)  # (B, na)
-            na, nw = ua.shape[1], uw.shape[1]
-            # u_omega varies fastest, as in control_grid.
-            probes = torch.stack((ua.unsqueeze(-1).expand(B, na, nw), uw.unsqueeze(1).expand(B, na, nw)), dim=-1)
-            probes = probes.reshape(B, na * nw, CONTROL_DIM)
-        else:
-            probes = torch.zeros(B, uw.shape[1], CONTROL_DIM, dtype=controls.dtype, device=controls.device)
-            probes[..., U_OMEGA] = uw
-    if cfg.dims == "omega":
-        # The 1-D KDE says nothing about u_a; the samples' mean is its least-squares estimate.
-        probes[..., U_A] = controls[..., U_A].mean(-1, keepdim=True)
-    return probes
+def _np_kde_log_density(samples: np.ndarray, points: np.ndarray | None, kcov: np.ndarray) -> np.ndarray:
+    """:func:`kde_log_density` for ``samples (B, N, k)``, ``points (B, P, k)`` (None: the
+    samples themselves), ``kcov (B, k, k)`` -> ``(B, P)``."""
+    n, k = samples.shape[-2:]
+    linv_t, logdet = _np_chol_inv(kcov)
+    ws = np.ascontiguousarray(np.swapaxes(samples @ linv_t, -1, -2))  # (B, k, N), whitened
+    wp = ws if points is None else np.ascontiguousarray(np.swapaxes(points @ linv_t, -1, -2))
+    d2 = None
+    for j in range(k):  # explicit differences per coordinate (scipy's round-off; 2-D broadcasts are fast)
+        diff = wp[:, j, :, None] - ws[:, j, None, :]  # (B, P, N)
+        d2 = diff * diff if d2 is None else d2 + diff * diff
+    e = -0.5 * d2
+    top = e.max(-1, keepdims=True)
+    lse = np.log(np.exp(e - top).sum(-1)) + top[..., 0]
+    return lse - (logdet + (0.5 * k * math.log(2 * math.pi) + math.log(n)))[:, None]
 
 
-def _full_rank(evals: Tensor, tol: float) -> Tensor:
+def _np_eigvalsh2(c: np.ndarray) -> np.ndarray:
+    """Eigenvalues ``(B, k)`` of symmetric ``(B, k, k)``, k in {1, 2}, ascending."""
+    if c.shape[-1] == 1:
+        return c[:, 0]
+    if c.shape[0] == 1:
+        a, b, d = float(c[0, 0, 0]), float(c[0, 0, 1]), float(c[0, 1, 1])
+        m, r = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+        return np.array([[m - r, m + r]])
+    a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
+    m, r = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    return np.stack((m - r, m + r), axis=-1)
+
+
+def _full_rank(evals: np.ndarray, tol: float) -> np.ndarray:
     """Which eigenvalues ``(..., k)`` of a bound-normalized sample covariance count as nonzero.
 
     Absolute: standard deviation above ``tol``. Relative: eigenvalues below ``_COND_TOL``
     times the largest are round-off (an eigensolver resolves a 2x2 covariance only to about
     1e-16 of its largest eigenvalue, so two exactly collinear samples can show ~1e-17).
     """
-    top = evals.max(-1, keepdim=True).values
-    return (evals.clamp(min=0).sqrt() > tol) & (evals > _COND_TOL * top)
+    if evals.ndim == 2 and evals.shape[0] == 1:  # Python floats for one element
+        e = evals[0].tolist()
+        top = max(e)
+        return np.array([[math.sqrt(max(x, 0.0)) > tol and x > _COND_TOL * top for x in e]])
+    top = evals.max(-1, keepdims=True)
+    return (np.sqrt(np.maximum(evals, 0)) > tol) & (evals > _COND_TOL * top)
 
 
-def _degenerate_log_density(kde_samples: Tensor, kde_probes: Tensor, scale: Tensor,
-                            tol: float) -> tuple[Tensor, Tensor, Tensor, int]:
+def _grid_axis(controls: np.ndarray, dim: int, num: int, cfg: UncertaintyConfig, bound: float) -> np.ndarray:
+    """Grid ``(B, num)`` along control ``dim``: the box, or the samples' range padded by three
+    kernel standard deviations (Scott factor times the sample std) and kept inside the box."""
+    B, N = controls.shape[:2]
+    if cfg.grid_extent == "box":
+        return np.broadcast_to(_linspace(-bound, bound, num, controls.dtype), (B, num))
+    base = _linspace(0.0, 1.0, num, controls.dtype)
+    x = controls[..., dim]
+    k = len(cfg.kde_dims)
+    pad = 3 * x.std(-1, ddof=1, keepdims=True) * N ** (-1.0 / (k + 4)) if N >= 2 else np.zeros((B, 1), controls.dtype)
+    lo = np.maximum(x.min(-1, keepdims=True) - pad, -bound)
+    hi = np.minimum(x.max(-1, keepdims=True) + pad, bound)
+    return lo + (hi - lo) * base
+
+
+def _linspace(lo: float, hi: float, num: int, dtype: np.dtype) -> np.ndarray:
+    """``torch.linspace`` (its values, which :func:`control_grid` uses) as a NumPy array."""
+    return torch.linspace(lo, hi, num, dtype=torch.from_numpy(np.empty(0, dtype)).dtype).numpy()
+
+
+def _base_probes(controls: np.ndarray, cfg: UncertaintyConfig, params: VehicleParams) -> np.ndarray:
+    """Probes ``(B, P, 2)`` before any degenerate projection (a new array, never ``controls``)."""
+    B = controls.shape[0]
+    if cfg.probes == "samples":
+        probes = controls.copy()
+    else:
+        uw = _grid_axis(controls, U_OMEGA, cfg.grid_size[1], cfg, params.u_omega_max)  # (B, nw)
+        nw = uw.shape[1]
+        if cfg.dims == "joint":
+            ua = _grid_axis(controls, U_A, cfg.grid_size[0], cfg, params.u_a_max)  # (B, na)
+            na = ua.shape[1]
+            probes = np.empty((B, na, nw, CONTROL_DIM), controls.dtype)  # u_omega varies fastest, as in control_grid
+            probes[..., U_A] = ua[:, :, None]
+            probes[..., U_OMEGA] = uw[:, None, :]
+            probes = probes.reshape(B, na * nw, CONTROL_DIM)
+        else:
+            probes = np.zeros((B, nw, CONTROL_DIM), controls.dtype)
+            probes[..., U_OMEGA] = uw
+    if cfg.dims == "omega":
+        # The 1-D KDE says nothing about u_a; the samples' mean is its least-squares estimate.
+        probes[..., U_A] = controls[..., U_A].mean(-1, keepdims=True)
+    return probes
+
+
+def _degenerate_log_density(kde_samples: np.ndarray, kde_probes: np.ndarray, scale: np.ndarray,
+                            tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """KDE of one element whose sample covariance may be singular.
 
     Args:
@@ -295,27 +368,88 @@ def _degenerate_log_density(kde_samples: Tensor, kde_probes: Tensor, scale: Tens
     n, k = kde_samples.shape
     mean = kde_samples.mean(0)
     if n < 2:
-        rank, evecs = 0, kde_samples.new_zeros(k, 0)
+        rank, evecs = 0, np.zeros((k, 0), kde_samples.dtype)
     else:
         # Rank decision in bound-normalized units, so u_a [m/s^2] and u_omega [rad/s] compare.
         z = (kde_samples - mean) / scale
-        evals, evecs_n = torch.linalg.eigh(z.T @ z / (n - 1))
+        evals, evecs_n = np.linalg.eigh(z.T @ z / (n - 1))
         keep = _full_rank(evals, tol)
         rank = int(keep.sum())
-        evecs = evecs_n[:, keep] * scale.unsqueeze(-1)  # back to control units
-        evecs = evecs / evecs.norm(dim=0, keepdim=True) if rank else evecs
+        evecs = evecs_n[:, keep] * scale[:, None]  # back to control units
+        evecs = evecs / np.linalg.norm(evecs, axis=0, keepdims=True) if rank else evecs
     if rank == k:
-        kcov = scott_kernel_covariance(kde_samples)
-        return kde_log_density(kde_samples, kde_probes, kcov), kde_probes, kcov, rank
+        kcov = _np_scott_cov(kde_samples[None])
+        return _np_kde_log_density(kde_samples[None], kde_probes[None], kcov)[0], kde_probes, kcov[0], rank
     # Support is the affine span mean + span(evecs); move probes onto it.
     t_probes = (kde_probes - mean) @ evecs  # (P, rank)
     probes = mean + t_probes @ evecs.T
     if rank == 0:
-        return kde_probes.new_zeros(kde_probes.shape[0]), probes, kde_probes.new_zeros(k, k), 0
-    t_samples = (kde_samples - mean) @ evecs
-    kcov_r = scott_kernel_covariance(t_samples)
-    logp = kde_log_density(t_samples, t_probes, kcov_r)
-    return logp, probes, evecs @ kcov_r @ evecs.T, rank
+        return np.zeros(kde_probes.shape[0], kde_probes.dtype), probes, np.zeros((k, k), kde_probes.dtype), 0
+    t_samples = ((kde_samples - mean) @ evecs)[None]
+    kcov_r = _np_scott_cov(t_samples)
+    logp = _np_kde_log_density(t_samples, t_probes[None], kcov_r)[0]
+    return logp, probes, evecs @ kcov_r[0] @ evecs.T, rank
+
+
+def _np_most_likely_control(c: np.ndarray, cfg: UncertaintyConfig, prior: Prior | None,
+                            params: VehicleParams) -> dict[str, np.ndarray]:
+    """:func:`most_likely_control` on ``c (B, N, 2)``, all NumPy."""
+    B, N, _ = c.shape
+    dims = list(cfg.kde_dims)
+    k = len(dims)
+    bounds = np.array([params.u_a_max, params.u_omega_max], dtype=c.dtype)
+    probes = _base_probes(c, cfg, params)
+    P = probes.shape[1]
+    kde_samples = c if k == CONTROL_DIM else c[..., dims]
+    same = cfg.probes == "samples" and k == CONTROL_DIM  # probes are the samples: whiten once
+    kde_probes = kde_samples if same else probes[..., dims]
+
+    rank = np.full(B, k, dtype=np.int64)
+    regular = np.zeros(B, dtype=bool)
+    if N >= 2:
+        kcov = _np_scott_cov(kde_samples)
+        # Screen in bound-normalized units (the Scott factor is a common positive scale);
+        # the few that fail it get the exact rank decision of _degenerate_log_density.
+        evals = _np_eigvalsh2(kcov / np.outer(bounds[dims], bounds[dims])) * (N ** (2.0 / (k + 4)))
+        regular = _full_rank(evals, 10 * cfg.degenerate_tol).all(-1)
+    if regular.all():
+        log_density = _np_kde_log_density(kde_samples, None if same else kde_probes, kcov)
+        kernel_cov = kcov
+    else:
+        log_density = np.empty((B, P), c.dtype)
+        kernel_cov = np.zeros((B, k, k), c.dtype)
+        if regular.any():
+            idx = np.flatnonzero(regular)
+            log_density[idx] = _np_kde_log_density(kde_samples[idx], kde_probes[idx], kcov[idx])
+            kernel_cov[idx] = kcov[idx]
+    for b in np.flatnonzero(~regular):
+        logp, proj, kc, r = _degenerate_log_density(kde_samples[b], kde_probes[b], bounds[dims], cfg.degenerate_tol)
+        log_density[b], kernel_cov[b], rank[b] = logp, kc, r
+        probes[b][:, dims] = proj
+
+    log_post = log_density.copy()
+    if prior is not None:
+        flat = torch.from_numpy(probes.reshape(B * P, CONTROL_DIM))
+        pr = prior(flat)
+        pr = np.asarray(pr.detach().cpu() if isinstance(pr, Tensor) else pr, dtype=c.dtype)
+        if pr.shape != (B * P,):
+            raise ValueError(f"prior must map (P, 2) -> (P,), got {tuple(pr.shape)} for P = {B * P}")
+        if np.isnan(pr).any() or (pr < 0).any():
+            raise ValueError("prior returned negative or NaN values; it must be an unnormalized density")
+        with np.errstate(divide="ignore"):
+            log_post = log_post + np.log(pr.reshape(B, P))
+    # Degenerate projection can move grid probes outside the box; they are not controls.
+    limit = bounds * (1 + 1e-9)
+    if not (np.abs(probes) <= limit).all():
+        log_post[(np.abs(probes) > limit).any(-1)] = -math.inf
+    index = log_post.argmax(-1)
+    best = log_post[np.arange(B), index]
+    if not np.isfinite(best).all():  # a NaN anywhere is the argmax, so this catches NaN too
+        bad = np.flatnonzero(~np.isfinite(best)).tolist()
+        raise ValueError(f"prior x density is zero (or undefined) at every admissible probe for batch index {bad}: "
+                         f"the prior excludes all the control samples' support")
+    return dict(u=probes[np.arange(B), index], density=np.exp(log_density), probes=probes, log_posterior=log_post,
+                kernel_cov=kernel_cov, kde_rank=rank, index=index)
 
 
 def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior | None = None,
@@ -325,12 +459,15 @@ def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior |
     Args:
         controls: ``(N, 2)`` or ``(B, N, 2)`` control samples ``(u_a, u_omega)``.
         cfg: probing and KDE options.
-        prior: unnormalized density ``(P, 2) -> (P,)``, non-negative; uniform if None.
+        prior: unnormalized density ``(P, 2) -> (P,)``, non-negative; uniform if None. It is
+            called with a CPU tensor of the controls' dtype.
         params: actuator bounds (grid and admissible probes).
 
     Returns:
         dict with ``u, density, probes, log_posterior, kernel_cov, kde_rank, index`` shaped as
-        in :class:`PropagationResult`.
+        in :class:`PropagationResult`, on the controls' device. Computed in NumPy; only ``u``
+        carries a gradient: with ``probes="samples"`` it is the chosen sample's (for
+        ``dims="omega"``: its ``u_omega``, and the samples' mean ``u_a``).
 
     Raises:
         ValueError: non-finite controls, a prior of the wrong shape, negative or NaN, or a
@@ -341,79 +478,96 @@ def most_likely_control(controls: Tensor, cfg: UncertaintyConfig, prior: Prior |
         controls = controls.unsqueeze(0)
     if controls.ndim != 3 or controls.shape[-1] != CONTROL_DIM or controls.shape[1] < 1:
         raise ValueError(f"controls must have shape (N, 2) or (B, N, 2) with N >= 1, got {tuple(controls.shape)}")
-    if not torch.isfinite(controls).all():
+    c = controls.detach().cpu().numpy()
+    if not np.isfinite(c).all():
         raise ValueError("control samples contain non-finite values")
-    B, N, _ = controls.shape
-    dims = list(cfg.kde_dims)
-    bounds = _bounds(params, controls.dtype, controls.device)
-    probes = _base_probes(controls, cfg, params)
-    P, k = probes.shape[1], len(dims)
-    kde_samples = controls if k == CONTROL_DIM else controls[..., dims]
-    if cfg.probes == "samples" and k == CONTROL_DIM:
-        kde_probes = kde_samples  # same tensor: kde_log_density whitens it once
-    else:
-        kde_probes = probes[..., dims]
-
-    log_density = controls.new_empty(B, P)
-    kernel_cov = controls.new_zeros(B, k, k)
-    rank = torch.full((B,), k, dtype=torch.long)
-    regular = torch.zeros(B, dtype=torch.bool)
-    if N >= 2:
-        kcov = scott_kernel_covariance(kde_samples)
-        # Cheap screen on the diagonal (std per dim, bound-normalized); full rank check on
-        # the few that fail it or that have an ill-conditioned 2x2 covariance.
-        centered = (kde_samples - kde_samples.mean(-2, keepdim=True)) / bounds[dims]
-        cn = centered.transpose(-1, -2) @ centered / (N - 1)
-        evals = torch.linalg.eigvalsh(cn) if k > 1 else cn[..., 0]
-        regular = _full_rank(evals, 10 * cfg.degenerate_tol).all(-1)
-        if bool(regular.all()):
-            log_density = kde_log_density(kde_samples, kde_probes, kcov)
-            kernel_cov = kcov
-        elif bool(regular.any()):
-            idx = regular.nonzero().squeeze(-1)
-            log_density[idx] = kde_log_density(kde_samples[idx], kde_probes[idx], kcov[idx])
-            kernel_cov[idx] = kcov[idx]
-    irregular = (~regular).nonzero().squeeze(-1).tolist()
-    if irregular and probes is controls:
-        probes = controls.clone()  # projection below must not write into the QP solutions
-    for b in irregular:
-        logp, proj, kc, r = _degenerate_log_density(kde_samples[b], kde_probes[b], bounds[dims], cfg.degenerate_tol)
-        log_density[b], kernel_cov[b], rank[b] = logp, kc, r
-        probes[b, :, dims] = proj
-
-    log_post = log_density.clone()
-    if prior is not None:
-        flat = probes.reshape(B * P, CONTROL_DIM)
-        pr = torch.as_tensor(prior(flat), dtype=controls.dtype, device=controls.device)
-        if pr.shape != (B * P,):
-            raise ValueError(f"prior must map (P, 2) -> (P,), got {tuple(pr.shape)} for P = {B * P}")
-        if torch.isnan(pr).any() or (pr < 0).any():
-            raise ValueError("prior returned negative or NaN values; it must be an unnormalized density")
-        log_post = log_post + torch.log(pr.reshape(B, P))
-    # Degenerate projection can move grid probes outside the box; they are not controls.
-    slack = 1e-9 * bounds
-    outside = (probes.abs() > bounds + slack).any(-1)
-    log_post = log_post.masked_fill(outside, -math.inf)
-    best = log_post.max(-1)
-    if not bool(torch.isfinite(best.values).all()) or torch.isnan(log_post).any():
-        bad = (~torch.isfinite(best.values)).nonzero().squeeze(-1).tolist()
-        raise ValueError(f"prior x density is zero (or undefined) at every admissible probe for batch index {bad}: "
-                         f"the prior excludes all the control samples' support")
-    index = best.indices
-    u = probes[torch.arange(B), index]
-    out = dict(u=u, density=log_density.exp(), probes=probes, log_posterior=log_post,
-               kernel_cov=kernel_cov, kde_rank=rank, index=index)
+    out = _wrap(_np_most_likely_control(c, cfg, prior, params), controls.device)
+    if cfg.probes == "samples" and controls.requires_grad and torch.is_grad_enabled():
+        out["u"] = _attach_grad(out["u"], controls, out["index"], cfg)
     if unbatched:
         out = {key: val[0] for key, val in out.items()}
     return out
 
 
+def _wrap(arrays: dict[str, np.ndarray], device: torch.device) -> dict[str, Tensor]:
+    out = {key: torch.from_numpy(np.asarray(val)) for key, val in arrays.items()}
+    return out if device.type == "cpu" else {key: val.to(device) for key, val in out.items()}
+
+
+def _attach_grad(u: Tensor, controls: Tensor, index: Tensor, cfg: UncertaintyConfig) -> Tensor:
+    """``u`` with its values, and the gradient of the chosen sample's control (straight
+    through). ``controls (B, N, 2)`` or ``(N, 2)`` with ``index (B,)`` or ``()``."""
+    index = index.to(controls.device)
+    if controls.ndim == 2:
+        chosen = controls[index]
+    else:
+        chosen = controls[torch.arange(controls.shape[0], device=controls.device), index]
+    if cfg.dims == "omega":
+        chosen = torch.stack((controls[..., U_A].mean(-1), chosen[..., U_OMEGA]), dim=-1)
+    return chosen + (u.to(chosen.dtype) - chosen).detach()
+
+
 # --------------------------------------------------------------------------- sampling
 
 
-def _check_finite(name: str, value: Tensor) -> None:
-    if not torch.isfinite(value).all():
-        raise ValueError(f"{name} has non-finite entries: {value.detach().flatten()[:8].tolist()}")
+def _check_finite(name: str, value: np.ndarray) -> None:
+    if not np.isfinite(value).all():
+        raise ValueError(f"{name} has non-finite entries: {np.asarray(value).reshape(-1)[:8].tolist()}")
+
+
+def _np(value: Any, dtype: np.dtype) -> np.ndarray:
+    if isinstance(value, Tensor):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value, dtype=dtype)
+
+
+def _sample_noise(mean: np.ndarray, std: np.ndarray, num_samples: int, cfg: UncertaintyConfig,
+                  generator: torch.Generator | None, params: VehicleParams,
+                  torch_dtype: torch.dtype) -> tuple[np.ndarray, int]:
+    """Standard-normal noise ``(B, N, 3)`` such that ``mean + std * noise`` respects the
+    singularity margin (redrawn entries replaced, see :func:`sample_states`), and the number
+    of redrawn samples. The draws come from ``torch.randn(generator)``."""
+    margin = params.singularity_margin
+    B = mean.shape[0]
+    shape = (B, num_samples, 3)
+
+    def bad(noise: np.ndarray) -> np.ndarray:
+        x = mean[:, None] + std[:, None] * noise
+        return ~(1 - x[..., SD] * x[..., SKAPPA] >= margin)
+
+    noise = torch.randn(shape, generator=generator, dtype=torch_dtype).numpy()
+    redrawn = 0
+    for _ in range(cfg.max_resample_rounds):
+        mask = bad(noise)
+        count = int(mask.sum())
+        if count == 0:
+            return noise, redrawn
+        if cfg.singularity == "raise":
+            break
+        redrawn += count
+        fresh = torch.randn(shape, generator=generator, dtype=torch_dtype).numpy()
+        noise = np.where(mask[..., None], fresh, noise)
+    mask = bad(noise)
+    count = int(mask.sum())
+    if count == 0:
+        return noise, redrawn
+    x = mean[:, None] + std[:, None] * noise
+    worst = float((1 - x[..., SD] * x[..., SKAPPA]).min())
+    what = ("sampled" if cfg.singularity == "raise"
+            else f"after {cfg.max_resample_rounds} redraw rounds,")
+    raise CurvilinearSingularityError(
+        f"{what} {count} of {B * num_samples} state samples have 1 - d*kappa < margin {margin} (min {worst:.4g}); "
+        f"the predicted variance of d or kappa puts too much mass past the singularity")
+
+
+def _check_mean(mean: np.ndarray, params: VehicleParams) -> None:
+    margin = params.singularity_margin
+    bad = ~(1 - mean[:, SD] * mean[:, SKAPPA] >= margin)
+    if bad.any():
+        b = int(np.flatnonzero(bad)[0])
+        raise CurvilinearSingularityError(
+            f"mean state estimate has 1 - d*kappa = {float(1 - mean[b, SD] * mean[b, SKAPPA]):.4g} < margin {margin} "
+            f"(batch index {b}, d = {float(mean[b, SD]):.4g}, kappa = {float(mean[b, SKAPPA]):.4g})")
 
 
 def sample_states(mean: Tensor, log_var: Tensor, num_samples: int, cfg: UncertaintyConfig,
@@ -430,64 +584,48 @@ def sample_states(mean: Tensor, log_var: Tensor, num_samples: int, cfg: Uncertai
         params: singularity margin.
 
     Returns:
-        samples ``(B, N, 3)`` and the number redrawn for the singularity margin.
+        samples ``(B, N, 3)`` (``mean + exp(0.5 log_var) * noise``, differentiable w.r.t.
+        both) and the number redrawn for the singularity margin.
 
     Raises:
         CurvilinearSingularityError: the mean violates the margin, or (``"raise"``) a sample
             does, or samples still do after ``max_resample_rounds`` redraws.
     """
-    margin = params.singularity_margin
-
-    def bad(x: Tensor) -> Tensor:
-        return ~(1 - x[..., SD] * x[..., SKAPPA] >= margin)
-
-    if bad(mean).any():
-        b = int(bad(mean).nonzero()[0, 0])
-        raise CurvilinearSingularityError(
-            f"mean state estimate has 1 - d*kappa = {float(1 - mean[b, SD] * mean[b, SKAPPA]):.4g} < margin {margin} "
-            f"(batch index {b}, d = {float(mean[b, SD]):.4g}, kappa = {float(mean[b, SKAPPA]):.4g})")
+    dtype = mean.detach().cpu().numpy().dtype
+    mean_np = _np(mean, dtype)
+    _check_mean(mean_np, params)
     if num_samples == 1:
         return mean.unsqueeze(1), 0
-    std = torch.exp(0.5 * log_var)
-    _check_finite("exp(0.5 * log_var) (log_var too large)", std)
-    B = mean.shape[0]
-    noise = torch.randn(B, num_samples, 3, generator=generator, dtype=mean.dtype, device=mean.device)
-    samples = mean.unsqueeze(1) + std.unsqueeze(1) * noise
-    redrawn = 0
-    for _ in range(cfg.max_resample_rounds):
-        mask = bad(samples)
-        count = int(mask.sum())
-        if count == 0:
-            return samples, redrawn
-        if cfg.singularity == "raise":
-            break
-        redrawn += count
-        fresh = torch.randn(B, num_samples, 3, generator=generator, dtype=mean.dtype, device=mean.device)
-        samples = torch.where(mask.unsqueeze(-1), mean.unsqueeze(1) + std.unsqueeze(1) * fresh, samples)
-    count = int(bad(samples).sum())
-    if count == 0:
-        return samples, redrawn
-    worst = float((1 - samples[..., SD] * samples[..., SKAPPA]).min())
-    what = ("sampled" if cfg.singularity == "raise"
-            else f"after {cfg.max_resample_rounds} redraw rounds,")
-    raise CurvilinearSingularityError(
-        f"{what} {count} of {B * num_samples} state samples have 1 - d*kappa < margin {margin} (min {worst:.4g}); "
-        f"the predicted variance of d or kappa puts too much mass past the singularity")
+    with np.errstate(over="ignore"):
+        std_np = np.exp(0.5 * _np(log_var, dtype))
+    _check_finite("exp(0.5 * log_var) (log_var too large)", std_np)
+    noise, redrawn = _sample_noise(mean_np, std_np, num_samples, cfg, generator, params, mean.dtype)
+    noise_t = torch.from_numpy(noise).to(mean.device)
+    return mean.unsqueeze(1) + torch.exp(0.5 * log_var).unsqueeze(1) * noise_t, redrawn
 
 
 # --------------------------------------------------------------------------- propagate
 
 
-def _per_batch(name: str, value: Tensor | float, B: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    t = torch.as_tensor(value, dtype=dtype, device=device)
+def _per_batch(name: str, value: Any, B: int, dtype: np.dtype) -> np.ndarray:
+    if isinstance(value, (float, int)):
+        return np.full(B, value, dtype)
+    t = _np(value, dtype)
     if t.ndim == 2 and t.shape[-1] == 1:
-        t = t.squeeze(-1)
+        t = t[:, 0]
     if t.ndim == 0:
-        t = t.expand(B)
+        t = np.full(B, t)
     if t.shape != (B,):
         raise ValueError(f"{name} must be a scalar, (B,) or (B, 1) with B = {B}, got shape {tuple(t.shape)}")
-    _check_finite(name, t)
     return t
+
+
+def _is_scalar(x: Any) -> bool:
+    return not isinstance(x, (Tensor, np.ndarray)) or x.ndim == 0
+
+
+_NP_DTYPE = {torch.float64: np.dtype(np.float64), torch.float32: np.dtype(np.float32),
+             torch.float16: np.dtype(np.float16)}
 
 
 def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | float,
@@ -500,7 +638,8 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
     """Propagate a Gaussian state estimate through the att-CLF QP to the most likely control.
 
     Args:
-        mean: ``(3,)`` or ``(B, 3)`` means of ``(d [m], mu [rad], kappa [1/m])``.
+        mean: ``(3,)`` or ``(B, 3)`` means of ``(d [m], mu [rad], kappa [1/m])`` (a tensor or
+            a NumPy array; the computation runs in its floating dtype).
         log_var: same shape, their log-variances.
         v: speed [m/s], scalar or ``(B,)`` (from the car's sensors: not sampled).
         delta: steering angle [rad], scalar or ``(B,)`` (sensors: not sampled).
@@ -515,9 +654,10 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
         params: vehicle geometry, bounds and singularity margin.
 
     Returns:
-        :class:`PropagationResult`; unbatched fields for ``(3,)`` inputs. ``u`` is
-        differentiable w.r.t. the inputs through the chosen sample's QP when
-        ``probes="samples"`` and ``dims="joint"``; run under ``torch.no_grad()`` at inference.
+        :class:`PropagationResult` (on ``mean``'s device); unbatched fields for ``(3,)``
+        inputs. With ``probes="samples"``, ``u`` is differentiable w.r.t. tensor inputs that
+        require grad, through the reparameterized samples and the chosen sample's QP;
+        ``control_samples`` and ``state_samples`` too; the KDE fields carry no gradient.
 
     Raises:
         ValueError: bad shapes or non-finite inputs (names the input).
@@ -525,55 +665,112 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
         attclf.qp.QPError: from the solver (the relaxed QP is always feasible, so this means
             a numerical failure).
     """
-    from attclf.qp import solve_qp  # imported late: attclf.qp is optional at import time
-
-    unbatched = mean.ndim == 1
-    mean_b = mean.unsqueeze(0) if unbatched else mean
-    log_var_b = log_var.unsqueeze(0) if log_var.ndim == 1 else log_var
+    needs_grad = torch.is_grad_enabled() and any(
+        isinstance(x, Tensor) and x.requires_grad for x in (mean, log_var, v, delta, k1, k2, c1, u_ref, eps, H,
+                                                              slack_weight))
+    device = mean.device if isinstance(mean, Tensor) else torch.device("cpu")
+    torch_dtype = mean.dtype if isinstance(mean, Tensor) else torch.from_numpy(np.asarray(mean)).dtype
+    if not torch_dtype.is_floating_point:
+        raise ValueError(f"mean must be a floating-point tensor, got {torch_dtype}")
+    dtype = _NP_DTYPE.get(torch_dtype) or torch.empty(0, dtype=torch_dtype).numpy().dtype
+    mean_np, log_var_np = _np(mean, dtype), _np(log_var, dtype)
+    unbatched = mean_np.ndim == 1
+    mean_b = mean_np[None] if unbatched else mean_np
+    log_var_b = log_var_np[None] if log_var_np.ndim == 1 else log_var_np
     if mean_b.ndim != 2 or mean_b.shape[-1] != 3 or log_var_b.shape != mean_b.shape:
         raise ValueError(f"mean and log_var must both be (3,) or (B, 3) for (d, mu, kappa), got "
-                         f"{tuple(mean.shape)} and {tuple(log_var.shape)}")
-    if not mean_b.is_floating_point():
-        raise ValueError(f"mean must be a floating-point tensor, got {mean_b.dtype}")
-    B, dtype, device = mean_b.shape[0], mean_b.dtype, mean_b.device
-    log_var_b = log_var_b.to(dtype)
-    _check_finite("mean (d, mu, kappa)", mean_b)
-    _check_finite("log_var (d, mu, kappa)", log_var_b)
-    v_b, delta_b = (_per_batch(n, x, B, dtype, device) for n, x in (("v", v), ("delta", delta)))
-    k1_b, k2_b, c1_b = (_per_batch(n, x, B, dtype, device) for n, x in (("k1", k1), ("k2", k2), ("c1", c1)))
-    for name, a in (("k1", k1_b), ("k2", k2_b), ("c1", c1_b)):
-        if not bool((a > 0).all()):
-            raise ValueError(f"attention {name} must be positive (Sec. 4.1), got min {float(a.min()):.4g}")
-    u_ref_b = torch.as_tensor(u_ref, dtype=dtype, device=device)
-    u_ref_b = u_ref_b.expand(B, CONTROL_DIM) if u_ref_b.shape == (CONTROL_DIM,) else u_ref_b
+                         f"{tuple(mean_np.shape)} and {tuple(log_var_np.shape)}")
+    B = mean_b.shape[0]
+    per_np = [_per_batch(n, x, B, dtype) for n, x in (("v", v), ("delta", delta), ("k1", k1), ("k2", k2), ("c1", c1))]
+    u_ref_b = _np(u_ref, dtype)
+    u_ref_b = np.tile(u_ref_b, (B, 1)) if u_ref_b.shape == (CONTROL_DIM,) else u_ref_b
     if u_ref_b.shape != (B, CONTROL_DIM):
         raise ValueError(f"u_ref must be (2,) or (B, 2) with B = {B}, got {tuple(u_ref_b.shape)}")
-    _check_finite("u_ref", u_ref_b)
-    eps_t = torch.as_tensor(eps, dtype=dtype, device=device)
-    if eps_t.ndim == 1:
-        eps_t = eps_t.repeat_interleave(cfg.num_samples) if eps_t.shape == (B,) else eps_t
+    # One finiteness and one positivity test for everything; the messages on failure only.
+    if not np.isfinite(np.concatenate([mean_b.ravel(), log_var_b.ravel(), u_ref_b.ravel()] + per_np)).all():
+        for name, t in zip(("mean (d, mu, kappa)", "log_var (d, mu, kappa)", "v", "delta", "k1", "k2", "c1", "u_ref"),
+                           [mean_b, log_var_b] + per_np + [u_ref_b]):
+            _check_finite(name, t)
+    if not np.concatenate(per_np[2:]).min() > 0:
+        for name, a in zip(("k1", "k2", "c1"), per_np[2:]):
+            if not (a > 0).all():
+                raise ValueError(f"attention {name} must be positive (Sec. 4.1), got min {float(a.min()):.4g}")
 
     N = cfg.num_samples
-    states, redrawn = sample_states(mean_b, log_var_b, N, cfg, generator, params)  # (B, N, 3)
+    _check_mean(mean_b, params)
+    if N == 1:
+        noise, redrawn = None, 0
+    else:
+        with np.errstate(over="ignore"):
+            std = np.exp(0.5 * log_var_b)
+        _check_finite("exp(0.5 * log_var) (log_var too large)", std)
+        noise, redrawn = _sample_noise(mean_b, std, N, cfg, generator, params, torch_dtype)
 
-    # One flat batch of B*N QPs: v, delta, attention and u_ref repeat over the samples.
-    rep = lambda t: t.repeat_interleave(N, dim=0)  # noqa: E731
-    flat = states.reshape(B * N, 3)
-    x = torch.zeros(B * N, STATE_DIM, dtype=dtype, device=device)
-    x[:, D], x[:, MU], x[:, V_IDX], x[:, DELTA] = flat[:, SD], flat[:, SMU], rep(v_b), rep(delta_b)
-    # The singularity margin was enforced by sample_states and attention checked on the B
-    # values above, so the B*N-sized re-check inside lane_keeping_clf is skipped.
-    terms = lane_keeping_clf(x, flat[:, SKAPPA], rep(k1_b), rep(k2_b), rep(c1_b), params, check=False)
-    Q, p, G, h = clf_qp_matrices(terms, rep(u_ref_b), eps_t, params, H, slack_weight)
-    controls = solve_qp(Q, p, G, h)[:, :CONTROL_DIM].reshape(B, N, CONTROL_DIM)
+    if needs_grad:  # the reparameterized samples and the QP in torch, with autograd
+        as_t = lambda x: torch.as_tensor(x, dtype=torch_dtype, device=device)  # noqa: E731
+        mean_t, log_var_t = as_t(mean).reshape(B, 3), as_t(log_var).reshape(B, 3)
+        states = mean_t.unsqueeze(1) if N == 1 else \
+            mean_t.unsqueeze(1) + torch.exp(0.5 * log_var_t).unsqueeze(1) * torch.from_numpy(noise).to(device)
+        per = [as_t(x).reshape(-1).expand(B) if _is_scalar(x) else as_t(x).reshape(B) for x in (v, delta, k1, k2, c1)]
+        u_ref_t = as_t(u_ref).expand(B, CONTROL_DIM)
+    else:
+        states = torch.from_numpy(mean_b[:, None].copy() if N == 1 else mean_b[:, None] + std[:, None] * noise)
+        per = [torch.from_numpy(x) for x in per_np]
+        u_ref_t = torch.from_numpy(np.ascontiguousarray(u_ref_b))
+    controls = _solve(states, per, u_ref_t, N, eps, H, slack_weight, params, torch_dtype)  # (B, N, 2)
 
-    out = most_likely_control(controls, cfg, prior, params)
-    result = PropagationResult(control_samples=controls, state_samples=states, num_resampled=redrawn, **out)
+    c_np = controls.detach().cpu().numpy()
+    if not np.isfinite(c_np).all():
+        raise ValueError("control samples contain non-finite values")
+    out = _np_most_likely_control(c_np, cfg, prior, params)
     if unbatched:
-        for name in ("u", "control_samples", "state_samples", "density", "probes", "log_posterior",
-                     "kernel_cov", "kde_rank", "index"):
-            setattr(result, name, getattr(result, name)[0])
-    return result
+        out = {key: val[0] for key, val in out.items()}
+    out = _wrap(out, device)
+    if not needs_grad:
+        controls, states = controls.detach(), states.detach()
+    elif cfg.probes == "samples":
+        out["u"] = _attach_grad(out["u"], controls[0] if unbatched else controls, out["index"], cfg)
+    if unbatched:
+        controls, states = controls[0], states[0]
+    return PropagationResult(control_samples=controls.to(device), state_samples=states.to(device),
+                             num_resampled=redrawn, **out)
+
+
+@functools.lru_cache(maxsize=64)
+def _qp_config(eps: float, H_a: float, H_omega: float, slack_weight: float) -> CLFQPConfig:
+    return CLFQPConfig(eps=eps, H_a=H_a, H_omega=H_omega, slack_weight=slack_weight)
+
+
+def _solve(states: Tensor, per: list[Tensor], u_ref: Tensor, N: int, eps: Any, H: Any, slack_weight: Any,
+           params: VehicleParams, dtype: torch.dtype) -> Tensor:
+    """The ``B*N`` att-CLF QPs of the samples as one batch -> controls ``(B, N, 2)``."""
+    B = states.shape[0]
+    flat = states.reshape(B * N, 3)
+    rep = (lambda t: t.expand(N)) if B == 1 else (lambda t: t.repeat_interleave(N, dim=0))  # noqa: E731
+    v, delta, k1, k2, c1 = (rep(t) for t in per)
+    u_ref_n = u_ref.expand(N, CONTROL_DIM) if B == 1 else u_ref.repeat_interleave(N, dim=0)
+    H_ = tuple(H.tolist()) if isinstance(H, Tensor) and not H.requires_grad else H
+    constants = (eps, slack_weight) + (tuple(H_) if isinstance(H_, (tuple, list)) else (H_,))
+    if all(_is_scalar(x) and not (isinstance(x, Tensor) and x.requires_grad) for x in constants) \
+            and isinstance(H_, (tuple, list)):
+        # The common case: one att_clf_qp call for all samples. The singularity margin was
+        # enforced by the sampling and attention checked on the B values, so check=False.
+        from attclf.policies.att_clf_qp import att_clf_qp  # imported late: no policies import at import time
+
+        clf = _qp_config(float(eps), float(H_[0]), float(H_[1]), float(slack_weight))
+        u, _ = att_clf_qp(flat[:, SD], flat[:, SMU], v, delta, flat[:, SKAPPA], k1, k2, c1, u_ref_n, clf, params,
+                          dtype, check=False)
+        return u.reshape(B, N, CONTROL_DIM)
+    # Per-batch eps or tensor-valued QP constants: build the QP here.
+    from attclf.qp import solve_qp  # imported late: attclf.qp is optional at import time
+
+    x = torch.stack((torch.zeros_like(v), flat[:, SD], flat[:, SMU], v, delta), dim=-1)
+    eps_t = torch.as_tensor(eps, dtype=dtype)
+    if eps_t.ndim == 1 and eps_t.shape == (B,):
+        eps_t = eps_t.repeat_interleave(N)
+    terms = lane_keeping_clf(x, flat[:, SKAPPA], k1, k2, c1, params, check=False)
+    Q, p, G, h = clf_qp_matrices(terms, u_ref_n, eps_t, params, H, slack_weight)
+    return solve_qp(Q, p, G, h)[:, :CONTROL_DIM].reshape(B, N, CONTROL_DIM)
 
 
 # --------------------------------------------------------------------------- policy wrapper
@@ -615,23 +812,26 @@ class UncertaintyPropagation:
 
     def __call__(self, heads: Any, **overrides: Any) -> PropagationResult:
         """``overrides`` replace head fields by name (e.g. ``k1=0.8``)."""
+        grad = torch.is_grad_enabled()
         values = {}
         for name in self.FIELDS:
             value = overrides[name] if name in overrides else getattr(heads, name, None)
             if value is None:
                 raise ValueError(f"uncertainty propagation needs head output {name!r}, which is missing or None")
-            t = torch.as_tensor(value).to(self.dtype)
+            if isinstance(value, Tensor) and value.requires_grad and grad:
+                t = value.to(self.dtype)
+            else:  # no gradient: NumPy (the arrays are tiny; a NumPy op is several times cheaper)
+                t = _np(value, torch.empty(0, dtype=self.dtype).numpy().dtype)
             values[name] = t.reshape(-1, CONTROL_DIM) if name == "u_ref" else t.reshape(-1)
         B = values["u_ref"].shape[0]
         for name, t in values.items():
-            if t.shape[0] != B and t.numel() != 1:
+            if t.shape[0] != B and _numel(t) != 1:
                 raise ValueError(f"head output {name!r} has {t.shape[0]} frames, u_ref has {B}")
-        mean = torch.stack([values[n].expand(B) for n in ("d_mean", "mu_mean", "kappa_mean")], dim=-1)
-        log_var = torch.stack([values[n].expand(B) for n in ("d_logvar", "mu_logvar", "kappa_logvar")], dim=-1)
+        stack = lambda names: _stack([_expand(values[n], B) for n in names])  # noqa: E731
         c = self.clf
-        self.last = propagate(mean, log_var, values["v"].expand(B), values["delta"].expand(B), values["k1"].expand(B),
-                              values["k2"].expand(B), values["c1"].expand(B), values["u_ref"], self.cfg,
-                              self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
+        self.last = propagate(stack(("d_mean", "mu_mean", "kappa_mean")), stack(("d_logvar", "mu_logvar", "kappa_logvar")),
+                              *(_expand(values[n], B) for n in ("v", "delta", "k1", "k2", "c1")), values["u_ref"],
+                              self.cfg, self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
                               slack_weight=c.slack_weight, params=self.params)
         return self.last
 
@@ -643,6 +843,22 @@ class UncertaintyPropagation:
         if isinstance(ref, Tensor):
             return u.to(ref.dtype).reshape(*ref.shape, CONTROL_DIM)
         return u
+
+
+def _numel(t: Any) -> int:
+    return t.numel() if isinstance(t, Tensor) else t.size
+
+
+def _expand(t: Any, B: int) -> Any:
+    if t.shape[0] == B:
+        return t
+    return t.expand(B) if isinstance(t, Tensor) else np.repeat(t, B)
+
+
+def _stack(ts: list) -> Any:
+    if any(isinstance(t, Tensor) for t in ts):
+        return torch.stack([torch.as_tensor(t) for t in ts], dim=-1)
+    return np.stack(ts, axis=-1)
 
 
 # --------------------------------------------------------------------------- Fig. 4b
