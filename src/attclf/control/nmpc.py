@@ -65,7 +65,9 @@ class NMPCConfig:
             ``sqp-hpipm`` (the same SQP with the interior-point OCP QP solver HPIPM) or
             ``ipopt`` (exact Hessian, warm-started primal and dual).
         max_iter: most SQP (or IPOPT) iterations per step; more is a failure.
-        tol: primal and dual convergence tolerance of the SQP (``tol`` of IPOPT).
+        tol: primal and dual convergence tolerance of the SQP (``tol`` of IPOPT). From the
+            warm start 1e-4 needs ~1.2 SQP iterations a step instead of ~2.1 at 1e-6, and moves
+            the applied control by at most 1e-5 (docs/nmpc.md).
         warm_start: start each solve from the previous plan, shifted by one step.
         jit: compile the problem's functions to C at build time (needs a C compiler on the
             PATH; a few seconds once, about halves the step time).
@@ -90,7 +92,7 @@ class NMPCConfig:
     kappa_margin: float = 1.0
     solver: SolverName = "sqp-qrqp"
     max_iter: int = 30
-    tol: float = 1e-6
+    tol: float = 1e-4
     warm_start: bool = True
     jit: bool = False
     brake_decel: float = 1.0
@@ -193,6 +195,35 @@ class _Problem:
     lbg: np.ndarray
     ubg: np.ndarray
     window: int
+
+
+class _Workspace:
+    """The solver's inputs and outputs as NumPy arrays bound to a CasADi ``FunctionBuffer``.
+
+    Calling the solver with NumPy arrays converts every element to and from ``DM`` (about
+    0.5 ms a step for the ~600 numbers in and out); the buffer reads and writes these arrays
+    in place. Inputs are refilled completely before every call and outputs copied out after
+    it, so nothing here carries state from one step to the next.
+    """
+
+    def __init__(self, pb: _Problem) -> None:
+        f = pb.solver
+        self.inputs = {f.name_in(i): np.zeros(f.size1_in(i)) for i in range(f.n_in())}
+        self.outputs = {f.name_out(i): np.zeros(f.size1_out(i)) for i in range(f.n_out())}
+        self.inputs["lbg"][:], self.inputs["ubg"][:] = pb.lbg, pb.ubg
+        self.buffer, self._eval = f.buffer()
+        for i, a in enumerate(self.inputs.values()):
+            self.buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs.values()):
+            self.buffer.set_res(i, memoryview(a))
+
+    def solve(self) -> dict:
+        """Run the solver on :attr:`inputs`; returns its stats (``success`` false if it returned an error)."""
+        self._eval()
+        stats = self.buffer.stats()
+        if self.buffer.ret() != 0:
+            stats["success"] = False
+        return stats
 
 
 # Decision vector layout w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N): stage-interleaved,
@@ -324,6 +355,8 @@ class NMPCController:
         self.reset()
 
     def reset(self) -> None:
+        # A fresh workspace per controller (shallow copies that call reset() get their own).
+        self._ws = _Workspace(self._problem)
         self._plan: _Plan | None = None
         self._u_prev = np.zeros(CONTROL_DIM)
         self.counters = NMPCCounters()
@@ -343,13 +376,17 @@ class NMPCController:
         x = np.asarray(obs.state, dtype=np.float64)
         if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
             raise ValueError(f"Observation.state must be a finite (5,) state, got {obs.state!r}")
-        pb, cfg = self._problem, self.config
+        pb, cfg, ws = self._problem, self.config, self._ws
+        inp, out = ws.inputs, ws.outputs
         w0, lam_x0, lam_g0 = self._initial_guess(x)
         # Pinning x_0 by bounds rather than an equality row keeps the QP in the OCP form HPIPM
         # reads, and a measured state on the steering stop can never make the problem infeasible.
-        lbx, ubx = pb.lbx.copy(), pb.ubx.copy()
-        lbx[:STATE_DIM] = ubx[:STATE_DIM] = x
-        iterations, solve_ms, sol = 0, 0.0, None
+        inp["lbx"][:], inp["ubx"][:] = pb.lbx, pb.ubx
+        inp["lbx"][:STATE_DIM] = inp["ubx"][:STATE_DIM] = x
+        p = inp["p"]
+        p[:CONTROL_DIM], p[CONTROL_DIM] = self._u_prev, cfg.v_target
+        offsets = cfg.kappa_step * np.arange(pb.window)
+        iterations, solve_ms = 0, 0.0
         status_text, cost, success = "not solved", float("nan"), False
         # Each step's curvature window sits on the guess; if the solution's s leaves its
         # window the model saw the wrong road there, so solve again on windows moved to it.
@@ -357,35 +394,36 @@ class NMPCController:
         for _ in range(_WINDOW_ATTEMPTS):
             solves += 1
             origins = self._window_origins(_split(w0, cfg.N)[0][:, S])
-            p = np.concatenate((self._u_prev, [cfg.v_target], origins,
-                                obs.road.kappa_np(origins[:, None] + cfg.kappa_step * np.arange(pb.window)).ravel()))
-            args = {"x0": w0, "p": p, "lbx": lbx, "ubx": ubx, "lbg": pb.lbg, "ubg": pb.ubg}
-            if lam_x0 is not None:
-                args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+            p[_P_HEAD:_P_HEAD + cfg.N] = origins
+            p[_P_HEAD + cfg.N:] = obs.road.kappa_np(origins[:, None] + offsets).ravel()
+            inp["x0"][:] = w0
+            if lam_x0 is None:
+                inp["lam_x0"][:], inp["lam_g0"][:] = 0.0, 0.0
+            else:
+                inp["lam_x0"][:], inp["lam_g0"][:] = lam_x0, lam_g0
             t1 = time.perf_counter()
             try:
-                sol = pb.solver(**args)
-                stats = pb.solver.stats()
+                stats = ws.solve()
                 success = bool(stats.get("success", False))
                 status_text = str(stats.get("return_status", "unknown"))
                 iterations += int(stats.get("iter_count", 0))
-                cost = float(sol["f"])
+                cost = float(out["f"][0])
             except RuntimeError as err:  # CasADi raises on evaluation errors (e.g. nan in a function)
-                sol, success, status_text, cost = None, False, f"exception: {err}", float("nan")
+                success, status_text, cost = False, f"exception: {err}", float("nan")
             solve_ms += (time.perf_counter() - t1) * 1e3
             if not success:
                 break
-            w = np.asarray(sol["x"]).ravel()
+            w = out["x"].copy()
             if not np.all(np.isfinite(w)):
                 success, status_text = False, "non-finite solution"
                 break
             if self._inside_windows(_split(w, cfg.N)[0][:, S], origins):
                 break
             success, status_text = False, "curvature window exceeded"
-            w0, lam_x0, lam_g0 = w, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            w0, lam_x0, lam_g0 = w, out["lam_x"].copy(), out["lam_g"].copy()
         if success:
             X, U = _split(w, cfg.N)
-            self._plan = _Plan(X, U, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+            self._plan = _Plan(X, U, out["lam_x"].copy(), out["lam_g"].copy())
             self._origins = origins
             u, fallback = U[0].copy(), "none"
         else:
