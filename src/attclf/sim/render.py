@@ -109,6 +109,7 @@ class Renderer:
         self._noise = bank.as_strided((_NOISE_SPAN, H * W), (1, 1))
         self._half = torch.tensor(0.5)
         self._one = torch.tensor(1.0)
+        self._zero = torch.tensor(0.0)
 
     def _init_ground(self, cam: Camera) -> None:
         """Per ground pixel ``(Pg,)`` float32 maps that depend on the camera only."""
@@ -193,11 +194,12 @@ class Renderer:
             order = perm.tolist()
             roads, scenes = [roads[i] for i in order], [scenes[i] for i in order]
             pose, P, obj, valid, frame = pose[perm], P[perm], obj[perm], valid[perm], frame[perm]
+        quads = self._quads(pose, obj, valid)
 
         def work(lo: int) -> None:
             hi = min(B, lo + self.chunk)
-            out[lo:hi] = self._render_chunk(roads[lo:hi], _Params(P[lo:hi]), pose[lo:hi], obj[lo:hi], valid[lo:hi],
-                                            frame[lo:hi])
+            self._render_chunk(roads[lo:hi], _Params(P[lo:hi]), pose[lo:hi], None if quads is None else quads[lo:hi],
+                               frame[lo:hi], out[lo:hi])
 
         # Ops here are small (one chunk): torch's intra-op threading only adds barrier waits,
         # so each op runs single-threaded and the threads (torch.get_num_threads() unless
@@ -219,7 +221,9 @@ class Renderer:
             out = out.view(B, -1).index_select(0, torch.argsort(perm)).view(B, self.H, self.W, 3)
         return out
 
-    def _render_chunk(self, roads, p: _Params, pose: Tensor, obj: Tensor, valid: Tensor, frame: Tensor) -> Tensor:
+    def _render_chunk(self, roads, p: _Params, pose: Tensor, quads: Tensor | None, frame: Tensor,
+                      dst: Tensor) -> None:
+        """Render one chunk of poses into ``dst (B, H, W, 3)`` uint8."""
         B, H, W, hr = len(roads), self.H, self.W, self.hr
         psi = pose[:, 2].float()
         img = torch.empty(B, 3, H, W)
@@ -233,8 +237,8 @@ class Renderer:
             img[:, :, :hr] = self._sky(p, psi, cos_sun[:, : hr * W])
         if hr < H:
             img[:, :, hr:] = self._ground(p, roads, pose, az).view(B, 3, H - hr, W)
-        self._objects(img, p, pose, obj, valid)
-        return self._camera_effects(img, p, cos_sun, glare, frame)
+        self._objects(img, p, quads)
+        self._camera_effects(img, p, cos_sun, glare, frame, dst)
 
     # -- stages (channels first: per-pixel masks broadcast over an outer colour axis) --------
 
@@ -391,11 +395,13 @@ class Renderer:
         scene's probability, a 3 m wide strip at a hashed lateral offset."""
         n = int(math.ceil(max(r.length for r in roads) / _PATCH_CELL)) + 2 * _PATCH_PAD
         cell = torch.arange(n, dtype=torch.float32) - _PATCH_PAD
-        on = ((p["patch_prob"] - _hash(cell * 12.9898 + p["patch_seed"])) * 1e4).clamp_(0, 1)  # (B, n)
-        centre = _hash(cell * 4.1414 + 7.0) * 6 - 2  # (n,) lateral centre [m]
+        # One table per scene: the strip's lateral centre [m] in cells with a patch, far
+        # away (no strip) in the others.
+        on = p["patch_prob"] > _hash(cell * 12.9898 + p["patch_seed"])  # (B, n)
+        centre = torch.where(on, _hash(cell * 4.1414 + 7.0) * 6 - 2, 1e6)
         idx = torch.mul(s, 1 / _PATCH_CELL).add_(_PATCH_PAD).long().clamp_(0, n - 1)
-        strip = torch.sub(lat, centre[idx]).abs_().sub_(1.5).mul_(self.g_neg_inv_fp).clamp_(0, 1)
-        return strip.mul_(torch.gather(on, 1, idx)).mul_(asp)
+        strip = torch.gather(centre, 1, idx).sub_(lat).abs_().sub_(1.5).mul_(self.g_neg_inv_fp).clamp_(0, 1)
+        return strip.mul_(asp)
 
     def _shadow_bands(self, p: _Params, rows: np.ndarray, s: Tensor, lat: Tensor, sk: Tensor) -> Tensor:
         """Shadow bands across the road (trees, poles beside it), blobby edges, random gaps,
@@ -413,11 +419,12 @@ class Renderer:
         out[g] = band.mul_(sk[g])
         return out
 
-    def _objects(self, img: Tensor, p: _Params, pose: Tensor, obj: Tensor, valid: Tensor) -> None:
-        """Draw the two nearest roadside objects per column into ``img (B, 3, H, W)``."""
-        B, W = obj.shape[0], self.W
+    def _quads(self, pose: Tensor, obj: Tensor, valid: Tensor) -> Tensor | None:
+        """Project the object windows ``obj (B, J, OBJ_DIM)`` once for the whole batch (many
+        small ops: per chunk they would cost more than the pixels). Returns ``(B, J, Q)``
+        records (see ``_Q``) or None when no pose sees an object."""
         if not bool(valid.any()):
-            return
+            return None
         cam = self.camera
         cp, sp = math.cos(math.radians(cam.config.pitch_deg)), math.sin(math.radians(cam.config.pitch_deg))
         hcam = cam.config.mount_height
@@ -455,32 +462,43 @@ class Renderer:
 
         u1, iz1, ta, ba = proj(f1, l1, z1)
         u2, iz2, tb, bb = proj(f2, l2, z2)
-        # Per column (B, J, W): which quads cover it and their inverse depth there.
-        u = self.col_u
-        inf = torch.tensor(float("inf"))
-        lo = torch.where(ok_obj, torch.minimum(u1, u2) - 0.5, inf)[..., None]
-        hi = (torch.maximum(u1, u2) + 0.5)[..., None]
         du = u2 - u1
         inv_du = 1.0 / torch.where(du.abs() < 1e-6, torch.ones_like(du), du)
-        a = torch.sub(u, u1[..., None]).mul_(inv_du[..., None]).clamp_(0, 1)
-        iz = torch.addcmul(iz1[..., None], a, (iz2 - iz1)[..., None])
-        key = torch.where((u > lo) & (u < hi), iz, -1.0)  # uncovered columns: -1
+        inf = torch.tensor(float("inf"))
+        lo = torch.where(ok_obj, torch.minimum(u1, u2) - 0.5, inf)  # uncovered: empty column range
+        hi = torch.maximum(u1, u2) + 0.5
+        return torch.cat([torch.stack([lo, hi, u1, inv_du, iz1, iz2 - iz1, iz2, ta, tb - ta, ba, bb - ba, obj[..., 7], lf],
+                                      dim=-1), obj[..., 8:14]], dim=-1)
+
+    def _objects(self, img: Tensor, p: _Params, quads: Tensor | None) -> None:
+        """Draw the two nearest roadside objects per column into ``img (B, 3, H, W)``;
+        ``quads (B, J, Q)`` from :meth:`_quads`."""
+        if quads is None:
+            return
+        B, J, Q = quads.shape
+        W = self.W
+        lo, hi, u1, inv_du, iz1, diz = (quads[..., k, None] for k in range(6))  # (B, J, 1)
+        # Per column (B, J, W): which quads cover it and their inverse depth there.
+        u = self.col_u
+        a = torch.sub(u, u1).mul_(inv_du).clamp_(0, 1)
+        key = torch.where((u > lo) & (u < hi), torch.addcmul(iz1, a, diz, out=a), -1.0)  # uncovered: -1
         # The two nearest covering quads per column (topk is slow on CPU; two max passes).
         k0v, k0 = key.max(dim=1)
         key.scatter_(1, k0[:, None], -2.0)
         k1v, k1 = key.max(dim=1)
         kidx = torch.stack([k0, k1], dim=1)  # nearest first, (B, K, W)
         kval = torch.stack([k0v, k1v], dim=1)
-
-        def g(x):  # gather a per-object (B, J) value for each layer and column -> (B, K, W)
-            return torch.gather(x[..., None].expand(-1, -1, W), 1, kidx)
-
-        a_k = torch.gather(a, 1, kidx)
-        iz_k = torch.gather(iz, 1, kidx)
-        tc = a_k * g(iz2) / iz_k.clamp(min=1e-9)
-        top = g(ta) + a_k * g(tb - ta)
-        bot = g(ba) + a_k * g(bb - ba)
-        typ = g(obj[..., 7])
+        # All records of the chosen quads in one gather, field-major so that each field is
+        # a contiguous (B, K, W) tensor.
+        rows = (kidx + (torch.arange(B) * J)[:, None, None]).view(-1)
+        G = quads.reshape(B * J, Q).T.contiguous().index_select(1, rows).view(Q, B, 2, W)
+        f = lambda k: G[k]  # noqa: E731
+        a_k = torch.sub(u, f(2)).mul_(f(3)).clamp_(0, 1)
+        iz_k = torch.addcmul(f(4), a_k, f(5))
+        tc = a_k * f(6) / iz_k.clamp(min=1e-9)
+        top = torch.addcmul(f(7), a_k, f(8))
+        bot = torch.addcmul(f(9), a_k, f(10))
+        typ, lateral = f(11), f(12)
         x = (tc - 0.5) * 2
         # Silhouettes as up to two row intervals in vv in [0 (top), 1 (bottom)] (small tensors).
         crown = 0.38 * (1 - x**2).clamp(min=0).sqrt()
@@ -495,20 +513,19 @@ class Renderer:
         hi2 = torch.where(rail, 0.62 * one, one)
         span = bot - top
         # Colour per layer and column: albedo, light, headlights on near objects, fog by depth.
-        idx3 = kidx[:, None].expand(-1, 3, -1, -1)  # (B, 3, K, W)
-        main = torch.gather(obj[..., 8:11].transpose(1, 2)[..., None].expand(-1, -1, -1, W), 2, idx3)
-        trunk_c = torch.gather(obj[..., 11:14].transpose(1, 2)[..., None].expand(-1, -1, -1, W), 2, idx3)
+        main = G[13:16].transpose(0, 1)  # (B, 3, K, W)
+        trunk_c = G[16:19].transpose(0, 1)
         depth = 1.0 / iz_k.clamp(min=1e-4)
-        lateral = torch.gather(lf[..., None].expand(-1, -1, W), 1, kidx)
         in_beam = (1 - (lateral / (0.45 * depth + 1.0)) ** 2).clamp(min=0)
         sun_up = torch.sin(p["sun_el"]).clamp(min=0) * 0.8 + 0.1 * (p["sun_el"] > 0).float()
         light = (p["amb_rgb"] + sun_up * p["sun_rgb"])[:, :, None, None]
         light = light + (p["headlights"][:, :, None] * 1.2 * torch.exp(-depth / 15.0) * in_beam)[:, None]
         fog = (1 - torch.exp(-(p["fog_density"][:, :, None] + 0.002) * depth))[:, None]
         fog_rgb = p["fog_rgb"][:, :, None, None]
-        col1 = torch.lerp(main * light, fog_rgb.expand_as(main), fog)  # (B, 3, K, W)
-        col2 = torch.lerp(trunk_c * light, fog_rgb.expand_as(main), fog)
+        col1 = torch.lerp(main * light, fog_rgb.expand_as(light), fog)  # (B, 3, K, W)
+        col2 = torch.lerp(trunk_c * light, fog_rgb.expand_as(light), fog)
         # Row intervals [a, b] (x4 = edge sharpness [1/px]); layers not drawn get empty ones.
+        inf = torch.tensor(float("inf"))
         drawn = kval > 0
         r1a = torch.where(drawn, top + lo1 * span, inf) * 4.0
         r2a = torch.where(drawn, top + lo2 * span, inf) * 4.0
@@ -516,15 +533,25 @@ class Renderer:
         r2b = torch.maximum((top + hi2 * span) * 4.0, r2a)
         vK = self.row_v[None] * 4.0  # (1, H, 1)
         for k in (1, 0):  # far layer first
-            m1 = _box(vK, r1a[:, k, None], r1b[:, k, None])  # (B, H, W)
-            m2 = _box(vK, r2a[:, k, None], r2b[:, k, None])
+            # Only the rows some interval of this layer reaches (masks are zero elsewhere).
+            ends = torch.stack([torch.minimum(r1a[:, k], r2a[:, k]).amin(), torch.maximum(
+                torch.where(drawn[:, k], r1b[:, k], -inf), torch.where(drawn[:, k], r2b[:, k], -inf)).amax()]).tolist()
+            if not math.isfinite(ends[0]):
+                continue
+            lo, hi = max(0, int(ends[0] / 4.0 - 1)), min(self.H, int(ends[1] / 4.0 + 2))
+            if lo >= hi:
+                continue
+            v = vK[:, lo:hi]
+            m1 = _box(v, r1a[:, k, None], r1b[:, k, None])  # (B, hi - lo, W)
+            m2 = _box(v, r2a[:, k, None], r2b[:, k, None])
             c1, c2 = col1[:, :, k, None], col2[:, :, k, None]  # (B, 3, 1, W)
             colour = torch.addcmul(c2, m1[:, None], c1 - c2)
-            img.lerp_(colour, m1.add_(m2).clamp_(max=1)[:, None])
+            img[:, :, lo:hi].lerp_(colour, m1.add_(m2).clamp_(max=1)[:, None])
 
-    def _camera_effects(self, img: Tensor, p: _Params, cos_sun: Tensor, glare: np.ndarray, frame: Tensor) -> Tensor:
-        """Glare, blur, exposure, vignetting, display curve and noise on ``img (B, 3, H, W)``;
-        returns ``(B, H, W, 3)`` float32 in [0.5, 255.5] (truncated to uint8 by the caller)."""
+    def _camera_effects(self, img: Tensor, p: _Params, cos_sun: Tensor, glare: np.ndarray, frame: Tensor,
+                        dst: Tensor) -> None:
+        """Glare, blur, exposure, vignetting, display curve and noise on ``img (B, 3, H, W)``,
+        written to ``dst (B, H, W, 3)`` uint8."""
         B, _, H, W = img.shape
         flat = img.view(B, 3, H * W)
         if glare.size:
@@ -547,17 +574,19 @@ class Renderer:
             soft2 = soft.clone()
             soft2[..., 1:-1].add_(soft[..., :-2]).add_(soft[..., 2:]).mul_(1 / 3)
             img[g] = x.lerp_(soft2, p["blur"][g][:, :, None, None])
-        gain = torch.mul(self.vig, -p["vignette"]).add_(1).mul_(p["exposure"])
-        flat.mul_(gain[:, None])
-        # Display transfer: a sqrt curve (about gamma 1/2) keeps dark scenes legible; sensor
-        # noise is added after it so its visible strength does not depend on brightness.
-        flat.clamp_(0, 1).sqrt_()
+        # Exposure and vignetting (gain g > 0), then the display transfer: a sqrt curve (about
+        # gamma 1/2) keeps dark scenes legible; sensor noise is added after it so its visible
+        # strength does not depend on brightness. sqrt(clamp(g x, 0, 1)) is computed as
+        # sqrt(g) sqrt(clamp(x, 0, 1/g)), the sqrt(g) folded into the last pass.
+        gain = torch.mul(self.vig, -p["vignette"]).add_(1).mul_(p["exposure"])  # (B, H*W)
+        flat.clamp_(min=self._zero, max=gain.reciprocal()[:, None]).sqrt_()
         # clamp(x + n, 0, 1) * 255 + 0.5, as one pass: 255 x + (255 n + 0.5) clamped.
         noise = torch.addcmul(self._half, self._noise[_noise_offsets(frame, p["noise_seed"][:, 0])], p["noise_std"])
-        # Written channels-last straight away: transposing afterwards costs a pass of its own.
-        y = torch.empty(B, H * W, 3)
-        torch.add(noise[:, None], flat, alpha=255.0, out=y.transpose(1, 2))
-        return y.clamp_(0.5, 255.5).view(B, H, W, 3)
+        y = torch.addcmul(noise[:, None], flat, gain.sqrt_().mul_(255.0)[:, None]).clamp_(0.5, 255.5)
+        # To uint8 (truncation), channels-last: one strided write per channel is the cheapest
+        # transpose torch has on CPU here (permute + copy costs about twice as much).
+        for c in range(3):
+            dst[..., c] = y[:, c].view(B, H, W)
 
 
 def _box(v: Tensor, a: Tensor, b: Tensor) -> Tensor:
