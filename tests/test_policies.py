@@ -228,3 +228,62 @@ def test_head_outputs_feed_uncertainty_propagation():
     heads = pol.observe(obs()).flatten()
     res = unc.UncertaintyPropagation(unc.UncertaintyConfig(num_samples=8))(heads)
     assert res.u.shape == (1, 2) and torch.isfinite(res.u).all()
+
+
+def test_one_step_lstm_cell_equals_nn_lstm():
+    """The T = 1 fast path (a hand-written cell) is nn.LSTM's arithmetic, with and without a
+    carried state, and differentiable."""
+    torch.manual_seed(0)
+    net = build_policy(tiny("att_clf_image"))
+    bb = net.backbone
+    x = torch.randn(3, bb.lstm.input_size, requires_grad=True)
+    out0, (h0, c0) = bb.lstm(x.unsqueeze(1))
+    fast0, (fh0, fc0) = bb.lstm_step(x)
+    torch.testing.assert_close(fast0, out0, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close((fh0, fc0), (h0, c0), rtol=1e-5, atol=1e-6)
+    state = (h0.detach(), c0.detach())
+    out1, (h1, c1) = bb.lstm(x.unsqueeze(1), state)
+    fast1, (fh1, fc1) = bb.lstm_step(x, state)
+    torch.testing.assert_close((fast1, fh1, fc1), (out1, h1, c1), rtol=1e-5, atol=1e-6)
+    g_fast, = torch.autograd.grad(fast1.sum(), x)
+    g_ref, = torch.autograd.grad(out1.sum(), x)
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_packed_decoding_equals_the_per_head_maps(kind):
+    """PolicyNet._decode (group-wise on the packed MLP output) == the maps of heads.py applied
+    head by head to MultiHeadMLP's dict."""
+    from attclf.policies.heads import affine, bounded, gaussian, positive
+
+    torch.manual_seed(0)
+    net = build_policy(tiny(kind))
+    b = batch()
+    inputs = policy_inputs(kind, b["state"], b["image"])
+    with torch.no_grad():
+        h, _ = net.heads(inputs)
+        if kind == "att_clf_state":
+            sc = net.config.heads.scaling
+            z = torch.stack([(inputs.state[..., i] - getattr(sc, n)[0]) / getattr(sc, n)[1]
+                             for i, n in enumerate(("d", "mu", "v", "delta", "kappa"))], dim=-1)
+        else:
+            feats, _ = net.backbone(inputs.image)
+            sc = net.config.heads.scaling
+            z = torch.cat((feats, torch.stack(((inputs.sensors[..., 0] - sc.v[0]) / sc.v[1],
+                                               (inputs.sensors[..., 1] - sc.delta[0]) / sc.delta[1]), -1)), -1)
+        raw = net.mlp(z)
+    cfg = net.config.heads
+    expect = {}
+    if "u_a" in raw:
+        expect["u_direct" if kind == "v_e2e" else "u_ref"] = bounded(torch.cat((raw["u_a"], raw["u_omega"]), -1), net.u_max)
+    for name in ("d", "mu", "kappa"):
+        if name in raw:
+            expect[name + "_mean"], expect[name + "_logvar"] = gaussian(raw[name], getattr(cfg.scaling, name),
+                                                                        cfg.logvar_range)
+    if "v" in raw:
+        expect["v_hat"], expect["delta_hat"] = affine(raw["v"], cfg.scaling.v), affine(raw["delta"], cfg.scaling.delta)
+    for name in ("k1", "k2", "c1"):
+        if name in raw:
+            expect[name] = positive(raw[name], cfg.attention_floor)
+    for name, value in expect.items():
+        torch.testing.assert_close(getattr(h, name), value, rtol=1e-6, atol=1e-6, msg=f"{kind} {name}")

@@ -327,3 +327,77 @@ def test_smoothness_known_sequences():
         control_smoothness(u)  # neither delta nor dt
     with pytest.raises(ValueError):
         control_smoothness(u, delta=np.zeros(7))
+
+
+# --------------------------------------------------------------------------- NumPy path
+
+
+def test_numpy_kde_equals_the_torch_kde_and_scipy():
+    """most_likely_control runs in NumPy; its densities equal the public torch KDE and scipy,
+    batched with regular and degenerate elements mixed."""
+    g = torch.Generator().manual_seed(4)
+    controls = torch.randn(3, 40, 2, generator=g, dtype=F64) * torch.tensor([0.5, 0.2], dtype=F64)
+    controls[1, :, 1] = 1.0  # u_omega at the bound: a line KDE
+    for cfg in (UncertaintyConfig(), UncertaintyConfig(probes="grid"), UncertaintyConfig(dims="omega", probes="grid")):
+        out = most_likely_control(controls, cfg)
+        cols = [0, 1] if cfg.dims == "joint" else [1]
+        for b in (0, 2):
+            ref = kde_log_density(controls[b][:, cols], out["probes"][b][:, cols])
+            torch.testing.assert_close(out["log_posterior"][b], ref, rtol=1e-12, atol=1e-12)
+            kde = scipy.stats.gaussian_kde(controls[b][:, cols].numpy().T)
+            np.testing.assert_allclose(out["density"][b].numpy(), kde(out["probes"][b][:, cols].numpy().T), rtol=1e-10,
+                                       atol=1e-300)
+            single = most_likely_control(controls[b], cfg)
+            assert int(single["index"]) == int(out["index"][b])
+        assert int(out["kde_rank"][1]) == (1 if cfg.dims == "joint" else 0)
+
+
+def test_propagated_control_is_differentiable_through_the_chosen_qp():
+    """Outside inference, u carries the gradient of the chosen sample's QP solution (the
+    reparameterized sample: d u / d mean), and the same values as without gradients."""
+    mean = MEAN.clone().requires_grad_(True)
+    k1 = torch.tensor(0.8, dtype=F64, requires_grad=True)
+    cfg = UncertaintyConfig(num_samples=30)
+    r = propagate(mean, LOG_VAR, 8.0, 0.02, k1, 0.5, 1.0, ARGS["u_ref"], cfg, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        r0 = propagate(MEAN, LOG_VAR, 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"], cfg, torch.Generator().manual_seed(0))
+    assert torch.equal(r.u.detach(), r0.u) and int(r.index) == int(r0.index)
+    assert r.u.requires_grad and r.control_samples.requires_grad
+    r.u[1].backward()
+    i = int(r.index)
+    # The chosen sample is mean + std * noise: d sample / d mean = I, so d u / d mean is the
+    # QP's derivative at that sample.
+    s = r0.state_samples[i].clone().requires_grad_(True)
+    x = torch.stack((torch.zeros((), dtype=F64), s[0], s[1], torch.tensor(8.0, dtype=F64),
+                     torch.tensor(0.02, dtype=F64))).unsqueeze(0)
+    c = CLFQPConfig()
+    terms = lane_keeping_clf(x, s[2:3], 0.8, 0.5, 1.0, check=False)
+    u_i = solve_qp(*clf_qp_matrices(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
+                                    slack_weight=c.slack_weight))[0, :2]
+    g, = torch.autograd.grad(u_i[1], s)
+    torch.testing.assert_close(mean.grad, g, rtol=1e-8, atol=1e-10)
+    assert k1.grad is not None
+
+
+def test_per_batch_eps_builds_the_qp_directly():
+    """Tensor-valued QP constants take the direct lane_keeping_clf -> clf_qp_matrices path;
+    with equal values it agrees with the att_clf_qp path."""
+    mean = torch.stack((MEAN, MEAN))
+    cfg = UncertaintyConfig(num_samples=20)
+    a = propagate(mean, LOG_VAR.expand(2, 3), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"], cfg,
+                  torch.Generator().manual_seed(1), eps=torch.tensor([2.0, 2.0], dtype=F64))
+    b = propagate(mean, LOG_VAR.expand(2, 3), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"], cfg,
+                  torch.Generator().manual_seed(1), eps=2.0)
+    torch.testing.assert_close(a.control_samples, b.control_samples, rtol=0, atol=1e-12)
+    assert torch.equal(a.index, b.index)
+
+
+def test_float32_inputs_and_numpy_inputs():
+    r64 = run(UncertaintyConfig(num_samples=20))
+    r32 = propagate(MEAN.float(), LOG_VAR.float(), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"].float(),
+                    UncertaintyConfig(num_samples=20), torch.Generator().manual_seed(0))
+    assert r32.u.dtype == torch.float32 and r32.control_samples.dtype == torch.float32
+    assert torch.equal(r32.u, r32.control_samples[int(r32.index)])  # float32 draws differ from float64 ones
+    rnp = propagate(MEAN.numpy(), LOG_VAR.numpy(), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"].numpy(),
+                    UncertaintyConfig(num_samples=20), torch.Generator().manual_seed(0))
+    assert torch.equal(rnp.u, r64.u)

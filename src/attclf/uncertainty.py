@@ -42,6 +42,7 @@ from typing import Any, Callable, Literal
 
 import numpy as np
 import torch
+from scipy.spatial.distance import cdist
 from torch import Tensor
 
 from attclf.clf import lane_keeping_clf
@@ -268,19 +269,28 @@ def _np_chol_inv(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _np_kde_log_density(samples: np.ndarray, points: np.ndarray | None, kcov: np.ndarray) -> np.ndarray:
     """:func:`kde_log_density` for ``samples (B, N, k)``, ``points (B, P, k)`` (None: the
-    samples themselves), ``kcov (B, k, k)`` -> ``(B, P)``."""
+    samples themselves), ``kcov (B, k, k)`` -> ``(B, P)``.
+
+    Squared distances of the whitened points come from ``scipy.spatial.distance.cdist``
+    (explicit differences, the same round-off as scipy's KDE, in one C loop)."""
     n, k = samples.shape[-2:]
     linv_t, logdet = _np_chol_inv(kcov)
-    ws = np.ascontiguousarray(np.swapaxes(samples @ linv_t, -1, -2))  # (B, k, N), whitened
-    wp = ws if points is None else np.ascontiguousarray(np.swapaxes(points @ linv_t, -1, -2))
-    d2 = None
-    for j in range(k):  # explicit differences per coordinate (scipy's round-off; 2-D broadcasts are fast)
-        diff = wp[:, j, :, None] - ws[:, j, None, :]  # (B, P, N)
-        d2 = diff * diff if d2 is None else d2 + diff * diff
-    e = -0.5 * d2
-    top = e.max(-1, keepdims=True)
-    lse = np.log(np.exp(e - top).sum(-1)) + top[..., 0]
-    return lse - (logdet + (0.5 * k * math.log(2 * math.pi) + math.log(n)))[:, None]
+    ws = samples @ linv_t
+    wp = ws if points is None else points @ linv_t
+    out = np.empty(wp.shape[:2], np.float64)
+    for b in range(ws.shape[0]):
+        e = cdist(wp[b], ws[b], "sqeuclidean")  # (P, N)
+        e *= -0.5
+        if points is None:  # each sample is a probe: its own kernel gives the row maximum, exp(0)
+            np.exp(e, out=e)
+            out[b] = np.log(e.sum(-1))
+        else:
+            top = e.max(-1, keepdims=True)
+            e -= top
+            np.exp(e, out=e)
+            out[b] = np.log(e.sum(-1)) + top[:, 0]
+    out -= (logdet + (0.5 * k * math.log(2 * math.pi) + math.log(n)))[:, None]
+    return out.astype(samples.dtype, copy=False)
 
 
 def _np_eigvalsh2(c: np.ndarray) -> np.ndarray:
@@ -391,6 +401,26 @@ def _degenerate_log_density(kde_samples: np.ndarray, kde_probes: np.ndarray, sca
     return logp, probes, evecs @ kcov_r[0] @ evecs.T, rank
 
 
+def _regular(kcov: np.ndarray, scale: np.ndarray, n: int, tol: float) -> np.ndarray:
+    """``(B,)`` bool: the kernel covariances ``(B, k, k)`` have full rank by the test of
+    :func:`_full_rank` on the bound-normalized sample covariance (``scale`` the bounds)."""
+    k = kcov.shape[-1]
+    factor = n ** (2.0 / (k + 4))  # undo Scott's factor: the sample covariance
+    if kcov.shape[0] == 1:  # Python floats for one element
+        if k == 1:
+            e = [float(kcov[0, 0, 0]) * factor / float(scale[0]) ** 2]
+        else:
+            sa, sw = float(scale[0]), float(scale[1])
+            a, b, d = (float(kcov[0, 0, 0]) * factor / (sa * sa), float(kcov[0, 0, 1]) * factor / (sa * sw),
+                       float(kcov[0, 1, 1]) * factor / (sw * sw))
+            m, r = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
+            e = [m - r, m + r]
+        top = max(e)
+        return np.array([all(math.sqrt(max(x, 0.0)) > tol and x > _COND_TOL * top for x in e)])
+    evals = _np_eigvalsh2(kcov / np.outer(scale, scale)) * factor
+    return _full_rank(evals, tol).all(-1)
+
+
 def _np_most_likely_control(c: np.ndarray, cfg: UncertaintyConfig, prior: Prior | None,
                             params: VehicleParams) -> dict[str, np.ndarray]:
     """:func:`most_likely_control` on ``c (B, N, 2)``, all NumPy."""
@@ -410,9 +440,9 @@ def _np_most_likely_control(c: np.ndarray, cfg: UncertaintyConfig, prior: Prior 
         kcov = _np_scott_cov(kde_samples)
         # Screen in bound-normalized units (the Scott factor is a common positive scale);
         # the few that fail it get the exact rank decision of _degenerate_log_density.
-        evals = _np_eigvalsh2(kcov / np.outer(bounds[dims], bounds[dims])) * (N ** (2.0 / (k + 4)))
-        regular = _full_rank(evals, 10 * cfg.degenerate_tol).all(-1)
-    if regular.all():
+        regular = _regular(kcov, bounds[dims], N, 10 * cfg.degenerate_tol)
+    all_regular = bool(regular[0]) if B == 1 else bool(regular.all())
+    if all_regular:
         log_density = _np_kde_log_density(kde_samples, None if same else kde_probes, kcov)
         kernel_cov = kcov
     else:
@@ -422,7 +452,7 @@ def _np_most_likely_control(c: np.ndarray, cfg: UncertaintyConfig, prior: Prior 
             idx = np.flatnonzero(regular)
             log_density[idx] = _np_kde_log_density(kde_samples[idx], kde_probes[idx], kcov[idx])
             kernel_cov[idx] = kcov[idx]
-    for b in np.flatnonzero(~regular):
+    for b in () if all_regular else np.flatnonzero(~regular):
         logp, proj, kc, r = _degenerate_log_density(kde_samples[b], kde_probes[b], bounds[dims], cfg.degenerate_tol)
         log_density[b], kernel_cov[b], rank[b] = logp, kc, r
         probes[b][:, dims] = proj
