@@ -1,8 +1,9 @@
 """Renderer throughput: frames/s at 64x160 and 128x320, batch 1 and 64, one and two threads.
 
 Each cell renders random roads, scenes and poses (8 distinct roads per batch, as in data
-generation) and reports the best of several timed calls after a warm-up. Wall-clock time:
-on a shared machine other load lowers the numbers.
+generation) and reports the best of several timed calls after a warm-up (wall clock: on a
+shared machine other load lowers it) and frames per second of process CPU time over all
+timed calls (less sensitive to other load; with two threads it counts both).
 
     .venv/bin/python benchmarks/bench_render.py
 """
@@ -20,7 +21,8 @@ from attclf.sim.render import Renderer
 from attclf.sim.scene import draw_scene
 
 
-def bench(size: tuple[int, int], batch: int, threads: int, roads, scenes, seconds: float = 1.5) -> float:
+def bench(size: tuple[int, int], batch: int, threads: int, roads, scenes, seconds: float = 1.5) -> tuple[float, float]:
+    """``(best wall-clock frames/s, frames per CPU second)`` of one table cell."""
     torch.set_num_threads(threads)
     rend = Renderer(CameraConfig(height=size[0], width=size[1]))
     rng = np.random.default_rng(0)
@@ -30,24 +32,24 @@ def bench(size: tuple[int, int], batch: int, threads: int, roads, scenes, second
     d = torch.tensor(rng.uniform(-1.5, 1.5, batch))
     mu = torch.tensor(rng.uniform(-0.3, 0.3, batch))
     rend.render(rr, ss, s, d, mu)  # warm-up: builds the road fields
-    best, spent = float("inf"), 0.0
+    best, spent, calls, cpu0 = float("inf"), 0.0, 0, time.process_time()
     while spent < seconds or best == float("inf"):
         t = time.perf_counter()
         rend.render(rr, ss, s, d, mu)
         dt = time.perf_counter() - t
-        best, spent = min(best, dt), spent + dt
-    return batch / best
+        best, spent, calls = min(best, dt), spent + dt, calls + 1
+    return batch / best, batch * calls / (time.process_time() - cpu0)
 
 
 def main() -> None:
     roads = [Road.random(k) for k in range(8)]
     scenes = [draw_scene(k, roads[k]) for k in range(8)]
-    print(f"{'image':>8} {'batch':>6} {'threads':>8} {'frames/s':>10}")
+    print(f"{'image':>8} {'batch':>6} {'threads':>8} {'frames/s':>10} {'frames/cpu-s':>13}")
     for size in ((64, 160), (128, 320)):
         for batch in (1, 64):
             for threads in (1, 2):
-                fps = bench(size, batch, threads, roads, scenes)
-                print(f"{size[0]}x{size[1]:<4} {batch:>6} {threads:>8} {fps:>10.0f}", flush=True)
+                fps, cpu = bench(size, batch, threads, roads, scenes)
+                print(f"{size[0]}x{size[1]:<4} {batch:>6} {threads:>8} {fps:>10.0f} {cpu:>13.0f}", flush=True)
 
 
 if __name__ == "__main__":
