@@ -78,14 +78,14 @@ class NMPCConfig:
     N: int = 20
     dt: float = 0.1
     v_target: float = 8.0
-    w_d: float = 100.0
+    w_d: float = 1000.0
     w_mu: float = 5.0
     w_v: float = 1.0
     w_u_a: float = 0.05
     w_u_omega: float = 0.5
     w_du_a: float = 0.01
-    w_du_omega: float = 0.01
-    wN_d: float = 100.0
+    w_du_omega: float = 0.3
+    wN_d: float = 1000.0
     wN_mu: float = 5.0
     wN_v: float = 1.0
     kappa_step: float = 0.5
