@@ -154,3 +154,65 @@ def test_plans_stay_inside_their_curvature_windows():
         assert ctrl._inside_windows(X[:, 0], ctrl._origins)
         x = X[1]
     assert max(solves) >= 2  # the cold start moved off its windows and was solved again
+
+
+def _solve_with_dm(ctrl: NMPCController) -> np.ndarray:
+    """The solver called the plain way (NumPy -> DM) on the workspace's current inputs."""
+    inp = ctrl._ws.inputs
+    sol = ctrl._problem.solver(**{k: v.copy() for k, v in inp.items()})
+    return np.asarray(sol["x"]).ravel()
+
+
+def test_buffered_solver_call_matches_the_plain_call():
+    road = Road.random(4)
+    ctrl = NMPCController()
+    x = np.array([0.0, 0.9, -0.1, 8.0, 0.0])
+    for _ in range(5):
+        ctrl.act(_obs(x, road))
+        assert ctrl.last_status.success
+        w_plain = _solve_with_dm(ctrl)  # the inputs of the solve just done
+        np.testing.assert_allclose(ctrl._ws.outputs["x"], w_plain, rtol=0, atol=1e-12)
+        x = ctrl.last_plan[0][1]
+
+
+def test_shallow_copies_after_reset_are_independent_experts():
+    # Data generation clones the expert with copy.copy + reset (sharing the built solver);
+    # interleaving two clones on different episodes must give each one's solo run.
+    import copy
+
+    base = NMPCController()
+    a, b = copy.copy(base), copy.copy(base)
+    a.reset(), b.reset()
+    road_a, road_b = Road.random(1), Road.random(2)
+    xa, xb = np.array([0.0, 1.0, 0.1, 8.0, 0.0]), np.array([0.0, -0.7, -0.2, 8.0, 0.0])
+    ua, ub = [], []
+    for _ in range(15):
+        ua.append(a.act(_obs(xa, road_a)))
+        ub.append(b.act(_obs(xb, road_b)))
+        xa, xb = a.last_plan[0][1], b.last_plan[0][1]
+    solo = NMPCController()
+    x = np.array([0.0, -0.7, -0.2, 8.0, 0.0])
+    for k in range(15):
+        np.testing.assert_allclose(solo.act(_obs(x, road_b)), ub[k], rtol=0, atol=1e-12)
+        x = solo.last_plan[0][1]
+
+
+def test_default_tolerance_labels_match_a_tight_solve():
+    road = Road.random(6)
+    loose, tight = NMPCController(), NMPCController(NMPCConfig(tol=1e-7))
+    x = np.array([0.0, 1.2, 0.2, 8.0, 0.0])
+    for _ in range(40):
+        obs = _obs(x, road)
+        u_loose, u_tight = loose.act(obs), tight.act(obs)
+        assert loose.last_status.success and tight.last_status.success
+        np.testing.assert_allclose(u_loose, u_tight, rtol=0, atol=1e-4)
+        x = tight.last_plan[0][1]
+
+
+def test_steering_rate_weight_smooths_the_labels():
+    road, x0 = Road.random(0), np.array([0.0, 1.4, -0.1, 8.0, 0.0])
+    jumps = []
+    for w in (0.0, 0.3, 3.0):
+        traj = rollout(NMPCController(NMPCConfig(w_du_omega=w)), road, x0, steps=60, dt=0.1)
+        jumps.append(np.abs(np.diff(traj.u[:, 1])).sum())
+    assert jumps[0] > jumps[1] > jumps[2]
