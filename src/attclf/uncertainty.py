@@ -843,6 +843,14 @@ class UncertaintyPropagation:
     def __call__(self, heads: Any, **overrides: Any) -> PropagationResult:
         """``overrides`` replace head fields by name (e.g. ``k1=0.8``)."""
         grad = torch.is_grad_enabled()
+        c = self.clf
+        fast = None if overrides else self._gather(heads, grad)
+        if fast is not None:  # a control step: all fields in one array
+            a, u_ref = fast
+            self.last = propagate(a[[0, 2, 4]].T, a[[1, 3, 5]].T, a[9], a[10], a[6], a[7], a[8], u_ref, self.cfg,
+                                  self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
+                                  slack_weight=c.slack_weight, params=self.params)
+            return self.last
         values = {}
         for name in self.FIELDS:
             value = overrides[name] if name in overrides else getattr(heads, name, None)
@@ -858,12 +866,28 @@ class UncertaintyPropagation:
             if t.shape[0] != B and _numel(t) != 1:
                 raise ValueError(f"head output {name!r} has {t.shape[0]} frames, u_ref has {B}")
         stack = lambda names: _stack([_expand(values[n], B) for n in names])  # noqa: E731
-        c = self.clf
         self.last = propagate(stack(("d_mean", "mu_mean", "kappa_mean")), stack(("d_logvar", "mu_logvar", "kappa_logvar")),
                               *(_expand(values[n], B) for n in ("v", "delta", "k1", "k2", "c1")), values["u_ref"],
                               self.cfg, self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
                               slack_weight=c.slack_weight, params=self.params)
         return self.last
+
+    def _gather(self, heads: Any, grad: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """The eleven per-frame fields as one ``(11, B)`` array (FIELDS order) and ``u_ref
+        (B, 2)``, when they are CPU tensors of one shape and dtype that need no gradient (one
+        stack instead of a conversion per field); None otherwise."""
+        fields = [getattr(heads, name, None) for name in self.FIELDS]
+        if not all(isinstance(t, Tensor) for t in fields):
+            return None
+        *scalars, u_ref = fields
+        first = scalars[0]
+        if (first.device.type != "cpu" or u_ref.shape != (*first.shape, CONTROL_DIM)
+                or any(t.shape != first.shape or t.dtype != first.dtype for t in scalars)
+                or (grad and any(t.requires_grad for t in fields))):
+            return None
+        dtype = _NP_DTYPE[self.dtype]
+        return (torch.stack(scalars).reshape(len(scalars), -1).numpy().astype(dtype),
+                u_ref.reshape(-1, CONTROL_DIM).numpy().astype(dtype))
 
     def control(self, heads: Any, **overrides: Any) -> Tensor:
         """``u (..., 2)`` over the heads' leading dimensions, in the dtype of ``heads.d_mean``;

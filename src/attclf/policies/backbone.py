@@ -129,9 +129,8 @@ class ConvEncoder(nn.Module):
         x = x.contiguous(memory_format=torch.channels_last).to(torch.float32).mul_(1.0 / 255).sub_(0.5)
         # The layers are called functionally, not through nn.Sequential: at batch 1 the
         # module-call overhead of 15 small modules is ~10% of the CNN's time.
-        layers = self.layers
-        for i in range(0, len(layers), 3):
-            conv, norm = layers[i], layers[i + 1]
+        layers = iter(self.layers)  # (Sequential[i] costs a few us per lookup)
+        for conv, norm, _ in zip(layers, layers, layers):
             x = F.conv2d(x, conv.weight, conv.bias, conv.stride, conv.padding)
             x = F.group_norm(x, norm.num_groups, norm.weight, norm.bias, norm.eps).relu_()
         return F.adaptive_avg_pool2d(x, self.config.pool).flatten(1)
