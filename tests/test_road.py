@@ -98,3 +98,14 @@ def test_random_roads_never_come_close_to_themselves():
 def test_self_clearance_detects_a_loop():
     loop = Road.arc(0.1, 80.0)  # 80 m on a 10 m radius: more than a full circle
     assert loop.self_clearance() < 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_numpy_world_poses_equal_torch(seed):
+    road = Road.random(seed)
+    g = np.random.default_rng(seed)
+    s = g.uniform(-20, road.length + 20, 200)  # extrapolation past both ends included
+    d, mu = g.uniform(-2, 2, 200), g.uniform(-1, 1, 200)
+    ref = road.to_world(*(torch.as_tensor(a) for a in (s, d, mu)))
+    for ours, theirs in zip(road.to_world_np(s, d, mu), ref):
+        np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-12, atol=1e-9)

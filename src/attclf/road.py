@@ -274,6 +274,25 @@ class Road:
         y = g["y"][i] + chord * torch.sin(phi0 + half)
         return x, y, phi
 
+    def centerline_np(self, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`centerline` on NumPy arrays (float64, any shape), no gradients: the
+        renderer's per-batch poses, where torch's per-op overhead is most of the cost."""
+        s = np.asarray(s, dtype=np.float64)
+        g = self._grid
+        gs = g["s"]
+        i = np.clip(np.searchsorted(gs, s, side="right") - 1, 0, gs.size - 1)
+        t = s - gs[i]
+        k0, phi0 = g["kappa"][i], g["phi"][i]
+        half = 0.5 * k0 * t
+        with np.errstate(invalid="ignore", divide="ignore"):
+            chord = t * np.where(np.abs(half) > 1e-6, np.sin(half) / np.where(half == 0, 1.0, half), 1.0 - half**2 / 6)
+        return g["x"][i] + chord * np.cos(phi0 + half), g["y"][i] + chord * np.sin(phi0 + half), phi0 + k0 * t
+
+    def to_world_np(self, s, d, mu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`to_world` on NumPy arrays (float64, broadcasting), no gradients."""
+        xc, yc, phi = self.centerline_np(s)
+        return xc - d * np.sin(phi), yc + d * np.cos(phi), wrap_angle(phi + np.asarray(mu, dtype=np.float64))
+
     def to_world(self, s: Tensor, d: Tensor, mu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Curvilinear ``(s, d, mu)`` to world ``(X, Y, psi)``; torch, broadcasting."""
         xc, yc, phi = self.centerline(s)

@@ -179,10 +179,13 @@ class Renderer:
         frame = torch.zeros(B) if frame is None else torch.as_tensor(frame, dtype=torch.float32).reshape(B)
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
         # Whole-batch work once (not per chunk): world poses per road, object windows.
-        X, Y, psi = (torch.empty(B, dtype=torch.float64) for _ in range(3))
+        Xn, Yn, psin = (np.empty(B) for _ in range(3))
         groups = _group(roads)
+        s_np, d_np, mu_np = s.numpy(), d.numpy(), mu.numpy()
         for road, idx in groups:
-            X[idx], Y[idx], psi[idx] = road.to_world(s[idx], d[idx], mu[idx])
+            i = idx.numpy()
+            Xn[i], Yn[i], psin[i] = road.to_world_np(s_np[i], d_np[i], mu_np[i])  # NumPy: ~10x less overhead
+        X, Y, psi = torch.from_numpy(Xn), torch.from_numpy(Yn), torch.from_numpy(psin)
         fo = self.camera.config.forward_offset
         pose = torch.stack([X, Y, psi, X + fo * torch.cos(psi), Y + fo * torch.sin(psi)], dim=1)
         P = torch.stack([sc.params for sc in scenes])
