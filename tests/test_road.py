@@ -109,3 +109,16 @@ def test_numpy_world_poses_equal_torch(seed):
     ref = road.to_world(*(torch.as_tensor(a) for a in (s, d, mu)))
     for ours, theirs in zip(road.to_world_np(s, d, mu), ref):
         np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-12, atol=1e-9)
+
+
+def test_multi_road_curvature_numpy_path_equals_torch():
+    from attclf.road import MultiRoadCurvature
+
+    roads = [Road.random(k) for k in range(4)]
+    s = torch.tensor([-5.0, 10.0, 250.0, 1e4], dtype=torch.float64)
+    fast = MultiRoadCurvature(roads)(s)
+    ref = torch.stack([r.kappa(s[b]) for b, r in enumerate(roads)])
+    torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-15)
+    s.requires_grad_(True)
+    MultiRoadCurvature(roads)(s).sum().backward()  # the differentiable path
+    assert s.grad is not None and torch.isfinite(s.grad).all()

@@ -334,3 +334,22 @@ class Road:
         d = -(Xt - xc) * torch.sin(phi) + (Yt - yc) * torch.cos(phi)
         mu = wrap_angle(torch.as_tensor(psi) - phi)
         return tuple(a.numpy().reshape(shape) for a in (s_t, d, mu))
+
+
+class MultiRoadCurvature:
+    """``kappa(s)`` for a batch of cars, car ``b`` on ``roads[b]``: maps ``s (B,)`` to ``(B,)``.
+
+    Differentiable in ``s`` when ``s`` requires gradients; otherwise (a simulator step, four
+    calls per RK4 step) each car's lookup is one ``np.interp`` instead of ~10 torch ops.
+    """
+
+    def __init__(self, roads: list[Road]) -> None:
+        self.roads = roads
+
+    def __call__(self, s: Tensor) -> Tensor:
+        if s.shape != (len(self.roads),):
+            raise ValueError(f"expected s of shape ({len(self.roads)},), got {tuple(s.shape)}")
+        if s.device.type == "cpu" and not (torch.is_grad_enabled() and s.requires_grad):
+            k = [np.interp(v, r.knots_s, r.knots_kappa) for r, v in zip(self.roads, s.tolist())]
+            return torch.tensor(k, dtype=s.dtype)
+        return torch.stack([road.kappa(s[b]) for b, road in enumerate(self.roads)])

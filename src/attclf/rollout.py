@@ -15,7 +15,7 @@ import torch
 
 from attclf.control.base import Controller, Observation
 from attclf.dynamics import D, S, VehicleParams, plant_step
-from attclf.road import Road
+from attclf.road import MultiRoadCurvature, Road
 
 
 @dataclass
@@ -65,18 +65,6 @@ def rollout(controller: Controller, road: Road, x0: np.ndarray, steps: int = 300
     n = len(xs)
     return Trajectory(t=np.arange(n) * dt, x=np.stack(xs), u=np.stack(us).reshape(-1, 2),
                       kappa=np.asarray(ks), step_ms=np.asarray(ms))
-
-
-class MultiRoadCurvature:
-    """``kappa(s)`` for a batch of cars, car ``b`` on ``roads[b]``: maps ``s (B,)`` to ``(B,)``."""
-
-    def __init__(self, roads: list[Road]) -> None:
-        self.roads = roads
-
-    def __call__(self, s: torch.Tensor) -> torch.Tensor:
-        if s.shape != (len(self.roads),):
-            raise ValueError(f"expected s of shape ({len(self.roads)},), got {tuple(s.shape)}")
-        return torch.stack([road.kappa(s[b]) for b, road in enumerate(self.roads)])
 
 
 def rollout_batch(control_fn, roads: list[Road], x0: torch.Tensor, steps: int = 300, dt: float = 0.1,

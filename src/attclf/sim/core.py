@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, rk4_step
-from attclf.road import Road, RoadConfig
+from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
 from attclf.sim.scene import Scene, SceneConfig, draw_scene
@@ -195,7 +195,7 @@ class LaneKeepingCore:
         vp = c.vehicle
         if abs(x[DELTA]) > vp.delta_max or not vp.v_min <= x[V] <= vp.v_max:
             raise ValueError(f"initial state {x.tolist()} violates |delta| <= {vp.delta_max} or v in [{vp.v_min}, {vp.v_max}]")
-        heading = float(road.centerline(torch.tensor(x[S], dtype=torch.float64))[2])
+        heading = float(road.centerline_np(x[S])[2])
         scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
         self.roads[i], self.scenes[i], self.x[i] = road, scene, x
         self.scene_info[i] = scene.describe()
@@ -224,11 +224,7 @@ class LaneKeepingCore:
             self.u_applied[idx] = u[idx]
         xs = torch.as_tensor(self.x[idx])
         us = torch.as_tensor(self.u_applied[idx])
-        roads = [self.roads[i] for i in idx]
-
-        def kappa_fn(s: torch.Tensor) -> torch.Tensor:
-            return torch.stack([r.kappa(s[k]) for k, r in enumerate(roads)])
-
+        kappa_fn = MultiRoadCurvature([self.roads[i] for i in idx])
         x_new = rk4_step(xs, us, c.dt, kappa_fn, vp).numpy()
         if any(c.process_noise):
             for k, i in enumerate(idx):
@@ -265,7 +261,7 @@ class LaneKeepingCore:
     # -- observations -----------------------------------------------------------------------
 
     def kappa(self) -> np.ndarray:
-        return np.array([float(r.kappa(torch.tensor(x[S], dtype=torch.float64))) for r, x in zip(self.roads, self.x)])
+        return np.array([float(r.kappa_np(x[S])) for r, x in zip(self.roads, self.x)])
 
     def states(self, kappa: np.ndarray) -> np.ndarray:
         """Observed ``(d, mu, v, delta, kappa)`` ``(n, 5)`` float32 (``v, delta`` with sensor noise)."""
@@ -283,7 +279,7 @@ class LaneKeepingCore:
         """Ground truth of car ``i``."""
         x = self.x[i]
         r = self.roads[i]
-        X, Y, psi = (float(a) for a in r.to_world(*(torch.tensor(v, dtype=torch.float64) for v in x[:3])))
+        X, Y, psi = (float(a) for a in r.to_world_np(x[S], x[D], x[MU]))
         return {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
                 "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
                 "interventions": int(self.interventions[i]), "u_applied": self.u_applied[i].copy(),
