@@ -4,7 +4,9 @@
 
 Inference: ``LearnedPolicy.act(obs)`` (the Controller call evaluation makes: numpy in,
 float32 network under ``torch.inference_mode``, QP, numpy out) on 64 x 160 frames, minimum, median and
-90th percentile over ``--steps`` calls after a warm-up, for the QP in float64 and float32.
+90th percentile of the wall time over ``--steps`` calls after a warm-up, and the median CPU time
+of the calling thread (``time.thread_time``, less affected by other processes on a shared
+machine), for the QP in float64 and float32.
 Targets (issue 5): att-CLF (image) <= 2.5 ms, V-E2E <= 2 ms, att-CLF (state) <= 0.5 ms.
 
 Training: optimizer steps (forward, loss, backward, Adam) on batches of 8 windows x 8 frames
@@ -31,7 +33,7 @@ from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset
 TARGET_MS = {"v_e2e": 2.0, "e2e_clf": None, "att_clf_image": 2.5, "att_clf_state": 0.5}
 
 
-def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDataset) -> tuple[float, float, float]:
+def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDataset) -> tuple[float, ...]:
     torch.manual_seed(0)
     pol = LearnedPolicy(build_policy(PolicyConfig(kind=kind, qp_dtype=qp_dtype)))
     frames = data.image[0].permute(0, 2, 3, 1).numpy()          # (L, H, W, 3)
@@ -41,12 +43,13 @@ def bench_inference(kind: str, qp_dtype: str, steps: int, data: SyntheticLaneDat
     pol.reset()
     for t in range(30):
         pol.act(obs[t % len(obs)])
-    times = []
+    times, cpu = [], []
     for t in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pol.act(obs[t % len(obs)])
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.min(times)), float(np.median(times)), float(np.percentile(times, 90))
+    return (float(np.min(times)), float(np.median(times)), float(np.percentile(times, 90)), float(np.median(cpu)))
 
 
 def bench_training(kind: str, steps: int, data: SyntheticLaneDataset, batch: int = 8) -> float:
@@ -86,14 +89,14 @@ def main() -> None:
     for row in rows:
         row.append(bench_training(row[0], args.train_steps, data))
 
-    print(f"\npolicy speed, 64x160 frames, inference at batch 1 on 1 thread, training on {args.threads_train} "
+    print(f"\npolicy speed [ms/step], 64x160 frames, inference at batch 1 on 1 thread, training on {args.threads_train} "
           f"threads (batch 8 x 8 frames); load average {os.getloadavg()[0]:.2f}")
-    print(f"{'policy':<15} {'ms/step, QP f64 min/med/p90':>28} {'ms/step, QP f32 min/med/p90':>28} {'target':>7} "
-          f"{'train frames/s':>15}")
+    print(f"{'policy':<15} {'QP f64: wall min/med/p90 | CPU med':>35} {'QP f32: wall min/med/p90 | CPU med':>35} "
+          f"{'target':>7} {'train frames/s':>15}")
     for kind, f64, f32, thr in rows:
         target = TARGET_MS[kind]
-        cell = lambda t: f"{t[0]:.2f} / {t[1]:.2f} / {t[2]:.2f}"  # noqa: E731
-        print(f"{kind:<15} {cell(f64):>28} {cell(f32):>28} {(f'{target:.1f}' if target else '-'):>7} {thr:>15.0f}")
+        cell = lambda t: f"{t[0]:.2f} / {t[1]:.2f} / {t[2]:.2f} | {t[3]:.2f}"  # noqa: E731
+        print(f"{kind:<15} {cell(f64):>35} {cell(f32):>35} {(f'{target:.1f}' if target else '-'):>7} {thr:>15.0f}")
 
 
 if __name__ == "__main__":

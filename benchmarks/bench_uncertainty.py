@@ -24,21 +24,23 @@ from attclf.uncertainty import UncertaintyConfig, UncertaintyPropagation, propag
 SAMPLE_COUNTS = (1, 10, 50, 200)
 
 
-def timeit(fn, repeats: int, warmup: int = 10) -> tuple[float, float]:
-    """Median and minimum wall time [ms] (the minimum is the number least disturbed by other
-    processes on a shared machine; the median is the typical step)."""
+def timeit(fn, repeats: int, warmup: int = 10) -> tuple[float, float, float]:
+    """Median and minimum wall time and median CPU time of this thread [ms] (the minimum and
+    the CPU time are the numbers least disturbed by other processes on a shared machine; the
+    median wall time is the typical step)."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append((time.perf_counter() - t0) * 1e3)
     times.sort()
-    return statistics.median(times), times[0]
+    return statistics.median(times), times[0], statistics.median(cpu)
 
 
-def bench_propagate(cfg: UncertaintyConfig, repeats: int) -> tuple[float, float]:
+def bench_propagate(cfg: UncertaintyConfig, repeats: int) -> tuple[float, float, float]:
     f64 = torch.float64
     mean = torch.tensor([-0.5, 0.005, 0.01], dtype=f64)
     log_var = torch.log(torch.tensor([0.15, 0.02, 0.004], dtype=f64) ** 2)
@@ -52,7 +54,7 @@ def bench_propagate(cfg: UncertaintyConfig, repeats: int) -> tuple[float, float]
     return timeit(step, repeats)
 
 
-def bench_policy(num_samples: int, repeats: int, probes: str) -> tuple[float, float] | None:
+def bench_policy(num_samples: int, repeats: int, probes: str) -> tuple[float, float, float] | None:
     try:
         from attclf.policies import PolicyConfig, PolicyInputs, build_policy
     except ImportError:
@@ -88,16 +90,17 @@ def main() -> None:
                           ("joint-grid", UncertaintyConfig(num_samples=n, probes="grid"))):
             row[name] = bench_propagate(cfg, args.repeats)
         if not args.no_policy:
-            row["policy"] = bench_policy(n, max(20, args.repeats // 4), "samples")
+            row["policy"] = bench_policy(n, args.repeats, "samples")
         rows.append(row)
 
     cols = [c for c in rows[0] if c != "N"]
-    print("uncertainty propagation, one CPU thread, float64 QP; median [min] ms per step")
+    print("uncertainty propagation, one CPU thread, float64 QP; ms per step: wall median [min] {CPU median}")
     print("  samples:    propagate, joint KDE, probes = the N samples (default)")
     print("  omega-grid: propagate, KDE on u_omega, 101-point grid")
     print("  joint-grid: propagate, joint KDE, 29x101 grid")
-    print("  policy:     att-CLF image policy step (CNN, LSTM, heads, N QPs, KDE, argmax), default options")
-    header = f"{'N':>5} | " + " | ".join(f"{c:>17}" for c in cols)
+    print("  policy:     att-CLF image policy step (CNN, LSTM, heads, N QPs, KDE, argmax), default options;"
+          " target (issue 6) <= 3 ms at N = 50")
+    header = f"{'N':>5} | " + " | ".join(f"{c:>25}" for c in cols)
     print(f"(machine load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
     print(header)
     print("-" * len(header))
@@ -105,7 +108,7 @@ def main() -> None:
         cells = []
         for c in cols:
             v = row[c]
-            cells.append(f"{'n/a':>17}" if v is None else f"{v[0]:8.2f} [{v[1]:6.2f}]")
+            cells.append(f"{'n/a':>25}" if v is None else f"{v[0]:8.2f} [{v[1]:6.2f}] {{{v[2]:5.2f}}}")
         print(f"{row['N']:>5} | " + " | ".join(cells))
 
 

@@ -120,8 +120,10 @@ class MultiHeadMLP(nn.Module):
         lead, n = x.shape[:-1], len(self.names)
         h = F.linear(x.reshape(-1, x.shape[-1]), self.first.weight, self.first.bias).relu_()  # (N, n*h0)
         h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
+        # ParameterList's own iteration looks every entry up by name (~4 us each).
+        weights, biases = self.weights._parameters.values(), self.biases._parameters.values()
         last = len(self.weights) - 1
-        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+        for i, (W, b) in enumerate(zip(weights, biases)):
             h = torch.baddbmm(b, h, W)
             if i < last:
                 h = h.relu_()
