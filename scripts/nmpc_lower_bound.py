@@ -8,8 +8,8 @@ ONE offline optimal control problem with full knowledge of the road (``--horizon
 ``min sum_{k<=K} |d_k| / (T+1)`` bounds the benchmark's mean |d| over the T+1 states of a run
 from below: no controller on this plant beats it on these starts. |d| is smoothed as
 ``sqrt(d^2 + eps^2)``, which overestimates it by at most eps per state; the bound subtracts
-``(K+1) eps``. IPOPT returns a local optimum of this non-convex problem (started from the
-NMPC's own run), so the bound is as good as that optimum is global. ``--speed-band B`` adds ``|v - 8| <= B`` (a controller that must hold
+``(K+1) eps``. IPOPT returns a local optimum of this non-convex problem (started from
+two NMPC runs; the lower optimum counts), so the bound is as good as that optimum is global. ``--speed-band B`` adds ``|v - 8| <= B`` (a controller that must hold
 about the target speed); the default leaves the speed free (the loosest, true bound).
 
 It also runs the default NMPC on the same suite and splits its mean |d| into the first
@@ -126,6 +126,7 @@ def main() -> None:
     torch.set_num_threads(1)
     dt, params = 0.1, VehicleParams()
     ctrl = NMPCController(NMPCConfig())
+    sharp = NMPCController(NMPCConfig(w_d=30000.0, wN_d=30000.0, w_du_omega=0.01))
     n_states = args.steps + 1
     rows = []
     for seed_road, x0 in zip(range(args.roads), suite_starts(args.roads, args.seed)):
@@ -133,15 +134,22 @@ def main() -> None:
         traj = rollout(ctrl, road, x0, steps=args.steps, dt=dt, params=params)
         d = np.abs(traj.x[:, D])
         t0 = time.perf_counter()
-        # IPOPT from the NMPC's run: sum d^2 first, then smoothed |d| with eps 1e-2, then EPS.
-        lb = lower_bound(road, x0, args.horizon, dt, params, "l2", args.speed_band, (traj.x, traj.u), EPS)
-        for eps in (1e-2, EPS):
-            if lb["status"] == "failed":
-                break
-            lb = lower_bound(road, x0, args.horizon, dt, params, "l1", args.speed_band, (lb["X"], lb["U"]), eps)
+        # IPOPT from each guess (the default NMPC's run, and a high-w_d NMPC's run): sum d^2
+        # first, then smoothed |d| with eps 1e-2, then EPS; the lowest local optimum counts.
+        lb = {"status": "failed"}
+        for guess_traj in (traj, rollout(sharp, road, x0, steps=args.steps, dt=dt, params=params)):
+            cand = lower_bound(road, x0, args.horizon, dt, params, "l2", args.speed_band,
+                               (guess_traj.x, guess_traj.u), EPS)
+            for eps in (1e-2, EPS):
+                if cand["status"] == "failed":
+                    break
+                cand = lower_bound(road, x0, args.horizon, dt, params, "l1", args.speed_band,
+                                   (cand["X"], cand["U"]), eps)
+            if cand["status"] != "failed" and (lb["status"] == "failed" or cand["f"] < lb["f"]):
+                lb = cand
         if lb["status"] == "failed":  # |d| >= 0 after the fixed first state: a weaker, still valid bound
-            lb = {"f": abs(x0[D]) + args.horizon * EPS, "sum_d": float("nan"), "X": np.full((1, 5), np.nan),
-                  "status": "failed"}
+            lb = {"f": abs(x0[D]) + args.horizon * EPS, "sum_d": float("nan"),
+                  "X": np.concatenate(([x0], np.zeros((args.horizon, STATE_DIM)))), "status": "failed"}
         print(f"road {seed_road}: {lb['status']}", flush=True)
         rows.append({"d0": x0[D], "mu0": x0[2], "nmpc": d.mean(), "nmpc_first": d[:args.recovery + 1].sum() / n_states,
                      "nmpc_rest": d[args.recovery + 1:].sum() / n_states,
