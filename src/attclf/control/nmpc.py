@@ -70,7 +70,7 @@ class NMPCConfig:
             the applied control by at most 1e-5 (docs/nmpc.md).
         warm_start: start each solve from the previous plan, shifted by one step.
         jit: compile the problem's functions to C at build time (needs a C compiler on the
-            PATH; a few seconds once, about halves the step time).
+            PATH; ~45 s once; measured no faster than the SX virtual machine here, docs/nmpc.md).
         brake_decel: the safe default's deceleration [m/s^2], used when a solve fails and no
             plan is left to follow.
     """
