@@ -14,12 +14,23 @@ of the synthetic dataset; throughput in frames per second.
 
 Timings on a shared machine vary with its load: the script prints the load average next to
 the table.
+
+Before/after comparisons in one run: ``--compare SRC [SRC ...]`` times the control step of each
+source tree (``PYTHONPATH=SRC``, e.g. ``git archive <commit> src | tar -x -C /tmp/before``) in
+subprocesses that alternate for ``--rounds`` rounds, on the same frames: ``LearnedPolicy.act``
+per policy and the att-CLF image step with uncertainty propagation at N = 1, 10, 50
+(``observe`` + ``UncertaintyPropagation.control``)::
+
+    .venv/bin/python benchmarks/bench_policies.py --compare /tmp/before/src src --rounds 3 --steps 200
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -71,12 +82,96 @@ def bench_training(kind: str, steps: int, data: SyntheticLaneDataset, batch: int
     return steps * b["valid"].numel() / (time.perf_counter() - t0)
 
 
+COMPARE_KINDS = ("v_e2e", "att_clf_image", "att_clf_state")
+COMPARE_SAMPLES = (1, 10, 50)
+
+
+def compare_worker(steps: int) -> dict[str, list[list[float]]]:
+    """Wall and CPU times [ms] of every step (only APIs that older trees have too)."""
+    data = SyntheticLaneDataset(SyntheticConfig(episodes=2, episode_len=64, seq_len=8, window_stride=8))
+    frames = data.image[0].permute(0, 2, 3, 1).numpy()
+    states = data.state[0].double().numpy()
+    obs = [Observation(state=states[t, :5], kappa=float(states[t, 5]), image=np.ascontiguousarray(frames[t]))
+           for t in range(len(frames))]
+
+    def run(fn) -> list[list[float]]:
+        for t in range(30):
+            fn(t)
+        wall, cpu = [], []
+        for t in range(steps):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            fn(t)
+            cpu.append((time.thread_time() - c0) * 1e3)
+            wall.append((time.perf_counter() - t0) * 1e3)
+        return [wall, cpu]
+
+    out = {}
+    for kind in COMPARE_KINDS:
+        torch.manual_seed(0)
+        pol = LearnedPolicy(build_policy(PolicyConfig(kind=kind)))
+        pol.reset()
+        out[kind] = run(lambda t: pol.act(obs[t % len(obs)]))
+    try:
+        from attclf.uncertainty import UncertaintyConfig, UncertaintyPropagation
+    except ImportError:
+        return out
+    torch.manual_seed(0)
+    pol = LearnedPolicy(build_policy(PolicyConfig(kind="att_clf_image")))
+    for n in COMPARE_SAMPLES:
+        prop = UncertaintyPropagation(UncertaintyConfig(num_samples=n), clf=pol.net.config.clf)
+        pol.reset()
+
+        def step(t: int) -> None:
+            heads = pol.observe(obs[t % len(obs)])
+            with torch.inference_mode():
+                prop.control(heads)
+
+        out[f"image+prop N={n}"] = run(step)
+    return out
+
+
+def compare(srcs: list[str], rounds: int, steps: int) -> None:
+    acc: dict[str, dict[str, list[list[float]]]] = {src: {} for src in srcs}
+    for _ in range(rounds):
+        for src in srcs:
+            env = dict(os.environ, PYTHONPATH=os.path.abspath(src), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+                       OPENBLAS_NUM_THREADS="1")
+            res = subprocess.run([sys.executable, __file__, "--worker", "--steps", str(steps)], env=env,
+                                 capture_output=True, text=True, check=True)
+            for key, (wall, cpu) in json.loads(res.stdout.splitlines()[-1]).items():
+                a = acc[src].setdefault(key, [[], []])
+                a[0] += wall
+                a[1] += cpu
+    print(f"\ncontrol step [ms], 1 thread, {rounds} alternating rounds x {steps} steps per tree; "
+          f"wall median [min] / CPU median; load average {os.getloadavg()[0]:.2f}")
+    print(f"{'':20s}" + "".join(f"{src[-28:]:>30s}" for src in srcs))
+    for key in acc[srcs[0]]:
+        cells = []
+        for src in srcs:
+            if key not in acc[src]:
+                cells.append(f"{'n/a':>30s}")
+                continue
+            wall, cpu = (np.array(x) for x in acc[src][key])
+            cells.append(f"{np.median(wall):7.2f} [{wall.min():5.2f}] / {np.median(cpu):5.2f}".rjust(30))
+        print(f"{key:20s}" + "".join(cells))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300, help="timed control steps per policy")
     ap.add_argument("--train-steps", type=int, default=5, help="timed optimizer steps per policy")
     ap.add_argument("--threads-train", type=int, default=2, help="torch threads for the training benchmark")
+    ap.add_argument("--compare", nargs="+", metavar="SRC", help="compare the control step of these source trees")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds for --compare")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.worker:
+        torch.set_num_threads(1)
+        print(json.dumps(compare_worker(args.steps)))
+        return
+    if args.compare:
+        compare(args.compare, args.rounds, args.steps)
+        return
     data = SyntheticLaneDataset(SyntheticConfig(episodes=8, episode_len=64, seq_len=8, window_stride=8))
 
     torch.set_num_threads(1)
