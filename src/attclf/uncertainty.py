@@ -885,7 +885,9 @@ class UncertaintyPropagation:
                 or any(t.shape != first.shape or t.dtype != first.dtype for t in scalars)
                 or (grad and any(t.requires_grad for t in fields))):
             return None
-        dtype = _NP_DTYPE[self.dtype]
+        dtype = _NP_DTYPE.get(self.dtype)
+        if dtype is None:
+            return None
         return (torch.stack(scalars).reshape(len(scalars), -1).numpy().astype(dtype),
                 u_ref.reshape(-1, CONTROL_DIM).numpy().astype(dtype))
 
