@@ -622,10 +622,13 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Te
     elimination is elementwise over the whole batch instead.
     """
     B, m, n = G.shape
-    f64 = torch.float64
-    eye = torch.eye(n, dtype=Q.dtype, device=Q.device).expand(B, n, n)
-    Qs = 0.5 * (Q + Q.mT)
-    aug = _relayout(torch.cat([Qs, eye, G.mT, p[..., None]], -1).permute(1, 2, 0), f64)
+    # [sym(Q) | I | G' | p] written straight into the batch-last layout (no cat, one pass)
+    aug = torch.empty(n, 2 * n + m + 1, B, dtype=torch.float64, device=Q.device)
+    torch.add(Q, Q.mT, alpha=1.0, out=aug[:, :n].permute(2, 0, 1))
+    aug[:, :n].mul_(0.5)
+    aug[:, n:2 * n] = torch.eye(n, dtype=torch.float64, device=Q.device)[:, :, None]
+    aug[:, 2 * n:2 * n + m] = G.permute(2, 1, 0)
+    aug[:, -1] = p.T
     finite = aug.sum((0, 1)).isfinite()
     U = aug[:, 2 * n :].clone()  # [G' | p]
     q_ok = _gauss_jordan_(aug, _Q_PIVOT_TOL * aug[:, :n].diagonal(0, 0, 1).T.abs())
@@ -664,16 +667,23 @@ def _enumerate(Mn: Tensor, cn: Tensor, tree: _Tree) -> tuple[Tensor, Tensor, Ten
     m, B = cn.shape
     T = torch.cat([Mn, cn[:, None]], 1)  # tableau of S = {}: (1, m, m + 1, B) flattened
     cols = [cn[None]]
-    for lev in tree.levels:
-        rest, colj, rowj, piv = T.reshape(-1, B).index_select(0, lev.gather).split(lev.sizes)
-        rest, colj, rowj = rest.view(*lev.rest_shape, B), colj.view(*lev.unit.shape[:2], B), rowj.view(*lev.row_shape, B)
+    for depth, lev in enumerate(tree.levels):
+        if depth == 0 and len(lev.rest_shape) == 3:
+            # Level 1 has one parent, the root: its parts are views of T, no gather (the
+            # gather would copy the root's m x m block once per child).
+            rest, colj, rowj, piv = T[:, 1:].expand(m, m, m, B), T[:, :m].transpose(0, 1), T[:, 1:], T.diagonal(0, 0, 1).T
+        else:
+            rest, colj, rowj, piv = T.reshape(-1, B).index_select(0, lev.gather).split(lev.sizes)
+            rest, colj, rowj = rest.view(*lev.rest_shape, B), colj.view(*lev.unit.shape[:2], B), rowj.view(*lev.row_shape, B)
         piv = torch.where(piv > _PIVOT_TOL, piv, math.nan)
         u = colj + lev.unit
         if rest.ndim == 3:  # leaves: only the basic solution
             T = rest.addcmul_(u, (rowj / piv)[:, None], value=-1)
             cols.append(T)
         else:
-            T = rest.addcmul_(u[:, :, None], (rowj / piv[:, None])[:, None], value=-1)
+            ratio = (rowj / piv[:, None])[:, None]
+            # in place on a gathered copy; level 1's rest is a view of the root
+            T = torch.addcmul(rest, u[:, :, None], ratio, value=-1) if depth == 0 else rest.addcmul_(u[:, :, None], ratio, value=-1)
             cols.append(T[:, :, -1])
     C = torch.cat(cols)
     return _select(C, C.amin(1).neg_().nan_to_num_(nan=math.inf), cn)
