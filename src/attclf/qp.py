@@ -429,9 +429,12 @@ def _forward_numpy(Qn: np.ndarray, pn: np.ndarray, Gn: np.ndarray, hn: np.ndarra
     problem was not solved)."""
     B, m, n = Gn.shape
     levels, active_np, _, _ = _numpy_tree(tree)
-    Qs = 0.5 * (Qn + Qn.transpose(0, 2, 1))
-    aug = np.concatenate([Qs, np.broadcast_to(np.eye(n), (B, n, n)), Gn.transpose(0, 2, 1), pn[..., None]],
-                         -1).transpose(1, 2, 0).copy()
+    aug = np.empty((n, 2 * n + m + 1, B))
+    np.add(Qn.transpose(1, 2, 0), Qn.transpose(2, 1, 0), out=aug[:, :n])
+    aug[:, :n] *= 0.5
+    aug[:, n:2 * n] = np.eye(n)[:, :, None]
+    aug[:, 2 * n:2 * n + m] = Gn.transpose(2, 1, 0)
+    aug[:, -1] = pn.T
     if not np.isfinite(aug.sum()) or not np.isfinite(hn.sum()):
         return (None,) * 7 + (False,)
     U = aug[:, 2 * n:].copy()
@@ -453,13 +456,16 @@ def _forward_numpy(Qn: np.ndarray, pn: np.ndarray, Gn: np.ndarray, hn: np.ndarra
     T = np.concatenate([Mn, cn[:, None]], 1)
     cols = [cn[None]]
     with np.errstate(invalid="ignore", divide="ignore"):
-        for gather, rest_shape, row_shape, unit, sizes in levels:
-            flat = T.reshape(-1, B)[gather]
-            a, b, c = sizes[0], sizes[0] + sizes[1], sizes[0] + sizes[1] + sizes[2]
-            rest = flat[:a].reshape(*rest_shape, B)
-            colj = flat[a:b].reshape(*unit.shape[:2], B)
-            rowj = flat[b:c].reshape(*row_shape, B)
-            piv = flat[c:]
+        for depth, (gather, rest_shape, row_shape, unit, sizes) in enumerate(levels):
+            if depth == 0 and len(rest_shape) == 3:  # views of the root, as in _enumerate
+                rest, colj, rowj, piv = T[None, :, 1:], T[:, :m].transpose(1, 0, 2), T[:, 1:], np.diagonal(T, 0, 0, 1).T
+            else:
+                flat = T.reshape(-1, B)[gather]
+                a, b, c = sizes[0], sizes[0] + sizes[1], sizes[0] + sizes[1] + sizes[2]
+                rest = flat[:a].reshape(*rest_shape, B)
+                colj = flat[a:b].reshape(*unit.shape[:2], B)
+                rowj = flat[b:c].reshape(*row_shape, B)
+                piv = flat[c:]
             piv = np.where(piv > _PIVOT_TOL, piv, np.nan)
             u = colj + unit
             if rest.ndim == 3:
@@ -469,7 +475,8 @@ def _forward_numpy(Qn: np.ndarray, pn: np.ndarray, Gn: np.ndarray, hn: np.ndarra
                 T = rest - u[:, :, None] * (rowj / piv[:, None])[:, None]
                 cols.append(T[:, :, -1])
         C = np.concatenate(cols)
-        viol = np.nan_to_num(-C.min(1), nan=np.inf)
+        viol = -C.min(1)
+        viol[np.isnan(viol)] = np.inf  # a poisoned node (dependent rows) never wins
     scale = np.abs(cn).max(0) + 1
     best = np.maximum(viol, _TIE_TOL * scale).argmin(0)
     idx = np.arange(B)
