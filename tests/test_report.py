@@ -80,6 +80,7 @@ def make_fake_run(root: Path) -> Path:
         lines += [f"{e},{10 * e},{1 / e},{1.2 / e},{0.5 / e},{0.6 / e}" for e in range(1, 6)]
         (d / "history.csv").write_text("\n".join(lines) + "\n")
     _png(root / "attention_profile.png", (40, 90, 160))
+    _png(root / "attention_profile_state.png", (40, 90, 160))
     _png(root / "uncertainty_density.png", (160, 90, 40))
     _png(root / "frames" / "v-e2e_0000.png", (30, 120, 30))
     _png(root / "frames" / "att-clf-image_0000.png", (90, 90, 90))
@@ -207,7 +208,7 @@ def test_write_report_full(written: Path):
         assert (run_dir / name).is_file(), name
     html_text = out.read_text()
     srcs = _img_srcs(html_text)
-    assert len(srcs) == 8  # 3 drawn, 2 given figures, 2 frames, 1 drive
+    assert len(srcs) == 9  # 3 drawn, 3 given figures, 2 frames, 1 drive
     for src in srcs:
         assert (run_dir / src).is_file(), src
     for needle in ("Table 1", "0.218", "heldout-v1", "1000 … 1002", "torch", "Claims", "Missing artefacts",

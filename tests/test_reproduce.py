@@ -16,8 +16,8 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert set(results["controllers"]) == set(NORMAL_METHODS)
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
-    for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "uncertainty_density.png",
-                 "deviation_curve.png", "drives/att-clf-image.gif", "frames/sun-glare.png"):
+    for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "attention_profile_state.png",
+                 "uncertainty_density.png", "deviation_curve.png", "drives/att-clf-image.gif", "frames/sun-glare.png"):
         assert (out / name).exists(), name
     html = (out / "report.html").read_text()
     assert "Table 1" in html

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from attclf.reporting import figures
 from attclf.reporting.html import Page, render
-from attclf.reporting.run import ATTENTION_PROFILE, UNCERTAINTY_DENSITY, RunFolder, load_run
+from attclf.reporting.run import ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY, RunFolder, load_run
 from attclf.reporting.tables import ClaimRow, Table, check_claims, claims_table, metrics_table, table1, table2
 
 __all__ = ["ClaimRow", "Table", "check_claims", "claims_table", "load_run", "main", "table1", "table1_text",
@@ -88,6 +88,7 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
         "training_curves": _generated(run, TRAINING_CURVES, figures.plot_training_curves(
             run.histories, root / TRAINING_CURVES), "no training history"),
         "attention_profile": ATTENTION_PROFILE if run.has(ATTENTION_PROFILE) else None,
+        "attention_profile_state": ATTENTION_PROFILE_STATE if run.has(ATTENTION_PROFILE_STATE) else None,
         "uncertainty_density": UNCERTAINTY_DENSITY if run.has(UNCERTAINTY_DENSITY) else None,
     }
     out = root / REPORT_HTML

@@ -185,6 +185,9 @@ def stage_figures(cfg: ReproduceConfig) -> dict:
     val = SequenceDataset(run / "data", split="val", seq_len=train_config(cfg, "att_clf_image").seq_len)
     plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
                            title="att-CLF (image): attention against lateral offset d (validation set)")
+    plot_attention_profile(attention_profile(load_net(run / "train" / "att_clf_state" / "best.pt"), val),
+                           run / "attention_profile_state.png",
+                           title="att-CLF (state): attention against lateral offset d (validation set)")
     _uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
     perception = {k: perception_quality(load_net(run / "train" / k / "best.pt"), val) for k in ("e2e_clf", "att_clf_image")}
     (run / "notes.md").write_text(notes(perception))

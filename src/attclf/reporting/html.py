@@ -249,8 +249,10 @@ def render(page: Page) -> str:
                 "(totals differ in their terms across policies; the last panel compares the shared control L2).",
                 emb, "training curves (no training history)"))
     add('<h2 id="attention">Attention profile (paper Fig. 4a)</h2>')
-    add(_figure(run, fig.get("attention_profile"), "att-CLF attention k1, k2, c1 against the lateral offset d.",
+    add(_figure(run, fig.get("attention_profile"), "att-CLF (image) attention k1, k2, c1 against the lateral offset d.",
                 emb, "attention profile"))
+    add(_figure(run, fig.get("attention_profile_state"), "att-CLF (state): the same attention heads, fed the "
+                "true state.", emb, "attention profile (state)"))
     add('<h2 id="uncertainty">Uncertainty propagation (paper Fig. 4b)</h2>')
     add(_figure(run, fig.get("uncertainty_density"), "State samples and the density they induce over the "
                 "steering rate u_ω.", emb, "uncertainty density"))

@@ -5,7 +5,8 @@ Layout (what ``attclf reproduce`` writes; see ``docs/report.md``)::
     results.json                normal scenario, all methods (``attclf evaluate`` format)
     results_sun-glare.json      the robustness suite (V-E2E, att-CLF (image) with/without UP)
     train/<kind>/history.csv    per-epoch training history (or history.json, or metrics.jsonl)
-    attention_profile.png       Fig. 4a  (attclf.policies.attention.plot_attention_profile)
+    attention_profile.png       Fig. 4a  (attclf.policies.attention.plot_attention_profile), att-CLF (image)
+    attention_profile_state.png the same for att-CLF (state)
     uncertainty_density.png     Fig. 4b  (attclf.uncertainty.plot_propagation)
     frames/*.png                sample camera frames
     drives/*.gif                animated drives (MP4 also accepted)
@@ -26,6 +27,7 @@ from attclf.reporting.paper import METHODS, ROBUSTNESS_METHODS
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
 ATTENTION_PROFILE = "attention_profile.png"
+ATTENTION_PROFILE_STATE = "attention_profile_state.png"
 UNCERTAINTY_DENSITY = "uncertainty_density.png"
 NOTES = "notes.md"
 TRAIN_DIR = "train"
@@ -165,7 +167,7 @@ def load_run(run_dir: str | Path) -> RunFolder:
         else:
             run.histories[kind] = hist
 
-    for rel in (ATTENTION_PROFILE, UNCERTAINTY_DENSITY):
+    for rel in (ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY):
         if not run.has(rel):
             run.missing.append(f"{rel} (not found)")
     run.frames = _files(root, FRAMES_DIR, (".png", ".jpg", ".jpeg"))
