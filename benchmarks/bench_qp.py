@@ -3,7 +3,9 @@
 The problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
 m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from random
 lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
-of repeated calls. "wrong" counts problems (out of N_CHECK) with max |z - z_clarabel| > 1e-4.
+of repeated calls, the solvers alternating in ROUNDS rounds per cell so that the machine's
+drifting speed hits them alike. "wrong" counts problems (out of N_CHECK) with
+max |z - z_clarabel| > 1e-4.
 
     .venv/bin/python benchmarks/bench_qp.py
 """
@@ -27,6 +29,7 @@ BATCHES = (1, 50, 1024)
 N_CHECK = 1000
 WRONG_TOL = 1e-4
 CVXPYLAYERS_MAX_BATCH = 50  # ~1 s per batch-1024 call: too slow to time repeatedly
+ROUNDS = 5  # solvers alternate round by round within each cell
 
 
 def att_clf_problems(B: int, seed: int) -> tuple[torch.Tensor, ...]:
@@ -105,31 +108,39 @@ def make_cvxpylayers():
 # --------------------------------------------------------------------------- timing
 
 
-def median_ms(fn, reps: int) -> float:
-    fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
-
-
-def time_solver(solve, B: int, backward: bool) -> float:
+def make_run(solve, B: int, backward: bool):
+    """One timed call of ``solve`` on the batch-``B`` att-CLF problem (with a backward pass)."""
     args = att_clf_problems(B, seed=B)
     if backward:
         args = tuple(a.clone().requires_grad_() for a in args)
         w = torch.randn(B, 3, dtype=torch.float64)
-        run = lambda: (solve(*args) * w).sum().backward()  # noqa: E731
+
+        def run() -> None:
+            with torch.enable_grad():
+                (solve(*args) * w).sum().backward()
     else:
-        run = lambda: solve(*args)  # noqa: E731
-    with torch.no_grad() if not backward else torch.enable_grad():
+        def run() -> None:
+            with torch.no_grad():
+                solve(*args)
+    return run
+
+
+def time_cell(runs: dict, rounds: int = ROUNDS) -> dict[str, float]:
+    """Median ms per call of every solver's ``run``, measured in alternating rounds so that
+    the machine's speed drifting during the benchmark hits every solver alike."""
+    reps = {}
+    for name, run in runs.items():
         first = time.perf_counter()
-        run()
-        once = time.perf_counter() - first
-    reps = int(np.clip(0.5 / max(once, 1e-5), 5, 200))  # ~0.5 s per cell
-    with torch.no_grad() if not backward else torch.enable_grad():
-        return median_ms(run, reps)
+        run()  # warm-up, and the size of a round
+        reps[name] = int(np.clip(0.5 / rounds / max(time.perf_counter() - first, 1e-5), 3, 100))
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            for _ in range(reps[name]):
+                t0 = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - t0)
+    return {name: 1e3 * float(np.median(t)) for name, t in times.items()}
 
 
 def count_wrong(solve, args, ref) -> int:
@@ -152,21 +163,21 @@ def main() -> None:
     ref = clarabel_reference(*check)
     wrong = {name: count_wrong(solve, check, ref) for name, solve in solvers.items()}
 
+    cells: dict[tuple[bool, int], dict[str, float]] = {}
+    for backward in (False, True):
+        for B in BATCHES:
+            runs = {name: make_run(solve, B, backward) for name, solve in solvers.items()
+                    if not (name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH)}
+            cells[(backward, B)] = time_cell(runs)
     rows = []
-    base: dict[tuple[int, bool], float] = {}
-    for name, solve in solvers.items():
-        cells = []
+    for name in solvers:
+        row = [name]
         for backward in (False, True):
             for B in BATCHES:
-                if name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH:
-                    cells.append("skipped")
-                    continue
-                t = time_solver(solve, B, backward)
-                if name == "attclf.qp":
-                    base[(B, backward)] = t
-                ratio = t / base[(B, backward)]
-                cells.append(f"{t:.3f}" if name == "attclf.qp" else f"{t:.3f} ({ratio:.1f}x)")
-        rows.append([name, *cells, f"{wrong[name]}/{N_CHECK}"])
+                t = cells[(backward, B)].get(name)
+                base = cells[(backward, B)]["attclf.qp"]
+                row.append("skipped" if t is None else f"{t:.3f}" if name == "attclf.qp" else f"{t:.3f} ({t / base:.1f}x)")
+        rows.append([*row, f"{wrong[name]}/{N_CHECK}"])
 
     head = ["solver"] + [f"{'fwd+bwd' if bw else 'fwd'} B={B}" for bw in (False, True) for B in BATCHES]
     head.append(f"wrong (>{WRONG_TOL:g})")
