@@ -213,23 +213,40 @@ def stage_figures(cfg: ReproduceConfig) -> dict:
 
 def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[str, float]]:
     """How well an image policy's state heads see the road: correlation and RMSE of the
-    estimated ``d, mu, kappa`` against the truth over (up to ``max_windows``) windows."""
+    estimated ``d, mu, kappa`` against the truth over (up to ``max_windows``) windows.
+
+    Also two shortcut detectors for ``d``: its correlation with the steering sensor
+    ``delta`` (which the heads also get), and with the estimate the same windows give when
+    every image is replaced by one fixed frame (``frozen``; near 1 means the image does not
+    move the estimate at all).
+    """
     from attclf.policies import policy_inputs
 
-    est, true = {k: [] for k in ("d", "mu", "kappa")}, {k: [] for k in ("d", "mu", "kappa")}
-    cols = {"d": 1, "mu": 2, "kappa": 5}
+    keys = ("d", "mu", "kappa", "frozen_d", "delta")
+    est, true = {k: [] for k in keys}, {k: [] for k in ("d", "mu", "kappa", "delta")}
+    cols = {"d": 1, "mu": 2, "kappa": 5, "delta": 4}
+    fixed = dataset[0]["image"][:1]
     with torch.inference_mode():
         for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
             item = dataset[i]
             heads, _ = net.heads(policy_inputs(net.kind, item["state"][None], item["image"][None]), None)
-            for k in est:
+            frozen, _ = net.heads(policy_inputs(net.kind, item["state"][None], fixed.expand_as(item["image"])[None]), None)
+            for k in ("d", "mu", "kappa"):
                 est[k].append(getattr(heads, f"{k}_mean")[0].double())
+            est["frozen_d"].append(frozen.d_mean[0].double())
+            for k in true:
                 true[k].append(item["state"][:, cols[k]].double())
+
+    def corr(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float(torch.corrcoef(torch.stack((a, b)))[0, 1]) if a.std() > 0 and b.std() > 0 else 0.0
+
     out = {}
-    for k in est:
+    for k in ("d", "mu", "kappa"):
         e, x = torch.cat(est[k]), torch.cat(true[k])
-        corr = float(torch.corrcoef(torch.stack((e, x)))[0, 1]) if e.std() > 0 and x.std() > 0 else 0.0
-        out[k] = {"corr": corr, "rmse": float((e - x).pow(2).mean().sqrt()), "std": float(x.std())}
+        out[k] = {"corr": corr(e, x), "rmse": float((e - x).pow(2).mean().sqrt()), "std": float(x.std())}
+    d_hat = torch.cat(est["d"])
+    out["d"]["corr_delta"] = corr(d_hat, torch.cat(true["delta"]))
+    out["d"]["corr_frozen"] = corr(d_hat, torch.cat(est["frozen_d"]))
     return out
 
 
@@ -237,11 +254,18 @@ def notes(perception: dict[str, dict[str, dict[str, float]]]) -> str:
     """``notes.md`` for the report: what to keep in mind when reading this run's numbers."""
     lines = ["**Reading this run**", "",
              "Perception of the image policies on the validation set (estimate vs truth):", "",
-             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) |", "|---|---:|---:|---:|---:|---:|"]
+             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | corr(d_hat, delta) "
+             "| corr(d_hat, d_hat with a frozen image) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, q in perception.items():
         lines.append(f"| {CONTROLLER_OF[kind]} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
-                     f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} |")
+                     f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} | {q['d'].get('corr_delta', float('nan')):.2f} | "
+                     f"{q['d'].get('corr_frozen', float('nan')):.2f} |")
     lines.append("")
+    shortcut = [CONTROLLER_OF[k] for k, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
+    if shortcut:
+        lines += [f"- {', '.join(shortcut)}: replacing every image by one fixed frame barely changes the d "
+                  "estimate (last column): the heads read d from the steering sensor delta, not from the "
+                  "image (docs/policies.md, 'Known problem').", ""]
     blind = [CONTROLLER_OF[k] for k, q in perception.items() if q["d"]["corr"] < 0.5]
     if blind:
         lines += [f"- {', '.join(blind)} did not learn to see the lane (corr(d) < 0.5): at this scale the "
