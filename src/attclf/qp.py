@@ -161,6 +161,12 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
     return QPSolution(z, lam, active)
 
 
+def scalar_tolerances() -> qp_scalar.Tolerances:
+    """This module's tolerances, for callers of :func:`attclf.qp_scalar.forward` (read at call
+    time, so a test that changes a constant changes every path)."""
+    return qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
+
+
 def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray:
     """:func:`solve_qp` for NumPy arrays, without gradients: the control-step entry point.
 
@@ -174,8 +180,7 @@ def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) 
     if B and m and n and (Q.shape, p.shape, h.shape) == ((B, n, n), (B, n), (B, m)):  # else: errors below
         _check_candidate_count(m, n)
         if B == 1:
-            tol = qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
-            sol = qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], tol)
+            sol = qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], scalar_tolerances())
             if sol is not None:
                 return np.array([sol.z])
         elif B <= NUMPY_MAX_BATCH:

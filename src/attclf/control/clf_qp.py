@@ -19,12 +19,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf import qp, qp_scalar
+from attclf import qp_scalar
 from attclf.clf import CLFTerms, lane_keeping_clf, lane_keeping_terms
 from attclf.control.base import Observation
 from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.dynamics import V as V_IDX
-from attclf.qp import solve_qp
+from attclf.qp import scalar_tolerances, solve_qp
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -159,8 +159,7 @@ def clf_qp_step(d: float, mu: float, v: float, delta: float, kappa: float, k1: f
     V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
     Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), u_ref, config.eps, params, (config.H_a, config.H_omega),
                               config.slack_weight)
-    tol = qp_scalar.Tolerances(qp._PIVOT_TOL, qp._Q_PIVOT_TOL, qp._TIE_TOL, qp._ACCEPT_TOL)
-    sol = qp_scalar.forward(Q, p, G, h, tol)
+    sol = qp_scalar.forward(Q, p, G, h, scalar_tolerances())
     return None if sol is None else sol.z
 
 

@@ -247,7 +247,7 @@ class Renderer:
 
     def _sky(self, p: _Params, psi: Tensor, cos_sun: Tensor) -> Tensor:
         """Sky rows ``(B, 3, hr, W)``; ``cos_sun (B, hr*W)``."""
-        B, hr, W = p.P.shape[0], self.hr, self.W
+        hr, W = self.hr, self.W
         t = self.sky_t[None, None, :, None]
         hor = p["sky_horizon"][:, :, None, None]
         sky = torch.lerp(hor, p["sky_zenith"][:, :, None, None], t)  # (B, 3, hr, 1)
