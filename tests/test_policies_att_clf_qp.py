@@ -20,7 +20,7 @@ def frames(n: int, seed: int = 0) -> dict:
                 k1=u(0.1, 3), k2=u(0.1, 3), c1=u(0.1, 3), u_ref=torch.stack((u(-7, 7), u(-1, 1)), -1))
 
 
-@pytest.mark.parametrize("n", [1, 7, 64, 65])
+@pytest.mark.parametrize("n", [1, 7, 64, 300])
 def test_no_grad_path_equals_the_differentiable_path(n, monkeypatch):
     calls = []
     inner = module._solve_without_grad

@@ -80,8 +80,9 @@ _INFEASIBLE_MARGIN = 1e-9
 _MAX_LISTED = 10
 # CPU batches up to this size take the NumPy path, and batch 1 plain Python floats
 # (attclf.qp_scalar): the same algorithm, but a NumPy op on a few numbers costs ~1 us against
-# ~5-10 us for torch (a control step is batch 1). Measured crossover: between 64 and 200.
-NUMPY_MAX_BATCH = 64
+# ~5-10 us for torch (a control step is batch 1). Measured crossover (forward and
+# forward+backward, one thread): between 256 and 1024.
+NUMPY_MAX_BATCH = 256
 
 
 class QPError(ValueError):
