@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
 
-# The paper's comparison end to end (data, four policies, seven methods, report): ~15 min.
+# The paper's comparison end to end (data, four policies, seven methods, report): ~11 min (measured 10 min 26 s).
 demo: $(STAMP)
 	$(VENV)/bin/attclf reproduce --preset demo
 
