@@ -147,16 +147,19 @@ def bounded(raw: Tensor, bound: Tensor | float) -> Tensor:
     return bound * torch.tanh(raw)
 
 
-def gaussian(raw: Tensor, scale: tuple[float, float], logvar_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
+def gaussian(raw: Tensor, scale: tuple[float, float] | tuple[Tensor, Tensor],
+             logvar_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
     """Raw ``(..., 2)`` -> ``(mean, logvar)`` ``(...)`` in physical units (Kendall & Gal 2017).
 
     The standardized log-variance is squashed into ``logvar_range`` with a sigmoid; the
-    physical one adds ``2 log scale``.
+    physical one adds ``2 log scale``. ``scale = (offset, s)`` as floats, or as tensors that
+    broadcast against ``raw[..., 0]`` (several heads decoded at once).
     """
     offset, s = scale
     lo, hi = logvar_range
     mean = offset + s * raw[..., 0]
-    logvar = lo + (hi - lo) * torch.sigmoid(raw[..., 1]) + 2 * math.log(s)
+    log_s = math.log(s) if isinstance(s, float) else torch.log(s)
+    logvar = lo + (hi - lo) * torch.sigmoid(raw[..., 1]) + 2 * log_s
     return mean, logvar
 
 
@@ -167,8 +170,8 @@ def gaussian_init(logvar_range: tuple[float, float], logvar0: float = 0.0) -> li
     return [0.0, math.log(frac / (1 - frac))]
 
 
-def affine(raw: Tensor, scale: tuple[float, float]) -> Tensor:
-    """Raw ``(..., 1)`` -> ``offset + scale * raw`` ``(...)``."""
+def affine(raw: Tensor, scale: tuple[float, float] | tuple[Tensor, Tensor]) -> Tensor:
+    """Raw ``(..., 1)`` -> ``offset + scale * raw`` ``(...)`` (floats, or broadcasting tensors)."""
     return scale[0] + scale[1] * raw[..., 0]
 
 

@@ -20,14 +20,12 @@ road; :func:`policy_inputs` is the single place that decides what each policy se
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, get_args
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from attclf.control.base import Observation
@@ -35,7 +33,8 @@ from attclf.control.clf_qp import CLFQPConfig, speed_reference
 from attclf.dynamics import VehicleParams
 from attclf.policies.att_clf_qp import qp_control
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import HeadConfig, HeadOutputs, MultiHeadMLP, gaussian_init, softplus_inverse
+from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian, gaussian_init,
+                                   positive, softplus_inverse)
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
@@ -172,7 +171,7 @@ class PolicyNet(nn.Module):
 
     def _init_decoder(self) -> None:
         cfg = self.config.heads
-        sc, (lo, hi) = cfg.scaling, cfg.logvar_range
+        sc = cfg.scaling
         names = tuple(self.head_sizes)
         self._slices: dict[str, slice] = {}
         for group, members in self._GROUPS:
@@ -189,34 +188,31 @@ class PolicyNet(nn.Module):
         gs = [getattr(sc, n) for n in ("d", "mu", "kappa")]
         self.register_buffer("_mean_offset", col([g[0] for g in gs]), persistent=False)
         self.register_buffer("_mean_scale", col([g[1] for g in gs]), persistent=False)
-        self.register_buffer("_logvar_offset", col([lo + 2 * math.log(g[1]) for g in gs]), persistent=False)
-        self._logvar_span = hi - lo
         self.register_buffer("_sensor_offset", torch.tensor([sc.v[0], sc.delta[0]]), persistent=False)
         self.register_buffer("_sensor_scale", torch.tensor([sc.v[1], sc.delta[1]]), persistent=False)
 
     def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
         """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
-        :class:`HeadOutputs` in physical units (the maps of :mod:`attclf.policies.heads`:
-        ``bounded``, ``affine``, ``gaussian``, ``positive``)."""
+        :class:`HeadOutputs` in physical units, each group through its map of
+        :mod:`attclf.policies.heads` with the group's scales stacked along the head axis."""
+        cfg = self.config.heads
         v, delta = sensors.unbind(-1)
         out = HeadOutputs(v=v, delta=delta)
         sl = self._slices
         if "control" in sl:
-            u = (self._u_bound * torch.tanh(raw[sl["control"], ..., 0])).movedim(0, -1)  # bounded
+            u = bounded(raw[sl["control"], ..., 0], self._u_bound).movedim(0, -1)
             if self.kind == "v_e2e":
                 out.u_direct = u
             else:
                 out.u_ref = u
-        if "aux" in sl:  # affine
-            out.v_hat, out.delta_hat = torch.addcmul(self._aux_offset, self._aux_scale, raw[sl["aux"], ..., 0]).unbind(0)
-        if "gauss" in sl:  # gaussian: mean, and the log-variance squashed into logvar_range
-            g = raw[sl["gauss"]]
-            out.d_mean, out.mu_mean, out.kappa_mean = torch.addcmul(self._mean_offset, self._mean_scale,
-                                                                    g[..., 0]).unbind(0)
-            out.d_logvar, out.mu_logvar, out.kappa_logvar = torch.add(
-                self._logvar_offset, torch.sigmoid(g[..., 1]), alpha=self._logvar_span).unbind(0)
-        if "attention" in sl:  # positive
-            out.k1, out.k2, out.c1 = F.softplus(raw[sl["attention"], ..., 0]).add_(self.config.heads.attention_floor).unbind(0)
+        if "aux" in sl:
+            out.v_hat, out.delta_hat = affine(raw[sl["aux"]], (self._aux_offset, self._aux_scale)).unbind(0)
+        if "gauss" in sl:
+            mean, logvar = gaussian(raw[sl["gauss"]], (self._mean_offset, self._mean_scale), cfg.logvar_range)
+            out.d_mean, out.mu_mean, out.kappa_mean = mean.unbind(0)
+            out.d_logvar, out.mu_logvar, out.kappa_logvar = logvar.unbind(0)
+        if "attention" in sl:
+            out.k1, out.k2, out.c1 = positive(raw[sl["attention"]], cfg.attention_floor).unbind(0)
         return out
 
     def _standardized_sensors(self, sensors: Tensor) -> Tensor:
