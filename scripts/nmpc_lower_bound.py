@@ -29,7 +29,7 @@ import casadi as ca
 import numpy as np
 import torch
 
-from attclf.control.casadi_model import casadi_rhs
+from attclf.control.casadi_model import rk4
 from attclf.control.nmpc import NMPCConfig, NMPCController
 from attclf.dynamics import CONTROL_DIM, STATE_DIM, D, S, V, VehicleParams
 from attclf.road import Road
@@ -67,15 +67,7 @@ def lower_bound(road: Road, x0: np.ndarray, steps: int, dt: float, params: Vehic
 
     # Opti builds MX; a single-step SX Function keeps the graph small.
     xs, us = ca.SX.sym("x", STATE_DIM), ca.SX.sym("u", CONTROL_DIM)
-
-    def xdot(y):
-        return casadi_rhs(y, us, kappa(y[S]), params)
-
-    k1 = xdot(xs)
-    k2 = xdot(xs + 0.5 * dt * k1)
-    k3 = xdot(xs + 0.5 * dt * k2)
-    k4 = xdot(xs + dt * k3)
-    F = ca.Function("F", [xs, us], [xs + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    F = ca.Function("F", [xs, us], [rk4(xs, us, dt, kappa, params)])
     kap = ca.Function("kap", [xs], [kappa(xs[S])])
     Fm = F.map(steps)
     opti.subject_to(X[:, 1:] == Fm(X[:, :-1], U))
