@@ -181,7 +181,7 @@ def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) 
     if B and m and n and (Q.shape, p.shape, h.shape) == ((B, n, n), (B, n), (B, m)):  # else: errors below
         _check_candidate_count(m, n)
         if B == 1:
-            sol = qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], scalar_tolerances())
+            sol = _solve_scalar(Q, p, G, h)
             if sol is not None:
                 return np.array([sol.z])
         elif B <= NUMPY_MAX_BATCH:
@@ -507,8 +507,10 @@ def _solve_numpy_no_grad(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Te
             tree.active.index_select(0, best))
 
 
-def _solve_scalar(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> qp_scalar.ScalarSolution | None:
-    """The batch-1 problem on Python floats (:mod:`attclf.qp_scalar`); None if it failed."""
+def _solve_scalar(Q: Tensor | np.ndarray, p: Tensor | np.ndarray, G: Tensor | np.ndarray,
+                  h: Tensor | np.ndarray) -> qp_scalar.ScalarSolution | None:
+    """The batch-1 problem (tensors or arrays) on Python floats (:mod:`attclf.qp_scalar`);
+    None if it failed."""
     tol = qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
     # Tensor.tolist() then [0]: indexing a tensor first costs more than the conversion.
     return qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], tol)

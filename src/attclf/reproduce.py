@@ -181,15 +181,16 @@ def stage_figures(cfg: ReproduceConfig) -> dict:
     from attclf.sim.contact_sheet import ContactSheetConfig, make_sheet
 
     run = cfg.run_dir
-    net = load_net(run / "train" / "att_clf_image" / "best.pt")
+    nets = {k: load_net(run / "train" / k / "best.pt") for k in ("att_clf_state", "e2e_clf", "att_clf_image")}
+    net = nets["att_clf_image"]
     val = SequenceDataset(run / "data", split="val", seq_len=train_config(cfg, "att_clf_image").seq_len)
     plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
                            title="att-CLF (image): attention against lateral offset d (validation set)")
-    plot_attention_profile(attention_profile(load_net(run / "train" / "att_clf_state" / "best.pt"), val),
+    plot_attention_profile(attention_profile(nets["att_clf_state"], val),
                            run / "attention_profile_state.png",
                            title="att-CLF (state): attention against lateral offset d (validation set)")
     _uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
-    perception = {k: perception_quality(load_net(run / "train" / k / "best.pt"), val) for k in ("e2e_clf", "att_clf_image")}
+    perception = {k: perception_quality(nets[k], val) for k in ("e2e_clf", "att_clf_image")}
     (run / "notes.md").write_text(notes(perception))
 
     frames = run / "frames"
