@@ -1,4 +1,4 @@
-"""Tests for attclf.policies.att_clf_qp: the no-gradient path (floats / NumPy) equals the
+"""Tests for attclf.policies.att_clf_qp: the no-gradient path (floats / NumPy, kernel QP) equals the
 differentiable torch path, and checks the same things."""
 
 import importlib
@@ -28,13 +28,16 @@ def test_no_grad_path_equals_the_differentiable_path(n, monkeypatch):
     args = frames(n, seed=n)
     with torch.no_grad():
         u_fast, slack_fast = att_clf_qp(**args)
-    assert len(calls) == (1 if n <= module.NUMPY_MAX_BATCH else 0)
+    assert len(calls) == 1
     grad_args = {k: v.clone().requires_grad_() for k, v in args.items()}
     u_ref, slack_ref = att_clf_qp(**grad_args)
     assert u_fast.shape == (n, 2) and slack_fast.shape == (n,)
-    # same closed form and QP, different op order (torch vs NumPy/floats): round-off only
-    torch.testing.assert_close(u_fast, u_ref.detach(), rtol=1e-9, atol=1e-10)
-    torch.testing.assert_close(slack_fast, slack_ref.detach(), rtol=1e-9, atol=1e-10)
+    # Same closed form and QP, different op order (torch vs NumPy/floats): round-off only. On
+    # frames with a huge slack (~500) and both bounds active that round-off can move the
+    # choice between two active sets that agree within the solver's tie tolerance (1e-10
+    # times the problem's scale), which moves u by a few 1e-9 and the slack by ~1e-9 relative.
+    torch.testing.assert_close(u_fast, u_ref.detach(), rtol=1e-9, atol=1e-8)
+    torch.testing.assert_close(slack_fast, slack_ref.detach(), rtol=1e-8, atol=1e-8)
 
 
 def test_no_grad_path_float32_output_and_leading_shape():

@@ -354,83 +354,35 @@ def test_numerical_failure_is_reported(monkeypatch):
                  torch.ones(1, dtype=F64))
 
 
-# --------------------------------------------------------------------------- NumPy forward
+# --------------------------------------------------------------------------- CPU kernel vs tensor path
+# Everything above runs on the CPU kernel (attclf.qp_kernel); the tensor path is what runs on
+# a GPU and diagnoses failures. Both must pick the same active set and solution.
 
 
-@pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (3, 8), (4, 10)])
-def test_numpy_and_torch_forwards_agree(n, m, monkeypatch):
-    """Small CPU batches take the NumPy forward; it must pick the same active set and
-    solution as the torch forward (which the rest of this file checks against Clarabel)."""
-    gen = torch.Generator().manual_seed(100 * n + m)
-    Q, p, G, h = random_problems(gen, 16, n, m)
-    Gd = torch.cat([G[:8], G[:8, :1].expand(8, m, n)], 0)  # duplicate rows: dependent sets
-    hd = (Gd @ torch.randn(16, n, 1, generator=gen, dtype=F64))[..., 0] + 0.1
-    for args in ((Q, p, G, h), (Q, p, Gd, hd)):
-        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 16)
-        a = solve_qp_full(*args)
-        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 0)
-        b = solve_qp_full(*args)
-        assert torch.equal(a.active, b.active)
-        torch.testing.assert_close(a.z, b.z, rtol=0, atol=1e-12)
-        torch.testing.assert_close(a.lam, b.lam, rtol=1e-10, atol=1e-10)
-        assert_kkt(*args, a)
+def _tensor_path(monkeypatch):
+    monkeypatch.setattr(qp, "CPU_KERNEL", False)
 
 
-def test_numpy_forward_gradients_and_errors(monkeypatch):
-    monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 16)
-    gen = torch.Generator().manual_seed(7)
-    Q, p, G, h = (x.requires_grad_(True) for x in random_problems(gen, 2, 3, 5))
-    assert torch.autograd.gradcheck(solve_qp, (Q, p, G, h))
-    G1 = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
-    with pytest.raises(InfeasibleQPError):
-        solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.tensor([-1.0, -1.0], dtype=F64))
-    with pytest.raises(QPInputError, match="positive definite"):
-        solve_qp(-torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), G1, torch.ones(2, dtype=F64))
-
-
-@pytest.mark.parametrize("n, m", [(2, 4), (3, 5), (4, 10)])
-def test_numpy_and_torch_backwards_agree(n, m, monkeypatch):
-    gen = torch.Generator().manual_seed(10 * n + m)
-    base = random_problems(gen, 8, n, m)
-    wz, wl = torch.randn(8, n, generator=gen, dtype=F64), torch.randn(8, m, generator=gen, dtype=F64)
-    grads = []
-    for limit in (16, 0):
-        monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", limit)
-        args = [x.clone().requires_grad_(True) for x in base]
-        sol = solve_qp_full(*args)
-        ((sol.z * wz).sum() + (sol.lam * wl).sum()).backward()
-        grads.append([a.grad for a in args])
-    for a, b in zip(*grads):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
-
-
-# --------------------------------------------------------------------------- scalar (batch-1) path
-
-
-def _batched_only(monkeypatch):
-    """Force the torch path: no scalar path, no NumPy path."""
-    monkeypatch.setattr(qp, "_solve_scalar", lambda *args: None)
-    monkeypatch.setattr(qp, "NUMPY_MAX_BATCH", 0)
-
-
-def _scalar_calls(monkeypatch) -> list:
-    """Record every call of the scalar forward (to prove the scalar path was taken)."""
-    calls, inner = [], qp.qp_scalar.forward
+def _kernel_calls(monkeypatch) -> list:
+    """Record every call of the kernel's forward (to prove the kernel path was taken)."""
+    calls, inner = [], qp.qp_kernel.forward
 
     def counted(*args):
         calls.append(1)
         return inner(*args)
 
-    monkeypatch.setattr(qp.qp_scalar, "forward", counted)
+    monkeypatch.setattr(qp.qp_kernel, "forward", counted)
     return calls
 
 
-def _one_at_a_time_problems(gen, n, m):
-    Q, p, G, h = random_problems(gen, 12, n, m)
-    Gd = torch.cat([G[:6], G[:6, :1].expand(6, m, n)], 0)  # duplicate rows: dependent sets
-    hd = (Gd @ torch.randn(12, n, 1, generator=gen, dtype=F64))[..., 0] + 0.1
-    probs = [(Q[i], p[i], G[i], h[i]) for i in range(12)] + [(Q[i], p[i], Gd[i], hd[i]) for i in range(12)]
-    for trial in range(12):  # zero multipliers on active rows and optima on vertices
+def _hard_problems(gen, B, n, m):
+    """Random problems, half with duplicate rows (dependent sets), then optima on vertices
+    and active rows with zero multipliers."""
+    Q, p, G, h = random_problems(gen, B, n, m)
+    Gd = torch.cat([G[: B // 2], G[: B // 2, :1].expand(B // 2, m, n)], 0)
+    hd = (Gd @ torch.randn(B, n, 1, generator=gen, dtype=F64))[..., 0] + 0.1
+    probs = [(Q[i], p[i], G[i], h[i]) for i in range(B)] + [(Q[i], p[i], Gd[i], hd[i]) for i in range(B)]
+    for trial in range(B):
         G1 = torch.randn(m, n, generator=gen, dtype=F64)
         active = torch.zeros(m, dtype=torch.bool)
         active[torch.randperm(m, generator=gen)[: min(m, n)]] = True
@@ -441,59 +393,90 @@ def _one_at_a_time_problems(gen, n, m):
     return probs
 
 
+def _stacked(probs):
+    return tuple(torch.stack(x) for x in zip(*probs))
+
+
 @pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (3, 8), (4, 10)])
-def test_scalar_and_batched_forwards_agree(n, m, monkeypatch):
-    """Batch 1 runs on Python floats: same active set and solution as the torch path."""
+def test_kernel_and_tensor_forwards_agree(n, m, monkeypatch):
     gen = torch.Generator().manual_seed(1000 + 10 * n + m)
-    probs = _one_at_a_time_problems(gen, n, m)
-    calls = _scalar_calls(monkeypatch)
-    scalar = [solve_qp_full(*args) for args in probs]
-    assert len(calls) == len(probs)
-    _batched_only(monkeypatch)
-    for args, a in zip(probs, scalar):
-        b = solve_qp_full(*args)
-        assert torch.equal(a.active, b.active)
-        torch.testing.assert_close(a.z, b.z, rtol=0, atol=1e-12)
-        torch.testing.assert_close(a.lam, b.lam, rtol=1e-10, atol=1e-10)
-        assert_kkt(*(x[None] for x in args), type(a)(a.z[None], a.lam[None], a.active[None]))
+    probs = _hard_problems(gen, 12, n, m)
+    calls = _kernel_calls(monkeypatch)
+    one = [solve_qp_full(*args) for args in probs]  # unbatched: batch 1
+    batch = solve_qp_full(*_stacked(probs))
+    assert len(calls) == len(probs) + 1
+    _tensor_path(monkeypatch)
+    ref = solve_qp_full(*_stacked(probs))
+    assert len(calls) == len(probs) + 1
+    for sol in (batch, type(batch)(*(torch.stack(x) for x in zip(*one)))):
+        assert torch.equal(sol.active, ref.active)
+        torch.testing.assert_close(sol.z, ref.z, rtol=0, atol=1e-12)
+        torch.testing.assert_close(sol.lam, ref.lam, rtol=1e-10, atol=1e-10)
+    assert_kkt(*_stacked(probs), batch)
 
 
 @pytest.mark.parametrize("n, m", [(1, 2), (2, 4), (3, 5), (4, 10)])
-def test_scalar_and_batched_backwards_agree(n, m, monkeypatch):
+def test_kernel_and_tensor_backwards_agree(n, m, monkeypatch):
     gen = torch.Generator().manual_seed(2000 + 10 * n + m)
-    probs = _one_at_a_time_problems(gen, n, m)
-    weights = [(torch.randn(n, generator=gen, dtype=F64), torch.randn(m, generator=gen, dtype=F64)) for _ in probs]
+    base = _stacked(_hard_problems(gen, 8, n, m))
+    B = base[0].shape[0]
+    wz, wl = torch.randn(B, n, generator=gen, dtype=F64), torch.randn(B, m, generator=gen, dtype=F64)
 
-    def grads(args, wz, wl):
-        args = [x.clone().requires_grad_(True) for x in args]
+    def grads(rows):
+        args = [x[rows].clone().requires_grad_(True) for x in base]
         sol = solve_qp_full(*args)
-        ((sol.z * wz).sum() + (sol.lam * wl).sum()).backward()
+        ((sol.z * wz[rows]).sum() + (sol.lam * wl[rows]).sum()).backward()
         return [x.grad for x in args]
 
-    calls = _scalar_calls(monkeypatch)
-    scalar = [grads(args, *w) for args, w in zip(probs, weights)]
-    assert len(calls) == len(probs)
-    _batched_only(monkeypatch)
-    for args, w, a in zip(probs, weights, scalar):
-        for ga, gb in zip(a, grads(args, *w)):
-            torch.testing.assert_close(ga, gb, rtol=1e-9, atol=1e-10)
+    calls = _kernel_calls(monkeypatch)
+    batched, single = grads(slice(None)), [grads(slice(i, i + 1)) for i in range(3)]
+    assert len(calls) == 4
+    _tensor_path(monkeypatch)
+    ref = grads(slice(None))
+    for a, b in zip(batched, ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    for i, g in enumerate(single):
+        for a, b in zip(g, ref):
+            torch.testing.assert_close(a, b[i : i + 1], rtol=1e-9, atol=1e-10)
 
 
-def test_scalar_gradcheck_and_float32():
+def test_kernel_node_order_is_the_tree_order():
+    """The kernel's chosen node indexes the tree's tables (active set, subset)."""
+    for m, kmax in ((1, 1), (2, 2), (5, 3), (6, 4), (10, 4)):
+        tree = qp._tree(m, kmax, torch.device("cpu"))
+        parent, pivot, internal, subset = qp.qp_kernel.node_tables(m, kmax)
+        assert np.array_equal(subset, tree.subset.numpy())
+        rows = [tuple(int(i) for i in s if i < m) for s in subset]
+        for t in range(1, len(rows)):  # a child adds one row after its parent's last
+            assert rows[t] == rows[parent[t]] + (pivot[t],)
+        has_children = [len(r) < kmax and (not r or r[-1] < m - 1) for r in rows]
+        assert np.array_equal(internal >= 0, has_children)
+        assert sorted(internal[internal >= 0]) == list(range(sum(has_children)))
+
+
+def test_kernel_gradcheck_and_float32():
     gen = torch.Generator().manual_seed(11)
-    for _ in range(3):
-        args = [x.requires_grad_() for x in nondegenerate(gen, 3, 5)]
+    for B in (1, 4):
+        args = [torch.stack(x).requires_grad_() for x in zip(*(nondegenerate(gen, 3, 5) for _ in range(B)))]
         assert torch.autograd.gradcheck(lambda *a: tuple(solve_qp_full(*a)[:2]), args, atol=1e-6, rtol=1e-5)
     args32 = [x.detach().float().requires_grad_() for x in args]
     z32 = solve_qp(*args32)
-    assert z32.dtype == torch.float32 and z32.shape == (3,)
+    assert z32.dtype == torch.float32 and z32.shape == (4, 3)
     torch.testing.assert_close(z32, solve_qp(*(x.detach().double() for x in args32)).float())
     z32.sum().backward()
     assert all(x.grad.dtype == torch.float32 and x.grad.shape == x.shape for x in args32)
 
 
-def test_scalar_path_errors():
-    """Batch-1 failures fall back to the batched path, which names what is wrong."""
+def test_kernel_output_does_not_alias_what_backward_reads():
+    Q, p, G, h = (x.requires_grad_() for x in nondegenerate(torch.Generator().manual_seed(5), 3, 5))
+    z = solve_qp(Q, p, G, h)
+    expected = torch.autograd.grad(z.sum(), (p,), retain_graph=True)[0]
+    z.detach().mul_(100.0)  # a caller scribbling on the output
+    torch.testing.assert_close(torch.autograd.grad(z.sum(), (p,))[0], expected)
+
+
+def test_kernel_path_errors():
+    """Failures on the kernel fall back to the tensor path, which names what is wrong."""
     eye, zero = torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64)
     G = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
     for grad in (False, True):
@@ -505,12 +488,16 @@ def test_scalar_path_errors():
             solve_qp(-Q, zero, G, torch.ones(2, dtype=F64))
         with pytest.raises(QPInputError, match="non-finite values in h"):
             solve_qp(Q, zero, G, torch.tensor([1.0, float("nan")], dtype=F64))
+        Qb = torch.stack([eye, eye, eye]).requires_grad_(grad)
+        with pytest.raises(InfeasibleQPError) as err:
+            solve_qp(Qb, zero, G, torch.tensor([[1.0, 1.0], [-1.0, -1.0], [1.0, 1.0]], dtype=F64))
+        assert err.value.indices == (1,)
 
 
 def test_solve_qp_arrays_matches_solve_qp():
-    """The NumPy entry point (batch 1 on floats, small batches in NumPy, big ones as tensors)."""
+    """The NumPy entry point."""
     gen = torch.Generator().manual_seed(12)
-    for B in (1, 7, qp.NUMPY_MAX_BATCH + 1):
+    for B in (1, 7, 300):
         args = att_clf_problems(gen, B)
         z = qp.solve_qp_arrays(*(x.numpy() for x in args))
         assert isinstance(z, np.ndarray) and z.shape == (B, 3)

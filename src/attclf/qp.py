@@ -28,13 +28,14 @@ Gradients come from implicit differentiation of the KKT system of the chosen act
 (rows of S as equalities), solved exactly with the same Schur complement; they are correct
 wherever S is locally constant, and a valid one-sided derivative where it is degenerate.
 
-Everything runs in float64 (float32 inputs are converted once and results converted back),
-as tensor ops over the batch in a "batch last" layout that keeps the inner loops contiguous;
-the device follows the inputs. CPU batches of at most ``NUMPY_MAX_BATCH`` run the same
-arithmetic (forward and backward) in NumPy, whose per-op overhead is several times lower than
-torch's on tiny arrays, and a single problem (a control step) runs it on Python floats
-(:mod:`attclf.qp_scalar`); without gradients they skip the autograd node altogether. The only host synchronisation is one check that every
-problem was solved; failures are then diagnosed on the host (cold path).
+Everything runs in float64 (float32 inputs are converted once and results converted back).
+On the CPU every problem is solved by one compiled loop (:mod:`attclf.qp_kernel`, the same
+algorithm problem by problem, so it can stop at the first subset that solves the problem);
+elsewhere, and to diagnose any failure, as tensor ops over the batch in a "batch last"
+layout that keeps the inner loops contiguous, on the inputs' device. Without gradients the
+CPU path skips the autograd node altogether. The only host synchronisation of the tensor
+path is one check that every problem was solved; failures are then diagnosed on the host
+(cold path).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from scipy.optimize import linprog
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from attclf import qp_scalar
+from attclf import qp_kernel
 
 __all__ = [
     "InfeasibleQPError",
@@ -78,11 +79,9 @@ _MAX_CANDIDATES = 20_000
 # Infeasibility is confirmed when no point violates every (normalised) row by less than this.
 _INFEASIBLE_MARGIN = 1e-9
 _MAX_LISTED = 10
-# CPU batches up to this size take the NumPy path, and batch 1 plain Python floats
-# (attclf.qp_scalar): the same algorithm, but a NumPy op on a few numbers costs ~1 us against
-# ~5-10 us for torch (a control step is batch 1). Measured crossover (forward and
-# forward+backward, one thread): between 256 and 1024.
-NUMPY_MAX_BATCH = 256
+# CPU problems go through the compiled kernel (attclf.qp_kernel); False sends them through the
+# tensor path as on a GPU (tests compare the two).
+CPU_KERNEL = qp_kernel.AVAILABLE
 
 
 class QPError(ValueError):
@@ -150,45 +149,35 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> QPSolution:
     B, m, n = G.shape
     needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (Q, p, G, h))
     out = None
-    if not needs_grad and G.device.type == "cpu":  # a control step: no autograd node
-        if B == 1:
-            sol = _solve_scalar(Q, p, G, h)
-            out = None if sol is None else _scalar_tensors(sol, Q.dtype)
-        if out is None and B <= NUMPY_MAX_BATCH:
-            out = _solve_numpy_no_grad(Q, p, G, h)
+    if not needs_grad and _on_kernel(G):  # a control step: no autograd node
+        found = _solve_kernel(Q, p, G, h)
+        out = None if found is None else _kernel_outputs(found, Q.dtype)
     z, lam, active = _QPFunction.apply(Q, p, G, h) if out is None else out
     if not batched:
         return QPSolution(z[0], lam[0], active[0])
     return QPSolution(z, lam, active)
 
 
-def scalar_tolerances() -> qp_scalar.Tolerances:
-    """This module's tolerances, for callers of :func:`attclf.qp_scalar.forward` (read at call
-    time, so a test that changes a constant changes every path)."""
-    return qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
+def tolerances() -> tuple[float, float, float, float]:
+    """The pivot, Q-pivot, tie and acceptance tolerances, for :func:`attclf.qp_kernel.forward`
+    (read at call time, so a test that changes a constant changes every path)."""
+    return _PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL
 
 
 def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray:
     """:func:`solve_qp` for NumPy arrays, without gradients: the control-step entry point.
 
     Takes batched float arrays ``Q (B, n, n)``, ``p (B, n)``, ``G (B, m, n)``, ``h (B, m)``
-    and returns ``z (B, n)`` float64. Batch 1 runs on Python floats, small batches in NumPy,
-    others (and every failure, to name its cause) through the tensor path, so the answers,
-    the checks and the errors are those of :func:`solve_qp`.
+    and returns ``z (B, n)`` float64. The kernel solves them; a failure (or bad shapes) goes
+    through :func:`solve_qp`, so the answers, the checks and the errors are its own.
     """
-    Q, p, G, h = (np.asarray(x, dtype=np.float64) for x in (Q, p, G, h))
+    Q, p, G, h = (np.ascontiguousarray(x, dtype=np.float64) for x in (Q, p, G, h))
     B, m, n = G.shape if G.ndim == 3 else (0, 0, 0)
-    if B and m and n and (Q.shape, p.shape, h.shape) == ((B, n, n), (B, n), (B, m)):  # else: errors below
+    if CPU_KERNEL and B and m and n and (Q.shape, p.shape, h.shape) == ((B, n, n), (B, n), (B, m)):
         _check_candidate_count(m, n)
-        if B == 1:
-            sol = _solve_scalar(Q, p, G, h)
-            if sol is not None:
-                return np.array([sol.z])
-        elif B <= NUMPY_MAX_BATCH:
-            *_, z_t, _, _, ok = _forward_numpy(Q, p, G, h, _tree(m, min(m, n), torch.device("cpu")),
-                                               need_backward=False)
-            if ok:
-                return z_t.numpy().T.copy()
+        *_, z, _, _, status = qp_kernel.forward(Q, p, G, h, tolerances())
+        if not status.any():
+            return z
     with torch.no_grad():
         return solve_qp(*(torch.from_numpy(np.array(x)) for x in (Q, p, G, h))).numpy()  # copies: inputs may be read-only views
 
@@ -410,121 +399,30 @@ def _forward_torch(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") ->
     return Qinv, V, Mn, s, z_t, lam_t, best
 
 
-_NUMPY_TREES: dict[tuple[int, int], tuple] = {}
+def _on_kernel(G: Tensor) -> bool:
+    return CPU_KERNEL and G.device.type == "cpu"
 
 
-def _numpy_tree(tree: "_Tree") -> tuple:
-    """The tree's tables as NumPy arrays (they depend only on m and kmax): levels, active,
-    subset, block."""
-    key = (tree.active.shape[1], tree.subset.shape[1])
-    if key not in _NUMPY_TREES:
-        levels = tuple((lev.gather.cpu().numpy(), lev.rest_shape, lev.row_shape, lev.unit.cpu().numpy(),
-                        lev.sizes) for lev in tree.levels)
-        _NUMPY_TREES[key] = (levels, tree.active.cpu().numpy(), tree.subset.cpu().numpy(), tree.block.cpu().numpy())
-    return _NUMPY_TREES[key]
+def _array(x: Tensor) -> np.ndarray:
+    """``x`` as a C-contiguous float64 array (the kernel's one compiled signature)."""
+    return np.ascontiguousarray(x.detach().numpy(), dtype=np.float64)
 
 
-def _arrays(*xs: Tensor) -> list[np.ndarray]:
-    return [x.detach().numpy().astype(np.float64, copy=False) for x in xs]
+def _solve_kernel(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[np.ndarray, ...] | None:
+    """:func:`attclf.qp_kernel.forward` on CPU tensors: ``(Qinv, Y, Mn, s, z, lam, best)``,
+    batch first, or None if some problem was not solved (the tensor path then decides)."""
+    *found, status = qp_kernel.forward(_array(Q), _array(p), _array(G), _array(h), tolerances())
+    return None if status.any() else tuple(found)
 
 
-def _forward_numpy(Qn: np.ndarray, pn: np.ndarray, Gn: np.ndarray, hn: np.ndarray, tree: "_Tree",
-                   need_backward: bool = True) -> tuple:
-    """:func:`_forward_torch` in NumPy for small CPU batches (float64 arrays, batch first),
-    step for step the same arithmetic; returns torch tensors plus ``ok`` (False: some
-    problem was not solved)."""
-    B, m, n = Gn.shape
-    levels, active_np, _, _ = _numpy_tree(tree)
-    aug = np.empty((n, 2 * n + m + 1, B))
-    np.add(Qn.transpose(1, 2, 0), Qn.transpose(2, 1, 0), out=aug[:, :n])
-    aug[:, :n] *= 0.5
-    aug[:, n:2 * n] = np.eye(n)[:, :, None]
-    aug[:, 2 * n:2 * n + m] = Gn.transpose(2, 1, 0)
-    aug[:, -1] = pn.T
-    if not np.isfinite(aug.sum()) or not np.isfinite(hn.sum()):
-        return (None,) * 7 + (False,)
-    U = aug[:, 2 * n:].copy()
-    min_pivot = _Q_PIVOT_TOL * np.abs(np.diagonal(aug[:, :n], 0, 0, 1).T)
-    for j in range(n):
-        piv = aug[j, j]
-        if not np.all(piv > min_pivot[j]):
-            return (None,) * 7 + (False,)
-        r = aug[j] / piv
-        aug -= aug[:, j:j + 1] * r
-        aug[j] = r
-    V = aug[:, 2 * n:]
-    W = np.einsum("lib,ljb->ijb", U, V)
-    d = np.diagonal(W[:m, :m], 0, 0, 1).T
-    s = 1.0 / np.sqrt(np.where(d > 0, d, 1.0))
-    Mn = W[:m, :m] * (s[:, None] * s[None])
-    cn = (hn.T + W[:m, m]) * s
-
-    T = np.concatenate([Mn, cn[:, None]], 1)
-    cols = [cn[None]]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for depth, (gather, rest_shape, row_shape, unit, sizes) in enumerate(levels):
-            if depth == 0 and len(rest_shape) == 3:  # views of the root, as in _enumerate
-                rest, colj, rowj, piv = T[None, :, 1:], T[:, :m].transpose(1, 0, 2), T[:, 1:], np.diagonal(T, 0, 0, 1).T
-            else:
-                flat = T.reshape(-1, B)[gather]
-                a, b, c = sizes[0], sizes[0] + sizes[1], sizes[0] + sizes[1] + sizes[2]
-                rest = flat[:a].reshape(*rest_shape, B)
-                colj = flat[a:b].reshape(*unit.shape[:2], B)
-                rowj = flat[b:c].reshape(*row_shape, B)
-                piv = flat[c:]
-            piv = np.where(piv > _PIVOT_TOL, piv, np.nan)
-            u = colj + unit
-            if rest.ndim == 3:
-                T = rest - u * (rowj / piv)[:, None]
-                cols.append(T)
-            else:
-                T = rest - u[:, :, None] * (rowj / piv[:, None])[:, None]
-                cols.append(T[:, :, -1])
-        C = np.concatenate(cols)
-        viol = -C.min(1)
-        viol[np.isnan(viol)] = np.inf  # a poisoned node (dependent rows) never wins
-    scale = np.abs(cn).max(0) + 1
-    best = np.maximum(viol, _TIE_TOL * scale).argmin(0)
-    idx = np.arange(B)
-    if not np.all(viol[best, idx] <= _ACCEPT_TOL * scale):
-        return (None,) * 7 + (False,)
-    lam = C[best, :, idx].T * active_np[best].T * s
-    z = -(V[:, m] + np.einsum("nmb,mb->nb", V[:, :m], lam))
-    to = torch.from_numpy
-    if not need_backward:
-        return None, None, None, None, to(z), to(lam), to(best), True
-    return to(aug[:, n:2 * n].copy()), to(V.copy()), to(Mn), to(s), to(z), to(lam), to(best), True
-
-
-def _solve_numpy_no_grad(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`_forward_numpy` without the autograd bookkeeping, batch first."""
-    B, m, n = G.shape
-    tree = _tree(m, min(m, n), G.device)
-    *_, z_t, lam_t, best, ok = _forward_numpy(*_arrays(Q, p, G, h), tree, need_backward=False)
-    if not ok:
-        *_, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
-    return (z_t.T.to(Q.dtype).contiguous(), lam_t.T.to(Q.dtype).contiguous(),
-            tree.active.index_select(0, best))
-
-
-def _solve_scalar(Q: Tensor | np.ndarray, p: Tensor | np.ndarray, G: Tensor | np.ndarray,
-                  h: Tensor | np.ndarray) -> qp_scalar.ScalarSolution | None:
-    """The batch-1 problem (tensors or arrays) on Python floats (:mod:`attclf.qp_scalar`);
-    None if it failed."""
-    tol = qp_scalar.Tolerances(_PIVOT_TOL, _Q_PIVOT_TOL, _TIE_TOL, _ACCEPT_TOL)
-    # Tensor.tolist() then [0]: indexing a tensor first costs more than the conversion.
-    return qp_scalar.forward(Q.tolist()[0], p.tolist()[0], G.tolist()[0], h.tolist()[0], tol)
-
-
-def _scalar_tensors(sol: qp_scalar.ScalarSolution, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
-    """``z (1, n)``, ``lam (1, m)``, ``active (1, m)`` of a scalar solution."""
-    active = [False] * len(sol.lam)
-    for i in sol.subset:
-        active[i] = True
-    # through NumPy: torch.tensor(list) costs several times more than np.array + from_numpy
-    np_dtype = np.float64 if dtype == torch.float64 else np.float32
-    return (torch.from_numpy(np.array([sol.z], dtype=np_dtype)), torch.from_numpy(np.array([sol.lam], dtype=np_dtype)),
-            torch.from_numpy(np.array([active])))
+def _kernel_outputs(found: tuple[np.ndarray, ...], dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """``z (B, n)``, ``lam (B, m)`` (copies: the backward pass keeps the kernel's arrays) and
+    ``active (B, m)``."""
+    z, lam, best = found[4], found[5], found[6]
+    m, n = lam.shape[1], z.shape[1]
+    active = _tree(m, min(m, n), torch.device("cpu")).active.numpy()[best]
+    return (torch.from_numpy(z).to(dtype, copy=True), torch.from_numpy(lam).to(dtype, copy=True),
+            torch.from_numpy(active))
 
 
 class _QPFunction(torch.autograd.Function):
@@ -533,21 +431,16 @@ class _QPFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, Q: Tensor, p: Tensor, G: Tensor, h: Tensor):  # type: ignore[override]
         B, m, n = G.shape
-        ctx.scalar = None
-        if B == 1 and G.device.type == "cpu":
-            sol = _solve_scalar(Q, p, G, h)
-            if sol is not None:
-                ctx.scalar = sol
-                z, lam, active = _scalar_tensors(sol, Q.dtype)
+        ctx.kernel = None
+        if _on_kernel(G):
+            found = _solve_kernel(Q, p, G, h)
+            if found is not None:
+                ctx.kernel = found  # arrays of our own: nothing else holds or changes them
+                z, lam, active = _kernel_outputs(found, Q.dtype)
                 ctx.mark_non_differentiable(active)
                 return z, lam, active
         tree = _tree(m, min(m, n), G.device)
-        if G.device.type == "cpu" and B <= NUMPY_MAX_BATCH:
-            Qinv, V, Mn, s, z_t, lam_t, best, ok = _forward_numpy(*_arrays(Q, p, G, h), tree)
-            if not ok:  # the torch path decides, and diagnoses what it cannot solve
-                Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
-        else:
-            Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
+        Qinv, V, Mn, s, z_t, lam_t, best = _forward_torch(Q, p, G, h, tree)
         active = tree.active.index_select(0, best)  # (B, m)
 
         ctx.save_for_backward(Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
@@ -562,14 +455,11 @@ class _QPFunction(torch.autograd.Function):
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
-        if ctx.scalar is not None:
-            grads = qp_scalar.backward(ctx.scalar, gz.tolist()[0], glam.tolist()[0])
-            np_dtype = np.float64 if gz.dtype == torch.float64 else np.float32
-            return tuple(torch.from_numpy(np.array([g], dtype=np_dtype)) for g in grads)
+        if ctx.kernel is not None:
+            grads = qp_kernel.backward(*ctx.kernel, _array(gz), _array(glam))
+            return tuple(torch.from_numpy(g).to(gz.dtype) for g in grads)
         Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
         tree: _Tree = ctx.tree
-        if Y.device.type == "cpu" and Y.shape[2] <= NUMPY_MAX_BATCH:
-            return _backward_numpy(Qinv, Y, Mn, s, z, lam, best, tree, gz, glam)
         n, m, B = Y.shape
         f64 = torch.float64
         gz_t = _relayout(gz.T, f64)
@@ -594,38 +484,6 @@ class _QPFunction(torch.autograd.Function):
         dtype = gz.dtype
         return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
                 _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
-
-
-def _backward_numpy(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor,
-                    tree: "_Tree", gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:meth:`_QPFunction.backward` in NumPy for small CPU batches (same arithmetic)."""
-    Qinv, Y, Mn, s, z, lam = (x.numpy() for x in (Qinv, Y, Mn, s, z, lam))
-    best = best.numpy()
-    n, m, B = Y.shape
-    _, _, subset_all, block_all = _numpy_tree(tree)
-    k = subset_all.shape[1]
-    gz_t = gz.detach().numpy().astype(np.float64).T
-    r = ((Y * gz_t[:, None]).sum(0) - glam.detach().numpy().astype(np.float64).T) * s
-    Mext = np.concatenate([Mn.reshape(m * m, B), np.ones((1, B)), np.zeros((1, B))])
-    cols = np.arange(B)
-    Mss = Mext[block_all[best].T, cols].reshape(k, k, B)
-    subset = subset_all[best].T  # (k, B)
-    rhs = np.concatenate([r, np.zeros((1, B))])[subset, cols]
-    aug = np.concatenate([Mss, rhs[:, None]], 1)
-    for j in range(k):
-        row = aug[j] / aug[j, j]
-        aug -= aug[:, j:j + 1] * row
-        aug[j] = row
-    v = np.zeros((m + 1, B))
-    np.add.at(v, (subset, np.broadcast_to(cols, subset.shape)), aug[:, k])
-    v = v[:m] * s
-    vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
-    vzz = vz[:, None] * z[None]
-    gQ = -0.5 * (vzz + vzz.transpose(1, 0, 2))
-    gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
-    dtype = gz.dtype
-    to = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(dtype)  # noqa: E731
-    return to(gQ.transpose(2, 0, 1)), to(-vz.T), to(gG.transpose(2, 0, 1)), to(v.T)
 
 
 def _factor(Q: Tensor, p: Tensor, G: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

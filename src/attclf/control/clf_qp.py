@@ -19,12 +19,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf import qp_scalar
+from attclf import qp_kernel
 from attclf.clf import CLFTerms, lane_keeping_clf, lane_keeping_terms
 from attclf.control.base import Observation
 from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.dynamics import V as V_IDX
-from attclf.qp import scalar_tolerances, solve_qp
+from attclf.qp import solve_qp, tolerances
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -139,7 +139,7 @@ def clf_qp_lists(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[fl
                  params: VehicleParams = VehicleParams(), H: tuple[float, float] = (1.0, 1.0),
                  slack_weight: float = 100.0) -> tuple[list, list, list, list]:
     """One problem of :func:`clf_qp_matrices` as nested lists of floats (a single control
-    step, for :func:`attclf.qp_scalar.forward`): ``Q (3, 3)``, ``p (3,)``, ``G (5, 3)``, ``h (5,)``."""
+    step): ``Q (3, 3)``, ``p (3,)``, ``G (5, 3)``, ``h (5,)``."""
     Q = [[H[0], 0.0, 0.0], [0.0, H[1], 0.0], [0.0, 0.0, slack_weight]]
     p = [-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0]
     G = [[LgV[0], LgV[1], -1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]
@@ -149,18 +149,21 @@ def clf_qp_lists(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[fl
 
 def clf_qp_step(d: float, mu: float, v: float, delta: float, kappa: float, k1: float, k2: float, c1: float,
                 u_ref: tuple[float, float], config: CLFQPConfig, params: VehicleParams) -> list[float] | None:
-    """The CLF-QP of one frame on Python floats: ``z = (u_a, u_omega, slack)``.
+    """The CLF-QP of one frame: ``z = (u_a, u_omega, slack)``.
 
     A control step solves one QP of a few dozen numbers, where every torch or NumPy call
-    costs more than the arithmetic. Inputs in the units of :func:`attclf.clf.lane_keeping_clf`;
+    costs more than the arithmetic: the CLF terms are computed on Python floats and the QP
+    goes straight to the compiled kernel (:mod:`attclf.qp_kernel`). Inputs in the units of :func:`attclf.clf.lane_keeping_clf`;
     no checks (callers validate). Returns None when the QP was not solved: the tensor path
     (:func:`attclf.qp.solve_qp`) then names the cause.
     """
     V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
     Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), u_ref, config.eps, params, (config.H_a, config.H_omega),
                               config.slack_weight)
-    sol = qp_scalar.forward(Q, p, G, h, scalar_tolerances())
-    return None if sol is None else sol.z
+    if not qp_kernel.AVAILABLE:
+        return None
+    *_, z, _, _, status = qp_kernel.forward(np.array([Q]), np.array([p]), np.array([G]), np.array([h]), tolerances())
+    return None if status[0] else z[0].tolist()
 
 
 class CLFQPController:

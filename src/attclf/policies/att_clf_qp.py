@@ -22,7 +22,7 @@ from attclf.clf import lane_keeping_clf, lane_keeping_terms
 from attclf.control.clf_qp import CLFQPConfig, clf_qp_arrays, clf_qp_matrices, clf_qp_step
 from attclf.dynamics import NUMPY_OPS, VehicleParams
 from attclf.policies.heads import HeadOutputs
-from attclf.qp import NUMPY_MAX_BATCH, solve_qp, solve_qp_arrays
+from attclf.qp import solve_qp, solve_qp_arrays
 
 
 def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
@@ -51,8 +51,7 @@ def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
     cols = [t if isinstance(t, Tensor) else torch.full_like(d, float(t))
             for t in (d, mu, v, delta, kappa, k1, k2, c1)]
     packed = torch.cat([torch.stack(cols, dim=-1).reshape(n, 8), u_ref.reshape(n, 2)], dim=-1).to(dtype)
-    if (dtype == torch.float64 and packed.device.type == "cpu" and n <= NUMPY_MAX_BATCH
-            and not (torch.is_grad_enabled() and packed.requires_grad)):
+    if dtype == torch.float64 and packed.device.type == "cpu" and not (torch.is_grad_enabled() and packed.requires_grad):
         u = _solve_without_grad(packed, clf, params, check)
         return u[:, :2].to(out_dtype).reshape(*lead, 2), u[:, 2].to(out_dtype).reshape(lead)
     d_, mu_, v_, delta_, kappa_, k1_, k2_, c1_ = packed[:, :8].unbind(-1)
@@ -66,9 +65,10 @@ def att_clf_qp(d: Tensor, mu: Tensor, v: Tensor, delta: Tensor, kappa: Tensor,
 
 
 def _solve_without_grad(packed: Tensor, clf: CLFQPConfig, params: VehicleParams, check: bool) -> Tensor:
-    """The same QP for a control step (no gradients, small CPU batch) in plain floats (one
-    frame) or NumPy (a few, e.g. uncertainty samples): at these sizes each torch op costs
-    more than its arithmetic. ``packed (n, 10)`` float64 -> ``z (n, 3)``."""
+    """The same QP without gradients on the CPU (a control step, uncertainty samples): the
+    CLF terms in plain floats (one frame) or NumPy, the QP by the compiled kernel; at these
+    sizes each torch op costs more than its arithmetic. ``packed (n, 10)`` float64 ->
+    ``z (n, 3)``."""
     a = packed.numpy()
     if check:
         denom, attention = 1 - a[:, 0] * a[:, 4], a[:, 5:8]
