@@ -444,8 +444,8 @@ def test_kernel_node_order_is_the_tree_order():
     """The kernel's chosen node indexes the tree's tables (active set, subset)."""
     for m, kmax in ((1, 1), (2, 2), (5, 3), (6, 4), (10, 4)):
         tree = qp._tree(m, kmax, torch.device("cpu"))
-        parent, pivot, internal, subset = qp.qp_kernel.node_tables(m, kmax)
-        assert np.array_equal(subset, tree.subset.numpy())
+        parent, pivot, internal, subset, active = qp.qp_kernel.node_tables(m, kmax)
+        assert np.array_equal(subset, tree.subset.numpy()) and np.array_equal(active, tree.active.numpy())
         rows = [tuple(int(i) for i in s if i < m) for s in subset]
         for t in range(1, len(rows)):  # a child adds one row after its parent's last
             assert rows[t] == rows[parent[t]] + (pivot[t],)

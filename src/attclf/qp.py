@@ -399,6 +399,9 @@ def _forward_torch(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tree: "_Tree") ->
     return Qinv, V, Mn, s, z_t, lam_t, best
 
 
+_NP_DTYPE = {torch.float32: np.float32, torch.float64: np.float64}
+
+
 def _on_kernel(G: Tensor) -> bool:
     return CPU_KERNEL and G.device.type == "cpu"
 
@@ -420,9 +423,8 @@ def _kernel_outputs(found: tuple[np.ndarray, ...], dtype: torch.dtype) -> tuple[
     ``active (B, m)``."""
     z, lam, best = found[4], found[5], found[6]
     m, n = lam.shape[1], z.shape[1]
-    active = _tree(m, min(m, n), torch.device("cpu")).active.numpy()[best]
-    return (torch.from_numpy(z).to(dtype, copy=True), torch.from_numpy(lam).to(dtype, copy=True),
-            torch.from_numpy(active))
+    active = qp_kernel.node_tables(m, min(m, n))[4][best]
+    return torch.from_numpy(z.astype(_NP_DTYPE[dtype])), torch.from_numpy(lam.astype(_NP_DTYPE[dtype])), torch.from_numpy(active)
 
 
 class _QPFunction(torch.autograd.Function):

@@ -40,12 +40,13 @@ SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE = 0, 1, 2, 3
 
 
 @functools.lru_cache(maxsize=64)
-def node_tables(m: int, kmax: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def node_tables(m: int, kmax: int) -> tuple[np.ndarray, ...]:
     """The candidate tree of :func:`attclf.qp._tree` as flat tables, nodes in the same order.
 
     Returns ``parent (N,)`` (-1 for the root), ``pivot (N,)`` the row added to the parent's
     subset (-1 for the root), ``internal (N,)`` the node's slot among the nodes whose tableau
-    is kept (-1 if it has no children), and ``subset (N, kmax)`` the rows, padded with m.
+    is kept (-1 if it has no children), ``subset (N, kmax)`` the rows, padded with m, and
+    ``active (N, m)`` bool, the rows as a mask.
     """
     sets: list[tuple[int, ...]] = [()]
     parent, pivot = [-1], [-1]
@@ -64,9 +65,11 @@ def node_tables(m: int, kmax: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     has_children = np.array([len(s) < kmax and (not s or s[-1] < m - 1) for s in sets])
     internal = np.where(has_children, np.cumsum(has_children) - 1, -1)
     subset = np.full((len(sets), kmax), m, dtype=np.int64)
+    active = np.zeros((len(sets), m), dtype=bool)
     for i, s in enumerate(sets):
         subset[i, : size[i]] = s
-    return np.array(parent), np.array(pivot), internal.astype(np.int64), subset
+        active[i, list(s)] = True
+    return np.array(parent), np.array(pivot), internal.astype(np.int64), subset, active
 
 
 def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_tie, tol_accept,
@@ -275,7 +278,7 @@ def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tup
         candidate passed the KKT check). Entries of unsolved problems are undefined.
     """
     B, m, n = G.shape
-    parent, pivot, internal, subset = node_tables(m, min(m, n))
+    parent, pivot, internal, subset, _ = node_tables(m, min(m, n))
     out = (np.empty((B, n, n)), np.empty((B, n, m)), np.empty((B, m, m)), np.empty((B, m)), np.empty((B, n)),
            np.empty((B, m)), np.zeros(B, dtype=np.int64), np.empty(B, dtype=np.int8))
     _forward(Q, p, G, h, parent, pivot, internal, subset, *tol, *out)
@@ -286,7 +289,7 @@ def backward(Qinv, Y, Mn, s, z, lam, best, gz: np.ndarray, glam: np.ndarray) -> 
     """Gradients ``(dQ (B, n, n), dp (B, n), dG (B, m, n), dh (B, m))`` from ``dz (B, n)`` and
     ``dlam (B, m)``, by the implicit differentiation of :meth:`attclf.qp._QPFunction.backward`."""
     B, n, m = Y.shape
-    _, _, _, subset = node_tables(m, min(m, n))
+    subset = node_tables(m, min(m, n))[3]
     out = (np.empty((B, n, n)), np.empty((B, n)), np.empty((B, m, n)), np.empty((B, m)))
     _backward(Qinv, Y, Mn, s, z, lam, best, subset, gz, glam, *out)
     return out
