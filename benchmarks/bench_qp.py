@@ -5,7 +5,8 @@ m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from 
 lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
 of repeated calls, the solvers alternating in ROUNDS rounds per cell so that the machine's
 drifting speed hits them alike. "wrong" counts problems (out of N_CHECK) with
-max |z - z_clarabel| > 1e-4.
+max |z - z_clarabel| > 1e-4. "attclf.qp (tensor path)" is our solver without its compiled CPU
+kernel (attclf.qp_kernel): the batched torch code that runs on a GPU.
 
     .venv/bin/python benchmarks/bench_qp.py
 """
@@ -23,6 +24,7 @@ import torch
 from attclf.clf import lane_keeping_clf
 from attclf.control.clf_qp import clf_qp_matrices, speed_reference
 from attclf.dynamics import VehicleParams
+from attclf import qp
 from attclf.qp import solve_qp
 
 BATCHES = (1, 50, 1024)
@@ -66,6 +68,15 @@ def clarabel_reference(Q, p, G, h) -> np.ndarray:
 
 def ours(Q, p, G, h):
     return solve_qp(Q, p, G, h)
+
+
+def ours_tensor_path(Q, p, G, h):
+    """attclf.qp without its compiled CPU kernel: the batched torch path a GPU runs."""
+    qp.CPU_KERNEL = False
+    try:
+        return solve_qp(Q, p, G, h)
+    finally:
+        qp.CPU_KERNEL = qp.qp_kernel.AVAILABLE
 
 
 def make_qpth():
@@ -152,7 +163,7 @@ def count_wrong(solve, args, ref) -> int:
 def main() -> None:
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
-    solvers = {"attclf.qp": ours}
+    solvers = {"attclf.qp": ours, "attclf.qp (tensor path)": ours_tensor_path}
     for name, make in (("qpth", make_qpth), ("proxsuite", make_proxsuite), ("cvxpylayers", make_cvxpylayers)):
         try:
             solvers[name] = make()
