@@ -287,3 +287,52 @@ def test_packed_decoding_equals_the_per_head_maps(kind):
             expect[name] = positive(raw[name], cfg.attention_floor)
     for name, value in expect.items():
         torch.testing.assert_close(getattr(h, name), value, rtol=1e-6, atol=1e-6, msg=f"{kind} {name}")
+
+
+@pytest.mark.parametrize("kind", ["e2e_clf", "att_clf_image"])
+def test_estimate_heads_can_be_kept_off_the_sensors(kind):
+    """sensors_to_estimates=False: (v, delta) move the control heads, never the estimates."""
+    from attclf.policies import HeadConfig
+
+    torch.manual_seed(0)
+    net = build_policy(tiny(kind, heads=HeadConfig(sensors_to_estimates=False)))
+    b = batch()
+    moved = b["state"].clone()
+    moved[..., 3:5] += torch.tensor([1.5, 0.1])
+    h, _ = net.heads(policy_inputs(kind, b["state"], b["image"]))
+    g, _ = net.heads(policy_inputs(kind, moved, b["image"]))
+    for name in ("d_mean", "d_logvar", "mu_mean", "kappa_logvar", "v_hat", "delta_hat"):
+        assert torch.equal(getattr(h, name), getattr(g, name)), name
+    if kind == "att_clf_image":
+        assert not torch.equal(h.u_ref, g.u_ref) and not torch.equal(h.k1, g.k1)
+    # The mask holds whatever the stored weights are (e.g. after an optimizer step).
+    with torch.no_grad():
+        net.mlp.first.weight.add_(1.0)
+    h, _ = net.heads(policy_inputs(kind, b["state"], b["image"]))
+    g, _ = net.heads(policy_inputs(kind, moved, b["image"]))
+    assert torch.equal(h.d_mean, g.d_mean)
+    default = build_policy(tiny(kind))
+    h, _ = default.heads(policy_inputs(kind, b["state"], b["image"]))
+    g, _ = default.heads(policy_inputs(kind, moved, b["image"]))
+    assert not torch.equal(h.d_mean, g.d_mean)  # the default still feeds them
+
+
+def test_l2_state_mean_loss_leaves_the_mean_to_the_l2():
+    from attclf.policies.losses import LossConfig
+
+    torch.manual_seed(0)
+    net = build_policy(tiny("e2e_clf"))
+    b = batch()
+    out = net(policy_inputs(net.kind, b["state"], b["image"]))
+    terms = imitation_loss(out, b, LossConfig(state_mean="l2", mean_scale=(0.5, 0.1, 0.02)))
+    assert set(terms) == {"loss", "control", "nll", "mean_l2", "aux"}
+    h = out.heads
+    g_nll = torch.autograd.grad(terms["nll"], [h.d_mean, h.d_logvar], retain_graph=True, allow_unused=True)
+    assert g_nll[0] is None and g_nll[1].abs().max() > 0  # the NLL fits the variance only
+    g_l2 = torch.autograd.grad(terms["mean_l2"], h.d_mean, retain_graph=True)[0]
+    ref = 2 * (h.d_mean - b["state"][..., 1]) / 0.5**2 / 3 / b["valid"].sum()
+    assert torch.allclose(g_l2, ref, atol=1e-6)
+    with pytest.raises(ValueError, match="state_mean"):
+        LossConfig(state_mean="l1")
+    with pytest.raises(ValueError, match="mean_scale"):
+        LossConfig(state_mean="l2", mean_scale=(0.5, 0.0, 0.02))

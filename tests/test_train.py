@@ -201,3 +201,29 @@ def test_data_flag_opens_the_sequence_dataset(monkeypatch):
     # The state policy never sees frames, so they are not decompressed for it.
     open_datasets(TrainConfig(data="some/folder", seq_len=5, policy=PolicyConfig(kind="att_clf_state")))
     assert calls == [("some/folder", "train", 5, False), ("some/folder", "val", 5, False)]
+
+
+def test_warm_up_and_l2_state_means(tmp_path, data):
+    """The perception options: sensor-free estimate heads, L2 means in data units, warm-up."""
+    from attclf.policies import HeadConfig
+    from attclf.policies.losses import LossConfig
+    from attclf.train import state_spread
+
+    train, val = data
+    policy = PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W),
+                          heads=HeadConfig(sensors_to_estimates=False))
+    c = cfg(tmp_path, policy=policy, loss=LossConfig(state_mean="l2"), warmup_steps=3)
+    result = fit(c, train, val)
+    out = tmp_path / "att_clf_image"
+    stored = json.loads((out / "config.json").read_text())
+    assert stored["warmup_steps"] == 3
+    assert stored["loss"]["mean_scale"] == pytest.approx(list(state_spread(train)))
+    assert "val_mean_l2" in result.history[0] and "train_mean_l2" in result.history[0]
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    warm = [r for r in records if r["kind"] == "warmup"]
+    assert len(warm) == 1 and warm[0]["steps"] == 3 and warm[0]["loss"] >= 0
+    resumed = fit(dataclasses.replace(c, epochs=3, resume=True), train, val)  # measured spread matches
+    assert len(resumed.history) == 3
+    assert sum(json.loads(line)["kind"] == "warmup" for line in (out / "metrics.jsonl").read_text().splitlines()) == 1
+    net = load_net(out / "best.pt")
+    assert net.config.heads.sensors_to_estimates is False and net.mlp.input_mask is not None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 from typing import Any, TypeVar
 
@@ -64,7 +65,7 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, prefix: str =
                                   "help": f"{helps.get(f.name, '')} (default: {default!r})"}
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
-        if origin is typing.Union and type(None) in args:
+        if origin in (typing.Union, types.UnionType) and type(None) in args:  # Optional[X] and X | None
             tp = next(a for a in args if a is not type(None))
             origin, args = typing.get_origin(tp), typing.get_args(tp)
         if tp is bool:

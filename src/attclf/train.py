@@ -62,6 +62,13 @@ class TrainConfig:
         log_every: optimizer steps between step-level log records.
         progress: show tqdm progress bars.
         resume: continue from ``<output>/last.pt`` (it must exist and match this config).
+        warmup_steps: Adam steps of a single-frame warm-up of the CNN before the windowed
+            training (0 = none): the encoder and a throw-away linear layer regress d and mu
+            (L2, in units of the data's spread) from each frame alone, so the vision features
+            exist before the LSTM, the Gaussian heads and the sensor inputs can settle on a
+            shortcut that ignores them. Image policies only; skipped on resume.
+        warmup_lr: Adam learning rate of the warm-up. The CNN alone does not saturate like
+            the LSTM does at high rates, and learns d several times faster at 3e-3 than at 1e-3.
         synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
             and width are taken from seq_len and the backbone).
     """
@@ -84,17 +91,20 @@ class TrainConfig:
     log_every: int = 10
     progress: bool = True
     resume: bool = False
+    warmup_steps: int = 0
+    warmup_lr: float = 3e-3
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def __post_init__(self) -> None:
         for name in ("seq_len", "epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("threads", "num_workers", "max_batches", "val_max_batches"):
+        for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr!r}")
+        for name in ("lr", "warmup_lr"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)!r}")
         if not (self.weight_decay >= 0 and self.grad_clip >= 0):
             raise ValueError(f"TrainConfig needs weight_decay >= 0 and grad_clip >= 0, got "
                              f"{self.weight_decay!r}, {self.grad_clip!r}")
@@ -267,14 +277,69 @@ def _check_resumable(ckpt: dict, cfg: TrainConfig) -> None:
                               + "; ".join(diff[:8]) + ")")
 
 
+def state_spread(dataset: Dataset, max_windows: int = 256) -> tuple[float, float, float]:
+    """Standard deviations of ``(d, mu, kappa)`` [m, rad, 1/m] over up to ``max_windows``
+    windows spread evenly over ``dataset`` (all their frames)."""
+    step = max(1, len(dataset) // max_windows)
+    states = torch.cat([dataset[i]["state"] for i in range(0, len(dataset), step)]).to(torch.float64)
+    cols = states[:, [1, 2, 5]]
+    cols = cols[torch.isfinite(cols).all(-1)]
+    # A constant quantity (e.g. straight synthetic roads) would divide by zero.
+    return tuple(max(float(x), 1e-6) for x in cols.std(0))
+
+
+def _with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
+    """``cfg`` with ``loss.mean_scale`` measured on ``train_set`` where the loss needs it."""
+    if cfg.loss.state_mean != "l2" or cfg.loss.mean_scale is not None or not cfg.policy.uses_image:
+        return cfg
+    return replace(cfg, loss=replace(cfg.loss, mean_scale=state_spread(train_set)))
+
+
+def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, float]:
+    """``cfg.warmup_steps`` Adam steps on the CNN of ``net`` alone: single frames -> (d, mu)
+    through a throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``,
+    else the heads' scaling). Returns the last step's loss and the wall time [s]."""
+    encoder = net.backbone.encoder
+    head = torch.nn.Linear(encoder.out_dim, 2)
+    sc = cfg.policy.heads.scaling
+    spread = cfg.loss.mean_scale[:2] if cfg.loss.mean_scale is not None else (sc.d[1], sc.mu[1])
+    scale = torch.tensor(spread, dtype=torch.float32)
+    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=cfg.warmup_lr)
+    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 - 1)
+    t0, step, loss = time.perf_counter(), 0, float("nan")
+    encoder.train()
+    while step < cfg.warmup_steps:
+        for batch in DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
+                                num_workers=cfg.num_workers):
+            if step >= cfg.warmup_steps:
+                break
+            # Every other frame: neighbours in a window look almost alike, and this halves
+            # the CNN's cost per step.
+            image = batch["image"][:, ::2].flatten(0, 1)
+            target = batch["state"][:, ::2, 1:3].flatten(0, 1).to(torch.float32) / scale
+            ok = torch.isfinite(target).all(-1)
+            err = (head(encoder(image)) - torch.where(ok[:, None], target, 0.0)) ** 2
+            terms = torch.where(ok, err.mean(-1), 0.0).sum() / ok.sum().clamp(min=1)
+            opt.zero_grad(set_to_none=True)
+            terms.backward()
+            opt.step()
+            step, loss = step + 1, float(terms.detach())
+    return {"loss": loss, "seconds": time.perf_counter() - t0, "steps": step}
+
+
 def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
-    """Train ``cfg.policy`` on ``train_set``; validate on ``val_set`` after every epoch."""
+    """Train ``cfg.policy`` on ``train_set``; validate on ``val_set`` after every epoch.
+
+    With ``cfg.loss.state_mean == "l2"`` and no ``mean_scale`` the data's spread is measured
+    on ``train_set`` first; the run's ``config.json`` and checkpoints hold the measured values.
+    """
     from tqdm import tqdm
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     _check_dataset(train_set, cfg, "training")
     _check_dataset(val_set, cfg, "validation")
+    cfg = _with_data_spread(cfg, train_set)
     out = Path(cfg.output)
     last_path, best_path = out / "last.pt", out / "best.pt"
     if last_path.exists() and not cfg.resume:
@@ -297,6 +362,12 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
 
     logger = RunLogger(out)
     try:
+        if cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
+            warm = warm_up(net, train_set, cfg)
+            logger.log("warmup", 0, warm)
+            if cfg.progress:
+                print(f"[{cfg.policy.kind}] warm-up: {warm['steps']} steps, L2 {warm['loss']:.4f} "
+                      f"({warm['seconds']:.0f} s)")
         for epoch in range(start_epoch, cfg.epochs):
             # The order of epoch e depends on (seed, e) only, so a resumed run replays it.
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)

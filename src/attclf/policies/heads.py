@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -60,12 +60,20 @@ class HeadConfig:
         logvar_range: bounds of the standardized log-variance of the Gaussian heads; keeps
             ``exp(-logvar)`` in the negative log-likelihood finite early in training.
         scaling: standardization of the state quantities.
+        sensors_to_estimates: whether the car's sensors ``(v, delta)`` also feed the heads
+            that *estimate* the state from the image (d, mu, kappa and the auxiliary v, delta).
+            With them, a small demo-scale training reads d off the steering angle (delta
+            correlates with d through the expert's feedback) and the vision branch dies
+            (docs/policies.md, "Known problem"); False keeps them out of those heads, so the
+            estimates can only come from the camera. The control, u_ref and attention heads
+            see the sensors either way (a steering *rate* needs the current angle).
     """
 
     hidden: tuple[int, ...] = (32, 32)
     attention_floor: float = 0.05
     logvar_range: tuple[float, float] = (-12.0, 4.0)
     scaling: StateScaling = dataclasses.field(default_factory=StateScaling)
+    sensors_to_estimates: bool = True
 
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):
@@ -90,9 +98,14 @@ class MultiHeadMLP(nn.Module):
     ``forward(x (..., in_dim)) -> {name: (..., size_k)}``. Head ``k``'s weights are slice ``k``
     of stacked tensors; the first layer of all heads is one ``Linear(in_dim, H*hidden[0])``
     (block ``k`` of its output feeds only head ``k``).
+
+    ``hidden_inputs`` maps a head name to input columns that head must not see: their
+    first-layer weights are multiplied by a fixed 0/1 mask in every forward pass (so they
+    stay out of the head whatever the optimizer or a loaded state dict does).
     """
 
-    def __init__(self, in_dim: int, heads: Mapping[str, int], hidden: tuple[int, ...] = (32, 32)) -> None:
+    def __init__(self, in_dim: int, heads: Mapping[str, int], hidden: tuple[int, ...] = (32, 32),
+                 hidden_inputs: Mapping[str, Sequence[int]] | None = None) -> None:
         super().__init__()
         if not heads or any(s < 1 for s in heads.values()):
             raise ValueError(f"MultiHeadMLP needs at least one head of positive size, got {dict(heads)}")
@@ -108,6 +121,17 @@ class MultiHeadMLP(nn.Module):
             bound = 1 / math.sqrt(d_in)  # nn.Linear's default init, per head
             self.weights.append(nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
+        self.register_buffer("input_mask", None, persistent=False)  # (n*h0, in_dim) or None
+        if hidden_inputs:
+            unknown = set(hidden_inputs) - set(self.names)
+            if unknown:
+                raise ValueError(f"MultiHeadMLP hidden_inputs names unknown heads {sorted(unknown)}")
+            mask = torch.ones(n, hidden[0], in_dim)
+            for name, cols in hidden_inputs.items():
+                mask[self.names.index(name), :, list(cols)] = 0.0
+            with torch.no_grad():
+                self.first.weight.mul_(mask.view(n * hidden[0], in_dim))
+            self.input_mask = mask.view(n * hidden[0], in_dim)
 
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         h = self.packed(x)
@@ -118,7 +142,8 @@ class MultiHeadMLP(nn.Module):
         ``[k, ..., :size_k]`` (the columns past its size are unused). Slicing this instead of
         building the dict saves ~2 tensor ops per head at a control step."""
         lead, n = x.shape[:-1], len(self.names)
-        h = F.linear(x.reshape(-1, x.shape[-1]), self.first.weight, self.first.bias).relu_()  # (N, n*h0)
+        W = self.first.weight if self.input_mask is None else self.first.weight * self.input_mask
+        h = F.linear(x.reshape(-1, x.shape[-1]), W, self.first.bias).relu_()  # (N, n*h0)
         h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
         # ParameterList's own iteration looks every entry up by name (~4 us each).
         weights, biases = self.weights._parameters.values(), self.biases._parameters.values()

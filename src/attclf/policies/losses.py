@@ -4,7 +4,9 @@
   each component divided by its actuator bound so u_a [m/s^2] (bound 7) does not drown
   u_omega [rad/s] (bound 1);
 * state: the Gaussian negative log-likelihood of Kendall & Gal (2017) for d, mu, kappa,
-  ``0.5 (exp(-s) (y - m)^2 + s)`` with ``s`` the log-variance, in standardized units;
+  ``0.5 (exp(-s) (y - m)^2 + s)`` with ``s`` the log-variance, in standardized units
+  (``state_mean="nll"``); or (``state_mean="l2"``) an L2 on the means in units of the data's
+  spread plus that NLL around the *detached* mean, which then fits only the variance;
 * auxiliary: L2 on the v, delta estimates, standardized.
 
 Every term is a mean over valid frames (and over its components). Frames with ``valid =
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -35,17 +38,34 @@ class LossConfig:
         control: weight of the control L2 (through the QP for CLF policies).
         nll: weight of the Gaussian negative log-likelihood of d, mu, kappa.
         aux: weight of the auxiliary L2 on v, delta.
+        state_mean: how the Gaussian means of d, mu, kappa are fitted. ``nll``: through the
+            NLL itself, whose gradient on the mean is scaled by ``exp(-logvar)``: once the
+            variance has grown to the data's spread the mean gets almost no push, and a
+            small training settles on the sensor shortcut (docs/policies.md). ``l2``: an L2
+            on the means, each divided by ``mean_scale``, plus the NLL around the detached
+            mean for the variances (the weight ``nll`` applies to both).
+        mean_scale: spread (std) of ``(d, mu, kappa)`` in the training data [m, rad, 1/m],
+            the units of the ``l2`` mean loss; ``None``: measured on the training set when
+            training starts (:func:`attclf.train.fit` stores the measured values in the run's
+            config).
     """
 
     control: float = 1.0
     nll: float = 1.0
     aux: float = 1.0
+    state_mean: Literal["nll", "l2"] = "nll"
+    mean_scale: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("control", "nll", "aux"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"LossConfig.{name} must be finite and >= 0, got {value!r}")
+        if self.state_mean not in ("nll", "l2"):
+            raise ValueError(f"LossConfig.state_mean must be 'nll' or 'l2', got {self.state_mean!r}")
+        if self.mean_scale is not None and (len(self.mean_scale) != 3 or not all(
+                math.isfinite(x) and x > 0 for x in self.mean_scale)):
+            raise ValueError(f"LossConfig.mean_scale must be three positive spreads, got {self.mean_scale!r}")
 
 
 def _masked_mean(per_frame: Tensor, mask: Tensor) -> Tensor:
@@ -63,7 +83,8 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
 
     Returns:
         scalar tensors ``loss`` (the weighted sum) and ``control``, plus ``nll`` and ``aux``
-        where the policy has those heads; all means over valid frames.
+        where the policy has those heads (and ``mean_l2`` with ``state_mean="l2"``); all
+        means over valid frames.
     """
     valid = batch["valid"].to(torch.bool)
     state, target = batch["state"], batch["control"]
@@ -76,15 +97,23 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
     loss = cfg.control * terms["control"]
     h: HeadOutputs = out.heads
     if h.d_logvar is not None:
-        nll = 0.0
-        for name, col in (("d", _D), ("mu", _MU), ("kappa", _KAPPA)):
+        nll, l2 = 0.0, 0.0
+        split = cfg.state_mean == "l2"
+        for i, (name, col) in enumerate((("d", _D), ("mu", _MU), ("kappa", _KAPPA))):
             offset, scale = getattr(scaling, name)
             mean, logvar = getattr(h, name + "_mean"), getattr(h, name + "_logvar")
+            y = state[..., col].to(mean.dtype)
             s = logvar - 2 * math.log(scale)
-            r = (state[..., col].to(mean.dtype) - mean) / scale
+            r = (y - (mean.detach() if split else mean)) / scale
             nll = nll + 0.5 * (torch.exp(-s) * r**2 + s)
+            if split:
+                spread = cfg.mean_scale[i] if cfg.mean_scale is not None else scale
+                l2 = l2 + ((y - mean) / spread) ** 2
         terms["nll"] = _masked_mean(nll / 3, valid)
         loss = loss + cfg.nll * terms["nll"]
+        if split:
+            terms["mean_l2"] = _masked_mean(l2 / 3, valid)
+            loss = loss + cfg.nll * terms["mean_l2"]
     if h.v_hat is not None:
         aux = 0.0
         for name, col, est in (("v", _V, h.v_hat), ("delta", _DELTA, h.delta_hat)):

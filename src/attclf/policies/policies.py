@@ -225,13 +225,21 @@ class _ImagePolicy(PolicyNet):
     The expert's control is a steering *rate*: which rate is right depends on the current
     steering angle, which no camera frame shows. Without the sensors V-E2E and the reference
     control can only learn the mean label (they did: constant outputs, half the CNN features
-    dead); the QP policies see ``(v, delta)`` through the CLF anyway.
+    dead); the QP policies see ``(v, delta)`` through the CLF anyway. The heads that estimate
+    the state see them only with ``HeadConfig.sensors_to_estimates``.
     """
+
+    # Heads that estimate the state from the camera (not the control or attention heads).
+    ESTIMATE_HEADS = ("v", "delta", "d", "mu", "kappa")
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
         self.backbone = CNNLSTM(config.backbone)
-        self.mlp = MultiHeadMLP(self.backbone.out_dim + 2, self.head_sizes, config.heads.hidden)
+        n = self.backbone.out_dim
+        # The sensors are the last two inputs of the heads; see HeadConfig.sensors_to_estimates.
+        blind = {} if config.heads.sensors_to_estimates else {
+            h: (n, n + 1) for h in self.ESTIMATE_HEADS if h in self.head_sizes}
+        self.mlp = MultiHeadMLP(n + 2, self.head_sizes, config.heads.hidden, hidden_inputs=blind)
         self._init_outputs(self.mlp)
 
     def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
