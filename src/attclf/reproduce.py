@@ -135,7 +135,8 @@ def train_config(cfg: ReproduceConfig, kind: str):
     from attclf.train import PRESETS
 
     if cfg.preset == "tiny":  # two optimizer steps
-        base = replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, progress=False)
+        base = replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, warmup_steps=2,
+                       progress=False)
     else:
         base = PRESETS[cfg.preset]()
     out = cfg.run_dir / "train" / kind

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.policies.backbone import BackboneConfig
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
+from attclf.policies.heads import HeadConfig
 from attclf.policies.losses import LossConfig, imitation_loss
 from attclf.policies.policies import PolicyConfig, PolicyNet, build_policy, policy_inputs
 from attclf.policies.synthetic import SyntheticConfig, synthetic_splits
@@ -67,8 +68,6 @@ class TrainConfig:
             (L2, in units of the data's spread) from each frame alone, so the vision features
             exist before the LSTM, the Gaussian heads and the sensor inputs can settle on a
             shortcut that ignores them. Image policies only; skipped on resume.
-        warmup_lr: Adam learning rate of the warm-up. The CNN alone does not saturate like
-            the LSTM does at high rates, and learns d several times faster at 3e-3 than at 1e-3.
         synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
             and width are taken from seq_len and the backbone).
     """
@@ -92,7 +91,6 @@ class TrainConfig:
     progress: bool = True
     resume: bool = False
     warmup_steps: int = 0
-    warmup_lr: float = 3e-3
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def __post_init__(self) -> None:
@@ -102,9 +100,8 @@ class TrainConfig:
         for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("lr", "warmup_lr"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr!r}")
         if not (self.weight_decay >= 0 and self.grad_clip >= 0):
             raise ValueError(f"TrainConfig needs weight_decay >= 0 and grad_clip >= 0, got "
                              f"{self.weight_decay!r}, {self.grad_clip!r}")
@@ -115,14 +112,17 @@ class TrainConfig:
 def demo_preset() -> TrainConfig:
     """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU.
 
-    Two departures from the paper's settings, both for the short CPU budget: the sky above
-    the horizon (rows 0-19 of 64) is cropped, like the paper's region of interest, and Adam
-    runs at 3e-3 (1e-3 in the paper). In a probe on demo frames (a CNN regressing d, 500
-    steps of 32) 3e-3 explained about half of d's variance where 1e-3 explained a fifth.
+    Departures from the paper's settings, all so that the image policies see the lane in the
+    short CPU budget (docs/policies.md, "Known problem"; measured there): the sky above the
+    horizon (rows 0-19 of 64) is cropped, like the paper's region of interest; the sensors
+    stay out of the estimate heads (``sensors_to_estimates=False``); the state means are fitted
+    with L2 in units of the data's spread (``state_mean="l2"``); and 300 single-frame warm-up
+    steps train the CNN on d and mu first. Adam runs at the paper's 1e-3: 3e-3 saturates the
+    LSTM gates and the estimates go constant.
     """
-    policy = PolicyConfig(backbone=BackboneConfig(crop_top=20))
-    return TrainConfig(policy=policy, data="data/demo", output="runs/train-demo", seq_len=8, epochs=6,
-                       batch_size=8, lr=3e-3,
+    policy = PolicyConfig(backbone=BackboneConfig(crop_top=20), heads=HeadConfig(sensors_to_estimates=False))
+    return TrainConfig(policy=policy, loss=LossConfig(state_mean="l2"), data="data/demo", output="runs/train-demo",
+                       seq_len=8, epochs=6, batch_size=8, lr=1e-3, warmup_steps=300,
                        synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
 
 
@@ -296,7 +296,8 @@ def _with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
 
 
 def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, float]:
-    """``cfg.warmup_steps`` Adam steps on the CNN of ``net`` alone: single frames -> (d, mu)
+    """``cfg.warmup_steps`` Adam steps (``cfg.lr``; 3e-3 measured no better on the demo data)
+    on the CNN of ``net`` alone: single frames -> (d, mu)
     through a throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``,
     else the heads' scaling). Returns the last step's loss and the wall time [s]."""
     encoder = net.backbone.encoder
@@ -304,7 +305,7 @@ def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, f
     sc = cfg.policy.heads.scaling
     spread = cfg.loss.mean_scale[:2] if cfg.loss.mean_scale is not None else (sc.d[1], sc.mu[1])
     scale = torch.tensor(spread, dtype=torch.float32)
-    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=cfg.warmup_lr)
+    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 - 1)
     t0, step, loss = time.perf_counter(), 0, float("nan")
     encoder.train()
