@@ -1,8 +1,11 @@
-"""Perception detectors (reproduce.perception_quality) on val + optional closed loop.
+"""Does an image policy see the lane? On the validation split: attclf.reproduce.perception_quality
+(corr/RMSE of d, mu, kappa; corr(d_hat, delta); corr with the estimate from a frozen image), for
+V-E2E the frozen-image test on u_omega, for all a ridge probe of d from the LSTM features (fit on
+train windows); optionally the closed-loop mean |d| over the first N held-out episodes.
 
-usage: measure.py NAME=CKPT [...] [--episodes N] [--steps S]
+usage: ATTCLF_DATA=runs/demo/data python scripts/perception_check.py NAME=CKPT [...] [--episodes N] [--steps S] [--out J]
 """
-import argparse, json, sys, time
+import argparse, json, os, sys, time
 import torch
 torch.set_num_threads(1)
 from attclf.data import SequenceDataset
@@ -10,7 +13,7 @@ from attclf.policies.checkpoint import load_net
 from attclf.reproduce import perception_quality
 from attclf.policies import policy_inputs
 
-DATA = "/work/main/runs/demo/data"
+DATA = os.environ.get("ATTCLF_DATA", "runs/demo/data")
 KIND_NAME = {"v_e2e": "v-e2e", "e2e_clf": "e2e-clf", "att_clf_image": "att-clf-image", "att_clf_state": "att-clf-state"}
 
 def ve2e_quality(net, ds, max_windows=200):

@@ -67,10 +67,6 @@ class HeadConfig:
             (docs/policies.md, "Known problem"); False keeps them out of those heads, so the
             estimates can only come from the camera. The control, u_ref and attention heads
             see the sensors either way (a steering *rate* needs the current angle).
-        auxiliary_state: V-E2E only: also estimate d, mu, kappa (Gaussian heads trained with
-            the state loss like E2E-CLF's, not used by its control), an auxiliary task that
-            makes the shared CNN+LSTM see the lane; V-E2E's control heads can otherwise fit
-            the expert's steering rate from the sensor delta alone.
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -78,7 +74,6 @@ class HeadConfig:
     logvar_range: tuple[float, float] = (-12.0, 4.0)
     scaling: StateScaling = dataclasses.field(default_factory=StateScaling)
     sensors_to_estimates: bool = True
-    auxiliary_state: bool = False
 
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):

@@ -255,11 +255,6 @@ class VE2E(_ImagePolicy):
 
     head_sizes = {"u_a": 1, "u_omega": 1}
 
-    def __init__(self, config: PolicyConfig) -> None:
-        if config.heads.auxiliary_state:  # per instance, before the base classes read it
-            self.head_sizes = {**VE2E.head_sizes, "d": 2, "mu": 2, "kappa": 2}
-        super().__init__(config)
-
     def control(self, heads: HeadOutputs) -> Tensor:
         return heads.u_direct
 
