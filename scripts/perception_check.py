@@ -5,9 +5,15 @@ train windows); optionally the closed-loop mean |d| over the first N held-out ep
 
 usage: ATTCLF_DATA=runs/demo/data python scripts/perception_check.py NAME=CKPT [...] [--episodes N] [--steps S] [--out J]
 """
-import argparse, json, os, sys, time
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
 import torch
-torch.set_num_threads(1)
+
 from attclf.data import SequenceDataset
 from attclf.policies.checkpoint import load_net
 from attclf.reproduce import perception_quality
@@ -40,53 +46,60 @@ def feats(net, ds, max_windows=200):
 
 def probe_d(net, tr, va):
     """Linear probe (ridge) of d from the LSTM features: fit on train windows, corr on val."""
-    Xt, yt = feats(net, tr); Xv, yv = feats(net, va)
+    Xt, yt = feats(net, tr)
+    Xv, yv = feats(net, va)
     mu, sd = Xt.mean(0), Xt.std(0).clamp(min=1e-6)
     A = torch.cat([(Xt - mu) / sd, torch.ones(len(Xt), 1, dtype=Xt.dtype)], 1)
     w = torch.linalg.solve(A.T @ A + 1e-2 * torch.eye(A.shape[1], dtype=A.dtype), A.T @ yt)
     pred = torch.cat([(Xv - mu) / sd, torch.ones(len(Xv), 1, dtype=Xv.dtype)], 1) @ w
     return float(torch.corrcoef(torch.stack((pred, yv)))[0, 1])
 
-ap = argparse.ArgumentParser()
-ap.add_argument("ckpts", nargs="+")
-ap.add_argument("--episodes", type=int, default=0)
-ap.add_argument("--steps", type=int, default=300)
-ap.add_argument("--out", default="")
-a = ap.parse_args()
-ds = SequenceDataset(DATA, split="val", seq_len=8)
-trs = SequenceDataset(DATA, split="train", seq_len=8)
-res = {}
-for entry in a.ckpts:
-    name, path = entry.split("=", 1)
-    net = load_net(path)
-    q = {}
-    if net.kind == "v_e2e":
-        q.update(ve2e_quality(net, ds))
-        print(f"{name:28s} V-E2E u_omega: corr(u_omega, u_omega frozen image) {q['u_omega']['corr_frozen']:.2f}, "
-              f"corr(u_omega, delta) {q['u_omega']['corr_delta']:.2f}", flush=True)
-    if "d" in net.mlp.names:
-        q.update(perception_quality(net, ds))
-    q["probe_d_val_corr"] = probe_d(net, trs, ds)
-    res[name] = {"kind": net.kind, "perception": q}
-    if "d" in q:
-        d = q["d"]
-        print(f"{name:28s} corr(d) {d['corr']:.2f} rmse_d {d['rmse']:.3f} corr(mu) {q['mu']['corr']:.2f} "
-              f"corr(kappa) {q['kappa']['corr']:.2f} corr(d_hat,delta) {d['corr_delta']:.2f} frozen {d['corr_frozen']:.2f} probe(d) {q['probe_d_val_corr']:.2f}", flush=True)
-    else:
-        print(f"{name:28s} probe(d) {q['probe_d_val_corr']:.2f}", flush=True)
-if a.episodes:
-    from attclf.evaluation import SuiteConfig, parse_controllers
-    from attclf.evaluation.runner import evaluate_controllers
-    suite = SuiteConfig(episodes=a.episodes, steps=a.steps, scenario="normal")
+def main() -> None:
+    torch.set_num_threads(1)
+    ap = argparse.ArgumentParser()
+    ap.add_argument("ckpts", nargs="+")
+    ap.add_argument("--episodes", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--out", default="")
+    a = ap.parse_args()
+    ds = SequenceDataset(DATA, split="val", seq_len=8)
+    trs = SequenceDataset(DATA, split="train", seq_len=8)
+    res = {}
     for entry in a.ckpts:
         name, path = entry.split("=", 1)
-        spec = parse_controllers([KIND_NAME[res[name]["kind"]]], [path])
-        t0 = time.time()
-        r = evaluate_controllers(spec, suite, workers=1, progress=False)
-        c = next(iter(r["controllers"].values()))
-        res[name]["closed_loop"] = {"mean_abs_d": c["mean_deviation_m"], "interventions_per_episode": c["interventions_per_episode"],
-                                    "per_episode": [e["mean_abs_d"] for e in c["episodes"]]}
-        print(f"{name:28s} closed loop {a.episodes}x{a.steps}: mean|d| {c['mean_deviation_m']:.3f} m, "
-              f"interventions/ep {c['interventions_per_episode']:.2f}, per-ep {[round(e['mean_abs_d'],3) for e in c['episodes']]} ({time.time()-t0:.0f}s)", flush=True)
-if a.out:
-    json.dump(res, open(a.out, "w"), indent=1)
+        net = load_net(path)
+        q = {}
+        if net.kind == "v_e2e":
+            q.update(ve2e_quality(net, ds))
+            print(f"{name:28s} V-E2E u_omega: corr(u_omega, u_omega frozen image) {q['u_omega']['corr_frozen']:.2f}, "
+                  f"corr(u_omega, delta) {q['u_omega']['corr_delta']:.2f}", flush=True)
+        if "d" in net.mlp.names:
+            q.update(perception_quality(net, ds))
+        q["probe_d_val_corr"] = probe_d(net, trs, ds)
+        res[name] = {"kind": net.kind, "perception": q}
+        if "d" in q:
+            d = q["d"]
+            print(f"{name:28s} corr(d) {d['corr']:.2f} rmse_d {d['rmse']:.3f} corr(mu) {q['mu']['corr']:.2f} "
+                  f"corr(kappa) {q['kappa']['corr']:.2f} corr(d_hat,delta) {d['corr_delta']:.2f} frozen {d['corr_frozen']:.2f} probe(d) {q['probe_d_val_corr']:.2f}", flush=True)
+        else:
+            print(f"{name:28s} probe(d) {q['probe_d_val_corr']:.2f}", flush=True)
+    if a.episodes:
+        from attclf.evaluation import SuiteConfig, parse_controllers
+        from attclf.evaluation.runner import evaluate_controllers
+        suite = SuiteConfig(episodes=a.episodes, steps=a.steps, scenario="normal")
+        for entry in a.ckpts:
+            name, path = entry.split("=", 1)
+            spec = parse_controllers([KIND_NAME[res[name]["kind"]]], [path])
+            t0 = time.time()
+            r = evaluate_controllers(spec, suite, workers=1, progress=False)
+            c = next(iter(r["controllers"].values()))
+            res[name]["closed_loop"] = {"mean_abs_d": c["mean_deviation_m"], "interventions_per_episode": c["interventions_per_episode"],
+                                        "per_episode": [e["mean_abs_d"] for e in c["episodes"]]}
+            print(f"{name:28s} closed loop {a.episodes}x{a.steps}: mean|d| {c['mean_deviation_m']:.3f} m, "
+                  f"interventions/ep {c['interventions_per_episode']:.2f}, per-ep {[round(e['mean_abs_d'],3) for e in c['episodes']]} ({time.time()-t0:.0f}s)", flush=True)
+    if a.out:
+        json.dump(res, open(a.out, "w"), indent=1)
+
+
+if __name__ == "__main__":
+    main()
