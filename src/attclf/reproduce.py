@@ -39,7 +39,7 @@ class ReproduceConfig:
     """One reproduction of the paper's results on our simulator.
 
     Attributes:
-        preset: ``demo`` (about 11 minutes on a 2-core CPU), ``paper`` (the paper's scale) or
+        preset: ``demo`` (about 16 minutes on a 2-core CPU), ``paper`` (the paper's scale) or
             ``tiny`` (a smoke run of every stage in about a minute; tests).
         output: run folder (default ``runs/<preset>``).
         episodes: held-out evaluation episodes per method and scenario (0: the preset's).
