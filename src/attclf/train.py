@@ -296,10 +296,10 @@ def _with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
 
 
 def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, float]:
-    """``cfg.warmup_steps`` Adam steps (``cfg.lr``; 3e-3 measured no better on the demo data)
-    on the CNN of ``net`` alone: single frames -> (d, mu)
-    through a throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``,
-    else the heads' scaling). Returns the last step's loss and the wall time [s]."""
+    """``cfg.warmup_steps`` Adam steps at ``cfg.lr`` (3e-3 measured no better on the demo data)
+    on the CNN of ``net`` alone: single frames ``(N, 3, H, W)`` -> ``(d, mu)`` through a
+    throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``, else
+    the heads' scaling). Returns the last step's loss, the wall time [s] and the steps run."""
     encoder = net.backbone.encoder
     head = torch.nn.Linear(encoder.out_dim, 2)
     sc = cfg.policy.heads.scaling
