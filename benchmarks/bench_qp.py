@@ -72,11 +72,11 @@ def ours(Q, p, G, h):
 
 def ours_tensor_path(Q, p, G, h):
     """attclf.qp without its compiled CPU kernel: the batched torch path a GPU runs."""
-    qp.CPU_KERNEL = False
+    saved, qp.CPU_KERNEL = qp.CPU_KERNEL, False
     try:
         return solve_qp(Q, p, G, h)
     finally:
-        qp.CPU_KERNEL = qp.qp_kernel.AVAILABLE
+        qp.CPU_KERNEL = saved
 
 
 def make_qpth():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import clarabel
 import cvxpy as cp
 import numpy as np
@@ -441,12 +443,16 @@ def test_kernel_and_tensor_backwards_agree(n, m, monkeypatch):
 
 
 def test_kernel_node_order_is_the_tree_order():
-    """The kernel's chosen node indexes the tree's tables (active set, subset)."""
+    """The node tables (which the tensor path's tree also takes its active masks and subsets
+    from) list every subset of at most kmax rows once, by size then lexicographically, the
+    order in which the tree's levels are built; the agreement tests above check that both
+    paths then choose the same active sets."""
     for m, kmax in ((1, 1), (2, 2), (5, 3), (6, 4), (10, 4)):
-        tree = qp._tree(m, kmax, torch.device("cpu"))
         parent, pivot, internal, subset, active = qp.qp_kernel.node_tables(m, kmax)
-        assert np.array_equal(subset, tree.subset.numpy()) and np.array_equal(active, tree.active.numpy())
         rows = [tuple(int(i) for i in s if i < m) for s in subset]
+        everything = [c for k in range(kmax + 1) for c in itertools.combinations(range(m), k)]
+        assert rows == everything
+        assert [tuple(np.flatnonzero(a)) for a in active] == rows
         for t in range(1, len(rows)):  # a child adds one row after its parent's last
             assert rows[t] == rows[parent[t]] + (pivot[t],)
         has_children = [len(r) < kmax and (not r or r[-1] < m - 1) for r in rows]
@@ -470,9 +476,11 @@ def test_kernel_gradcheck_and_float32():
 def test_kernel_output_does_not_alias_what_backward_reads():
     Q, p, G, h = (x.requires_grad_() for x in nondegenerate(torch.Generator().manual_seed(5), 3, 5))
     z = solve_qp(Q, p, G, h)
-    expected = torch.autograd.grad(z.sum(), (p,), retain_graph=True)[0]
+    # dQ and dG are built from z itself (dQ = -sym(vz z')), so they see a corrupted saved z.
+    expected = torch.autograd.grad(z.sum(), (Q, G), retain_graph=True)
     z.detach().mul_(100.0)  # a caller scribbling on the output
-    torch.testing.assert_close(torch.autograd.grad(z.sum(), (p,))[0], expected)
+    for got, want in zip(torch.autograd.grad(z.sum(), (Q, G)), expected):
+        torch.testing.assert_close(got, want)
 
 
 def test_kernel_path_errors():

@@ -328,17 +328,18 @@ def _tree(m: int, kmax: int, device: torch.device) -> _Tree:
         )
         sets += children
         parents = children
-    active = torch.zeros(len(sets), m, dtype=torch.bool)
-    subset = torch.full((len(sets), kmax), m, dtype=torch.long)
+    # The kernel's node tables list the same subsets in the same order (tested): one source
+    # for the active masks and subsets of both paths.
+    *_, subset, active = qp_kernel.node_tables(m, kmax)
+    assert subset.shape[0] == len(sets)
     block = torch.full((len(sets), kmax, kmax), m * m + 1, dtype=torch.long)
     for i, s in enumerate(sets):
-        active[i, list(s)] = True
-        subset[i, : len(s)] = torch.tensor(s, dtype=torch.long)
         block[i].diagonal()[:] = m * m
         for a, ra in enumerate(s):
             for b, rb in enumerate(s):
                 block[i, a, b] = ra * m + rb
-    return _Tree(tuple(levels), active.to(device), subset.to(device), block.flatten(1).to(device))
+    return _Tree(tuple(levels), torch.from_numpy(active).to(device), torch.from_numpy(subset).to(device),
+                 block.flatten(1).to(device))
 
 
 # --------------------------------------------------------------------------- numerics

@@ -145,9 +145,9 @@ def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_
         tie, accept = tol_tie * scale, tol_accept * scale
 
         # principal pivots over the tree; T[slot, c] is column c of a kept tableau
-        viol = 0.0
+        viol = -cn[0]
         for i in range(m):
-            viol = max(viol, -cn[i]) if i else -cn[i]
+            viol = max(viol, -cn[i])
             best_basic[i] = cn[i]
         best, best_viol = 0, viol
         if viol > tie:

@@ -24,6 +24,7 @@ from attclf.clf import CLFTerms, lane_keeping_clf, lane_keeping_terms
 from attclf.control.base import Observation
 from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.dynamics import V as V_IDX
+from attclf import qp
 from attclf.qp import solve_qp, tolerances
 
 NUM_VARIABLES = 3
@@ -160,7 +161,7 @@ def clf_qp_step(d: float, mu: float, v: float, delta: float, kappa: float, k1: f
     V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
     Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), u_ref, config.eps, params, (config.H_a, config.H_omega),
                               config.slack_weight)
-    if not qp_kernel.AVAILABLE:
+    if not qp.CPU_KERNEL:  # the one switch of attclf.qp (False without numba)
         return None
     *_, z, _, _, status = qp_kernel.forward(np.array([Q]), np.array([p]), np.array([G]), np.array([h]), tolerances())
     return None if status[0] else z[0].tolist()
