@@ -97,10 +97,11 @@ def test_failure_is_flagged_and_falls_back_to_the_shifted_plan():
     assert not status.success and status.fallback == "shifted_plan"
     assert status.iterations >= 1 and status.return_status != "Solve_Succeeded"
     np.testing.assert_array_equal(u1, plan_u[1])
+    # Still far off and still one iteration: a second failure follows the same plan one step on.
     u2 = weak.act(_obs(jumped + np.array([0.8, 0, 0, 0, 0]), road))
-    if not weak.last_status.success:
-        np.testing.assert_array_equal(u2, plan_u[2])
-    assert weak.counters.failures >= 1
+    assert not weak.last_status.success and weak.last_status.fallback == "shifted_plan"
+    np.testing.assert_array_equal(u2, plan_u[2])
+    assert weak.counters.failures == 2
     assert weak.counters.failures == weak.counters.shifted_plan + weak.counters.safe_default
 
 

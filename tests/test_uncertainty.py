@@ -14,7 +14,7 @@ from attclf.clf import lane_keeping_clf
 from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
 from attclf.dynamics import CurvilinearSingularityError
 from attclf.qp import solve_qp
-from attclf.smoothness import control_smoothness
+from attclf.evaluation.smoothness import control_smoothness
 from attclf.uncertainty import (
     UncertaintyConfig,
     UncertaintyPropagation,

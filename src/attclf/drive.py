@@ -24,6 +24,7 @@ from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.evaluation import (DEFAULT_UP_SAMPLES, HELDOUT_SEED, ControllerSpec, EvaluationError, SuiteConfig,
                                build_controller, check_specs, make_env, parse_controllers, run_episode)
 from attclf.evaluation.controllers import attention_of, estimate_of
+from attclf.evaluation.registry import CONTROLLER_NAMES
 from attclf.evaluation.suite import Scenario
 
 __all__ = ["DriveConfig", "drive", "render_frame", "main"]
@@ -195,7 +196,7 @@ def _writer(path: Path, frame_dt: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="attclf drive", description=__doc__.split("\n\n")[0])
     p.add_argument("--controller", required=True, metavar="NAME",
-                   help="nmpc, clf, v-e2e, e2e-clf, att-clf-image, att-clf-state (NAME+up: uncertainty propagation)")
+                   help=f"{', '.join(CONTROLLER_NAMES)} (NAME+up: uncertainty propagation; NAME+oracle: true state into the QP)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="PATH", help="checkpoint of a learned controller")
     add_dataclass_args(p, DriveConfig)
     ns = p.parse_args(argv)

@@ -27,9 +27,7 @@ import torch
 from attclf.config import add_dataclass_args, dataclass_from_args
 
 # Policy kinds (attclf.policies) and the evaluation's controller names for them.
-KINDS = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
-CONTROLLER_OF = {"att_clf_state": "att-clf-state", "v_e2e": "v-e2e", "e2e_clf": "e2e-clf",
-                 "att_clf_image": "att-clf-image"}
+from attclf.evaluation.registry import POLICY_KINDS as KINDS, controller_name  # noqa: E402
 NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "att-clf-image", "att-clf-image+up")
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 
@@ -158,12 +156,11 @@ def stage_train(cfg: ReproduceConfig, kind: str) -> dict:
 def checkpoints(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list[str]:
     """``NAME=PATH`` for the learned controllers among ``methods`` (``+up`` shares its base's)."""
     bases = {m.split("+")[0] for m in methods}
-    return [f"{CONTROLLER_OF[k]}={cfg.run_dir / 'train' / k / 'best.pt'}" for k in KINDS if CONTROLLER_OF[k] in bases]
+    return [f"{controller_name(k)}={cfg.run_dir / 'train' / k / 'best.pt'}" for k in KINDS if controller_name(k) in bases]
 
 
 def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...], output: Path) -> dict:
-    from attclf.evaluate import EvaluateConfig, evaluate, format_table
-    from attclf.evaluation import SuiteConfig, parse_controllers
+    from attclf.evaluation import EvaluateConfig, SuiteConfig, evaluate, format_table, parse_controllers
 
     specs = parse_controllers(list(methods), checkpoints(cfg, methods), uncertainty_samples=cfg.uncertainty_samples)
     suite = SuiteConfig(episodes=cfg.suite_episodes, steps=cfg.suite_steps, scenario=scenario)
@@ -259,16 +256,16 @@ def notes(perception: dict[str, dict[str, dict[str, float]]]) -> str:
              "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | corr(d_hat, delta) "
              "| corr(d_hat, d_hat with a frozen image) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for kind, q in perception.items():
-        lines.append(f"| {CONTROLLER_OF[kind]} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
+        lines.append(f"| {controller_name(kind)} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
                      f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} | {q['d'].get('corr_delta', float('nan')):.2f} | "
                      f"{q['d'].get('corr_frozen', float('nan')):.2f} |")
     lines.append("")
-    shortcut = [CONTROLLER_OF[k] for k, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
+    shortcut = [controller_name(k) for k, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
     if shortcut:
         lines += [f"- {', '.join(shortcut)}: replacing every image by one fixed frame barely changes the d "
                   "estimate (last column): the heads read d from the steering sensor delta, not from the "
                   "image (docs/policies.md, 'Known problem').", ""]
-    blind = [CONTROLLER_OF[k] for k, q in perception.items() if q["d"]["corr"] < 0.5]
+    blind = [controller_name(k) for k, q in perception.items() if q["d"]["corr"] < 0.5]
     if blind:
         lines += [f"- {', '.join(blind)} did not learn to see the lane (corr(d) < 0.5): at this scale the "
                   "image-based comparisons rank policies that cannot perceive, and say nothing for or "

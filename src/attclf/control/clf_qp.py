@@ -174,6 +174,8 @@ class CLFQPController:
     last control computation (CLF terms, QP build and solve).
     """
 
+    observation = "state"  # the true state only: evaluation runs it without the camera
+
     def __init__(self, config: CLFQPConfig = CLFQPConfig(), params: VehicleParams = VehicleParams(),
                  dtype: torch.dtype = torch.float64) -> None:
         self.config, self.params, self.dtype = config, params, dtype

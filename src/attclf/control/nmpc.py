@@ -348,6 +348,8 @@ class NMPCController:
         last_plan: ``(X (N+1, 5), U (N, 2))`` of the last converged solve, or ``None``.
     """
 
+    observation = "state"  # state and road preview: evaluation runs it without the camera
+
     def __init__(self, config: NMPCConfig = NMPCConfig(), params: VehicleParams = VehicleParams()) -> None:
         self.config, self.params = config, params
         self._problem = _build(config, params)
@@ -361,6 +363,12 @@ class NMPCController:
         self._u_prev = np.zeros(CONTROL_DIM)
         self.counters = NMPCCounters()
         self.last_status: NMPCStatus | None = None
+
+    @property
+    def control_period(self) -> float:
+        """The step [s] ``act`` must be called at: ``config.dt``, which the predictions assume.
+        Closed-loop evaluation refuses a suite with another ``dt``."""
+        return self.config.dt
 
     @property
     def last_plan(self) -> tuple[np.ndarray, np.ndarray] | None:

@@ -8,6 +8,11 @@ from typing import Literal
 
 from attclf.control.nmpc import NMPCConfig
 from attclf.data.schema import EVAL_SEED_START
+from attclf.dynamics import VehicleParams
+from attclf.road import RoadConfig
+from attclf.sim.camera import CameraConfig
+from attclf.sim.core import EnvConfig
+from attclf.sim.scene import SceneConfig
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,8 @@ class GenerateConfig:
         image_chunk: frames per HDF5 chunk of the image dataset (about one training window, so
             a shuffled window decompresses little it does not use).
         progress: show a tqdm progress bar.
+        backend: ``local`` (a process pool of ``workers``) or ``ray`` (one Ray task per chunk).
+        address: an existing Ray cluster (``--backend ray``); empty: a local one of ``workers`` CPUs.
         disturbance: injected action disturbances.
         nmpc: the expert (its ``dt`` is the control period of the simulation).
     """
@@ -108,6 +115,8 @@ class GenerateConfig:
     compression_level: int = 1
     image_chunk: int = 16
     progress: bool = True
+    backend: Literal["local", "ray"] = "local"
+    address: str = ""
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     nmpc: NMPCConfig = field(default_factory=NMPCConfig)
 
@@ -129,6 +138,23 @@ class GenerateConfig:
             raise ValueError("GenerateConfig.output must name a folder")
         if not math.isclose(self.nmpc.v_target, self.v0):
             raise ValueError(f"GenerateConfig: the expert's v_target {self.nmpc.v_target!r} differs from v0 {self.v0!r}")
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"GenerateConfig.backend must be 'local' or 'ray', got {self.backend!r}")
+        if self.address and self.backend != "ray":
+            raise ValueError(f"GenerateConfig: --address {self.address!r} needs --backend ray")
+        try:  # the pose ranges, speeds and camera, checked here rather than in a worker
+            self.env_config()
+        except ValueError as exc:
+            raise ValueError(f"GenerateConfig: {exc}") from None
+
+    def env_config(self) -> EnvConfig:
+        """The simulator configuration of the dataset (never intervention mode: a car that
+        leaves the road ends its episode, since a reset-to-centre jump would teach the LSTM
+        nonsense)."""
+        return EnvConfig(camera=CameraConfig(height=self.height, width=self.width),
+                         scene=SceneConfig(randomize=self.randomize_scene), road=RoadConfig(), vehicle=VehicleParams(),
+                         dt=self.nmpc.dt, max_steps=self.steps, intervention=False, d0_max=self.d0_max,
+                         mu0_max=self.mu0_max, v0=self.v0, v0_jitter=self.v0_jitter)
 
     @property
     def n_chunks(self) -> int:
@@ -141,7 +167,9 @@ class GenerateConfig:
 
 
 # Fields that may change between a run and its resumption without changing any frame.
-RESUME_MAY_CHANGE = frozenset({"workers", "progress", "output", "preset"})
+RESUME_MAY_CHANGE = frozenset({"workers", "progress", "output", "preset", "backend", "address"})
+# Fields of the run, not of the data: left out of the config stored in each chunk file.
+RUN_ONLY = frozenset({"backend", "address"})
 
 
 def demo_preset() -> GenerateConfig:

@@ -28,24 +28,13 @@ import numpy as np
 
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
-from attclf.data.config import RESUME_MAY_CHANGE, GenerateConfig
+from attclf.data.config import RESUME_MAY_CHANGE, RUN_ONLY, GenerateConfig
 from attclf.data.schema import (CHUNK_GLOB, FALLBACKS, FORMAT_VERSION, MANIFEST, TMP_SUFFIX, DatasetError, chunk_name,
                                 open_chunk, read_manifest, write_json_atomic)
 from attclf.dynamics import STATE_DIM, VehicleParams
-from attclf.road import RoadConfig
-from attclf.sim.camera import CameraConfig
-from attclf.sim.core import EnvConfig, LaneKeepingCore
+from attclf.evaluation.backend import run_tasks
+from attclf.sim.core import LaneKeepingCore
 from attclf.sim.render import Renderer
-from attclf.sim.scene import SceneConfig
-
-
-def env_config(cfg: GenerateConfig) -> EnvConfig:
-    """The simulator configuration of a dataset (never intervention mode: a car that leaves
-    the road ends its episode, since a reset-to-centre jump would teach the LSTM nonsense)."""
-    return EnvConfig(camera=CameraConfig(height=cfg.height, width=cfg.width),
-                     scene=SceneConfig(randomize=cfg.randomize_scene), road=RoadConfig(), vehicle=VehicleParams(),
-                     dt=cfg.nmpc.dt, max_steps=cfg.steps, intervention=False, d0_max=cfg.d0_max,
-                     mu0_max=cfg.mu0_max, v0=cfg.v0, v0_jitter=cfg.v0_jitter)
 
 
 def _clones(base: NMPCController, n: int) -> list[NMPCController]:
@@ -101,7 +90,7 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
         second's, ...) under the names of :data:`attclf.data.schema.FRAME_DATASETS` and the
         episode table under ``episodes/...``.
     """
-    ec = env_config(cfg)
+    ec = cfg.env_config()
     eps = list(cfg.chunk_episodes(chunk))
     n = len(eps)
     core = LaneKeepingCore(n, ec, renderer=renderer)
@@ -222,7 +211,8 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
                         "n_episodes": len(arrays["episodes/id"]), "failures": failures, "terminated": terminated,
                         "state_fields": json.dumps(["s", "d", "mu", "v", "delta", "kappa"]),
                         "fallbacks": json.dumps(list(FALLBACKS)), "elapsed_s": elapsed_s,
-                        "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True)})
+                        "config": json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY},
+                                             sort_keys=True)})
         # Written last: a reader that finds it knows every dataset above is whole.
         f.attrs["complete"] = True
         f.flush()
@@ -238,8 +228,9 @@ _WORKER: dict[str, Any] = {}
 
 
 class _Counter:
-    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``); also where a worker
-    notices that its parent was killed, and stops instead of finishing orphaned work."""
+    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``, or nothing when None);
+    also where a worker notices that its parent was killed, and stops instead of finishing
+    orphaned work."""
 
     def __init__(self, value: Any = None) -> None:
         self.value = value
@@ -248,6 +239,8 @@ class _Counter:
     def add(self, n: int) -> None:
         if os.getppid() != self.parent:
             os._exit(1)
+        if self.value is None:
+            return
         with self.value.get_lock():
             self.value.value += n
 
@@ -258,13 +251,17 @@ def _init_worker(cfg: GenerateConfig, counter: Any) -> None:
     # One thread per process: small per-frame work, and the processes already fill the cores.
     torch.set_num_threads(1)
     _WORKER.update(cfg=cfg, progress=_Counter(counter), expert=NMPCController(cfg.nmpc, VehicleParams()),
-                   renderer=Renderer(env_config(cfg).camera))
+                   renderer=Renderer(cfg.env_config().camera))
 
 
 def _work(chunk: int) -> ChunkResult:
     cfg = _WORKER["cfg"]
     t0 = time.perf_counter()
-    arrays = rollout_chunk(cfg, chunk, _WORKER["expert"], _WORKER["renderer"], _WORKER["progress"])
+    try:
+        arrays = rollout_chunk(cfg, chunk, _WORKER["expert"], _WORKER["renderer"], _WORKER["progress"])
+    except Exception as exc:
+        raise RuntimeError(f"chunk {chunk} (episodes {list(cfg.chunk_episodes(chunk))}): "
+                           f"{type(exc).__name__}: {exc}") from exc
     return write_chunk(Path(cfg.output) / chunk_name(chunk), arrays, cfg, chunk, time.perf_counter() - t0)
 
 
@@ -305,7 +302,8 @@ def _comparable(config: dict) -> dict:
 
 
 def _check_or_write_manifest(cfg: GenerateConfig, out: Path) -> None:
-    mine = json.loads(json.dumps(dataclasses.asdict(cfg)))  # tuples -> lists, as stored
+    # tuples -> lists, as stored; how the run is executed is not part of the dataset
+    mine = json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
     if (out / MANIFEST).exists():
         theirs = read_manifest(out)["config"]
         diff = sorted(k for k in set(_comparable(mine)) | set(_comparable(theirs)) if mine.get(k) != theirs.get(k))
@@ -359,13 +357,12 @@ def _run(cfg: GenerateConfig, pending: list[int], expected: int) -> list[ChunkRe
     if not pending:
         return []
     workers = min(cfg.workers, len(pending))
-    ctx = mp.get_context("spawn")  # fork after torch/CasADi are loaded is not safe
-    counter = ctx.Value("q", 0)
-    bar = tqdm(total=expected, unit="frame", desc=f"generate ({workers} worker{'s' * (workers > 1)})",
+    counter = mp.get_context("spawn").Value("q", 0)
+    bar = tqdm(total=expected, unit="frame", desc=f"generate ({workers} worker{'s' * (workers > 1)}, {cfg.backend})",
                disable=not cfg.progress, smoothing=0.1)
     results: list[ChunkResult] = []
     try:
-        if workers == 1:
+        if workers == 1 and cfg.backend == "local":
             # In-process: no spawn start-up (a few seconds of imports) for small runs.
             _init_worker(cfg, counter)
 
@@ -378,19 +375,20 @@ def _run(cfg: GenerateConfig, pending: list[int], expected: int) -> list[ChunkRe
                 results.append(_work(c))
                 bar.set_postfix(chunks=f"{len(results)}/{len(pending)}", failures=sum(r.failures for r in results))
         else:
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, counter)) as pool:
-                handles = [pool.apply_async(_work, (c,)) for c in pending]
-                while True:
-                    finished = [h for h in handles if h.ready()]
-                    for h in finished:
-                        if not h.successful():
-                            h.get()  # re-raises the worker's exception here
+            def on_result(chunk: int, result: ChunkResult) -> None:
+                results.append(result)
+                if cfg.backend == "ray":  # no shared counter across a cluster: count whole chunks
+                    bar.update(result.frames)
+                bar.set_postfix(chunks=f"{len(results)}/{len(pending)}", failures=sum(r.failures for r in results))
+
+            def poll() -> None:
+                if cfg.backend == "local":
                     bar.update(counter.value - bar.n)
-                    bar.set_postfix(chunks=f"{len(finished)}/{len(pending)}")
-                    if len(finished) == len(handles):
-                        break
-                    time.sleep(0.2)
-                results = [h.get() for h in handles]
+
+            # A Ray worker has no shared counter: it gets None and counts nothing.
+            run_tasks(_work, pending, init=_init_worker, init_args=(cfg, counter if cfg.backend == "local" else None),
+                      workers=workers, on_result=on_result, backend=cfg.backend, address=cfg.address or None,
+                      poll=poll, what="chunk")
     finally:
         bar.close()
-    return results
+    return sorted(results, key=lambda r: r.chunk)

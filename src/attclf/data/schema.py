@@ -15,6 +15,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from attclf.errors import UserError
+
 #: Bumped whenever a reader of the old layout would misread a new file.
 FORMAT_VERSION = 1
 
@@ -48,7 +50,7 @@ EPISODE_DATASETS: tuple[str, ...] = ("episodes/id", "episodes/seed", "episodes/s
                                      "episodes/terminated", "episodes/failures", "episodes/scene")
 
 
-class DatasetError(Exception):
+class DatasetError(UserError):
     """A dataset file or folder is missing, corrupted, truncated or of another format."""
 
 
@@ -93,7 +95,7 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON so that a reader sees the old file or the whole new one, never a part."""
     tmp = path.with_name(path.name + TMP_SUFFIX)
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
+        json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)

@@ -1,21 +1,44 @@
 """Closed-loop evaluation over a fixed held-out suite (paper Sec. 5.3-5.4); see docs/evaluation.md.
 
-* :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, scenarios);
-* :mod:`~attclf.evaluation.controllers`: controller names, :class:`ControllerSpec`, building;
-* :mod:`~attclf.evaluation.metrics`: deviation curve, AUC, per-controller summary;
-* :mod:`~attclf.evaluation.runner`: episodes, the process pool, resume, results.json.
+* :mod:`~attclf.evaluation.registry`: the one table of controller names and policy kinds;
+* :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
+* :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
+  the uncertainty-propagation and oracle-probe wrappers;
+* :mod:`~attclf.evaluation.episode`: one closed-loop episode;
+* :mod:`~attclf.evaluation.metrics`, :mod:`~attclf.evaluation.smoothness`: what is measured;
+* :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
+* :mod:`~attclf.evaluation.backend`: supervised local process pool or Ray.
+
+Names are imported on first use, so ``attclf.evaluation.registry`` stays cheap to import.
 """
 
-from attclf.evaluation.controllers import (CONTROLLER_NAMES, DEFAULT_UP_SAMPLES, ControllerSpec, EvaluationError,
-                                           UncertaintyController, build_controller, check_specs, parse_controllers)
-from attclf.evaluation.metrics import deviation_auc, deviation_curve, lambda_grid, step_deviation, summarize
-from attclf.evaluation.runner import (evaluate_controllers, make_env, partial_path_for, read_results, run_episode,
-                                      write_results)
-from attclf.evaluation.suite import HELDOUT_SEED, SCENARIOS, SuiteConfig
+from __future__ import annotations
 
-__all__ = [
-    "CONTROLLER_NAMES", "DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "UncertaintyController",
-    "build_controller", "check_specs", "parse_controllers", "deviation_auc", "deviation_curve", "lambda_grid",
-    "step_deviation", "summarize", "evaluate_controllers", "make_env", "partial_path_for", "read_results",
-    "run_episode", "write_results", "HELDOUT_SEED", "SCENARIOS", "SuiteConfig",
-]
+import importlib
+
+_EXPORTS = {
+    "backend": ("BACKENDS", "WorkerError"),
+    "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "OracleController",
+                    "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
+    "episode": ("make_env", "run_episode"),
+    "metrics": ("deviation_auc", "deviation_curve", "lambda_grid", "step_deviation", "summarize"),
+    "registry": ("CONTROLLER_NAMES",),
+    "runner": ("EvaluateConfig", "evaluate", "format_table", "partial_path_for", "read_results", "write_results"),
+    "smoothness": ("SmoothnessMetrics", "control_smoothness"),
+    "suite": ("HELDOUT_SEED", "SCENARIOS", "SuiteConfig"),
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module 'attclf.evaluation' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"attclf.evaluation.{_WHERE[name]}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -1,17 +1,15 @@
 """Controllers by name: parsing ``--controller`` / ``--checkpoint``, checking, building.
 
-Names (``CONTROLLER_NAMES``): ``nmpc`` (expert, state + road preview), ``clf`` (classical
-CLF-QP, state), and the learned ``v-e2e``, ``e2e-clf``, ``att-clf-image``, ``att-clf-state``
-(each needs a checkpoint of its kind). A ``+up`` suffix (``att-clf-image+up``) adds
-uncertainty propagation (Sec. 4.2) with the default sample count, ``+upN`` with N samples;
-only the image policies with a QP (``e2e-clf``, ``att-clf-image``) have the Gaussian state
-heads it samples.
+The names, kinds and variants are those of :mod:`attclf.evaluation.registry`. A
+:class:`ControllerSpec` is a picklable factory: ``spec()`` builds its controller (in a worker
+process, so an NMPC's CasADi problem or a network is built where it runs).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import re
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,44 +18,43 @@ import numpy as np
 import torch
 
 from attclf.control.base import Observation
+from attclf.dynamics import D, MU
+from attclf.errors import UserError
+from attclf.evaluation.registry import (CONTROLLER_NAMES, LEARNED_NAMES, ORACLE_NAMES, UP_NAMES, method,
+                                        split_name)
 
-# CLI name -> policy kind of the checkpoint (None: not a learned policy).
-CONTROLLER_KINDS: dict[str, str | None] = {
-    "nmpc": None, "clf": None, "v-e2e": "v_e2e", "e2e-clf": "e2e_clf",
-    "att-clf-image": "att_clf_image", "att-clf-state": "att_clf_state",
-}
-CONTROLLER_NAMES: tuple[str, ...] = tuple(CONTROLLER_KINDS)
-LEARNED_NAMES: tuple[str, ...] = tuple(n for n, k in CONTROLLER_KINDS.items() if k is not None)
-IMAGE_NAMES: tuple[str, ...] = ("v-e2e", "e2e-clf", "att-clf-image")
-UP_NAMES: tuple[str, ...] = ("e2e-clf", "att-clf-image")
 DEFAULT_UP_SAMPLES = 50
-_UP_SUFFIX = re.compile(r"^(?P<base>[a-z0-9-]+)\+up(?P<n>\d+)?$")
 
 
-class EvaluationError(ValueError):
+class EvaluationError(UserError, ValueError):
     """Bad evaluation input (controller, checkpoint, suite), raised before any episode runs."""
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """One controller to evaluate.
+    """One controller to evaluate, by name; calling it builds the controller.
 
     Attributes:
         name: the key in results.json, e.g. ``att-clf-image+up``.
-        base: one of ``CONTROLLER_NAMES``.
+        base: one of :data:`~attclf.evaluation.registry.CONTROLLER_NAMES`.
         checkpoint: policy checkpoint path (learned controllers only).
         uncertainty_samples: uncertainty propagation with this many samples, or None (off).
+        oracle: feed the true ``d, mu, kappa`` to the policy's QP (:class:`OracleController`).
+        dt: control period [s] an NMPC is built for (None: ``NMPCConfig``'s default); it must
+            equal the suite's.
     """
 
     name: str
     base: str
     checkpoint: str | None = None
     uncertainty_samples: int | None = None
+    oracle: bool = False
+    dt: float | None = None
 
     def __post_init__(self) -> None:
-        if self.base not in CONTROLLER_KINDS:
+        if self.base not in CONTROLLER_NAMES:
             raise EvaluationError(f"unknown controller {self.base!r}; known: {', '.join(CONTROLLER_NAMES)} "
-                                  f"(learned ones optionally with a +up suffix)")
+                                  f"(learned ones optionally with a +up or +oracle suffix)")
         if self.base in LEARNED_NAMES and not self.checkpoint:
             raise EvaluationError(f"controller {self.name!r} needs a checkpoint (--checkpoint {self.base}=PATH)")
         if self.base not in LEARNED_NAMES and self.checkpoint:
@@ -69,23 +66,52 @@ class ControllerSpec:
             if not (isinstance(self.uncertainty_samples, int) and self.uncertainty_samples >= 1):
                 raise EvaluationError(f"controller {self.name!r}: uncertainty samples must be an int >= 1, "
                                       f"got {self.uncertainty_samples!r}")
+        if self.oracle:
+            if self.base not in ORACLE_NAMES:
+                raise EvaluationError(f"the oracle probe replaces a CLF policy's state estimates: only "
+                                      f"{', '.join(ORACLE_NAMES)} have them, not {self.base!r}")
+            if self.uncertainty_samples is not None:
+                raise EvaluationError(f"controller {self.name!r}: +oracle and +up do not combine")
+        if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise EvaluationError(f"controller {self.name!r}: dt must be positive and finite, got {self.dt!r}")
 
     @property
     def kind(self) -> str | None:
         """Policy kind the checkpoint must hold (None for nmpc, clf)."""
-        return CONTROLLER_KINDS[self.base]
+        return method(self.base).kind
 
     @property
     def observation(self) -> str:
         """``"image"`` or ``"state"``: what the controller looks at (Table 1's Obs. column)."""
-        return "image" if self.base in IMAGE_NAMES else "state"
+        return method(self.base).observation
+
+    @property
+    def control_period(self) -> float | None:
+        """The step [s] the controller's predictions assume (the NMPC's ``dt``), or None."""
+        if self.base != "nmpc":
+            return None
+        return _default_period() if self.dt is None else float(self.dt)
 
     def describe(self) -> dict:
         """The spec plus the checkpoint's SHA-256 (for results.json and resume keys)."""
         out = asdict(self)
+        if not self.oracle:
+            del out["oracle"]
+        if self.dt is None or self.control_period == _default_period():  # absent at the default
+            del out["dt"]
         out["kind"] = self.kind
         out["checkpoint_sha256"] = _sha256(self.checkpoint) if self.checkpoint else None
         return out
+
+    def __call__(self):
+        """Build the controller (see :func:`build_controller`)."""
+        return build_controller(self)
+
+
+def _default_period() -> float:
+    from attclf.control.nmpc import NMPCConfig
+
+    return NMPCConfig().dt
 
 
 def _sha256(path: str) -> str | None:
@@ -100,33 +126,33 @@ def _sha256(path: str) -> str | None:
 
 
 def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
-                      uncertainty_samples: int = DEFAULT_UP_SAMPLES) -> list[ControllerSpec]:
+                      uncertainty_samples: int = DEFAULT_UP_SAMPLES, dt: float | None = None) -> list[ControllerSpec]:
     """Specs from ``--controller`` names and ``--checkpoint`` values.
 
     Args:
         names: e.g. ``["nmpc", "att-clf-image", "att-clf-image+up"]``; duplicates are an error.
-        checkpoints: ``NAME=PATH`` entries (NAME a learned base name; it serves ``NAME`` and
-            ``NAME+up``), or one bare ``PATH`` when exactly one learned base name is asked for.
+        checkpoints: ``NAME=PATH`` entries (NAME a learned base name; it serves ``NAME`` and its
+            variants), or one bare ``PATH`` when exactly one learned base name is asked for.
         uncertainty_samples: N for a bare ``+up`` suffix.
+        dt: control period [s] to build the NMPC for (the suite's; None: its default).
     """
     if not names:
         raise EvaluationError(f"no controller given; use --controller NAME (known: {', '.join(CONTROLLER_NAMES)})")
-    parsed: list[tuple[str, str, int | None]] = []
+    parsed: list[tuple[str, str, int | None, bool]] = []
     for name in names:
-        m = _UP_SUFFIX.match(name)
-        if m:
-            n = int(m["n"]) if m["n"] else uncertainty_samples
-            parsed.append((name, m["base"], n))
-        else:
-            parsed.append((name, name, None))
-    for name, base, _ in parsed:
-        if base not in CONTROLLER_KINDS:
+        try:
+            base, variant, n = split_name(name)
+        except ValueError as exc:
+            raise EvaluationError(str(exc)) from None
+        if base not in CONTROLLER_NAMES:
             raise EvaluationError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)} "
-                                  f"(e2e-clf and att-clf-image also as NAME+up or NAME+upN)")
+                                  f"({', '.join(UP_NAMES)} also as NAME+up, NAME+upN or NAME+oracle)")
+        up = (n if n is not None else uncertainty_samples) if variant == "up" else None
+        parsed.append((name, base, up, variant == "oracle"))
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise EvaluationError(f"controller(s) {dup} given more than once")
-    learned = sorted({base for _, base, _ in parsed if base in LEARNED_NAMES})
+    learned = sorted({base for _, base, _, _ in parsed if base in LEARNED_NAMES})
     paths: dict[str, str] = {}
     for entry in checkpoints or []:
         if "=" in entry:
@@ -145,8 +171,9 @@ def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
     unused = sorted(set(paths) - set(learned))
     if unused:
         raise EvaluationError(f"--checkpoint given for {unused}, which is not among the controllers asked for")
-    return [ControllerSpec(name=name, base=base, checkpoint=paths.get(base), uncertainty_samples=n)
-            for name, base, n in parsed]
+    return [ControllerSpec(name=name, base=base, checkpoint=paths.get(base), uncertainty_samples=n, oracle=oracle,
+                           dt=dt if base == "nmpc" else None)
+            for name, base, n, oracle in parsed]
 
 
 def check_specs(specs: list[ControllerSpec], image_shape: tuple[int, int] | None = None) -> None:
@@ -206,11 +233,38 @@ class UncertaintyController:
         return u.reshape(2).to(torch.float64).numpy()
 
 
+class OracleController:
+    """The oracle probe of a CLF policy: its own attention ``k1, k2, c1`` and ``u_ref`` (from its
+    network, which still sees the camera), with the true ``d, mu, kappa`` in place of its
+    estimates in the QP. It asks whether the learned CLF stabilises when perception is perfect.
+    """
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+
+    @property
+    def last_heads(self):
+        return self.policy.last_heads
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def act(self, obs: Observation) -> np.ndarray:
+        heads = self.policy.observe(obs)
+        truth = heads.d_mean.new_tensor
+        true = dataclasses.replace(heads, d_mean=truth(float(obs.state[D])).reshape(heads.d_mean.shape),
+                                   mu_mean=truth(float(obs.state[MU])).reshape(heads.mu_mean.shape),
+                                   kappa_mean=truth(float(obs.kappa)).reshape(heads.kappa_mean.shape))
+        with torch.inference_mode():
+            u = self.policy.net.control(true)
+        return u.reshape(2).to(torch.float64).numpy()
+
+
 def build_controller(spec: ControllerSpec):
     """The :class:`attclf.control.Controller` for ``spec`` (NMPC builds its CasADi problem here)."""
     if spec.base == "nmpc":
         from attclf.control.nmpc import NMPCConfig, NMPCController
-        return NMPCController(NMPCConfig())
+        return NMPCController(NMPCConfig() if spec.dt is None else NMPCConfig(dt=float(spec.dt)))
     if spec.base == "clf":
         from attclf.control.clf_qp import CLFQPConfig, CLFQPController
         return CLFQPController(CLFQPConfig())
@@ -218,6 +272,8 @@ def build_controller(spec: ControllerSpec):
     policy = load_controller(spec.checkpoint, spec.kind)
     if spec.uncertainty_samples is not None:
         return UncertaintyController(policy, spec.uncertainty_samples)
+    if spec.oracle:
+        return OracleController(policy)
     return policy
 
 

@@ -1,136 +1,172 @@
-"""Running the suite: one episode, many episodes across processes, resume, results.json.
+"""Running the suite: controllers given as objects, workers, resume, results.json.
 
-:func:`evaluate_controllers` checks and loads everything first (unknown names, missing or
-wrong-kind checkpoints, image sizes fail before any episode runs), then runs every
-(controller, episode) pair in a pool of spawned worker processes. Each worker builds each
+:func:`evaluate` takes controllers as objects: :class:`attclf.control.Controller` instances
+or factories (zero-argument callables that build one, such as a
+:class:`~attclf.evaluation.controllers.ControllerSpec`), keyed by their results.json names.
+It checks everything first (unknown names, missing or wrong-kind checkpoints, image sizes, a
+controller's control period against the suite's ``dt``, the output path), then runs every
+(controller, episode) pair in this process or on supervised workers
+(:mod:`attclf.evaluation.backend`: a local process pool or Ray). Each worker builds each
 controller once (the NMPC's CasADi problem, a policy network) and one environment per
 "renders or not" (state controllers skip the camera: the episode is the same, the seed fixes
 road, scene and pose). Each finished episode is appended to a sidecar JSON-lines file, so an
 interrupted run loses at most the episodes in flight and a rerun with the same arguments
-resumes; the sidecar is removed once results.json is written.
+resumes; the sidecar is removed once results.json is written. Every controller drives the
+same episodes (seeds ``suite.seeds``): the comparison is paired.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
+import math
 import os
+import pickle
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping, Sequence
 
-import numpy as np
 import torch
 
-from attclf.evaluation.controllers import (ControllerSpec, EvaluationError, attention_of, build_controller,
-                                           check_specs, estimate_of, timed_act)
-from attclf.evaluation.metrics import lambda_grid, step_deviation, summarize
+from attclf.control.base import Controller
+from attclf.evaluation.backend import Backend, WorkerError, check_backend, run_tasks
+from attclf.evaluation.controllers import DEFAULT_UP_SAMPLES, ControllerSpec, EvaluationError, check_specs
+from attclf.evaluation.episode import make_env, run_episode
+from attclf.evaluation.metrics import lambda_grid, summarize
+from attclf.evaluation.registry import POLICY_KINDS, controller_name, method
 from attclf.evaluation.suite import SuiteConfig, versions
-from attclf.smoothness import control_smoothness
 
-SCENE_FACTORS = ("time", "weather", "season", "center_line", "environment", "glare")
+#: Part of every resume key: sidecar rows of another episode-record layout are not reused.
+RECORD_VERSION = 2
 
-StepHook = Callable[[int, dict, dict, np.ndarray, object], None]
-
-
-def make_env(suite: SuiteConfig, render: bool):
-    """The suite's :class:`attclf.sim.LaneKeepingEnv` (intervention mode on)."""
-    from attclf.sim import LaneKeepingEnv
-
-    return LaneKeepingEnv(suite.env_config(render=render))
+ControllerFactory = Callable[[], Controller]
+Controllers = Mapping[str, "Controller | ControllerFactory"] | Sequence[ControllerSpec]
 
 
-def episode_options(seed: int) -> dict:
-    """Reset options of episode ``seed``: road and scene seeds are the episode seed itself, as in
-    data generation (``attclf.data``), so a suite starting at ``HELDOUT_SEED`` never meets a
-    training road or scene (``env.reset(seed=...)`` alone would draw them from a 31-bit stream)."""
-    return {"road_seed": int(seed), "scene_seed": int(seed)}
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """How to run an evaluation (what to run is the suite and the controllers).
 
-
-def run_episode(controller, env, seed: int, record: bool = False, on_step: StepHook | None = None,
-                warmup: bool = False) -> dict:
-    """One closed-loop episode of ``env.config.max_steps`` steps from ``env.reset(seed=seed)``
-    with road and scene seeds ``seed`` (:func:`episode_options`).
-
-    Args:
-        controller: any :class:`attclf.control.Controller`; ``reset()`` is called here (and
-            ``reseed(seed)`` if it has one, so sampling controllers replay per episode).
-        env: a :class:`attclf.sim.LaneKeepingEnv`, normally in intervention mode.
-        record: also return the trajectory (what the controller saw, its controls, attention).
-        on_step: ``on_step(k, obs, info, u, controller)`` after the k-th control is computed,
-            before the env steps (``obs`` is the frame the controller saw).
-        warmup: call ``act`` once, untimed, before the episode (first-call imports and
-            allocations are not inference time), then reset.
-
-    Returns:
-        ``seed``, ``abs_d (T,)`` [m] (see :mod:`attclf.evaluation.metrics`), ``step_ms (T,)``
-        (``act`` alone), ``interventions``, ``smoothness`` (``control_smoothness`` of the
-        commands with ``dt``), ``scene`` (factors), and ``trajectory`` when ``record``: lists
-        ``t, d, mu, v, delta, kappa, u_a, u_omega, intervened`` (T each, the state the k-th
-        control was computed from), ``k1, k2, c1`` and ``d_hat, mu_hat`` or ``None``.
+    Attributes:
+        output: path of results.json; empty: write nothing (no file, no resume sidecar).
+        workers: worker processes; 0 = one per CPU core; 1 = in the calling process.
+        record_episodes: store the trajectories (d, mu, u, attention) of the first K episodes.
+        uncertainty: samples N of uncertainty propagation for a bare "+up" suffix.
+        resume: reuse finished episodes from the sidecar <output>.partial.jsonl.
+        progress: show a progress bar.
+        backend: ``local`` (process pool) or ``ray`` (one Ray task per episode).
+        address: an existing Ray cluster to run on (``--backend ray``); empty: a local one.
     """
-    from attclf.sim import to_observation
 
-    cfg = env.config
-    measured = any(cfg.sensor_noise)  # with sensor noise, controllers see the noisy v, delta
-    obs, info = env.reset(seed=int(seed), options=episode_options(seed))
-    if warmup:
-        controller.reset()
-        controller.act(to_observation(obs, info, measured))
-    controller.reset()
-    if hasattr(controller, "reseed"):
-        controller.reseed(int(seed))
-    T = cfg.max_steps
-    u_all, ms = np.zeros((T, 2)), np.zeros(T)
-    d_after, intervened = np.zeros(T), np.zeros(T, dtype=bool)
-    traj: dict[str, list] = {k: [] for k in ("t", "d", "mu", "v", "delta", "kappa", "k1", "k2", "c1", "d_hat", "mu_hat")}
-    count = int(info["interventions"])
-    for k in range(T):
-        o = to_observation(obs, info, measured)
-        u, ms[k] = timed_act(controller, o)
-        u_all[k] = u
-        if record:
-            for name, value in zip(("t", "d", "mu", "v", "delta", "kappa"), (o.t, *o.state[1:5], o.kappa)):
-                traj[name].append(float(value))
-            att, est = attention_of(controller), estimate_of(controller)
-            for name, value in zip(("k1", "k2", "c1"), att or (None,) * 3):
-                traj[name].append(value)
-            for name, value in zip(("d_hat", "mu_hat"), est or (None,) * 2):
-                traj[name].append(value)
-        if on_step is not None:
-            on_step(k, obs, info, u, controller)
-        try:
-            obs, _, terminated, _, info = env.step(u)
-        except ValueError as exc:
-            raise ValueError(f"episode seed {seed}, step {k}: {exc}") from exc
-        d_after[k] = info["x"][1]
-        intervened[k] = int(info["interventions"]) > count
-        count = int(info["interventions"])
-        if terminated:  # only without intervention mode
-            u_all, ms, d_after, intervened = u_all[:k + 1], ms[:k + 1], d_after[:k + 1], intervened[:k + 1]
-            break
-    out = {
-        "seed": int(seed),
-        "abs_d": step_deviation(d_after, intervened, cfg.road.width).tolist(),
-        "step_ms": ms.tolist(),
-        "interventions": count,
-        "smoothness": control_smoothness(u_all, dt=cfg.dt).as_dict(),
-        "scene": _scene_factors(env, info),
-    }
-    if record:
-        n = len(u_all)
-        traj = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}
-        traj.update(u_a=u_all[:, 0].tolist(), u_omega=u_all[:, 1].tolist(), intervened=intervened.tolist())
-        out["trajectory"] = traj
+    output: str = "results.json"
+    workers: int = 0
+    record_episodes: int = 0
+    uncertainty: int = DEFAULT_UP_SAMPLES
+    resume: bool = True
+    progress: bool = True
+    backend: Backend = "local"
+    address: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.output, str):
+            raise ValueError(f"EvaluateConfig.output must be a path, got {self.output!r}")
+        if not (isinstance(self.workers, int) and self.workers >= 0):
+            raise ValueError(f"EvaluateConfig.workers must be an int >= 0, got {self.workers!r}")
+        if not (isinstance(self.record_episodes, int) and self.record_episodes >= 0):
+            raise ValueError(f"EvaluateConfig.record_episodes must be an int >= 0, got {self.record_episodes!r}")
+        if not (isinstance(self.uncertainty, int) and self.uncertainty >= 1):
+            raise ValueError(f"EvaluateConfig.uncertainty must be an int >= 1, got {self.uncertainty!r}")
+        check_backend(self.backend, self.address or None)
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One controller as the runner sees it: ``source`` is an instance or a factory."""
+
+    name: str
+    source: Any
+    observation: str
+    spec: dict
+    key: str | None  # resume key; None: not resumable (nothing says what the controller is)
+    period: float | None
+
+
+def _is_instance(obj: Any) -> bool:
+    return isinstance(obj, Controller) and not isinstance(obj, ControllerSpec)
+
+
+def _observation(obj: Any) -> str:
+    # A controller (or a class, or a functools.partial of one) may say what it looks at.
+    obs = getattr(obj, "observation", None) or getattr(getattr(obj, "func", None), "observation", None)
+    if obs in ("image", "state"):
+        return obs
+    kind = getattr(obj, "kind", None)
+    if kind in POLICY_KINDS:
+        return method(controller_name(kind)).observation
+    return "image"  # unknown: render; the episode is the same either way
+
+
+def _period(obj: Any) -> float | None:
+    period = getattr(obj, "control_period", None)
+    return None if period is None else float(period)
+
+
+def _check_period(name: str, period: float | None, suite: SuiteConfig) -> None:
+    if period is not None and not math.isclose(period, suite.dt, rel_tol=1e-9, abs_tol=1e-12):
+        raise EvaluationError(f"controller {name!r} runs at dt {period} s, the suite steps at dt {suite.dt} s; "
+                              f"build it for the suite's dt (or change --dt)")
+
+
+def run_key(describe: dict, suite: SuiteConfig) -> str:
+    """Identifies an episode result: same controller (checkpoint bytes included), same suite."""
+    blob = json.dumps({"spec": describe, "suite": suite.describe(), "record": RECORD_VERSION}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _entries(controllers: Controllers, suite: SuiteConfig) -> list[_Entry]:
+    if isinstance(controllers, Mapping):
+        items = list(controllers.items())
+    else:
+        items = [(getattr(c, "name", None), c) for c in controllers]
+    if not items:
+        raise EvaluationError("no controllers to evaluate")
+    out = []
+    for name, obj in items:
+        if not (isinstance(name, str) and name):
+            raise EvaluationError(f"controllers need names (a mapping name -> controller), got {name!r}")
+        if isinstance(obj, ControllerSpec):
+            spec = obj if obj.name == name else dataclasses.replace(obj, name=name)
+            describe = spec.describe()
+            out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
+        elif _is_instance(obj) or callable(obj):
+            describe = obj.describe() if callable(getattr(obj, "describe", None)) else None
+            kind = type(obj)
+            spec = {"name": name, "type": f"{kind.__module__}.{kind.__qualname__}", **(describe or {})}
+            out.append(_Entry(name, obj, _observation(obj), spec,
+                              run_key(spec, suite) if describe is not None else None,
+                              _period(obj) if _is_instance(obj) else None))
+        else:
+            raise EvaluationError(f"controller {name!r}: expected a Controller (reset, act) or a factory "
+                                  f"returning one, got {type(obj).__name__}")
+    names = [e.name for e in out]
+    if len(set(names)) != len(names):
+        raise EvaluationError(f"controller names must be unique, got {names}")
     return out
 
 
-def _scene_factors(env, info: dict) -> dict:
-    # info["scene"] merges factors and parameter values, and the float parameter "glare"
-    # shadows the boolean factor of the same name; the Scene object keeps both apart.
-    scene = getattr(getattr(env, "core", None), "scenes", [None])[0]
-    factors = scene.factors if scene is not None else info.get("scene", {})
-    return {k: (bool(v) if k == "glare" else v) for k, v in factors.items() if k in SCENE_FACTORS}
+def check_output(output: str) -> None:
+    """``EvaluationError`` unless ``output`` can be written as a file (checked before any episode)."""
+    path = Path(output)
+    if path.is_dir():
+        raise EvaluationError(f"--output {output!r} is a directory; give the path of the results file, "
+                              f"e.g. {path / 'results.json'}")
+    parent = path.parent if str(path.parent) else Path(".")
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), Path("."))
+    if not existing.is_dir():
+        raise EvaluationError(f"--output {output!r}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise EvaluationError(f"--output {output!r}: {existing} is not writable")
 
 
 # --------------------------------------------------------------------------- workers
@@ -138,39 +174,38 @@ def _scene_factors(env, info: dict) -> dict:
 _W: dict = {}
 
 
-def _init_worker(specs: list[ControllerSpec], suite: SuiteConfig, record_episodes: int) -> None:
-    # Batch-1 control steps: torch's intra-op threads only add overhead (DESIGN.md).
+def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int) -> None:
+    # Batch-1 control steps: torch's intra-op threads only add overhead.
     torch.set_num_threads(1)
     _W.clear()
-    _W.update(specs=specs, suite=suite, record=record_episodes, controllers={}, envs={})
+    _W.update(entries=entries, suite=suite, record=record_episodes, controllers={}, envs={})
 
 
 def _run_task(task: tuple[int, int]) -> tuple[int, int, dict]:
     si, ei = task
-    spec, suite = _W["specs"][si], _W["suite"]
+    entry, suite = _W["entries"][si], _W["suite"]
     seed = suite.seeds[ei]
     first = si not in _W["controllers"]
     if first:
-        _W["controllers"][si] = build_controller(spec)
-    render = spec.observation == "image"
+        ctrl = entry.source if _is_instance(entry.source) else entry.source()
+        if not isinstance(ctrl, Controller):
+            raise EvaluationError(f"controller {entry.name!r}: its factory returned {type(ctrl).__name__}, "
+                                  f"not a Controller")
+        _check_period(entry.name, _period(ctrl), suite)
+        _W["controllers"][si] = ctrl
+    render = entry.observation == "image"
     if render not in _W["envs"]:
         _W["envs"][render] = make_env(suite, render)
     try:
         rec = run_episode(_W["controllers"][si], _W["envs"][render], seed, record=ei < _W["record"], warmup=first)
     except Exception as exc:
-        raise RuntimeError(f"controller {spec.name!r}, episode seed {seed}: {type(exc).__name__}: {exc}") from exc
+        raise RuntimeError(f"controller {entry.name!r}, episode seed {seed}: {type(exc).__name__}: {exc}") from exc
     return si, ei, rec
 
 
 # --------------------------------------------------------------------------- resume
 
-def run_key(spec: ControllerSpec, suite: SuiteConfig) -> str:
-    """Identifies an episode result: same controller (checkpoint bytes included), same suite."""
-    blob = json.dumps({"spec": spec.describe(), "suite": suite.describe()}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _read_partial(path: Path) -> dict[tuple[str, int], dict]:
+def read_partial(path: Path) -> dict[tuple[str, int], dict]:
     done: dict[tuple[str, int], dict] = {}
     if not path.is_file():
         return done
@@ -191,93 +226,113 @@ def partial_path_for(output: str | Path) -> Path:
 
 # --------------------------------------------------------------------------- the suite
 
-def evaluate_controllers(specs: list[ControllerSpec], suite: SuiteConfig, workers: int = 0, progress: bool = True,
-                         record_episodes: int = 0, partial_path: str | Path | None = None) -> dict:
-    """Closed-loop evaluation of ``specs`` over ``suite``; returns the results.json dict.
+def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfig | None = None) -> dict:
+    """Closed-loop evaluation of ``controllers`` over ``suite``; returns the results.json dict.
 
     Args:
-        specs: controllers (see :func:`attclf.evaluation.controllers.parse_controllers`).
+        controllers: ``{name: controller or factory}``, or a list of
+            :class:`~attclf.evaluation.controllers.ControllerSpec` (named by ``spec.name``).
+            With worker processes (``workers != 1``) instances and factories must pickle; a
+            factory is called once per worker. A controller with a ``control_period`` (the
+            NMPC's ``dt``) must match ``suite.dt``. Only specs and objects with a
+            ``describe()`` dict are resumed from the sidecar.
         suite: the episodes.
-        workers: processes; 0 = one per CPU core (at most one per task); 1 = in this process.
-        progress: show a tqdm bar over episodes.
-        record_episodes: keep the trajectories of the first K episodes (``trajectories``).
-        partial_path: sidecar JSON-lines file of finished episodes; rows of the same
-            controller and suite found there are reused (resume). None: no sidecar.
+        config: how to run (default: in memory, nothing written, process pool, progress bar).
 
     Raises:
         EvaluationError: bad input, before any episode runs.
+        WorkerError: a worker failed to start or died; finished episodes stay in the sidecar.
     """
-    if not specs:
-        raise EvaluationError("no controllers to evaluate")
-    if not (isinstance(workers, int) and workers >= 0):
-        raise EvaluationError(f"workers must be an int >= 0, got {workers!r}")
-    if not (isinstance(record_episodes, int) and 0 <= record_episodes <= suite.episodes):
-        raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {record_episodes!r}")
+    cfg = EvaluateConfig(output="") if config is None else config
+    entries = _entries(controllers, suite)
+    if cfg.record_episodes > suite.episodes:
+        raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {cfg.record_episodes!r}")
+    for e in entries:
+        _check_period(e.name, e.period, suite)
     cam = suite.env_config(render=True).camera
-    check_specs(specs, (cam.height, cam.width))
-    keys = [run_key(s, suite) for s in specs]
+    check_specs([e.source for e in entries if isinstance(e.source, ControllerSpec)], (cam.height, cam.width))
+    partial = partial_path_for(cfg.output) if cfg.output else None
+    if cfg.output:
+        check_output(cfg.output)
+        if not cfg.resume and partial.exists():
+            partial.unlink()
     results: dict[tuple[int, int], dict] = {}
-    partial = Path(partial_path) if partial_path is not None else None
     if partial is not None:
-        done = _read_partial(partial)
-        for si, key in enumerate(keys):
+        done = read_partial(partial)
+        for si, e in enumerate(entries):
             for ei in range(suite.episodes):
-                rec = done.get((key, ei))
-                if rec is not None and (ei >= record_episodes or "trajectory" in rec):
+                rec = done.get((e.key, ei)) if e.key is not None else None
+                if rec is not None and (ei >= cfg.record_episodes or "trajectory" in rec):
                     results[(si, ei)] = rec
     # Episode-major order: an interrupted run has some of every controller.
-    tasks = [(si, ei) for ei in range(suite.episodes) for si in range(len(specs)) if (si, ei) not in results]
-    total = len(specs) * suite.episodes
+    tasks = [(si, ei) for ei in range(suite.episodes) for si in range(len(entries)) if (si, ei) not in results]
+    workers = cfg.workers or min(os.cpu_count() or 1, max(len(tasks), 1))
+    in_process = cfg.backend == "local" and (workers == 1 or len(tasks) <= 1)
+    if not in_process:
+        for e in entries:
+            try:
+                pickle.dumps(e.source)
+            except Exception as exc:  # noqa: BLE001 - any pickling failure means the same thing
+                raise EvaluationError(f"controller {e.name!r} cannot be sent to worker processes "
+                                      f"({type(exc).__name__}: {exc}); pass a picklable factory, or workers=1") from exc
+    total = len(entries) * suite.episodes
     from tqdm import tqdm
 
     bar = tqdm(total=total, initial=total - len(tasks), desc=f"evaluate {suite.name}/{suite.scenario}", unit="ep",
-               disable=not progress, dynamic_ncols=True)
+               disable=not cfg.progress, dynamic_ncols=True)
     sink = None
     if partial is not None and tasks:
         partial.parent.mkdir(parents=True, exist_ok=True)
         sink = partial.open("a")
-    workers = workers or min(os.cpu_count() or 1, max(len(tasks), 1))
 
-    def collect(si: int, ei: int, rec: dict) -> None:
+    def collect(task: tuple[int, int], out: tuple[int, int, dict]) -> None:
+        si, ei, rec = out
         results[(si, ei)] = rec
-        if sink is not None:
-            sink.write(json.dumps({"key": keys[si], "episode": ei, "name": specs[si].name, "record": rec}) + "\n")
+        if sink is not None and entries[si].key is not None:
+            sink.write(json.dumps({"key": entries[si].key, "episode": ei, "name": entries[si].name,
+                                   "record": rec}) + "\n")
             sink.flush()
         bar.update(1)
 
     try:
-        if tasks and (workers == 1 or len(tasks) == 1):
+        if tasks and in_process:
             threads = torch.get_num_threads()
             try:
-                _init_worker(specs, suite, record_episodes)
+                _init_worker(entries, suite, cfg.record_episodes)
                 for task in tasks:
-                    collect(*_run_task(task))
+                    collect(task, _run_task(task))
             finally:
                 _W.clear()
                 torch.set_num_threads(threads)
         elif tasks:
-            ctx = mp.get_context("spawn")  # fork after torch/CasADi initialised threads can deadlock
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(specs, suite, record_episodes)) as pool:
-                for si, ei, rec in pool.imap_unordered(_run_task, tasks, chunksize=1):
-                    collect(si, ei, rec)
+            run_tasks(_run_task, tasks, init=_init_worker, init_args=(entries, suite, cfg.record_episodes),
+                      workers=workers, on_result=collect, backend=cfg.backend, address=cfg.address or None,
+                      what="episode")
     finally:
         bar.close()
         if sink is not None:
             sink.close()
-    return assemble_results(specs, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
-                                           for si in range(len(specs))])
+    out = assemble_results(entries, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
+                                            for si in range(len(entries))])
+    if cfg.output:
+        write_results(cfg.output, out)
+        partial.unlink(missing_ok=True)
+    return out
 
 
-def assemble_results(specs: list[ControllerSpec], suite: SuiteConfig, records: list[list[dict]]) -> dict:
+def assemble_results(entries: list[_Entry], suite: SuiteConfig, records: list[list[dict]]) -> dict:
     """The results.json dict from per-controller episode records (suite order)."""
     lambdas = lambda_grid()
     out = {"suite": {**suite.describe(), "versions": versions()}, "controllers": {}}
-    for spec, recs in zip(specs, records):
-        entry = {"observation": spec.observation, "spec": spec.describe(), **summarize(recs, lambdas)}
+    for entry, recs in zip(entries, records):
+        seeds = [int(r["seed"]) for r in recs]
+        if seeds != suite.seeds:  # the comparison is paired: same episodes for every controller
+            raise WorkerError(f"controller {entry.name!r}: episode seeds {seeds} are not the suite's {suite.seeds}")
+        item = {"observation": entry.observation, "spec": entry.spec, **summarize(recs, lambdas)}
         trajs = [{"seed": r["seed"], **r["trajectory"]} for r in recs if "trajectory" in r]
         if trajs:
-            entry["trajectories"] = trajs
-        out["controllers"][spec.name] = entry
+            item["trajectories"] = trajs
+        out["controllers"][entry.name] = item
     return out
 
 
@@ -294,3 +349,20 @@ def write_results(path: str | Path, results: dict) -> Path:
 def read_results(path: str | Path) -> dict:
     """Read a results.json written by :func:`write_results`."""
     return json.loads(Path(path).read_text())
+
+
+def format_table(results: dict) -> str:
+    """A plain-text table: one row per controller (Table 1 plus Table 2's columns)."""
+    head = (f"{'controller':<22} {'obs':<5} {'mean|d| m':>9} {'to exit':>7} {'AUC':>6} {'interv/ep':>9} "
+            f"{'off-lane':>8} {'|du_w| rad/s':>12} {'infer ms med':>12} {'p95':>7}")
+    lines = [head, "-" * len(head)]
+    for name, c in results["controllers"].items():
+        lines.append(f"{name:<22} {c['observation']:<5} {c['mean_deviation_m']:>9.3f} "
+                     f"{c['mean_deviation_until_exit_m']:>7.3f} {c['deviation_auc']:>6.3f} "
+                     f"{c['interventions_per_episode']:>9.2f} {c['off_lane_rate']:>8.2f} "
+                     f"{c['smoothness']['mean_abs_du_omega']:>12.4f} {c['inference_ms_median']:>12.2f} "
+                     f"{c['inference_ms_p95']:>7.2f}")
+    s = results["suite"]
+    lines.append(f"suite {s['name']}: {s['episodes']} episodes x {s['steps']} steps (dt {s['dt']} s), seeds "
+                 f"{s['seed']}..{s['seed'] + s['episodes'] - 1}, scenario {s['scenario']}")
+    return "\n".join(lines)

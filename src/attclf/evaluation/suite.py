@@ -38,6 +38,7 @@ class SuiteConfig:
         episodes: number of episodes; episode i uses seed ``seed + i``.
         seed: seed of the first episode (training uses seeds from 0 upward).
         steps: control steps per episode (intervention mode: every episode runs all of them).
+        dt: control period [s]; a controller with its own period (the NMPC's ``dt``) must match.
         scenario: normal (random scenes), sun-glare (every scene with the low sun ahead, snow,
             bloom), imperfect (random scenes plus actuator lag, process and sensor noise).
         d0_max: initial lateral offset drawn in [-d0_max, d0_max] [m].
@@ -49,6 +50,7 @@ class SuiteConfig:
     episodes: int = 100
     seed: int = HELDOUT_SEED
     steps: int = 300
+    dt: float = 0.1
     scenario: Scenario = "normal"
     d0_max: float = 1.5
     mu0_max: float = 0.3
@@ -82,7 +84,7 @@ class SuiteConfig:
     def env_config(self, render: bool) -> EnvConfig:
         """The environment of this suite; ``render=False`` for controllers that never look."""
         base = EnvConfig()
-        kwargs: dict = dict(max_steps=self.steps, intervention=True, d0_max=self.d0_max, mu0_max=self.mu0_max,
+        kwargs: dict = dict(max_steps=self.steps, dt=self.dt, intervention=True, d0_max=self.d0_max, mu0_max=self.mu0_max,
                             v0=self.v0, render=render)
         if self.scenario == "sun-glare":
             kwargs["scene"] = dataclasses.replace(base.scene, glare=True)

@@ -38,7 +38,7 @@ from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
-IMAGE_KINDS = ("v_e2e", "e2e_clf", "att_clf_image")
+from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
 # Columns of the dataset's state (s, d, mu, v, delta, kappa), docs/dataset_schema.md.
 _S, _D, _MU, _V, _DELTA, _KAPPA = range(6)

@@ -33,8 +33,8 @@ NOTES = "notes.md"
 TRAIN_DIR = "train"
 FRAMES_DIR = "frames"
 DRIVES_DIR = "drives"
-# The four trained policies (attclf.policies POLICY_KINDS), in the paper's order.
-POLICY_KINDS: tuple[str, ...] = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
+# The four trained policies, in the paper's order.
+from attclf.evaluation.registry import POLICY_KINDS  # noqa: E402
 
 History = list[dict[str, float]]
 

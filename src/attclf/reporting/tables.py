@@ -262,7 +262,7 @@ def table2(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> tuple
     b = Table("Table 2b: control smoothness, normal vs sun glare",
               ["Method", "mean |Δu_ω| normal [rad/s]", "mean |Δu_ω| glare [rad/s]", "mean |Δu_a| normal [m/s²]",
                "mean |Δu_a| glare [m/s²]", "steering TV normal [rad]", "steering TV glare [rad]"], rows_b,
-              ["per-step changes of the command (attclf.smoothness); steering TV = total variation of the "
+              ["per-step changes of the command (attclf.evaluation.smoothness); steering TV = total variation of the "
                "steering angle per episode; the paper shows this only as a plot (Fig. 6b)"], key="table2b")
     return a, b
 

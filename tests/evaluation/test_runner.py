@@ -1,5 +1,5 @@
-"""attclf evaluate: metrics on known data, a tiny suite, JSON layout, errors before work,
-determinism, resume, learned policies (untrained tiny checkpoints) with and without UP."""
+"""attclf.evaluation.runner: a tiny suite, JSON layout, errors before work, determinism, resume,
+controllers as objects, learned policies (untrained tiny checkpoints) with and without UP."""
 
 from __future__ import annotations
 
@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from attclf import evaluate as cli
-from attclf.evaluation import (ControllerSpec, EvaluationError, SuiteConfig, deviation_auc, deviation_curve,
-                               evaluate_controllers, parse_controllers, read_results, step_deviation, summarize,
-                               write_results)
+from attclf.commands import evaluate as cli
+from attclf.evaluation import (ControllerSpec, EvaluateConfig, EvaluationError, SuiteConfig, evaluate,
+                               parse_controllers, read_results, write_results)
 from attclf.evaluation import runner
 from attclf.policies import PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
@@ -32,6 +31,11 @@ def checkpoints(tmp_path_factory):
     return paths
 
 
+def evaluate_controllers(specs, suite, workers=1, progress=False, record_episodes=0, output=""):
+    cfg = EvaluateConfig(output=str(output), workers=workers, progress=progress, record_episodes=record_episodes)
+    return evaluate(specs, suite, cfg)
+
+
 @pytest.fixture(scope="module")
 def clf_results():
     return evaluate_controllers(parse_controllers(["clf"]), TINY, workers=1, progress=False, record_episodes=1)
@@ -39,36 +43,6 @@ def clf_results():
 
 def no_work(*args, **kwargs):
     raise AssertionError("an episode ran although the input was bad")
-
-
-# ----------------------------------------------------------------------------- metrics
-
-def test_deviation_curve_and_auc_on_known_values():
-    p = deviation_curve([0.0, 0.5, 1.0, 1.5], [0.0, 0.5, 1.0, 1.25, 2.0])
-    np.testing.assert_allclose(p, [0.0, 0.25, 0.5, 0.75, 1.0])  # strict "<": |d| = lambda is not below
-    lam = np.linspace(0, 2, 2001)
-    assert deviation_auc(lam, np.ones_like(lam)) == pytest.approx(1.0)
-    # AUC = 1 - E[min(|d|, 2)] / 2 on a fine grid: |d| uniform on [0, 1] -> 1 - 0.25.
-    d = np.linspace(0, 1, 10_001)
-    assert deviation_auc(lam, deviation_curve(d, lam)) == pytest.approx(0.75, abs=1e-3)
-    with pytest.raises(ValueError):
-        deviation_curve([], lam)
-    with pytest.raises(ValueError):
-        deviation_auc([0.0], [1.0])
-
-
-def test_interventions_count_as_half_the_lane_and_summary():
-    np.testing.assert_allclose(step_deviation([0.1, -0.0, -0.3], [False, True, False], 4.0), [0.1, 2.0, 0.3])
-    smooth = {"mean_abs_du_omega": 0.1, "mean_abs_du_a": 0.0, "steering_tv": 1.0}
-    eps = [{"seed": 5, "abs_d": [0.1, 2.0, 0.3], "step_ms": [1.0, 2.0, 3.0], "interventions": 1, "smoothness": smooth},
-           {"seed": 6, "abs_d": [0.2, 0.2, 0.2], "step_ms": [1.0, 1.0, 1.0], "interventions": 0, "smoothness": smooth}]
-    s = summarize(eps)
-    assert s["mean_deviation_m"] == pytest.approx(3.0 / 6)
-    assert s["interventions_per_episode"] == 0.5 and s["off_lane_rate"] == 0.5
-    assert s["inference_ms_median"] == 1.0
-    assert s["episodes"][0] == {"seed": 5, "mean_abs_d": pytest.approx(0.8), "max_abs_d": 2.0, "interventions": 1,
-                                "steps": 3, "smoothness": smooth, "scene": {}}
-    assert len(s["deviation_curve"]["lambda_m"]) == 101 and s["deviation_curve"]["p"][-1] == pytest.approx(5 / 6)
 
 
 # ----------------------------------------------------------------------------- a tiny suite
@@ -106,16 +80,26 @@ def test_same_suite_twice_gives_the_same_metrics(clf_results):
 
 
 def test_resume_reuses_finished_episodes(tmp_path, monkeypatch):
-    partial = tmp_path / "r.json.partial.jsonl"
-    first = evaluate_controllers(parse_controllers(["clf"]), SuiteConfig(episodes=2, steps=5), workers=1,
-                                 progress=False, partial_path=partial)
-    assert len(partial.read_text().splitlines()) == 2
+    out, partial = tmp_path / "r.json", tmp_path / "r.json.partial.jsonl"
+    suite = SuiteConfig(episodes=2, steps=5)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "write_results", interrupted)  # every episode done, results.json not yet
+    with pytest.raises(KeyboardInterrupt):
+        evaluate_controllers(parse_controllers(["clf"]), suite, output=out)
+    assert len(partial.read_text().splitlines()) == 2 and not out.exists()
     with partial.open("a") as f:
         f.write('{"key": "cut short by a cra')  # an interrupted write
+    monkeypatch.undo()
     monkeypatch.setattr(runner, "run_episode", no_work)
-    again = evaluate_controllers(parse_controllers(["clf"]), SuiteConfig(episodes=2, steps=5), workers=1,
-                                 progress=False, partial_path=partial)
-    assert again["controllers"] == first["controllers"]
+    again = evaluate_controllers(parse_controllers(["clf"]), suite, output=out)
+    monkeypatch.undo()
+    fresh = evaluate_controllers(parse_controllers(["clf"]), suite)
+    strip = lambda r: {k: v for k, v in r["controllers"]["clf"].items() if k not in TIMING}  # noqa: E731
+    assert strip(again) == strip(fresh) and read_results(out)["controllers"] == again["controllers"]
+    assert not partial.exists()
 
 
 def test_cli_writes_results_and_removes_the_sidecar(tmp_path, capsys):
@@ -177,12 +161,13 @@ def test_learned_policies_with_and_without_uncertainty(checkpoints):
 
 def test_suite_seeds_are_disjoint_from_training_seeds():
     from attclf.evaluation import HELDOUT_SEED
-    from attclf.evaluation.runner import episode_options
+    from attclf.evaluation.episode import episode_options
 
     assert SuiteConfig().seeds[0] == HELDOUT_SEED and not SuiteConfig().overlaps_training
     assert episode_options(HELDOUT_SEED + 3) == {"road_seed": HELDOUT_SEED + 3, "scene_seed": HELDOUT_SEED + 3}
-    data_config = pytest.importorskip("attclf.data.config")
-    assert data_config.EVAL_SEED_START == HELDOUT_SEED
+    from attclf.data.config import EVAL_SEED_START
+
+    assert EVAL_SEED_START == HELDOUT_SEED
 
 
 def test_process_pool_gives_the_same_metrics_as_one_process():

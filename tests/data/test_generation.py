@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 import torch
 
+from attclf.commands.generate import main, parse_config
 from attclf.data import (EVAL_SEED_START, STATE_FIELDS, DatasetError, GenerateConfig, SequenceDataset, generate,
-                         parse_config, split_of, tiny_preset)
+                         split_of, tiny_preset)
 from attclf.data import D, DELTA, KAPPA, MU, S, V
 from attclf.data.schema import FRAME_DATASETS, chunk_name
 
@@ -128,7 +129,6 @@ def test_resume_after_kill_equals_uninterrupted(reference: Path, tmp_path: Path)
     proc.wait()
     done = len(list(out.glob("chunk-*.h5")))
     assert 2 <= done < 6, f"the run was not interrupted ({done} chunks done)"
-    from attclf.data import main
 
     assert main(FLAGS + ["--output", str(out)]) == 0
     assert not list(out.glob("*.tmp"))
@@ -174,8 +174,12 @@ def test_failed_labels_are_flagged_and_masked(tmp_path: Path) -> None:
     cfg = dataclasses.replace(tiny_preset(), episodes=1, steps=6, nmpc=NMPCConfig(max_iter=1))
     arrays = rollout_chunk(cfg, 0, NMPCController(cfg.nmpc))
     n = len(arrays["step"])
-    assert (~arrays["valid"]).sum() > 0
-    assert np.all(arrays["status/fallback"][~arrays["valid"]] > 0) | np.all(~arrays["status/success"][~arrays["valid"]])
+    valid, success, fallback = arrays["valid"], arrays["status/success"], arrays["status/fallback"]
+    assert (~valid).sum() > 0
+    # Frame by frame: valid exactly when the solve converged and no fallback was used, and
+    # every failed solve fell back to a plan or the safe default.
+    np.testing.assert_array_equal(valid, success & (fallback == 0))
+    assert np.all(fallback[~success] > 0)
     from attclf.data.generation import write_chunk
 
     path = tmp_path / chunk_name(0)

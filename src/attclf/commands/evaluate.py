@@ -1,0 +1,74 @@
+"""``attclf evaluate``: closed-loop evaluation of controllers over a fixed held-out suite.
+
+    attclf evaluate --controller nmpc --controller clf --episodes 10
+    attclf evaluate --controller att-clf-image --controller att-clf-image+up \\
+        --checkpoint att-clf-image=runs/demo/att_clf_image.pt --scenario sun-glare
+
+Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
+logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
+from their names through the registry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.errors import UserError
+from attclf.evaluation.controllers import parse_controllers
+from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
+from attclf.evaluation.runner import EvaluateConfig, read_partial, evaluate, format_table, partial_path_for
+from attclf.evaluation.suite import SuiteConfig
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="attclf evaluate", description=__doc__.split("\n\n")[0],
+        epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
+               f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "
+               f"NAME+oracle (true d, mu, kappa into the policy's QP). Episode i uses env seed --seed + i. "
+               f"See docs/evaluation.md.")
+    p.add_argument("--controller", action="append", default=[], metavar="NAME",
+                   help="controller to evaluate (repeat to compare several)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
+                   help="policy checkpoint of a learned controller; bare PATH if only one learned controller")
+    add_dataclass_args(p, SuiteConfig)
+    add_dataclass_args(p, EvaluateConfig)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    partial = None
+    try:
+        suite = dataclass_from_args(ns, SuiteConfig)
+        cfg = dataclass_from_args(ns, EvaluateConfig)
+        specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
+        if suite.overlaps_training:
+            print(f"attclf evaluate: warning: --seed {suite.seed} < 1000000: the suite may share episode seeds "
+                  f"with training data (seeds from 0 upward)", file=sys.stderr)
+        partial = partial_path_for(cfg.output) if cfg.output else None
+        if partial is not None and cfg.resume and partial.is_file():
+            print(f"attclf evaluate: resuming from {partial} ({len(read_partial(partial))} episode records)",
+                  file=sys.stderr)
+        t0 = time.perf_counter()
+        results = evaluate({s.name: s for s in specs}, suite, cfg)
+    except (UserError, ValueError) as exc:
+        print(f"attclf evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        kept = f"finished episodes are kept in {partial}; " if partial is not None else ""
+        print(f"\nattclf evaluate: interrupted; {kept}rerun the same command to resume", file=sys.stderr)
+        return 130
+    print(format_table(results))
+    if cfg.output:
+        print(f"wrote {cfg.output} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

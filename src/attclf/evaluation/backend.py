@@ -1,0 +1,201 @@
+"""Supervised worker pools for data generation and evaluation: a local process pool or Ray.
+
+:func:`run_tasks` runs ``fn(task)`` for every task on workers that first ran
+``init(*init_args)``, and hands each result to ``on_result(task, result)`` in the calling
+process as it arrives (in any order). The callers make every result a function of its task
+alone, so both backends give the same outputs bit for bit.
+
+Supervision: a worker whose ``init`` raises does not start over; its first task reports the
+error and the run ends (:class:`WorkerError`). A worker that dies (``kill -9``, the
+out-of-memory killer) ends the run with a :class:`WorkerError` naming the signal or exit code.
+Nothing is retried or respawned; what ``on_result`` saw is kept by the caller, so a rerun
+resumes. Ray tasks run with ``max_retries=0`` for the same reason.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import functools
+import multiprocessing as mp
+import signal
+import uuid
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Callable, Iterable, Literal, get_args
+
+from attclf.errors import UserError
+
+__all__ = ["BACKENDS", "Backend", "WorkerError", "check_backend", "run_tasks"]
+
+Backend = Literal["local", "ray"]
+BACKENDS: tuple[str, ...] = get_args(Backend)
+
+
+class WorkerError(UserError):
+    """A worker process failed to start, died, or a task failed in it; finished work is kept."""
+
+
+def check_backend(backend: str, address: str | None) -> None:
+    """``ValueError`` for an unknown backend or an address without Ray; an ``ImportError``
+    turned into :class:`WorkerError` when Ray is asked for but not installed."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if address and backend != "ray":
+        raise ValueError(f"--address {address!r} needs --backend ray")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise WorkerError(f"--backend ray needs the ray package ({exc}); pip install 'attclf[ray]'") from exc
+
+
+# ------------------------------------------------------------------------ in the worker
+
+_INIT: dict[str, Any] = {}
+
+
+def _guarded_init(init: Callable, init_args: tuple, token: str) -> None:
+    _INIT.clear()
+    try:
+        init(*init_args)
+    except BaseException as exc:  # noqa: BLE001 - reported by the first task instead of killing the worker
+        _INIT["error"] = f"{type(exc).__name__}: {exc}"
+    _INIT["token"] = token
+
+
+def _guarded_call(fn: Callable, task: Any) -> Any:
+    if "error" in _INIT:
+        raise WorkerError(f"a worker failed to start: {_INIT['error']}")
+    return fn(task)
+
+
+def _ray_call(fn: Callable, init: Callable, init_args: tuple, token: str, task: Any) -> Any:
+    # Ray reuses worker processes across tasks: initialise once per run (token).
+    if _INIT.get("token") != token:
+        _guarded_init(init, init_args, token)
+    return _guarded_call(fn, task)
+
+
+# ------------------------------------------------------------------------ in the parent
+
+def _task_error(exc: BaseException, task: Any, what: str) -> UserError:
+    if isinstance(exc, UserError):
+        return exc
+    return WorkerError(f"{what} {task!r} failed in a worker: {type(exc).__name__}: {exc}")
+
+
+def _death(codes: Iterable[int | None]) -> str:
+    codes = [c for c in codes if c not in (None, 0)]
+    # The pool terminates the survivors (SIGTERM) once one died: name the first other cause.
+    first = next((c for c in codes if c != -signal.SIGTERM), codes[0] if codes else None)
+    if first is None:
+        return "exit status unknown"
+    if first < 0:
+        name = signal.Signals(-first).name
+        hint = " (as the out-of-memory killer does)" if -first == signal.SIGKILL else ""
+        return f"killed by {name}{hint}"
+    return f"exit code {first}"
+
+
+def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_args: tuple, workers: int,
+              on_result: Callable[[Any, Any], None], backend: Backend = "local", address: str | None = None,
+              poll: Callable[[], None] | None = None, what: str = "task") -> None:
+    """Run ``fn(task)`` for ``tasks`` on ``workers`` supervised workers (see the module docstring).
+
+    Args:
+        fn, init: module-level functions (they are pickled by reference).
+        init_args: picklable arguments of ``init``, sent once per worker.
+        workers: worker processes (local) or CPUs of a fresh local Ray instance; with
+            ``address`` the cluster decides.
+        on_result: called in this process with ``(task, result)`` as results arrive.
+        backend: ``local`` (a spawned :class:`concurrent.futures.ProcessPoolExecutor`) or ``ray``.
+        address: an existing Ray cluster (``ray://host:port`` or ``auto``); None starts a local one.
+        poll: called about every 0.2 s while waiting (progress bars).
+        what: the task's noun in messages (``chunk``, ``episode``).
+
+    Raises:
+        WorkerError: a worker failed to start or died, or a task raised (a task's
+            :class:`UserError` is raised as it is).
+    """
+    check_backend(backend, address)
+    if not tasks:
+        return
+    if backend == "ray":
+        _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what)
+    else:
+        _run_local(fn, tasks, init, init_args, workers, on_result, poll, what)
+
+
+def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> None:
+    ctx = mp.get_context("spawn")  # fork after torch/CasADi initialised threads can deadlock
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_guarded_init,
+                                  initargs=(init, init_args, uuid.uuid4().hex))
+    call = functools.partial(_guarded_call, fn)
+    futures: dict[cf.Future, Any] = {}
+    done = 0
+    try:
+        futures = {pool.submit(call, task): task for task in tasks}
+        pending = set(futures)
+        while pending:
+            finished, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+            if poll is not None:
+                poll()
+            for fut in finished:
+                try:
+                    result = fut.result()
+                except BrokenProcessPool as exc:
+                    codes = [p.exitcode for p in list(getattr(pool, "_processes", {}).values())]
+                    raise WorkerError(f"a worker process died ({_death(codes)}); {done} of {len(tasks)} {what}s "
+                                      f"finished and are kept; rerun the same command to resume") from exc
+                except Exception as exc:
+                    raise _task_error(exc, futures[fut], what) from exc
+                on_result(futures[fut], result)
+                done += 1
+    finally:
+        for fut in futures:
+            fut.cancel()
+        # Our own children only: a task still running when the run ends (error, Ctrl-C) stops now.
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            if proc.is_alive():
+                proc.terminate()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what) -> None:
+    import ray
+    from ray import exceptions as rx
+
+    started = not ray.is_initialized()
+    if started:
+        opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
+        ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
+    refs: dict[Any, Any] = {}
+    done = 0
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(_ray_call)
+        args_ref, token = ray.put(init_args), uuid.uuid4().hex
+        refs = {remote.remote(fn, init, args_ref, token, task): task for task in tasks}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.2)
+            if poll is not None:
+                poll()
+            for ref in ready:
+                try:
+                    result = ray.get(ref)
+                except rx.RayTaskError as exc:
+                    cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
+                    raise _task_error(cause, refs[ref], what) from exc
+                except rx.RayError as exc:  # worker crashed, node died, out of memory, ...
+                    raise WorkerError(f"a Ray worker died running {what} {refs[ref]!r} ({type(exc).__name__}); "
+                                      f"{done} of {len(tasks)} {what}s finished and are kept; rerun the same "
+                                      f"command to resume") from exc
+                on_result(refs[ref], result)
+                done += 1
+    finally:
+        for ref in refs:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - finished refs cannot be cancelled
+                pass
+        if started:
+            ray.shutdown()

@@ -1,0 +1,144 @@
+"""attclf.evaluation.controllers and registry: one table of names and kinds, controllers as
+objects, the control-period check, the oracle probe, paired episodes."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+
+from attclf.control.clf_qp import CLFQPConfig, CLFQPController
+from attclf.evaluation import EvaluateConfig, EvaluationError, SuiteConfig, evaluate, make_env, parse_controllers
+from attclf.evaluation import registry, runner
+from attclf.evaluation.controllers import OracleController
+from attclf.evaluation.episode import episode_options
+from attclf.policies import PolicyConfig, build_policy
+from attclf.policies.checkpoint import save_checkpoint
+
+TIMING = ("inference_ms_median", "inference_ms_p95")
+QUIET = EvaluateConfig(output="", workers=1, progress=False, record_episodes=1)
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    paths = {}
+    for kind in ("att_clf_state", "e2e_clf"):
+        torch.manual_seed(0)
+        paths[kind] = root / f"{kind}.pt"
+        save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind)))
+    return paths
+
+
+def no_work(*args, **kwargs):
+    raise AssertionError("an episode ran although the input was bad")
+
+
+def metrics(result: dict, name: str) -> dict:
+    return {k: v for k, v in result["controllers"][name].items() if k not in (*TIMING, "spec")}
+
+
+def test_registry_is_the_one_table_of_names_and_kinds():
+    import attclf.policies.policies as policies
+    from attclf import reproduce
+    from attclf.reporting import run
+
+    assert set(registry.POLICY_KINDS) == set(policies.POLICY_KINDS)
+    assert policies.IMAGE_KINDS is registry.IMAGE_KINDS and run.POLICY_KINDS is registry.POLICY_KINDS
+    assert reproduce.KINDS is registry.POLICY_KINDS
+    for kind in registry.POLICY_KINDS:
+        name = registry.controller_name(kind)
+        assert registry.policy_kind(name) == kind and registry.policy_kind(name + "+oracle") == kind
+        assert (registry.method(name).observation == "image") == (kind in policies.IMAGE_KINDS)
+    assert registry.controller_name("att_clf_image") == "att-clf-image"
+    assert registry.split_name("att-clf-image+up8") == ("att-clf-image", "up", 8)
+    assert registry.split_name("e2e-clf+oracle") == ("e2e-clf", "oracle", None)
+    with pytest.raises(ValueError, match="NAME\\+oracle"):
+        registry.split_name("clf+what")
+    with pytest.raises(KeyError, match="unknown policy kind"):
+        registry.controller_name("pid")
+
+
+def test_a_controller_object_gives_the_same_episodes_as_its_name():
+    suite = SuiteConfig(episodes=2, steps=8)
+    by_name = evaluate(parse_controllers(["clf"]), suite, QUIET)
+    by_object = evaluate({"mine": CLFQPController(CLFQPConfig()),
+                          "factory": functools.partial(CLFQPController, CLFQPConfig())}, suite, QUIET)
+    assert metrics(by_object, "mine") == metrics(by_name, "clf") == metrics(by_object, "factory")
+    assert by_object["controllers"]["mine"]["spec"]["type"] == "attclf.control.clf_qp.CLFQPController"
+
+
+def test_paired_episodes_same_seeds_and_starts_for_every_controller(checkpoints):
+    specs = parse_controllers(["clf", "att-clf-state"], [f"att-clf-state={checkpoints['att_clf_state']}"])
+    r = evaluate(specs, SuiteConfig(episodes=2, steps=4), EvaluateConfig(output="", workers=1, progress=False,
+                                                                          record_episodes=2))
+    a, b = (r["controllers"][n] for n in ("clf", "att-clf-state"))
+    assert [e["seed"] for e in a["episodes"]] == [e["seed"] for e in b["episodes"]] == [1_000_000, 1_000_001]
+    for ta, tb in zip(a["trajectories"], b["trajectories"]):
+        assert (ta["d"][0], ta["mu"][0], ta["v"][0]) == (tb["d"][0], tb["mu"][0], tb["v"][0])
+    assert a["trajectories"][0]["d"][0] != a["trajectories"][1]["d"][0]  # and the episodes differ
+
+
+def test_nmpc_dt_must_match_the_suite(monkeypatch):
+    from attclf.control.nmpc import NMPCConfig, NMPCController
+
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    suite = SuiteConfig(episodes=1, steps=3)
+    with pytest.raises(EvaluationError, match="runs at dt 0.05 s, the suite steps at dt 0.1 s"):
+        evaluate({"nmpc": NMPCController(NMPCConfig(N=5, dt=0.05))}, suite, QUIET)
+    with pytest.raises(EvaluationError, match="runs at dt 0.05 s"):
+        evaluate(parse_controllers(["nmpc"], dt=0.05), suite, QUIET)
+    # A factory's controller is checked where it is built, before its first episode.
+    with pytest.raises(EvaluationError, match="runs at dt 0.05 s"):
+        evaluate({"nmpc": functools.partial(NMPCController, NMPCConfig(N=5, dt=0.05))}, suite, QUIET)
+
+
+def test_cli_builds_the_nmpc_for_the_suites_dt(tmp_path):
+    from attclf.commands import evaluate as cli
+    from attclf.evaluation import read_results
+
+    out = tmp_path / "r.json"
+    assert cli.main(["--controller", "nmpc", "--dt", "0.05", "--episodes", "1", "--steps", "3", "--workers", "1",
+                     "--progress", "false", "--output", str(out)]) == 0
+    r = read_results(out)
+    assert r["suite"]["dt"] == 0.05 and r["controllers"]["nmpc"]["spec"]["dt"] == 0.05
+
+
+def test_unpicklable_instance_with_workers_fails_before_any_work(monkeypatch):
+    class Local(CLFQPController):  # a class local to a function cannot be pickled
+        pass
+
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    with pytest.raises(EvaluationError, match="cannot be sent to worker processes"):
+        evaluate({"local": Local(CLFQPConfig())}, SuiteConfig(episodes=2, steps=3),
+                 EvaluateConfig(output="", workers=2, progress=False))
+    with pytest.raises(EvaluationError, match="expected a Controller"):
+        evaluate({"x": 3}, SuiteConfig(episodes=1, steps=3), QUIET)
+
+
+def test_oracle_probe_feeds_the_true_state_to_the_policys_qp(checkpoints):
+    # E2E-CLF has fixed gains and the classical speed reference: with the true d, mu, kappa its
+    # QP is the classical CLF-QP's, so the oracle probe must drive as the CLF-QP does.
+    oracle, own, clf = (s() for s in parse_controllers(["e2e-clf+oracle", "e2e-clf", "clf"],
+                                                       [f"e2e-clf={checkpoints['e2e_clf']}"]))
+    assert isinstance(oracle, OracleController)
+    from attclf.sim import to_observation
+
+    env = make_env(SuiteConfig(episodes=1, steps=6), render=True)
+    obs, info = env.reset(seed=1_000_000, options=episode_options(1_000_000))
+    for c in (oracle, own, clf):
+        c.reset()
+    gap = 0.0
+    for _ in range(6):
+        o = to_observation(obs, info, False)
+        u_oracle, u_own, u_clf = oracle.act(o), own.act(o), clf.act(o)
+        np.testing.assert_allclose(u_oracle, u_clf, atol=1e-5)
+        gap = max(gap, float(np.abs(u_own - u_clf).max()))
+        obs, _, _, _, info = env.step(u_clf)
+    assert gap > 0.1  # its own (untrained) estimates drive differently
+    with pytest.raises(EvaluationError, match="oracle probe"):
+        parse_controllers(["clf+oracle"])
+    with pytest.raises(EvaluationError, match="oracle probe"):
+        parse_controllers(["v-e2e+oracle"], ["/x.pt"])
