@@ -102,15 +102,6 @@ def test_resume_reuses_finished_episodes(tmp_path, monkeypatch):
     assert not partial.exists()
 
 
-def test_cli_writes_results_and_removes_the_sidecar(tmp_path, capsys):
-    out = tmp_path / "results.json"
-    assert cli.main(["--controller", "clf", "--episodes", "1", "--steps", "5", "--workers", "1", "--progress", "false",
-                     "--output", str(out)]) == 0
-    assert read_results(out)["controllers"]["clf"]["episodes"][0]["steps"] == 5
-    assert not (tmp_path / "results.json.partial.jsonl").exists()
-    assert "mean|d|" in capsys.readouterr().out
-
-
 # ----------------------------------------------------------------------------- bad input
 
 @pytest.mark.parametrize("argv, match", [

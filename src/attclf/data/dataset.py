@@ -51,6 +51,19 @@ def _resolve(path_or_paths: str | os.PathLike | Sequence[str | os.PathLike]) -> 
     return files, shares or (0.8, 0.1, 0.1)
 
 
+def _check_finite(path: Path, row: int, **arrays: np.ndarray) -> None:
+    """``DatasetError`` naming the file, the field and the rows (``row`` + offset) of any
+    non-finite value in ``arrays`` (each ``(T, ...)``): such data never trains."""
+    for name, a in arrays.items():
+        bad = ~np.isfinite(a).reshape(a.shape[0], -1).all(axis=1)
+        if bad.any():
+            rows = (row + np.flatnonzero(bad)).tolist()
+            shown = ", ".join(map(str, rows[:5])) + (", ..." if len(rows) > 5 else "")
+            what = "labels marked valid" if name == "control" else "values"
+            raise DatasetError(f"{path}: non-finite {name} {what} in rows {shown} ({len(rows)} of the window's "
+                               f"{a.shape[0]}); the file is corrupted or was written by a faulty generator")
+
+
 class SequenceDataset(Dataset):
     """Windows of ``seq_len`` consecutive frames of one episode (``docs/dataset_schema.md``).
 
@@ -72,7 +85,8 @@ class SequenceDataset(Dataset):
 
     Items: ``image (T, 3, H, W)`` uint8, ``state (T, 6)`` float32 ``(s, d, mu, v, delta, kappa)``,
     ``control (T, 2)`` float32 (NaN where ``valid`` is false, so an unmasked loss shows it),
-    ``valid (T,)`` bool, ``episode ()`` int64, ``step (T,)`` int64.
+    ``valid (T,)`` bool, ``episode ()`` int64, ``step (T,)`` int64. A window with a non-finite
+    state, or a non-finite control marked valid, is a :class:`DatasetError` naming file and rows.
     """
 
     def __init__(self, path_or_paths: str | os.PathLike | Sequence[str | os.PathLike], split: str = "train",
@@ -155,6 +169,7 @@ class SequenceDataset(Dataset):
                                f"({exc})") from exc
         if not np.all(episode == eid):
             raise DatasetError(f"{self.files[fi]}: rows {row}..{row + self.seq_len - 1} are not all episode {eid}")
+        _check_finite(self.files[fi], row, state=state, control=np.where(valid[:, None], control, 0.0))
         control = np.where(valid[:, None], control, np.float32(np.nan)).astype(np.float32)
         item = {"state": torch.from_numpy(state), "control": torch.from_numpy(control),
                 "valid": torch.from_numpy(valid.astype(bool)), "episode": torch.tensor(eid, dtype=torch.int64),

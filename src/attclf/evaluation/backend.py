@@ -131,9 +131,12 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> No
                                   initargs=(init, init_args, uuid.uuid4().hex))
     call = functools.partial(_guarded_call, fn)
     futures: dict[cf.Future, Any] = {}
+    procs: list = []
     done = 0
     try:
         futures = {pool.submit(call, task): task for task in tasks}
+        # Kept here: the pool forgets a process once it is gone, and its exit code with it.
+        procs = list(getattr(pool, "_processes", {}).values())
         pending = set(futures)
         while pending:
             finished, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
@@ -143,7 +146,9 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> No
                 try:
                     result = fut.result()
                 except BrokenProcessPool as exc:
-                    codes = [p.exitcode for p in list(getattr(pool, "_processes", {}).values())]
+                    for p in procs:
+                        p.join(timeout=1.0)
+                    codes = [p.exitcode for p in procs]
                     raise WorkerError(f"a worker process died ({_death(codes)}); {done} of {len(tasks)} {what}s "
                                       f"finished and are kept; rerun the same command to resume") from exc
                 except Exception as exc:
@@ -154,7 +159,7 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> No
         for fut in futures:
             fut.cancel()
         # Our own children only: a task still running when the run ends (error, Ctrl-C) stops now.
-        for proc in list(getattr(pool, "_processes", {}).values()):
+        for proc in procs or list(getattr(pool, "_processes", {}).values()):
             if proc.is_alive():
                 proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,40 @@
+"""attclf.commands.evaluate: the CLI writes results.json, and bad outputs fail before any episode."""
+
+from __future__ import annotations
+
+import pytest
+
+from attclf.commands import evaluate as cli
+from attclf.evaluation import read_results, runner
+
+
+def no_work(*args, **kwargs):
+    raise AssertionError("an episode ran although the output is bad")
+
+
+def test_cli_writes_results_and_removes_the_sidecar(tmp_path, capsys):
+    out = tmp_path / "results.json"
+    assert cli.main(["--controller", "clf", "--episodes", "1", "--steps", "5", "--workers", "1", "--progress", "false",
+                     "--output", str(out)]) == 0
+    assert read_results(out)["controllers"]["clf"]["episodes"][0]["steps"] == 5
+    assert not (tmp_path / "results.json.partial.jsonl").exists()
+    assert "mean|d|" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda p: p.mkdir() or p, "is a directory"),
+    (lambda p: (p.write_text("x"), p / "r.json")[1], "is a file, not a folder"),
+])
+def test_bad_output_fails_before_any_episode(tmp_path, monkeypatch, capsys, make, match):
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    out = make(tmp_path / "out")
+    assert cli.main(["--controller", "clf", "--episodes", "1", "--steps", "3", "--progress", "false",
+                     "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
+
+
+def test_backend_flags_are_checked(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    assert cli.main(["--controller", "clf", "--address", "auto", "--output", str(tmp_path / "r.json")]) == 2
+    assert "needs --backend ray" in capsys.readouterr().err
