@@ -11,12 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from attclf.evaluation import metrics
 from attclf.reporting.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
 from attclf.reporting.run import History
 
 DPI = 120
-# numpy 2 renamed trapz; the project allows numpy >= 1.24.
-_trapezoid = getattr(np, "trapezoid", None) or np.trapz
 
 
 def _plt():
@@ -57,7 +56,7 @@ def deviation_auc(ctrl: dict[str, Any]) -> float | None:
     c = _curve(ctrl)
     if c is None or c[0][-1] <= c[0][0]:
         return None
-    return float(_trapezoid(c[1], c[0]) / (c[0][-1] - c[0][0]))
+    return metrics.deviation_auc(c[0], c[1])
 
 
 def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) -> Path | None:
