@@ -45,6 +45,8 @@ def test_worker_that_fails_to_start_ends_the_run_without_respawning():
     with pytest.raises(WorkerError, match="a worker failed to start: ValueError: math domain error"):
         run_tasks(abs, [1, 2, 3], init=math.sqrt, init_args=(-1.0,), workers=2, on_result=lambda t, r: None)
     assert time.monotonic() - t0 < 60
+    with pytest.raises(WorkerError, match=r"^task -1.0 failed in a worker: ValueError: math domain error$"):
+        run_tasks(math.sqrt, [-1.0], init=abs, init_args=(1,), workers=1, on_result=lambda t, r: None)
 
 
 def test_generate_config_is_checked_before_any_worker_or_manifest(tmp_path, capsys):
@@ -54,6 +56,10 @@ def test_generate_config_is_checked_before_any_worker_or_manifest(tmp_path, caps
     assert len(err.splitlines()) == 1 and "d0_max" in err and "nan" in err
     assert not out.exists()  # no manifest: the corrected rerun is not refused
     assert generate_main(GEN + ["--episodes", "1", "--workers", "1", "--output", str(out)]) == 0
+    capsys.readouterr()
+    (tmp_path / "file").write_text("x")
+    assert generate_main(GEN + ["--workers", "2", "--output", str(tmp_path / "file" / "data")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
 
 
 def _workers_of(pid: int) -> list[int]:

@@ -152,8 +152,8 @@ class GenerateConfig:
         leaves the road ends its episode, since a reset-to-centre jump would teach the LSTM
         nonsense)."""
         return EnvConfig(camera=CameraConfig(height=self.height, width=self.width),
-                         scene=SceneConfig(randomize=self.randomize_scene), road=RoadConfig(), vehicle=VehicleParams(),
-                         dt=self.nmpc.dt, max_steps=self.steps, intervention=False, d0_max=self.d0_max,
+                         scene=SceneConfig(randomize=self.randomize_scene), road=RoadConfig(),
+                         vehicle=VehicleParams(), dt=self.nmpc.dt, max_steps=self.steps, intervention=False, d0_max=self.d0_max,
                          mu0_max=self.mu0_max, v0=self.v0, v0_jitter=self.v0_jitter)
 
     @property

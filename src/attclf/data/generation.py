@@ -319,6 +319,11 @@ def generate(cfg: GenerateConfig) -> GenerateSummary:
     """Generate (or finish) the dataset of ``cfg`` in ``cfg.output``; see the module docstring."""
     t0 = time.perf_counter()
     out = Path(cfg.output)
+    existing = next((p for p in (out, *out.parents) if p.exists()), Path("."))
+    if not existing.is_dir():
+        raise DatasetError(f"--output {cfg.output!r}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise DatasetError(f"--output {cfg.output!r}: {existing} is not writable")
     out.mkdir(parents=True, exist_ok=True)
     lock = open(out / ".lock", "w")
     try:

@@ -77,10 +77,10 @@ def _ray_call(fn: Callable, init: Callable, init_args: tuple, token: str, task: 
 
 # ------------------------------------------------------------------------ in the parent
 
-def _task_error(exc: BaseException, task: Any, what: str) -> UserError:
+def _task_error(exc: BaseException, name: str) -> UserError:
     if isinstance(exc, UserError):
         return exc
-    return WorkerError(f"{what} {task!r} failed in a worker: {type(exc).__name__}: {exc}")
+    return WorkerError(f"{name} failed in a worker: {type(exc).__name__}: {exc}")
 
 
 def _death(codes: Iterable[int | None]) -> str:
@@ -98,7 +98,8 @@ def _death(codes: Iterable[int | None]) -> str:
 
 def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_args: tuple, workers: int,
               on_result: Callable[[Any, Any], None], backend: Backend = "local", address: str | None = None,
-              poll: Callable[[], None] | None = None, what: str = "task") -> None:
+              poll: Callable[[], None] | None = None, what: str = "task",
+              label: Callable[[Any], str] | None = None) -> None:
     """Run ``fn(task)`` for ``tasks`` on ``workers`` supervised workers (see the module docstring).
 
     Args:
@@ -111,6 +112,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_arg
         address: an existing Ray cluster (``ray://host:port`` or ``auto``); None starts a local one.
         poll: called about every 0.2 s while waiting (progress bars).
         what: the task's noun in messages (``chunk``, ``episode``).
+        label: a task's name in messages (default ``f"{what} {task!r}"``).
 
     Raises:
         WorkerError: a worker failed to start or died, or a task raised (a task's
@@ -119,13 +121,14 @@ def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_arg
     check_backend(backend, address)
     if not tasks:
         return
+    name = label or (lambda task: f"{what} {task!r}")
     if backend == "ray":
-        _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what)
+        _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what, name)
     else:
-        _run_local(fn, tasks, init, init_args, workers, on_result, poll, what)
+        _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name)
 
 
-def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> None:
+def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name) -> None:
     ctx = mp.get_context("spawn")  # fork after torch/CasADi initialised threads can deadlock
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_guarded_init,
                                   initargs=(init, init_args, uuid.uuid4().hex))
@@ -152,7 +155,7 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> No
                     raise WorkerError(f"a worker process died ({_death(codes)}); {done} of {len(tasks)} {what}s "
                                       f"finished and are kept; rerun the same command to resume") from exc
                 except Exception as exc:
-                    raise _task_error(exc, futures[fut], what) from exc
+                    raise _task_error(exc, name(futures[fut])) from exc
                 on_result(futures[fut], result)
                 done += 1
     finally:
@@ -165,7 +168,7 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what) -> No
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what) -> None:
+def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what, name) -> None:
     import ray
     from ray import exceptions as rx
 
@@ -189,9 +192,9 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
                     result = ray.get(ref)
                 except rx.RayTaskError as exc:
                     cause = exc.cause if isinstance(getattr(exc, "cause", None), BaseException) else exc
-                    raise _task_error(cause, refs[ref], what) from exc
+                    raise _task_error(cause, name(refs[ref])) from exc
                 except rx.RayError as exc:  # worker crashed, node died, out of memory, ...
-                    raise WorkerError(f"a Ray worker died running {what} {refs[ref]!r} ({type(exc).__name__}); "
+                    raise WorkerError(f"a Ray worker died running {name(refs[ref])} ({type(exc).__name__}); "
                                       f"{done} of {len(tasks)} {what}s finished and are kept; rerun the same "
                                       f"command to resume") from exc
                 on_result(refs[ref], result)

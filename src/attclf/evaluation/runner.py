@@ -30,6 +30,7 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from attclf.control.base import Controller
+from attclf.errors import UserError
 from attclf.evaluation.backend import Backend, WorkerError, check_backend, run_tasks
 from attclf.evaluation.controllers import DEFAULT_UP_SAMPLES, ControllerSpec, EvaluationError, check_specs
 from attclf.evaluation.episode import make_env, run_episode
@@ -199,6 +200,8 @@ def _run_task(task: tuple[int, int]) -> tuple[int, int, dict]:
     try:
         rec = run_episode(_W["controllers"][si], _W["envs"][render], seed, record=ei < _W["record"], warmup=first)
     except Exception as exc:
+        if isinstance(exc, UserError):
+            raise
         raise RuntimeError(f"controller {entry.name!r}, episode seed {seed}: {type(exc).__name__}: {exc}") from exc
     return si, ei, rec
 
@@ -307,7 +310,8 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         elif tasks:
             run_tasks(_run_task, tasks, init=_init_worker, init_args=(entries, suite, cfg.record_episodes),
                       workers=workers, on_result=collect, backend=cfg.backend, address=cfg.address or None,
-                      what="episode")
+                      what="episode",
+                      label=lambda t: f"controller {entries[t[0]].name!r}, episode seed {suite.seeds[t[1]]}")
     finally:
         bar.close()
         if sink is not None:
