@@ -1,5 +1,7 @@
 """attclf.evaluation.backend on Ray (a local instance with 2 CPUs, one per module): the same
-dataset and the same results.json as the local process pool; failures as one-line errors."""
+dataset and the same results.json as a run in this process, which the local process pool
+matches too (tests/evaluation/test_runner.py, tests/data/test_generation.py); failures as
+one-line errors."""
 
 from __future__ import annotations
 
@@ -38,10 +40,10 @@ def _frames(folder) -> dict:
     return out
 
 
-def test_ray_gives_the_same_dataset_as_the_process_pool(ray_session, tmp_path):
-    base = dataclasses.replace(tiny_preset(), episodes=3, steps=5, workers=2, progress=False)
+def test_ray_gives_the_same_dataset_as_local_workers(ray_session, tmp_path):
+    base = dataclasses.replace(tiny_preset(), episodes=3, steps=5, workers=1, progress=False)
     local = generate(dataclasses.replace(base, output=str(tmp_path / "local")))
-    remote = generate(dataclasses.replace(base, output=str(tmp_path / "ray"), backend="ray"))
+    remote = generate(dataclasses.replace(base, output=str(tmp_path / "ray"), backend="ray", workers=2))
     assert remote.total_frames == local.total_frames == 15
     a, b = _frames(tmp_path / "local"), _frames(tmp_path / "ray")
     assert a.keys() == b.keys()
@@ -51,11 +53,11 @@ def test_ray_gives_the_same_dataset_as_the_process_pool(ray_session, tmp_path):
     assert generate(dataclasses.replace(base, output=str(tmp_path / "ray"))).new == []
 
 
-def test_ray_gives_the_same_results_as_the_process_pool(ray_session):
+def test_ray_gives_the_same_results_as_local_workers(ray_session):
     suite = SuiteConfig(episodes=2, steps=6)
     specs = parse_controllers(["clf", "nmpc"])
-    runs = [evaluate(specs, suite, EvaluateConfig(output="", workers=2, progress=False, record_episodes=1,
-                                                  backend=backend)) for backend in ("local", "ray")]
+    runs = [evaluate(specs, suite, EvaluateConfig(output="", workers=workers, progress=False, record_episodes=1,
+                                                  backend=backend)) for backend, workers in (("local", 1), ("ray", 2))]
     for r in runs:
         for c in r["controllers"].values():
             for k in TIMING:

@@ -7,8 +7,7 @@ from __future__ import annotations
 import math
 import os
 import signal
-import subprocess
-import sys
+import threading
 import time
 from pathlib import Path
 
@@ -71,27 +70,29 @@ def _workers_of(pid: int) -> list[int]:
     return out
 
 
-def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path):
+def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, capsys):
     out = tmp_path / "data"
-    cmd = [sys.executable, "-m", "attclf.cli", "generate", *GEN, "--workers", "2", "--output", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 90
-    while not list(out.glob("chunk-*.h5")):
-        assert proc.poll() is None, proc.stderr.read()
-        assert time.monotonic() < deadline, "generation made no progress"
-        time.sleep(0.02)
-    victims = _workers_of(proc.pid)
-    assert victims, "no worker process found"
-    os.kill(victims[0], signal.SIGKILL)
-    try:
-        err = proc.communicate(timeout=60)[1]
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail("generate hung after a worker was killed")
-    if proc.returncode == 0:
+    killed: list[int] = []
+
+    def killer() -> None:  # kill -9 one worker once the first chunk is committed
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            if list(out.glob("chunk-*.h5")):
+                victims = _workers_of(os.getpid())
+                if victims:
+                    os.kill(victims[0], signal.SIGKILL)
+                    killed.append(victims[0])
+            time.sleep(0.02)
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    code = generate_main(GEN + ["--workers", "2", "--output", str(out)])
+    thread.join()
+    err = capsys.readouterr().err.strip()
+    if code == 0:
         pytest.skip("the run finished before the kill reached a worker")
-    assert proc.returncode == 2
-    lines = err.strip().splitlines()
+    assert code == 2 and killed
+    lines = err.splitlines()
     assert len(lines) == 1 and "worker process died (killed by SIGKILL" in lines[0] and "resume" in lines[0]
     done = len(list(out.glob("chunk-*.h5")))
     assert generate_main(GEN + ["--workers", "1", "--output", str(out)]) == 0
