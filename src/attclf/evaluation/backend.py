@@ -175,7 +175,11 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
     started = not ray.is_initialized()
     if started:
         opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
-        ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
+        try:
+            ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
+        except Exception as exc:  # noqa: BLE001 - connection, permissions, resources: all end the run here
+            where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+            raise WorkerError(f"could not start or reach {where}: {type(exc).__name__}: {exc}") from exc
     refs: dict[Any, Any] = {}
     done = 0
     try:

@@ -179,10 +179,12 @@ def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int
     # Batch-1 control steps: torch's intra-op threads only add overhead.
     torch.set_num_threads(1)
     _W.clear()
-    _W.update(entries=entries, suite=suite, record=record_episodes, controllers={}, envs={})
+    _W.update(entries=entries, suite=suite, record=record_episodes, controllers={}, envs={}, parent=os.getppid())
 
 
 def _run_task(task: tuple[int, int]) -> tuple[int, int, dict]:
+    if os.getppid() != _W["parent"]:
+        os._exit(1)  # the run that started this worker was killed: no orphaned work
     si, ei = task
     entry, suite = _W["entries"][si], _W["suite"]
     seed = suite.seeds[ei]
