@@ -5,8 +5,8 @@ m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from 
 lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
 of repeated calls, the solvers alternating in ROUNDS rounds per cell so that the machine's
 drifting speed hits them alike. "wrong" counts problems (out of N_CHECK) with
-max |z - z_clarabel| > 1e-4. "attclf.qp (tensor path)" is our solver without its compiled CPU
-kernel (attclf.qp_kernel): the batched torch code that runs on a GPU.
+max |z - z_clarabel| > 1e-4. "attclf.qp (tensor path)" is our solver with path="tensor": the
+batched torch code that runs on a GPU (the default on the CPU is the compiled kernel).
 
     .venv/bin/python benchmarks/bench_qp.py
 """
@@ -24,7 +24,6 @@ import torch
 from attclf.clf import lane_keeping_clf
 from attclf.control.clf_qp import clf_qp_matrices, speed_reference
 from attclf.dynamics import VehicleParams
-from attclf import qp
 from attclf.qp import solve_qp
 
 BATCHES = (1, 50, 1024)
@@ -71,12 +70,8 @@ def ours(Q, p, G, h):
 
 
 def ours_tensor_path(Q, p, G, h):
-    """attclf.qp without its compiled CPU kernel: the batched torch path a GPU runs."""
-    saved, qp.CPU_KERNEL = qp.CPU_KERNEL, False
-    try:
-        return solve_qp(Q, p, G, h)
-    finally:
-        qp.CPU_KERNEL = saved
+    """attclf.qp's batched torch path, the one a GPU runs."""
+    return solve_qp(Q, p, G, h, path="tensor")
 
 
 def make_qpth():

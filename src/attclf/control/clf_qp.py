@@ -19,13 +19,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf import qp_kernel
 from attclf.clf import CLFTerms, lane_keeping_clf, lane_keeping_terms
 from attclf.control.base import Observation
 from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.dynamics import V as V_IDX
-from attclf import qp
-from attclf.qp import solve_qp, tolerances
+from attclf.qp import solve_qp, solve_qp_arrays
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -154,17 +152,14 @@ def clf_qp_step(d: float, mu: float, v: float, delta: float, kappa: float, k1: f
 
     A control step solves one QP of a few dozen numbers, where every torch or NumPy call
     costs more than the arithmetic: the CLF terms are computed on Python floats and the QP
-    goes straight to the compiled kernel (:mod:`attclf.qp_kernel`). Inputs in the units of :func:`attclf.clf.lane_keeping_clf`;
-    no checks (callers validate). Returns None when the QP was not solved: the tensor path
-    (:func:`attclf.qp.solve_qp`) then names the cause.
+    goes straight to the compiled kernel (:func:`attclf.qp.solve_qp_arrays`). Inputs in the units of
+    :func:`attclf.clf.lane_keeping_clf`; no checks (callers validate). A QP that is not solved
+    raises the error of :func:`attclf.qp.solve_qp`.
     """
     V, LfV, Lv, Ld = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, MATH_OPS)
     Q, p, G, h = clf_qp_lists(V, LfV, (Lv, Ld), u_ref, config.eps, params, (config.H_a, config.H_omega),
                               config.slack_weight)
-    if not qp.CPU_KERNEL:  # the one switch of attclf.qp (False without numba)
-        return None
-    *_, z, _, _, status = qp_kernel.forward(np.array([Q]), np.array([p]), np.array([G]), np.array([h]), tolerances())
-    return None if status[0] else z[0].tolist()
+    return solve_qp_arrays(np.array([Q]), np.array([p]), np.array([G]), np.array([h]))[0].tolist()
 
 
 class CLFQPController:

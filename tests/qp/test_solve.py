@@ -1,7 +1,8 @@
-"""Tests for attclf.qp: exactness against Clarabel and known solutions, gradients, errors."""
+"""Tests for attclf.qp.solve_qp: exactness against Clarabel and known solutions, gradients, errors."""
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import clarabel
@@ -16,8 +17,8 @@ from attclf.qp import (
     InfeasibleQPError,
     QPError,
     QPInputError,
-    QPLayer,
     QPSolverError,
+    QPTolerances,
     solve_qp,
     solve_qp_full,
 )
@@ -266,16 +267,6 @@ def test_broadcasting():
     assert sol.lam.shape == (4,) and sol.active.shape == (4,) and sol.active.dtype == torch.bool
 
 
-def test_layer():
-    gen = torch.Generator().manual_seed(8)
-    Q, p, G, h = random_problems(gen, 3, 3, 5)
-    layer = QPLayer(3, 5)
-    torch.testing.assert_close(layer(Q, p, G, h), solve_qp(Q, p, G, h))
-    assert isinstance(QPLayer(3, 5, return_multipliers=True)(Q, p, G, h), qp.QPSolution)
-    with pytest.raises(QPInputError, match="built for m=5, n=3"):
-        layer(Q, p, G[:, :4], h[:, :4])
-
-
 # --------------------------------------------------------------------------- errors
 
 
@@ -346,34 +337,41 @@ def test_bad_dtypes_and_types():
 
 def test_too_many_candidates():
     with pytest.raises(QPInputError, match="candidate active sets"):
-        QPLayer(20, 30)
+        solve_qp(torch.eye(20, dtype=F64), torch.zeros(20, dtype=F64), torch.ones(30, 20, dtype=F64),
+                 torch.ones(30, dtype=F64))
 
 
-def test_numerical_failure_is_reported(monkeypatch):
-    monkeypatch.setattr(qp, "_ACCEPT_TOL", -1.0)  # nothing passes, yet the problem is feasible
+@pytest.mark.parametrize("path", ["kernel", "tensor"])
+def test_numerical_failure_is_reported(path):
+    # A pivot tolerance above every pivot discards every non-empty active set, and this
+    # feasible problem needs one (z = (1, 0) with row 0 active).
+    tol = QPTolerances(pivot=10.0)
     with pytest.raises(QPSolverError, match=r"indices \[0\]"):
+        solve_qp(torch.eye(2, dtype=F64), torch.tensor([-2.0, 0.0], dtype=F64), torch.tensor([[1.0, 0.0]], dtype=F64),
+                 torch.ones(1, dtype=F64), path=path, tolerances=tol)
+
+
+def test_tolerances_and_path_are_validated():
+    with pytest.raises(ValueError, match=r"QPTolerances.tie must be a finite number >= 0, got -1"):
+        QPTolerances(tie=-1.0)
+    with pytest.raises(QPInputError, match="path must be one of 'auto', 'kernel', 'tensor', got 'gpu'"):
         solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), torch.ones(1, 2, dtype=F64),
-                 torch.ones(1, dtype=F64))
+                 torch.ones(1, dtype=F64), path="gpu")
 
 
-# --------------------------------------------------------------------------- CPU kernel vs tensor path
-# Everything above runs on the CPU kernel (attclf.qp_kernel); the tensor path is what runs on
-# a GPU and diagnoses failures. Both must pick the same active set and solution.
-
-
-def _tensor_path(monkeypatch):
-    monkeypatch.setattr(qp, "CPU_KERNEL", False)
+# --------------------------------------------------------------------------- kernel vs tensor path
+# Both paths must pick the same active set and solution; "auto" is the kernel on the CPU.
 
 
 def _kernel_calls(monkeypatch) -> list:
     """Record every call of the kernel's forward (to prove the kernel path was taken)."""
-    calls, inner = [], qp.qp_kernel.forward
+    calls, inner = [], qp._kernel.forward
 
     def counted(*args):
         calls.append(1)
         return inner(*args)
 
-    monkeypatch.setattr(qp.qp_kernel, "forward", counted)
+    monkeypatch.setattr(qp._kernel, "forward", counted)
     return calls
 
 
@@ -407,8 +405,7 @@ def test_kernel_and_tensor_forwards_agree(n, m, monkeypatch):
     one = [solve_qp_full(*args) for args in probs]  # unbatched: batch 1
     batch = solve_qp_full(*_stacked(probs))
     assert len(calls) == len(probs) + 1
-    _tensor_path(monkeypatch)
-    ref = solve_qp_full(*_stacked(probs))
+    ref = solve_qp_full(*_stacked(probs), path="tensor")
     assert len(calls) == len(probs) + 1
     for sol in (batch, type(batch)(*(torch.stack(x) for x in zip(*one)))):
         assert torch.equal(sol.active, ref.active)
@@ -424,17 +421,16 @@ def test_kernel_and_tensor_backwards_agree(n, m, monkeypatch):
     B = base[0].shape[0]
     wz, wl = torch.randn(B, n, generator=gen, dtype=F64), torch.randn(B, m, generator=gen, dtype=F64)
 
-    def grads(rows):
+    def grads(rows, path="auto"):
         args = [x[rows].clone().requires_grad_(True) for x in base]
-        sol = solve_qp_full(*args)
+        sol = solve_qp_full(*args, path=path)
         ((sol.z * wz[rows]).sum() + (sol.lam * wl[rows]).sum()).backward()
         return [x.grad for x in args]
 
     calls = _kernel_calls(monkeypatch)
     batched, single = grads(slice(None)), [grads(slice(i, i + 1)) for i in range(3)]
     assert len(calls) == 4
-    _tensor_path(monkeypatch)
-    ref = grads(slice(None))
+    ref = grads(slice(None), "tensor")
     for a, b in zip(batched, ref):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
     for i, g in enumerate(single):
@@ -448,7 +444,7 @@ def test_kernel_node_order_is_the_tree_order():
     order in which the tree's levels are built; the agreement tests above check that both
     paths then choose the same active sets."""
     for m, kmax in ((1, 1), (2, 2), (5, 3), (6, 4), (10, 4)):
-        parent, pivot, internal, subset, active = qp.qp_kernel.node_tables(m, kmax)
+        parent, pivot, internal, subset, active = qp._kernel.node_tables(m, kmax)
         rows = [tuple(int(i) for i in s if i < m) for s in subset]
         everything = [c for k in range(kmax + 1) for c in itertools.combinations(range(m), k)]
         assert rows == everything
@@ -483,10 +479,12 @@ def test_kernel_output_does_not_alias_what_backward_reads():
         torch.testing.assert_close(got, want)
 
 
-def test_kernel_path_errors():
-    """Failures on the kernel fall back to the tensor path, which names what is wrong."""
+@pytest.mark.parametrize("path", ["kernel", "tensor"])
+def test_path_errors(path):
+    """Both paths, with and without gradients, name what is wrong."""
     eye, zero = torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64)
     G = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
+    solve_qp = functools.partial(globals()["solve_qp"], path=path)
     for grad in (False, True):
         Q = eye.clone().requires_grad_(grad)
         with pytest.raises(InfeasibleQPError) as err:

@@ -1,4 +1,4 @@
-"""The CPU path of :mod:`attclf.qp` for batches: one compiled loop over the problems.
+"""The kernel path of :mod:`attclf.qp`: one compiled loop over the problems, on the CPU.
 
 Batched tensor code pays ~5-10 us per operation whatever its size, and the enumeration of
 :mod:`attclf.qp` takes ~100 operations, so on a CPU most of a batched call is overhead, and
@@ -6,7 +6,7 @@ the rest is memory traffic for candidate tableaus that are mostly never needed. 
 problem is solved on its own, in registers and a small scratch tableau, by a loop that numba
 compiles to machine code (once; the result is cached on disk next to this file).
 
-It is the algorithm of the batched path, step for step with the same arithmetic:
+It is the algorithm of the tensor path (:mod:`attclf.qp._tensor`), step for step with the same arithmetic:
 Gauss-Jordan elimination of ``sym(Q)``, the row-normalised dual LCP ``[Mn | cn]``, principal
 pivots over the subsets in the batched tree's order (by size, then lexicographic), the same
 pivot, tie and acceptance tolerances. One difference, which changes no result: the search
@@ -15,8 +15,8 @@ batched ``argmin`` picks too (the first minimum), so the rest are never computed
 are kept by column, and a node's tableau only if it has children, with the columns its
 descendants read (rows after its last one, and c). Arrays are batch first, float64.
 
-:func:`forward` reports, per problem, whether it was solved; :mod:`attclf.qp` sends a batch
-with any failure to its tensor path, which decides again and names the cause.
+:func:`forward` reports, per problem, whether it was solved (a status code);
+:mod:`attclf.qp` then names the cause of any failure.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 
 try:
     import numba
-except ImportError:  # pragma: no cover - numba is a dependency; without it attclf.qp uses torch
+except ImportError:  # pragma: no cover - numba is a dependency; without it "auto" takes the tensor path
     numba = None
 
 __all__ = ["AVAILABLE", "backward", "forward", "node_tables"]
@@ -41,7 +41,7 @@ SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE = 0, 1, 2, 3
 
 @functools.lru_cache(maxsize=64)
 def node_tables(m: int, kmax: int) -> tuple[np.ndarray, ...]:
-    """The candidate tree of :func:`attclf.qp._tree` as flat tables, nodes in the same order.
+    """The candidate tree of :func:`attclf.qp._tensor._tree` as flat tables, nodes in the same order.
 
     Returns ``parent (N,)`` (-1 for the root), ``pivot (N,)`` the row added to the parent's
     subset (-1 for the root), ``internal (N,)`` the node's slot among the nodes whose tableau
@@ -269,7 +269,7 @@ def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tup
 
     Args:
         Q ``(B, n, n)``, p ``(B, n)``, G ``(B, m, n)``, h ``(B, m)``: float64, C-contiguous.
-        tol: the pivot, Q-pivot, tie and acceptance tolerances of :mod:`attclf.qp`.
+        tol: ``QPTolerances.kernel_args()``: the pivot, Q-pivot, tie and acceptance tolerances.
 
     Returns:
         ``Qinv (B, n, n)``, ``Y = Q^{-1} G' (B, n, m)``, ``Mn (B, m, m)``, ``s (B, m)``,
@@ -287,7 +287,7 @@ def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tup
 
 def backward(Qinv, Y, Mn, s, z, lam, best, gz: np.ndarray, glam: np.ndarray) -> tuple[np.ndarray, ...]:
     """Gradients ``(dQ (B, n, n), dp (B, n), dG (B, m, n), dh (B, m))`` from ``dz (B, n)`` and
-    ``dlam (B, m)``, by the implicit differentiation of :meth:`attclf.qp._QPFunction.backward`."""
+    ``dlam (B, m)``, by the implicit differentiation of the tensor path's backward pass."""
     B, n, m = Y.shape
     subset = node_tables(m, min(m, n))[3]
     out = (np.empty((B, n, n)), np.empty((B, n)), np.empty((B, m, n)), np.empty((B, m)))

@@ -1,0 +1,73 @@
+"""Validation and broadcasting of the solver's inputs (shapes only: no host synchronisation)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from torch import Tensor
+
+from attclf.qp._errors import QPInputError
+from attclf.qp._tolerances import MAX_CANDIDATES
+
+
+def broadcast(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
+    """Validate shapes/dtypes and broadcast to ``(B, n, n), (B, n), (B, m, n), (B, m)``.
+
+    Returns the four tensors and whether any input had a batch dimension.
+    """
+    args = {"Q": Q, "p": p, "G": G, "h": h}
+    for name, x in args.items():
+        if not isinstance(x, Tensor):
+            raise QPInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.dtype not in (torch.float32, torch.float64):
+            raise QPInputError(f"{name} must be float32 or float64, got {x.dtype}")
+    if len({x.dtype for x in args.values()}) > 1 or len({x.device for x in args.values()}) > 1:
+        desc = ", ".join(f"{k}: {x.dtype} on {x.device}" for k, x in args.items())
+        raise QPInputError(f"Q, p, G, h must share dtype and device, got {desc}")
+    with warnings.catch_warnings():
+        # The TorchScript-based ONNX exporter traces sizes as tensors; these checks are on the
+        # example's shapes, which the exported graph has too.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        shapes = {k: tuple(int(d) for d in x.shape) for k, x in args.items()}
+    Q, p, G, h = _broadcast(args, shapes)
+    return Q, p, G, h, any(len(s) == (3 if k in "QG" else 2) for k, s in shapes.items())
+
+
+def _broadcast(args: dict[str, Tensor], dims: dict[str, tuple[int, ...]]) -> tuple[Tensor, ...]:
+    Q, p, G, h = (dims[k] for k in "QpGh")
+    if len(Q) not in (2, 3) or Q[-1] != Q[-2] or Q[-1] == 0:
+        raise QPInputError(f"Q: expected shape (n, n) or (B, n, n) with n >= 1, got {Q}")
+    n = Q[-1]
+    src = f"n={n} from Q {Q}"
+    if len(p) not in (1, 2) or p[-1] != n:
+        raise QPInputError(f"p: expected shape ({n},) or (B, {n}) ({src}), got {p}")
+    if len(G) not in (2, 3) or G[-1] != n or G[-2] == 0:
+        raise QPInputError(f"G: expected shape (m, {n}) or (B, m, {n}) with m >= 1 ({src}), got {G}")
+    m = G[-2]
+    if len(h) not in (1, 2) or h[-1] != m:
+        raise QPInputError(f"h: expected shape ({m},) or (B, {m}) (m={m} from G {G}), got {h}")
+    check_candidate_count(m, n)
+    sizes = {s[0] for k, s in dims.items() if len(s) == (3 if k in "QG" else 2)}
+    if len(sizes - {1}) > 1:
+        desc = ", ".join(f"{k} {s}" for k, s in dims.items())
+        raise QPInputError(f"batch sizes do not broadcast: {desc}")
+    B = max(sizes, default=1)
+    # expand only where needed: every expand is one more autograd node in the backward pass
+    shapes = {"Q": (B, n, n), "p": (B, n), "G": (B, m, n), "h": (B, m)}
+    return tuple(x if dims[k] == shapes[k] else x.expand(shapes[k]) for k, x in args.items())
+
+
+def candidate_count(m: int, n: int) -> int:
+    """Number of candidate active sets: subsets of at most ``min(m, n)`` of ``m`` rows."""
+    return sum(math.comb(m, k) for k in range(min(m, n) + 1))
+
+
+def check_candidate_count(m: int, n: int) -> None:
+    count = candidate_count(m, n)
+    if count > MAX_CANDIDATES:
+        raise QPInputError(
+            f"m={m} rows and n={n} variables give {count} candidate active sets "
+            f"(limit {MAX_CANDIDATES}); this solver is for small QPs, use an iterative one"
+        )
