@@ -22,7 +22,8 @@ import scipy.sparse as sp
 import torch
 
 from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import clf_qp_matrices, speed_reference
+from attclf.clf import clf_qp_problem
+from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
 from attclf import qp
 from attclf.qp import solve_qp
@@ -44,7 +45,7 @@ def att_clf_problems(B: int, seed: int) -> tuple[torch.Tensor, ...]:
     terms = lane_keeping_clf(x, u(-0.1, 0.1, B), u(0.2, 3, B), u(0.2, 3, B), u(0.2, 3, B), params)
     u_ref = speed_reference(x[:, 3], v_target=8.0, k_v=1.0, params=params)
     u_ref = torch.where(torch.rand(B, 1, generator=g) < 0.5, u_ref, torch.zeros_like(u_ref))
-    return tuple(t.detach().contiguous() for t in clf_qp_matrices(terms, u_ref, eps=1.0, params=params))
+    return tuple(t.detach().contiguous() for t in clf_qp_problem(terms, u_ref, eps=1.0, params=params))
 
 
 def clarabel_reference(Q, p, G, h) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Every combination drives the same cars (roads, initial offsets) in one batched rollout with
 the state known; combinations are ranked by mean |d| (ties: max |d|). The chosen defaults
-live in ``attclf.control.clf_qp.CLFQPConfig``; this script is how they were chosen.
+live in ``attclf.clf.CLFQPConfig``; this script is how they were chosen.
 
     .venv/bin/python scripts/tune_clf_qp.py --roads 8
 """
@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices, speed_reference
+from attclf.clf import CLFQPConfig, clf_qp_problem
+from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import V, VehicleParams
 from attclf.qp import solve_qp
 from attclf.road import Road
@@ -43,7 +44,7 @@ def main() -> None:
     def control(x, kappa):
         terms = lane_keeping_clf(x, kappa, att[:, 0], att[:, 1], att[:, 2], params)
         u_ref = speed_reference(x[:, V], base.v_target, base.k_v, params)
-        Q, p, G, h = clf_qp_matrices(terms, u_ref, att[:, 3], params, (base.H_a, base.H_omega), base.slack_weight)
+        Q, p, G, h = clf_qp_problem(terms, u_ref, att[:, 3], params, (base.H_a, base.H_omega), base.slack_weight)
         with torch.no_grad():
             return solve_qp(Q, p, G, h)[:, :2]
 

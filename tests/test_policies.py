@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from attclf.control.base import Controller, Observation
-from attclf.control.clf_qp import CLFQPConfig, CLFQPController
+from attclf.clf import CLFQPConfig
+from attclf.control.clf_qp import CLFQPController
 from attclf.policies import (POLICY_KINDS, BackboneConfig, HeadOutputs, LearnedPolicy, MultiHeadMLP, PolicyConfig,
-                             att_clf_qp, auto_strides, build_policy, policy_inputs, qp_control)
+                             auto_strides, build_policy, policy_inputs)
+from attclf.policies.policies import qp_control
 from attclf.policies.losses import imitation_loss
 
 H, W = 16, 32
@@ -123,27 +125,11 @@ def test_shared_qp_reproduces_the_classical_clf_qp():
     assert torch.allclose(out.u.reshape(-1, 2).double(), u_classic, atol=1e-5)
 
 
-def test_qp_checks_the_singularity_and_attention():
+def test_qp_control_names_missing_heads():
     one = torch.ones(1, dtype=torch.float64)
-    args = dict(mu=0 * one, v=8 * one, delta=0 * one, u_ref=torch.zeros(1, 2, dtype=torch.float64))
-    with pytest.raises(ValueError, match="singularity"):
-        att_clf_qp(d=10 * one, kappa=0.1 * one, k1=one, k2=one, c1=one, **args)
-    with pytest.raises(ValueError, match="k2"):
-        att_clf_qp(d=one, kappa=0 * one, k1=one, k2=-one, c1=one, **args)
+    net = build_policy(tiny("e2e_clf"))
     with pytest.raises(ValueError, match="needs head outputs"):
-        qp_control(HeadOutputs(v=one, delta=one))
-
-
-def test_qp_layer_gradcheck_float64():
-    """d u / d (d, mu, kappa, k1, k2, c1, u_ref) through the exact QP, where the CLF row binds."""
-    t = lambda *a: torch.tensor(a, dtype=torch.float64, requires_grad=True)  # noqa: E731
-    d, mu, kappa = t(0.9, -0.4), t(0.1, 0.05), t(0.01, -0.02)
-    k1, k2, c1 = t(0.8, 1.1), t(0.5, 0.3), t(1.0, 2.0)
-    u_ref = torch.tensor([[0.1, 0.0], [0.0, 0.05]], dtype=torch.float64, requires_grad=True)
-    v, delta = torch.tensor([8.0, 7.5], dtype=torch.float64), torch.tensor([0.0, 0.05], dtype=torch.float64)
-    u, slack = att_clf_qp(d, mu, v, delta, kappa, k1, k2, c1, u_ref)
-    torch.autograd.gradcheck(lambda *a: att_clf_qp(a[0], a[1], v, delta, *a[2:])[0], (d, mu, kappa, k1, k2, c1, u_ref),
-                             eps=1e-6, atol=1e-5)
+        qp_control(net.qp, HeadOutputs(v=one, delta=one))
 
 
 @pytest.mark.parametrize("kind", ["att_clf_image", "att_clf_state"])

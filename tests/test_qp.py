@@ -56,14 +56,14 @@ def problem_from_kkt(gen: torch.Generator, n: int, G: torch.Tensor, lam: torch.T
 
 def att_clf_problems(gen: torch.Generator, B: int):
     """The project's CLF-QP (eq. 3): z = (u_a, u_omega, slack), CLF row plus the box."""
-    from attclf.control.clf_qp import clf_qp_matrices
+    from attclf.clf import clf_qp_problem
     from attclf.clf import CLFTerms
 
     V = 3 * torch.rand(B, generator=gen, dtype=F64)
     LfV = 10 * torch.randn(B, generator=gen, dtype=F64)
     LgV = 5 * torch.randn(B, 2, generator=gen, dtype=F64)
     u_ref = torch.stack([4 * torch.randn(B, generator=gen, dtype=F64), torch.zeros(B, dtype=F64)], -1)
-    return clf_qp_matrices(CLFTerms(V, LfV, LgV), u_ref, eps=1.0)
+    return clf_qp_problem(CLFTerms(V, LfV, LgV), u_ref, eps=1.0)
 
 
 def clarabel_solve(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray:

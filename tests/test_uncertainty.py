@@ -11,7 +11,7 @@ import scipy.stats
 import torch
 
 from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
+from attclf.clf import CLFQPConfig, clf_qp_problem
 from attclf.dynamics import CurvilinearSingularityError
 from attclf.qp import solve_qp
 from attclf.smoothness import control_smoothness
@@ -45,7 +45,7 @@ def plain_qp(mean: torch.Tensor) -> torch.Tensor:
     x = torch.tensor([[0.0, float(mean[0]), float(mean[1]), ARGS["v"], ARGS["delta"]]], dtype=F64)
     terms = lane_keeping_clf(x, mean[2:3], ARGS["k1"], ARGS["k2"], ARGS["c1"])
     c = CLFQPConfig()  # propagate's defaults: the CLF baseline's constants
-    return solve_qp(*clf_qp_matrices(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
+    return solve_qp(*clf_qp_problem(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
                                      slack_weight=c.slack_weight))[0, :2]
 
 
@@ -372,7 +372,7 @@ def test_propagated_control_is_differentiable_through_the_chosen_qp():
                      torch.tensor(0.02, dtype=F64))).unsqueeze(0)
     c = CLFQPConfig()
     terms = lane_keeping_clf(x, s[2:3], 0.8, 0.5, 1.0, check=False)
-    u_i = solve_qp(*clf_qp_matrices(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
+    u_i = solve_qp(*clf_qp_problem(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
                                     slack_weight=c.slack_weight))[0, :2]
     g, = torch.autograd.grad(u_i[1], s)
     torch.testing.assert_close(mean.grad, g, rtol=1e-8, atol=1e-10)
@@ -380,8 +380,8 @@ def test_propagated_control_is_differentiable_through_the_chosen_qp():
 
 
 def test_per_batch_eps_builds_the_qp_directly():
-    """Tensor-valued QP constants take the direct lane_keeping_clf -> clf_qp_matrices path;
-    with equal values it agrees with the att_clf_qp path."""
+    """Tensor-valued QP constants take the direct lane_keeping_clf -> clf_qp_problem path;
+    with equal values it agrees with the AttCLFQP layer path."""
     mean = torch.stack((MEAN, MEAN))
     cfg = UncertaintyConfig(num_samples=20)
     a = propagate(mean, LOG_VAR.expand(2, 3), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"], cfg,

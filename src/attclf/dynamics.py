@@ -36,13 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# Named indices: state and control order are fixed by the paper.
-S, D, MU, V, DELTA = range(5)
-U_A, U_OMEGA = range(2)
-STATE_DIM = 5
-CONTROL_DIM = 2
-STATE_NAMES = ("s", "d", "mu", "v", "delta")
-CONTROL_NAMES = ("u_a", "u_omega")
+from attclf.state import CONTROL_DIM, DELTA, MU, STATE_DIM, U_A, U_OMEGA, D, S, V
 
 
 class CurvilinearSingularityError(ValueError):
@@ -182,9 +176,28 @@ def control_affine(x: Tensor, kappa: Tensor | float, params: VehicleParams = Veh
 CurvatureFn = Callable[[Tensor], Tensor]
 
 
+def rk4(xdot: Callable, x, dt: float):
+    """One classical Runge-Kutta step of ``dx/dt = xdot(x)`` over any array type with
+    ``+`` and ``*`` (torch tensors, CasADi symbols): the one RK4 of the project.
+
+    Args:
+        xdot: the right-hand side, the control held constant inside it (zero-order hold).
+        x: the state.
+        dt: step [s].
+
+    Returns:
+        ``x + dt/6 (k1 + 2 k2 + 2 k3 + k4)``.
+    """
+    k1 = xdot(x)
+    k2 = xdot(x + 0.5 * dt * k1)
+    k3 = xdot(x + 0.5 * dt * k2)
+    k4 = xdot(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),
              check: bool = True) -> Tensor:
-    """One classical Runge-Kutta step with ``u`` held constant (zero-order hold).
+    """One :func:`rk4` step of eq. 12 with ``u`` held constant (zero-order hold).
 
     The curvature is looked up at each stage's own ``s`` (``kappa_fn(s)``), so a step that
     crosses a curvature change sees it.
@@ -205,11 +218,7 @@ def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: Veh
     def xdot(y: Tensor) -> Tensor:
         return derivative(y, u, kappa_fn(y[..., S]), params, check)
 
-    k1 = xdot(x)
-    k2 = xdot(x + 0.5 * dt * k1)
-    k3 = xdot(x + 0.5 * dt * k2)
-    k4 = xdot(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return rk4(xdot, x, dt)
 
 
 def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),

@@ -17,6 +17,7 @@ from types import SimpleNamespace
 import casadi as ca
 
 from attclf.dynamics import CONTROL_DIM, DELTA, MU, STATE_DIM, U_A, U_OMEGA, D, S, V, VehicleParams, rhs
+from attclf.dynamics import rk4 as dynamics_rk4
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, tan=ca.tan, atan=ca.atan)
 
@@ -44,17 +45,13 @@ def kappa_table(s: ca.SX, s_origin: ca.SX, h: float, table: ca.SX) -> ca.SX:
 
 
 def rk4(x: ca.SX, u: ca.SX, dt: float, kappa_fn, params: VehicleParams) -> ca.SX:
-    """One RK4 step with ``u`` held, the curvature looked up at each stage's own ``s``;
-    the same scheme as :func:`attclf.dynamics.rk4_step`."""
+    """One :func:`attclf.dynamics.rk4` step with ``u`` held, the curvature looked up at each
+    stage's own ``s`` (as :func:`attclf.dynamics.rk4_step` does)."""
 
     def xdot(y):
         return casadi_rhs(y, u, kappa_fn(y[S]), params)
 
-    k1 = xdot(x)
-    k2 = xdot(x + 0.5 * dt * k1)
-    k3 = xdot(x + 0.5 * dt * k2)
-    k4 = xdot(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return dynamics_rk4(xdot, x, dt)
 
 
 def derivative_function(params: VehicleParams) -> ca.Function:

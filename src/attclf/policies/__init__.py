@@ -3,7 +3,6 @@
 See ``docs/policies.md``.
 """
 
-from attclf.policies.att_clf_qp import att_clf_qp, qp_control
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, auto_strides
 from attclf.policies.heads import HeadConfig, HeadOutputs, MultiHeadMLP, StateScaling
 from attclf.policies.policies import (IMAGE_KINDS, POLICY_KINDS, AttCLFImage, AttCLFState, E2ECLF, LearnedPolicy,
@@ -11,7 +10,7 @@ from attclf.policies.policies import (IMAGE_KINDS, POLICY_KINDS, AttCLFImage, At
                                       build_policy, policy_inputs)
 
 __all__ = [
-    "att_clf_qp", "qp_control", "CNNLSTM", "BackboneConfig", "ConvEncoder", "auto_strides", "HeadConfig",
+    "CNNLSTM", "BackboneConfig", "ConvEncoder", "auto_strides", "HeadConfig",
     "HeadOutputs", "MultiHeadMLP", "StateScaling", "IMAGE_KINDS", "POLICY_KINDS", "AttCLFImage", "AttCLFState",
     "E2ECLF", "LearnedPolicy", "PolicyConfig", "PolicyInputs", "PolicyKind", "PolicyNet", "PolicyOutput", "VE2E",
     "build_policy", "policy_inputs",

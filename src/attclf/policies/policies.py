@@ -29,9 +29,9 @@ import torch
 from torch import Tensor, nn
 
 from attclf.control.base import Observation
-from attclf.control.clf_qp import CLFQPConfig, speed_reference
+from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
+from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.policies.att_clf_qp import qp_control
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
 from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian, gaussian_init,
                                    positive, softplus_inverse)
@@ -130,9 +130,9 @@ class PolicyNet(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        self.qp_dtype = getattr(torch, config.qp_dtype)
         params = config.vehicle
         self.register_buffer("u_max", torch.tensor([params.u_a_max, params.u_omega_max]), persistent=False)
+        self.qp = AttCLFQP(AttCLFQPConfig(clf=config.clf, vehicle=params, dtype=config.qp_dtype, check=config.check))
         self._init_decoder()
 
     @property
@@ -144,8 +144,7 @@ class PolicyNet(nn.Module):
 
     def control(self, heads: HeadOutputs) -> Tensor:
         """``u (..., 2)`` from the head outputs (through the QP for the CLF policies)."""
-        u, _ = qp_control(heads, self.config.clf, self.config.vehicle, self.qp_dtype, self.config.check)
-        return u
+        return qp_control(self.qp, heads)[0]
 
     def forward(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> PolicyOutput:
         heads, hidden = self.heads(inputs, hidden)
@@ -303,6 +302,18 @@ class AttCLFState(PolicyNet):
         out = self._decode(self.mlp.packed(z), s[..., 2:4])
         out.d_mean, out.mu_mean, _, _, out.kappa_mean = s.unbind(-1)
         return out, None
+
+
+def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:
+    """``layer`` on the estimates ``(d, mu, kappa)``, the sensors ``(v, delta)``, the attention
+    and ``u_ref`` of ``heads``: ``u (..., 2)`` and ``slack (...)`` over the heads' leading shape."""
+    missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
+    if missing:
+        raise ValueError(f"the att-CLF QP needs head outputs {missing}, which are None")
+    # s does not enter the CLF.
+    x = torch.stack((torch.zeros_like(heads.d_mean), heads.d_mean, heads.mu_mean, heads.v, heads.delta), dim=-1)
+    attention = torch.stack((heads.k1, heads.k2, heads.c1), dim=-1)
+    return layer(x, heads.kappa_mean, attention, heads.u_ref)
 
 
 _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "att_clf_image": AttCLFImage,

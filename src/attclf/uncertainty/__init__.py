@@ -5,7 +5,7 @@ The image policies predict a Gaussian (mean and log-variance, Kendall & Gal 2017
 on and off with the estimate's noise; instead we
 
 1. draw ``N`` state samples ``(d, mu, kappa)_i`` from those Gaussians (``N = 1``: the mean),
-2. solve the ``N`` att-CLF QPs as one batch (``lane_keeping_clf`` -> ``clf_qp_matrices`` ->
+2. solve the ``N`` att-CLF QPs as one batch (``lane_keeping_clf`` -> ``clf_qp_problem`` ->
    ``attclf.qp.solve_qp``), giving controls ``u*_i = (u_a, u_omega)_i``,
 3. turn them into a density with a Gaussian KDE, bandwidth by Scott's rule (eq. 10),
    identical to ``scipy.stats.gaussian_kde`` (kernel covariance = data covariance times

@@ -1,7 +1,7 @@
 """Propagation of a Gaussian state estimate to one control: sample, batched QPs, KDE, argmax.
 
 :func:`propagate` checks the inputs, samples the states, solves the ``B*N`` att-CLF QPs as one
-batch (:func:`attclf.policies.att_clf_qp.att_clf_qp`, imported late, or the QP built here for
+batch (an :class:`attclf.clf.AttCLFQP` layer, or :func:`attclf.clf.clf_qp_problem` directly for
 per-batch constants) and picks the most likely control. :class:`UncertaintyPropagation` is the
 policies' stateful wrapper: a seeded generator, the QP constants, and head outputs as input.
 """
@@ -15,9 +15,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.clf import lane_keeping_clf
-from attclf.control.clf_qp import CLFQPConfig, clf_qp_matrices
-from attclf.dynamics import CONTROL_DIM, VehicleParams
+from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig, clf_qp_problem, lane_keeping_clf
+from attclf.dynamics import VehicleParams
+from attclf.qp import solve_qp
+from attclf.state import CONTROL_DIM
 from attclf.uncertainty.config import SD, SKAPPA, SMU, Prior, PropagationResult, UncertaintyConfig
 from attclf.uncertainty.probes import _attach_grad, _np_most_likely_control, _wrap
 from attclf.uncertainty.sampling import _check_finite, _check_mean, _np, _sample_noise
@@ -68,7 +69,7 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
         generator: randomness; pass a seeded ``torch.Generator`` for reproducible results.
         prior: unnormalized density over controls ``(P, 2) -> (P,)``; uniform if None.
         eps, H, slack_weight: the CLF-QP's decay rate, control cost weights and slack penalty
-            (as in :func:`attclf.control.clf_qp.clf_qp_matrices`; eps may be ``(B,)``).
+            (as in :func:`attclf.clf.clf_qp_problem`; eps may be ``(B,)``).
         params: vehicle geometry, bounds and singularity margin.
 
     Returns:
@@ -154,9 +155,17 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
                              num_resampled=redrawn, **out)
 
 
+_QP_DTYPES = {torch.float32: "float32", torch.float64: "float64"}
+
+
 @functools.lru_cache(maxsize=64)
-def _qp_config(eps: float, H_a: float, H_omega: float, slack_weight: float) -> CLFQPConfig:
-    return CLFQPConfig(eps=eps, H_a=H_a, H_omega=H_omega, slack_weight=slack_weight)
+def _qp_layer(eps: float, H_a: float, H_omega: float, slack_weight: float, params: VehicleParams,
+              dtype: str) -> AttCLFQP:
+    """The layer for one set of QP constants (built once per set; the layer holds no state).
+    The singularity margin is enforced by the sampling and attention checked on the B
+    values before the QP, so the layer does not check again."""
+    clf = CLFQPConfig(eps=eps, H_a=H_a, H_omega=H_omega, slack_weight=slack_weight)
+    return AttCLFQP(AttCLFQPConfig(clf=clf, vehicle=params, dtype=dtype, check=False))
 
 
 def _solve(states: Tensor, per: list[Tensor], u_ref: Tensor, N: int, eps: Any, H: Any, slack_weight: Any,
@@ -169,25 +178,20 @@ def _solve(states: Tensor, per: list[Tensor], u_ref: Tensor, N: int, eps: Any, H
     u_ref_n = u_ref.expand(N, CONTROL_DIM) if B == 1 else u_ref.repeat_interleave(N, dim=0)
     H_ = tuple(H.tolist()) if isinstance(H, Tensor) and not H.requires_grad else H
     constants = (eps, slack_weight) + (tuple(H_) if isinstance(H_, (tuple, list)) else (H_,))
-    if all(_is_scalar(x) and not (isinstance(x, Tensor) and x.requires_grad) for x in constants) \
-            and isinstance(H_, (tuple, list)):
-        # The common case: one att_clf_qp call for all samples. The singularity margin was
-        # enforced by the sampling and attention checked on the B values, so check=False.
-        from attclf.policies.att_clf_qp import att_clf_qp  # imported late: no policies import at import time
-
-        clf = _qp_config(float(eps), float(H_[0]), float(H_[1]), float(slack_weight))
-        u, _ = att_clf_qp(flat[:, SD], flat[:, SMU], v, delta, flat[:, SKAPPA], k1, k2, c1, u_ref_n, clf, params,
-                          dtype, check=False)
+    # s does not enter the CLF.
+    x = torch.stack((torch.zeros_like(v), flat[:, SD], flat[:, SMU], v, delta), dim=-1)
+    if all(_is_scalar(c) and not (isinstance(c, Tensor) and c.requires_grad) for c in constants) \
+            and isinstance(H_, (tuple, list)) and dtype in _QP_DTYPES:
+        # The common case: one layer call for all samples.
+        layer = _qp_layer(float(eps), float(H_[0]), float(H_[1]), float(slack_weight), params, _QP_DTYPES[dtype])
+        u, _ = layer(x, flat[:, SKAPPA], torch.stack((k1, k2, c1), dim=-1), u_ref_n)
         return u.reshape(B, N, CONTROL_DIM)
     # Per-batch eps or tensor-valued QP constants: build the QP here.
-    from attclf.qp import solve_qp  # imported late: attclf.qp is optional at import time
-
-    x = torch.stack((torch.zeros_like(v), flat[:, SD], flat[:, SMU], v, delta), dim=-1)
     eps_t = torch.as_tensor(eps, dtype=dtype)
     if eps_t.ndim == 1 and eps_t.shape == (B,):
         eps_t = eps_t.repeat_interleave(N)
     terms = lane_keeping_clf(x, flat[:, SKAPPA], k1, k2, c1, params, check=False)
-    Q, p, G, h = clf_qp_matrices(terms, u_ref_n, eps_t, params, H, slack_weight)
+    Q, p, G, h = clf_qp_problem(terms, u_ref_n, eps_t, params, H, slack_weight)
     return solve_qp(Q, p, G, h)[:, :CONTROL_DIM].reshape(B, N, CONTROL_DIM)
 
 

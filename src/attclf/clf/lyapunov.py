@@ -23,7 +23,8 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from attclf.dynamics import DELTA, MU, STATE_DIM, TORCH_OPS, D, V, VehicleParams, slip_angle
+from attclf.dynamics import TORCH_OPS, VehicleParams, slip_angle
+from attclf.state import DELTA, MU, STATE_DIM, D, V
 
 
 @dataclass

@@ -1,0 +1,64 @@
+"""The relaxed CLF-QP of eq. 3 for lane keeping, as the matrices of :func:`attclf.qp.solve_qp`.
+
+Decision variable ``z = (u_a, u_omega, slack)``:
+
+    min   0.5 (u - u_ref)' H (u - u_ref) + 0.5 * slack_weight * slack^2
+    s.t.  LfV + LgV u + eps*V <= slack          (the relaxed CLF row, eq. 3 / eq. 9)
+          |u_a| <= u_a_max,  |u_omega| <= u_omega_max
+
+so ``n = 3`` variables and ``m = 5`` rows, with ``H = diag(H_a, H_omega)``. The slack keeps
+the QP feasible when the CLF row conflicts with the actuator bounds (Sec. 2, "one usually
+relaxes the CLF constraint"). The constant ``0.5 u_ref' H u_ref`` is dropped from the cost.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from attclf.clf.lyapunov import CLFTerms
+from attclf.dynamics import VehicleParams
+
+__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "clf_qp_problem"]
+
+NUM_VARIABLES = 3
+NUM_ROWS = 5
+# Row of G holding the CLF constraint; rows 1-4 are the actuator box.
+CLF_ROW = 0
+
+
+def clf_qp_problem(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float, params: VehicleParams = VehicleParams(),
+                   H: tuple[float, float] | Tensor = (1.0, 1.0),
+                   slack_weight: float | Tensor = 100.0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Build ``(Q, p, G, h)`` of the relaxed CLF-QP (module docstring).
+
+    Args:
+        terms: ``V (B,)``, ``LfV (B,)``, ``LgV (B, 2)`` of :func:`attclf.clf.lane_keeping_clf`.
+        u_ref: reference control ``(B, 2)`` [m/s^2, rad/s].
+        eps: decay rate of ``V`` [1/s], float or ``(B,)``.
+        params: actuator bounds ``u_a_max`` [m/s^2], ``u_omega_max`` [rad/s].
+        H: control cost weights ``(H_a, H_omega)``, ``(2,)`` or ``(B, 2)``.
+        slack_weight: slack penalty, float or ``(B,)``.
+
+    Returns:
+        ``Q (B, 3, 3)``, ``p (B, 3)``, ``G (B, 5, 3)``, ``h (B, 5)`` in the dtype of ``V``;
+        differentiable w.r.t. every tensor argument.
+    """
+    V_, LfV, LgV = terms
+    if V_.ndim != 1 or LfV.shape != V_.shape or LgV.shape != V_.shape + (2,) or u_ref.shape != LgV.shape:
+        raise ValueError(f"expected V (B,), LfV (B,), LgV (B, 2), u_ref (B, 2); got {tuple(V_.shape)}, "
+                         f"{tuple(LfV.shape)}, {tuple(LgV.shape)}, {tuple(u_ref.shape)}")
+    B, dtype, device = V_.shape[0], V_.dtype, V_.device
+    H = torch.as_tensor(H, dtype=dtype, device=device).expand(B, 2)
+    w = torch.as_tensor(slack_weight, dtype=dtype, device=device).expand(B)
+    eps = torch.as_tensor(eps, dtype=dtype, device=device)
+    Q = torch.diag_embed(torch.cat((H, w.unsqueeze(-1)), dim=-1))
+    p = torch.cat((-H * u_ref, torch.zeros(B, 1, dtype=dtype, device=device)), dim=-1)
+    box = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]],
+                       dtype=dtype, device=device)
+    clf_row = torch.cat((LgV, -torch.ones(B, 1, dtype=dtype, device=device)), dim=-1)
+    G = torch.cat((clf_row.unsqueeze(1), box.expand(B, 4, 3)), dim=1)
+    bounds = torch.tensor([params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max],
+                          dtype=dtype, device=device)
+    h = torch.cat(((-LfV - eps * V_).unsqueeze(-1), bounds.expand(B, 4)), dim=-1)
+    return Q, p, G, h
