@@ -23,7 +23,7 @@ import torch
 
 from attclf.control.nmpc import NMPCConfig, NMPCController
 from attclf.road import Road
-from attclf.rollout import rollout
+from attclf.evaluation.rollout import rollout
 
 PAPER_ANCHOR = {"name": "paper NMPC (2080Ti + Ryzen, VISTA)", "median_ms": 818.0, "mean_d": 0.011}
 # Offline optimum over the same 8 roads and starts (free speed): no controller's mean |d| is lower.

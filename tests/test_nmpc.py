@@ -14,7 +14,7 @@ from attclf.control.casadi_model import derivative_function, rk4_function
 from attclf.control.nmpc import NMPCConfig, NMPCController, NMPCStatus
 from attclf.dynamics import VehicleParams, derivative, rk4_step
 from attclf.road import Road
-from attclf.rollout import rollout
+from attclf.evaluation.rollout import rollout
 
 PARAMS = VehicleParams()
 

@@ -19,7 +19,7 @@ from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
 from attclf.road import Road, RoadConfig
-from attclf.rollout import Trajectory, rollout
+from attclf.evaluation.rollout import Trajectory, rollout
 
 
 @dataclass(frozen=True)

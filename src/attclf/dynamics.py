@@ -213,7 +213,7 @@ def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: Veh
 
 
 def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),
-               check: bool = True) -> Tensor:
+               check: bool = True, noise: Tensor | None = None) -> Tensor:
     """Advance the *car* (not the model) by ``dt``: :func:`rk4_step` plus its physical limits.
 
     The steering column has a mechanical stop at ``|delta| = delta_max`` and the speed stays
@@ -224,11 +224,15 @@ def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: V
 
     Args:
         x: state ``(..., 5)``; u: control ``(..., 2)``; dt [s]; kappa_fn as in :func:`rk4_step`.
+        noise: process noise ``(..., 5)`` added to the integrated state, before the limits
+            (the stops hold whatever the noise).
 
     Returns:
         the next state ``(..., 5)``.
     """
     nxt = rk4_step(x, u, dt, kappa_fn, params, check)
+    if noise is not None:
+        nxt = nxt + noise
     delta = torch.clamp(nxt[..., DELTA], -params.delta_max, params.delta_max)
     v = torch.clamp(nxt[..., V], params.v_min, params.v_max)
     return torch.cat((nxt[..., :V], v.unsqueeze(-1), delta.unsqueeze(-1)), dim=-1)

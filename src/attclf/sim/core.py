@@ -1,18 +1,17 @@
 """The batched lane-keeping plant shared by the single and the vectorized environment.
 
-``LaneKeepingCore`` holds ``n`` cars, each on its own road with its own scene, steps them with
-the curvilinear bicycle (:func:`attclf.dynamics.rk4_step`, eq. 12) and renders all of them in
-one :meth:`attclf.sim.render.Renderer.render` call.
+``LaneKeepingCore`` holds ``n`` cars, each on its own road with its own scene, steps them
+together and renders all of them in one :meth:`attclf.sim.render.Renderer.render` call.
 
-Plant properties (physical, documented, not input clamps): the steering has a mechanical
-stop at ``|delta| = delta_max`` and the speed stays in ``[v_min, v_max]`` (the car neither
-reverses nor exceeds its top speed); after each integration step the state is held at those
-limits and ``info["at_steering_stop"]`` says when the stop is reached. Actions are checked
-against the action box, never clipped beyond 1e-6 (see :func:`check_actions`).
+The plant is :func:`attclf.dynamics.plant_step`, the same function the state-only rollouts
+(:mod:`attclf.evaluation.rollout`) step: RK4 of eq. 12, then the car's physical limits (a
+steering stop at ``|delta| = delta_max``, the speed held in ``[v_min, v_max]``);
+``info["at_steering_stop"]`` says when the stop is reached. Actions are checked against the
+action box, never clipped beyond 1e-6 (see :func:`check_actions`).
 
 Optional imperfections (all off by default): first-order actuator lag on ``u``, Gaussian
-process noise on ``(d, mu, v, delta)`` after each step, Gaussian sensor noise on the observed
-``v`` and ``delta``.
+process noise on ``(d, mu, v, delta)`` added to each step before the limits, Gaussian sensor
+noise on the observed ``v`` and ``delta``.
 """
 
 from __future__ import annotations
@@ -24,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, rk4_step
+from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, plant_step
 from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
@@ -225,14 +224,15 @@ class LaneKeepingCore:
         xs = torch.as_tensor(self.x[idx])
         us = torch.as_tensor(self.u_applied[idx])
         kappa_fn = MultiRoadCurvature([self.roads[i] for i in idx])
-        x_new = rk4_step(xs, us, c.dt, kappa_fn, vp).numpy()
+        noise = None
         if any(c.process_noise):
+            noise = np.zeros((idx.size, STATE_DIM))
             for k, i in enumerate(idx):
-                x_new[k, 1:] += self.rngs[i].normal(0.0, 1.0, 4) * np.asarray(c.process_noise)
-        # Plant limits: steering stop and speed range (physical, see module docstring).
+                noise[k, 1:] = self.rngs[i].normal(0.0, 1.0, 4) * np.asarray(c.process_noise)
+            noise = torch.as_tensor(noise)
+        x_new = plant_step(xs, us, c.dt, kappa_fn, vp, noise=noise).numpy()
+        # plant_step holds delta at the stop: a held value sits exactly on it.
         self.at_stop[idx] = np.abs(x_new[:, DELTA]) >= vp.delta_max
-        x_new[:, DELTA] = np.clip(x_new[:, DELTA], -vp.delta_max, vp.delta_max)
-        x_new[:, V] = np.clip(x_new[:, V], vp.v_min, vp.v_max)
         self.x[idx] = x_new
         self.steps[idx] += 1
         half = 0.5 * c.road.width
