@@ -1,5 +1,6 @@
 """The gymnasium environment, its vectorized form and the Observation helper."""
 
+import pickle
 import warnings
 
 import gymnasium as gym
@@ -7,10 +8,15 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import attclf.sim  # noqa: F401  registers the env
+from gymnasium.wrappers import GrayscaleObservation, ResizeObservation
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from attclf import ENV_ID
 from attclf.control import Controller, Observation
-from attclf.road import Road
-from attclf.sim import ENV_ID, CameraConfig, EnvConfig, LaneKeepingEnv, LaneKeepingVecEnv, to_observation, to_observations
+from attclf.errors import UserError
+from attclf.road import Road, RoadConfig
+from attclf.sim import CameraConfig, EnvConfig, LaneKeepingEnv, ResetNeeded, ResetOptionError, to_observation
+from attclf.sim.core import cached_road
 
 SMALL = CameraConfig(height=24, width=60)
 
@@ -19,11 +25,36 @@ def small(**kw):
     return EnvConfig(camera=SMALL, **kw)
 
 
-def test_check_env_passes():
-    env = gym.make(ENV_ID, config=small())
+@pytest.mark.parametrize("obs_mode", ["dict", "image", "state"])
+def test_gymnasium_and_sb3_env_checkers_pass(obs_mode):
+    env = gym.make(ENV_ID, config=small(), obs_mode=obs_mode, render_mode="rgb_array")
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # gymnasium's advice to normalise the action box
-        check_env(env.unwrapped, skip_render_check=True)
+        warnings.simplefilter("ignore")  # the checkers' advice to normalise the action box
+        check_env(env.unwrapped)
+        sb3_check_env(LaneKeepingEnv(small(), obs_mode=obs_mode), warn=False)
+
+
+def test_render_follows_the_render_mode():
+    env = LaneKeepingEnv(small())
+    env.reset(seed=0)
+    assert env.render() is None
+    env = LaneKeepingEnv(small(), render_mode="rgb_array", obs_mode="state")
+    obs, _ = env.reset(seed=0)
+    frame = env.render()
+    assert obs.shape == (5,) and frame.shape == (24, 60, 3) and frame.dtype == np.uint8 and frame.std() > 5
+
+
+def test_image_mode_takes_the_standard_image_wrappers():
+    env = GrayscaleObservation(ResizeObservation(LaneKeepingEnv(small(), obs_mode="image"), (12, 30)))
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (12, 30) and obs.dtype == np.uint8 and env.observation_space.contains(obs)
+    obs, *_ = env.step(np.zeros(2))
+    assert obs.shape == (12, 30) and obs.std() > 1
+    state_env = LaneKeepingEnv(small(), obs_mode="state")
+    obs, _ = state_env.reset(seed=0)
+    assert obs.shape == (5,) and state_env.observation_space.contains(obs)
+    with pytest.raises(ValueError, match="obs_mode"):
+        LaneKeepingEnv(small(), obs_mode="pixels")
 
 
 def test_spaces_and_info():
@@ -32,9 +63,9 @@ def test_spaces_and_info():
     assert obs["image"].shape == (24, 60, 3) and obs["image"].dtype == np.uint8
     assert obs["state"].shape == (5,) and obs["state"].dtype == np.float32
     assert env.observation_space.contains(obs)
-    for key in ("s", "x", "kappa", "world_pose", "t", "interventions", "scene", "road"):
+    for key in ("s", "x", "kappa", "world_pose", "t", "interventions", "scene", "road_seed"):
         assert key in info
-    assert isinstance(info["road"], Road)
+    assert "road" not in info and env.road is cached_road(info["road_seed"], env.config.road)
     x = info["x"]
     assert abs(x[1]) <= 1.5 and abs(x[2]) <= 0.3 and 7.0 <= x[3] <= 9.0
     np.testing.assert_allclose(obs["state"][:4], x[1:5], rtol=1e-6, atol=1e-6)
@@ -74,8 +105,9 @@ def test_invalid_actions_raise(action, match):
 
 def test_action_on_box_edge_within_tolerance_is_accepted():
     env = LaneKeepingEnv(small(render=False))
-    env.reset(seed=0)
-    env.step(np.array([7.0 + 5e-7, -1.0 - 5e-7]))
+    env.reset(seed=0, options={"v": 14.0, "delta": 0.74})
+    _, _, _, _, info = env.step(np.array([7.0 + 5e-7, -1.0 - 5e-7]))
+    np.testing.assert_array_equal(info["u_applied"], [7.0, -1.0])  # moved onto the box
 
 
 def test_options_termination_and_intervention():
@@ -128,7 +160,7 @@ class _Straight:
 def test_any_controller_can_drive_through_the_helper():
     ctrl = _Straight()
     assert isinstance(ctrl, Controller)
-    env = LaneKeepingEnv(small())
+    env = LaneKeepingEnv(small(), road_in_info=True)
     obs, info = env.reset(seed=3)
     for _ in range(3):
         o = to_observation(obs, info)
@@ -136,28 +168,61 @@ def test_any_controller_can_drive_through_the_helper():
         obs, _, term, trunc, info = env.step(ctrl.act(o))
 
 
-def test_vector_env_batches_and_autoresets():
-    venv = LaneKeepingVecEnv(3, small(max_steps=2))
-    obs, infos = venv.reset(seed=5)
-    assert obs["image"].shape == (3, 24, 60, 3) and obs["state"].shape == (3, 5)
-    assert venv.observation_space.contains(obs)
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))
-    assert trunc.all()
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))  # next-step autoreset
-    assert (infos["step"] == 0).all() and (rew == 0).all()
-    assert len(to_observations(obs, infos)) == 3
-    with pytest.raises(ValueError, match="shape"):
-        venv.step(np.zeros((2, 2)))
+def test_info_is_light_and_the_road_comes_on_request():
+    env = LaneKeepingEnv(small(render=False))
+    env.reset(seed=0)
+    info = env.step(np.zeros(2))[-1]
+    assert len(pickle.dumps(info)) < 10_000
+    env = LaneKeepingEnv(small(render=False), road_in_info=True)
+    _, info = env.reset(seed=0)
+    assert isinstance(info["road"], Road) and info["road"] is env.road
+    _, info = env.reset(seed=0, options={"road": Road.straight()})
+    assert info["road_seed"] == -1 and to_observation({"state": np.zeros(5)}, info).road is info["road"]
 
 
-def test_vector_env_is_deterministic_and_matches_per_car_seeds():
-    a = LaneKeepingVecEnv(2, small())
-    b = LaneKeepingVecEnv(2, small())
-    oa, _ = a.reset(seed=[11, 12])
-    ob, _ = b.reset(seed=[11, 12])
-    assert np.array_equal(oa["image"], ob["image"])
-    u = np.array([[0.3, 0.2], [-0.3, -0.2]])
-    oa, *_ = a.step(u)
-    ob, *_ = b.step(u)
-    assert np.array_equal(oa["image"], ob["image"]) and np.array_equal(oa["state"], ob["state"])
+def test_step_before_reset_and_after_the_episode_ended_raises():
+    env = LaneKeepingEnv(small(render=False, max_steps=2))
+    with pytest.raises(ResetNeeded, match="before reset"):
+        env.step(np.zeros(2))
+    env.reset(seed=0, options={"road": Road.straight(), "state": [5.0, 1.9, 0.3, 8.0, 0.0]})
+    assert env.step(np.zeros(2))[2]  # terminated: left the lane
+    for _ in range(2):
+        with pytest.raises(ResetNeeded, match="episode ended"):
+            env.step(np.zeros(2))
+    env.reset(seed=0, options={"road": Road.straight(), "d": 0.0})
+    assert not env.step(np.zeros(2))[3] and env.step(np.zeros(2))[3]  # truncated at max_steps
+    with pytest.raises(UserError, match="episode ended"):
+        env.step(np.zeros(2))
+    env.reset(seed=1)
+    env.step(np.zeros(2))
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"d": float("nan")}, r"d must be finite, got nan"),
+    ({"d": 5.0}, r"d = 5.0 must be within the road, \|d\| <= 2 m"),
+    ({"mu": 10.0}, r"mu = 10.0 must be in \(-pi/2, pi/2\)"),
+    ({"s": -5.0}, r"s = -5.0 must be in \[0, 500\) m"),
+    ({"s": 1e9}, r"s = 1000000000.0 must be in \[0, 500\) m"),
+    ({"v": 20.0}, r"v = 20.0 must be in \[0, 15\] m/s"),
+    ({"delta": -0.8}, r"delta = -0.8 must be within"),
+    ({"d": "1"}, r"d must be a number, got '1'"),
+    ({"state": [0.0, 0.0, float("inf"), 8.0, 0.0]}, r"state must be 5 finite numbers"),
+    ({"state": [600.0, 0.0, 0.0, 8.0, 0.0]}, r"s = 600.0 must be in"),
+    ({"state": [0.0] * 5, "d": 1.0}, r"state fixes the whole start"),
+    ({"road_seed": -3}, r"road_seed must be a non-negative int, got -3"),
+    ({"road": "straight"}, r"road must be an attclf.road.Road"),
+    ({"speed": 3.0}, r"unknown reset options \['speed'\]"),
+])
+def test_bad_reset_options_raise_one_line_errors(options, match):
+    env = LaneKeepingEnv(small(render=False))
+    with pytest.raises(ResetOptionError, match=match) as err:
+        env.reset(seed=0, options=options)
+    assert isinstance(err.value, UserError) and isinstance(err.value, ValueError) and "\n" not in str(err.value)
+
+
+def test_reset_checks_s_against_the_given_road():
+    env = LaneKeepingEnv(small(render=False, road=RoadConfig(length=100.0)))
+    env.reset(seed=0, options={"s": 99.0})
+    with pytest.raises(ResetOptionError, match=r"s = 150.0 must be in \[0, 100\)"):
+        env.reset(seed=0, options={"s": 150.0})
+    env.reset(seed=0, options={"road": Road.straight(300.0), "s": 150.0})

@@ -37,7 +37,7 @@ def make_env(suite: SuiteConfig, render: bool):
     """The suite's :class:`attclf.sim.LaneKeepingEnv` (intervention mode on)."""
     from attclf.sim import LaneKeepingEnv
 
-    return LaneKeepingEnv(suite.env_config(render=render))
+    return LaneKeepingEnv(suite.env_config(render=render), road_in_info=True)
 
 
 def episode_options(seed: int) -> dict:

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, plant_step
+from attclf.errors import UserError
 from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
@@ -136,18 +137,65 @@ def check_actions(u, n: int, high: np.ndarray) -> np.ndarray:
     if over.any():
         i, j = np.argwhere(over)[0]
         name = ("u_a", "u_omega")[j]
-        raise ValueError(f"action {name} = {arr[i, j]!r} is outside the action box [-{high[j]}, {high[j]}]"
+        raise ValueError(f"action {name} = {float(arr[i, j])!r} is outside the action box [-{high[j]}, {high[j]}]"
                          + (f" (car {i})" if n > 1 else ""))
     return np.clip(arr, -high, high)
+
+
+class ResetOptionError(UserError, ValueError):
+    """A reset option that names no start on the road (out of range, not finite, wrong type)."""
+
+
+_START = ("s", "d", "mu", "v", "delta")
+_OPTIONS = {"road", "road_seed", "scene", "scene_seed", "state", *_START}
+
+
+def _number(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ResetOptionError(f"reset option {name} must be a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ResetOptionError(f"reset option {name} must be finite, got {value!r}")
+    return x
+
+
+def _seed(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ResetOptionError(f"reset option {name} must be a non-negative int, got {value!r}")
+    return int(value)
+
+
+def check_start(x: np.ndarray, road: Road, vehicle: VehicleParams) -> None:
+    """Raise :class:`ResetOptionError` unless ``x = (s, d, mu, v, delta)`` is a start on ``road``:
+    ``0 <= s < length``, ``|d| <= width / 2``, ``|mu| < pi / 2``, ``v`` in ``[v_min, v_max]``,
+    ``|delta| <= delta_max`` and ``1 - d kappa(s)`` above the curvilinear margin."""
+    s, d, mu, v, delta = (float(a) for a in x)
+    half = 0.5 * road.width
+    checks = (("s", s, 0 <= s < road.length, f"in [0, {road.length:g}) m (the road's length)"),
+              ("d", d, abs(d) <= half, f"within the road, |d| <= {half:g} m"),
+              ("mu", mu, abs(mu) < math.pi / 2, "in (-pi/2, pi/2) rad (facing along the road)"),
+              ("v", v, vehicle.v_min <= v <= vehicle.v_max, f"in [{vehicle.v_min:g}, {vehicle.v_max:g}] m/s"),
+              ("delta", delta, abs(delta) <= vehicle.delta_max, f"within |delta| <= {vehicle.delta_max:g} rad"))
+    for name, value, ok, want in checks:
+        if not ok:
+            raise ResetOptionError(f"reset option {name} = {value!r} must be {want}")
+    margin = 1 - d * float(road.kappa_np(s))
+    if margin < vehicle.singularity_margin:
+        raise ResetOptionError(f"reset option d = {d!r} at s = {s!r} puts the car at the road's centre of curvature "
+                               f"(1 - d kappa = {margin:.3g} < {vehicle.singularity_margin})")
 
 
 class LaneKeepingCore:
     """``n`` cars with their roads, scenes, states and random streams.
 
+    The renderer is built on the first :meth:`images` call (or passed in), so that building an
+    environment runs no torch work (a process that forks workers afterwards stays fork-safe).
+
     Attributes:
         x: states ``(n, 5)`` float64 ``(s, d, mu, v, delta)``.
         u_applied: controls acting on the plant ``(n, 2)`` (differs from the command under lag).
         roads, scenes: per car.
+        road_seeds: per car, the seed its road was drawn from (``-1``: passed as an option).
         steps, interventions: per-car counters.
     """
 
@@ -155,10 +203,11 @@ class LaneKeepingCore:
         if n < 1:
             raise ValueError(f"need at least one car, got {n}")
         self.n, self.config = n, config
-        self.renderer = renderer if renderer is not None else (Renderer(config.camera) if config.render else None)
+        self._renderer = renderer
         self.x = np.zeros((n, STATE_DIM))
         self.u_applied = np.zeros((n, CONTROL_DIM))
         self.roads: list[Road | None] = [None] * n
+        self.road_seeds = np.full(n, -1, dtype=np.int64)
         self.scenes: list[Scene | None] = [None] * n
         self.scene_info: list[dict] = [{}] * n
         self.rngs = [np.random.default_rng() for _ in range(n)]
@@ -168,35 +217,60 @@ class LaneKeepingCore:
         self.sensed = np.zeros((n, 2))
         self.high = config.action_high
 
+    @property
+    def renderer(self) -> Renderer | None:
+        """The camera renderer (``None`` when ``config.render`` is off), built on first use."""
+        if self._renderer is None and self.config.render:
+            self._renderer = Renderer(self.config.camera)
+        return self._renderer
+
     # -- episodes ---------------------------------------------------------------------------
 
     def reset_car(self, i: int, rng: np.random.Generator, options: dict | None = None) -> None:
         """Start car ``i``'s episode; ``options`` may fix ``road``, ``road_seed``, ``scene``,
-        ``scene_seed``, ``state`` (full ``x``) or any of ``s, d, mu, v, delta``."""
+        ``scene_seed``, ``state`` (full ``x``) or any of ``s, d, mu, v, delta``.
+
+        Raises :class:`ResetOptionError` (one line, naming the option) for an unknown option or
+        a start that is not on the road (see :func:`check_start`)."""
         c, opts = self.config, dict(options or {})
-        unknown = set(opts) - {"road", "road_seed", "scene", "scene_seed", "state", "s", "d", "mu", "v", "delta"}
+        unknown = set(opts) - _OPTIONS
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}")
+            raise ResetOptionError(f"unknown reset options {sorted(unknown)}; known: {sorted(_OPTIONS)}")
+        if "state" in opts and set(opts) & set(_START):
+            raise ResetOptionError(f"reset option state fixes the whole start; drop {sorted(set(opts) & set(_START))}")
+        for name in ("road_seed", "scene_seed"):
+            if name in opts:
+                _seed(name, opts[name])
+        if opts.get("road") is not None and not isinstance(opts["road"], Road):
+            raise ResetOptionError(f"reset option road must be an attclf.road.Road, got {type(opts['road']).__name__}")
+        if opts.get("scene") is not None and not isinstance(opts["scene"], Scene):
+            raise ResetOptionError(f"reset option scene must be an attclf.sim.scene.Scene, got "
+                                   f"{type(opts['scene']).__name__}")
+        fixed = {name: _number(name, opts[name]) for name in _START if name in opts}
+        if "state" in opts:
+            try:
+                x = np.asarray(opts["state"], dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                x = np.zeros(0)
+            if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
+                raise ResetOptionError(f"reset option state must be 5 finite numbers (s, d, mu, v, delta), got "
+                                       f"{opts['state']!r}")
         self.rngs[i] = rng
         road_seed = int(opts.get("road_seed", rng.integers(2**31)))
         scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
-        road = opts.get("road") or cached_road(road_seed, c.road)
-        if "state" in opts:
-            x = np.asarray(opts["state"], dtype=np.float64).reshape(-1)
-            if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
-                raise ValueError(f"reset option state must be 5 finite numbers (s, d, mu, v, delta), got {opts['state']!r}")
-        else:
+        given = opts.get("road")
+        road = given or cached_road(road_seed, c.road)
+        if "state" not in opts:
             x = np.array([rng.uniform(0, c.s0_max), rng.uniform(-c.d0_max, c.d0_max), rng.uniform(-c.mu0_max, c.mu0_max),
                           rng.uniform(c.v0 - c.v0_jitter, c.v0 + c.v0_jitter), 0.0])
-            for k, name in enumerate(("s", "d", "mu", "v", "delta")):
-                if name in opts:
-                    x[k] = float(opts[name])
-        vp = c.vehicle
-        if abs(x[DELTA]) > vp.delta_max or not vp.v_min <= x[V] <= vp.v_max:
-            raise ValueError(f"initial state {x.tolist()} violates |delta| <= {vp.delta_max} or v in [{vp.v_min}, {vp.v_max}]")
+            for k, name in enumerate(_START):
+                if name in fixed:
+                    x[k] = fixed[name]
+        check_start(x, road, c.vehicle)
         heading = float(road.centerline_np(x[S])[2])
         scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
         self.roads[i], self.scenes[i], self.x[i] = road, scene, x
+        self.road_seeds[i] = -1 if given else road_seed
         self.scene_info[i] = scene.describe()
         self.u_applied[i] = 0.0
         self.steps[i] = 0
@@ -275,12 +349,18 @@ class LaneKeepingCore:
         frames = torch.as_tensor(self.steps, dtype=torch.float32)
         return self.renderer.render(self.roads, self.scenes, x[:, S], x[:, D], x[:, MU], frames).numpy()
 
-    def info(self, i: int, kappa: float) -> dict:
-        """Ground truth of car ``i``."""
+    def info(self, i: int, kappa: float, road: bool = False) -> dict:
+        """Ground truth of car ``i``; the road by its seed (``road_seed``, ``-1`` when it was
+        passed as an option), the :class:`~attclf.road.Road` itself under ``"road"`` only with
+        ``road=True`` (its geometry pickles to about 0.8 MB)."""
         x = self.x[i]
         r = self.roads[i]
         X, Y, psi = (float(a) for a in r.to_world_np(x[S], x[D], x[MU]))
-        return {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
-                "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
-                "interventions": int(self.interventions[i]), "u_applied": self.u_applied[i].copy(),
-                "at_steering_stop": bool(self.at_stop[i]), "scene": dict(self.scene_info[i]), "road": r}
+        out = {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
+               "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
+               "interventions": int(self.interventions[i]), "u_applied": self.u_applied[i].copy(),
+               "at_steering_stop": bool(self.at_stop[i]), "scene": dict(self.scene_info[i]),
+               "road_seed": int(self.road_seeds[i])}
+        if road:
+            out["road"] = r
+        return out

@@ -18,7 +18,8 @@ def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation
 
     Returns:
         an ``Observation`` with ``state = (s, d, mu, v, delta)`` float64, ``kappa``, the image,
-        the road and ``t``.
+        the road (``info["road"]``, present when the env was made with ``road_in_info=True``;
+        else ``None``) and ``t``.
     """
     state = np.asarray(info["x"], dtype=np.float64).copy()
     if measured:
@@ -30,6 +31,7 @@ def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation
 def to_observations(obs: dict, infos: dict, measured: bool = False) -> list[Observation]:
     """Per-car observations from :class:`~attclf.sim.vec_env.LaneKeepingVecEnv` outputs."""
     n = obs["state"].shape[0]
+    roads = infos.get("road", [None] * n)
     return [to_observation({"image": obs["image"][i], "state": obs["state"][i]},
-                           {"x": infos["x"][i], "kappa": infos["kappa"][i], "road": infos["road"][i], "t": infos["t"][i]},
+                           {"x": infos["x"][i], "kappa": infos["kappa"][i], "road": roads[i], "t": infos["t"][i]},
                            measured) for i in range(n)]

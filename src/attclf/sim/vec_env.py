@@ -5,9 +5,14 @@ when a car's episode ends, the next :meth:`step` starts a new episode for it, ig
 action and returns its first observation with reward 0. ``reset(options={"reset_mask": m})``
 restarts only the cars where ``m`` is true.
 
-Observations are batched: ``image (n, H, W, 3)`` uint8 and ``state (n, 5)`` float32. ``infos``
-holds arrays over cars (``s``, ``x (n, 5)``, ``kappa``, ``world_pose (n, 3)``, ``t``, ``step``,
-``interventions``, ``u_applied``, ``at_steering_stop``) plus the lists ``scene`` and ``road``.
+Observations are batched as in :class:`~attclf.sim.env.LaneKeepingEnv`'s ``obs_mode``: ``image
+(n, H, W, 3)`` uint8 and/or ``state (n, 5)`` float32. ``infos`` holds arrays over cars (``s``,
+``x (n, 5)``, ``kappa``, ``world_pose (n, 3)``, ``t``, ``step``, ``interventions``,
+``u_applied``, ``at_steering_stop``, ``road_seed``) plus the list ``scene`` (and the list
+``road`` with ``road_in_info=True``).
+
+Registered as the vector entry point of ``attclf/LaneKeeping-v0``:
+``gymnasium.make_vec("attclf/LaneKeeping-v0", 64, vectorization_mode="vector_entry_point")``.
 
 Usage::
 
@@ -23,26 +28,38 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from attclf.sim.core import EnvConfig, LaneKeepingCore, check_actions
-from attclf.sim.env import action_space, observation_space
+from attclf.sim.env import ResetNeeded, action_space, check_obs_mode, make_config, observation_space, select
 
-_ARRAY_KEYS = ("s", "x", "kappa", "world_pose", "t", "step", "interventions", "u_applied", "at_steering_stop")
+_ARRAY_KEYS = ("s", "x", "kappa", "world_pose", "t", "step", "interventions", "u_applied", "at_steering_stop",
+               "road_seed")
 
 
 class LaneKeepingVecEnv(VectorEnv):
-    """``num_envs`` independent lane-keeping cars (see the module docstring)."""
+    """``num_envs`` independent lane-keeping cars (see the module docstring).
+
+    Args:
+        num_envs: number of cars.
+        config, obs_mode, road_in_info, overrides: as for :class:`~attclf.sim.env.LaneKeepingEnv`.
+    """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, config: EnvConfig | None = None) -> None:
-        self.config = config = config or EnvConfig()
-        self.num_envs = num_envs
-        self.single_observation_space = observation_space(config)
+    def __init__(self, num_envs: int, config: EnvConfig | None = None, obs_mode: str = "dict",
+                 road_in_info: bool = False, **overrides) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.config = config = make_config(config, overrides)
+        self.num_envs = num_envs = int(num_envs)
+        self.obs_mode = check_obs_mode(obs_mode)
+        self.road_in_info = bool(road_in_info)
+        self.single_observation_space = observation_space(config, obs_mode)
         self.single_action_space = action_space(config)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.core = LaneKeepingCore(num_envs, config)
         self._seed_rng = np.random.default_rng()
         self._needs_reset = np.zeros(num_envs, dtype=bool)
+        self._started = np.zeros(num_envs, dtype=bool)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
         """Reset all cars (or those in ``options["reset_mask"]``).
@@ -71,9 +88,13 @@ class LaneKeepingVecEnv(VectorEnv):
         for i in np.flatnonzero(mask):
             self.core.reset_car(int(i), rngs[i], per_env[i])
         self._needs_reset[mask] = False
+        self._started[mask] = True
         return self._observe()
 
     def step(self, actions):
+        if not self._started.all():
+            raise ResetNeeded(f"LaneKeepingVecEnv.step before reset of cars {np.flatnonzero(~self._started).tolist()}: "
+                              "call reset() first")
         u = check_actions(actions, self.num_envs, self.config.action_high)
         restart = self._needs_reset.copy()
         for i in np.flatnonzero(restart):
@@ -89,9 +110,11 @@ class LaneKeepingVecEnv(VectorEnv):
 
     def _observe(self):
         kappa = self.core.kappa()
-        obs = {"image": self.core.images(), "state": self.core.states(kappa)}
-        per = [self.core.info(i, float(kappa[i])) for i in range(self.num_envs)]
+        image = self.core.images() if self.obs_mode != "state" else None
+        obs = select(self.obs_mode, image, self.core.states(kappa))
+        per = [self.core.info(i, float(kappa[i]), road=self.road_in_info) for i in range(self.num_envs)]
         infos = {k: np.stack([p[k] for p in per]) for k in _ARRAY_KEYS}
         infos["scene"] = [p["scene"] for p in per]
-        infos["road"] = [p["road"] for p in per]
+        if self.road_in_info:
+            infos["road"] = [p["road"] for p in per]
         return obs, infos
