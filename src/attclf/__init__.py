@@ -38,7 +38,7 @@ _LAZY = {
     "AttCLFImage": "attclf.policies",
 }
 
-__all__ = ["ENV_ID", "__version__", *_LAZY]
+__all__ = ["ENV_ID", *_LAZY]
 
 
 def __getattr__(name: str):

@@ -259,7 +259,7 @@ class LaneKeepingCore:
         road_seed = int(opts.get("road_seed", rng.integers(2**31)))
         scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
         given = opts.get("road")
-        road = given or cached_road(road_seed, c.road)
+        road = given if given is not None else cached_road(road_seed, c.road)
         if "state" not in opts:
             x = np.array([rng.uniform(0, c.s0_max), rng.uniform(-c.d0_max, c.d0_max), rng.uniform(-c.mu0_max, c.mu0_max),
                           rng.uniform(c.v0 - c.v0_jitter, c.v0 + c.v0_jitter), 0.0])
@@ -270,7 +270,7 @@ class LaneKeepingCore:
         heading = float(road.centerline_np(x[S])[2])
         scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
         self.roads[i], self.scenes[i], self.x[i] = road, scene, x
-        self.road_seeds[i] = -1 if given else road_seed
+        self.road_seeds[i] = -1 if given is not None else road_seed
         self.scene_info[i] = scene.describe()
         self.u_applied[i] = 0.0
         self.steps[i] = 0
