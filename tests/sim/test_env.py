@@ -220,6 +220,18 @@ def test_bad_reset_options_raise_one_line_errors(options, match):
     assert isinstance(err.value, UserError) and isinstance(err.value, ValueError) and "\n" not in str(err.value)
 
 
+def test_a_refused_reset_leaves_the_episode_as_it_was():
+    env = LaneKeepingEnv(small(render=False, process_noise=(0.01, 0.01, 0.01, 0.01)))
+    twin = LaneKeepingEnv(small(render=False, process_noise=(0.01, 0.01, 0.01, 0.01)))
+    env.reset(seed=4)
+    twin.reset(seed=4)
+    with pytest.raises(ResetOptionError):
+        env.reset(seed=5, options={"d": 9.0})
+    for _ in range(3):
+        a, b = env.step(np.array([0.1, 0.0]))[-1], twin.step(np.array([0.1, 0.0]))[-1]
+        np.testing.assert_array_equal(a["x"], b["x"])
+
+
 def test_reset_checks_s_against_the_given_road():
     env = LaneKeepingEnv(small(render=False, road=RoadConfig(length=100.0)))
     env.reset(seed=0, options={"s": 99.0})

@@ -255,7 +255,6 @@ class LaneKeepingCore:
             if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
                 raise ResetOptionError(f"reset option state must be 5 finite numbers (s, d, mu, v, delta), got "
                                        f"{opts['state']!r}")
-        self.rngs[i] = rng
         road_seed = int(opts.get("road_seed", rng.integers(2**31)))
         scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
         given = opts.get("road")
@@ -269,6 +268,8 @@ class LaneKeepingCore:
         check_start(x, road, c.vehicle)
         heading = float(road.centerline_np(x[S])[2])
         scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
+        # Nothing of car i changes before its new start is known to be valid.
+        self.rngs[i] = rng
         self.roads[i], self.scenes[i], self.x[i] = road, scene, x
         self.road_seeds[i] = -1 if given is not None else road_seed
         self.scene_info[i] = scene.describe()
