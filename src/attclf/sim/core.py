@@ -178,10 +178,10 @@ def check_start(x: np.ndarray, road: Road, vehicle: VehicleParams) -> None:
               ("delta", delta, abs(delta) <= vehicle.delta_max, f"within |delta| <= {vehicle.delta_max:g} rad"))
     for name, value, ok, want in checks:
         if not ok:
-            raise ResetOptionError(f"reset option {name} = {value!r} must be {want}")
+            raise ResetOptionError(f"reset: start {name} = {value!r} must be {want}")
     margin = 1 - d * float(road.kappa_np(s))
     if margin < vehicle.singularity_margin:
-        raise ResetOptionError(f"reset option d = {d!r} at s = {s!r} puts the car at the road's centre of curvature "
+        raise ResetOptionError(f"reset: start d = {d!r} at s = {s!r} puts the car at the road's centre of curvature "
                                f"(1 - d kappa = {margin:.3g} < {vehicle.singularity_margin})")
 
 
