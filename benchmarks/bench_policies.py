@@ -38,8 +38,8 @@ import torch
 
 from attclf.control.base import Observation
 from attclf.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, build_policy, policy_inputs
-from attclf.policies.losses import imitation_loss
-from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset
+from attclf.training.losses import imitation_loss
+from attclf.training.synthetic import SyntheticConfig, SyntheticLaneDataset
 
 TARGET_MS = {"v_e2e": 2.0, "e2e_clf": None, "att_clf_image": 2.5, "att_clf_state": 0.5}
 

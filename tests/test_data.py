@@ -199,7 +199,7 @@ def test_config_flags_and_seed_range() -> None:
 
 
 def test_train_opens_generated_data(reference: Path) -> None:
-    from attclf.train import TrainConfig, open_datasets
+    from attclf.training import TrainConfig, open_datasets
 
     train_set, val_set = open_datasets(TrainConfig(data=str(reference), seq_len=4))
     assert isinstance(train_set, SequenceDataset) and train_set.split == "train" and val_set.split == "val"

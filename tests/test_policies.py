@@ -12,7 +12,7 @@ from attclf.control.base import Controller, Observation
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.policies import (POLICY_KINDS, BackboneConfig, HeadOutputs, LearnedPolicy, MultiHeadMLP, PolicyConfig,
                              att_clf_qp, auto_strides, build_policy, policy_inputs, qp_control)
-from attclf.policies.losses import imitation_loss
+from attclf.training.losses import imitation_loss
 
 H, W = 16, 32
 
@@ -318,7 +318,7 @@ def test_estimate_heads_can_be_kept_off_the_sensors(kind):
 
 
 def test_l2_state_mean_loss_leaves_the_mean_to_the_l2():
-    from attclf.policies.losses import LossConfig
+    from attclf.training.losses import LossConfig
 
     torch.manual_seed(0)
     net = build_policy(tiny("e2e_clf"))

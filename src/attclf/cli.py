@@ -14,7 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("attclf.demo:main", "closed-loop CLF-QP lane keeping on a few random roads (state known)"),
     "contact-sheet": ("attclf.sim.contact_sheet:main", "render a PNG grid of random camera scenes"),
     "generate": ("attclf.data:main", "generate an NMPC-labelled guided dataset"),
-    "train": ("attclf.train:main", "train a policy by imitation"),
+    "train": ("attclf.commands.train:main", "train a policy by imitation"),
     "evaluate": ("attclf.evaluate:main", "closed-loop evaluation of controllers over a fixed suite"),
     "reproduce": ("attclf.reproduce:main", "data, training, evaluation and report in one run"),
     "drive": ("attclf.drive:main", "one closed-loop drive saved as a video"),

@@ -23,6 +23,7 @@ from attclf.reporting import figures
 from attclf.reporting.html import Page, render
 from attclf.reporting.run import ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY, RunFolder, load_run
 from attclf.reporting.tables import ClaimRow, Table, check_claims, claims_table, metrics_table, table1, table2
+from attclf.training.curves import plot_training_curves
 
 __all__ = ["ClaimRow", "Table", "check_claims", "claims_table", "load_run", "main", "table1", "table1_text",
            "table2", "write_report"]
@@ -85,7 +86,7 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
             run.controllers(), root / DEVIATION_CURVE), "no deviation_curve in results.json"),
         "robustness": _generated(run, ROBUSTNESS, figures.plot_robustness(
             run.controllers(), run.controllers(glare=True), root / ROBUSTNESS), "no robustness controllers"),
-        "training_curves": _generated(run, TRAINING_CURVES, figures.plot_training_curves(
+        "training_curves": _generated(run, TRAINING_CURVES, plot_training_curves(
             run.histories, root / TRAINING_CURVES), "no training history"),
         "attention_profile": ATTENTION_PROFILE if run.has(ATTENTION_PROFILE) else None,
         "attention_profile_state": ATTENTION_PROFILE_STATE if run.has(ATTENTION_PROFILE_STATE) else None,

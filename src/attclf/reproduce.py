@@ -132,7 +132,7 @@ def stage_data(cfg: ReproduceConfig) -> dict:
 
 
 def train_config(cfg: ReproduceConfig, kind: str):
-    from attclf.train import PRESETS
+    from attclf.training import PRESETS
 
     if cfg.preset == "tiny":  # two optimizer steps
         base = replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, warmup_steps=2,
@@ -146,7 +146,7 @@ def train_config(cfg: ReproduceConfig, kind: str):
 
 
 def stage_train(cfg: ReproduceConfig, kind: str) -> dict:
-    from attclf.train import fit, open_datasets
+    from attclf.training import fit, open_datasets
 
     t = train_config(cfg, kind)
     train_set, val_set = open_datasets(t)

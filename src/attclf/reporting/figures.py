@@ -1,5 +1,5 @@
 """Figures of the report (matplotlib, Agg): deviation curves (Fig. 3 right), the robustness
-bars (Table 2 / Fig. 6) and training curves. Each returns the saved path, or None when the data
+bars (Table 2 / Fig. 6); the training curves are :mod:`attclf.training.curves`. Each returns the saved path, or None when the data
 for it is absent, so a partial run gives a partial report instead of an error.
 """
 
@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from attclf.reporting.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
-from attclf.reporting.run import History
 
 DPI = 120
 # numpy 2 renamed trapz; the project allows numpy >= 1.24.
@@ -125,52 +124,6 @@ def plot_robustness(normal: dict[str, dict[str, Any]], glare: dict[str, dict[str
         ax.margins(y=0.15)
     axes[0].legend(fontsize=8)
     fig.suptitle("Robustness: normal vs sun-glare scenes (plain bars: normal, hatched: glare)", fontsize=10)
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
-
-
-def plot_training_curves(histories: dict[str, History], path: Path) -> Path | None:
-    """One panel per policy (training and validation loss per epoch, log scale), plus one panel
-    comparing the validation control L2 (``val_control``), the one term every policy's loss
-    shares. None if there is no history."""
-    if not histories:
-        return None
-    plt = _plt()
-    kinds = list(histories)
-    share = any("val_control" in r for h in histories.values() for r in h)
-    n = len(kinds) + int(share)
-    cols = min(n, 3)
-    rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 3.1 * rows), constrained_layout=True, squeeze=False)
-    flat = list(axes.ravel())
-    for ax, kind in zip(flat, kinds):
-        hist = histories[kind]
-        ep = [r["epoch"] for r in hist]
-        for key, style in (("train_loss", "o-"), ("val_loss", "s--")):
-            pts = [(e, r[key]) for e, r in zip(ep, hist) if key in r]
-            if pts:
-                ax.plot(*zip(*pts), style, ms=3, label=key.replace("_loss", ""))
-        if all(r.get(k, 1.0) > 0 for r in hist for k in ("train_loss", "val_loss")):
-            ax.set_yscale("log")
-        ax.set_title(kind.replace("_", "-"))
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("loss")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    if share:
-        ax = flat[len(kinds)]
-        for kind in kinds:
-            pts = [(r["epoch"], r["val_control"]) for r in histories[kind] if "val_control" in r]
-            if pts:
-                ax.plot(*zip(*pts), "o-", ms=3, label=kind.replace("_", "-"))
-        ax.set_title("validation control L2 (shared term)")
-        ax.set_xlabel("epoch")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    for ax in flat[n:]:
-        ax.set_visible(False)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
 
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy, policy_inputs
 from attclf.policies.attention import attention_profile, plot_attention_profile
-from attclf.policies.curves import plot_training_curves
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_controller, load_net, save_checkpoint
-from attclf.policies.losses import imitation_loss
-from attclf.policies.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
-from attclf.train import TrainConfig, fit, main, parse_config
+from attclf.training.losses import imitation_loss
+from attclf.training.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
+from attclf.commands.train import main, parse_config
+from attclf.training import TrainConfig, fit, plot_training_curves
 
 H, W = 16, 32
 
@@ -53,7 +54,7 @@ def test_state_policy_learns_the_expert(tmp_path, data):
     first, last = res.history[0]["val_control"], res.history[-1]["val_control"]
     torch.manual_seed(c.seed)
     untrained = build_policy(c.policy)
-    from attclf.train import evaluate_loss
+    from attclf.training import evaluate_loss
 
     u0 = evaluate_loss(untrained, val, c)["control"]
     assert last < 0.5 * u0 and last < first, (u0, first, last)
@@ -178,7 +179,9 @@ def test_cli_presets_and_flags(tmp_path):
             "--synthetic.episodes", "4", "--synthetic.episode-len", "12"]
     assert main(argv) == 0
     assert (out / "best.pt").exists() and (out / "attention_profile.png").exists() and (out / "history.csv").exists()
-    plot_training_curves({"att_clf_state": out}, tmp_path / "curves.png")
+    from attclf.reporting.run import read_history
+
+    plot_training_curves({"att_clf_state": read_history(out)}, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 1000
 
 
@@ -193,7 +196,7 @@ def test_data_flag_opens_the_sequence_dataset(monkeypatch):
             calls.append((path, split, seq_len, images))
 
     monkeypatch.setattr(attclf.data, "SequenceDataset", Fake)
-    from attclf.train import open_datasets
+    from attclf.training import open_datasets
 
     open_datasets(TrainConfig(data="some/folder", seq_len=5))
     assert calls == [("some/folder", "train", 5, True), ("some/folder", "val", 5, True)]
@@ -206,8 +209,8 @@ def test_data_flag_opens_the_sequence_dataset(monkeypatch):
 def test_warm_up_and_l2_state_means(tmp_path, data):
     """The perception options: sensor-free estimate heads, L2 means in data units, warm-up."""
     from attclf.policies import HeadConfig
-    from attclf.policies.losses import LossConfig
-    from attclf.train import state_spread
+    from attclf.training.losses import LossConfig
+    from attclf.training import state_spread
 
     train, val = data
     policy = PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W),
@@ -221,9 +224,25 @@ def test_warm_up_and_l2_state_means(tmp_path, data):
     assert "val_mean_l2" in result.history[0] and "train_mean_l2" in result.history[0]
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     warm = [r for r in records if r["kind"] == "warmup"]
-    assert len(warm) == 1 and warm[0]["steps"] == 3 and warm[0]["loss"] >= 0
+    assert len(warm) == 1 and warm[0]["steps"] == 3 and math.isfinite(warm[0]["loss"])
     resumed = fit(dataclasses.replace(c, epochs=3, resume=True), train, val)  # measured spread matches
     assert len(resumed.history) == 3
     assert sum(json.loads(line)["kind"] == "warmup" for line in (out / "metrics.jsonl").read_text().splitlines()) == 1
     net = load_net(out / "best.pt")
     assert net.config.heads.sensors_to_estimates is False and net.mlp.input_mask is not None
+
+
+def test_warm_up_fits_d_and_mu_with_the_encoder_alone(tmp_path, data):
+    """The warm-up's L2 falls, and only the CNN's weights move (LSTM and heads untouched)."""
+    from attclf.training import warm_up
+
+    train, _ = data
+    c = cfg(tmp_path, warmup_steps=40, batch_size=6)
+    torch.manual_seed(0)
+    net = build_policy(c.policy)
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    warm = warm_up(net, train, c)
+    assert warm["steps"] == 40 and warm["loss"] < 0.6 * warm["first_loss"], warm
+    after = net.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("backbone.encoder.") for k in moved), sorted(moved)

@@ -46,7 +46,7 @@ class LossConfig:
             mean for the variances (the weight ``nll`` applies to both).
         mean_scale: spread (std) of ``(d, mu, kappa)`` in the training data [m, rad, 1/m],
             the units of the ``l2`` mean loss; ``None``: measured on the training set when
-            training starts (:func:`attclf.train.fit` stores the measured values in the run's
+            training starts (:func:`attclf.training.fit` stores the measured values in the run's
             config).
     """
 

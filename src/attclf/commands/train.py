@@ -1,0 +1,46 @@
+"""``attclf train``: train a policy by imitation of the expert (Sec. 5.2).
+
+``--preset NAME`` picks the base :class:`~attclf.training.TrainConfig`; every other flag
+overrides one of its fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.training import PRESETS, TrainConfig, fit, open_datasets
+
+
+def parse_config(argv: list[str] | None) -> TrainConfig:
+    """``--preset NAME`` picks the base config; every other flag overrides one field."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=sorted(PRESETS), default="demo",
+                     help="base configuration the other flags override (default: demo)")
+    known, _ = pre.parse_known_args(argv)
+    parser = argparse.ArgumentParser(prog="attclf train", parents=[pre],
+                                     description="Train a policy by imitation of the expert (Sec. 5.2).")
+    add_dataclass_args(parser, TrainConfig)
+    ns = parser.parse_args(argv)
+    return dataclass_from_args(ns, TrainConfig, base=PRESETS[known.preset]())
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(argv)
+    train_set, val_set = open_datasets(cfg)
+    result = fit(cfg, train_set, val_set)
+    if cfg.policy.kind in ("att_clf_image", "att_clf_state"):
+        from attclf.policies.attention import attention_profile, plot_attention_profile
+
+        net = result.net
+        best = result.output / "best.pt"
+        if best.exists():
+            from attclf.policies.checkpoint import load_net
+
+            net = load_net(best)
+        plot_attention_profile(attention_profile(net, val_set), result.output / "attention_profile.png")
+    last = result.history[-1] if result.history else {}
+    print(json.dumps({"output": str(result.output), "best_val": result.best_val,
+                      "epochs": len(result.history), "last": last}, indent=2))
+    return 0

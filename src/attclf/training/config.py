@@ -1,0 +1,114 @@
+"""Configuration of ``attclf train``: :class:`TrainConfig` and its presets (Sec. 5.2)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from attclf.policies.backbone import BackboneConfig
+from attclf.policies.heads import HeadConfig
+from attclf.policies.policies import PolicyConfig
+from attclf.training.losses import LossConfig
+from attclf.training.synthetic import SyntheticConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Imitation training of one policy.
+
+    Attributes:
+        policy: the network and its QP.
+        loss: weights of the loss terms.
+        data: dataset folder written by ``attclf generate`` (its demo preset writes
+            ``data/demo``), or ``synthetic`` for the built-in synthetic dataset (tests, benchmarks).
+        output: run folder (checkpoints, logs).
+        seq_len: frames per training window (truncated BPTT length).
+        epochs: passes over the training set.
+        batch_size: windows per optimizer step.
+        lr: Adam learning rate.
+        weight_decay: Adam weight decay.
+        grad_clip: largest gradient norm (0 = no clipping).
+        seed: seed of the initialization and the shuffling.
+        threads: torch CPU threads (0 = torch's default).
+        num_workers: DataLoader worker processes.
+        max_batches: optimizer steps per epoch at most (0 = the whole training set).
+        val_max_batches: validation batches per epoch at most (0 = all).
+        log_every: optimizer steps between step-level log records.
+        progress: show tqdm progress bars.
+        resume: continue from ``<output>/last.pt`` (it must exist and match this config).
+        warmup_steps: Adam steps of a single-frame warm-up of the CNN before the windowed
+            training (0 = none): the encoder and a throw-away linear layer regress d and mu
+            (L2, in units of the data's spread) from each frame alone, so the vision features
+            exist before the LSTM, the Gaussian heads and the sensor inputs can settle on a
+            shortcut that ignores them. Image policies only; skipped on resume.
+        synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
+            and width are taken from seq_len and the backbone).
+    """
+
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: str = "data/demo"
+    output: str = "runs/train"
+    seq_len: int = 8
+    epochs: int = 4
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    seed: int = 0
+    threads: int = 0
+    num_workers: int = 0
+    max_batches: int = 0
+    val_max_batches: int = 0
+    log_every: int = 10
+    progress: bool = True
+    resume: bool = False
+    warmup_steps: int = 0
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("seq_len", "epochs", "batch_size", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr!r}")
+        if not (self.weight_decay >= 0 and self.grad_clip >= 0):
+            raise ValueError(f"TrainConfig needs weight_decay >= 0 and grad_clip >= 0, got "
+                             f"{self.weight_decay!r}, {self.grad_clip!r}")
+        if not self.data:
+            raise ValueError("TrainConfig.data must name a dataset folder or 'synthetic'")
+
+
+def demo_preset() -> TrainConfig:
+    """Each policy on the ~10k-frame demo dataset in a few minutes on a 2-core CPU.
+
+    Departures from the paper's settings, all so that the image policies see the lane in the
+    short CPU budget (docs/policies.md, "Known problem"; measured there): the sky above the
+    horizon (rows 0-19 of 64) is cropped, like the paper's region of interest; the sensors
+    stay out of the estimate heads (``sensors_to_estimates=False``); the state means are fitted
+    with L2 in units of the data's spread (``state_mean="l2"``); and 300 single-frame warm-up
+    steps train the CNN on d and mu first. Adam runs at the paper's 1e-3: 3e-3 saturates the
+    LSTM gates and the estimates go constant.
+    """
+    policy = PolicyConfig(backbone=BackboneConfig(crop_top=20), heads=HeadConfig(sensors_to_estimates=False))
+    return TrainConfig(policy=policy, loss=LossConfig(state_mean="l2"), data="data/demo", output="runs/train-demo",
+                       seq_len=8, epochs=6, batch_size=8, lr=1e-3, warmup_steps=300,
+                       synthetic=SyntheticConfig(episodes=100, episode_len=100, seq_len=8, window_stride=8))
+
+
+def paper_preset() -> TrainConfig:
+    """The paper's scale: the ~200k-frame dataset of ``attclf generate --preset paper`` at
+    200 x 320 (VISTA's frame size after resizing), longer windows, bigger batches, many
+    epochs. Hours on a CPU."""
+    policy = PolicyConfig(backbone=BackboneConfig(height=200, width=320, crop_top=60))  # sky: rows 0-59
+    return TrainConfig(policy=policy, data="data/paper", output="runs/train-paper", seq_len=16, epochs=30,
+                       batch_size=32, num_workers=4, log_every=50)
+
+
+PRESETS = {"demo": demo_preset, "paper": paper_preset}
+
+# Fields that may differ between a run and its resumption without changing its numbers.
+RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "threads", "log_every"}

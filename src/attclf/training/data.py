@@ -1,0 +1,67 @@
+"""The training and validation sets of a run, checked against the policy they train."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import torch
+from torch.utils.data import Dataset
+
+from attclf.training.config import TrainConfig
+from attclf.training.synthetic import synthetic_splits
+
+
+def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
+    """Training and validation sets in the schema of ``docs/dataset_schema.md``.
+
+    ``data == "synthetic"``: :func:`attclf.training.synthetic.synthetic_splits`. Otherwise
+    ``attclf.data.SequenceDataset(path, split=..., seq_len=...)`` for the ``train`` and
+    ``val`` splits.
+    """
+    if cfg.data == "synthetic":
+        return synthetic_splits(replace(cfg.synthetic, seq_len=cfg.seq_len,
+                                        height=cfg.policy.backbone.height, width=cfg.policy.backbone.width))
+    try:
+        from attclf.data import SequenceDataset
+    except ImportError as exc:
+        raise RuntimeError(f"--data {cfg.data!r} needs attclf.data.SequenceDataset, which this checkout "
+                           f"lacks ({exc}); use --data synthetic") from exc
+    images = cfg.policy.uses_image
+    return (SequenceDataset(cfg.data, split="train", seq_len=cfg.seq_len, images=images),
+            SequenceDataset(cfg.data, split="val", seq_len=cfg.seq_len, images=images))
+
+
+def check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:
+    if len(ds) == 0:
+        raise ValueError(f"the {name} set is empty")
+    item = ds[0]
+    missing = {"state", "control", "valid"} - set(item)
+    if missing:
+        raise ValueError(f"{name} items lack {sorted(missing)} (docs/dataset_schema.md)")
+    if cfg.policy.uses_image:
+        bc = cfg.policy.backbone
+        shape = tuple(item["image"].shape)
+        if shape[1:] != (3, bc.height, bc.width):
+            raise ValueError(f"{name} images are {shape[1:]} but the policy expects (3, {bc.height}, {bc.width}); "
+                             f"set --policy.backbone.height and --policy.backbone.width")
+
+
+
+def state_spread(dataset: Dataset, max_windows: int = 256) -> tuple[float, float, float]:
+    """Standard deviations of ``(d, mu, kappa)`` [m, rad, 1/m] over up to ``max_windows``
+    windows spread evenly over ``dataset`` (all their frames)."""
+    step = max(1, len(dataset) // max_windows)
+    states = torch.cat([dataset[i]["state"] for i in range(0, len(dataset), step)]).to(torch.float64)
+    cols = states[:, [1, 2, 5]]
+    cols = cols[torch.isfinite(cols).all(-1)]
+    # A constant quantity (e.g. straight synthetic roads) would divide by zero.
+    return tuple(max(float(x), 1e-6) for x in cols.std(0))
+
+
+def with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
+    """``cfg`` with ``loss.mean_scale`` measured on ``train_set`` where the loss needs it."""
+    if cfg.loss.state_mean != "l2" or cfg.loss.mean_scale is not None or not cfg.policy.uses_image:
+        return cfg
+    return replace(cfg, loss=replace(cfg.loss, mean_scale=state_spread(train_set)))
+
+
