@@ -30,7 +30,9 @@ class TrainConfig:
         grad_clip: largest gradient norm (0 = no clipping).
         seed: seed of the initialization and the shuffling.
         threads: torch CPU threads (0 = torch's default).
-        num_workers: DataLoader worker processes.
+        num_workers: DataLoader worker processes (for a dataset read from disk every epoch).
+        data_cache_gb: decode the training and validation windows once into memory when they
+            fit in this many GiB (0 = never: read and decompress them every epoch).
         max_batches: optimizer steps per epoch at most (0 = the whole training set).
         val_max_batches: validation batches per epoch at most (0 = all).
         log_every: optimizer steps between step-level log records.
@@ -58,6 +60,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 0
     num_workers: int = 0
+    data_cache_gb: float = 4.0
     max_batches: int = 0
     val_max_batches: int = 0
     log_every: int = 10
@@ -73,6 +76,8 @@ class TrainConfig:
         for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.data_cache_gb) and self.data_cache_gb >= 0):
+            raise ValueError(f"TrainConfig.data_cache_gb must be finite and >= 0, got {self.data_cache_gb!r}")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"TrainConfig.lr must be positive, got {self.lr!r}")
         if not (self.weight_decay >= 0 and self.grad_clip >= 0):
@@ -111,4 +116,5 @@ def paper_preset() -> TrainConfig:
 PRESETS = {"demo": demo_preset, "paper": paper_preset}
 
 # Fields that may differ between a run and its resumption without changing its numbers.
-RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "threads", "log_every"}
+RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "threads", "log_every",
+                     "data_cache_gb"}

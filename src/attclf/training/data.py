@@ -7,6 +7,7 @@ from dataclasses import replace
 import torch
 from torch.utils.data import Dataset
 
+from attclf.training.batches import WindowCache, item_nbytes
 from attclf.training.config import TrainConfig
 from attclf.training.synthetic import synthetic_splits
 
@@ -65,3 +66,13 @@ def with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
     return replace(cfg, loss=replace(cfg.loss, mean_scale=state_spread(train_set)))
 
 
+
+
+def in_memory(dataset: Dataset, cfg: TrainConfig) -> Dataset | WindowCache:
+    """``dataset`` decoded once into a :class:`WindowCache` when its windows fit in
+    ``cfg.data_cache_gb`` GiB, else ``dataset`` itself (streamed every epoch)."""
+    if isinstance(dataset, WindowCache) or not cfg.data_cache_gb:
+        return dataset
+    if len(dataset) * item_nbytes(dataset) > cfg.data_cache_gb * 2**30:
+        return dataset
+    return WindowCache(dataset)

@@ -18,12 +18,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from attclf.policies.policies import PolicyNet, build_policy, policy_inputs
 from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig
-from attclf.training.data import check_dataset, with_data_spread
+from attclf.training.batches import Batch, WindowCache, loader_batches
+from attclf.training.data import check_dataset, in_memory, with_data_spread
 from attclf.training.losses import imitation_loss
 from attclf.training.runlog import RunLogger, write_history
 
@@ -50,9 +51,21 @@ def _forward(net: PolicyNet, batch: dict[str, torch.Tensor], cfg: TrainConfig) -
     return imitation_loss(net(inputs), batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
 
 
-def evaluate_loss(net: PolicyNet, dataset: Dataset, cfg: TrainConfig) -> dict[str, float]:
+def train_step(net: PolicyNet, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """One optimizer step on ``batch``: forward, imitation loss, backward, gradient-norm
+    clipping, Adam. Returns the loss terms (scalars, detached from the graph by the step)."""
+    terms = _forward(net, batch, cfg)
+    opt.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    if cfg.grad_clip:
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+    opt.step()
+    return {k: v.detach() for k, v in terms.items()}
+
+
+def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
     """Loss terms over ``dataset``, each weighted by its batch's valid-frame count."""
-    loader = DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.num_workers)
+    loader = loader_batches(dataset, cfg.batch_size, num_workers=cfg.num_workers)
     sums: dict[str, float] = {}
     total = 0
     net.eval()
@@ -86,7 +99,7 @@ def _check_resumable(ckpt: dict, cfg: TrainConfig) -> None:
                               + "; ".join(diff[:8]) + ")")
 
 
-def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, float]:
+def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
     """``cfg.warmup_steps`` Adam steps at ``cfg.lr`` (3e-3 measured no better on the demo data)
     on the CNN of ``net`` alone: single frames ``(N, 3, H, W)`` -> ``(d, mu)`` through a
     throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``, else
@@ -102,8 +115,7 @@ def warm_up(net: PolicyNet, train_set: Dataset, cfg: TrainConfig) -> dict[str, f
     t0, step, loss, first = time.perf_counter(), 0, float("nan"), float("nan")
     encoder.train()
     while step < cfg.warmup_steps:
-        for batch in DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                                num_workers=cfg.num_workers):
+        for batch in loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers):
             if step >= cfg.warmup_steps:
                 break
             # Every other frame: neighbours in a window look almost alike, and this halves
@@ -134,6 +146,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
         torch.set_num_threads(cfg.threads)
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
+    train_set, val_set = in_memory(train_set, cfg), in_memory(val_set, cfg)
     cfg = with_data_spread(cfg, train_set)
     out = Path(cfg.output)
     last_path, best_path = out / "last.pt", out / "best.pt"
@@ -166,9 +179,9 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
         for epoch in range(start_epoch, cfg.epochs):
             # The order of epoch e depends on (seed, e) only, so a resumed run replays it.
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-            loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen,
-                                num_workers=cfg.num_workers)
-            n_batches = min(len(loader), cfg.max_batches) if cfg.max_batches else len(loader)
+            loader = loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers)
+            per_epoch = -(-len(train_set) // cfg.batch_size)
+            n_batches = min(per_epoch, cfg.max_batches) if cfg.max_batches else per_epoch
             net.train()
             sums: dict[str, float] = {}
             frames, t0 = 0, time.perf_counter()
@@ -177,15 +190,10 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
             for i, batch in enumerate(loader):
                 if i >= n_batches:
                     break
-                terms = _forward(net, batch, cfg)
-                opt.zero_grad(set_to_none=True)
-                terms["loss"].backward()
-                if cfg.grad_clip:
-                    torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
-                opt.step()
+                terms = train_step(net, opt, batch, cfg)
                 step += 1
                 frames += batch["valid"].numel()
-                values = {k: float(v.detach()) for k, v in terms.items()}
+                values = {k: float(v) for k, v in terms.items()}
                 for k, v in values.items():
                     sums[k] = sums.get(k, 0.0) + v
                 if step % cfg.log_every == 0:

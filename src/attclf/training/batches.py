@@ -1,0 +1,80 @@
+"""Batches of training windows: decoded once into memory, or streamed through a DataLoader.
+
+:class:`WindowCache` reads every window of a dataset once (HDF5 reading and decompression
+happen once per run instead of once per epoch) and serves a batch as one ``index_select``
+per field. :func:`loader_batches` yields the batches of a shuffled or ordered pass in the
+order ``torch.utils.data.DataLoader(batch_size=..., shuffle=..., generator=gen)`` with
+``num_workers=0`` gives, drawing the same numbers from ``gen``, so the cached and the
+streamed path train the same weights bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset
+
+Batch = dict[str, Tensor]
+
+
+class WindowCache:
+    """Every item of ``dataset`` stacked along a new first axis: ``tensors[key] (N, ...)``.
+
+    Items must be dicts of tensors of one shape per key (``docs/dataset_schema.md``).
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        n = len(dataset)
+        first = dataset[0]
+        self.tensors: dict[str, Tensor] = {k: torch.empty((n, *v.shape), dtype=v.dtype) for k, v in first.items()}
+        for i in range(n):
+            item = first if i == 0 else dataset[i]
+            for k, t in self.tensors.items():
+                t[i] = item[k]
+
+    def __len__(self) -> int:
+        return next(iter(self.tensors.values())).shape[0]
+
+    def __getitem__(self, i: int) -> Batch:
+        return {k: v[i] for k, v in self.tensors.items()}
+
+    def batch(self, index: Tensor) -> Batch:
+        """The windows ``index (b,)`` int64 as one batch ``{key: (b, ...)}``."""
+        return {k: v.index_select(0, index) for k, v in self.tensors.items()}
+
+
+def item_nbytes(dataset: Dataset) -> int:
+    """Bytes of one item of ``dataset`` (all its tensors)."""
+    return sum(t.numel() * t.element_size() for t in dataset[0].values())
+
+
+def _order(n: int, batch_size: int, shuffle: bool, gen: torch.Generator | None) -> Iterator[Tensor]:
+    """Index batches in ``DataLoader``'s order, drawing random numbers as it does: a base seed
+    when the iterator is created (from ``gen``, or torch's global generator when ``gen`` is
+    None), one permutation, and a second (unused) one when the sampler is pulled past its end."""
+    torch.empty((), dtype=torch.int64).random_(generator=gen)
+    perm = torch.randperm(n, generator=gen) if shuffle else torch.arange(n)
+    full = n // batch_size
+    for b in range(full):
+        yield perm[b * batch_size:(b + 1) * batch_size]
+    if shuffle:
+        torch.randperm(n, generator=gen)
+    if n % batch_size:
+        yield perm[full * batch_size:]
+
+
+def loader_batches(data: Dataset | WindowCache, batch_size: int, *, shuffle: bool = False,
+                   gen: torch.Generator | None = None, num_workers: int = 0) -> Iterator[Batch]:
+    """One pass over ``data`` in batches of ``batch_size`` windows (the last may be smaller).
+
+    A :class:`WindowCache` is served from memory; any other dataset through a ``DataLoader``
+    with ``num_workers`` worker processes (which read ahead while the step runs).
+    """
+    if isinstance(data, WindowCache):
+        for index in _order(len(data), batch_size, shuffle, gen):
+            yield data.batch(index)
+        return
+    yield from DataLoader(data, batch_size=batch_size, shuffle=shuffle, generator=gen, num_workers=num_workers,
+                          persistent_workers=False)
