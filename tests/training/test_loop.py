@@ -246,3 +246,17 @@ def test_warm_up_fits_d_and_mu_with_the_encoder_alone(tmp_path, data):
     after = net.state_dict()
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert moved and all(k.startswith("backbone.encoder.") for k in moved), sorted(moved)
+
+
+def test_thread_count_is_part_of_the_run(tmp_path, data):
+    """The backward sums of the CNN and the LSTM depend on the thread count, so a resume with
+    another count is refused by name; ``threads=0`` records the count torch used."""
+    train, val = data
+    fit(cfg(tmp_path / "plain", threads=1, epochs=1), train, val)
+    with pytest.raises(CheckpointError, match="threads: 1 != 2"):
+        fit(cfg(tmp_path / "plain", threads=2, epochs=2, resume=True), train, val)
+    assert torch.get_num_threads() == 1  # fit restores the caller's count
+    torch.set_num_threads(2)
+    fit(cfg(tmp_path / "default", threads=0, epochs=1), train, val)
+    assert json.loads((tmp_path / "default" / "att_clf_image" / "config.json").read_text())["threads"] == 2
+    assert torch.get_num_threads() == 2

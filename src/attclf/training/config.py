@@ -29,7 +29,11 @@ class TrainConfig:
         weight_decay: Adam weight decay.
         grad_clip: largest gradient norm (0 = no clipping).
         seed: seed of the initialization and the shuffling.
-        threads: torch CPU threads (0 = torch's default).
+        threads: torch CPU threads (0 = torch's default; the run's config records the number
+            used). Part of the run's identity, so a resume must keep it: the weights of an
+            image policy depend on it, because the backward passes of oneDNN's convolution
+            (weight and bias gradients) and LSTM, and of torch's native group norm on
+            channels-last tensors (input gradient), split their sums by thread.
         num_workers: DataLoader worker processes (for a dataset read from disk every epoch).
         data_cache_gb: decode the training and validation windows once into memory when they
             fit in this many GiB (0 = never: read and decompress them every epoch).
@@ -116,5 +120,5 @@ def paper_preset() -> TrainConfig:
 PRESETS = {"demo": demo_preset, "paper": paper_preset}
 
 # Fields that may differ between a run and its resumption without changing its numbers.
-RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "threads", "log_every",
+RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "log_every",
                      "data_cache_gb"}

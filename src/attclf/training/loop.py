@@ -140,10 +140,18 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     With ``cfg.loss.state_mean == "l2"`` and no ``mean_scale`` the data's spread is measured
     on ``train_set`` first; the run's ``config.json`` and checkpoints hold the measured values.
     """
+    threads = torch.get_num_threads()
+    cfg = dataclasses.replace(cfg, threads=cfg.threads or threads)
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _fit(cfg, train_set, val_set)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     from tqdm import tqdm
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
     train_set, val_set = in_memory(train_set, cfg), in_memory(val_set, cfg)
