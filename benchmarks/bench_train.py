@@ -2,6 +2,7 @@
 a step's time goes.
 
     .venv/bin/python benchmarks/bench_train.py [--data PATH|synthetic] [--steps 30] [--threads 1]
+        [--preset demo|paper] [--device cpu|cuda] [--amp] [--streamed]
 
 For each policy kind, in one run and on the same batches: frames/s of the training step that
 ``attclf train`` runs (:func:`attclf.training.loop.train_step` on batches served the way
@@ -36,8 +37,8 @@ from attclf.policies import POLICY_KINDS, build_policy, policy_inputs
 from attclf.policies.backbone import ConvEncoder
 from attclf.policies.heads import HeadOutputs
 from attclf.policies.policies import PolicyOutput
-from attclf.training import TrainConfig, demo_preset, imitation_loss, open_datasets
-from attclf.training.batches import loader_batches
+from attclf.training import PRESETS, TrainConfig, imitation_loss, open_datasets
+from attclf.training.batches import WindowCache, loader_batches
 from attclf.training.data import in_memory
 from attclf.training.loop import train_step
 from attclf.training.synthetic import SyntheticConfig
@@ -45,11 +46,12 @@ from attclf.training.synthetic import SyntheticConfig
 STAGES = ("data", "cnn", "lstm", "heads", "qp", "loss", "optim")
 
 
-def bench_config(kind: str, data: str) -> TrainConfig:
-    """The demo preset (64 x 160 frames, the top 20 rows cropped: 44 x 160 into the CNN;
-    8 windows x 8 frames = 64 frames a step) for ``kind``."""
-    base = demo_preset()
-    return replace(base, policy=replace(base.policy, kind=kind), data=data, progress=False,
+def bench_config(kind: str, data: str, preset: str = "demo", device: str = "cpu", amp: bool = False) -> TrainConfig:
+    """A preset's shapes for ``kind``: demo, 64 x 160 frames with the top 20 rows cropped
+    (44 x 160 into the CNN), 8 windows x 8 frames = 64 frames a step; paper, 200 x 320 cropped
+    to 140 x 320, 32 windows x 16 frames = 512 frames a step."""
+    base = PRESETS[preset]()
+    return replace(base, policy=replace(base.policy, kind=kind), data=data, progress=False, device=device, amp=amp,
                    synthetic=SyntheticConfig(episodes=24, episode_len=64, seq_len=base.seq_len,
                                              window_stride=base.seq_len))
 
@@ -59,14 +61,30 @@ def batches(source, cfg: TrainConfig, seed: int):
     epoch = 0
     while True:
         gen = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
-        yield from loader_batches(source, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers)
+        yield from loader_batches(source, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers,
+                                  device=cfg.device)
         epoch += 1
 
 
-def real_step_fps(cfg: TrainConfig, source, steps: int) -> float:
+def _net(cfg: TrainConfig):
     torch.manual_seed(0)
-    net = build_policy(cfg.policy).train()
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    net = build_policy(cfg.policy).to(cfg.device).train()
+    if cfg.amp and cfg.policy.uses_image:
+        net.backbone.encoder.autocast_dtype = torch.bfloat16
+    return net, torch.optim.Adam(net.parameters(), lr=cfg.lr)
+
+
+def _clock(device: str):
+    if device == "cuda":
+        def clock() -> float:
+            torch.cuda.synchronize()
+            return time.perf_counter()
+        return clock
+    return time.perf_counter
+
+
+def real_step_fps(cfg: TrainConfig, source, steps: int) -> float:
+    net, opt = _net(cfg)
     it = batches(source, cfg, 0)
     for _ in range(3):
         train_step(net, opt, next(it), cfg)
@@ -81,8 +99,11 @@ def real_step_fps(cfg: TrainConfig, source, steps: int) -> float:
 
 def bare_cnn_fps(cfg: TrainConfig, source, steps: int) -> float:
     torch.manual_seed(0)
-    enc = ConvEncoder(cfg.policy.backbone).train()
+    enc = ConvEncoder(cfg.policy.backbone).to(cfg.device).train()
+    if cfg.amp:
+        enc.autocast_dtype = torch.bfloat16
     opt = torch.optim.Adam(enc.parameters(), lr=cfg.lr)
+    clock = _clock(cfg.device)
     it = batches(source, cfg, 0)
 
     def step(image: Tensor) -> None:
@@ -93,12 +114,12 @@ def bare_cnn_fps(cfg: TrainConfig, source, steps: int) -> float:
 
     for _ in range(3):
         step(next(it)["image"])
-    frames, t0 = 0, time.perf_counter()
+    frames, t0 = 0, clock()
     for _ in range(steps):
         image = next(it)["image"]
         step(image)
         frames += image.shape[0] * image.shape[1]
-    return frames / (time.perf_counter() - t0)
+    return frames / (clock() - t0)
 
 
 def _cut(x: Tensor, cuts: list) -> Tensor:
@@ -110,7 +131,7 @@ def _cut(x: Tensor, cuts: list) -> Tensor:
 
 def staged_step(net, opt, batch, cfg: TrainConfig, times: dict[str, float]) -> None:
     """The training step in stages, each timed forward and backward (adds to ``times`` [s])."""
-    clock = time.perf_counter
+    clock = _clock(cfg.device)
     cuts: dict[str, list] = {k: [] for k in ("cnn", "lstm", "heads", "qp")}
     inner = {"cnn": 0.0, "lstm": 0.0}
     started: dict[str, float] = {}
@@ -167,19 +188,22 @@ def staged_step(net, opt, batch, cfg: TrainConfig, times: dict[str, float]) -> N
 
 def breakdown(cfg: TrainConfig, source, steps: int) -> dict[str, float]:
     """Mean milliseconds per step in each stage."""
-    torch.manual_seed(0)
-    net = build_policy(cfg.policy).train()
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    net, opt = _net(cfg)
+    clock = _clock(cfg.device)
     it = batches(source, cfg, 1)
     times = {k: 0.0 for k in STAGES}
     for i in range(steps + 2):
         if i == 2:
             times = {k: 0.0 for k in STAGES}
-        t0 = time.perf_counter()
+        t0 = clock()
         batch = next(it)
-        times["data"] += time.perf_counter() - t0
+        times["data"] += clock() - t0
         staged_step(net, opt, batch, cfg, times)
     return {k: 1e3 * times[k] / steps for k in STAGES}
+
+
+def _to(source, device: str):
+    return source.to(device) if isinstance(source, WindowCache) else source
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -187,6 +211,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", default="synthetic", help="synthetic, or a folder of `attclf generate`")
     parser.add_argument("--steps", type=int, default=30, help="timed optimizer steps per measurement")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="frame size and batch shape")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--amp", action="store_true", help="the CNN in bfloat16 autocast (CUDA)")
     parser.add_argument("--streamed", action="store_true",
                         help="also time the step on windows read and decoded from the dataset every epoch "
                              "(data_cache_gb = 0)")
@@ -195,22 +222,25 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     sources = {}
-    print(f"bench_train: data {args.data}, {args.steps} steps, {args.threads} thread(s), "
-          f"load average {os.getloadavg()[0]:.2f}; stages in ms per step (64 frames)")
+    make = lambda kind: bench_config(kind, args.data, args.preset, args.device, args.amp)  # noqa: E731
+    frames = make("v_e2e").batch_size * make("v_e2e").seq_len
+    print(f"bench_train: data {args.data}, preset {args.preset}, device {args.device}{' (amp)' if args.amp else ''}, "
+          f"{args.steps} steps, {args.threads} thread(s), load average {os.getloadavg()[0]:.2f}; "
+          f"stages in ms per step ({frames} frames)")
     head = f"{'policy':<14} {'step fr/s':>9} {'CNN fr/s':>9} {'ratio':>6}  " + " ".join(f"{s:>6}" for s in STAGES)
     if args.streamed:
         head += f" {'streamed':>9} {'ratio':>6}"
     print(head)
     for kind in args.kinds:
-        cfg = bench_config(kind, args.data)
+        cfg = make(kind)
         key = cfg.policy.uses_image
         if key not in sources:
             train_set, _ = open_datasets(cfg)
-            sources[key] = in_memory(train_set, cfg)
+            sources[key] = _to(in_memory(train_set, cfg), cfg.device)
         src = sources[key]
-        img_cfg = cfg if cfg.policy.uses_image else bench_config("v_e2e", args.data)
+        img_cfg = cfg if cfg.policy.uses_image else make("v_e2e")
         if True not in sources:
-            sources[True] = in_memory(open_datasets(img_cfg)[0], img_cfg)
+            sources[True] = _to(in_memory(open_datasets(img_cfg)[0], img_cfg), cfg.device)
         streamed = open_datasets(cfg)[0] if args.streamed else None
         # Alternate the measurements so a change in the machine's load hits all of them.
         real, bare, stream = [], [], []

@@ -16,6 +16,7 @@ from attclf.training.losses import imitation_loss
 from attclf.training.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
 from attclf.commands.train import main, parse_config
 from attclf.training import TrainConfig, fit, plot_training_curves
+from attclf.training.config import TrainingError
 
 H, W = 16, 32
 
@@ -114,7 +115,7 @@ def test_resume_is_exact_and_same_seed_same_result(tmp_path, data):
     assert (tmp_path / "b" / "att_clf_image" / "best.pt").exists()
     lines = (tmp_path / "b" / "att_clf_image" / "metrics.jsonl").read_text().splitlines()
     assert sum(json.loads(line)["kind"] == "epoch" for line in lines) == 2
-    with pytest.raises(FileExistsError, match="resume"):
+    with pytest.raises(TrainingError, match="resume"):
         fit(cfg(tmp_path / "b"), train, val)
     with pytest.raises(CheckpointError, match="lr"):
         fit(cfg(tmp_path / "b", resume=True, epochs=3, lr=5e-4), train, val)

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.policy.kind in ("att_clf_image", "att_clf_state"):
         from attclf.policies.attention import attention_profile, plot_attention_profile
 
-        net = result.net
+        net = result.net.to("cpu")
         best = result.output / "best.pt"
         if best.exists():
             from attclf.policies.checkpoint import load_net

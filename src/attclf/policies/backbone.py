@@ -105,6 +105,11 @@ class ConvEncoder(nn.Module):
     Pixels are scaled to ``[-0.5, 0.5]`` inside the module so training and deployment cannot
     disagree on preprocessing. Runs in channels-last layout: on CPU that is 1.5-3x faster for
     these small convolutions.
+
+    Attributes:
+        autocast_dtype: ``None`` (float32), or a lower precision (``torch.bfloat16``) the
+            convolutions run in under ``torch.autocast``; the output is float32 either way.
+            Set by training (mixed precision on a GPU), not part of the policy's config.
     """
 
     def __init__(self, config: BackboneConfig) -> None:
@@ -118,9 +123,16 @@ class ConvEncoder(nn.Module):
         self.layers = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(config.pool)
         self.out_dim = c_in * config.pool[0] * config.pool[1]
+        self.autocast_dtype: torch.dtype | None = None
         self.to(memory_format=torch.channels_last)
 
     def forward(self, image: Tensor) -> Tensor:
+        if self.autocast_dtype is None:
+            return self._forward(image)
+        with torch.autocast(image.device.type, dtype=self.autocast_dtype):
+            return self._forward(image).float()
+
+    def _forward(self, image: Tensor) -> Tensor:
         cfg = self.config
         if image.dtype != torch.uint8 or image.ndim != 4 or tuple(image.shape[1:]) != (3, cfg.height, cfg.width):
             raise ValueError(f"image must be uint8 (N, 3, {cfg.height}, {cfg.width}), got "

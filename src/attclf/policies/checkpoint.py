@@ -32,13 +32,14 @@ from typing import Any
 import torch
 
 import attclf
+from attclf.errors import UserError
 from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 1
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """The file is not a policy checkpoint this version of attclf can load."""
 
 
@@ -81,6 +82,18 @@ def config_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
         raise CheckpointError(f"{where}: stored config is not valid here: {exc}") from exc
 
 
+def _on_cpu(obj: Any) -> Any:
+    """``obj`` (nested dicts, lists, tuples of tensors) with every tensor copied to the CPU, so
+    a checkpoint written on a GPU loads on any machine."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().to("cpu")
+    if isinstance(obj, dict):
+        return {k: _on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_on_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Optimizer | None = None, *,
                     train_config: Any = None, epoch: int = 0, global_step: int = 0,
                     best_val: float = float("inf"), history: list[dict] | None = None) -> None:
@@ -92,8 +105,8 @@ def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Opt
         "policy_config": dataclasses.asdict(net.config),
         "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
         "code_version": code_version(),
-        "model": net.state_dict(),
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "model": _on_cpu(net.state_dict()),
+        "optimizer": _on_cpu(optimizer.state_dict()) if optimizer is not None else None,
         "epoch": int(epoch), "global_step": int(global_step), "best_val": float(best_val),
         "history": list(history or []),
         "rng": {"torch": torch.get_rng_state()},
@@ -142,14 +155,15 @@ def load_state(net: PolicyNet, state: dict[str, torch.Tensor], source: str = "ch
     net.load_state_dict(state)
 
 
-def load_net(path: str | Path, kind: str | None = None) -> PolicyNet:
-    """The trained network of a checkpoint (eval mode). ``kind`` asserts the expected policy."""
+def load_net(path: str | Path, kind: str | None = None, device: str | torch.device = "cpu") -> PolicyNet:
+    """The trained network of a checkpoint (eval mode) on ``device``. ``kind`` asserts the
+    expected policy."""
     ckpt = load_checkpoint(path)
     if kind is not None and ckpt["kind"] != kind:
         raise CheckpointError(f"{path} holds a {ckpt['kind']!r} policy, expected {kind!r}")
     net = build_policy(ckpt["config"])
     load_state(net, ckpt["model"], str(path))
-    return net.eval()
+    return net.to(device).eval()
 
 
 def load_controller(path: str | Path, kind: str | None = None) -> LearnedPolicy:

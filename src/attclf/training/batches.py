@@ -37,6 +37,11 @@ class WindowCache:
     def __len__(self) -> int:
         return next(iter(self.tensors.values())).shape[0]
 
+    def to(self, device: str | torch.device) -> "WindowCache":
+        """Move every tensor to ``device`` (once, so batches are gathered there)."""
+        self.tensors = {k: v.to(device) for k, v in self.tensors.items()}
+        return self
+
     def __getitem__(self, i: int) -> Batch:
         return {k: v[i] for k, v in self.tensors.items()}
 
@@ -66,15 +71,21 @@ def _order(n: int, batch_size: int, shuffle: bool, gen: torch.Generator | None) 
 
 
 def loader_batches(data: Dataset | WindowCache, batch_size: int, *, shuffle: bool = False,
-                   gen: torch.Generator | None = None, num_workers: int = 0) -> Iterator[Batch]:
+                   gen: torch.Generator | None = None, num_workers: int = 0,
+                   device: str | torch.device = "cpu") -> Iterator[Batch]:
     """One pass over ``data`` in batches of ``batch_size`` windows (the last may be smaller).
 
-    A :class:`WindowCache` is served from memory; any other dataset through a ``DataLoader``
-    with ``num_workers`` worker processes (which read ahead while the step runs).
+    A :class:`WindowCache` is served from memory (on its own device); any other dataset
+    through a ``DataLoader`` with ``num_workers`` worker processes (which read ahead while the
+    step runs), each batch moved to ``device``.
     """
     if isinstance(data, WindowCache):
+        index_device = next(iter(data.tensors.values())).device
         for index in _order(len(data), batch_size, shuffle, gen):
-            yield data.batch(index)
+            yield data.batch(index.to(index_device))
         return
-    yield from DataLoader(data, batch_size=batch_size, shuffle=shuffle, generator=gen, num_workers=num_workers,
-                          persistent_workers=False)
+    device = torch.device(device)
+    loader = DataLoader(data, batch_size=batch_size, shuffle=shuffle, generator=gen, num_workers=num_workers,
+                        pin_memory=device.type == "cuda")
+    for batch in loader:
+        yield batch if device.type == "cpu" else {k: v.to(device, non_blocking=True) for k, v in batch.items()}

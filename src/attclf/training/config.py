@@ -4,12 +4,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
+from attclf.errors import UserError
 from attclf.policies.backbone import BackboneConfig
 from attclf.policies.heads import HeadConfig
 from attclf.policies.policies import PolicyConfig
 from attclf.training.losses import LossConfig
 from attclf.training.synthetic import SyntheticConfig
+
+
+class TrainConfigError(UserError, ValueError):
+    """A :class:`TrainConfig` field has a value training cannot use."""
+
+
+class TrainingError(UserError):
+    """A run cannot start or go on: its folder, its data or its numbers are wrong."""
 
 
 @dataclass(frozen=True)
@@ -34,6 +44,10 @@ class TrainConfig:
             image policy depend on it, because the backward passes of oneDNN's convolution
             (weight and bias gradients) and LSTM, and of torch's native group norm on
             channels-last tensors (input gradient), split their sums by thread.
+        device: where the whole training step runs: ``cpu``, ``cuda`` or ``auto`` (CUDA when
+            torch sees a GPU); the run's config records the device used.
+        amp: the CNN in bfloat16 autocast (CUDA only); the LSTM, heads, QP and losses stay in
+            their own precision.
         num_workers: DataLoader worker processes (for a dataset read from disk every epoch).
         data_cache_gb: decode the training and validation windows once into memory when they
             fit in this many GiB (0 = never: read and decompress them every epoch).
@@ -63,6 +77,8 @@ class TrainConfig:
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    amp: bool = False
     num_workers: int = 0
     data_cache_gb: float = 4.0
     max_batches: int = 0
@@ -76,19 +92,21 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("seq_len", "epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+                raise TrainConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
             if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+                raise TrainConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not (math.isfinite(self.data_cache_gb) and self.data_cache_gb >= 0):
-            raise ValueError(f"TrainConfig.data_cache_gb must be finite and >= 0, got {self.data_cache_gb!r}")
+            raise TrainConfigError(f"TrainConfig.data_cache_gb must be finite and >= 0, got {self.data_cache_gb!r}")
         if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"TrainConfig.lr must be positive, got {self.lr!r}")
+            raise TrainConfigError(f"TrainConfig.lr must be positive, got {self.lr!r}")
         if not (self.weight_decay >= 0 and self.grad_clip >= 0):
-            raise ValueError(f"TrainConfig needs weight_decay >= 0 and grad_clip >= 0, got "
+            raise TrainConfigError(f"TrainConfig needs weight_decay >= 0 and grad_clip >= 0, got "
                              f"{self.weight_decay!r}, {self.grad_clip!r}")
         if not self.data:
-            raise ValueError("TrainConfig.data must name a dataset folder or 'synthetic'")
+            raise TrainConfigError("TrainConfig.data must name a dataset folder or 'synthetic'")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise TrainConfigError(f"TrainConfig.device must be auto, cpu or cuda, got {self.device!r}")
 
 
 def demo_preset() -> TrainConfig:

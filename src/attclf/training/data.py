@@ -8,7 +8,7 @@ import torch
 from torch.utils.data import Dataset
 
 from attclf.training.batches import WindowCache, item_nbytes
-from attclf.training.config import TrainConfig
+from attclf.training.config import TrainConfig, TrainingError
 from attclf.training.synthetic import synthetic_splits
 
 
@@ -34,16 +34,16 @@ def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
 
 def check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:
     if len(ds) == 0:
-        raise ValueError(f"the {name} set is empty")
+        raise TrainingError(f"the {name} set is empty")
     item = ds[0]
     missing = {"state", "control", "valid"} - set(item)
     if missing:
-        raise ValueError(f"{name} items lack {sorted(missing)} (docs/dataset_schema.md)")
+        raise TrainingError(f"{name} items lack {sorted(missing)} (docs/dataset_schema.md)")
     if cfg.policy.uses_image:
         bc = cfg.policy.backbone
         shape = tuple(item["image"].shape)
         if shape[1:] != (3, bc.height, bc.width):
-            raise ValueError(f"{name} images are {shape[1:]} but the policy expects (3, {bc.height}, {bc.width}); "
+            raise TrainingError(f"{name} images are {shape[1:]} but the policy expects (3, {bc.height}, {bc.width}); "
                              f"set --policy.backbone.height and --policy.backbone.width")
 
 

@@ -22,7 +22,7 @@ from torch.utils.data import Dataset
 
 from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
 from attclf.policies.policies import PolicyNet, build_policy, policy_inputs
-from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig
+from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig, TrainConfigError, TrainingError
 from attclf.training.batches import Batch, WindowCache, loader_batches
 from attclf.training.data import check_dataset, in_memory, with_data_spread
 from attclf.training.losses import imitation_loss
@@ -51,6 +51,19 @@ def _forward(net: PolicyNet, batch: dict[str, torch.Tensor], cfg: TrainConfig) -
     return imitation_loss(net(inputs), batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
 
 
+def resolve_device(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with ``device`` ``auto`` resolved and the CPU thread count made explicit;
+    raises :class:`TrainConfigError` for a device or ``amp`` this machine cannot run."""
+    device = cfg.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainConfigError("--device cuda: torch sees no CUDA GPU on this machine; use --device cpu or auto")
+    if cfg.amp and device != "cuda":
+        raise TrainConfigError(f"--amp true needs the CUDA device, but the run is on {device!r}")
+    return dataclasses.replace(cfg, device=device, threads=cfg.threads or torch.get_num_threads())
+
+
 def train_step(net: PolicyNet, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
     """One optimizer step on ``batch``: forward, imitation loss, backward, gradient-norm
     clipping, Adam. Returns the loss terms (scalars, detached from the graph by the step)."""
@@ -65,7 +78,8 @@ def train_step(net: PolicyNet, opt: torch.optim.Optimizer, batch: Batch, cfg: Tr
 
 def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
     """Loss terms over ``dataset``, each weighted by its batch's valid-frame count."""
-    loader = loader_batches(dataset, cfg.batch_size, num_workers=cfg.num_workers)
+    device = next(net.parameters()).device
+    loader = loader_batches(dataset, cfg.batch_size, num_workers=cfg.num_workers, device=device)
     sums: dict[str, float] = {}
     total = 0
     net.eval()
@@ -106,16 +120,18 @@ def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig) 
     the heads' scaling). Returns the first and the last step's loss, the wall time [s] and the
     steps run."""
     encoder = net.backbone.encoder
-    head = torch.nn.Linear(encoder.out_dim, 2)
+    device = encoder.layers[0].weight.device
+    head = torch.nn.Linear(encoder.out_dim, 2).to(device)
     sc = cfg.policy.heads.scaling
     spread = cfg.loss.mean_scale[:2] if cfg.loss.mean_scale is not None else (sc.d[1], sc.mu[1])
-    scale = torch.tensor(spread, dtype=torch.float32)
+    scale = torch.tensor(spread, dtype=torch.float32, device=device)
     opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 - 1)
     t0, step, loss, first = time.perf_counter(), 0, float("nan"), float("nan")
     encoder.train()
     while step < cfg.warmup_steps:
-        for batch in loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers):
+        for batch in loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers,
+                                    device=device):
             if step >= cfg.warmup_steps:
                 break
             # Every other frame: neighbours in a window look almost alike, and this halves
@@ -134,6 +150,10 @@ def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig) 
     return {"first_loss": first, "loss": loss, "seconds": time.perf_counter() - t0, "steps": step}
 
 
+def _on_device(data: Dataset | WindowCache, device: str) -> Dataset | WindowCache:
+    return data.to(device) if isinstance(data, WindowCache) else data
+
+
 def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     """Train ``cfg.policy`` on ``train_set``; validate on ``val_set`` after every epoch.
 
@@ -141,7 +161,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     on ``train_set`` first; the run's ``config.json`` and checkpoints hold the measured values.
     """
     threads = torch.get_num_threads()
-    cfg = dataclasses.replace(cfg, threads=cfg.threads or threads)
+    cfg = resolve_device(cfg)
     torch.set_num_threads(cfg.threads)
     try:
         return _fit(cfg, train_set, val_set)
@@ -154,16 +174,18 @@ def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
 
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
-    train_set, val_set = in_memory(train_set, cfg), in_memory(val_set, cfg)
+    train_set, val_set = (_on_device(in_memory(ds, cfg), cfg.device) for ds in (train_set, val_set))
     cfg = with_data_spread(cfg, train_set)
     out = Path(cfg.output)
     last_path, best_path = out / "last.pt", out / "best.pt"
     if last_path.exists() and not cfg.resume:
-        raise FileExistsError(f"{last_path} exists: pass --resume true to continue it, or another --output")
+        raise TrainingError(f"{last_path} exists: pass --resume true to continue it, or another --output")
     out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(cfg.seed)
-    net = build_policy(cfg.policy)
+    net = build_policy(cfg.policy).to(cfg.device)
+    if cfg.amp and cfg.policy.uses_image:
+        net.backbone.encoder.autocast_dtype = torch.bfloat16
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, step, best_val, history = 0, 0, float("inf"), []
     if cfg.resume:
@@ -187,7 +209,8 @@ def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
         for epoch in range(start_epoch, cfg.epochs):
             # The order of epoch e depends on (seed, e) only, so a resumed run replays it.
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
-            loader = loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers)
+            loader = loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers,
+                                    device=cfg.device)
             per_epoch = -(-len(train_set) // cfg.batch_size)
             n_batches = min(per_epoch, cfg.max_batches) if cfg.max_batches else per_epoch
             net.train()
