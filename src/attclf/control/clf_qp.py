@@ -48,6 +48,8 @@ class CLFQPController:
         qp_path: solver path of :func:`attclf.qp.solve_qp`.
     """
 
+    observation = "state"  # the true state only: evaluation runs it without the camera
+
     def __init__(self, config: CLFQPConfig = CLFQPConfig(), params: VehicleParams = VehicleParams(),
                  dtype: torch.dtype = torch.float64, qp_path: QPPath = "auto") -> None:
         if dtype not in _DTYPE_NAMES:
