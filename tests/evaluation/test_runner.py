@@ -1,5 +1,5 @@
 """attclf.evaluation.runner: a tiny suite, JSON layout, errors before work, determinism, resume,
-controllers as objects, learned policies (untrained tiny checkpoints) with and without UP."""
+learned policies (untrained tiny checkpoints) with and without UP, the process pool."""
 
 from __future__ import annotations
 

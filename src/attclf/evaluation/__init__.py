@@ -4,7 +4,8 @@
 * :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
 * :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
   the uncertainty-propagation and oracle-probe wrappers;
-* :mod:`~attclf.evaluation.episode`: one closed-loop episode;
+* :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator;
+* :mod:`~attclf.evaluation.rollout`: closed-loop rollouts on the car model alone (no camera);
 * :mod:`~attclf.evaluation.metrics`, :mod:`~attclf.evaluation.smoothness`: what is measured;
 * :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
 * :mod:`~attclf.evaluation.backend`: supervised local process pool or Ray.
