@@ -68,6 +68,7 @@ def test_a_controller_object_gives_the_same_episodes_as_its_name():
                           "factory": functools.partial(CLFQPController, CLFQPConfig())}, suite, QUIET)
     assert metrics(by_object, "mine") == metrics(by_name, "clf") == metrics(by_object, "factory")
     assert by_object["controllers"]["mine"]["spec"]["type"] == "attclf.control.clf_qp.CLFQPController"
+    assert by_object["controllers"]["factory"]["spec"]["type"] == "attclf.control.clf_qp.CLFQPController"
 
 
 def test_paired_episodes_same_seeds_and_starts_for_every_controller(checkpoints):

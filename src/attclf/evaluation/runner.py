@@ -142,8 +142,10 @@ def _entries(controllers: Controllers, suite: SuiteConfig) -> list[_Entry]:
             out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
         elif _is_instance(obj) or callable(obj):
             describe = obj.describe() if callable(getattr(obj, "describe", None)) else None
-            kind = type(obj)
-            spec = {"name": name, "type": f"{kind.__module__}.{kind.__qualname__}", **(describe or {})}
+            # What it is: the class of an instance, the class or function a factory calls.
+            kind = getattr(obj, "func", obj) if not _is_instance(obj) else type(obj)
+            spec = {"name": name, "type": f"{kind.__module__}.{getattr(kind, '__qualname__', repr(kind))}",
+                    **(describe or {})}
             out.append(_Entry(name, obj, _observation(obj), spec,
                               run_key(spec, suite) if describe is not None else None,
                               _period(obj) if _is_instance(obj) else None))
