@@ -316,7 +316,7 @@ def test_not_positive_definite():
         (((3, 3), (3,), (5, 2), (5,)), r"G: expected shape \(m, 3\) or \(B, m, 3\)"),
         (((3, 3), (3,), (5, 3), (4,)), r"h: expected shape \(5,\) or \(B, 5\)"),
         (((2, 3, 3), (3, 3), (5, 3), (5,)), "batch sizes do not broadcast"),
-        (((3, 3), (3,), (0, 3), (0,)), "m >= 1"),
+        (((3, 3), (3,), (0, 3), (1,)), "m >= 1"),
     ],
 )
 def test_bad_shapes(shapes, match):
@@ -335,10 +335,13 @@ def test_bad_dtypes_and_types():
         solve_qp(Q, p, G, [1.0])
 
 
-def test_too_many_candidates():
+@pytest.mark.parametrize("path", ["kernel", "tensor"])
+def test_too_many_candidates_for_the_enumeration(path):
+    args = torch.eye(20, dtype=F64), torch.zeros(20, dtype=F64), torch.ones(30, 20, dtype=F64), torch.ones(30, dtype=F64)
+    with pytest.raises(QPInputError, match="candidate active sets .* use path='ipm' or 'auto'"):
+        solve_qp(*args, path=path)
     with pytest.raises(QPInputError, match="candidate active sets"):
-        solve_qp(torch.eye(20, dtype=F64), torch.zeros(20, dtype=F64), torch.ones(30, 20, dtype=F64),
-                 torch.ones(30, dtype=F64))
+        qp.tensor_solve(*args)
 
 
 @pytest.mark.parametrize("path", ["kernel", "tensor"])
@@ -354,7 +357,7 @@ def test_numerical_failure_is_reported(path):
 def test_tolerances_and_path_are_validated():
     with pytest.raises(ValueError, match=r"QPTolerances.tie must be a finite number >= 0, got -1"):
         QPTolerances(tie=-1.0)
-    with pytest.raises(QPInputError, match="path must be one of 'auto', 'kernel', 'tensor', got 'gpu'"):
+    with pytest.raises(QPInputError, match="path must be one of 'auto', 'kernel', 'tensor', 'ipm', got 'gpu'"):
         solve_qp(torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64), torch.ones(1, 2, dtype=F64),
                  torch.ones(1, dtype=F64), path="gpu")
 
@@ -407,7 +410,7 @@ def test_kernel_and_tensor_forwards_agree(n, m, monkeypatch):
     assert len(calls) == len(probs) + 1
     ref = solve_qp_full(*_stacked(probs), path="tensor")
     assert len(calls) == len(probs) + 1
-    for sol in (batch, type(batch)(*(torch.stack(x) for x in zip(*one)))):
+    for sol in (batch, type(batch)(*(torch.stack(x) for x in list(zip(*one))[:3]))):
         assert torch.equal(sol.active, ref.active)
         torch.testing.assert_close(sol.z, ref.z, rtol=0, atol=1e-12)
         torch.testing.assert_close(sol.lam, ref.lam, rtol=1e-10, atol=1e-10)

@@ -2,24 +2,31 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from scipy.optimize import linprog
 from torch import Tensor
 
+from attclf.qp._checks import kkt_residual
 from attclf.qp._errors import InfeasibleQPError, QPInputError, QPSolverError
+from attclf.qp._ipm import ipm_solve
 from attclf.qp._tolerances import QPTolerances
 
 _MAX_LISTED = 10
+_MARGIN_RESIDUAL = 1e-6
 # status codes of both paths
 SOLVED, NOT_FINITE, NOT_PD = 0, 1, 2
 
 
-def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, tol: QPTolerances) -> None:
+def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, residual: Tensor,
+             tol: QPTolerances) -> None:
     """Raise the error that explains the failures in ``status (B,)`` (nonzero = not solved).
 
     Order: non-finite inputs (naming the argument), Q not positive definite, infeasibility
-    (confirmed by a linear program), else a numerical failure of a feasible problem.
+    (confirmed by a linear program, all failing problems at once), else a feasible problem not
+    solved to tolerance (naming its relative KKT ``residual (B,)``).
     """
     status = status.cpu()
     bad_finite = [
@@ -35,30 +42,67 @@ def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, tol: QP
             f"Q is not positive definite (or numerically singular) at batch indices {fmt(bad_q)}",
             bad_q,
         )
-    infeasible, margins, failed = [], [], []
-    for i in nonzero(status != SOLVED):
-        margin = _infeasibility_margin(G[i].detach().cpu().double().numpy(), h[i].detach().cpu().double().numpy())
-        if margin is not None and margin > tol.infeasible_margin:
-            infeasible.append(i)
-            margins.append(margin)
-        else:
-            failed.append(i)
+    unsolved = torch.nonzero(status != SOLVED).flatten()
+    margins = infeasibility_margins(G.detach().index_select(0, unsolved.to(G.device)),
+                                    h.detach().index_select(0, unsolved.to(G.device)), tol).cpu()
+    is_infeasible = margins > tol.infeasible_margin
+    infeasible = tuple(unsolved[is_infeasible].tolist())
+    failed = tuple(unsolved[~is_infeasible].tolist())
     if infeasible:
-        also = f"; numerical failure at batch indices {fmt(failed)}" if failed else ""
+        also = f"; not solved to tolerance at batch indices {fmt(failed)}" if failed else ""
         raise InfeasibleQPError(
             f"QP infeasible at batch indices {fmt(infeasible)}: no z satisfies G z <= h "
-            f"(smallest possible largest violation of a unit-norm row: {fmt(margins)}){also}",
-            tuple(infeasible),
+            f"(smallest possible largest violation of a unit-norm row: {fmt(margins[is_infeasible].tolist())}){also}",
+            infeasible,
         )
+    res = residual.detach().cpu()[list(failed)]
     raise QPSolverError(
-        f"no candidate active set passed the KKT check at batch indices {fmt(failed)} "
-        "(feasible problems; nearly dependent rows or extreme scaling?)",
-        tuple(failed),
+        f"QP not solved to tolerance at batch indices {fmt(failed)}: relative KKT residual "
+        f"(primal feasibility, stationarity, dual feasibility, complementarity) {fmt(res.tolist())} "
+        f"above {tol.residual:g} (inf: no candidate active set passed the KKT check); "
+        "nearly dependent rows or extreme scaling?",
+        failed,
     )
 
 
-def _infeasibility_margin(G: np.ndarray, h: np.ndarray) -> float | None:
-    """``min_z max_i (g_i z - h_i) / |g_i|`` clipped at -1, by linprog; None if it fails."""
+def infeasibility_margins(G: Tensor, h: Tensor, tol: QPTolerances) -> Tensor:
+    """``min_z max_i (g_i z - h_i) / |g_i|`` clipped at -1 for a batch ``G (B, m, n), h (B, m)``:
+    positive iff no z satisfies ``G z <= h`` (``(B,)`` float64).
+
+    The linear program ``min t  s.t.  G_n z - t <= h_n, t >= -1`` (rows normalised) for the
+    whole batch at once by the interior-point path (with ``1e-12 |z|^2`` added to the objective
+    so that a rank-deficient ``G`` leaves the Newton systems regular); a problem it does not
+    solve to a relative KKT residual of ``_MARGIN_RESIDUAL`` goes to ``scipy.optimize.linprog``.
+    """
+    B, m, n = G.shape
+    f64 = torch.float64
+    if B == 0:
+        return torch.zeros(0, dtype=f64)
+    G, h = G.to(f64), h.to(f64)
+    norms = G.norm(dim=2)
+    norms = torch.where(norms > 0, norms, 1.0)
+    Gn, hn = G / norms[..., None], h / norms
+    ones = torch.ones(B, m, 1, dtype=f64, device=G.device)
+    Gt = torch.cat([torch.cat([Gn, -ones], 2), torch.cat([G.new_zeros(B, 1, n, dtype=f64), -ones[:, :1]], 2)], 1)
+    ht = torch.cat([hn, torch.ones(B, 1, dtype=f64, device=G.device)], 1)
+    Q = torch.diag_embed(torch.cat([torch.full((B, n), 1e-12, dtype=f64, device=G.device),
+                                    torch.zeros(B, 1, dtype=f64, device=G.device)], 1))
+    c = torch.cat([torch.zeros(B, n, dtype=f64, device=G.device), torch.ones(B, 1, dtype=f64, device=G.device)], 1)
+    A, b = G.new_zeros(B, 0, n + 1, dtype=f64), G.new_zeros(B, 0, dtype=f64)
+    with torch.no_grad():
+        x, lam, _, _, _ = ipm_solve(Q, c, Gt, ht, A, b, tol)
+        # a diagnosis, not a solution: the margin only has to be right to well within its
+        # threshold, so a looser check than a solution's
+        ok = kkt_residual(Q, c, Gt, ht, x, lam) <= _MARGIN_RESIDUAL
+    margins = x[:, n].clone()
+    for i in torch.nonzero(~ok).flatten().tolist():
+        margin = _linprog_margin(G[i].cpu().numpy(), h[i].cpu().numpy())
+        margins[i] = math.nan if margin is None else margin
+    return margins
+
+
+def _linprog_margin(G: np.ndarray, h: np.ndarray) -> float | None:
+    """One problem's margin by linprog; None if it fails."""
     norms = np.linalg.norm(G, axis=1)
     norms[norms == 0] = 1.0
     m, n = G.shape

@@ -48,7 +48,6 @@ def _broadcast(args: dict[str, Tensor], dims: dict[str, tuple[int, ...]]) -> tup
     m = G[-2]
     if len(h) not in (1, 2) or h[-1] != m:
         raise QPInputError(f"h: expected shape ({m},) or (B, {m}) (m={m} from G {G}), got {h}")
-    check_candidate_count(m, n)
     sizes = {s[0] for k, s in dims.items() if len(s) == (3 if k in "QG" else 2)}
     if len(sizes - {1}) > 1:
         desc = ", ".join(f"{k} {s}" for k, s in dims.items())
@@ -71,3 +70,45 @@ def check_candidate_count(m: int, n: int) -> None:
             f"m={m} rows and n={n} variables give {count} candidate active sets "
             f"(limit {MAX_CANDIDATES}); this solver is for small QPs, use an iterative one"
         )
+
+
+def prepare(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: Tensor | None,
+            b: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool, int]:
+    """:func:`broadcast` with equality rows ``A z = b`` and empty ``G``/``h`` (qpth's signature).
+
+    Returns ``Q (B,n,n), p (B,n), G (B,m,n), h (B,m), A (B,q,n), b (B,q)``, whether any input
+    was batched, and the number of inequality rows given (when 0, ``G, h`` are one zero row
+    ``0 z <= 1``, which no solution depends on).
+    """
+    if not isinstance(Q, Tensor) or Q.ndim not in (2, 3):
+        return broadcast(Q, p, G, h) + (None, None, False, 0)  # type: ignore[operator]  # raises
+    n = int(Q.shape[-1])
+    empty = lambda x: x is None or (isinstance(x, Tensor) and x.numel() == 0)  # noqa: E731
+    m_given = 0 if empty(G) and empty(h) else None
+    if m_given == 0:
+        G, h = Q.new_zeros(1, n), Q.new_ones(1)
+    Q, p, G, h, batched = broadcast(Q, p, G, h)
+    B = G.shape[0]
+    if empty(A) and empty(b):
+        A, b = G.new_zeros(B, 0, n), G.new_zeros(B, 0)
+    else:
+        for name, x in (("A", A), ("b", b)):
+            if not isinstance(x, Tensor):
+                raise QPInputError(f"{name} must be a torch.Tensor (or None with the other), got {type(x).__name__}")
+            if x.dtype != Q.dtype or x.device != Q.device:
+                raise QPInputError(f"{name} must share dtype and device with Q ({Q.dtype} on {Q.device}), "
+                                   f"got {x.dtype} on {x.device}")
+        if A.ndim not in (2, 3) or A.shape[-1] != n:
+            raise QPInputError(f"A: expected shape (q, {n}) or (B, q, {n}) (n={n} from Q), got {tuple(A.shape)}")
+        q = int(A.shape[-2])
+        if b.ndim not in (1, 2) or b.shape[-1] != q:
+            raise QPInputError(f"b: expected shape ({q},) or (B, {q}) (q={q} from A {tuple(A.shape)}), got {tuple(b.shape)}")
+        sizes = {B} | {int(x.shape[0]) for x, k in ((A, 3), (b, 2)) if x.ndim == k}
+        if len(sizes - {1}) > 1:
+            raise QPInputError(f"batch sizes do not broadcast: Q, p, G, h give {B}, A {tuple(A.shape)}, b {tuple(b.shape)}")
+        batched = batched or A.ndim == 3 or b.ndim == 2
+        B2 = max(sizes)
+        if B2 != B:
+            Q, p, G, h = (x.expand(B2, *x.shape[1:]) for x in (Q, p, G, h))
+        A, b = A.expand(B2, q, n), b.expand(B2, q)
+    return Q, p, G, h, A, b, batched, (int(G.shape[1]) if m_given is None else 0)

@@ -36,7 +36,8 @@ __all__ = ["AVAILABLE", "backward", "forward", "node_tables"]
 AVAILABLE = numba is not None
 
 # forward's status codes
-SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE = 0, 1, 2, 3
+SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = 0, 1, 2, 3, 4
+_TINY = 1e-300
 
 
 @functools.lru_cache(maxsize=64)
@@ -72,8 +73,8 @@ def node_tables(m: int, kmax: int) -> tuple[np.ndarray, ...]:
     return np.array(parent), np.array(pivot), internal.astype(np.int64), subset, active
 
 
-def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_tie, tol_accept,
-             Qinv, Y, Mn, s, z, lam, best_node, status):
+def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_tie, tol_accept, tol_residual,
+             Qinv, Y, Mn, s, z, lam, best_node, status, residual):
     B, m, n = G.shape
     n_nodes, kmax = subset.shape
     n_internal = internal.max() + 1
@@ -205,6 +206,43 @@ def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_
             for i in range(m):
                 acc += Y[b, l, i] * lam[b, i]
             z[b, l] = -acc
+        residual[b] = _residual(Q[b], p[b], G[b], h[b], z[b], lam[b])
+        if not residual[b] <= tol_residual:
+            status[b] = NOT_ACCURATE
+
+
+def _residual(Q, p, G, h, z, lam):
+    """:func:`attclf.qp._checks.kkt_residual` of one problem (with ``sym(Q)``)."""
+    m, n = G.shape
+    z_inf = 0.0
+    for j in range(n):
+        z_inf = max(z_inf, abs(z[j]))
+    c = _TINY
+    stat = 0.0
+    for j in range(n):
+        acc, mag = p[j], abs(p[j])
+        for k in range(n):
+            q = 0.5 * (Q[j, k] + Q[k, j])
+            acc += q * z[k]
+            mag += abs(q * z[k])
+        for i in range(m):
+            acc += G[i, j] * lam[i]
+            mag += abs(G[i, j] * lam[i])
+        stat = max(stat, abs(acc))
+        c = max(c, mag)
+    res = stat / c
+    for i in range(m):
+        gz, g1, g_inf = 0.0, 0.0, 0.0
+        for j in range(n):
+            gz += G[i, j] * z[j]
+            g1 += abs(G[i, j])
+            g_inf = max(g_inf, abs(G[i, j]))
+        row = max(abs(h[i]) + g1 * z_inf, _TINY)
+        slack = h[i] - gz
+        res = max(res, max(-slack, 0.0) / row)
+        res = max(res, max(-lam[i], 0.0) * g_inf / c)
+        res = max(res, min(abs(lam[i]) * g_inf / c, abs(slack) / row))
+    return res
 
 
 def _backward(Qinv, Y, Mn, s, z, lam, best_node, subset, gz, glam, gQ, gp, gG, gh):
@@ -260,6 +298,7 @@ def _backward(Qinv, Y, Mn, s, z, lam, best_node, subset, gz, glam, gQ, gp, gG, g
 
 
 if AVAILABLE:
+    _residual = numba.njit(cache=True, nogil=True)(_residual)
     _forward = numba.njit(cache=True, nogil=True)(_forward)
     _backward = numba.njit(cache=True, nogil=True)(_backward)
 
@@ -269,18 +308,21 @@ def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tup
 
     Args:
         Q ``(B, n, n)``, p ``(B, n)``, G ``(B, m, n)``, h ``(B, m)``: float64, C-contiguous.
-        tol: ``QPTolerances.kernel_args()``: the pivot, Q-pivot, tie and acceptance tolerances.
+        tol: ``QPTolerances.kernel_args()``: the pivot, Q-pivot, tie, acceptance and residual
+            tolerances.
 
     Returns:
         ``Qinv (B, n, n)``, ``Y = Q^{-1} G' (B, n, m)``, ``Mn (B, m, m)``, ``s (B, m)``,
-        ``z (B, n)``, ``lam (B, m)``, ``best (B,)`` the chosen node of the tree, and
+        ``z (B, n)``, ``lam (B, m)``, ``best (B,)`` the chosen node of the tree,
         ``status (B,)`` (0 solved, 1 non-finite input, 2 Q not positive definite, 3 no
-        candidate passed the KKT check). Entries of unsolved problems are undefined.
+        candidate passed the KKT check, 4 the solution failed the absolute KKT check) and
+        ``residual (B,)`` (the relative KKT residual; undefined for status 1-3). Entries of
+        unsolved problems are undefined.
     """
     B, m, n = G.shape
     parent, pivot, internal, subset, _ = node_tables(m, min(m, n))
     out = (np.empty((B, n, n)), np.empty((B, n, m)), np.empty((B, m, m)), np.empty((B, m)), np.empty((B, n)),
-           np.empty((B, m)), np.zeros(B, dtype=np.int64), np.empty(B, dtype=np.int8))
+           np.empty((B, m)), np.zeros(B, dtype=np.int64), np.empty(B, dtype=np.int8), np.full(B, np.inf))
     _forward(Q, p, G, h, parent, pivot, internal, subset, *tol, *out)
     return out
 

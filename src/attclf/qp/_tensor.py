@@ -21,13 +21,15 @@ from torch.autograd.function import once_differentiable
 from torch.utils._python_dispatch import _disable_current_modes
 
 from attclf.qp import _kernel
-from attclf.qp._inputs import broadcast
+from attclf.qp._checks import kkt_residual
+from attclf.qp._inputs import broadcast, check_candidate_count
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, QPTolerances
 
 __all__ = ["solve", "tensor_solve"]
 
 # status codes, shared with the kernel
-SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE = _kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD, _kernel.NO_CANDIDATE
+SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = (_kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD,
+                                                         _kernel.NO_CANDIDATE, _kernel.NOT_ACCURATE)
 
 
 def tensor_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, *,
@@ -42,24 +44,27 @@ def tensor_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, *,
     Returns:
         z: ``(B, n)`` (``(n,)`` unbatched), in the inputs' dtype; NaN where not ``ok``.
         ok: ``(B,)`` bool (``()`` unbatched): the problem was solved to tolerance (finite
-            inputs, Q positive definite, a candidate active set passed the KKT check).
+            inputs, Q positive definite, a candidate active set passed the KKT check, and the
+            solution passed the absolute check of :func:`attclf.qp._checks.kkt_residual`).
     """
     Q, p, G, h, batched = broadcast(Q, p, G, h)
-    z, _, _, status = solve(Q, p, G, h, tolerances)
+    check_candidate_count(G.shape[1], G.shape[2])
+    z, _, _, status, _ = solve(Q, p, G, h, tolerances)
     ok = status == SOLVED
     z = torch.where(ok[:, None], z, math.nan)
     return (z, ok) if batched else (z[0], ok[0])
 
 
 def solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor,
-          tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Batch-first ``(Q, p, G, h)`` -> ``z (B, n)``, ``lam (B, m)``, ``active (B, m)`` bool and
-    ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``). Entries
-    of unsolved problems are meaningless. Differentiable through z and lam."""
+          tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Batch-first ``(Q, p, G, h)`` -> ``z (B, n)``, ``lam (B, m)``, ``active (B, m)`` bool,
+    ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``,
+    ``NOT_ACCURATE``: the absolute KKT check failed) and ``residual (B,)`` float64 (the relative
+    KKT residual). Entries of unsolved problems are meaningless. Differentiable through z and lam."""
     # The TorchScript tracer records an autograd.Function as one opaque node, which the ONNX
     # exporter does not map back reliably: a traced graph gets the forward's ops themselves.
     run = _TensorQP.forward if torch.jit.is_tracing() else _TensorQP.apply
-    return run(Q, p, G, h, tol)[:4]
+    return run(Q, p, G, h, tol)[:5]
 
 
 # --------------------------------------------------------------------------- candidate tree
@@ -182,6 +187,11 @@ def _gauss_jordan(aug: Tensor, min_pivot: Tensor | None = None) -> tuple[Tensor,
     return torch.stack(rows), ok
 
 
+def _sym(Q: Tensor) -> Tensor:
+    """``(Q + Q') / 2`` of a batch-first ``(B, n, n)``."""
+    return (Q + Q.transpose(1, 2)) * 0.5
+
+
 def _diag(x: Tensor) -> Tensor:
     """The diagonal ``(k, B)`` of a batch-last ``(k, w, B)``, ``k <= w`` (a strided slice: the
     TorchScript-based ONNX exporter's ``diagonal`` does not type-check in onnxruntime)."""
@@ -220,14 +230,17 @@ class _TensorQP(torch.autograd.Function):
         active = tree.active.index_select(0, best)  # (B, m)
         lam_t = C.gather(0, best.expand(m, B)[None])[0] * active.T * s
         z_t = -(V[:, m] + (V[:, :m] * lam_t[None]).sum(1))
-        return (_relayout(z_t.T, Q.dtype), _relayout(lam_t.T, Q.dtype), active, status,
+        f64 = torch.float64
+        residual = kkt_residual(_sym(Q.to(f64)), p.to(f64), G.to(f64), h.to(f64), z_t.T, lam_t.T)
+        status = torch.where((status == SOLVED) & ~(residual <= tol.residual), NOT_ACCURATE, status).to(torch.int8)
+        return (_relayout(z_t.T, Q.dtype), _relayout(lam_t.T, Q.dtype), active, status, residual,
                 Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
         G = inputs[2]
         m, n = G.shape[-2:]
-        ctx.save_for_backward(*output[4:])
+        ctx.save_for_backward(*output[5:])
         ctx.tree = _tree(m, min(m, n), G.device)
         ctx.mark_non_differentiable(*output[2:])
 
@@ -277,7 +290,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     f64 = torch.float64
     Q = Q.to(f64)
     # [sym(Q) | I | G' | p], batch last
-    aug = torch.cat([((Q + Q.transpose(1, 2)) * 0.5).permute(1, 2, 0), torch.eye(n, dtype=f64, device=Q.device)[:, :, None].expand(n, n, B),
+    aug = torch.cat([_sym(Q).permute(1, 2, 0), torch.eye(n, dtype=f64, device=Q.device)[:, :, None].expand(n, n, B),
                      G.to(f64).permute(2, 1, 0), p.to(f64).T[:, None]], 1)
     finite = aug.sum((0, 1)).isfinite()
     U = aug[:, 2 * n :]  # [G' | p]
