@@ -7,6 +7,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 import torch
 from torch import Tensor
+from torch._C._functorch import is_batchedtensor, is_functorch_wrapped_tensor, is_gradtrackingtensor
 from torch.autograd.function import once_differentiable
 
 from attclf.qp import _kernel, _tensor
@@ -98,14 +99,14 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: T
     B, m, n = G.shape
     q = A.shape[1]
     method = _method(path, G.device, candidate_count(m + 2 * q, n))
-    _refuse_tracing(method, G)
+    _refuse_tracing(method, (Q, p, G, h, A, b))
     if method == "ipm":
         z, lam, nu, active, status, residual = _solve_ipm(Q, p, G, h, A, b, tolerances)
     else:
         # equality rows as two opposite inequalities: the enumeration handles parallel rows
         Ga, ha = (torch.cat([G, A, -A], 1), torch.cat([h, b, -b], 1)) if q else (G, h)
         if method == "kernel":
-            needs_grad = torch.is_grad_enabled() and any(x.requires_grad for x in (Q, p, Ga, ha))
+            needs_grad = torch.is_grad_enabled() and any(x.requires_grad or is_gradtrackingtensor(x) for x in (Q, p, Ga, ha))
             # Without gradients (a control step) no autograd node: the same numbers, less overhead.
             out = (_KernelQP.apply if needs_grad else _KernelQP.forward)(Q, p, Ga, ha, tolerances)[:5]
         else:
@@ -216,18 +217,18 @@ def _tracer(x: Tensor) -> str | None:
     return None
 
 
-def _refuse_tracing(method: str, G: Tensor) -> None:
+def _refuse_tracing(method: str, inputs: tuple[Tensor, ...]) -> None:
     """The kernel runs NumPy code a tracer cannot see (it would bake in this example's
-    answer), and ``solve_qp`` raises from a host-side check; a traced graph has neither."""
-    from torch._C._functorch import is_batchedtensor
-
-    tracer = "torch.func.vmap" if is_batchedtensor(G) else _tracer(G)
+    answer), and ``solve_qp`` raises from a host-side check; a traced graph has neither, and
+    neither has a function under ``torch.func.vmap`` (which also cannot raise per problem)."""
+    tracer = "torch.func.vmap" if any(is_batchedtensor(x) for x in inputs) else _tracer(inputs[2])
     if tracer is None or (tracer == "torch.compile" and method != "kernel"):
         return
     what = "the kernel path (compiled NumPy code, invisible to a tracer)" if method == "kernel" else \
         "a host-side check of every problem"
     raise RuntimeError(f"attclf.qp.solve_qp runs {what} and cannot be traced by {tracer}; "
-                       "use attclf.qp.tensor_solve(Q, p, G, h) -> (z, ok) there")
+                       "use attclf.qp.tensor_solve(Q, p, G, h) -> (z, ok) there (or pass the batch as the "
+                       "leading dimension instead of vmapping)")
 
 
 def _array(x: Tensor) -> np.ndarray:
@@ -255,11 +256,21 @@ class _KernelQP(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
-        ctx.kernel = output[5:]  # arrays of our own: nothing else holds or changes them
+        ctx.save_for_backward(*output[5:])  # the kernel's own arrays: nothing else changes them
         ctx.mark_non_differentiable(*output[2:])
 
     @staticmethod
     @once_differentiable
     def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):  # type: ignore[override]
-        grads = _kernel.backward(*(t.numpy() for t in ctx.kernel), _array(gz), _array(glam))
+        saved = ctx.saved_tensors
+        if is_functorch_wrapped_tensor(saved[0]):
+            # under torch.func the backward must be tensor ops: the tensor path's, on the
+            # kernel's factors (batch last there)
+            Qinv, Y, Mn, s, z, lam, best = saved
+            m, n = lam.shape[1], z.shape[1]
+            tree = _tensor._tree(m, min(m, n), z.device)
+            grads = _tensor.backward(Qinv.permute(1, 2, 0), Y.permute(1, 2, 0), Mn.permute(1, 2, 0), s.T, z.T, lam.T,
+                                     best, tree, gz, glam)
+            return (*grads, None)
+        grads = _kernel.backward(*(t.numpy() for t in saved), _array(gz), _array(glam))
         return (*(torch.from_numpy(g).to(gz.dtype) for g in grads), None)

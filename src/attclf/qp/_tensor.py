@@ -25,7 +25,7 @@ from attclf.qp._checks import kkt_residual
 from attclf.qp._inputs import broadcast, check_candidate_count
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, QPTolerances
 
-__all__ = ["solve", "tensor_solve"]
+__all__ = ["backward", "solve", "tensor_solve"]
 
 # status codes, shared with the kernel
 SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = (_kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD,
@@ -205,8 +205,11 @@ def _relayout(x: Tensor, dtype: torch.dtype) -> Tensor:
 
 
 class _TensorQP(torch.autograd.Function):
-    """Batch-first ``(Q, p, G, h, tol) -> (z, lam, active, status, *saved)``; ``saved`` are the
-    factors the backward pass reads (outputs, so that ``setup_context`` can keep them)."""
+    """Batch-first ``(Q, p, G, h, tol) -> (z, lam, active, status, residual, *saved)``; ``saved``
+    are the factors the backward pass reads (outputs, so that ``setup_context`` can keep them).
+    The forward is plain tensor ops, so ``torch.func.vmap`` can batch it."""
+
+    generate_vmap_rule = True
 
     @staticmethod
     def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):  # type: ignore[override]
@@ -251,31 +254,35 @@ class _TensorQP(torch.autograd.Function):
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
-        Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
-        tree: _Tree = ctx.tree
-        n, m, B = Y.shape
-        f64 = torch.float64
-        gz_t = _relayout(gz.T, f64)
-        r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
+        return (*backward(*ctx.saved_tensors, ctx.tree, gz, glam), None)
 
-        # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
-        k = tree.subset.shape[1]
-        zero = torch.zeros(1, B, dtype=f64, device=Y.device)
-        Mext = torch.cat([Mn.reshape(m * m, B), zero + 1, zero])
-        Mss = Mext.gather(0, tree.block.index_select(0, best).T).view(k, k, B)
-        subset = tree.subset.index_select(0, best).T  # (k, B)
-        rhs = torch.cat([r, zero]).gather(0, subset)
-        aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
-        v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
-        v = v[:m] * s
 
-        vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
-        vzz = vz[:, None] * z[None]
-        gQ = -0.5 * (vzz + vzz.transpose(0, 1))
-        gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
-        dtype = gz.dtype
-        return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
-                _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype), None)
+def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor, tree: _Tree,
+             gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(dQ, dp, dG, dh)`` from the saved factors (batch last) and ``dz (B, n)``, ``dlam (B, m)``."""
+    n, m, B = Y.shape
+    f64 = torch.float64
+    gz_t = _relayout(gz.T, f64)
+    r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
+
+    # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
+    k = tree.subset.shape[1]
+    zero = torch.zeros(1, B, dtype=f64, device=Y.device)
+    Mext = torch.cat([Mn.reshape(m * m, B), zero + 1, zero])
+    Mss = Mext.gather(0, tree.block.index_select(0, best).T).view(k, k, B)
+    subset = tree.subset.index_select(0, best).T  # (k, B)
+    rhs = torch.cat([r, zero]).gather(0, subset)
+    aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
+    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
+    v = v[:m] * s
+
+    vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
+    vzz = vz[:, None] * z[None]
+    gQ = -0.5 * (vzz + vzz.transpose(0, 1))
+    gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
+    dtype = gz.dtype
+    return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
+            _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
 
 
 def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
