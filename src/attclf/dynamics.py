@@ -36,13 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# Named indices: state and control order are fixed by the paper.
-S, D, MU, V, DELTA = range(5)
-U_A, U_OMEGA = range(2)
-STATE_DIM = 5
-CONTROL_DIM = 2
-STATE_NAMES = ("s", "d", "mu", "v", "delta")
-CONTROL_NAMES = ("u_a", "u_omega")
+from attclf.state import CONTROL_DIM, DELTA, MU, STATE_DIM, U_A, U_OMEGA, D, S, V
 
 
 class CurvilinearSingularityError(ValueError):
@@ -182,9 +176,28 @@ def control_affine(x: Tensor, kappa: Tensor | float, params: VehicleParams = Veh
 CurvatureFn = Callable[[Tensor], Tensor]
 
 
+def rk4(xdot: Callable, x, dt: float):
+    """One classical Runge-Kutta step of ``dx/dt = xdot(x)`` over any array type with
+    ``+`` and ``*`` (torch tensors, CasADi symbols): the one RK4 of the project.
+
+    Args:
+        xdot: the right-hand side, the control held constant inside it (zero-order hold).
+        x: the state.
+        dt: step [s].
+
+    Returns:
+        ``x + dt/6 (k1 + 2 k2 + 2 k3 + k4)``.
+    """
+    k1 = xdot(x)
+    k2 = xdot(x + 0.5 * dt * k1)
+    k3 = xdot(x + 0.5 * dt * k2)
+    k4 = xdot(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),
              check: bool = True) -> Tensor:
-    """One classical Runge-Kutta step with ``u`` held constant (zero-order hold).
+    """One :func:`rk4` step of eq. 12 with ``u`` held constant (zero-order hold).
 
     The curvature is looked up at each stage's own ``s`` (``kappa_fn(s)``), so a step that
     crosses a curvature change sees it.
@@ -205,15 +218,11 @@ def rk4_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: Veh
     def xdot(y: Tensor) -> Tensor:
         return derivative(y, u, kappa_fn(y[..., S]), params, check)
 
-    k1 = xdot(x)
-    k2 = xdot(x + 0.5 * dt * k1)
-    k3 = xdot(x + 0.5 * dt * k2)
-    k4 = xdot(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return rk4(xdot, x, dt)
 
 
 def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: VehicleParams = VehicleParams(),
-               check: bool = True) -> Tensor:
+               check: bool = True, noise: Tensor | None = None) -> Tensor:
     """Advance the *car* (not the model) by ``dt``: :func:`rk4_step` plus its physical limits.
 
     The steering column has a mechanical stop at ``|delta| = delta_max`` and the speed stays
@@ -224,11 +233,15 @@ def plant_step(x: Tensor, u: Tensor, dt: float, kappa_fn: CurvatureFn, params: V
 
     Args:
         x: state ``(..., 5)``; u: control ``(..., 2)``; dt [s]; kappa_fn as in :func:`rk4_step`.
+        noise: process noise ``(..., 5)`` added to the integrated state, before the limits
+            (the stops hold whatever the noise).
 
     Returns:
         the next state ``(..., 5)``.
     """
     nxt = rk4_step(x, u, dt, kappa_fn, params, check)
+    if noise is not None:
+        nxt = nxt + noise
     delta = torch.clamp(nxt[..., DELTA], -params.delta_max, params.delta_max)
     v = torch.clamp(nxt[..., V], params.v_min, params.v_max)
     return torch.cat((nxt[..., :V], v.unsqueeze(-1), delta.unsqueeze(-1)), dim=-1)
