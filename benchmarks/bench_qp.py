@@ -1,6 +1,10 @@
-"""Speed and accuracy of attclf.qp against qpth, proxsuite and cvxpylayers on the att-CLF QP.
+"""Speed and accuracy of attclf.qp against qpth, proxsuite and cvxpylayers.
 
-The problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
+Two tables. The first is the att-CLF QP; the second random dense QPs with n = 10 variables and
+m = 20 rows, past the enumeration's limit, which attclf.qp solves by its interior-point path
+(``path="auto"`` picks it), against qpth and cvxpylayers.
+
+The att-CLF problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
 m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from random
 lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
 of repeated calls, the solvers alternating in ROUNDS rounds per cell so that the machine's
@@ -8,11 +12,13 @@ drifting speed hits them alike. "wrong" counts problems (out of N_CHECK) with
 max |z - z_clarabel| > 1e-4. "attclf.qp (tensor path)" is our solver with path="tensor": the
 batched torch code that runs on a GPU (the default on the CPU is the compiled kernel).
 
-    .venv/bin/python benchmarks/bench_qp.py
+    .venv/bin/python benchmarks/bench_qp.py            # both tables
+    .venv/bin/python benchmarks/bench_qp.py --large    # only the n=10, m=20 table
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 import warnings
 
@@ -28,6 +34,9 @@ from attclf.dynamics import VehicleParams
 from attclf.qp import solve_qp
 
 BATCHES = (1, 50, 1024)
+LARGE = (10, 20)  # n, m of the second table
+LARGE_BATCHES = (1, 256)
+LARGE_CHECK = 100
 N_CHECK = 1000
 WRONG_TOL = 1e-4
 CVXPYLAYERS_MAX_BATCH = 50  # ~1 s per batch-1024 call: too slow to time repeatedly
@@ -75,6 +84,17 @@ def ours_tensor_path(Q, p, G, h):
     return solve_qp(Q, p, G, h, path="tensor")
 
 
+def random_problems(B: int, seed: int, n: int, m: int) -> tuple[torch.Tensor, ...]:
+    """Random dense feasible QPs: Q = L L' + 0.1 I, rows with a known interior point."""
+    g = torch.Generator().manual_seed(seed)
+    L = torch.randn(B, n, n, generator=g, dtype=torch.float64)
+    Q = L @ L.mT + 0.1 * torch.eye(n, dtype=torch.float64)
+    p = 2 * torch.randn(B, n, generator=g, dtype=torch.float64)
+    G = torch.randn(B, m, n, generator=g, dtype=torch.float64)
+    h = (G @ torch.randn(B, n, 1, generator=g, dtype=torch.float64))[..., 0] + torch.rand(B, m, generator=g, dtype=torch.float64)
+    return Q, p, G, h
+
+
 def make_qpth():
     from qpth.qp import QPFunction
 
@@ -98,12 +118,12 @@ def make_proxsuite():
     return solve
 
 
-def make_cvxpylayers():
+def make_cvxpylayers(n: int = 3, m: int = 5):
     import cvxpy as cp
     from cvxpylayers.torch import CvxpyLayer
 
-    z = cp.Variable(3)
-    L, p, G, h = cp.Parameter((3, 3)), cp.Parameter(3), cp.Parameter((5, 3)), cp.Parameter(5)
+    z = cp.Variable(n)
+    L, p, G, h = cp.Parameter((n, n)), cp.Parameter(n), cp.Parameter((m, n)), cp.Parameter(m)
     prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(L @ z) + p @ z), [G @ z <= h])
     layer = CvxpyLayer(prob, parameters=[L, p, G, h], variables=[z])
     # Q = L'L with L = chol(Q)' keeps the problem DPP; the factorisation is part of the cost.
@@ -115,12 +135,12 @@ def make_cvxpylayers():
 # --------------------------------------------------------------------------- timing
 
 
-def make_run(solve, B: int, backward: bool):
-    """One timed call of ``solve`` on the batch-``B`` att-CLF problem (with a backward pass)."""
-    args = att_clf_problems(B, seed=B)
+def make_run(solve, B: int, backward: bool, problems=att_clf_problems):
+    """One timed call of ``solve`` on a batch of ``B`` problems (with a backward pass)."""
+    args = problems(B, seed=B)
     if backward:
         args = tuple(a.clone().requires_grad_() for a in args)
-        w = torch.randn(B, 3, dtype=torch.float64)
+        w = torch.randn(B, args[1].shape[1], dtype=torch.float64)
 
         def run() -> None:
             with torch.enable_grad():
@@ -156,42 +176,61 @@ def count_wrong(solve, args, ref) -> int:
     return int((~(np.abs(z - ref).max(1) <= WRONG_TOL)).sum())
 
 
-def main() -> None:
-    torch.set_num_threads(1)
-    warnings.filterwarnings("ignore")
-    solvers = {"attclf.qp": ours, "attclf.qp (tensor path)": ours_tensor_path}
-    for name, make in (("qpth", make_qpth), ("proxsuite", make_proxsuite), ("cvxpylayers", make_cvxpylayers)):
-        try:
-            solvers[name] = make()
-        except Exception as exc:  # an optional dependency missing or broken: say so, go on
-            print(f"{name}: unavailable ({type(exc).__name__}: {exc})")
-
-    check = att_clf_problems(N_CHECK, seed=12345)
+def table(title: str, solvers: dict, problems, batches, check, skip) -> None:
+    """Time every solver at every batch size, forward and forward+backward, and print the
+    table with ratios to the first solver."""
     ref = clarabel_reference(*check)
     wrong = {name: count_wrong(solve, check, ref) for name, solve in solvers.items()}
-
+    base_name = next(iter(solvers))
     cells: dict[tuple[bool, int], dict[str, float]] = {}
     for backward in (False, True):
-        for B in BATCHES:
-            runs = {name: make_run(solve, B, backward) for name, solve in solvers.items()
-                    if not (name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH)}
+        for B in batches:
+            runs = {name: make_run(solve, B, backward, problems) for name, solve in solvers.items() if not skip(name, B)}
             cells[(backward, B)] = time_cell(runs)
     rows = []
     for name in solvers:
         row = [name]
         for backward in (False, True):
-            for B in BATCHES:
+            for B in batches:
                 t = cells[(backward, B)].get(name)
-                base = cells[(backward, B)]["attclf.qp"]
-                row.append("skipped" if t is None else f"{t:.3f}" if name == "attclf.qp" else f"{t:.3f} ({t / base:.1f}x)")
-        rows.append([*row, f"{wrong[name]}/{N_CHECK}"])
-
-    head = ["solver"] + [f"{'fwd+bwd' if bw else 'fwd'} B={B}" for bw in (False, True) for B in BATCHES]
+                base = cells[(backward, B)][base_name]
+                row.append("skipped" if t is None else f"{t:.3f}" if name == base_name else f"{t:.3f} ({t / base:.1f}x)")
+        rows.append([*row, f"{wrong[name]}/{len(ref)}"])
+    head = ["solver"] + [f"{'fwd+bwd' if bw else 'fwd'} B={B}" for bw in (False, True) for B in batches]
     head.append(f"wrong (>{WRONG_TOL:g})")
-    print(f"att-CLF QP (n=3, m=5), float64, 1 thread, median ms (ratio to attclf.qp); torch {torch.__version__}")
+    print(f"{title}, float64, 1 thread, median ms (ratio to {base_name}); torch {torch.__version__}")
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     for r in [head, ["-" * w for w in widths], *rows]:
         print(" | ".join(c.ljust(w) for c, w in zip(r, widths)))
+    print()
+
+
+def others(makers) -> dict:
+    out = {}
+    for name, make in makers:
+        try:
+            out[name] = make()
+        except Exception as exc:  # an optional dependency missing or broken: say so, go on
+            print(f"{name}: unavailable ({type(exc).__name__}: {exc})")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--large", action="store_true", help="only the n=10, m=20 table")
+    large_only = parser.parse_args().large
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore")
+    if not large_only:
+        solvers = {"attclf.qp": ours, "attclf.qp (tensor path)": ours_tensor_path}
+        solvers |= others((("qpth", make_qpth), ("proxsuite", make_proxsuite), ("cvxpylayers", make_cvxpylayers)))
+        table("att-CLF QP (n=3, m=5)", solvers, att_clf_problems, BATCHES, att_clf_problems(N_CHECK, seed=12345),
+              lambda name, B: name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH)
+    n, m = LARGE
+    solvers = {"attclf.qp (interior point)": ours}
+    solvers |= others((("qpth", make_qpth), ("cvxpylayers", lambda: make_cvxpylayers(n, m))))
+    table(f"random dense QP (n={n}, m={m})", solvers, lambda B, seed: random_problems(B, seed, n, m), LARGE_BATCHES,
+          random_problems(LARGE_CHECK, 12345, n, m), lambda name, B: name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH)
 
 
 if __name__ == "__main__":

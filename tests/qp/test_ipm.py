@@ -55,6 +55,7 @@ def test_ipm_equals_the_enumeration(n, m):
 
 def test_ipm_gradcheck_float64():
     Q, p, G, h, A, b = (x[:1].clone().requires_grad_() for x in problems(1, 1, 3, 7, 1))
+    assert solve_qp_full(Q, p, G, h, A, b, path="ipm").active.any()  # a row binds: its gradients enter
     assert torch.autograd.gradcheck(lambda *a: solve_qp(*a, path="ipm"), (Q, p, G, h, A, b), atol=1e-6, rtol=1e-5)
 
 

@@ -9,7 +9,6 @@ import torch
 from scipy.optimize import linprog
 from torch import Tensor
 
-from attclf.qp._checks import kkt_residual
 from attclf.qp._errors import InfeasibleQPError, QPInputError, QPSolverError
 from attclf.qp._ipm import ipm_solve
 from attclf.qp._tolerances import QPTolerances
@@ -90,10 +89,10 @@ def infeasibility_margins(G: Tensor, h: Tensor, tol: QPTolerances) -> Tensor:
     c = torch.cat([torch.zeros(B, n, dtype=f64, device=G.device), torch.ones(B, 1, dtype=f64, device=G.device)], 1)
     A, b = G.new_zeros(B, 0, n + 1, dtype=f64), G.new_zeros(B, 0, dtype=f64)
     with torch.no_grad():
-        x, lam, _, _, _ = ipm_solve(Q, c, Gt, ht, A, b, tol)
+        x, *_, residual = ipm_solve(Q, c, Gt, ht, A, b, tol)
         # a diagnosis, not a solution: the margin only has to be right to well within its
         # threshold, so a looser check than a solution's
-        ok = kkt_residual(Q, c, Gt, ht, x, lam) <= _MARGIN_RESIDUAL
+        ok = residual <= _MARGIN_RESIDUAL
     margins = x[:, n].clone()
     for i in torch.nonzero(~ok).flatten().tolist():
         margin = _linprog_margin(G[i].cpu().numpy(), h[i].cpu().numpy())

@@ -36,10 +36,11 @@ def _mv(M: Tensor, x: Tensor) -> Tensor:
 def ipm_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor,
               tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Batch-first float64 ``Q (B,n,n), p (B,n), G (B,m,n), h (B,m), A (B,q,n), b (B,q)`` ->
-    ``z (B,n)``, ``lam (B,m)``, ``nu (B,q)``, ``active (B,m)`` bool and ``polished (B,)`` bool.
+    ``z (B,n)``, ``lam (B,m)``, ``nu (B,q)``, ``active (B,m)`` bool, ``polished (B,)`` bool and
+    ``residual (B,)``, the relative KKT residual of the result (:func:`attclf.qp._checks.kkt_residual`).
     Needs ``m >= 1`` (a zero row ``0 z <= 1`` stands in for none).
     Differentiable through z, lam and nu (implicit differentiation of the polished KKT system)."""
-    return _IPMQP.apply(Q, p, G, h, A, b, tol)[:5]
+    return _IPMQP.apply(Q, p, G, h, A, b, tol)[:6]
 
 
 def _iterate(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor, tol: float) -> tuple[Tensor, ...]:
@@ -132,7 +133,7 @@ def _kkt(Q: Tensor, G: Tensor, A: Tensor, active: Tensor) -> Tensor:
 
 
 class _IPMQP(torch.autograd.Function):
-    """``(Q, p, G, h, A, b, tol) -> (z, lam, nu, active, polished, K)``; K is the polished KKT
+    """``(Q, p, G, h, A, b, tol) -> (z, lam, nu, active, polished, residual, K)``; K is the polished KKT
     matrix the backward pass solves with."""
 
     @staticmethod
@@ -152,13 +153,13 @@ class _IPMQP(torch.autograd.Function):
         polished = (info == 0) & x.isfinite().all(1) & (after <= before)
         keep = polished[:, None]
         z, lam, nu = torch.where(keep, zp, z), torch.where(keep, lp, lam), torch.where(keep, np_, nu)
-        return z, lam, nu, active, polished, K
+        return z, lam, nu, active, polished, torch.where(polished, after, before), K
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
-        z, lam, nu, active, polished, K = output
+        z, lam, nu, active, polished, residual, K = output
         ctx.save_for_backward(z, lam, nu, active, K)
-        ctx.mark_non_differentiable(active, polished, K)
+        ctx.mark_non_differentiable(active, polished, residual, K)
 
     @staticmethod
     @once_differentiable

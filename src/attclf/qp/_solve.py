@@ -11,7 +11,6 @@ from torch._C._functorch import is_batchedtensor, is_functorch_wrapped_tensor, i
 from torch.autograd.function import once_differentiable
 
 from attclf.qp import _kernel, _tensor
-from attclf.qp._checks import kkt_residual
 from attclf.qp._diagnose import diagnose
 from attclf.qp._errors import QPInputError
 from attclf.qp._inputs import candidate_count, check_candidate_count, prepare
@@ -157,8 +156,7 @@ def _solve_ipm(Q, p, G, h, A, b, tol: QPTolerances) -> tuple[Tensor, ...]:
     args[0] = 0.5 * (args[0] + args[0].mT)
     finite = torch.stack([x.flatten(1).isfinite().all(1) for x in args]).all(0)
     args = [torch.where(finite.view(-1, *[1] * (x.ndim - 1)), x, 0.0) for x in args]
-    z, lam, nu, active, _ = ipm_solve(*args, tol)
-    residual = kkt_residual(*args[:4], z, lam, args[4], args[5], nu)
+    z, lam, nu, active, _, residual = ipm_solve(*args, tol)
     status = torch.where(~finite, NOT_FINITE, torch.where(residual <= tol.residual, SOLVED, NOT_ACCURATE)).to(torch.int8)
     residual = torch.where(finite, residual, torch.inf)
     dtype = Q.dtype
