@@ -84,7 +84,7 @@ def _saturate_last_layer(net, value: float) -> None:
 
 
 @pytest.mark.parametrize("value", [-60.0, 60.0])
-def test_outputs_bounded_and_attention_positive_by_construction(value):
+def test_outputs_bounded_and_attention_in_its_band_by_construction(value):
     b = batch()
     net = build_policy(tiny("v_e2e"))
     _saturate_last_layer(net, value)
@@ -96,9 +96,13 @@ def test_outputs_bounded_and_attention_positive_by_construction(value):
         for name in ("d", "mu", "kappa", "v", "delta"):
             net.mlp.biases[-1][net.mlp.names.index(name)].zero_()
     out = net(policy_inputs("att_clf_image", b["state"], b["image"]))
-    floor = net.config.heads.attention_floor
+    r, clf = net.config.heads.attention_ratio, net.config.clf
     for name in ("k1", "k2", "c1"):
-        assert (getattr(out.heads, name) >= floor).all()
+        k, nominal = getattr(out.heads, name), getattr(clf, name)
+        # Saturated raw outputs: at the band's edge on the side of the push, never beyond it.
+        edge = nominal * r if value > 0 else nominal / r
+        torch.testing.assert_close(k, torch.full_like(k, edge), rtol=1e-5, atol=0)
+        assert ((k >= nominal / r * (1 - 1e-6)) & (k <= nominal * r * (1 + 1e-6))).all()
     assert torch.isfinite(out.u).all()
     assert (out.u[..., 0].abs() <= 7.0 + 1e-5).all() and (out.u[..., 1].abs() <= 1.0 + 1e-5).all()
 
@@ -109,9 +113,8 @@ def test_untrained_att_clf_starts_at_the_classical_attention():
     for kind in ("att_clf_image", "att_clf_state", "e2e_clf"):
         torch.manual_seed(1)
         h = build_policy(tiny(kind)).heads(policy_inputs(kind, b["state"], b["image"]))[0]
-        tol = 0.0 if kind == "e2e_clf" else 0.15  # att-CLF: bias at the value, weights shrunk
-        for name in ("k1", "k2", "c1"):
-            assert torch.allclose(getattr(h, name), torch.full_like(h.v, getattr(clf, name)), atol=tol), (kind, name)
+        for name in ("k1", "k2", "c1"):  # exactly: the attention heads' last layer starts at zero
+            assert torch.equal(getattr(h, name), torch.full_like(h.v, getattr(clf, name))), (kind, name)
 
 
 def test_shared_qp_reproduces_the_classical_clf_qp():
@@ -240,7 +243,7 @@ def test_one_step_lstm_cell_equals_nn_lstm():
 def test_packed_decoding_equals_the_per_head_maps(kind):
     """PolicyNet._decode (group-wise on the packed MLP output) == the maps of heads.py applied
     head by head to MultiHeadMLP's dict."""
-    from attclf.policies.heads import affine, bounded, gaussian, positive
+    from attclf.policies.heads import affine, band, bounded, gaussian
 
     torch.manual_seed(0)
     net = build_policy(tiny(kind))
@@ -270,7 +273,7 @@ def test_packed_decoding_equals_the_per_head_maps(kind):
         expect["v_hat"], expect["delta_hat"] = affine(raw["v"], cfg.scaling.v), affine(raw["delta"], cfg.scaling.delta)
     for name in ("k1", "k2", "c1"):
         if name in raw:
-            expect[name] = positive(raw[name], cfg.attention_floor)
+            expect[name] = band(raw[name], getattr(net.config.clf, name), cfg.attention_ratio)
     for name, value in expect.items():
         torch.testing.assert_close(getattr(h, name), value, rtol=1e-6, atol=1e-6, msg=f"{kind} {name}")
 
@@ -282,6 +285,8 @@ def test_estimate_heads_can_be_kept_off_the_sensors(kind):
 
     torch.manual_seed(0)
     net = build_policy(tiny(kind, heads=HeadConfig(sensors_to_estimates=False)))
+    with torch.no_grad():  # attention starts constant (zero last layer): give it a trained-like one
+        net.mlp.weights[-1].add_(0.1 * torch.randn_like(net.mlp.weights[-1]))
     b = batch()
     moved = b["state"].clone()
     moved[..., 3:5] += torch.tensor([1.5, 0.1])

@@ -102,6 +102,23 @@ def test_gradcheck_where_the_clf_row_binds():
     assert (args[2].grad.abs() > 1e-6).all()  # every attention entry moves the steering
 
 
+def test_H_a_moves_the_clf_correction_from_acceleration_to_steering():
+    f = _binding_frames()
+    f["u_ref"] = torch.zeros_like(f["u_ref"])
+    u = {H_a: AttCLFQP(AttCLFQPConfig(clf=CLFQPConfig(H_a=H_a)))(**f)[0] for H_a in (1.0, 49.0)}
+    assert (u[49.0][:, 0].abs() < 0.2 * u[1.0][:, 0].abs()).all()
+    assert (u[49.0][:, 1].abs() > u[1.0][:, 1].abs()).all()
+    # The cost of the QP is 0.5 (H_a u_a^2 + H_omega u_omega^2 + w slack^2) at u_ref = 0.
+    for H_a, (uu, slack) in ((H_a, AttCLFQP(AttCLFQPConfig(clf=CLFQPConfig(H_a=H_a)))(**f)) for H_a in (1.0, 49.0)):
+        z = torch.cat((uu, slack[:, None]), -1)
+        k1, k2, c1 = f["attention"].unbind(-1)
+        c = CLFQPConfig(H_a=H_a)
+        P = clf_qp_problem(lane_keeping_clf(f["x"], f["kappa"], k1, k2, c1), f["u_ref"], c.eps, H=(c.H_a, c.H_omega),
+                           slack_weight=c.slack_weight)
+        assert torch.equal(P[0][:, 0, 0], torch.full((2,), H_a, dtype=F64))
+        torch.testing.assert_close(z, solve_qp(*P))
+
+
 @pytest.mark.parametrize("n", [1, 5])
 def test_checks_singularity_attention_and_nan(n):
     layer = AttCLFQP()

@@ -43,20 +43,22 @@ class CLFQPConfig:
         eps: required exponential decay rate of ``V`` [1/s].
         v_target: speed the reference control holds [m/s].
         k_v: proportional gain of the speed reference ``u_ref_a = k_v (v_target - v)`` [1/s].
-        H_a: cost weight on ``u_a - u_ref_a``.
+        H_a: cost weight on ``u_a - u_ref_a``: large against ``H_omega``, so the QP meets the
+            CLF row by steering rather than by braking and accelerating (as the expert drives).
         H_omega: cost weight on ``u_omega - u_ref_omega``.
         slack_weight: quadratic penalty on the CLF slack.
     """
 
-    # Chosen by scripts/tune_clf_qp.py (grid over k1, k2, c1, eps; 8 roads x 300 steps):
-    # within 1% of the best mean |d| and the smoothest steering rate of the top five.
+    # k1, k2, c1, eps chosen by scripts/tune_clf_qp.py (grid; 8 roads x 300 steps): within 1%
+    # of the best mean |d| and the smoothest steering rate of the top five. H_a = 49 keeps
+    # that mean |d| on the held-out suite (scripts/clf_qp_weights.py) with a third of the |u_a|.
     k1: float = 0.5
     k2: float = 0.1
     c1: float = 0.3
     eps: float = 2.0
     v_target: float = 8.0
     k_v: float = 1.0
-    H_a: float = 1.0
+    H_a: float = 49.0
     H_omega: float = 1.0
     slack_weight: float = 100.0
 

@@ -17,8 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from attclf.policies.policies import PolicyNet, policy_inputs
-
-ATTENTION = ("k1", "k2", "c1")
+from attclf.state import ATTENTION, DATASET
 
 
 @dataclass
@@ -53,7 +52,7 @@ def attention_profile(net: PolicyNet, dataset: Dataset, bins: int = 8, batch_siz
     """Evaluate ``net``'s attention heads over ``dataset`` (schema of docs/dataset_schema.md)."""
     if net.kind not in ("att_clf_image", "att_clf_state"):
         raise ValueError(f"policy {net.kind!r} has no attention heads")
-    ds, vals = [], {k: [] for k in ATTENTION}
+    ds, vals = [], {k: [] for k in ATTENTION.names}
     net.eval()
     with torch.no_grad():
         for i, batch in enumerate(DataLoader(dataset, batch_size=batch_size, shuffle=False)):
@@ -61,11 +60,11 @@ def attention_profile(net: PolicyNet, dataset: Dataset, bins: int = 8, batch_siz
                 break
             heads, _ = net.heads(policy_inputs(net.kind, batch["state"], batch.get("image")))
             valid = batch["valid"].to(torch.bool)
-            ds.append(batch["state"][..., 1][valid].numpy())
-            for k in ATTENTION:
+            ds.append(batch["state"][..., DATASET.index("d")][valid].numpy())
+            for k in ATTENTION.names:
                 vals[k].append(getattr(heads, k)[valid].float().numpy())
-    d = np.concatenate(ds)
-    values = {k: np.concatenate(v) for k, v in vals.items()}
+    d = np.concatenate(ds) if ds else np.zeros(0)
+    values = {k: np.concatenate(v) if v else np.zeros(0) for k, v in vals.items()}
     if d.size == 0:
         raise ValueError("the dataset has no valid frames")
     edges = np.linspace(0.0, float(np.abs(d).max()) + 1e-9, bins + 1)
@@ -88,7 +87,7 @@ def plot_attention_profile(profile: AttentionProfile, path: str | Path | None = 
 
     centres = 0.5 * (profile.bin_edges[:-1] + profile.bin_edges[1:])
     fig, axes = plt.subplots(1, 3, figsize=(10, 3.2), constrained_layout=True)
-    for ax, k in zip(axes, ATTENTION):
+    for ax, k in zip(axes, ATTENTION.names):
         ax.scatter(profile.d, profile.values[k], s=2, alpha=0.2, color="0.5", label="frames")
         m, s = profile.bin_mean[k], profile.bin_std[k]
         for sign in (1, -1):

@@ -1,6 +1,6 @@
 """Policy checkpoints: one ``torch.save`` dict of plain types, loadable with ``weights_only=True``.
 
-Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 1``)::
+Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
 
     format, format_version   what this file is
     kind                     policy kind (v_e2e, e2e_clf, att_clf_image, att_clf_state)
@@ -35,7 +35,11 @@ import attclf
 from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# What each older format version means, for the error that refuses it.
+_OLD_VERSIONS = {1: "attention k1, k2, c1 = floor + softplus(raw) and the QP weight H_a = 1; version 2 keeps the "
+                    "attention in a band around the nominal gains (HeadConfig.attention_ratio) with H_a = 49: "
+                    "retrain the policy"}
 
 
 class CheckpointError(ValueError):
@@ -115,8 +119,10 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") != FORMAT_VERSION:
+        old = _OLD_VERSIONS.get(ckpt.get("format_version"))
         raise CheckpointError(f"{path} has checkpoint format version {ckpt.get('format_version')!r}; this attclf "
-                              f"({attclf.__version__}) reads version {FORMAT_VERSION}")
+                              f"({attclf.__version__}) reads version {FORMAT_VERSION}" + (f" (version "
+                              f"{ckpt.get('format_version')}: {old})" if old else ""))
     for key in ("kind", "policy_config", "model", "epoch", "rng"):
         if key not in ckpt:
             raise CheckpointError(f"{path} lacks the entry {key!r}")

@@ -55,8 +55,10 @@ class HeadConfig:
 
     Attributes:
         hidden: hidden sizes of every head's MLP (the paper: 32, 32).
-        attention_floor: lower bound of k1, k2 [s] and c1: ``floor + softplus(raw)``, so the
-            att-CLF of Sec. 4.1 is valid (positive attention) for any network output.
+        attention_ratio: ratio ``r > 1`` of the attention band: each of k1, k2 [s] and c1 is
+            ``k_nom * r^tanh(raw)``, within ``[k_nom / r, k_nom * r]`` around the nominal gains
+            of the policy's CLF (:func:`band`), so the att-CLF of Sec. 4.1 stays a CLF whose
+            QP stabilises for any network output.
         logvar_range: bounds of the standardized log-variance of the Gaussian heads; keeps
             ``exp(-logvar)`` in the negative log-likelihood finite early in training.
         scaling: standardization of the state quantities.
@@ -70,7 +72,7 @@ class HeadConfig:
     """
 
     hidden: tuple[int, ...] = (32, 32)
-    attention_floor: float = 0.05
+    attention_ratio: float = 3.0
     logvar_range: tuple[float, float] = (-12.0, 4.0)
     scaling: StateScaling = dataclasses.field(default_factory=StateScaling)
     sensors_to_estimates: bool = True
@@ -78,18 +80,11 @@ class HeadConfig:
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"HeadConfig.hidden must be positive sizes, got {self.hidden}")
-        if not (math.isfinite(self.attention_floor) and self.attention_floor > 0):
-            raise ValueError(f"HeadConfig.attention_floor must be positive, got {self.attention_floor}")
+        if not (math.isfinite(self.attention_ratio) and self.attention_ratio > 1):
+            raise ValueError(f"HeadConfig.attention_ratio must be finite and > 1, got {self.attention_ratio}")
         lo, hi = self.logvar_range
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"HeadConfig.logvar_range must be finite and ordered, got {self.logvar_range}")
-
-
-def softplus_inverse(y: float) -> float:
-    """``x`` with ``softplus(x) = y``, for ``y > 0``."""
-    if not y > 0:
-        raise ValueError(f"softplus_inverse needs y > 0, got {y}")
-    return y + math.log(-math.expm1(-y))
 
 
 class MultiHeadMLP(nn.Module):
@@ -155,6 +150,14 @@ class MultiHeadMLP(nn.Module):
         return h.view(n, *lead, h.shape[-1])
 
     @torch.no_grad()
+    def zero_output(self, name: str) -> None:
+        """Start head ``name`` at raw output exactly 0 for any input (last-layer weights and
+        bias zero; its gradient reaches the last layer from the first step)."""
+        k = self.names.index(name)
+        self.biases[-1][k].zero_()
+        self.weights[-1][k].zero_()
+
+    @torch.no_grad()
     def set_output_bias(self, name: str, values: Tensor | list[float]) -> None:
         """Start head ``name`` at the raw output ``values`` (its last-layer weights shrunk so
         the output is close to ``values`` for any input)."""
@@ -204,9 +207,15 @@ def standardize(q: Tensor, scale: tuple[float, float]) -> Tensor:
     return (q - scale[0]) / scale[1]
 
 
-def positive(raw: Tensor, floor: float) -> Tensor:
-    """Raw ``(..., 1)`` -> ``floor + softplus(raw)`` ``(...)``: attention > 0 by construction."""
-    return floor + F.softplus(raw[..., 0])
+def band(raw: Tensor, nominal: Tensor | float, ratio: float) -> Tensor:
+    """Raw ``(..., 1)`` -> ``nominal * exp(ln(ratio) * tanh(raw))`` ``(...)``.
+
+    The value stays in ``[nominal / ratio, nominal * ratio]`` (open at both ends), equals
+    ``nominal`` at ``raw = 0`` and moves by the same factor up as down; its derivative
+    ``value * ln(ratio) * (1 - tanh(raw)^2)`` is positive for every finite ``raw``.
+    ``nominal`` broadcasts against ``raw[..., 0]``.
+    """
+    return nominal * torch.exp(math.log(ratio) * torch.tanh(raw[..., 0]))
 
 
 # ------------------------------------------------------------------------- head outputs

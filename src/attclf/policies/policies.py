@@ -32,9 +32,10 @@ from attclf.control.base import Observation
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
+from attclf.state import ATTENTION
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian, gaussian_init,
-                                   positive, softplus_inverse)
+from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, gaussian,
+                                   gaussian_init)
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
@@ -53,7 +54,8 @@ class PolicyConfig:
         backbone: the CNN+LSTM (image policies).
         heads: the MLP heads and output maps.
         clf: QP settings: eps, H_a, H_omega and slack_weight for every QP policy; k1, k2, c1,
-            v_target and k_v are E2E-CLF's fixed CLF and also the att-CLF's initial attention.
+            v_target and k_v are E2E-CLF's fixed CLF, and k1, k2, c1 the nominal attention of
+            the att-CLFs (the centre of the band of ``heads.attention_ratio``).
         vehicle: actuator bounds (the box of V-E2E's output and of every QP) and geometry.
         qp_dtype: precision of the CLF terms and the QP.
         check: validate attention and the curvilinear singularity at every QP (a clear
@@ -152,12 +154,11 @@ class PolicyNet(nn.Module):
 
     def _init_outputs(self, mlp: MultiHeadMLP) -> None:
         cfg = self.config
-        floor = cfg.heads.attention_floor
-        # Attention starts at the classical CLF-QP's fixed values, so an untrained att-CLF
-        # is that controller (with the network's u_ref) rather than an arbitrary one.
-        for name, value in (("k1", cfg.clf.k1), ("k2", cfg.clf.k2), ("c1", cfg.clf.c1)):
+        # Attention starts exactly at the nominal gains of the classical CLF-QP (raw = 0 in
+        # the band), so an untrained att-CLF is that controller with the network's u_ref.
+        for name in ATTENTION.names:
             if name in mlp.names:
-                mlp.set_output_bias(name, [softplus_inverse(max(value - floor, 1e-3))])
+                mlp.zero_output(name)
         for name in ("d", "mu", "kappa"):
             if name in mlp.names:
                 mlp.set_output_bias(name, gaussian_init(cfg.heads.logvar_range))
@@ -189,6 +190,8 @@ class PolicyNet(nn.Module):
         self.register_buffer("_mean_scale", col([g[1] for g in gs]), persistent=False)
         self.register_buffer("_sensor_offset", torch.tensor([sc.v[0], sc.delta[0]]), persistent=False)
         self.register_buffer("_sensor_scale", torch.tensor([sc.v[1], sc.delta[1]]), persistent=False)
+        c = self.config.clf
+        self.register_buffer("_attention_nominal", col([c.k1, c.k2, c.c1]), persistent=False)
 
     def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
         """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
@@ -211,7 +214,7 @@ class PolicyNet(nn.Module):
             out.d_mean, out.mu_mean, out.kappa_mean = mean.unbind(0)
             out.d_logvar, out.mu_logvar, out.kappa_logvar = logvar.unbind(0)
         if "attention" in sl:
-            out.k1, out.k2, out.c1 = positive(raw[sl["attention"]], cfg.attention_floor).unbind(0)
+            out.k1, out.k2, out.c1 = band(raw[sl["attention"]], self._attention_nominal, cfg.attention_ratio).unbind(0)
         return out
 
     def _standardized_sensors(self, sensors: Tensor) -> Tensor:
