@@ -32,7 +32,7 @@ from attclf.control.base import Observation
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.state import ATTENTION
+from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, PLANT, SENSORS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
 from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, gaussian,
                                    gaussian_init)
@@ -41,8 +41,12 @@ PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
 IMAGE_KINDS = ("v_e2e", "e2e_clf", "att_clf_image")
 
-# Columns of the dataset's state (s, d, mu, v, delta, kappa), docs/dataset_schema.md.
-_S, _D, _MU, _V, _DELTA, _KAPPA = range(6)
+# What each policy reads of a dataset state row and of an observed state (attclf.state).
+_DATASET_SENSORS = DATASET.take(SENSORS)
+_DATASET_OBSERVED = DATASET.take(OBSERVED)
+_OBSERVED_SENSORS = OBSERVED.take(SENSORS)
+_PLANT_SENSORS = PLANT.take(SENSORS)
+_OBSERVED_ESTIMATE = OBSERVED.take(ESTIMATE)
 
 
 @dataclass(frozen=True)
@@ -103,9 +107,9 @@ def policy_inputs(kind: str, state6: Tensor, image: Tensor | None) -> PolicyInpu
         state6: ``(B, T, 6)`` = ``(s, d, mu, v, delta, kappa)`` (dataset order).
         image: ``(B, T, 3, H, W)`` uint8 or ``None``.
     """
-    sensors = state6[..., [_V, _DELTA]].to(torch.float32)
+    sensors = state6[..., _DATASET_SENSORS].to(torch.float32)
     if kind == "att_clf_state":
-        return PolicyInputs(sensors=sensors, state=state6[..., [_D, _MU, _V, _DELTA, _KAPPA]].to(torch.float32))
+        return PolicyInputs(sensors=sensors, state=state6[..., _DATASET_OBSERVED].to(torch.float32))
     if image is None:
         raise ValueError(f"policy {kind!r} needs camera images, got none")
     return PolicyInputs(sensors=sensors, image=image)
@@ -293,7 +297,7 @@ class AttCLFState(PolicyNet):
         super().__init__(config)
         self.mlp = MultiHeadMLP(5, self.head_sizes, config.heads.hidden)
         self._init_outputs(self.mlp)
-        sc = [getattr(config.heads.scaling, n) for n in ("d", "mu", "v", "delta", "kappa")]
+        sc = [getattr(config.heads.scaling, n) for n in OBSERVED.names]
         self.register_buffer("_state_offset", torch.tensor([o for o, _ in sc]), persistent=False)
         self.register_buffer("_state_scale", torch.tensor([c for _, c in sc]), persistent=False)
 
@@ -302,8 +306,8 @@ class AttCLFState(PolicyNet):
             raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
         s = inputs.state
         z = (s - self._state_offset) / self._state_scale
-        out = self._decode(self.mlp.packed(z), s[..., 2:4])
-        out.d_mean, out.mu_mean, _, _, out.kappa_mean = s.unbind(-1)
+        out = self._decode(self.mlp.packed(z), s[..., _OBSERVED_SENSORS])
+        out.d_mean, out.mu_mean, out.kappa_mean = s[..., _OBSERVED_ESTIMATE].unbind(-1)
         return out, None
 
 
@@ -360,9 +364,10 @@ class LearnedPolicy:
         if st.shape != (5,):
             raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
         if self.kind not in IMAGE_KINDS:
-            state = torch.from_numpy(np.append(st[1:], np.float32(obs.kappa))).view(1, 1, 5)  # (d, mu, v, delta, kappa)
-            return PolicyInputs(sensors=state[..., 2:4], state=state)
-        sensors = torch.from_numpy(st[_V:_DELTA + 1]).view(1, 1, 2)  # obs.state = (s, d, mu, v, delta)
+            row = np.append(st, np.float32(obs.kappa))  # the DATASET layout
+            state = torch.from_numpy(row[_DATASET_OBSERVED]).view(1, 1, len(OBSERVED))
+            return PolicyInputs(sensors=state[..., _OBSERVED_SENSORS], state=state)
+        sensors = torch.from_numpy(st[_PLANT_SENSORS]).view(1, 1, len(SENSORS))  # obs.state is the PLANT layout
         if obs.image is None:
             raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
         bc = self.net.config.backbone
