@@ -14,7 +14,7 @@ from attclf.control.clf_qp import CLFQPController
 from attclf.policies import (POLICY_KINDS, BackboneConfig, HeadOutputs, LearnedPolicy, MultiHeadMLP, PolicyConfig,
                              auto_strides, build_policy, policy_inputs)
 from attclf.policies.policies import qp_control
-from attclf.policies.losses import imitation_loss
+from attclf.training.losses import imitation_loss
 
 H, W = 16, 32
 
@@ -309,7 +309,7 @@ def test_estimate_heads_can_be_kept_off_the_sensors(kind):
 
 
 def test_l2_state_mean_loss_leaves_the_mean_to_the_l2():
-    from attclf.policies.losses import LossConfig
+    from attclf.training.losses import LossConfig
 
     torch.manual_seed(0)
     net = build_policy(tiny("e2e_clf"))

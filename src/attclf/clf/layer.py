@@ -134,7 +134,7 @@ class AttCLFQP(nn.Module):
         k1, k2, c1 = att.unbind(-1)
         terms = lane_keeping_clf(x_, kappa_, k1, k2, c1, cfg.vehicle, check=False)
         Q, p, G, h = clf_qp_problem(terms, u_ref_, cfg.clf.eps, cfg.vehicle, self._H, cfg.clf.slack_weight)
-        z = solve_qp(Q, p, G, h)
+        z = solve_qp(Q, p, G, h, path=cfg.qp_path)
         return z[:, :CONTROL_DIM].to(x.dtype).reshape(*lead, CONTROL_DIM), z[:, CONTROL_DIM].to(x.dtype).reshape(lead)
 
     def _check(self, x: Tensor, kappa: Tensor, attention: Tensor, u_ref: Tensor) -> None:

@@ -39,7 +39,7 @@ from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
-IMAGE_KINDS = ("v_e2e", "e2e_clf", "att_clf_image")
+from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
 # What each policy reads of a dataset state row and of an observed state (attclf.state).
 _DATASET_SENSORS = DATASET.take(SENSORS)
