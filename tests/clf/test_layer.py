@@ -70,6 +70,16 @@ def test_forward_is_the_same_with_and_without_grad():
     assert u1.requires_grad and torch.equal(u0, u1.detach()) and torch.equal(s0, s1.detach())
 
 
+def test_kernel_and_tensor_paths_give_the_same_controls():
+    f = frames(300, seed=5)
+    u_k, s_k = AttCLFQP(AttCLFQPConfig(qp_path="kernel"))(**f)
+    u_t, s_t = AttCLFQP(AttCLFQPConfig(qp_path="tensor"))(**f)
+    # Same active sets; the two paths' float64 arithmetic differs in order (round-off on
+    # slacks of up to a few hundred).
+    torch.testing.assert_close(u_k, u_t, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(s_k, s_t, rtol=1e-8, atol=1e-9)
+
+
 def test_leading_shape_and_output_dtype_follow_x():
     f = {k: v.reshape(2, 3, *v.shape[1:]).float() for k, v in frames(6, seed=3).items()}
     u, slack = AttCLFQP()(**f)
