@@ -98,3 +98,37 @@ def test_attention_profile_plot_and_errors(tmp_path):
     empty = [{"state": f["state"], "valid": torch.zeros_like(f["valid"])} for f in _frames(2)]
     with pytest.raises(ValueError, match="no valid frames"):
         attention_profile(net, empty)
+
+
+def test_format_1_checkpoints_load_with_the_floor_attention(tmp_path):
+    """A checkpoint of the floor parametrisation (format 1: no heads.attention field) loads
+    with heads.attention = "floor" and drives exactly as the saved network did."""
+    from attclf.policies import HeadConfig
+    from attclf.policies.checkpoint import CheckpointError, load_net, save_checkpoint
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(kind="att_clf_state", heads=HeadConfig(attention="floor", attention_floor=0.05))
+    net = build_policy(cfg)
+    with torch.no_grad():
+        net.mlp.weights[-1].normal_()
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, net)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["format_version"] = 1
+    for name in ("attention", "attention_ratio"):
+        del ckpt["policy_config"]["heads"][name]
+    torch.save(ckpt, path)
+    loaded = load_net(path)
+    assert loaded.config.heads.attention == "floor" and loaded.config.heads.attention_floor == 0.05
+    state = torch.zeros(2, 3, len(DATASET))
+    state[..., DATASET.index("d")], state[..., DATASET.index("v")] = 0.4, 8.0
+    from attclf.policies import policy_inputs
+
+    inputs = policy_inputs("att_clf_state", state, None)
+    with torch.no_grad():
+        h0, h1 = net.heads(inputs)[0], loaded.heads(inputs)[0]
+    assert torch.equal(h0.k1, h1.k1) and (h1.k1 > 0.05).all() and not torch.equal(h1.k1, h1.k2)
+    ckpt["format_version"] = 0
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError, match="format version 0"):
+        load_net(path)

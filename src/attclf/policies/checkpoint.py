@@ -15,6 +15,7 @@ Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
     history                  one dict of metrics per completed epoch
     rng                      {"torch": ByteTensor}: the global torch RNG after ``epoch``
 
+Format 1 (attention ``floor + softplus(raw)``) loads with ``heads.attention = "floor"``.
 Loading checks the format, the version and that the stored config builds a network whose
 parameters match the stored ones; anything else is a :class:`CheckpointError` naming the
 mismatch.
@@ -37,10 +38,9 @@ from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, 
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 2
-# What each older format version means, for the error that refuses it.
-_OLD_VERSIONS = {1: "attention k1, k2, c1 = floor + softplus(raw) and the QP weight H_a = 1; version 2 keeps the "
-                    "attention in a band around the nominal gains (HeadConfig.attention_ratio) with H_a = 49: "
-                    "retrain the policy"}
+# Format 1 differs only in the attention parametrisation: floor + softplus(raw) (its config
+# stores attention_floor and H_a itself). It loads with that parametrisation made explicit.
+_READABLE_VERSIONS = (1, FORMAT_VERSION)
 
 
 class CheckpointError(UserError, ValueError):
@@ -131,11 +131,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} is not a readable attclf policy checkpoint: {exc}") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
-    if ckpt.get("format_version") != FORMAT_VERSION:
-        old = _OLD_VERSIONS.get(ckpt.get("format_version"))
+    if ckpt.get("format_version") not in _READABLE_VERSIONS:
         raise CheckpointError(f"{path} has checkpoint format version {ckpt.get('format_version')!r}; this attclf "
-                              f"({attclf.__version__}) reads version {FORMAT_VERSION}" + (f" (version "
-                              f"{ckpt.get('format_version')}: {old})" if old else ""))
+                              f"({attclf.__version__}) reads versions {_READABLE_VERSIONS}")
+    if ckpt["format_version"] == 1:
+        ckpt["policy_config"] = _from_format_1(ckpt["policy_config"], path)
     for key in ("kind", "policy_config", "model", "epoch", "rng"):
         if key not in ckpt:
             raise CheckpointError(f"{path} lacks the entry {key!r}")
@@ -146,6 +146,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: kind {ckpt['kind']!r} disagrees with its config's kind {config.kind!r}")
     ckpt["config"] = config
     return ckpt
+
+
+def _from_format_1(policy_config: Any, path: Path) -> Any:
+    """A format-1 ``policy_config`` with its attention parametrisation named:
+    ``heads.attention = "floor"`` (format 1 had no other)."""
+    heads = policy_config.get("heads") if isinstance(policy_config, dict) else None
+    if not isinstance(heads, dict) or "attention_floor" not in heads or "attention" in heads:
+        raise CheckpointError(f"{path}: format 1 policy_config must hold heads.attention_floor and no heads.attention")
+    return {**policy_config, "heads": {**heads, "attention": "floor"}}
 
 
 def load_state(net: PolicyNet, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:

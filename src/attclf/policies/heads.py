@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Literal, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -55,10 +55,13 @@ class HeadConfig:
 
     Attributes:
         hidden: hidden sizes of every head's MLP (the paper: 32, 32).
-        attention_ratio: ratio ``r > 1`` of the attention band: each of k1, k2 [s] and c1 is
-            ``k_nom * r^tanh(raw)``, within ``[k_nom / r, k_nom * r]`` around the nominal gains
-            of the policy's CLF (:func:`band`), so the att-CLF of Sec. 4.1 stays a CLF whose
-            QP stabilises for any network output.
+        attention: how raw attention outputs become k1, k2 [s] and c1: ``"band"``, each
+            ``k_nom * r^tanh(raw)`` within ``[k_nom / r, k_nom * r]`` around the nominal gains of
+            the policy's CLF (:func:`band`), so the att-CLF of Sec. 4.1 stays a CLF whose QP
+            stabilises for any network output; ``"floor"``, ``attention_floor + softplus(raw)``
+            (:func:`floored`), the parametrisation of format-1 checkpoints, kept to load them.
+        attention_ratio: ratio ``r > 1`` of the band.
+        attention_floor: lower bound of the ``"floor"`` parametrisation.
         logvar_range: bounds of the standardized log-variance of the Gaussian heads; keeps
             ``exp(-logvar)`` in the negative log-likelihood finite early in training.
         scaling: standardization of the state quantities.
@@ -72,7 +75,9 @@ class HeadConfig:
     """
 
     hidden: tuple[int, ...] = (32, 32)
+    attention: Literal["band", "floor"] = "band"
     attention_ratio: float = 3.0
+    attention_floor: float = 0.05
     logvar_range: tuple[float, float] = (-12.0, 4.0)
     scaling: StateScaling = dataclasses.field(default_factory=StateScaling)
     sensors_to_estimates: bool = True
@@ -80,8 +85,12 @@ class HeadConfig:
     def __post_init__(self) -> None:
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"HeadConfig.hidden must be positive sizes, got {self.hidden}")
+        if self.attention not in ("band", "floor"):
+            raise ValueError(f"HeadConfig.attention must be 'band' or 'floor', got {self.attention!r}")
         if not (math.isfinite(self.attention_ratio) and self.attention_ratio > 1):
             raise ValueError(f"HeadConfig.attention_ratio must be finite and > 1, got {self.attention_ratio}")
+        if not (math.isfinite(self.attention_floor) and self.attention_floor > 0):
+            raise ValueError(f"HeadConfig.attention_floor must be positive, got {self.attention_floor}")
         lo, hi = self.logvar_range
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
             raise ValueError(f"HeadConfig.logvar_range must be finite and ordered, got {self.logvar_range}")
@@ -216,6 +225,11 @@ def band(raw: Tensor, nominal: Tensor | float, ratio: float) -> Tensor:
     ``nominal`` broadcasts against ``raw[..., 0]``.
     """
     return nominal * torch.exp(math.log(ratio) * torch.tanh(raw[..., 0]))
+
+
+def floored(raw: Tensor, floor: float) -> Tensor:
+    """Raw ``(..., 1)`` -> ``floor + softplus(raw)`` ``(...)``: positive, unbounded above."""
+    return floor + F.softplus(raw[..., 0])
 
 
 # ------------------------------------------------------------------------- head outputs

@@ -34,8 +34,8 @@ from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
 from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, PLANT, SENSORS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, gaussian,
-                                   gaussian_init)
+from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, floored,
+                                   gaussian, gaussian_init)
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
@@ -218,7 +218,10 @@ class PolicyNet(nn.Module):
             out.d_mean, out.mu_mean, out.kappa_mean = mean.unbind(0)
             out.d_logvar, out.mu_logvar, out.kappa_logvar = logvar.unbind(0)
         if "attention" in sl:
-            out.k1, out.k2, out.c1 = band(raw[sl["attention"]], self._attention_nominal, cfg.attention_ratio).unbind(0)
+            raw_att = raw[sl["attention"]]
+            att = (band(raw_att, self._attention_nominal, cfg.attention_ratio) if cfg.attention == "band"
+                   else floored(raw_att, cfg.attention_floor))
+            out.k1, out.k2, out.c1 = att.unbind(0)
         return out
 
     def _standardized_sensors(self, sensors: Tensor) -> Tensor:
