@@ -2,7 +2,7 @@
 
 The problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
 m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from random
-lane-keeping states with attclf.clf / attclf.control.clf_qp. One thread, float64; median time
+lane-keeping states with attclf.clf. One thread, float64; median time
 of repeated calls, the solvers alternating in ROUNDS rounds per cell so that the machine's
 drifting speed hits them alike. "wrong" counts problems (out of N_CHECK) with
 max |z - z_clarabel| > 1e-4. "attclf.qp (tensor path)" is our solver with path="tensor": the
@@ -21,8 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from attclf.clf import lane_keeping_clf
-from attclf.clf import clf_qp_problem
+from attclf.clf import clf_qp_problem, lane_keeping_clf
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
 from attclf.qp import solve_qp

@@ -14,8 +14,7 @@ import itertools
 import numpy as np
 import torch
 
-from attclf.clf import lane_keeping_clf
-from attclf.clf import CLFQPConfig, clf_qp_problem
+from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import V, VehicleParams
 from attclf.qp import solve_qp

@@ -111,7 +111,7 @@ def test_format_1_checkpoints_load_with_the_floor_attention(tmp_path):
     net = build_policy(cfg)
     with torch.no_grad():
         net.mlp.weights[-1].normal_()
-    path = tmp_path / "old.pt"
+    path = tmp_path / "format1.pt"
     save_checkpoint(path, net)
     ckpt = torch.load(path, weights_only=True)
     ckpt["format_version"] = 1

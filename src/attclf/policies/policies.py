@@ -127,7 +127,7 @@ class PolicyNet(nn.Module):
     """Base of the four policies: ``forward(inputs, hidden) -> PolicyOutput``.
 
     Subclasses define :meth:`heads` (network -> :class:`HeadOutputs`) and :meth:`control`
-    (head outputs -> ``u``); splitting the two lets uncertainty propagation (issue 6) sample
+    (head outputs -> ``u``); splitting the two lets uncertainty propagation sample
     the Gaussian heads and re-run only the QP.
     """
 
