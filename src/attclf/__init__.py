@@ -27,15 +27,19 @@ if ENV_ID not in _gym.registry:
 # Public name -> the module that defines it (imported on first access).
 _LAZY = {
     "solve_qp": "attclf.qp",
+    "AttCLFQP": "attclf.clf",
     "EnvConfig": "attclf.sim",
     "LaneKeepingEnv": "attclf.sim",
     "LaneKeepingVecEnv": "attclf.sim",
     "PolicyConfig": "attclf.policies",
     "build_policy": "attclf.policies",
+    "LearnedPolicy": "attclf.policies",
     "VE2E": "attclf.policies",
     "E2ECLF": "attclf.policies",
     "AttCLFState": "attclf.policies",
     "AttCLFImage": "attclf.policies",
+    "train": "attclf.training",
+    "evaluate": "attclf.evaluation",
 }
 
 __all__ = ["ENV_ID", *_LAZY]
