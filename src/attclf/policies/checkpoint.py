@@ -1,13 +1,15 @@
 """Policy checkpoints: one ``torch.save`` dict of plain types, loadable with ``weights_only=True``.
 
-Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 1``)::
+Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
 
     format, format_version   what this file is
     kind                     policy kind (v_e2e, e2e_clf, att_clf_image, att_clf_state)
     policy_config            dataclasses.asdict(PolicyConfig)
     train_config             dataclasses.asdict(TrainConfig), or None
     code_version             {"attclf": __version__, "git_commit": str | None}
-    model                    state_dict
+    model                    state_dict (CPU tensors)
+    weights_sha256           sha256 of the model's names, dtypes, shapes and bytes
+    dataset                  identity of the training data (manifest hashes), or None
     optimizer                optimizer state_dict, or None
     epoch                    epochs completed
     global_step              optimizer steps taken
@@ -15,14 +17,16 @@ Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 1``)::
     history                  one dict of metrics per completed epoch
     rng                      {"torch": ByteTensor}: the global torch RNG after ``epoch``
 
-Loading checks the format, the version and that the stored config builds a network whose
-parameters match the stored ones; anything else is a :class:`CheckpointError` naming the
-mismatch.
+Loading checks the format, the version, the weights' checksum and that they are finite, and
+that the stored config builds a network whose parameters match the stored ones; anything else
+is a :class:`CheckpointError` naming the mismatch. Version 1 files (no checksum) still load.
+Writing refuses non-finite weights.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import subprocess
 import typing
@@ -36,7 +40,8 @@ from attclf.errors import UserError
 from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 class CheckpointError(UserError, ValueError):
@@ -94,18 +99,38 @@ def _on_cpu(obj: Any) -> Any:
     return obj
 
 
+def weights_sha256(state: dict[str, torch.Tensor]) -> str:
+    """sha256 over the entries of a state dict in name order: name, dtype, shape, bytes."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        t = state[name].detach().to("cpu").contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _non_finite(state: dict[str, torch.Tensor]) -> list[str]:
+    return [k for k, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+
+
 def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Optimizer | None = None, *,
                     train_config: Any = None, epoch: int = 0, global_step: int = 0,
-                    best_val: float = float("inf"), history: list[dict] | None = None) -> None:
-    """Write a checkpoint atomically (a crash mid-write leaves the previous file intact)."""
+                    best_val: float = float("inf"), history: list[dict] | None = None,
+                    dataset: dict[str, Any] | None = None) -> None:
+    """Write a checkpoint atomically (a crash mid-write leaves the previous file intact).
+    Non-finite weights raise :class:`CheckpointError` and nothing is written."""
     path = Path(path)
+    model = _on_cpu(net.state_dict())
+    bad = _non_finite(model)
+    if bad:
+        raise CheckpointError(f"refusing to write {path}: non-finite weights in {bad[:5]}")
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": net.kind,
         "policy_config": dataclasses.asdict(net.config),
         "train_config": dataclasses.asdict(train_config) if train_config is not None else None,
         "code_version": code_version(),
-        "model": _on_cpu(net.state_dict()),
+        "model": model, "weights_sha256": weights_sha256(model), "dataset": dataset,
         "optimizer": _on_cpu(optimizer.state_dict()) if optimizer is not None else None,
         "epoch": int(epoch), "global_step": int(global_step), "best_val": float(best_val),
         "history": list(history or []),
@@ -127,12 +152,20 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} is not a readable attclf policy checkpoint: {exc}") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
-    if ckpt.get("format_version") != FORMAT_VERSION:
+    if ckpt.get("format_version") not in READABLE_VERSIONS:
         raise CheckpointError(f"{path} has checkpoint format version {ckpt.get('format_version')!r}; this attclf "
                               f"({attclf.__version__}) reads version {FORMAT_VERSION}")
-    for key in ("kind", "policy_config", "model", "epoch", "rng"):
+    for key in ("kind", "policy_config", "model", "epoch", "rng") + (("weights_sha256",) if ckpt["format_version"] >= 2 else ()):
         if key not in ckpt:
             raise CheckpointError(f"{path} lacks the entry {key!r}")
+    if not isinstance(ckpt["model"], dict) or not all(isinstance(t, torch.Tensor) for t in ckpt["model"].values()):
+        raise CheckpointError(f"{path}: the entry 'model' is not a state dict of tensors")
+    if "weights_sha256" in ckpt and weights_sha256(ckpt["model"]) != ckpt["weights_sha256"]:
+        raise CheckpointError(f"{path}: the weights do not match their sha256 checksum (the file is corrupted); "
+                              f"use another checkpoint or retrain")
+    bad = _non_finite(ckpt["model"])
+    if bad:
+        raise CheckpointError(f"{path}: non-finite weights in {bad[:5]}")
     if ckpt["kind"] not in POLICY_KINDS:
         raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {POLICY_KINDS}")
     config = config_from_dict(PolicyConfig, ckpt["policy_config"], "policy_config")

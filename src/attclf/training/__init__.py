@@ -2,7 +2,8 @@
 
 :func:`train` opens a config's datasets and fits its policy; :func:`fit` trains on given
 datasets. Submodules: ``config`` (:class:`TrainConfig`, presets), ``data``, ``losses``,
-``loop``, ``runlog``, ``curves``, ``synthetic`` (a schema-exact synthetic dataset). Names load
+``loop``, ``warmup``, ``batches``, ``runfolder`` (lock, resume checks), ``distributed`` (DDP),
+``runlog``, ``curves``, ``synthetic`` (a schema-exact synthetic dataset). Names load
 lazily, so ``attclf.training.curves`` does not import torch.
 """
 
@@ -15,7 +16,7 @@ _WHERE = {
     "TrainConfig": "config", "PRESETS": "config", "demo_preset": "config", "paper_preset": "config",
     "open_datasets": "data", "state_spread": "data",
     "LossConfig": "losses", "imitation_loss": "losses",
-    "FitResult": "loop", "fit": "loop", "train": "loop", "evaluate_loss": "loop", "warm_up": "loop",
+    "FitResult": "loop", "fit": "loop", "train": "loop", "evaluate_loss": "loop", "warm_up": "warmup",
     "plot_training_curves": "curves",
     "SyntheticConfig": "synthetic", "SyntheticLaneDataset": "synthetic", "synthetic_splits": "synthetic",
 }

@@ -4,8 +4,8 @@
 happen once per run instead of once per epoch) and serves a batch as one ``index_select``
 per field. :func:`loader_batches` yields the batches of a shuffled or ordered pass in the
 order ``torch.utils.data.DataLoader(batch_size=..., shuffle=..., generator=gen)`` with
-``num_workers=0`` gives, drawing the same numbers from ``gen``, so the cached and the
-streamed path train the same weights bit for bit.
+``num_workers=0`` gives, drawing the same numbers from ``gen``, from memory or from disk alike,
+so the cached and the streamed path train the same weights bit for bit.
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ from collections.abc import Iterator
 import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
+
+from attclf.training.distributed import Ranks, share
 
 Batch = dict[str, Tensor]
 
@@ -72,20 +74,24 @@ def _order(n: int, batch_size: int, shuffle: bool, gen: torch.Generator | None) 
 
 def loader_batches(data: Dataset | WindowCache, batch_size: int, *, shuffle: bool = False,
                    gen: torch.Generator | None = None, num_workers: int = 0,
-                   device: str | torch.device = "cpu") -> Iterator[Batch]:
+                   device: str | torch.device = "cpu", ranks: Ranks = Ranks()) -> Iterator[Batch]:
     """One pass over ``data`` in batches of ``batch_size`` windows (the last may be smaller).
 
     A :class:`WindowCache` is served from memory (on its own device); any other dataset
     through a ``DataLoader`` with ``num_workers`` worker processes (which read ahead while the
-    step runs), each batch moved to ``device``.
+    step runs), each batch moved to ``device``. Under DDP each rank gets its part of every
+    batch (:func:`attclf.training.distributed.share`).
     """
+    order = (share(index, ranks) for index in _order(len(data), batch_size, shuffle, gen))
+    order = (index for index in order if index is not None)
     if isinstance(data, WindowCache):
         index_device = next(iter(data.tensors.values())).device
-        for index in _order(len(data), batch_size, shuffle, gen):
+        for index in order:
             yield data.batch(index.to(index_device))
         return
     device = torch.device(device)
-    loader = DataLoader(data, batch_size=batch_size, shuffle=shuffle, generator=gen, num_workers=num_workers,
-                        pin_memory=device.type == "cuda")
+    # The order is drawn above; the loader's own generator only feeds its worker seeds.
+    loader = DataLoader(data, batch_sampler=[index.tolist() for index in order], num_workers=num_workers,
+                        generator=torch.Generator(), pin_memory=device.type == "cuda")
     for batch in loader:
         yield batch if device.type == "cpu" else {k: v.to(device, non_blocking=True) for k, v in batch.items()}

@@ -3,30 +3,34 @@
 * Windows of ``seq_len`` frames go through the LSTM from a zero state (truncated BPTT over
   the window); the loss is masked where ``valid`` is False.
 * Adam, lr 1e-3 (the paper's), gradient-norm clipping.
-* After every epoch: the validation loss, ``last.pt`` and, when it improved, ``best.pt``.
+* After every epoch: the validation loss, ``last.pt`` and, when the validation control L2
+  improved (the term every policy shares, and the one that drives), ``best.pt``.
   ``resume=True`` continues from ``last.pt`` exactly: model, optimizer, torch RNG, epoch;
   the shuffling of epoch ``e`` depends only on ``(seed, e)``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch.utils.data import Dataset
 
-from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_state, save_checkpoint
+from attclf.policies.checkpoint import load_checkpoint, load_state, save_checkpoint
 from attclf.policies.policies import PolicyNet, build_policy, policy_inputs
-from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig, TrainConfigError, TrainingError
 from attclf.training.batches import Batch, WindowCache, loader_batches
+from attclf.training.config import TrainConfig, TrainConfigError, TrainingError
 from attclf.training.data import check_dataset, in_memory, with_data_spread
+from attclf.training.distributed import Ranks, join, leave, loss_weight, wrap
 from attclf.training.losses import imitation_loss
+from attclf.training.runfolder import (check_batch, check_resumable, check_terms, dataset_identity, run_lock,
+                                       write_config)
 from attclf.training.runlog import RunLogger, write_history
+from attclf.training.warmup import warm_up
 
 
 @dataclass
@@ -36,7 +40,7 @@ class FitResult:
     Attributes:
         net: the network after the last epoch.
         history: one metrics dict per epoch (all epochs, including resumed ones).
-        best_val: lowest validation loss.
+        best_val: lowest validation control L2 (the epoch ``best.pt`` holds).
         output: the run folder.
     """
 
@@ -46,9 +50,10 @@ class FitResult:
     output: Path
 
 
-def _forward(net: PolicyNet, batch: dict[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    inputs = policy_inputs(net.kind, batch["state"], batch.get("image"))
-    return imitation_loss(net(inputs), batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
+def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """The loss terms of ``model`` (a :class:`PolicyNet` or its DDP copy) on ``batch``."""
+    inputs = policy_inputs(cfg.policy.kind, batch["state"], batch.get("image"))
+    return imitation_loss(model(inputs), batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
 
 
 def resolve_device(cfg: TrainConfig) -> TrainConfig:
@@ -64,16 +69,27 @@ def resolve_device(cfg: TrainConfig) -> TrainConfig:
     return dataclasses.replace(cfg, device=device, threads=cfg.threads or torch.get_num_threads())
 
 
-def train_step(net: PolicyNet, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """One optimizer step on ``batch``: forward, imitation loss, backward, gradient-norm
-    clipping, Adam. Returns the loss terms (scalars, detached from the graph by the step)."""
-    terms = _forward(net, batch, cfg)
+def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig,
+               ranks: Ranks = Ranks(), where: str = "training step") -> dict[str, torch.Tensor]:
+    """One optimizer step on ``batch``: forward, imitation loss, backward (gradients
+    all-reduced under DDP), gradient-norm clipping, Adam. ``model``: the policy or its DDP
+    copy. Returns the loss terms (detached scalars; under DDP those of the whole batch).
+    A non-finite loss raises :class:`TrainingError` (naming ``where``) before the backward
+    pass, so the weights never see it."""
+    terms = _forward(model, batch, cfg)
+    check_terms(terms, where)
+    weight = loss_weight(batch["valid"], ranks)
     opt.zero_grad(set_to_none=True)
-    terms["loss"].backward()
+    (terms["loss"] * weight).backward()
     if cfg.grad_clip:
-        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
     opt.step()
-    return {k: v.detach() for k, v in terms.items()}
+    terms = {k: v.detach() for k, v in terms.items()}
+    if ranks.distributed:
+        stacked = torch.stack(list(terms.values())) * weight / ranks.world
+        torch.distributed.all_reduce(stacked)
+        terms = dict(zip(terms, stacked))
+    return terms
 
 
 def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
@@ -87,67 +103,12 @@ def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConf
         for i, batch in enumerate(loader):
             if cfg.val_max_batches and i >= cfg.val_max_batches:
                 break
+            check_batch(batch, f"validation batch {i + 1}")
             n = int(batch["valid"].sum())
             for k, v in _forward(net, batch, cfg).items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
             total += n
     return {k: v / max(total, 1) for k, v in sums.items()}
-
-
-def _config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        return [d for k in sorted(set(a) | set(b)) for d in _config_diff(a.get(k), b.get(k), f"{prefix}{k}.")]
-    norm = lambda x: tuple(x) if isinstance(x, list) else x  # noqa: E731
-    return [] if norm(a) == norm(b) else [f"{prefix[:-1]}: {a!r} != {b!r}"]
-
-
-def _check_resumable(ckpt: dict, cfg: TrainConfig) -> None:
-    stored = dict(ckpt.get("train_config") or {})
-    now = dataclasses.asdict(cfg)
-    for key in RESUME_MAY_CHANGE:
-        stored.pop(key, None)
-        now.pop(key, None)
-    diff = _config_diff(stored, now)
-    if diff:
-        raise CheckpointError("cannot resume: the checkpoint was trained with a different config ("
-                              + "; ".join(diff[:8]) + ")")
-
-
-def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
-    """``cfg.warmup_steps`` Adam steps at ``cfg.lr`` (3e-3 measured no better on the demo data)
-    on the CNN of ``net`` alone: single frames ``(N, 3, H, W)`` -> ``(d, mu)`` through a
-    throw-away linear layer, L2 in units of the data's spread (``cfg.loss.mean_scale``, else
-    the heads' scaling). Returns the first and the last step's loss, the wall time [s] and the
-    steps run."""
-    encoder = net.backbone.encoder
-    device = encoder.layers[0].weight.device
-    head = torch.nn.Linear(encoder.out_dim, 2).to(device)
-    sc = cfg.policy.heads.scaling
-    spread = cfg.loss.mean_scale[:2] if cfg.loss.mean_scale is not None else (sc.d[1], sc.mu[1])
-    scale = torch.tensor(spread, dtype=torch.float32, device=device)
-    opt = torch.optim.Adam([*encoder.parameters(), *head.parameters()], lr=cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 - 1)
-    t0, step, loss, first = time.perf_counter(), 0, float("nan"), float("nan")
-    encoder.train()
-    while step < cfg.warmup_steps:
-        for batch in loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers,
-                                    device=device):
-            if step >= cfg.warmup_steps:
-                break
-            # Every other frame: neighbours in a window look almost alike, and this halves
-            # the CNN's cost per step.
-            image = batch["image"][:, ::2].flatten(0, 1)
-            target = batch["state"][:, ::2, 1:3].flatten(0, 1).to(torch.float32) / scale
-            ok = torch.isfinite(target).all(-1)
-            err = (head(encoder(image)) - torch.where(ok[:, None], target, 0.0)) ** 2
-            terms = torch.where(ok, err.mean(-1), 0.0).sum() / ok.sum().clamp(min=1)
-            opt.zero_grad(set_to_none=True)
-            terms.backward()
-            opt.step()
-            step, loss = step + 1, float(terms.detach())
-            if step == 1:
-                first = loss
-    return {"first_loss": first, "loss": loss, "seconds": time.perf_counter() - t0, "steps": step}
 
 
 def _on_device(data: Dataset | WindowCache, device: str) -> Dataset | WindowCache:
@@ -163,25 +124,37 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     threads = torch.get_num_threads()
     cfg = resolve_device(cfg)
     torch.set_num_threads(cfg.threads)
+    ranks = join(cfg.device)
     try:
-        return _fit(cfg, train_set, val_set)
+        return _fit(cfg, train_set, val_set, ranks)
     finally:
+        leave(ranks)
         torch.set_num_threads(threads)
 
 
-def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
-    from tqdm import tqdm
-
+def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset, ranks: Ranks) -> FitResult:
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
-    train_set, val_set = (_on_device(in_memory(ds, cfg), cfg.device) for ds in (train_set, val_set))
-    cfg = with_data_spread(cfg, train_set)
+    data_id = {"train": dataset_identity(train_set), "val": dataset_identity(val_set)}
     out = Path(cfg.output)
-    last_path, best_path = out / "last.pt", out / "best.pt"
+    last_path = out / "last.pt"
     if last_path.exists() and not cfg.resume:
         raise TrainingError(f"{last_path} exists: pass --resume true to continue it, or another --output")
-    out.mkdir(parents=True, exist_ok=True)
+    if cfg.resume and not last_path.exists():
+        raise TrainingError(f"--resume true: no {last_path} to continue; drop --resume or pick the run's --output")
+    # Rank 0 alone writes the run folder, under its lock.
+    with run_lock(out) if ranks.is_main else contextlib.nullcontext():
+        train_set, val_set = (_on_device(in_memory(ds, cfg), cfg.device) for ds in (train_set, val_set))
+        cfg = with_data_spread(cfg, train_set)
+        return _train(cfg, train_set, val_set, ranks, data_id)
 
+
+def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset | WindowCache, ranks: Ranks,
+           data_id: dict) -> FitResult:
+    from tqdm import tqdm
+
+    out = Path(cfg.output)
+    last_path, best_path = out / "last.pt", out / "best.pt"
     torch.manual_seed(cfg.seed)
     net = build_policy(cfg.policy).to(cfg.device)
     if cfg.amp and cfg.policy.uses_image:
@@ -190,44 +163,51 @@ def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
     start_epoch, step, best_val, history = 0, 0, float("inf"), []
     if cfg.resume:
         ckpt = load_checkpoint(last_path)
-        _check_resumable(ckpt, cfg)
+        check_resumable(ckpt, cfg, data_id)
         load_state(net, ckpt["model"], str(last_path))
         opt.load_state_dict(ckpt["optimizer"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         start_epoch, step, best_val = ckpt["epoch"], ckpt["global_step"], ckpt["best_val"]
         history = list(ckpt["history"])
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-
-    logger = RunLogger(out)
+    model = wrap(net, ranks)
+    main = ranks.is_main
+    if main:
+        write_config(out, cfg)
+    logger = RunLogger(out) if main else None
+    progress = cfg.progress and main
+    saved = dict(train_config=cfg, dataset=data_id)
     try:
         if cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
-            warm = warm_up(net, train_set, cfg)
-            logger.log("warmup", 0, warm)
-            if cfg.progress:
+            warm = warm_up(net, train_set, cfg, ranks)
+            if main:
+                logger.log("warmup", 0, warm)
+            if progress:
                 print(f"[{cfg.policy.kind}] warm-up: {warm['steps']} steps, L2 {warm['loss']:.4f} "
                       f"({warm['seconds']:.0f} s)")
         for epoch in range(start_epoch, cfg.epochs):
             # The order of epoch e depends on (seed, e) only, so a resumed run replays it.
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
             loader = loader_batches(train_set, cfg.batch_size, shuffle=True, gen=gen, num_workers=cfg.num_workers,
-                                    device=cfg.device)
+                                    device=cfg.device, ranks=ranks)
             per_epoch = -(-len(train_set) // cfg.batch_size)
             n_batches = min(per_epoch, cfg.max_batches) if cfg.max_batches else per_epoch
             net.train()
             sums: dict[str, float] = {}
             frames, t0 = 0, time.perf_counter()
             bar = tqdm(total=n_batches, desc=f"{cfg.policy.kind} epoch {epoch + 1}/{cfg.epochs}",
-                       disable=not cfg.progress, leave=False)
+                       disable=not progress, leave=False)
             for i, batch in enumerate(loader):
                 if i >= n_batches:
                     break
-                terms = train_step(net, opt, batch, cfg)
+                where = f"step {step + 1} (epoch {epoch + 1}, batch {i + 1})"
+                check_batch(batch, where)
+                terms = train_step(model, opt, batch, cfg, ranks, where)
                 step += 1
-                frames += batch["valid"].numel()
+                frames += batch["valid"].numel() * ranks.world
                 values = {k: float(v) for k, v in terms.items()}
                 for k, v in values.items():
                     sums[k] = sums.get(k, 0.0) + v
-                if step % cfg.log_every == 0:
+                if main and step % cfg.log_every == 0:
                     logger.log("train_step", step, values)
                 bar.set_postfix(loss=f"{values['loss']:.4f}")
                 bar.update()
@@ -239,21 +219,25 @@ def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
                       **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
                       **{f"val_{k}": v for k, v in val.items()}}
             history.append(record)
+            if not main:
+                continue
             logger.log("epoch", step, record)
-            if val["loss"] < best_val:
-                best_val = val["loss"]
-                save_checkpoint(best_path, net, opt, train_config=cfg, epoch=epoch + 1, global_step=step,
-                                best_val=best_val, history=history)
-            save_checkpoint(last_path, net, opt, train_config=cfg, epoch=epoch + 1, global_step=step,
-                            best_val=best_val, history=history)
+            # The one term every policy's loss shares and the one that drives: the control L2.
+            if val["control"] < best_val:
+                best_val = val["control"]
+                save_checkpoint(best_path, net, opt, epoch=epoch + 1, global_step=step, best_val=best_val,
+                                history=history, **saved)
+            save_checkpoint(last_path, net, opt, epoch=epoch + 1, global_step=step, best_val=best_val,
+                            history=history, **saved)
             write_history(out / "history.csv", history)
-            if cfg.progress:
+            if progress:
                 print(f"[{cfg.policy.kind}] epoch {epoch + 1}/{cfg.epochs}: train {record['train_loss']:.4f} "
-                      f"val {val['loss']:.4f} ({record['samples_per_s']:.0f} frames/s)")
+                      f"val {val['loss']:.4f}, val control {val['control']:.4f} "
+                      f"({record['samples_per_s']:.0f} frames/s)")
     finally:
-        logger.close()
+        if logger is not None:
+            logger.close()
     return FitResult(net=net, history=history, best_val=best_val, output=out)
-
 
 
 def train(cfg: TrainConfig) -> FitResult:
