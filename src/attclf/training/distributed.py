@@ -72,8 +72,9 @@ def wrap(module: nn.Module, ranks: Ranks) -> nn.Module:
     if not ranks.distributed:
         return module
     on_gpu = next(module.parameters()).device.type == "cuda"
+    # The policies' buffers are constants built from the config: nothing to synchronise.
     return nn.parallel.DistributedDataParallel(module, device_ids=[torch.cuda.current_device()] if on_gpu else None,
-                                               broadcast_buffers=False)
+                                               forward_sync_buffers=False)
 
 
 def share(index: Tensor, ranks: Ranks) -> Tensor | None:
