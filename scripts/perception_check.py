@@ -1,4 +1,4 @@
-"""Does an image policy see the lane? On the validation split: attclf.reproduce.perception_quality
+"""Does an image policy see the lane? On the validation split: attclf.experiments.perception.perception_quality
 (corr/RMSE of d, mu, kappa; corr(d_hat, delta); corr with the estimate from a frozen image), for
 V-E2E the frozen-image test on u_omega, for all a ridge probe of d from the LSTM features (fit on
 train windows); optionally the closed-loop mean |d| over the first N held-out episodes.
@@ -16,7 +16,7 @@ import torch
 
 from attclf.data import SequenceDataset
 from attclf.policies.checkpoint import load_net
-from attclf.reproduce import perception_quality
+from attclf.experiments.perception import perception_quality
 from attclf.policies import policy_inputs
 
 DATA = os.environ.get("ATTCLF_DATA", "runs/demo/data")

@@ -7,7 +7,7 @@ import torch
 
 from attclf.road import Road
 from attclf.sim.camera import CameraConfig
-from attclf.sim.contact_sheet import main as contact_sheet
+from attclf.commands.contact_sheet import main as contact_sheet
 from attclf.sim.render import Renderer
 from attclf.sim.scene import CENTER_STYLES, TIMES, SceneConfig, draw_scene
 

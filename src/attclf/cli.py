@@ -1,31 +1,61 @@
 """The ``attclf`` command: ``attclf <subcommand> [flags]``.
 
-Each subcommand lives in its own module as ``main(argv) -> int``; this file only dispatches,
-importing lazily so ``attclf --help`` stays fast.
+Each subcommand lives in its own module as ``main(argv) -> int``; this file dispatches,
+importing lazily so ``attclf --help`` stays fast, and is the one place where errors become
+what the user sees: a user error (:class:`attclf.errors.UserError`, a bad config value, a path
+that is missing, a folder, or not writable) is one line on stderr and exit code 2; Ctrl-C is
+``interrupted; rerun the same command to resume`` and exit code 130. ``ATTCLF_TRACEBACK=1`` in
+the environment re-raises instead, for a full traceback.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from attclf.errors import UserError
 
 # subcommand -> ("module:function", one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("attclf.demo:main", "closed-loop CLF-QP lane keeping on a few random roads (state known)"),
-    "contact-sheet": ("attclf.sim.contact_sheet:main", "render a PNG grid of random camera scenes"),
+    "demo": ("attclf.commands.demo:main", "closed-loop CLF-QP lane keeping on a few random roads (state known)"),
+    "contact-sheet": ("attclf.commands.contact_sheet:main", "render a PNG grid of random camera scenes"),
     "generate": ("attclf.data:main", "generate an NMPC-labelled guided dataset"),
     "train": ("attclf.train:main", "train a policy by imitation"),
     "evaluate": ("attclf.evaluate:main", "closed-loop evaluation of controllers over a fixed suite"),
-    "reproduce": ("attclf.reproduce:main", "data, training, evaluation and report in one run"),
-    "drive": ("attclf.drive:main", "one closed-loop drive saved as a video"),
-    "report": ("attclf.report:main", "tables, figures and report.html for a run folder"),
+    "reproduce": ("attclf.commands.reproduce:main", "data, training, evaluation and report in one run"),
+    "drive": ("attclf.commands.drive:main", "one closed-loop drive saved as a video"),
+    "report": ("attclf.commands.report:main", "tables, figures and report.html for a run folder"),
 }
+INTERRUPTED = "interrupted; rerun the same command to resume"
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
+# Ordinary mistakes that arrive as built-in exceptions: config values (dataclass __post_init__),
+# paths that are absent, folders, read-only, or already hold a run.
+USER_MISTAKES = (UserError, ValueError, FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
+                 NotADirectoryError)
 
 
 def _usage() -> str:
     lines = ["usage: attclf <subcommand> [flags]", "", "subcommands:"]
     lines += [f"  {name:<14} {help_}" for name, (_, help_) in SUBCOMMANDS.items()]
     return "\n".join(lines)
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (an OSError as ``reason: path``)."""
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        text = f"{exc.strerror}: {exc.filename}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
+
+
+def run_subcommand(name: str, argv: list[str]) -> int:
+    """Import and run subcommand ``name``; exceptions propagate (see :func:`main`)."""
+    module_name, func_name = SUBCOMMANDS[name][0].split(":")
+    module = importlib.import_module(module_name)
+    return int(getattr(module, func_name)(argv) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,17 +66,20 @@ def main(argv: list[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     if name not in SUBCOMMANDS:
         print(f"attclf: unknown subcommand {name!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
-    target = SUBCOMMANDS[name][0]
-    module_name, func_name = target.split(":")
+        return EXIT_USER_ERROR
+    if os.environ.get("ATTCLF_TRACEBACK") == "1":
+        return run_subcommand(name, rest)
     try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as exc:
-        if exc.name and module_name.startswith(exc.name):
-            print(f"attclf: subcommand {name!r} is not available in this version", file=sys.stderr)
-            return 2
-        raise
-    return int(getattr(module, func_name)(rest) or 0)
+        return run_subcommand(name, rest)
+    except KeyboardInterrupt:
+        print(f"attclf {name}: {INTERRUPTED}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except USER_MISTAKES as exc:
+        print(f"attclf {name}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except MemoryError:
+        print(f"attclf {name}: error: out of memory; use a smaller configuration", file=sys.stderr)
+        return EXIT_USER_ERROR
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 ``add_dataclass_args(parser, Cfg)`` adds ``--field-name`` for every field of ``Cfg``
 (its docstring ``Attributes:`` entry as help); ``dataclass_from_args(ns, Cfg)`` builds the
-config back. Nested dataclass fields become ``--outer.inner`` flags.
+config back. Nested dataclass fields become ``--outer.inner`` flags. :class:`ArgumentParser`
+reports a bad flag as one line, like every other user error of the ``attclf`` command.
 """
 
 from __future__ import annotations
@@ -14,6 +15,13 @@ import typing
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose errors are one line (``prog: error: ...``) and exit code 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
 def _field_help(cls: type) -> dict[str, str]:

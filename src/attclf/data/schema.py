@@ -15,6 +15,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from attclf.errors import UserError
+
 #: Bumped whenever a reader of the old layout would misread a new file.
 FORMAT_VERSION = 1
 
@@ -48,7 +50,7 @@ EPISODE_DATASETS: tuple[str, ...] = ("episodes/id", "episodes/seed", "episodes/s
                                      "episodes/terminated", "episodes/failures", "episodes/scene")
 
 
-class DatasetError(Exception):
+class DatasetError(UserError):
     """A dataset file or folder is missing, corrupted, truncated or of another format."""
 
 

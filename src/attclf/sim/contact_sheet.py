@@ -1,18 +1,15 @@
-"""``attclf contact-sheet``: a PNG grid of random camera frames, one random road, scene and
+"""The contact sheet of ``attclf contact-sheet``: a PNG grid of random camera frames, one random road, scene and
 pose per cell; the last ``glare_rows`` rows use the sun-glare scenario. The factors of each
 cell are printed, row by row."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from dataclasses import dataclass, field
 
-import imageio.v3 as iio
 import numpy as np
 import torch
 
-from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.road import Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
@@ -73,16 +70,3 @@ def make_sheet(cfg: ContactSheetConfig) -> tuple[np.ndarray, list[dict]]:
         r, c = divmod(k, cfg.cols)
         sheet[r * (H + gap): r * (H + gap) + H, c * (W + gap): c * (W + gap) + W] = frames[k]
     return sheet, [{**sc.factors, "d": round(pp[1], 2), "mu": round(pp[2], 2)} for sc, pp in zip(scenes, poses)]
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="attclf contact-sheet", description=__doc__)
-    add_dataclass_args(parser, ContactSheetConfig)
-    cfg = dataclass_from_args(parser.parse_args(argv), ContactSheetConfig)
-    sheet, factors = make_sheet(cfg)
-    iio.imwrite(cfg.out, sheet)
-    for k, f in enumerate(factors):
-        r, c = divmod(k, cfg.cols)
-        print(f"[{r},{c}] " + " ".join(f"{key}={val}" for key, val in f.items()))
-    print(f"wrote {cfg.out} ({sheet.shape[1]}x{sheet.shape[0]})")
-    return 0

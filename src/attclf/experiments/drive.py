@@ -1,7 +1,4 @@
-"""``attclf drive``: one closed-loop drive of a controller in one scene, saved as a video.
-
-    attclf drive --controller clf --seed 1000000 --output drive.gif
-    attclf drive --controller att-clf-image --checkpoint runs/demo/att_clf_image.pt --scenario sun-glare
+"""One closed-loop drive of a controller in one scene, saved as a video (``attclf drive``).
 
 Each frame is the camera image the controller saw (upscaled ``scale`` times, nearest
 neighbour) above a strip of gauges: lateral offset ``d`` [m], heading error ``mu`` [rad],
@@ -13,20 +10,17 @@ path ends in ``.mp4`` and imageio-ffmpeg is installed.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.evaluation import (DEFAULT_UP_SAMPLES, HELDOUT_SEED, ControllerSpec, EvaluationError, SuiteConfig,
                                build_controller, check_specs, make_env, parse_controllers, run_episode)
 from attclf.evaluation.controllers import attention_of, estimate_of
 from attclf.evaluation.suite import Scenario
-
-__all__ = ["DriveConfig", "drive", "render_frame", "main"]
+from attclf.experiments.config import MAX_UNCERTAINTY_SAMPLES
+from attclf.experiments.threads import torch_threads
 
 STRIP_PX = 26  # gauge strip height per camera-height unit of scale 1 (scaled below)
 _RED, _WHITE, _GREY, _BG = (220, 40, 40), (235, 235, 235), (110, 110, 110), (24, 24, 28)
@@ -63,8 +57,9 @@ class DriveConfig:
             raise ValueError(f"DriveConfig.scale must be an int in [1, 8], got {self.scale!r}")
         if not (isinstance(self.frame_stride, int) and self.frame_stride >= 1):
             raise ValueError(f"DriveConfig.frame_stride must be an int >= 1, got {self.frame_stride!r}")
-        if not (isinstance(self.uncertainty, int) and self.uncertainty >= 1):
-            raise ValueError(f"DriveConfig.uncertainty must be an int >= 1, got {self.uncertainty!r}")
+        if not (isinstance(self.uncertainty, int) and 1 <= self.uncertainty <= MAX_UNCERTAINTY_SAMPLES):
+            raise ValueError(f"DriveConfig.uncertainty must be an int in [1, {MAX_UNCERTAINTY_SAMPLES}], "
+                             f"got {self.uncertainty!r}")
 
 
 def _bar(draw, x: int, y: int, w: int, h: int, value: float, lo: float, hi: float, text: str,
@@ -143,10 +138,6 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
     writer_kwargs = _writer(path, suite.env_config(render=True).dt * frame_stride)
     cam = suite.env_config(render=True).camera
     check_specs([spec], (cam.height, cam.width))
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     frames: list[np.ndarray] = []
     counter = {"interventions": 0}
 
@@ -167,13 +158,11 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
             frames.append(render_frame(image, cfg.scale, info["x"], u, info["t"], counter["interventions"]
                                        + int(intervened), intervened, att, est, title=spec.name))
 
-    try:
+    with torch_threads(1):
         env = make_env(suite, render=True)
         controller = build_controller(spec)
         rec = run_episode(controller, env, seed, on_step=hook)
         _emit(intervened=rec["interventions"] > counter["interventions"])
-    finally:
-        torch.set_num_threads(threads)
     import imageio.v3 as iio
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -190,25 +179,3 @@ def _writer(path: Path, frame_dt: float) -> dict:
                                   f"write a .gif instead") from exc
         return {"extension": ".mp4", "fps": 1.0 / frame_dt}
     return {"extension": ".gif", "duration": frame_dt * 1000.0, "loop": 0}
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="attclf drive", description=__doc__.split("\n\n")[0])
-    p.add_argument("--controller", required=True, metavar="NAME",
-                   help="nmpc, clf, v-e2e, e2e-clf, att-clf-image, att-clf-state (NAME+up: uncertainty propagation)")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="PATH", help="checkpoint of a learned controller")
-    add_dataclass_args(p, DriveConfig)
-    ns = p.parse_args(argv)
-    try:
-        cfg = dataclass_from_args(ns, DriveConfig)
-        spec = parse_controllers([ns.controller], ns.checkpoint, cfg.uncertainty)[0]
-        out = drive(spec, cfg.seed, cfg.scenario, cfg.steps, cfg.output, cfg.scale, cfg.frame_stride)
-    except ValueError as exc:
-        print(f"attclf drive: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,31 +1,20 @@
-"""Tables, figures and a self-contained ``report.html`` for a run folder (issue 7).
-
-Public API:
-
-* :func:`write_report` ``(run_dir, embed=False) -> Path``: everything below, into the run folder.
-* :func:`table1_text` ``(run_dir) -> str``: Table 1 for the terminal (``attclf reproduce`` prints it).
-* :func:`table1`, :func:`table2`, :func:`check_claims`, :func:`claims_table`: the tables as
-  :class:`Table` objects (``to_markdown()``, ``to_text()``, ``to_html()``) from parsed results.
-* :func:`main` ``(argv) -> int``: ``python -m attclf.report RUN_DIR [--embed]``.
+"""Writing a run folder's report: tables, figures and a self-contained ``report.html``.
 
 Written into the run folder: ``table1.md``, ``table2.md``, ``claims.md``, ``deviation_curve.png``,
 ``robustness.png``, ``training_curves.png``, ``report.html``. Read from it (all optional; what is
-absent is listed in the report): see :mod:`attclf.reporting.run`.
+absent is listed in the report): see :mod:`attclf.report.run_folder`.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
-from attclf.reporting import figures
-from attclf.reporting.html import Page, render
-from attclf.reporting.run import ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY, RunFolder, load_run
-from attclf.reporting.tables import ClaimRow, Table, check_claims, claims_table, metrics_table, table1, table2
-
-__all__ = ["ClaimRow", "Table", "check_claims", "claims_table", "load_run", "main", "table1", "table1_text",
-           "table2", "write_report"]
+from attclf.report import figures
+from attclf.report.claims import check_claims, claims_table
+from attclf.report.html import Page, render
+from attclf.report.run_folder import (ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY, RunFolder,
+                                      load_run)
+from attclf.report.tables import metrics_table, table1, table2
 
 TABLE1_MD = "table1.md"
 TABLE2_MD = "table2.md"
@@ -95,22 +84,3 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
     out.write_text(render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
                                figures=figs, embed=embed)), encoding="utf-8")
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``attclf report RUN_DIR [--embed]``: write the report and print Table 1 and its path."""
-    parser = argparse.ArgumentParser(prog="attclf report", description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path, help="run folder, e.g. runs/demo")
-    parser.add_argument("--embed", action="store_true",
-                        help="inline the images into report.html (one portable file)")
-    args = parser.parse_args(argv)
-    if not args.run_dir.is_dir():
-        parser.error(f"run folder {str(args.run_dir)!r} does not exist or is not a folder")
-    path = write_report(args.run_dir, embed=args.embed)
-    print(table1_text(args.run_dir))
-    print(f"report: {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from attclf.reporting.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
-from attclf.reporting.run import History
+from attclf.report.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
+from attclf.report.run_folder import History
 
 DPI = 120
 # numpy 2 renamed trapz; the project allows numpy >= 1.24.

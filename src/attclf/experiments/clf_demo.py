@@ -1,13 +1,13 @@
-"""``attclf demo``: the classical CLF-QP lane keeper, closed loop on state, on random roads.
+"""The classical CLF-QP lane keeper, closed loop on the true state, on random roads
+(``attclf demo``).
 
-Prints mean and max |d| per road and the per-step controller time, and writes
-``<output>/clf_qp_demo.png`` (d(t), mu(t), u(t) and the roads with the driven paths) and
-``<output>/clf_qp_demo.json``.
+:func:`run_demo` drives every road, writes ``<output>/clf_qp_demo.png`` (d(t), mu(t), u(t) and
+the roads with the driven paths) and ``<output>/clf_qp_demo.json``, and returns the summary
+(mean and max |d| per road, per-step controller time).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
+from attclf.experiments.threads import torch_threads
 from attclf.road import Road, RoadConfig
 from attclf.rollout import Trajectory, rollout
 
@@ -96,8 +96,13 @@ def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
     plt.close(fig)
 
 
-def run(cfg: DemoConfig) -> dict:
-    torch.set_num_threads(1)
+def run_demo(cfg: DemoConfig) -> dict:
+    """Drive ``cfg.roads`` random roads, write the plot and the JSON summary; return the summary."""
+    with torch_threads(1):
+        return _run(cfg)
+
+
+def _run(cfg: DemoConfig) -> dict:
     params = VehicleParams()
     rng = np.random.default_rng(cfg.seed)
     controller = CLFQPController(cfg.controller, params)
@@ -121,20 +126,3 @@ def run(cfg: DemoConfig) -> dict:
     plot(runs, out / "clf_qp_demo.png")
     (out / "clf_qp_demo.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="attclf demo", description=__doc__)
-    add_dataclass_args(parser, DemoConfig)
-    cfg = dataclass_from_args(parser.parse_args(argv), DemoConfig)
-    s = run(cfg)
-    print(f"CLF-QP lane keeping, {cfg.roads} random roads x {cfg.steps} steps at dt = {cfg.dt} s (state known)")
-    print(f"{'road':>5} {'d0 [m]':>8} {'mu0 [rad]':>10} {'steps':>6} {'mean|d| [m]':>12} {'max|d| [m]':>11} "
-          f"{'ms/step':>8}")
-    for r in s["roads"]:
-        print(f"{r['road_seed']:>5} {r['d0']:>8.3f} {r['mu0']:>10.3f} {r['steps']:>6} {r['mean_abs_d']:>12.4f} "
-              f"{r['max_abs_d']:>11.4f} {r['step_ms_median']:>8.3f}")
-    print(f"all: mean |d| = {s['mean_abs_d']:.4f} m, max |d| = {s['max_abs_d']:.4f} m, controller "
-          f"{s['step_ms_median']:.3f} ms/step median, {s['step_ms_p95']:.3f} ms p95")
-    print(f"wrote {Path(cfg.output) / 'clf_qp_demo.png'} and {Path(cfg.output) / 'clf_qp_demo.json'}")
-    return 0

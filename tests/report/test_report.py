@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from attclf.report import (check_claims, claims_table, main, table1, table1_text, table2, write_report)
-from attclf.reporting.html import markdown_to_html
-from attclf.reporting.run import load_run
+from attclf.commands.report import main
+from attclf.errors import UserError
+from attclf.report import check_claims, claims_table, load_run, table1, table1_text, table2, write_report
+from attclf.report.html import markdown_to_html
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -290,7 +291,7 @@ def test_main_prints_table(run_dir: Path, capsys):
     out = capsys.readouterr().out
     assert "Table 1" in out and "att-CLF (image)" in out and "report.html" in out
     assert table1_text(run_dir) in out
-    with pytest.raises(SystemExit):
+    with pytest.raises(UserError, match="absent"):
         main([str(run_dir / "absent")])
 
 
@@ -321,8 +322,8 @@ def test_report_renders_in_headless_chromium(written: Path, tmp_path: Path):
 
 
 def test_labels_and_auc_fallback():
-    from attclf.reporting.figures import deviation_auc
-    from attclf.reporting.paper import label
+    from attclf.report.figures import deviation_auc
+    from attclf.report.paper import label
 
     assert label("att-clf-image+up") == "att-CLF (image) + UP"
     assert label("e2e-clf+up10") == "E2E-CLF + UP (10)"

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from attclf import drive as drive_mod
-from attclf.drive import drive, render_frame
+from attclf.commands.drive import main as drive_main
+from attclf.experiments.drive import drive, render_frame
 from attclf.evaluation import EvaluationError, parse_controllers
 from attclf.policies import PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
@@ -29,7 +29,7 @@ def test_drive_an_att_clf_with_attention_and_cli(tmp_path, capsys):
     ckpt = tmp_path / "att.pt"
     save_checkpoint(ckpt, build_policy(PolicyConfig(kind="att_clf_image")))
     out = tmp_path / "att.gif"
-    assert drive_mod.main(["--controller", "att-clf-image", "--checkpoint", str(ckpt), "--steps", "4",
+    assert drive_main(["--controller", "att-clf-image", "--checkpoint", str(ckpt), "--steps", "4",
                            "--frame-stride", "2", "--scenario", "sun-glare", "--output", str(out)]) == 0
     assert iio.imread(out).shape[0] == 2 and "wrote" in capsys.readouterr().out
 

@@ -4,7 +4,10 @@ import json
 
 import pytest
 
-from attclf.reproduce import NORMAL_METHODS, ReproduceConfig, Stages, main
+from attclf.errors import UserError
+from attclf.commands.reproduce import main
+from attclf.experiments.config import NORMAL_METHODS, ReproduceConfig
+from attclf.experiments.stages import Stages
 
 
 def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
@@ -32,20 +35,20 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
 def test_a_run_folder_refuses_another_config(tmp_path):
     Stages(tmp_path, ReproduceConfig(preset="tiny"))
     (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "demo"}, "done": {}}))
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(UserError, match="another config .*preset: 'tiny' here, 'demo' in the run folder"):
         Stages(tmp_path, ReproduceConfig(preset="tiny"))
     (tmp_path / "stages.json").write_text("{not json")
-    with pytest.raises(ValueError, match="corrupted"):
+    with pytest.raises(UserError, match="corrupted"):
         Stages(tmp_path, ReproduceConfig(preset="tiny"))
 
 
 def test_notes_flag_blind_and_shortcut_policies():
-    from attclf.reproduce import notes
+    from attclf.report.notes import notes
 
     q = {"d": {"corr": 0.4, "rmse": 0.2, "std": 0.2, "corr_delta": -0.9, "corr_frozen": 0.99},
          "mu": {"corr": 0.3, "rmse": 0.07, "std": 0.1}, "kappa": {"corr": 0.6, "rmse": 0.01, "std": 0.02}}
     seeing = {"d": dict(q["d"], corr=0.9, corr_frozen=0.1), "mu": q["mu"], "kappa": q["kappa"]}
-    text = notes({"e2e_clf": q, "att_clf_image": seeing})
+    text = notes({"e2e-clf": q, "att-clf-image": seeing})
     assert "| e2e-clf | 0.40 |" in text and "| -0.90 | 0.99 |" in text
     assert "e2e-clf did not learn to see the lane" in text and "att-clf-image did not" not in text
     assert "e2e-clf: replacing every image by one fixed frame" in text

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from attclf.reporting.paper import METHODS, ROBUSTNESS_METHODS
+from attclf.errors import UserError
+from attclf.report.paper import METHODS, ROBUSTNESS_METHODS
 
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
@@ -73,20 +74,36 @@ class RunFolder:
         return (self.root / rel).is_file()
 
 
-def _read_results(path: Path, missing: list[str]) -> dict[str, Any] | None:
+class ResultsFileError(UserError):
+    """A results file that is absent, unreadable or not in the ``attclf evaluate`` format."""
+
+
+def read_results(path: Path) -> dict[str, Any]:
+    """A parsed ``results.json``.
+
+    Raises:
+        ResultsFileError: absent, not valid JSON (e.g. a half-written file) or without a
+            ``controllers`` object.
+    """
     if not path.is_file():
-        missing.append(f"{path.name} (not found)")
-        return None
+        raise ResultsFileError(f"{path}: not found")
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        # A half-written file from an interrupted run must not take the whole report down.
-        missing.append(f"{path.name} (unreadable: {exc})")
-        return None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ResultsFileError(f"{path}: unreadable: {exc}") from exc
     if not isinstance(data, dict) or not isinstance(data.get("controllers"), dict):
-        missing.append(f"{path.name} (no 'controllers' object)")
-        return None
+        raise ResultsFileError(f"{path}: no 'controllers' object")
     return data
+
+
+def _read_results(path: Path, missing: list[str]) -> dict[str, Any] | None:
+    """:func:`read_results`, with a problem recorded in ``missing`` instead of raised: a
+    half-written file from an interrupted run must not take the whole report down."""
+    try:
+        return read_results(path)
+    except ResultsFileError as exc:
+        missing.append(f"{path.name} ({str(exc).removeprefix(f'{path}: ')})")
+        return None
 
 
 def _number(value: Any) -> float | None:

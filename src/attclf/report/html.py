@@ -17,8 +17,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from attclf.reporting.run import RunFolder
-from attclf.reporting.tables import ClaimRow, Table
+from attclf.report.claims import ClaimRow, claims_table
+from attclf.report.run_folder import RunFolder
+from attclf.report.table import Table
 
 e = html.escape
 
@@ -222,7 +223,6 @@ SECTIONS = [("suite", "Suite"), ("table1", "Table 1"), ("deviation", "Deviation 
 
 def render(page: Page) -> str:
     """The whole HTML document as a string."""
-    from attclf.reporting.tables import claims_table
 
     run, fig, emb = page.run, page.figures, page.embed
     parts: list[str] = []

@@ -1,0 +1,97 @@
+"""The configuration of ``attclf reproduce``: presets, policy seeds, the methods it evaluates."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+# Policy kinds (attclf.policies) and the evaluation's controller names for them.
+KINDS = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
+CONTROLLER_OF = {"att_clf_state": "att-clf-state", "v_e2e": "v-e2e", "e2e_clf": "e2e-clf",
+                 "att_clf_image": "att-clf-image"}
+NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "att-clf-image", "att-clf-image+up")
+GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
+PRESETS = ("demo", "paper", "tiny", "study")
+# Per preset: held-out episodes per method and scenario, training seeds per learned policy.
+SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
+PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
+# The largest uncertainty-propagation sample count a run may ask for: each control step solves
+# one QP per sample, so the memory of a step grows linearly with it.
+MAX_UNCERTAINTY_SAMPLES = 1000
+SEED_SEP = "@"
+# Fields that may differ between a run and its resumption without changing any number it reports.
+RESUME_MAY_CHANGE = frozenset({"output", "workers"})
+
+
+def seeded(name: str, k: int) -> str:
+    """The results.json name of controller ``name`` trained with the k-th seed: ``name`` itself for
+    k = 0 (a one-seed run names its controllers as ``attclf evaluate`` does), ``name@k`` after."""
+    return name if k == 0 else f"{name}{SEED_SEP}{k}"
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """One reproduction of the paper's results on our simulator.
+
+    Attributes:
+        preset: ``demo`` (about 16 minutes on a 2-core CPU), ``study`` (the demo's data and
+            training, 3 seeds of every learned policy, 100 held-out episodes; docs/report.md),
+            ``paper`` (the paper's scale) or ``tiny`` (a smoke run of every stage; tests).
+        output: run folder (default ``runs/<preset>``).
+        episodes: held-out evaluation episodes per method and scenario (0: the preset's).
+        steps: steps per evaluation episode.
+        workers: worker processes for data generation and evaluation.
+        uncertainty_samples: state samples of uncertainty propagation (the ``+up`` method).
+        train_epochs: training epochs per policy (0: the preset's).
+        drive_steps: steps of each saved drive video (0: no videos).
+        seed: seed of the first training run of each policy; the k-th uses ``seed + k``.
+        seeds: training seeds per learned policy (0: the preset's).
+    """
+
+    preset: Literal["demo", "paper", "tiny", "study"] = "demo"
+    output: str = ""
+    episodes: int = 0
+    steps: int = 300
+    workers: int = 2
+    uncertainty_samples: int = 50
+    train_epochs: int = 0
+    drive_steps: int = 150
+    seed: int = 0
+    seeds: int = 0
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"ReproduceConfig.preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        for name in ("episodes", "train_epochs", "drive_steps", "seeds", "workers"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ValueError(f"ReproduceConfig.{name} must be an int >= 0, got {getattr(self, name)!r}")
+        if not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ValueError(f"ReproduceConfig.steps must be an int >= 1, got {self.steps!r}")
+        if not (isinstance(self.uncertainty_samples, int)
+                and 2 <= self.uncertainty_samples <= MAX_UNCERTAINTY_SAMPLES):
+            raise ValueError(f"ReproduceConfig.uncertainty_samples must be an int in [2, {MAX_UNCERTAINTY_SAMPLES}], "
+                             f"got {self.uncertainty_samples!r}")
+        if self.seeds > 100:
+            raise ValueError(f"ReproduceConfig.seeds must be at most 100, got {self.seeds!r}")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.output or f"runs/{self.preset}")
+
+    @property
+    def base_preset(self) -> str:
+        """The data and training presets the run uses (``study`` is the demo's at more seeds)."""
+        return "demo" if self.preset == "study" else self.preset
+
+    @property
+    def suite_steps(self) -> int:
+        return 20 if self.preset == "tiny" else self.steps
+
+    @property
+    def suite_episodes(self) -> int:
+        return self.episodes or SUITE_EPISODES[self.preset]
+
+    @property
+    def n_seeds(self) -> int:
+        return self.seeds or PRESET_SEEDS[self.preset]

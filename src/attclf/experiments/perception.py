@@ -1,0 +1,72 @@
+"""What the image policies perceive: estimate quality on a validation set, and the paper's
+Fig. 4b (uncertainty propagation) on the frame with the widest estimate."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[str, float]]:
+    """How well an image policy's state heads see the road: correlation and RMSE of the
+    estimated ``d, mu, kappa`` against the truth over (up to ``max_windows``) windows.
+
+    Also two shortcut detectors for ``d``: its correlation with the steering sensor
+    ``delta`` (which the heads also get), and with the estimate the same windows give when
+    every image is replaced by one fixed frame (``frozen``; near 1 means the image does not
+    move the estimate at all).
+    """
+    from attclf.policies import policy_inputs
+
+    keys = ("d", "mu", "kappa", "frozen_d", "delta")
+    est, true = {k: [] for k in keys}, {k: [] for k in ("d", "mu", "kappa", "delta")}
+    cols = {"d": 1, "mu": 2, "kappa": 5, "delta": 4}
+    fixed = dataset[0]["image"][:1]
+    with torch.inference_mode():
+        for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
+            item = dataset[i]
+            heads, _ = net.heads(policy_inputs(net.kind, item["state"][None], item["image"][None]), None)
+            frozen, _ = net.heads(policy_inputs(net.kind, item["state"][None], fixed.expand_as(item["image"])[None]), None)
+            for k in ("d", "mu", "kappa"):
+                est[k].append(getattr(heads, f"{k}_mean")[0].double())
+            est["frozen_d"].append(frozen.d_mean[0].double())
+            for k in true:
+                true[k].append(item["state"][:, cols[k]].double())
+
+    def corr(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float(torch.corrcoef(torch.stack((a, b)))[0, 1]) if a.std() > 0 and b.std() > 0 else 0.0
+
+    out = {}
+    for k in ("d", "mu", "kappa"):
+        e, x = torch.cat(est[k]), torch.cat(true[k])
+        out[k] = {"corr": corr(e, x), "rmse": float((e - x).pow(2).mean().sqrt()), "std": float(x.std())}
+    d_hat = torch.cat(est["d"])
+    out["d"]["corr_delta"] = corr(d_hat, torch.cat(true["delta"]))
+    out["d"]["corr_frozen"] = corr(d_hat, torch.cat(est["frozen_d"]))
+    return out
+
+
+def uncertainty_figure(net, dataset, path: Path, samples: int) -> None:
+    """The paper's Fig. 4b on one validation frame: the frame with the widest d estimate."""
+    from attclf.policies import policy_inputs
+    from attclf.uncertainty import UncertaintyConfig, plot_propagation, propagate
+
+    best, best_var = None, -np.inf
+    with torch.inference_mode():
+        for i in range(0, len(dataset), max(1, len(dataset) // 32)):
+            item = dataset[i]
+            heads, _ = net.heads(policy_inputs(net.kind, item["state"][None], item["image"][None]), None)
+            var = float(heads.d_logvar[0, -1])
+            if var > best_var:
+                best, best_var = heads, var
+    # Head outputs are (1, T, ...): the last frame of the window.
+    h = {k: v[0, -1].double() for k, v in vars(best).items() if isinstance(v, torch.Tensor)}
+    mean = torch.stack([h["d_mean"], h["mu_mean"], h["kappa_mean"]])
+    log_var = torch.stack([h["d_logvar"], h["mu_logvar"], h["kappa_logvar"]])
+    c = net.config.clf
+    result = propagate(mean, log_var, *(float(h[k]) for k in ("v", "delta", "k1", "k2", "c1")), h["u_ref"],
+                       UncertaintyConfig(num_samples=max(samples, 100)), torch.Generator().manual_seed(0),
+                       eps=c.eps, H=(c.H_a, c.H_omega), slack_weight=c.slack_weight, params=net.config.vehicle)
+    plot_propagation(result, path)

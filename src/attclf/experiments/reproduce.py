@@ -1,0 +1,208 @@
+"""``attclf reproduce``: data, training, evaluation and the report in one resumable run.
+
+Stages, in order, each recorded in ``<output>/stages.json`` when it finishes so an
+interrupted run picks up where it stopped (and the stages themselves resume: dataset chunks,
+training epochs, evaluation episodes):
+
+1. ``data``         NMPC-labelled guided dataset (``attclf generate``)
+2. ``train-<kind>`` the four policies (``attclf train``), ``train-<kind>@k`` for the k-th
+   further training seed
+3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``)
+4. ``eval-glare``   the robustness study under sun glare (``results_sun-glare.json``)
+5. ``figures``      attention profile, uncertainty density, sample frames, drive GIFs
+6. ``report``       tables, figures and ``report.html``
+
+Every sub-config (data, training, suites, controllers) is built and validated before the run
+folder is touched; the folder is locked for the run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from attclf.experiments.config import (CONTROLLER_OF, GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig,
+                                       seeded)
+from attclf.experiments.stages import Stages
+from attclf.experiments.threads import torch_threads
+from attclf.runlock import run_lock
+
+KIND_OF = {name: kind for kind, name in CONTROLLER_OF.items()}
+
+
+def train_dir(cfg: ReproduceConfig, kind: str, k: int = 0) -> Path:
+    """The training folder of policy ``kind`` with the k-th seed."""
+    return cfg.run_dir / "train" / seeded(kind, k)
+
+
+def data_config(cfg: ReproduceConfig):
+    from attclf.data import PRESETS
+
+    gen_cfg = replace(PRESETS[cfg.base_preset](), output=str(cfg.run_dir / "data"), workers=max(cfg.workers, 1))
+    if cfg.preset == "tiny":  # the evaluation's camera: policies see the same frames in both
+        gen_cfg = replace(gen_cfg, height=64, width=160, episodes=8, split=(0.5, 0.5, 0.0), progress=False)
+    return gen_cfg
+
+
+def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
+    from attclf.train import PRESETS
+
+    if cfg.preset == "tiny":  # two optimizer steps
+        base = replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, warmup_steps=2,
+                       progress=False)
+    else:
+        base = PRESETS[cfg.base_preset]()
+    out = train_dir(cfg, kind, k)
+    t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
+                seed=cfg.seed + k, resume=(out / "last.pt").exists())
+    return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
+
+
+def suite_config(cfg: ReproduceConfig, scenario: str):
+    from attclf.evaluation import SuiteConfig
+
+    return SuiteConfig(episodes=cfg.suite_episodes, steps=cfg.suite_steps, scenario=scenario)
+
+
+def controller_specs(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list:
+    """The specs of ``methods`` for every training seed: a learned method ``m`` is evaluated as
+    ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; ``+up`` shares its base's."""
+    from attclf.evaluation import ControllerSpec
+
+    specs = []
+    for k in range(cfg.n_seeds):
+        for name in methods:
+            base = name.split("+")[0]
+            if base not in KIND_OF:
+                if k == 0:
+                    specs.append(ControllerSpec(name=name, base=base))
+                continue
+            up = cfg.uncertainty_samples if name.endswith("+up") else None
+            specs.append(ControllerSpec(name=seeded(name, k), base=base, uncertainty_samples=up,
+                                        checkpoint=str(train_dir(cfg, KIND_OF[base], k) / "best.pt")))
+    return specs
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Every sub-config of a run, built (and so validated) before anything is written."""
+
+    data: object
+    train: dict[tuple[str, int], object]
+    suites: dict[str, object]
+    specs: dict[str, list]
+
+
+def make_plan(cfg: ReproduceConfig) -> Plan:
+    return Plan(data=data_config(cfg),
+                train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS},
+                suites={s: suite_config(cfg, s) for s in ("normal", "sun-glare")},
+                specs={"normal": controller_specs(cfg, NORMAL_METHODS), "sun-glare": controller_specs(cfg, GLARE_METHODS)})
+
+
+# ------------------------------------------------------------------------------ stages
+
+
+def stage_data(cfg: ReproduceConfig) -> dict:
+    from attclf.data import generate
+
+    summary = generate(data_config(cfg))
+    return {k: v for k, v in asdict(summary).items() if isinstance(v, (int, float, str))}
+
+
+def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0) -> dict:
+    from attclf.train import fit, open_datasets
+
+    t = train_config(cfg, kind, k)
+    train_set, val_set = open_datasets(t)
+    result = fit(t, train_set, val_set)
+    return {"best_val": result.best_val, "epochs": len(result.history),
+            "samples_per_s": float(np.mean([h["samples_per_s"] for h in result.history]))}
+
+
+def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...], output: Path) -> dict:
+    from attclf.evaluate import EvaluateConfig, evaluate, format_table
+
+    specs = controller_specs(cfg, methods)
+    suite = suite_config(cfg, scenario)
+    results = evaluate(specs, suite, EvaluateConfig(output=str(output), workers=cfg.workers, record_episodes=2,
+                                                     uncertainty=cfg.uncertainty_samples))
+    print(format_table(results))
+    return {"methods": len(specs), "episodes": suite.episodes}
+
+
+def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
+    from attclf.data import SequenceDataset
+    from attclf.experiments.drive import drive
+    from attclf.experiments.perception import perception_quality, uncertainty_figure
+    from attclf.policies.attention import attention_profile, plot_attention_profile
+    from attclf.policies.checkpoint import load_net
+    from attclf.report.notes import notes
+    from attclf.sim.contact_sheet import ContactSheetConfig, make_sheet
+
+    run = cfg.run_dir
+    nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", "e2e_clf", "att_clf_image")}
+    net = nets["att_clf_image"]
+    val = SequenceDataset(run / "data", split="val", seq_len=train_config(cfg, "att_clf_image").seq_len)
+    plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
+                           title="att-CLF (image): attention against lateral offset d (validation set)")
+    plot_attention_profile(attention_profile(nets["att_clf_state"], val),
+                           run / "attention_profile_state.png",
+                           title="att-CLF (state): attention against lateral offset d (validation set)")
+    uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
+    perception = {CONTROLLER_OF[k]: perception_quality(nets[k], val) for k in ("e2e_clf", "att_clf_image")}
+    (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine")))
+
+    frames = run / "frames"
+    frames.mkdir(exist_ok=True)
+    import imageio.v3 as iio
+
+    for scenario, glare_rows in (("normal", 0), ("sun-glare", 2)):
+        sheet, _ = make_sheet(ContactSheetConfig(rows=2, cols=4, glare_rows=glare_rows, seed=1_000_000))
+        iio.imwrite(frames / f"{scenario}.png", sheet)
+    videos = 0
+    if cfg.drive_steps:
+        drives = run / "drives"
+        drives.mkdir(exist_ok=True)
+        names = ("clf", "v-e2e", "att-clf-image")
+        for spec in controller_specs(replace(cfg, seeds=1), names):
+            drive(spec, steps=cfg.drive_steps, path=drives / f"{spec.name}.gif")
+            videos += 1
+    return {"videos": videos}
+
+
+def stage_report(cfg: ReproduceConfig) -> dict:
+    from attclf.report import table1_text, write_report
+
+    path = write_report(cfg.run_dir)
+    print(table1_text(cfg.run_dir))
+    print(f"report: {path}")
+    return {"report": str(path)}
+
+
+def reproduce(cfg: ReproduceConfig) -> Path:
+    """Run (or finish) the reproduction ``cfg`` in ``cfg.run_dir``; returns ``report.html``'s path.
+
+    Raises:
+        attclf.errors.UserError: the folder holds another run, or another process is using it.
+    """
+    make_plan(cfg)
+    run_dir = cfg.run_dir
+    t0 = time.perf_counter()
+    with run_lock(run_dir, "attclf reproduce"), torch_threads(1):
+        stages = Stages(run_dir, cfg)
+        stages.run("data", lambda: stage_data(cfg))
+        for k in range(cfg.n_seeds):
+            for kind in KINDS:
+                stages.run(f"train-{seeded(kind, k)}", lambda kind=kind, k=k: stage_train(cfg, kind, k))
+        stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", NORMAL_METHODS, run_dir / "results.json"))
+        stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,
+                                                        run_dir / "results_sun-glare.json"))
+        stages.run("figures", lambda: stage_figures(cfg, stages))
+        stages.run("report", lambda: stage_report(cfg))
+    print(f"[reproduce] finished in {time.perf_counter() - t0:.0f} s (this invocation); report: "
+          f"{run_dir / 'report.html'}")
+    return run_dir / "report.html"

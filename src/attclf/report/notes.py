@@ -1,0 +1,54 @@
+"""``notes.md`` of a run: what to keep in mind when reading its numbers, generated from what the
+run measured (perception quality of the image policies, where the evaluation ran)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+Perception = dict[str, dict[str, dict[str, float]]]
+
+
+def machine_line(machine: dict[str, Any] | None) -> str:
+    """Where the inference times were measured, from the run's own record (``stages.json``)."""
+    if not machine:
+        return "- The run did not record the machine its inference times were measured on."
+    cpu = machine.get("processor") or machine.get("machine") or "an unnamed CPU"
+    return (f"- Inference times were measured on {cpu} ({machine.get('system', '?')}, "
+            f"{machine.get('cpu_count', '?')} logical CPUs), {machine.get('torch_threads', '?')} torch thread(s) per "
+            f"evaluation worker, {machine.get('workers', '?')} worker(s); the paper's on an NVIDIA 2080Ti GPU.")
+
+
+def notes(perception: Perception, machine: dict[str, Any] | None = None) -> str:
+    """``notes.md`` for the report.
+
+    Args:
+        perception: ``{controller name: quality}`` with quality as returned by
+            :func:`attclf.experiments.perception.perception_quality`.
+        machine: the evaluation stage's record of the machine (platform, CPU count, torch
+            threads, workers) or None.
+    """
+    lines = ["**Reading this run**", "",
+             "Perception of the image policies on the validation set (estimate vs truth):", "",
+             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | corr(d_hat, delta) "
+             "| corr(d_hat, d_hat with a frozen image) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, q in perception.items():
+        lines.append(f"| {name} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
+                     f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} | {q['d'].get('corr_delta', float('nan')):.2f} | "
+                     f"{q['d'].get('corr_frozen', float('nan')):.2f} |")
+    lines.append("")
+    shortcut = [name for name, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
+    if shortcut:
+        lines += [f"- {', '.join(shortcut)}: replacing every image by one fixed frame barely changes the d "
+                  "estimate (last column): the heads read d from the steering sensor delta, not from the "
+                  "image (docs/policies.md, 'Known problem').", ""]
+    blind = [name for name, q in perception.items() if q["d"]["corr"] < 0.5]
+    if blind:
+        lines += [f"- {', '.join(blind)} did not learn to see the lane (corr(d) < 0.5): at this scale the "
+                  "image-based comparisons rank policies that cannot perceive, and say nothing for or "
+                  "against stability attention. The `paper` preset (200k frames, 30 epochs) is the test "
+                  "of those claims.", ""]
+    lines += ["- On a curve the paper's lane-keeping CLF has no zero: steady cornering needs mu = -beta, so "
+              "V >= c1 beta^2 and the QP's slack absorbs it (tests/test_clf.py).",
+              machine_line(machine),
+              "- The paper's interventions and glare numbers are from its real car; ours from the simulator."]
+    return "\n".join(lines) + "\n"

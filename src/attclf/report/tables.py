@@ -1,0 +1,130 @@
+"""Tables of the report: Table 1, the robustness study (Table 2) and all metrics, as
+:class:`~attclf.report.table.Table` objects built from parsed ``results.json`` files.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from attclf.report.paper import (METHOD_BY_NAME, METHODS, PAPER_GLARE_DEVIATION, PAPER_HARDWARE,
+                                 PAPER_INTERVENTIONS, PAPER_REAL_CAR_DEVIATION, ROBUSTNESS_METHODS, label)
+from attclf.report.table import MISSING, Controllers, Table, episode_sd, fmt, fmt_ms, fmt_pct, fmt_pm
+
+# ---------------------------------------------------------------------------- helpers
+
+
+def _ordered(controllers: Controllers, wanted: tuple[str, ...] | None = None) -> list[str]:
+    """Known methods in the paper's order, then any other controllers in the results."""
+    names = list(wanted) if wanted is not None else [m.name for m in METHODS]
+    if wanted is None:
+        names += [n for n in controllers if n not in METHOD_BY_NAME]
+    return names
+
+
+def _observation(name: str, ctrl: dict[str, Any] | None) -> str:
+    obs = (ctrl or {}).get("observation") or (METHOD_BY_NAME[name].observation if name in METHOD_BY_NAME else "")
+    return str(obs).capitalize() if obs else MISSING
+
+
+def _suite_line(results: dict[str, Any] | None) -> str:
+    suite = (results or {}).get("suite") or {}
+    if not suite:
+        return "ours: suite definition not recorded"
+    parts = [f"{suite.get('episodes', '?')} episodes", f"at most {suite.get('steps', '?')} steps",
+             f"scenario {suite.get('scenario', '?')}", f"first seed {suite.get('seed', '?')}"]
+    return f"ours: suite {suite.get('name', '?')!s}, " + ", ".join(parts)
+
+
+# ---------------------------------------------------------------------------- Table 1
+
+
+def table1(results: dict[str, Any] | None) -> Table:
+    """The paper's Table 1 with our numbers beside the paper's.
+
+    Args:
+        results: the parsed normal-scenario ``results.json`` (or None: every cell of ours is
+            missing, the paper's column still shows).
+    """
+    ctrls: Controllers = dict((results or {}).get("controllers") or {})
+    rows = []
+    for name in _ordered(ctrls):
+        c = ctrls.get(name)
+        m = METHOD_BY_NAME.get(name)
+        rows.append([label(name), _observation(name, c),
+                     fmt((c or {}).get("mean_deviation_m")), fmt(m.paper_mean_deviation_m) if m else MISSING,
+                     fmt_ms((c or {}).get("inference_ms_median")), fmt_ms((c or {}).get("inference_ms_p95")),
+                     fmt_ms(m.paper_inference_ms) if m else MISSING])
+    notes = [f"paper: VISTA, 100 episodes of at most 300 steps, on an {PAPER_HARDWARE} "
+             "(the paper prints seconds; here milliseconds)",
+             _suite_line(results) + "; inference = per-step time of the controller alone, on the CPU the suite ran on (no GPU)",
+             f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation"]
+    return Table("Table 1: mean lane deviation and inference time",
+                 ["Method", "Obs.", "Mean dev. [m]", "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]",
+                  "Paper [ms]"], rows, notes, key="table1", align="llrrrrr")
+
+
+# ---------------------------------------------------------------------------- all metrics
+
+
+def metrics_table(results: dict[str, Any] | None, title: str, key: str) -> Table:
+    """Every scalar metric of every controller of one results file."""
+    ctrls: Controllers = dict((results or {}).get("controllers") or {})
+    rows = []
+    for name in _ordered(ctrls):
+        if name not in ctrls:
+            continue
+        c = ctrls[name]
+        rows.append([label(name), fmt(c.get("mean_deviation_m")), fmt(c.get("deviation_auc")),
+                     fmt(c.get("interventions_per_episode"), 2), fmt_pct(c.get("off_lane_rate")),
+                     fmt_ms(c.get("inference_ms_median")), fmt_ms(c.get("inference_ms_p95")),
+                     str(len(c.get("episodes") or [])) if c.get("episodes") else MISSING])
+    return Table(title, ["Method", "Mean dev. [m]", "Dev. AUC", "Interv./ep.", "Episodes off lane",
+                         "Infer. median [ms]", "Infer. p95 [ms]", "Episodes"], rows,
+                 [_suite_line(results),
+                  "a step that ends in an intervention counts as |d| = 2 m (half the lane) in the deviation "
+                  "metrics; AUC = area under P(|d| < λ) divided by the λ range (1 = always centred); "
+                  "episodes off lane = share of episodes with at least one intervention"], key=key)
+
+
+# ---------------------------------------------------------------------------- Table 2
+
+
+def table2(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> tuple[Table, Table]:
+    """The robustness study (the paper's Table 2 and Sec. 5.4): ``(interventions and deviation,
+    control smoothness)`` of V-E2E and att-CLF (image) without / with uncertainty propagation,
+    under the normal scenario (from ``results.json``) and under sun glare."""
+    n_ctrls: Controllers = dict((normal or {}).get("controllers") or {})
+    g_ctrls: Controllers = dict((glare or {}).get("controllers") or {})
+    rows_a, rows_b = [], []
+    for name in ROBUSTNESS_METHODS:
+        n, g = n_ctrls.get(name) or {}, g_ctrls.get(name) or {}
+        rows_a.append([
+            label(name),
+            fmt_pm(n.get("interventions_per_episode"), episode_sd(n, "interventions"), 2),
+            fmt_pm(g.get("interventions_per_episode"), episode_sd(g, "interventions"), 2),
+            PAPER_INTERVENTIONS.get(name, MISSING),
+            fmt_pm(n.get("mean_deviation_m"), episode_sd(n, "mean_abs_d"), 3),
+            fmt_pm(g.get("mean_deviation_m"), episode_sd(g, "mean_abs_d"), 3),
+            PAPER_REAL_CAR_DEVIATION.get(name, MISSING),
+            PAPER_GLARE_DEVIATION.get(name, MISSING)])
+        sn, sg = n.get("smoothness") or {}, g.get("smoothness") or {}
+        rows_b.append([label(name),
+                       fmt(sn.get("mean_abs_du_omega"), 4), fmt(sg.get("mean_abs_du_omega"), 4),
+                       fmt(sn.get("mean_abs_du_a"), 4), fmt(sg.get("mean_abs_du_a"), 4),
+                       fmt(sn.get("steering_tv"), 3), fmt(sg.get("steering_tv"), 3)])
+    a = Table("Table 2: interventions and mean deviation, normal vs sun glare",
+              ["Method", "Interv./ep. normal", "Interv./ep. glare", "Paper interv. (car)",
+               "Mean dev. normal [m]", "Mean dev. glare [m]", "Paper dev. (car) [m]", "Paper dev. (sun) [m]"],
+              rows_a,
+              ["ours: mean ± sd over episodes (the mean deviation is over all steps, the sd over episode means); "
+               "a step that ends in an intervention counts as |d| = 2 m",
+               "paper: the real car, 3 trials, mean ± sd over trials; 'sun' = the trials most corrupted by "
+               "sunlight (Sec. 5.4), att-CLF without / with UP",
+               "normal: " + _suite_line(normal).removeprefix("ours: "),
+               "glare: " + _suite_line(glare).removeprefix("ours: ")], key="table2")
+    b = Table("Table 2b: control smoothness, normal vs sun glare",
+              ["Method", "mean |Δu_ω| normal [rad/s]", "mean |Δu_ω| glare [rad/s]", "mean |Δu_a| normal [m/s²]",
+               "mean |Δu_a| glare [m/s²]", "steering TV normal [rad]", "steering TV glare [rad]"], rows_b,
+              ["per-step changes of the command (attclf.smoothness); steering TV = total variation of the "
+               "steering angle per episode; the paper shows this only as a plot (Fig. 6b)"], key="table2b")
+    return a, b
