@@ -71,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         return run_subcommand(name, rest)
     try:
         return run_subcommand(name, rest)
+    except SystemExit as exc:  # argparse: --help (0) or a bad flag (2, its one line already printed)
+        return exc.code if isinstance(exc.code, int) else int(exc.code is not None)
     except KeyboardInterrupt:
         print(f"attclf {name}: {INTERRUPTED}", file=sys.stderr)
         return EXIT_INTERRUPTED

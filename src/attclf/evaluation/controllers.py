@@ -31,6 +31,9 @@ LEARNED_NAMES: tuple[str, ...] = tuple(n for n, k in CONTROLLER_KINDS.items() if
 IMAGE_NAMES: tuple[str, ...] = ("v-e2e", "e2e-clf", "att-clf-image")
 UP_NAMES: tuple[str, ...] = ("e2e-clf", "att-clf-image")
 DEFAULT_UP_SAMPLES = 50
+# Uncertainty propagation solves one QP per sample and step, so a step's memory grows linearly
+# with the sample count; a count above this is refused before any episode starts.
+MAX_UP_SAMPLES = 1000
 _UP_SUFFIX = re.compile(r"^(?P<base>[a-z0-9-]+)\+up(?P<n>\d+)?$")
 
 
@@ -66,9 +69,9 @@ class ControllerSpec:
             if self.base not in UP_NAMES:
                 raise EvaluationError(f"uncertainty propagation needs Gaussian state heads and a QP: only "
                                       f"{', '.join(UP_NAMES)} have them, not {self.base!r}")
-            if not (isinstance(self.uncertainty_samples, int) and self.uncertainty_samples >= 1):
-                raise EvaluationError(f"controller {self.name!r}: uncertainty samples must be an int >= 1, "
-                                      f"got {self.uncertainty_samples!r}")
+            if not (isinstance(self.uncertainty_samples, int) and 1 <= self.uncertainty_samples <= MAX_UP_SAMPLES):
+                raise EvaluationError(f"controller {self.name!r}: uncertainty samples must be an int in "
+                                      f"[1, {MAX_UP_SAMPLES}], got {self.uncertainty_samples!r}")
 
     @property
     def kind(self) -> str | None:

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
+
 # Policy kinds (attclf.policies) and the evaluation's controller names for them.
 KINDS = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
 CONTROLLER_OF = {"att_clf_state": "att-clf-state", "v_e2e": "v-e2e", "e2e_clf": "e2e-clf",
@@ -16,9 +18,6 @@ PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
-# The largest uncertainty-propagation sample count a run may ask for: each control step solves
-# one QP per sample, so the memory of a step grows linearly with it.
-MAX_UNCERTAINTY_SAMPLES = 1000
 SEED_SEP = "@"
 # Fields that may differ between a run and its resumption without changing any number it reports.
 RESUME_MAY_CHANGE = frozenset({"output", "workers"})
