@@ -53,3 +53,20 @@ def test_notes_flag_blind_and_shortcut_policies():
     assert "e2e-clf did not learn to see the lane" in text and "att-clf-image did not" not in text
     assert "e2e-clf: replacing every image by one fixed frame" in text
     assert "att-clf-image: replacing" not in text
+
+
+def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
+    from attclf.experiments.reproduce import make_plan
+
+    cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
+    plan = make_plan(cfg)
+    assert cfg.n_seeds == 3 and cfg.suite_episodes == 100
+    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 12
+    names = [s.name for s in plan.specs["normal"]]
+    assert names[:7] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * 5
+    spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
+    assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
+    assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
+        ReproduceConfig(preset="demo")).data.episodes
+    assert not (tmp_path / "study").exists()  # planning writes nothing

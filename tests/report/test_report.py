@@ -37,7 +37,7 @@ def _controller(name: str, dev: float, interventions: float, tv: float, seed0: i
             "interventions_per_episode": interventions, "off_lane_rate": 0.02,
             "inference_ms_median": MS[name], "inference_ms_p95": 1.3 * MS[name],
             "deviation_curve": {"lambda_m": lam.tolist(), "p": p.tolist()},
-            "deviation_auc": float(np.trapz(p, lam) / 2.0),
+            "deviation_auc": float(np.sum((p[1:] + p[:-1]) * np.diff(lam)) / 2 / 2.0),
             "smoothness": {"mean_abs_du_omega": 0.05 * tv, "mean_abs_du_a": 0.1, "steering_tv": tv},
             "episodes": eps}
 
@@ -123,18 +123,20 @@ def test_table1_markdown_has_ours_and_paper():
     assert "Mean dev. [m]" in header and "Paper [m]" in header and "Paper [ms]" in header
     row = next(line for line in md.splitlines() if line.startswith("| NMPC "))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells == ["NMPC", "State", "0.012", "0.011", "41.3", "53.7", "818"]
+    assert cells[:3] + cells[4:] == ["NMPC", "State", "0.012", "1 × 3", "0.011", "41.3", "53.7", "818"]
+    lo, hi = (float(x) for x in cells[3].strip("[]").split(","))  # episodes 0.0108, 0.012, 0.0132
+    assert 0.0105 <= lo < 0.012 < hi <= 0.0135
     row = next(line for line in md.splitlines() if line.startswith("| att-CLF (image) |"))
-    assert [c.strip() for c in row.strip("|").split("|")] == ["att-CLF (image)", "Image", "0.200", "0.218",
-                                                              "3.40", "4.42", "32.0"]
-    assert "| CLF | State | 0.140 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:3] + cells[4:] == ["att-CLF (image)", "Image", "0.200", "1 × 3", "0.218", "3.40", "4.42", "32.0"]
+    assert "| CLF | State | 0.140 | [0.1" in md and "| 1 × 3 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
     assert "2080Ti" in md
 
 
 def test_table1_without_results_shows_paper_and_dashes():
     t = table1(None)
     md = t.to_markdown()
-    assert "| V-E2E | Image | — | 0.573 | — | — | 2.00 |" in md
+    assert "| V-E2E | Image | — | — | — | 0.573 | — | — | 2.00 |" in md
     text = t.to_text()
     assert "Table 1" in text and "0.573" in text
 
@@ -167,36 +169,67 @@ def test_table2_robustness():
 def test_claims_on_crafted_numbers():
     rows = {r.claim: r for r in check_claims(_results(), _glare())}
     image = rows["mean deviation: att-CLF (image) < E2E-CLF < V-E2E"]
-    assert image.holds is True and image.ours == "0.200 < 0.300 < 0.500" and image.verdict == "yes"
+    assert image.verdict == "holds" and image.holds is True
+    assert image.ours.startswith("att-CLF (image) 0.200 [") and "V-E2E 0.500 [" in image.ours
+    assert "att-CLF (image) − E2E-CLF: -0.100 [" in image.detail and "1 seed(s) × 3 paired episodes" in image.detail
     state = rows["mean deviation: NMPC < att-CLF (state) < CLF"]
-    assert state.holds is False and state.verdict == "no"
-    assert "NMPC < CLF < att-CLF (state)" in state.detail
-    r = rows["mean deviation ratio att-CLF (state) / CLF"]
-    assert r.holds is False and r.ours.startswith("1.14") and r.paper.startswith("0.57")
-    r = rows["mean deviation ratio att-CLF (image) / E2E-CLF"]
-    assert r.ours.startswith("0.67") and r.holds is False and "less than in the paper" in r.detail
-    r = rows["mean deviation ratio att-CLF (image) / V-E2E"]
-    assert r.ours.startswith("0.40") and r.holds is False
+    assert state.verdict == "does not hold" and state.holds is False
+    assert "att-CLF (state) − CLF: 0.020 [" in state.detail
+    r = rows["mean deviation ratio att-CLF (state) / CLF at most the paper's"]
+    assert r.verdict == "does not hold" and r.ours.startswith("1.14") and r.paper.startswith("0.57")
+    assert "att-CLF (state) − 0.57 × CLF: 0.080 [" in r.detail
+    r = rows["mean deviation ratio att-CLF (image) / E2E-CLF at most the paper's"]
+    assert r.ours.startswith("0.67") and r.verdict == "does not hold"  # 0.200 - 0.66 * 0.300 > 0 on every episode
+    r = rows["mean deviation ratio att-CLF (image) / V-E2E at most the paper's"]
+    assert r.ours.startswith("0.40") and r.verdict == "does not hold"
     up = next(r for c, r in rows.items() if c.startswith("uncertainty propagation lowers"))
-    assert up.holds is True and up.ours == "0.500 m vs 0.700 m"
+    assert up.verdict == "holds" and up.ours.startswith("att-CLF (image) + UP 0.500 [")
     fewer = next(r for c, r in rows.items() if "fewer interventions" in c and "normal" in c)
-    assert fewer.holds is True and fewer.paper.startswith("1.6 vs 4.0")
+    assert fewer.verdict == "holds" and fewer.paper.startswith("1.6 vs 4.0")
+
+
+def test_claim_with_overlapping_episodes_is_inconclusive():
+    res = _results()
+    # att-CLF (image) better on one episode, worse on another: the paired interval contains 0.
+    for ep, d in zip(res["controllers"]["att-clf-image"]["episodes"], (0.1, 0.5, 0.3)):
+        ep["mean_abs_d"] = d
+    for ep, d in zip(res["controllers"]["e2e-clf"]["episodes"], (0.3, 0.3, 0.3)):
+        ep["mean_abs_d"] = d
+    row = check_claims(res, None)[1]
+    assert row.verdict == "inconclusive" and row.holds is None
+
+
+def test_claims_use_every_training_seed():
+    res = _results()
+    for k, shift in ((1, 0.05), (2, -0.05)):
+        c = json.loads(json.dumps(res["controllers"]["att-clf-state"]))
+        for ep in c["episodes"]:
+            ep["mean_abs_d"] += shift
+        c["mean_deviation_m"] += shift
+        res["controllers"][f"att-clf-state@{k}"] = c
+    md = table1(res).to_markdown()
+    assert "att-clf-state@1" not in md and "(seed 1)" not in md  # one row per method
+    row = next(line for line in md.splitlines() if line.startswith("| att-CLF (state) |"))
+    assert "| 3 × 3 |" in row and "| 0.160 |" in row
+    state = check_claims(res, None)[0]
+    assert "3 seed(s) × 3 paired episodes" in state.detail
 
 
 def test_claims_ratio_that_holds_and_not_measured():
     res = _results()
-    res["controllers"]["att-clf-state"]["mean_deviation_m"] = 0.07  # 0.07 / 0.14 = 0.50 <= 0.57
+    for ep in res["controllers"]["att-clf-state"]["episodes"]:
+        ep["mean_abs_d"] *= 0.07 / 0.16  # 0.07 / 0.14 = 0.50 <= 0.57 on every episode
     rows = check_claims(res, None)
-    r = next(r for r in rows if r.claim == "mean deviation ratio att-CLF (state) / CLF")
-    assert r.holds is True and r.ours.startswith("0.50")
+    r = next(r for r in rows if r.claim.startswith("mean deviation ratio att-CLF (state) / CLF"))
+    assert r.verdict == "holds" and r.ours.startswith("0.50")
     glare_rows = [r for r in rows if "glare" in r.claim]
-    assert glare_rows and all(r.holds is None and r.ours == "not measured" for r in glare_rows)
+    assert glare_rows and all(r.verdict == "not measured" and r.ours == "not measured" for r in glare_rows)
     del res["controllers"]["nmpc"]
     r = check_claims(res, None)[0]
     assert r.verdict == "not measured" and "NMPC" in r.detail
     assert all(r.holds is None for r in check_claims(None, None))
     md = claims_table(rows).to_markdown()
-    assert "| Claim | Paper | Ours | Holds | Remark |" in md and "not measured" in md
+    assert "| Claim | Paper | Ours | Verdict | Paired difference |" in md and "not measured" in md
 
 
 # ---------------------------------------------------------------------------- report
@@ -218,7 +251,8 @@ def test_write_report_full(written: Path):
     # notes.md rendered, and escaped
     assert "<strong>state</strong>" in html_text and "&lt;b&gt;two&lt;/b&gt;" in html_text
     assert "<b>two</b>" not in html_text
-    assert '<td class="no"><span class="verdict">no</span></td>' in html_text
+    assert '<td class="no"><span class="verdict">does not hold</span></td>' in html_text
+    assert '<td class="yes"><span class="verdict">holds</span></td>' in html_text
     assert "http://" not in html_text and "https://" not in html_text  # nothing fetched from the network
     assert (run_dir / "table1.md").read_text() == table1(json.loads((run_dir / "results.json").read_text())).to_markdown()
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
+from attclf.report.paper import seeded
 
 # Policy kinds (attclf.policies) and the evaluation's controller names for them.
 KINDS = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
@@ -18,15 +19,8 @@ PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
-SEED_SEP = "@"
 # Fields that may differ between a run and its resumption without changing any number it reports.
 RESUME_MAY_CHANGE = frozenset({"output", "workers"})
-
-
-def seeded(name: str, k: int) -> str:
-    """The results.json name of controller ``name`` trained with the k-th seed: ``name`` itself for
-    k = 0 (a one-seed run names its controllers as ``attclf evaluate`` does), ``name@k`` after."""
-    return name if k == 0 else f"{name}{SEED_SEP}{k}"
 
 
 @dataclass(frozen=True)

@@ -207,9 +207,10 @@ def _suites(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> str:
 
 
 def _claims_html(table: Table) -> str:
-    """The claims table with the verdict cell coloured (yes / no / not measured)."""
-    verdicts = {"yes": "yes", "no": "no"}
-    col = table.headers.index("Holds")
+    """The claims table with the verdict cell coloured (holds / does not hold / inconclusive or
+    not measured)."""
+    verdicts = {"holds": "yes", "does not hold": "no"}
+    col = table.headers.index("Verdict")
     raw = table.to_html(lambda i, j, c: (verdicts.get(c, "na") if j == col else ""))
     # Wrap the verdict text in a badge; the text stays, colour is only a second cue.
     return re.sub(r'(<td class="(?:yes|no|na)">)([^<]*)(</td>)', r'\1<span class="verdict">\2</span>\3', raw)
@@ -269,9 +270,11 @@ def render(page: Page) -> str:
         add('<div class="placeholder">Missing: drive animations (<code>drives/*.gif</code>).</div>')
 
     add('<h2 id="claims">Reading the results: the paper\'s claims on our simulator</h2>')
-    counts = [sum(r.holds is v for r in page.claims) for v in (True, False, None)]
+    counts = [sum(r.verdict == v for r in page.claims) for v in ("holds", "does not hold", "inconclusive")]
+    unmeasured = len(page.claims) - sum(counts)
     add(f"<p><strong>{counts[0]}</strong> of {len(page.claims)} claims hold on our numbers, "
-        f"<strong>{counts[1]}</strong> do not, {counts[2]} not measured.</p>")
+        f"<strong>{counts[1]}</strong> do not, {counts[2]} inconclusive (the interval contains 0), "
+        f"{unmeasured} not measured.</p>")
     add(_claims_html(claims_table(page.claims)))
     add('<h2 id="notes">Notes</h2>')
     if run.notes and run.notes.strip():

@@ -54,12 +54,30 @@ PAPER_HARDWARE = "NVIDIA 2080Ti GPU + AMD Ryzen 7 3800X"
 
 
 _UP = re.compile(r"^(?P<base>.+)\+up(?P<n>\d*)$")
+# A learned method trained with its k-th seed is the controller ``<name>@k`` in results.json
+# (k >= 1; seed 0 keeps the plain name, as ``attclf evaluate`` writes it).
+SEED_SEP = "@"
+_SEEDED = re.compile(r"^(?P<name>.+)@(?P<k>[1-9]\d*)$")
+
+
+def seeded(name: str, k: int) -> str:
+    """The results.json name of method ``name`` trained with its k-th seed."""
+    return name if k == 0 else f"{name}{SEED_SEP}{k}"
+
+
+def split_seed(name: str) -> tuple[str, int]:
+    """``(method, k)`` of a results.json controller name (``k = 0`` without a seed suffix)."""
+    m = _SEEDED.match(name)
+    return (m["name"], int(m["k"])) if m else (name, 0)
 
 
 def label(name: str) -> str:
     """The display label of controller ``name``: the paper's name; ``<base>+upN`` (uncertainty
     propagation with N samples, docs/evaluation.md) becomes ``<base label> + UP (N)``; the name
-    itself for controllers we do not know."""
+    itself for controllers we do not know; ``<name>@k`` is ``<label> (seed k)``."""
+    base, k = split_seed(name)
+    if k:
+        return f"{label(base)} (seed {k})"
     if (m := METHOD_BY_NAME.get(name)) is not None:
         return m.label
     if (up := _UP.match(name)) and up["base"] in METHOD_BY_NAME:

@@ -8,17 +8,36 @@ from typing import Any
 
 from attclf.report.paper import (METHOD_BY_NAME, METHODS, PAPER_GLARE_DEVIATION, PAPER_HARDWARE,
                                  PAPER_INTERVENTIONS, PAPER_REAL_CAR_DEVIATION, ROBUSTNESS_METHODS, label)
-from attclf.report.table import MISSING, Controllers, Table, episode_sd, fmt, fmt_ms, fmt_pct, fmt_pm
+from attclf.report.paper import split_seed
+from attclf.report.stats import LEVEL, bootstrap_mean, episode_values, paired_matrices, seed_variants
+from attclf.report.table import MISSING, Controllers, Table, episode_sd, fmt, fmt_ms, fmt_pct, fmt_pm, number
 
 # ---------------------------------------------------------------------------- helpers
 
 
-def _ordered(controllers: Controllers, wanted: tuple[str, ...] | None = None) -> list[str]:
-    """Known methods in the paper's order, then any other controllers in the results."""
+def _ordered(controllers: Controllers, wanted: tuple[str, ...] | None = None, seeds: bool = True) -> list[str]:
+    """Known methods in the paper's order, then any other controllers in the results (without
+    the further training seeds ``name@k`` when ``seeds`` is False)."""
     names = list(wanted) if wanted is not None else [m.name for m in METHODS]
     if wanted is None:
-        names += [n for n in controllers if n not in METHOD_BY_NAME]
+        names += [n for n in controllers if n not in METHOD_BY_NAME and (seeds or split_seed(n)[1] == 0)]
     return names
+
+
+def deviation_interval(controllers: Controllers, name: str) -> tuple[str, str, str]:
+    """``(mean, interval, seeds x episodes)`` cells of method ``name``'s mean deviation over every
+    training seed and episode; the mean of a one-seed method is its recorded ``mean_deviation_m``."""
+    variants = seed_variants(controllers, name)
+    means = [x for c in variants if (x := number(c.get("mean_deviation_m"))) is not None]
+    if not means:
+        return MISSING, MISSING, MISSING
+    mean = fmt(means[0] if len(means) == 1 else sum(means) / len(means))
+    rows = episode_values(controllers, name, "mean_abs_d")
+    X = paired_matrices(rows, rows)[0] if rows else None
+    if X is None or X.shape[1] == 0:
+        return mean, MISSING, MISSING
+    ci = bootstrap_mean(X)
+    return mean, f"[{ci.lo:.3f}, {ci.hi:.3f}]", f"{ci.seeds} × {ci.episodes}"
 
 
 def _observation(name: str, ctrl: dict[str, Any] | None) -> str:
@@ -47,20 +66,23 @@ def table1(results: dict[str, Any] | None) -> Table:
     """
     ctrls: Controllers = dict((results or {}).get("controllers") or {})
     rows = []
-    for name in _ordered(ctrls):
+    for name in _ordered(ctrls, seeds=False):
         c = ctrls.get(name)
         m = METHOD_BY_NAME.get(name)
-        rows.append([label(name), _observation(name, c),
-                     fmt((c or {}).get("mean_deviation_m")), fmt(m.paper_mean_deviation_m) if m else MISSING,
+        rows.append([label(name), _observation(name, c), *deviation_interval(ctrls, name),
+                     fmt(m.paper_mean_deviation_m) if m else MISSING,
                      fmt_ms((c or {}).get("inference_ms_median")), fmt_ms((c or {}).get("inference_ms_p95")),
                      fmt_ms(m.paper_inference_ms) if m else MISSING])
     notes = [f"paper: VISTA, 100 episodes of at most 300 steps, on an {PAPER_HARDWARE} "
              "(the paper prints seconds; here milliseconds)",
              _suite_line(results) + "; inference = per-step time of the controller alone, on the CPU the suite ran on (no GPU)",
+             f"ours: mean over training seeds and episodes, {100 * LEVEL:.0f} % bootstrap interval (episodes and "
+             "seeds resampled); inference times from the first seed's controller",
              f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation"]
     return Table("Table 1: mean lane deviation and inference time",
-                 ["Method", "Obs.", "Mean dev. [m]", "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]",
-                  "Paper [ms]"], rows, notes, key="table1", align="llrrrrr")
+                 ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "Paper [m]",
+                  "Infer. median [ms]", "Infer. p95 [ms]", "Paper [ms]"], rows, notes, key="table1",
+                 align="llrrrrrrr")
 
 
 # ---------------------------------------------------------------------------- all metrics
@@ -121,7 +143,9 @@ def table2(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> tuple
                "paper: the real car, 3 trials, mean ± sd over trials; 'sun' = the trials most corrupted by "
                "sunlight (Sec. 5.4), att-CLF without / with UP",
                "normal: " + _suite_line(normal).removeprefix("ours: "),
-               "glare: " + _suite_line(glare).removeprefix("ours: ")], key="table2")
+               "glare: " + _suite_line(glare).removeprefix("ours: ")]
+              + (["ours: the first training seed of each policy (Table 1 and the claims use every seed)"]
+                 if any(split_seed(n)[1] for n in [*n_ctrls, *g_ctrls]) else []), key="table2")
     b = Table("Table 2b: control smoothness, normal vs sun glare",
               ["Method", "mean |Δu_ω| normal [rad/s]", "mean |Δu_ω| glare [rad/s]", "mean |Δu_a| normal [m/s²]",
                "mean |Δu_a| glare [m/s²]", "steering TV normal [rad]", "steering TV glare [rad]"], rows_b,
