@@ -51,6 +51,18 @@ def one_line(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was caused by, Ctrl-C (Python wraps a KeyboardInterrupt raised
+    while a class body is set up, as in a lazy import, in a RuntimeError)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def run_subcommand(name: str, argv: list[str]) -> int:
     """Import and run subcommand ``name``; exceptions propagate (see :func:`main`)."""
     module_name, func_name = SUBCOMMANDS[name][0].split(":")
@@ -82,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         print(f"attclf {name}: error: out of memory; use a smaller configuration", file=sys.stderr)
         return EXIT_USER_ERROR
+    except Exception as exc:
+        if not _interrupted(exc):
+            raise
+        print(f"attclf {name}: {INTERRUPTED}", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

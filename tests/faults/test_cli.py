@@ -45,6 +45,22 @@ def _one_line_error(rc: int, err: str, command: str, *needles: str) -> None:
 # ---------------------------------------------------------------------------- Ctrl-C
 
 
+def _interrupted_import(sub, argv):
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as exc:  # what Python makes of Ctrl-C while a class body is set up
+        raise RuntimeError("Error calling __set_name__ on 'Field' instance") from exc
+
+
+def test_keyboard_interrupt_inside_an_import(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "run_subcommand", _interrupted_import)
+    assert cli.main(["drive"]) == 130
+    assert capsys.readouterr().err.strip() == "attclf drive: interrupted; rerun the same command to resume"
+    monkeypatch.setattr(cli, "run_subcommand", lambda sub, argv: 1 / 0)
+    with pytest.raises(ZeroDivisionError):  # a bug keeps its traceback
+        cli.main(["drive"])
+
+
 @pytest.mark.parametrize("name", sorted(cli.SUBCOMMANDS))
 def test_keyboard_interrupt_in_any_subcommand(name, monkeypatch, capsys):
     def interrupted(sub, argv):

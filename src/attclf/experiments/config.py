@@ -28,7 +28,7 @@ class ReproduceConfig:
     """One reproduction of the paper's results on our simulator.
 
     Attributes:
-        preset: ``demo`` (about 16 minutes on a 2-core CPU), ``study`` (the demo's data and
+        preset: ``demo`` (one seed, 10 held-out episodes), ``study`` (the demo's data and
             training, 3 seeds of every learned policy, 100 held-out episodes; docs/report.md),
             ``paper`` (the paper's scale) or ``tiny`` (a smoke run of every stage; tests).
         output: run folder (default ``runs/<preset>``).
