@@ -31,7 +31,8 @@ def main() -> None:
 
     from attclf.evaluation import ControllerSpec, SuiteConfig, build_controller, make_env, run_episode
     from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
-    from attclf.experiments.reproduce import KIND_OF, controller_specs
+    from attclf.evaluation.registry import policy_kind
+    from attclf.experiments.reproduce import controller_specs
     from attclf.experiments.threads import torch_threads
     from attclf.policies import PolicyConfig, build_policy
     from attclf.policies.checkpoint import save_checkpoint
@@ -48,7 +49,7 @@ def main() -> None:
             suite = SuiteConfig(episodes=1, steps=args.steps, scenario=scenario)
             for name in methods:
                 base = name.split("+")[0]
-                spec = ControllerSpec(name=name, base=base, checkpoint=ckpt.get(KIND_OF.get(base, "")),
+                spec = ControllerSpec(name=name, base=base, checkpoint=ckpt.get(policy_kind(base) or ""),
                                       uncertainty_samples=cfg.uncertainty_samples if "+up" in name else None)
                 env = make_env(suite, render=spec.observation == "image")
                 controller = build_controller(spec)

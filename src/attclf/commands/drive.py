@@ -11,6 +11,7 @@ import argparse
 from attclf.commands._output import writable_file
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.evaluation import parse_controllers
+from attclf.evaluation.registry import CONTROLLER_NAMES
 from attclf.experiments.drive import DriveConfig, drive
 
 
@@ -18,7 +19,8 @@ def main(argv: list[str] | None = None) -> int:
     p = ArgumentParser(prog="attclf drive", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", required=True, metavar="NAME",
-                   help="nmpc, clf, v-e2e, e2e-clf, att-clf-image, att-clf-state (NAME+up: uncertainty propagation)")
+                   help=f"{', '.join(CONTROLLER_NAMES)} (NAME+up: uncertainty propagation; NAME+oracle: true state "
+                        "into the QP)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="PATH", help="checkpoint of a learned controller")
     add_dataclass_args(p, DriveConfig)
     ns = p.parse_args(argv)

@@ -95,7 +95,7 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON so that a reader sees the old file or the whole new one, never a part."""
     tmp = path.with_name(path.name + TMP_SUFFIX)
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
+        json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)

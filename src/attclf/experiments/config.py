@@ -7,12 +7,11 @@ from pathlib import Path
 from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
+from attclf.evaluation.registry import POLICY_KINDS
 from attclf.report.paper import seeded
 
-# Policy kinds (attclf.policies) and the evaluation's controller names for them.
-KINDS = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
-CONTROLLER_OF = {"att_clf_state": "att-clf-state", "v_e2e": "v-e2e", "e2e_clf": "e2e-clf",
-                 "att_clf_image": "att-clf-image"}
+# The policies a run trains, in the paper's order (attclf.evaluation.registry).
+KINDS = POLICY_KINDS
 NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "att-clf-image", "att-clf-image+up")
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 PRESETS = ("demo", "paper", "tiny", "study")

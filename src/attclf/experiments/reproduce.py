@@ -24,13 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from attclf.experiments.config import (CONTROLLER_OF, GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig,
-                                       seeded)
+from attclf.evaluation.registry import LEARNED_NAMES, controller_name, policy_kind, split_name
+from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig, seeded
 from attclf.experiments.stages import Stages
 from attclf.experiments.threads import torch_threads
 from attclf.runlock import run_lock
-
-KIND_OF = {name: kind for kind, name in CONTROLLER_OF.items()}
 
 
 def train_dir(cfg: ReproduceConfig, kind: str, k: int = 0) -> Path:
@@ -48,7 +46,7 @@ def data_config(cfg: ReproduceConfig):
 
 
 def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
-    from attclf.train import PRESETS
+    from attclf.training import PRESETS
 
     if cfg.preset == "tiny":  # two optimizer steps
         base = replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, warmup_steps=2,
@@ -69,21 +67,15 @@ def suite_config(cfg: ReproduceConfig, scenario: str):
 
 def controller_specs(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list:
     """The specs of ``methods`` for every training seed: a learned method ``m`` is evaluated as
-    ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; ``+up`` shares its base's."""
-    from attclf.evaluation import ControllerSpec
+    ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; variants (``+up``) share
+    their base's."""
+    from attclf.evaluation import parse_controllers
 
-    specs = []
-    for k in range(cfg.n_seeds):
-        for name in methods:
-            base = name.split("+")[0]
-            if base not in KIND_OF:
-                if k == 0:
-                    specs.append(ControllerSpec(name=name, base=base))
-                continue
-            up = cfg.uncertainty_samples if name.endswith("+up") else None
-            specs.append(ControllerSpec(name=seeded(name, k), base=base, uncertainty_samples=up,
-                                        checkpoint=str(train_dir(cfg, KIND_OF[base], k) / "best.pt")))
-    return specs
+    learned = sorted({split_name(m)[0] for m in methods} & set(LEARNED_NAMES))
+    first = parse_controllers(list(methods), [f"{b}={train_dir(cfg, policy_kind(b)) / 'best.pt'}" for b in learned],
+                              uncertainty_samples=cfg.uncertainty_samples)
+    return first + [replace(s, name=seeded(s.name, k), checkpoint=str(train_dir(cfg, s.kind, k) / "best.pt"))
+                    for k in range(1, cfg.n_seeds) for s in first if s.checkpoint]
 
 
 @dataclass(frozen=True)
@@ -114,7 +106,7 @@ def stage_data(cfg: ReproduceConfig) -> dict:
 
 
 def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0) -> dict:
-    from attclf.train import fit, open_datasets
+    from attclf.training import fit, open_datasets
 
     t = train_config(cfg, kind, k)
     train_set, val_set = open_datasets(t)
@@ -124,7 +116,7 @@ def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0) -> dict:
 
 
 def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...], output: Path) -> dict:
-    from attclf.evaluate import EvaluateConfig, evaluate, format_table
+    from attclf.evaluation import EvaluateConfig, evaluate, format_table
 
     specs = controller_specs(cfg, methods)
     suite = suite_config(cfg, scenario)
@@ -153,7 +145,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
                            run / "attention_profile_state.png",
                            title="att-CLF (state): attention against lateral offset d (validation set)")
     uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
-    perception = {CONTROLLER_OF[k]: perception_quality(nets[k], val) for k in ("e2e_clf", "att_clf_image")}
+    perception = {controller_name(k): perception_quality(nets[k], val) for k in ("e2e_clf", "att_clf_image")}
     (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine")))
 
     frames = run / "frames"

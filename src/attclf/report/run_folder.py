@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from attclf.errors import UserError
+from attclf.evaluation.registry import POLICY_KINDS
 from attclf.report.paper import METHODS, ROBUSTNESS_METHODS
 
 RESULTS = "results.json"
@@ -34,8 +35,6 @@ NOTES = "notes.md"
 TRAIN_DIR = "train"
 FRAMES_DIR = "frames"
 DRIVES_DIR = "drives"
-# The four trained policies (attclf.policies POLICY_KINDS), in the paper's order.
-POLICY_KINDS: tuple[str, ...] = ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image")
 
 History = list[dict[str, float]]
 
