@@ -42,8 +42,8 @@ def metrics(result: dict, name: str) -> dict:
 
 def test_registry_is_the_one_table_of_names_and_kinds():
     import attclf.policies.policies as policies
-    from attclf import reproduce
-    from attclf.reporting import run
+    from attclf.experiments import config as reproduce
+    from attclf.report import run_folder as run
 
     assert set(registry.POLICY_KINDS) == set(policies.POLICY_KINDS)
     assert policies.IMAGE_KINDS is registry.IMAGE_KINDS and run.POLICY_KINDS is registry.POLICY_KINDS

@@ -180,7 +180,7 @@ def test_cli_presets_and_flags(tmp_path):
             "--synthetic.episodes", "4", "--synthetic.episode-len", "12"]
     assert main(argv) == 0
     assert (out / "best.pt").exists() and (out / "attention_profile.png").exists() and (out / "history.csv").exists()
-    from attclf.reporting.run import read_history
+    from attclf.report.run_folder import read_history
 
     plot_training_curves({"att_clf_state": read_history(out)}, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 1000
