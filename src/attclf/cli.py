@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("attclf.reproduce:main", "data, training, evaluation and report in one run"),
     "drive": ("attclf.drive:main", "one closed-loop drive saved as a video"),
     "report": ("attclf.report:main", "tables, figures and report.html for a run folder"),
+    "export": ("attclf.commands.export:main", "a trained policy as ONNX and torch.export, QP inside, verified"),
 }
 
 

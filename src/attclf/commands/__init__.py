@@ -1,0 +1,1 @@
+"""The attclf subcommands, one thin module each: ``main(argv) -> int``."""

@@ -1,0 +1,49 @@
+"""``attclf export``: a trained policy as an ONNX graph and a torch.export program, verified.
+
+    attclf export runs/demo/train/att_clf_image/best.pt --output exported/att_clf_image
+
+Writes ``policy.onnx``, ``policy.pt2`` and ``export.json`` into the output folder, replays a
+closed-loop drive of the PyTorch policy through onnxruntime and the program, and prints the
+largest control difference and the step time of each runtime next to the PyTorch policy's.
+See docs/export.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from attclf.export import ExportConfig, export_policy
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="attclf export", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", help="policy checkpoint (best.pt or last.pt of `attclf train`)")
+    p.add_argument("--output", required=True, metavar="DIR", help="folder for policy.onnx, policy.pt2, export.json")
+    d = ExportConfig()
+    p.add_argument("--frames", type=int, default=d.frames, help=f"held-out control steps checked (default {d.frames})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the check drive's roads (default {d.seed})")
+    p.add_argument("--episode-steps", type=int, default=d.episode_steps,
+                   help=f"steps per episode of the check drive (default {d.episode_steps})")
+    p.add_argument("--tolerance", type=float, default=d.tolerance,
+                   help=f"largest accepted control difference (default {d.tolerance:g})")
+    ns = p.parse_args(argv)
+    config = ExportConfig(frames=ns.frames, seed=ns.seed, episode_steps=ns.episode_steps, tolerance=ns.tolerance)
+
+    import torch
+
+    from attclf.policies.checkpoint import load_net
+
+    net = load_net(ns.checkpoint)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the per-step timings are of a one-thread control loop
+    try:
+        result = export_policy(net, ns.output, config, source=str(ns.checkpoint))
+    finally:
+        torch.set_num_threads(threads)
+    print(f"{net.kind}: wrote {result.onnx}, {result.program}, {result.report}")
+    print(f"{'runtime':<22} {'max |du|':>10} {'ms/step':>9} {'ratio':>7}")
+    base = result.checks[0].median_ms
+    for c in result.checks:
+        print(f"{c.name:<22} {c.max_abs_diff:>10.2e} {c.median_ms:>9.3f} {c.median_ms / base:>7.2f}")
+    return 0

@@ -1,0 +1,116 @@
+"""One control step of a trained policy as a graph-friendly module, the thing that is exported.
+
+:class:`PolicyStep` wraps a :class:`attclf.policies.PolicyNet` and runs exactly its
+arithmetic for one frame, with every piece of state explicit:
+
+==================  ===================================================  ======================
+kind                inputs                                               outputs
+==================  ===================================================  ======================
+``v_e2e``           image ``(B, 3, H, W)`` uint8, sensors ``(B, 2)``,    u, h_out, c_out
+``e2e_clf``         h ``(1, B, L)``, c ``(1, B, L)`` float32
+``att_clf_image``
+``att_clf_state``   state ``(B, 5)`` = ``(d, mu, v, delta, kappa)``       u
+==================  ===================================================  ======================
+
+``sensors = (v, delta)`` [m/s, rad] are the car's own sensors; ``u (B, 2) = (u_a, u_omega)``
+[m/s^2, rad/s] float32; ``h, c`` are the LSTM memory (``L = lstm_hidden``; zeros at the first
+frame of an episode give exactly the policy's fresh start). The network is the policy's own
+modules (``net.heads``); the CLF-QP (Sec. 5.2, eq. 3 with eq. 9) is built from the heads by
+the same builder as the policy's QP and solved in pure tensor ops, so the graph holds the
+whole controller. Where the QP is not solved to tolerance, or the state is at the
+curvilinear singularity (``1 - d kappa`` below the margin), ``u`` is NaN: a deployment sees a
+failure, never a silently wrong control.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from attclf.clf import CLFTerms, lane_keeping_terms
+from attclf.control.clf_qp import clf_qp_matrices
+from attclf.export._enum_qp import EnumQP
+from attclf.export._ops import EXPORT_OPS
+from attclf.policies import IMAGE_KINDS, HeadOutputs, PolicyInputs, PolicyNet
+
+
+class PolicyStep(nn.Module):
+    """Base of the two step modules; build one with :func:`policy_step`."""
+
+    input_names: tuple[str, ...] = ()
+    output_names: tuple[str, ...] = ()
+
+    def __init__(self, net: PolicyNet) -> None:
+        super().__init__()
+        self.net = net.eval()
+        self.kind = net.kind
+        self.qp = EnumQP(n=3, m=5)  # (u_a, u_omega, slack); the CLF row and the actuator box
+
+    def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
+        """Random inputs of the right shapes and dtypes (a plausible state, not a real frame)."""
+        raise NotImplementedError
+
+    def control(self, heads: HeadOutputs) -> Tensor:
+        """``u (B, 1, 2)`` from the heads: the direct output (V-E2E) or the CLF-QP's."""
+        if self.kind == "v_e2e":
+            return heads.u_direct
+        net, cfg = self.net, self.net.config
+        clf, params = cfg.clf, cfg.vehicle
+        lead, out_dtype = heads.d_mean.shape, heads.d_mean.dtype
+        f = lambda t: t.reshape(-1).to(net.qp_dtype)  # noqa: E731
+        d, mu, v, delta, kappa = (f(t) for t in (heads.d_mean, heads.mu_mean, heads.v, heads.delta, heads.kappa_mean))
+        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, f(heads.k1), f(heads.k2), f(heads.c1),
+                                                      params, EXPORT_OPS)
+        terms = CLFTerms(V, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
+        u_ref = heads.u_ref.reshape(-1, 2).to(net.qp_dtype)
+        Q, p, G, h = clf_qp_matrices(terms, u_ref, clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
+        z, ok = self.qp(Q, p, G, h)
+        ok = ok & (1 - d * kappa >= params.singularity_margin)
+        u = torch.where(ok.unsqueeze(-1), z[:, :2], torch.full_like(z[:, :2], float("nan")))
+        return u.to(out_dtype).reshape(*lead, 2)
+
+
+class ImagePolicyStep(PolicyStep):
+    """``(image, sensors, h, c) -> (u, h_out, c_out)`` for V-E2E, E2E-CLF and att-CLF (image)."""
+
+    input_names = ("image", "sensors", "h", "c")
+    output_names = ("u", "h_out", "c_out")
+
+    def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        g, bc = generator, self.net.config.backbone
+        image = torch.randint(0, 256, (batch, 3, bc.height, bc.width), dtype=torch.uint8, generator=g)
+        sensors = torch.stack((8 + 4 * torch.rand(batch, generator=g), 0.1 * torch.randn(batch, generator=g)), -1)
+        h = 0.1 * torch.randn(1, batch, bc.lstm_hidden, generator=g)
+        c = 0.1 * torch.randn(1, batch, bc.lstm_hidden, generator=g)
+        return image, sensors, h, c
+
+    def forward(self, image: Tensor, sensors: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        inputs = PolicyInputs(sensors=sensors.unsqueeze(1), image=image.unsqueeze(1))
+        heads, (h_out, c_out) = self.net.heads(inputs, (h, c))
+        return self.control(heads).squeeze(1), h_out, c_out
+
+
+class StatePolicyStep(PolicyStep):
+    """``state -> u`` for att-CLF (state), which has no memory."""
+
+    input_names = ("state",)
+    output_names = ("u",)
+
+    def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        g = generator
+        scale = torch.tensor([0.5, 0.1, 4.0, 0.1, 0.02])
+        return (torch.randn(batch, 5, generator=g) * scale + torch.tensor([0.0, 0.0, 10.0, 0.0, 0.0]),)
+
+    def forward(self, state: Tensor) -> Tensor:
+        s = state.unsqueeze(1)
+        heads, _ = self.net.heads(PolicyInputs(sensors=s[..., 2:4], state=s))
+        return self.control(heads).squeeze(1)
+
+
+def policy_step(net: PolicyNet) -> PolicyStep:
+    """The step module of ``net``'s kind."""
+    return ImagePolicyStep(net) if net.kind in IMAGE_KINDS else StatePolicyStep(net)

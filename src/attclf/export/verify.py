@@ -1,0 +1,116 @@
+"""Replay recorded frames through an exported policy; compare and time it against PyTorch.
+
+Every runner takes one frame's inputs and the memory and returns ``(u, memory)``, so the
+replay feeds each its own memory exactly as a deployment would (zeros at an episode start).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from attclf.export.frames import Frames
+from attclf.export.step import PolicyStep
+from attclf.policies import LearnedPolicy
+
+Memory = tuple[np.ndarray, np.ndarray] | None
+Runner = Callable[[dict[str, np.ndarray], Memory], tuple[np.ndarray, Memory]]
+
+
+def onnx_runner(path: str | Path, step: PolicyStep) -> Runner:
+    """One ``onnxruntime`` session on one CPU thread (a control loop runs one step at a time)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    names = step.output_names
+
+    def run(inputs: dict[str, np.ndarray], memory: Memory) -> tuple[np.ndarray, Memory]:
+        feed = dict(inputs)
+        if memory is not None:
+            feed["h"], feed["c"] = memory
+        out = session.run(list(names), feed)
+        return out[0], (out[1], out[2]) if len(out) == 3 else None
+
+    return run
+
+
+def module_runner(module: Callable[..., object], step: PolicyStep) -> Runner:
+    """A torch callable with the step's signature (the step itself, or a loaded ``.pt2``)."""
+
+    def run(inputs: dict[str, np.ndarray], memory: Memory) -> tuple[np.ndarray, Memory]:
+        args = [torch.from_numpy(inputs[n]) for n in step.input_names if n in inputs]
+        if memory is not None:
+            args += [torch.from_numpy(m) for m in memory]
+        with torch.inference_mode():
+            out = module(*args)
+        if isinstance(out, torch.Tensor):
+            return out.numpy(), None
+        u, h, c = out  # type: ignore[misc]
+        return u.numpy(), (h.numpy(), c.numpy())
+
+    return run
+
+
+def zero_memory(step: PolicyStep) -> Memory:
+    if "h" not in step.input_names:
+        return None
+    n = step.net.config.backbone.lstm_hidden
+    return np.zeros((1, 1, n), np.float32), np.zeros((1, 1, n), np.float32)
+
+
+def replay(run: Runner, step: PolicyStep, frames: Frames) -> tuple[np.ndarray, np.ndarray]:
+    """``u (N, 2)`` of ``run`` over the frames and the wall time of each step ``(N,)`` [ms]."""
+    us, ms = [], []
+    memory = zero_memory(step)
+    for i in range(len(frames)):
+        if frames.starts[i]:
+            memory = zero_memory(step)
+        inputs = {n: a[i:i + 1] for n, a in frames.inputs.items()}
+        t0 = time.perf_counter()
+        u, memory = run(inputs, memory)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        us.append(u[0])
+    return np.array(us, dtype=np.float64), np.array(ms)
+
+
+def time_pytorch(step: PolicyStep, frames: Frames) -> np.ndarray:
+    """Wall time of :meth:`LearnedPolicy.act` (the PyTorch controller) per frame ``(N,)`` [ms]."""
+    policy = LearnedPolicy(step.net)
+    ms = []
+    for i, obs in enumerate(frames.observations):
+        if frames.starts[i]:
+            policy.reset()
+        t0 = time.perf_counter()
+        policy.act(obs)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return np.array(ms)
+
+
+@dataclass(frozen=True)
+class Check:
+    """One runtime's agreement with the PyTorch policy and its speed.
+
+    Attributes:
+        name: the runtime.
+        max_abs_diff: largest ``|u - u_pytorch|`` over the frames and both controls
+            [m/s^2 or rad/s]; NaN where either is NaN counts as infinitely different.
+        median_ms: median wall time of one step [ms].
+    """
+
+    name: str
+    max_abs_diff: float
+    median_ms: float
+
+
+def compare(name: str, u: np.ndarray, ms: np.ndarray, frames: Frames) -> Check:
+    diff = np.abs(u - frames.u)
+    diff = np.where(np.isnan(diff), np.inf, diff)
+    return Check(name, float(diff.max()), float(np.median(ms)))
