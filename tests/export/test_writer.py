@@ -24,6 +24,8 @@ def test_onnx_reproduces_the_step(kind, tmp_path):
     constant of the tracing example). Batch-1 graphs here; the dynamic batch is tested
     through ``attclf export`` (tests/commands/test_export.py)."""
     step = policy_step(tiny_net(kind))
+    with torch.inference_mode():  # constants cached by an eager call must not spoil the export
+        step(*step.example_inputs(2))
     program = export_program(step, dynamic_batch=False)
     session = ort.InferenceSession(str(write_onnx(step, program, tmp_path / "p.onnx")),
                                    providers=["CPUExecutionProvider"])

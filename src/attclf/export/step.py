@@ -29,8 +29,8 @@ from torch import Tensor, nn
 
 from attclf.clf import CLFTerms, lane_keeping_terms
 from attclf.control.clf_qp import clf_qp_matrices
-from attclf.export._enum_qp import EnumQP
 from attclf.export._ops import EXPORT_OPS
+from attclf.qp import tensor_solve
 from attclf.policies import IMAGE_KINDS, HeadOutputs, PolicyInputs, PolicyNet
 
 
@@ -44,7 +44,6 @@ class PolicyStep(nn.Module):
         super().__init__()
         self.net = net.eval()
         self.kind = net.kind
-        self.qp = EnumQP(n=3, m=5)  # (u_a, u_omega, slack); the CLF row and the actuator box
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         """Random inputs of the right shapes and dtypes (a plausible state, not a real frame)."""
@@ -64,7 +63,7 @@ class PolicyStep(nn.Module):
         terms = CLFTerms(V, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
         u_ref = heads.u_ref.reshape(-1, 2).to(net.qp_dtype)
         Q, p, G, h = clf_qp_matrices(terms, u_ref, clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
-        z, ok = self.qp(Q, p, G, h)
+        z, ok = tensor_solve(Q, p, G, h)  # NaN where not ok
         ok = ok & (1 - d * kappa >= params.singularity_margin)
         u = torch.where(ok.unsqueeze(-1), z[:, :2], torch.full_like(z[:, :2], float("nan")))
         return u.to(out_dtype).reshape(*lead, 2)

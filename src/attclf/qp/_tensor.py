@@ -94,10 +94,11 @@ class _Tree:
 def _tree(m: int, kmax: int, device: torch.device) -> _Tree:
     """All subsets of at most ``kmax`` of ``m`` rows, as a tree S -> S + {j}, j > max S.
 
-    Cached, so built outside any tracer's dispatch modes: an exporter must see (and the
-    cache keep) real constant tensors, whichever call builds them.
+    Cached, so built outside any tracer's dispatch modes and outside inference mode: an
+    exporter must see (and the cache keep) real, normal constant tensors, whichever call
+    builds them.
     """
-    with _disable_current_modes():
+    with _disable_current_modes(), torch.inference_mode(False):
         return _build_tree(m, kmax, device)
 
 
