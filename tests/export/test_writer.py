@@ -21,12 +21,11 @@ def outputs(step, session, x):
 @pytest.mark.parametrize("kind", POLICY_KINDS)
 def test_onnx_reproduces_the_step(kind, tmp_path):
     """The ONNX graph gives the step's outputs on inputs it was not traced with (so it is not a
-    constant of the tracing example). Batch-1 graphs here; the dynamic batch is tested
-    through ``attclf export`` (tests/commands/test_export.py)."""
+    constant of the tracing example)."""
     step = policy_step(tiny_net(kind))
     with torch.inference_mode():  # constants cached by an eager call must not spoil the export
         step(*step.example_inputs(2))
-    program = export_program(step, dynamic_batch=False)
+    program = export_program(step)
     session = ort.InferenceSession(str(write_onnx(step, program, tmp_path / "p.onnx")),
                                    providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == list(step.input_names)

@@ -52,16 +52,15 @@ class PolicyStep(nn.Module):
     def control(self, heads: HeadOutputs) -> Tensor:
         """``u (B, 1, 2)`` from the heads: the direct output (V-E2E) or the CLF-QP's."""
         if self.kind == "v_e2e":
-            return heads.u_direct
+            return _present(heads, "u_direct")[0]
         net, cfg = self.net, self.net.config
         clf, params = cfg.clf, cfg.vehicle
-        lead, out_dtype = heads.d_mean.shape, heads.d_mean.dtype
-        f = lambda t: t.reshape(-1).to(net.qp_dtype)  # noqa: E731
-        d, mu, v, delta, kappa = (f(t) for t in (heads.d_mean, heads.mu_mean, heads.v, heads.delta, heads.kappa_mean))
-        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, f(heads.k1), f(heads.k2), f(heads.c1),
-                                                      params, EXPORT_OPS)
+        *state, u_ref = _present(heads, "d_mean", "mu_mean", "v", "delta", "kappa_mean", "k1", "k2", "c1", "u_ref")
+        lead, out_dtype = state[0].shape, state[0].dtype
+        d, mu, v, delta, kappa, k1, k2, c1 = (t.reshape(-1).to(net.qp_dtype) for t in state)
+        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, EXPORT_OPS)
         terms = CLFTerms(V, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
-        u_ref = heads.u_ref.reshape(-1, 2).to(net.qp_dtype)
+        u_ref = u_ref.reshape(-1, 2).to(net.qp_dtype)
         Q, p, G, h = clf_qp_matrices(terms, u_ref, clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
         z, ok = tensor_solve(Q, p, G, h)  # NaN where not ok
         ok = ok & (1 - d * kappa >= params.singularity_margin)
@@ -87,8 +86,10 @@ class ImagePolicyStep(PolicyStep):
 
     def forward(self, image: Tensor, sensors: Tensor, h: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         inputs = PolicyInputs(sensors=sensors.unsqueeze(1), image=image.unsqueeze(1))
-        heads, (h_out, c_out) = self.net.heads(inputs, (h, c))
-        return self.control(heads).squeeze(1), h_out, c_out
+        heads, memory = self.net.heads(inputs, (h, c))
+        if memory is None:
+            raise AssertionError(f"policy {self.kind!r} returned no LSTM state")
+        return self.control(heads).squeeze(1), memory[0], memory[1]
 
 
 class StatePolicyStep(PolicyStep):
@@ -108,6 +109,15 @@ class StatePolicyStep(PolicyStep):
         s = state.unsqueeze(1)
         heads, _ = self.net.heads(PolicyInputs(sensors=s[..., 2:4], state=s))
         return self.control(heads).squeeze(1)
+
+
+def _present(heads: HeadOutputs, *names: str) -> list[Tensor]:
+    """The named head outputs; a clear error if the policy did not produce one."""
+    values = [getattr(heads, n) for n in names]
+    missing = [n for n, v in zip(names, values) if v is None]
+    if missing:
+        raise ValueError(f"the exported control needs head outputs {missing}, which are None")
+    return values
 
 
 def policy_step(net: PolicyNet) -> PolicyStep:

@@ -53,8 +53,9 @@ def module_runner(module: Callable[..., object], step: PolicyStep) -> Runner:
             out = module(*args)
         if isinstance(out, torch.Tensor):
             return out.numpy(), None
-        u, h, c = out  # type: ignore[misc]
-        return u.numpy(), (h.numpy(), c.numpy())
+        if not (isinstance(out, tuple) and len(out) == 3):
+            raise TypeError(f"a step returns u or (u, h_out, c_out), got {type(out).__name__}")
+        return out[0].numpy(), (out[1].numpy(), out[2].numpy())
 
     return run
 

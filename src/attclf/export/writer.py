@@ -1,7 +1,8 @@
 """Write a :class:`~attclf.export.step.PolicyStep` as a ``torch.export`` program and an ONNX graph.
 
-Both are traced once, with a dynamic batch dimension (``B >= 1``) by default; the ONNX graph
-is converted from the same exported program, so the two hold the same computation.
+Both are traced once at batch 1, the control loop of one car (the QP solve specialises the
+batch size, so a graph runs the batch it was traced with); the ONNX graph is converted from
+the same exported program, so the two hold the same computation.
 """
 
 from __future__ import annotations
@@ -15,20 +16,11 @@ from attclf.export.step import PolicyStep
 ONNX_OPSET = 18
 
 
-def dynamic_shapes(step: PolicyStep) -> tuple[dict[int, object], ...]:
-    """The batch axis of every input: axis 0 of image, sensors, state; axis 1 of h, c."""
-    batch = torch.export.Dim("batch", min=1, max=4096)
-    axis = {"image": 0, "sensors": 0, "state": 0, "h": 1, "c": 1}
-    return tuple({axis[name]: batch} for name in step.input_names)
-
-
-def export_program(step: PolicyStep, dynamic_batch: bool = True) -> torch.export.ExportedProgram:
-    """``torch.export`` of one step: for any batch size (traced at batch 2), or, with
-    ``dynamic_batch=False``, for batch 1 only (traces about twice as fast)."""
-    example = step.example_inputs(2 if dynamic_batch else 1, torch.Generator().manual_seed(0))
-    shapes = dynamic_shapes(step) if dynamic_batch else None
+def export_program(step: PolicyStep) -> torch.export.ExportedProgram:
+    """``torch.export`` of one step of one car (batch 1: inputs ``(1, ...)``, memory ``(1, 1, L)``)."""
+    example = step.example_inputs(1, torch.Generator().manual_seed(0))
     with torch.no_grad():
-        return torch.export.export(step, example, dynamic_shapes=shapes, strict=False)
+        return torch.export.export(step, example, strict=False)
 
 
 def write_program(program: torch.export.ExportedProgram, path: str | Path) -> Path:
@@ -44,5 +36,7 @@ def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: st
     onnx_program = torch.onnx.export(program, input_names=list(step.input_names),
                                      output_names=list(step.output_names), opset_version=ONNX_OPSET,
                                      dynamo=True, external_data=False, verbose=False)
+    if onnx_program is None:  # only the TorchScript-based exporter returns None
+        raise RuntimeError("torch.onnx.export returned no ONNX program")
     onnx_program.save(str(path), external_data=False)
     return path

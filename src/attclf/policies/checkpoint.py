@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import typing
 from pathlib import Path
@@ -43,16 +44,40 @@ class CheckpointError(ValueError):
 
 
 def code_version() -> dict[str, str | None]:
-    """``{"attclf": __version__, "git_commit": HEAD or None}`` (None outside a git checkout)."""
-    commit = None
+    """``{"attclf": __version__, "git_commit": ...}``: the commit of attclf's own checkout
+    when the imported package is one (:func:`source_commit`), else None."""
+    return {"attclf": attclf.__version__, "git_commit": source_commit(Path(attclf.__file__).parent)}
+
+
+def _git(folder: Path, *args: str) -> str | None:
     try:
-        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(attclf.__file__).parent, capture_output=True,
-                             text=True, timeout=5)
-        if res.returncode == 0:
-            commit = res.stdout.strip() or None
+        res = subprocess.run(["git", *args], cwd=folder, capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
-        pass
-    return {"attclf": attclf.__version__, "git_commit": commit}
+        return None
+    return res.stdout.strip() if res.returncode == 0 else None
+
+
+def source_commit(package_dir: Path) -> str | None:
+    """HEAD of the git checkout that ``package_dir`` (the imported ``attclf`` folder) is part of,
+    only if that checkout is attclf's own: its top level holds ``src/attclf`` = ``package_dir``
+    under git and a ``pyproject.toml`` naming the project ``attclf``. An installed copy inside
+    some other repository (a virtualenv in a project folder) gives None, not that project's
+    commit."""
+    top = _git(package_dir, "rev-parse", "--show-toplevel")
+    if not top:
+        return None
+    root = Path(top)
+    try:
+        if (root / "src" / "attclf").resolve() != package_dir.resolve():
+            return None
+        pyproject = (root / "pyproject.toml").read_text()
+    except OSError:
+        return None
+    if not re.search(r'^name\s*=\s*"attclf"\s*$', pyproject, re.MULTILINE):
+        return None
+    if not _git(root, "ls-files", "src/attclf/__init__.py"):
+        return None
+    return _git(root, "rev-parse", "HEAD") or None
 
 
 def config_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
