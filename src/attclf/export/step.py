@@ -15,11 +15,12 @@ kind                inputs                                               outputs
 ``sensors = (v, delta)`` [m/s, rad] are the car's own sensors; ``u (B, 2) = (u_a, u_omega)``
 [m/s^2, rad/s] float32; ``h, c`` are the LSTM memory (``L = lstm_hidden``; zeros at the first
 frame of an episode give exactly the policy's fresh start). The network is the policy's own
-modules (``net.heads``); the CLF-QP (Sec. 5.2, eq. 3 with eq. 9) is built from the heads by
-the same builder as the policy's QP and solved in pure tensor ops, so the graph holds the
-whole controller. Where the QP is not solved to tolerance, or the state is at the
-curvilinear singularity (``1 - d kappa`` below the margin), ``u`` is NaN: a deployment sees a
-failure, never a silently wrong control.
+modules (``net.heads``); the CLF-QP (Sec. 5.2, eq. 3 with eq. 9) is built from the heads with
+the constants of the policy's own QP layer (``net.qp``, :class:`attclf.clf.AttCLFQP`) by the
+one builder (:func:`attclf.clf.clf_qp_problem`) and solved in pure tensor ops
+(:func:`attclf.qp.tensor_solve`), so the graph holds the whole controller. Where the QP is not
+solved to tolerance, or the state is at the curvilinear singularity (``1 - d kappa`` below the
+margin), ``u`` is NaN: a deployment sees a failure, never a silently wrong control.
 """
 
 from __future__ import annotations
@@ -27,11 +28,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from attclf.clf import CLFTerms, lane_keeping_terms
-from attclf.control.clf_qp import clf_qp_matrices
+from attclf.clf import CLFTerms, clf_qp_problem, lane_keeping_terms
 from attclf.export._ops import EXPORT_OPS
-from attclf.qp import tensor_solve
 from attclf.policies import IMAGE_KINDS, HeadOutputs, PolicyInputs, PolicyNet
+from attclf.qp import tensor_solve
 
 
 class PolicyStep(nn.Module):
@@ -53,17 +53,17 @@ class PolicyStep(nn.Module):
         """``u (B, 1, 2)`` from the heads: the direct output (V-E2E) or the CLF-QP's."""
         if self.kind == "v_e2e":
             return _present(heads, "u_direct")[0]
-        net, cfg = self.net, self.net.config
-        clf, params = cfg.clf, cfg.vehicle
+        layer = self.net.qp  # the policy's own att-CLF QP layer: its constants, bounds and dtype
+        cfg, dt = layer.config, layer.dtype
         *state, u_ref = _present(heads, "d_mean", "mu_mean", "v", "delta", "kappa_mean", "k1", "k2", "c1", "u_ref")
         lead, out_dtype = state[0].shape, state[0].dtype
-        d, mu, v, delta, kappa, k1, k2, c1 = (t.reshape(-1).to(net.qp_dtype) for t in state)
-        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, params, EXPORT_OPS)
+        d, mu, v, delta, kappa, k1, k2, c1 = (t.reshape(-1).to(dt) for t in state)
+        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, cfg.vehicle, EXPORT_OPS)
         terms = CLFTerms(V, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
-        u_ref = u_ref.reshape(-1, 2).to(net.qp_dtype)
-        Q, p, G, h = clf_qp_matrices(terms, u_ref, clf.eps, params, (clf.H_a, clf.H_omega), clf.slack_weight)
+        Q, p, G, h = clf_qp_problem(terms, u_ref.reshape(-1, 2).to(dt), cfg.clf.eps, cfg.vehicle,
+                                    (cfg.clf.H_a, cfg.clf.H_omega), cfg.clf.slack_weight)
         z, ok = tensor_solve(Q, p, G, h)  # NaN where not ok
-        ok = ok & (1 - d * kappa >= params.singularity_margin)
+        ok = ok & (1 - d * kappa >= cfg.vehicle.singularity_margin)
         u = torch.where(ok.unsqueeze(-1), z[:, :2], torch.full_like(z[:, :2], float("nan")))
         return u.to(out_dtype).reshape(*lead, 2)
 
