@@ -32,16 +32,21 @@ from attclf.control.base import Observation
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
+from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, PLANT, SENSORS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, bounded, gaussian, gaussian_init,
-                                   positive, softplus_inverse)
+from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, floored,
+                                   gaussian, gaussian_init)
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
 from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
-# Columns of the dataset's state (s, d, mu, v, delta, kappa), docs/dataset_schema.md.
-_S, _D, _MU, _V, _DELTA, _KAPPA = range(6)
+# What each policy reads of a dataset state row and of an observed state (attclf.state).
+_DATASET_SENSORS = DATASET.take(SENSORS)
+_DATASET_OBSERVED = DATASET.take(OBSERVED)
+_OBSERVED_SENSORS = OBSERVED.take(SENSORS)
+_PLANT_SENSORS = PLANT.take(SENSORS)
+_OBSERVED_ESTIMATE = OBSERVED.take(ESTIMATE)
 
 
 @dataclass(frozen=True)
@@ -53,7 +58,8 @@ class PolicyConfig:
         backbone: the CNN+LSTM (image policies).
         heads: the MLP heads and output maps.
         clf: QP settings: eps, H_a, H_omega and slack_weight for every QP policy; k1, k2, c1,
-            v_target and k_v are E2E-CLF's fixed CLF and also the att-CLF's initial attention.
+            v_target and k_v are E2E-CLF's fixed CLF, and k1, k2, c1 the nominal attention of
+            the att-CLFs (the centre of the band of ``heads.attention_ratio``).
         vehicle: actuator bounds (the box of V-E2E's output and of every QP) and geometry.
         qp_dtype: precision of the CLF terms and the QP.
         check: validate attention and the curvilinear singularity at every QP (a clear
@@ -101,9 +107,9 @@ def policy_inputs(kind: str, state6: Tensor, image: Tensor | None) -> PolicyInpu
         state6: ``(B, T, 6)`` = ``(s, d, mu, v, delta, kappa)`` (dataset order).
         image: ``(B, T, 3, H, W)`` uint8 or ``None``.
     """
-    sensors = state6[..., [_V, _DELTA]].to(torch.float32)
+    sensors = state6[..., _DATASET_SENSORS].to(torch.float32)
     if kind == "att_clf_state":
-        return PolicyInputs(sensors=sensors, state=state6[..., [_D, _MU, _V, _DELTA, _KAPPA]].to(torch.float32))
+        return PolicyInputs(sensors=sensors, state=state6[..., _DATASET_OBSERVED].to(torch.float32))
     if image is None:
         raise ValueError(f"policy {kind!r} needs camera images, got none")
     return PolicyInputs(sensors=sensors, image=image)
@@ -121,7 +127,7 @@ class PolicyNet(nn.Module):
     """Base of the four policies: ``forward(inputs, hidden) -> PolicyOutput``.
 
     Subclasses define :meth:`heads` (network -> :class:`HeadOutputs`) and :meth:`control`
-    (head outputs -> ``u``); splitting the two lets uncertainty propagation (issue 6) sample
+    (head outputs -> ``u``); splitting the two lets uncertainty propagation sample
     the Gaussian heads and re-run only the QP.
     """
 
@@ -152,12 +158,11 @@ class PolicyNet(nn.Module):
 
     def _init_outputs(self, mlp: MultiHeadMLP) -> None:
         cfg = self.config
-        floor = cfg.heads.attention_floor
-        # Attention starts at the classical CLF-QP's fixed values, so an untrained att-CLF
-        # is that controller (with the network's u_ref) rather than an arbitrary one.
-        for name, value in (("k1", cfg.clf.k1), ("k2", cfg.clf.k2), ("c1", cfg.clf.c1)):
+        # Attention starts exactly at the nominal gains of the classical CLF-QP (raw = 0 in
+        # the band), so an untrained att-CLF is that controller with the network's u_ref.
+        for name in ATTENTION.names:
             if name in mlp.names:
-                mlp.set_output_bias(name, [softplus_inverse(max(value - floor, 1e-3))])
+                mlp.zero_output(name)
         for name in ("d", "mu", "kappa"):
             if name in mlp.names:
                 mlp.set_output_bias(name, gaussian_init(cfg.heads.logvar_range))
@@ -189,6 +194,8 @@ class PolicyNet(nn.Module):
         self.register_buffer("_mean_scale", col([g[1] for g in gs]), persistent=False)
         self.register_buffer("_sensor_offset", torch.tensor([sc.v[0], sc.delta[0]]), persistent=False)
         self.register_buffer("_sensor_scale", torch.tensor([sc.v[1], sc.delta[1]]), persistent=False)
+        c = self.config.clf
+        self.register_buffer("_attention_nominal", col([c.k1, c.k2, c.c1]), persistent=False)
 
     def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
         """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
@@ -211,7 +218,10 @@ class PolicyNet(nn.Module):
             out.d_mean, out.mu_mean, out.kappa_mean = mean.unbind(0)
             out.d_logvar, out.mu_logvar, out.kappa_logvar = logvar.unbind(0)
         if "attention" in sl:
-            out.k1, out.k2, out.c1 = positive(raw[sl["attention"]], cfg.attention_floor).unbind(0)
+            raw_att = raw[sl["attention"]]
+            att = (band(raw_att, self._attention_nominal, cfg.attention_ratio) if cfg.attention == "band"
+                   else floored(raw_att, cfg.attention_floor))
+            out.k1, out.k2, out.c1 = att.unbind(0)
         return out
 
     def _standardized_sensors(self, sensors: Tensor) -> Tensor:
@@ -290,7 +300,7 @@ class AttCLFState(PolicyNet):
         super().__init__(config)
         self.mlp = MultiHeadMLP(5, self.head_sizes, config.heads.hidden)
         self._init_outputs(self.mlp)
-        sc = [getattr(config.heads.scaling, n) for n in ("d", "mu", "v", "delta", "kappa")]
+        sc = [getattr(config.heads.scaling, n) for n in OBSERVED.names]
         self.register_buffer("_state_offset", torch.tensor([o for o, _ in sc]), persistent=False)
         self.register_buffer("_state_scale", torch.tensor([c for _, c in sc]), persistent=False)
 
@@ -299,8 +309,8 @@ class AttCLFState(PolicyNet):
             raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
         s = inputs.state
         z = (s - self._state_offset) / self._state_scale
-        out = self._decode(self.mlp.packed(z), s[..., 2:4])
-        out.d_mean, out.mu_mean, _, _, out.kappa_mean = s.unbind(-1)
+        out = self._decode(self.mlp.packed(z), s[..., _OBSERVED_SENSORS])
+        out.d_mean, out.mu_mean, out.kappa_mean = s[..., _OBSERVED_ESTIMATE].unbind(-1)
         return out, None
 
 
@@ -357,9 +367,10 @@ class LearnedPolicy:
         if st.shape != (5,):
             raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
         if self.kind not in IMAGE_KINDS:
-            state = torch.from_numpy(np.append(st[1:], np.float32(obs.kappa))).view(1, 1, 5)  # (d, mu, v, delta, kappa)
-            return PolicyInputs(sensors=state[..., 2:4], state=state)
-        sensors = torch.from_numpy(st[_V:_DELTA + 1]).view(1, 1, 2)  # obs.state = (s, d, mu, v, delta)
+            row = np.append(st, np.float32(obs.kappa))  # the DATASET layout
+            state = torch.from_numpy(row[_DATASET_OBSERVED]).view(1, 1, len(OBSERVED))
+            return PolicyInputs(sensors=state[..., _OBSERVED_SENSORS], state=state)
+        sensors = torch.from_numpy(st[_PLANT_SENSORS]).view(1, 1, len(SENSORS))  # obs.state is the PLANT layout
         if obs.image is None:
             raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
         bc = self.net.config.backbone

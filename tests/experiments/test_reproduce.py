@@ -1,0 +1,72 @@
+"""``attclf reproduce --preset tiny``: every stage end to end, then a resumed run."""
+
+import json
+
+import pytest
+
+from attclf.errors import UserError
+from attclf.commands.reproduce import main
+from attclf.experiments.config import NORMAL_METHODS, ReproduceConfig
+from attclf.experiments.stages import Stages
+
+
+def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--preset", "tiny", "--output", str(out), "--workers", "0", "--drive-steps", "6",
+            "--uncertainty-samples", "8"]
+    assert main(args) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["controllers"]) == set(NORMAL_METHODS)
+    glare = json.loads((out / "results_sun-glare.json").read_text())
+    assert glare["suite"]["scenario"] == "sun-glare"
+    for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "attention_profile_state.png",
+                 "uncertainty_density.png", "deviation_curve.png", "drives/att-clf-image.gif", "frames/sun-glare.png"):
+        assert (out / name).exists(), name
+    html = (out / "report.html").read_text()
+    assert "Table 1" in html
+    capsys.readouterr()
+
+    # A second run finds every stage done and redoes none of them.
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("done earlier, skipped") == 9
+
+
+def test_a_run_folder_refuses_another_config(tmp_path):
+    Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "demo"}, "done": {}}))
+    with pytest.raises(UserError, match="another config .*preset: 'tiny' here, 'demo' in the run folder"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    (tmp_path / "stages.json").write_text("{not json")
+    with pytest.raises(UserError, match="corrupted"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
+
+
+def test_notes_flag_blind_and_shortcut_policies():
+    from attclf.report.notes import notes
+
+    q = {"d": {"corr": 0.4, "rmse": 0.2, "std": 0.2, "corr_delta": -0.9, "corr_frozen": 0.99},
+         "mu": {"corr": 0.3, "rmse": 0.07, "std": 0.1}, "kappa": {"corr": 0.6, "rmse": 0.01, "std": 0.02}}
+    seeing = {"d": dict(q["d"], corr=0.9, corr_frozen=0.1), "mu": q["mu"], "kappa": q["kappa"]}
+    text = notes({"e2e-clf": q, "att-clf-image": seeing})
+    assert "| e2e-clf | 0.40 |" in text and "| -0.90 | 0.99 |" in text
+    assert "e2e-clf did not learn to see the lane" in text and "att-clf-image did not" not in text
+    assert "e2e-clf: replacing every image by one fixed frame" in text
+    assert "att-clf-image: replacing" not in text
+
+
+def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
+    from attclf.experiments.reproduce import make_plan
+
+    cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
+    plan = make_plan(cfg)
+    assert cfg.n_seeds == 3 and cfg.suite_episodes == 100
+    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 12
+    names = [s.name for s in plan.specs["normal"]]
+    assert names[:7] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * 5
+    spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
+    assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
+    assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
+        ReproduceConfig(preset="demo")).data.episodes
+    assert not (tmp_path / "study").exists()  # planning writes nothing
