@@ -73,10 +73,10 @@ def _workers_of(pid: int) -> list[int]:
 def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, capsys):
     out = tmp_path / "data"
     killed: list[int] = []
+    finished = threading.Event()
 
     def killer() -> None:  # kill -9 one worker once the first chunk is committed
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not killed:
+        while not (killed or finished.is_set()):
             if list(out.glob("chunk-*.h5")):
                 victims = _workers_of(os.getpid())
                 if victims:
@@ -87,6 +87,7 @@ def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, caps
     thread = threading.Thread(target=killer, daemon=True)
     thread.start()
     code = generate_main(GEN + ["--workers", "2", "--output", str(out)])
+    finished.set()
     thread.join()
     err = capsys.readouterr().err.strip()
     if code == 0:
