@@ -33,7 +33,7 @@ def _controller(name: str, dev: float, interventions: float, tv: float, seed0: i
     p = 1 - np.exp(-lam / dev)
     eps = [{"seed": seed0 + i, "mean_abs_d": dev * (1 + 0.1 * (i - 1)), "max_abs_d": 3 * dev,
             "interventions": int(round(interventions)) + (i % 2), "steps": 300} for i in range(3)]
-    return {"observation": OBS.get(name, "image"), "mean_deviation_m": dev,
+    return {"observation": OBS.get(name, "image"), "mean_deviation_m": dev, "mean_deviation_until_exit_m": 0.9 * dev,
             "interventions_per_episode": interventions, "off_lane_rate": 0.02,
             "inference_ms_median": MS[name], "inference_ms_p95": 1.3 * MS[name],
             "deviation_curve": {"lambda_m": lam.tolist(), "p": p.tolist()},
@@ -123,20 +123,21 @@ def test_table1_markdown_has_ours_and_paper():
     assert "Mean dev. [m]" in header and "Paper [m]" in header and "Paper [ms]" in header
     row = next(line for line in md.splitlines() if line.startswith("| NMPC "))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:3] + cells[4:] == ["NMPC", "State", "0.012", "1 × 3", "0.011", "41.3", "53.7", "818"]
+    assert cells[:3] + cells[4:] == ["NMPC", "State", "0.012", "1 × 3", "0.011", "0.011", "41.3", "53.7", "818"]
     lo, hi = (float(x) for x in cells[3].strip("[]").split(","))  # episodes 0.0108, 0.012, 0.0132
     assert 0.0105 <= lo < 0.012 < hi <= 0.0135
     row = next(line for line in md.splitlines() if line.startswith("| att-CLF (image) |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:3] + cells[4:] == ["att-CLF (image)", "Image", "0.200", "1 × 3", "0.218", "3.40", "4.42", "32.0"]
-    assert "| CLF | State | 0.140 | [0.1" in md and "| 1 × 3 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
+    assert cells[:3] + cells[4:] == ["att-CLF (image)", "Image", "0.200", "1 × 3", "0.180", "0.218", "3.40", "4.42",
+                                     "32.0"]
+    assert "| CLF | State | 0.140 | [0.1" in md and "| 1 × 3 | 0.126 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
     assert "2080Ti" in md
 
 
 def test_table1_without_results_shows_paper_and_dashes():
     t = table1(None)
     md = t.to_markdown()
-    assert "| V-E2E | Image | — | — | — | 0.573 | — | — | 2.00 |" in md
+    assert "| V-E2E | Image | — | — | — | — | 0.573 | — | — | 2.00 |" in md
     text = t.to_text()
     assert "Table 1" in text and "0.573" in text
 

@@ -24,6 +24,12 @@ def _ordered(controllers: Controllers, wanted: tuple[str, ...] | None = None, se
     return names
 
 
+def _pooled(controllers: Controllers, name: str, key: str) -> str:
+    """``key`` of method ``name``: the recorded value for one seed, the mean over seeds for several."""
+    vals = [x for c in seed_variants(controllers, name) if (x := number(c.get(key))) is not None]
+    return fmt(sum(vals) / len(vals)) if vals else MISSING
+
+
 def deviation_interval(controllers: Controllers, name: str) -> tuple[str, str, str]:
     """``(mean, interval, seeds x episodes)`` cells of method ``name``'s mean deviation over every
     training seed and episode; the mean of a one-seed method is its recorded ``mean_deviation_m``."""
@@ -70,7 +76,7 @@ def table1(results: dict[str, Any] | None) -> Table:
         c = ctrls.get(name)
         m = METHOD_BY_NAME.get(name)
         rows.append([label(name), _observation(name, c), *deviation_interval(ctrls, name),
-                     fmt(m.paper_mean_deviation_m) if m else MISSING,
+                     _pooled(ctrls, name, "mean_deviation_until_exit_m"), fmt(m.paper_mean_deviation_m) if m else MISSING,
                      fmt_ms((c or {}).get("inference_ms_median")), fmt_ms((c or {}).get("inference_ms_p95")),
                      fmt_ms(m.paper_inference_ms) if m else MISSING])
     notes = [f"paper: VISTA, 100 episodes of at most 300 steps, on an {PAPER_HARDWARE} "
@@ -78,11 +84,13 @@ def table1(results: dict[str, Any] | None) -> Table:
              _suite_line(results) + "; inference = per-step time of the controller alone, on the CPU the suite ran on (no GPU)",
              f"ours: mean over training seeds and episodes, {100 * LEVEL:.0f} % bootstrap interval (episodes and "
              "seeds resampled); inference times from the first seed's controller",
+             "mean dev. charges a step that ends in an intervention as |d| = 2 m and drives on; to 1st exit = the "
+             "paper's protocol, each episode ends at its first lane exit",
              f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation"]
     return Table("Table 1: mean lane deviation and inference time",
-                 ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "Paper [m]",
-                  "Infer. median [ms]", "Infer. p95 [ms]", "Paper [ms]"], rows, notes, key="table1",
-                 align="llrrrrrrr")
+                 ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "To 1st exit [m]",
+                  "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]", "Paper [ms]"], rows, notes, key="table1",
+                 align="llrrrrrrrr")
 
 
 # ---------------------------------------------------------------------------- all metrics
@@ -96,11 +104,12 @@ def metrics_table(results: dict[str, Any] | None, title: str, key: str) -> Table
         if name not in ctrls:
             continue
         c = ctrls[name]
-        rows.append([label(name), fmt(c.get("mean_deviation_m")), fmt(c.get("deviation_auc")),
+        rows.append([label(name), fmt(c.get("mean_deviation_m")), fmt(c.get("mean_deviation_until_exit_m")),
+                     fmt(c.get("deviation_auc")),
                      fmt(c.get("interventions_per_episode"), 2), fmt_pct(c.get("off_lane_rate")),
                      fmt_ms(c.get("inference_ms_median")), fmt_ms(c.get("inference_ms_p95")),
                      str(len(c.get("episodes") or [])) if c.get("episodes") else MISSING])
-    return Table(title, ["Method", "Mean dev. [m]", "Dev. AUC", "Interv./ep.", "Episodes off lane",
+    return Table(title, ["Method", "Mean dev. [m]", "To 1st exit [m]", "Dev. AUC", "Interv./ep.", "Episodes off lane",
                          "Infer. median [ms]", "Infer. p95 [ms]", "Episodes"], rows,
                  [_suite_line(results),
                   "a step that ends in an intervention counts as |d| = 2 m (half the lane) in the deviation "
