@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("attclf.commands.reproduce:main", "data, training, evaluation and report in one run"),
     "drive": ("attclf.commands.drive:main", "one closed-loop drive saved as a video"),
     "report": ("attclf.commands.report:main", "tables, figures and report.html for a run folder"),
+    "export": ("attclf.commands.export:main", "a trained policy as ONNX and torch.export, QP inside, verified"),
 }
 INTERRUPTED = "interrupted; rerun the same command to resume"
 EXIT_USER_ERROR = 2

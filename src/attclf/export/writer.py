@@ -1,0 +1,42 @@
+"""Write a :class:`~attclf.export.step.PolicyStep` as a ``torch.export`` program and an ONNX graph.
+
+Both are traced once at batch 1, the control loop of one car (the QP solve specialises the
+batch size, so a graph runs the batch it was traced with); the ONNX graph is converted from
+the same exported program, so the two hold the same computation.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from attclf.export.step import PolicyStep
+
+ONNX_OPSET = 18
+
+
+def export_program(step: PolicyStep) -> torch.export.ExportedProgram:
+    """``torch.export`` of one step of one car (batch 1: inputs ``(1, ...)``, memory ``(1, 1, L)``)."""
+    example = step.example_inputs(1, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        return torch.export.export(step, example, strict=False)
+
+
+def write_program(program: torch.export.ExportedProgram, path: str | Path) -> Path:
+    """Save ``program`` as ``.pt2`` (load with ``torch.export.load(path).module()``)."""
+    path = Path(path)
+    torch.export.save(program, path)
+    return path
+
+
+def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: str | Path) -> Path:
+    """Convert ``program`` (of ``step``) to one ONNX file (weights inside, opset 18)."""
+    path = Path(path)
+    onnx_program = torch.onnx.export(program, input_names=list(step.input_names),
+                                     output_names=list(step.output_names), opset_version=ONNX_OPSET,
+                                     dynamo=True, external_data=False, verbose=False)
+    if onnx_program is None:  # only the TorchScript-based exporter returns None
+        raise RuntimeError("torch.onnx.export returned no ONNX program")
+    onnx_program.save(str(path), external_data=False)
+    return path
