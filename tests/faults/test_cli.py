@@ -210,5 +210,5 @@ def test_one_reproduce_per_run_folder(tmp_path, capsys):
     out = tmp_path / "rep"
     with run_lock(out, "attclf reproduce"):
         _one_line_error(*_run_cli(["reproduce", "--preset", "tiny", "--workers", "0", "--output", str(out)], capsys),
-                        "reproduce", "another `attclf reproduce`")
+                        "reproduce", "in use by another attclf reproduce (pid ")
     assert not (out / "stages.json").exists()

@@ -3,45 +3,28 @@ train on finite data only."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import fcntl
 import hashlib
 import json
-import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.data import Dataset
 
+from attclf import runlock
 from attclf.policies.checkpoint import CheckpointError
 from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig, TrainingError
 
 LOCK_NAME = "train.lock"
 
 
-@contextmanager
-def run_lock(folder: Path) -> Iterator[None]:
-    """Hold ``folder/train.lock`` (an exclusive ``flock``) for the block. A second
+def run_lock(folder: Path) -> contextlib.AbstractContextManager[Path]:
+    """Hold ``folder/train.lock`` for the block (:func:`attclf.runlock.run_lock`). A second
     ``attclf train`` into the same folder fails at once with the holder's pid; the kernel drops
     the lock when its process ends, however it ends."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / LOCK_NAME
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            raise TrainingError(f"{folder} is in use by another attclf train (pid {holder}, lock {path}); "
-                                f"wait for it to finish or pick another --output") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
+    return runlock.run_lock(folder, "attclf train", LOCK_NAME, TrainingError)
 
 
 def _sha256_file(path: Path) -> str:
