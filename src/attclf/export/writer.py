@@ -7,6 +7,7 @@ the same exported program, so the two hold the same computation.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
@@ -33,9 +34,16 @@ def write_program(program: torch.export.ExportedProgram, path: str | Path) -> Pa
 def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: str | Path) -> Path:
     """Convert ``program`` (of ``step``) to one ONNX file (weights inside, opset 18)."""
     path = Path(path)
-    onnx_program = torch.onnx.export(program, input_names=list(step.input_names),
-                                     output_names=list(step.output_names), opset_version=ONNX_OPSET,
-                                     dynamo=True, external_data=False, verbose=False)
+    # the exporter warns once per torchvision op it cannot register; attclf uses none
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        onnx_program = torch.onnx.export(program, input_names=list(step.input_names),
+                                         output_names=list(step.output_names), opset_version=ONNX_OPSET,
+                                         dynamo=True, external_data=False, verbose=False)
+    finally:
+        registration.setLevel(level)
     if onnx_program is None:  # only the TorchScript-based exporter returns None
         raise RuntimeError("torch.onnx.export returned no ONNX program")
     onnx_program.save(str(path), external_data=False)
