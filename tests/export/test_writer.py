@@ -5,7 +5,7 @@ import torch
 
 from attclf.export import policy_step
 from attclf.export.writer import export_program, write_onnx
-from attclf.policies import POLICY_KINDS
+from attclf.policies import IMAGE_KINDS
 
 from .test_step import tiny_net
 
@@ -18,10 +18,11 @@ def outputs(step, session, x):
     return [r.numpy() for r in ref], session.run(None, {n: t.numpy() for n, t in zip(step.input_names, x)})
 
 
-@pytest.mark.parametrize("kind", POLICY_KINDS)
+@pytest.mark.parametrize("kind", IMAGE_KINDS)
 def test_onnx_reproduces_the_step(kind, tmp_path):
     """The ONNX graph gives the step's outputs on inputs it was not traced with (so it is not a
-    constant of the tracing example)."""
+    constant of the tracing example). The fourth kind, att-CLF (state), is exported end to end
+    by ``attclf export`` in tests/commands/test_export.py."""
     step = policy_step(tiny_net(kind))
     with torch.inference_mode():  # constants cached by an eager call must not spoil the export
         step(*step.example_inputs(2))
