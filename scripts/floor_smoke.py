@@ -1,18 +1,34 @@
-"""Import every public module and run one step of each main path (floor-version check)."""
-import importlib, numpy as np, torch
-mods = ["attclf.dynamics", "attclf.road", "attclf.clf", "attclf.qp", "attclf.sim", "attclf.control",
-        "attclf.policies", "attclf.data", "attclf.evaluation", "attclf.uncertainty", "attclf.cli"]
-for m in mods:
-    importlib.import_module(m)
-from attclf.sim import LaneKeepingEnv, EnvConfig
+"""Import every public module and run each main path once: the smoke test of the dependency
+floors (docs/export.md, "Dependency floors").
+
+    PYTHONPATH=src /tmp/floors/bin/python scripts/floor_smoke.py
+"""
+
+import importlib
+
 import gymnasium as gym
-env = LaneKeepingEnv(EnvConfig())
-obs, info = env.reset(seed=1)
-for _ in range(3):
-    obs, r, term, trunc, info = env.step(np.zeros(2, np.float32))
-from attclf.control.clf_qp import CLFQPController
-from attclf.sim.observation import to_observation
-u = CLFQPController().act(to_observation(obs, info))
-from attclf.policies import build_policy, PolicyConfig, LearnedPolicy
-pol = LearnedPolicy(build_policy(PolicyConfig(kind="att_clf_image")))
-print("ok", gym.__version__, np.__version__, u, pol.act(to_observation(obs, info)))
+import numpy as np
+
+MODULES = ["attclf.dynamics", "attclf.road", "attclf.clf", "attclf.qp", "attclf.sim", "attclf.control",
+           "attclf.policies", "attclf.data", "attclf.evaluation", "attclf.uncertainty", "attclf.cli"]
+
+
+def main() -> None:
+    for name in MODULES:
+        importlib.import_module(name)
+    from attclf.control.clf_qp import CLFQPController
+    from attclf.policies import LearnedPolicy, PolicyConfig, build_policy
+    from attclf.sim import EnvConfig, LaneKeepingEnv
+    from attclf.sim.observation import to_observation
+
+    env = LaneKeepingEnv(EnvConfig())
+    obs, info = env.reset(seed=1)
+    for _ in range(3):
+        obs, _, _, _, info = env.step(np.zeros(2, np.float32))
+    u_clf = CLFQPController().act(to_observation(obs, info))
+    u_net = LearnedPolicy(build_policy(PolicyConfig(kind="att_clf_image"))).act(to_observation(obs, info))
+    print(f"ok: gymnasium {gym.__version__}, numpy {np.__version__}, CLF-QP u = {u_clf}, att-CLF u = {u_net}")
+
+
+if __name__ == "__main__":
+    main()
