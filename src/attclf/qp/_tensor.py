@@ -21,13 +21,15 @@ from torch.autograd.function import once_differentiable
 from torch.utils._python_dispatch import _disable_current_modes
 
 from attclf.qp import _kernel
-from attclf.qp._inputs import broadcast
+from attclf.qp._checks import kkt_residual
+from attclf.qp._inputs import broadcast, check_candidate_count
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, QPTolerances
 
-__all__ = ["solve", "tensor_solve"]
+__all__ = ["backward", "solve", "tensor_solve"]
 
 # status codes, shared with the kernel
-SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE = _kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD, _kernel.NO_CANDIDATE
+SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = (_kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD,
+                                                         _kernel.NO_CANDIDATE, _kernel.NOT_ACCURATE)
 
 
 def tensor_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, *,
@@ -42,24 +44,27 @@ def tensor_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, *,
     Returns:
         z: ``(B, n)`` (``(n,)`` unbatched), in the inputs' dtype; NaN where not ``ok``.
         ok: ``(B,)`` bool (``()`` unbatched): the problem was solved to tolerance (finite
-            inputs, Q positive definite, a candidate active set passed the KKT check).
+            inputs, Q positive definite, a candidate active set passed the KKT check, and the
+            solution passed the absolute check of :func:`attclf.qp._checks.kkt_residual`).
     """
     Q, p, G, h, batched = broadcast(Q, p, G, h)
-    z, _, _, status = solve(Q, p, G, h, tolerances)
+    check_candidate_count(G.shape[1], G.shape[2])
+    z, _, _, status, _ = solve(Q, p, G, h, tolerances)
     ok = status == SOLVED
     z = torch.where(ok[:, None], z, math.nan)
     return (z, ok) if batched else (z[0], ok[0])
 
 
 def solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor,
-          tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Batch-first ``(Q, p, G, h)`` -> ``z (B, n)``, ``lam (B, m)``, ``active (B, m)`` bool and
-    ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``). Entries
-    of unsolved problems are meaningless. Differentiable through z and lam."""
+          tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Batch-first ``(Q, p, G, h)`` -> ``z (B, n)``, ``lam (B, m)``, ``active (B, m)`` bool,
+    ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``,
+    ``NOT_ACCURATE``: the absolute KKT check failed) and ``residual (B,)`` float64 (the relative
+    KKT residual). Entries of unsolved problems are meaningless. Differentiable through z and lam."""
     # The TorchScript tracer records an autograd.Function as one opaque node, which the ONNX
     # exporter does not map back reliably: a traced graph gets the forward's ops themselves.
     run = _TensorQP.forward if torch.jit.is_tracing() else _TensorQP.apply
-    return run(Q, p, G, h, tol)[:4]
+    return run(Q, p, G, h, tol)[:5]
 
 
 # --------------------------------------------------------------------------- candidate tree
@@ -183,6 +188,11 @@ def _gauss_jordan(aug: Tensor, min_pivot: Tensor | None = None) -> tuple[Tensor,
     return torch.stack(rows), ok
 
 
+def _sym(Q: Tensor) -> Tensor:
+    """``(Q + Q') / 2`` of a batch-first ``(B, n, n)``."""
+    return (Q + Q.transpose(1, 2)) * 0.5
+
+
 def _diag(x: Tensor) -> Tensor:
     """The diagonal ``(k, B)`` of a batch-last ``(k, w, B)``, ``k <= w`` (a strided slice: the
     TorchScript-based ONNX exporter's ``diagonal`` does not type-check in onnxruntime)."""
@@ -196,8 +206,11 @@ def _relayout(x: Tensor, dtype: torch.dtype) -> Tensor:
 
 
 class _TensorQP(torch.autograd.Function):
-    """Batch-first ``(Q, p, G, h, tol) -> (z, lam, active, status, *saved)``; ``saved`` are the
-    factors the backward pass reads (outputs, so that ``setup_context`` can keep them)."""
+    """Batch-first ``(Q, p, G, h, tol) -> (z, lam, active, status, residual, *saved)``; ``saved``
+    are the factors the backward pass reads (outputs, so that ``setup_context`` can keep them).
+    The forward is plain tensor ops, so ``torch.func.vmap`` can batch it."""
+
+    generate_vmap_rule = True
 
     @staticmethod
     def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):  # type: ignore[override]
@@ -221,14 +234,17 @@ class _TensorQP(torch.autograd.Function):
         active = tree.active.index_select(0, best)  # (B, m)
         lam_t = C.gather(0, best.expand(m, B)[None])[0] * active.T * s
         z_t = -(V[:, m] + (V[:, :m] * lam_t[None]).sum(1))
-        return (_relayout(z_t.T, Q.dtype), _relayout(lam_t.T, Q.dtype), active, status,
+        f64 = torch.float64
+        residual = kkt_residual(_sym(Q.to(f64)), p.to(f64), G.to(f64), h.to(f64), z_t.T, lam_t.T)
+        status = torch.where((status == SOLVED) & ~(residual <= tol.residual), NOT_ACCURATE, status).to(torch.int8)
+        return (_relayout(z_t.T, Q.dtype), _relayout(lam_t.T, Q.dtype), active, status, residual,
                 Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
         G = inputs[2]
         m, n = G.shape[-2:]
-        ctx.save_for_backward(*output[4:])
+        ctx.save_for_backward(*output[5:])
         ctx.tree = _tree(m, min(m, n), G.device)
         ctx.mark_non_differentiable(*output[2:])
 
@@ -239,31 +255,35 @@ class _TensorQP(torch.autograd.Function):
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
-        Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
-        tree: _Tree = ctx.tree
-        n, m, B = Y.shape
-        f64 = torch.float64
-        gz_t = _relayout(gz.T, f64)
-        r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
+        return (*backward(*ctx.saved_tensors, ctx.tree, gz, glam), None)
 
-        # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
-        k = tree.subset.shape[1]
-        zero = torch.zeros(1, B, dtype=f64, device=Y.device)
-        Mext = torch.cat([Mn.reshape(m * m, B), zero + 1, zero])
-        Mss = Mext.gather(0, tree.block.index_select(0, best).T).view(k, k, B)
-        subset = tree.subset.index_select(0, best).T  # (k, B)
-        rhs = torch.cat([r, zero]).gather(0, subset)
-        aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
-        v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
-        v = v[:m] * s
 
-        vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
-        vzz = vz[:, None] * z[None]
-        gQ = -0.5 * (vzz + vzz.transpose(0, 1))
-        gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
-        dtype = gz.dtype
-        return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
-                _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype), None)
+def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor, tree: _Tree,
+             gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(dQ, dp, dG, dh)`` from the saved factors (batch last) and ``dz (B, n)``, ``dlam (B, m)``."""
+    n, m, B = Y.shape
+    f64 = torch.float64
+    gz_t = _relayout(gz.T, f64)
+    r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
+
+    # M_SS in normalised rows, padded to kmax with identity rows (pad index m).
+    k = tree.subset.shape[1]
+    zero = torch.zeros(1, B, dtype=f64, device=Y.device)
+    Mext = torch.cat([Mn.reshape(m * m, B), zero + 1, zero])
+    Mss = Mext.gather(0, tree.block.index_select(0, best).T).view(k, k, B)
+    subset = tree.subset.index_select(0, best).T  # (k, B)
+    rhs = torch.cat([r, zero]).gather(0, subset)
+    aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
+    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
+    v = v[:m] * s
+
+    vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
+    vzz = vz[:, None] * z[None]
+    gQ = -0.5 * (vzz + vzz.transpose(0, 1))
+    gG = -(lam[:, None] * vz[None] + v[:, None] * z[None])
+    dtype = gz.dtype
+    return (_relayout(gQ.permute(2, 0, 1), dtype), _relayout(-vz.T, dtype),
+            _relayout(gG.permute(2, 0, 1), dtype), _relayout(v.T, dtype))
 
 
 def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -278,7 +298,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     f64 = torch.float64
     Q = Q.to(f64)
     # [sym(Q) | I | G' | p], batch last
-    aug = torch.cat([((Q + Q.transpose(1, 2)) * 0.5).permute(1, 2, 0), torch.eye(n, dtype=f64, device=Q.device)[:, :, None].expand(n, n, B),
+    aug = torch.cat([_sym(Q).permute(1, 2, 0), torch.eye(n, dtype=f64, device=Q.device)[:, :, None].expand(n, n, B),
                      G.to(f64).permute(2, 1, 0), p.to(f64).T[:, None]], 1)
     finite = aug.sum((0, 1)).isfinite()
     U = aug[:, 2 * n :]  # [G' | p]
