@@ -43,6 +43,14 @@ def test_export_writes_verified_graphs(tmp_path, capsys):
     assert got.shape == (1, 2) and np.isfinite(got).all() and np.abs(got - ref.numpy()).max() <= 1e-5
 
 
-def test_export_names_a_missing_checkpoint(tmp_path):
+def test_export_names_a_missing_checkpoint(tmp_path, capsys):
     with pytest.raises(ValueError, match="no checkpoint at .*none.pt"):
         export.main([str(tmp_path / "none.pt"), "--output", str(tmp_path / "out")])
+    assert main(["export", str(tmp_path / "none.pt"), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "none.pt" in err
+
+
+def test_export_rejects_a_bad_tolerance(tmp_path):
+    with pytest.raises(ValueError, match="tolerance must be > 0"):
+        export.main([str(tmp_path / "x.pt"), "--output", str(tmp_path / "out"), "--tolerance", "0"])

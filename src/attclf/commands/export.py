@@ -12,23 +12,19 @@ from __future__ import annotations
 
 import argparse
 
+from attclf.commands._output import writable_dir
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.export import ExportConfig, export_policy
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="attclf export", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog="attclf export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="policy checkpoint (best.pt or last.pt of `attclf train`)")
     p.add_argument("--output", required=True, metavar="DIR", help="folder for policy.onnx, policy.pt2, export.json")
-    d = ExportConfig()
-    p.add_argument("--frames", type=int, default=d.frames, help=f"held-out control steps checked (default {d.frames})")
-    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the check drive's roads (default {d.seed})")
-    p.add_argument("--episode-steps", type=int, default=d.episode_steps,
-                   help=f"steps per episode of the check drive (default {d.episode_steps})")
-    p.add_argument("--tolerance", type=float, default=d.tolerance,
-                   help=f"largest accepted control difference (default {d.tolerance:g})")
+    add_dataclass_args(p, ExportConfig)
     ns = p.parse_args(argv)
-    config = ExportConfig(frames=ns.frames, seed=ns.seed, episode_steps=ns.episode_steps, tolerance=ns.tolerance)
+    config = dataclass_from_args(ns, ExportConfig)
+    output = writable_dir(ns.output)
 
     import torch
 
@@ -38,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the per-step timings are of a one-thread control loop
     try:
-        result = export_policy(net, ns.output, config, source=str(ns.checkpoint))
+        result = export_policy(net, output, config, source=str(ns.checkpoint))
     finally:
         torch.set_num_threads(threads)
     print(f"{net.kind}: wrote {result.onnx}, {result.program}, {result.report}")
