@@ -19,7 +19,7 @@ from attclf.control.base import Observation
 from attclf.dynamics import VehicleParams
 from attclf.state import CONTROL_DIM, STATE_DIM, V
 
-__all__ = ["CLFQPController", "speed_reference"]
+__all__ = ["CLFQPConfig", "CLFQPController", "speed_reference"]
 
 _DTYPE_NAMES = {torch.float32: "float32", torch.float64: "float64"}
 
