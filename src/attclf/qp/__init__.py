@@ -2,12 +2,12 @@
 
 Solves, for every batch element independently,
 
-    min_z  0.5 z' Q z + p' z    s.t.  G z <= h,          Q (n, n) positive definite,
+    min_z  0.5 z' Q z + p' z    s.t.  G z <= h,  A z = b,      Q (n, n) positive definite,
 
 which is the form of the paper's CLF-QP (eq. 3, with the slack variable of the relaxed CLF
-constraint as one more entry of ``z``). Sizes are small (the project uses n = 3, m = 5; the
-solver is meant for n <= 4, m <= 10), so instead of iterating we enumerate every candidate
-active set at once and pick the one that satisfies the KKT conditions:
+constraint as one more entry of ``z``). Sizes are small (the project uses n = 3, m = 5), so
+instead of iterating we enumerate every candidate active set at once and pick the one that
+satisfies the KKT conditions (equality rows enter as two opposite inequality rows):
 
 1. ``Q^{-1}`` by Gauss-Jordan elimination (no pivoting: Q is positive definite; a pivot that
    is not clearly positive means it is not).
@@ -31,8 +31,10 @@ wherever S is locally constant, and a valid one-sided derivative where it is deg
 Everything runs in float64 (float32 inputs are converted once and results converted back).
 Two paths, one algorithm: the kernel (:mod:`attclf.qp._kernel`, one numba-compiled loop over
 the problems on the CPU, which stops at the first subset that solves a problem) and the
-tensor path (:mod:`attclf.qp._tensor`, batched torch ops on any device, traceable). Failures
-are diagnosed on the host (:mod:`attclf.qp._diagnose`).
+tensor path (:mod:`attclf.qp._tensor`, batched torch ops on any device, traceable). Past
+``MAX_CANDIDATES`` candidate sets, and for results that fail the absolute KKT check
+(:mod:`attclf.qp._checks`), a batched interior-point method with an exact polish
+(:mod:`attclf.qp._ipm`) solves. Failures are diagnosed on the host (:mod:`attclf.qp._diagnose`).
 """
 
 from attclf.qp._errors import InfeasibleQPError, QPError, QPInputError, QPSolverError

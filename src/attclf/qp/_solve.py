@@ -13,7 +13,7 @@ from torch.autograd.function import once_differentiable
 from attclf.qp import _kernel, _tensor
 from attclf.qp._diagnose import diagnose
 from attclf.qp._errors import QPInputError
-from attclf.qp._inputs import candidate_count, check_candidate_count, prepare
+from attclf.qp._inputs import candidate_count, prepare
 from attclf.qp._ipm import ipm_solve
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, MAX_CANDIDATES, QPTolerances
 
