@@ -70,6 +70,16 @@ def test_forward_is_the_same_with_and_without_grad():
     assert u1.requires_grad and torch.equal(u0, u1.detach()) and torch.equal(s0, s1.detach())
 
 
+def test_kernel_and_tensor_paths_give_the_same_controls():
+    f = frames(300, seed=5)
+    u_k, s_k = AttCLFQP(AttCLFQPConfig(qp_path="kernel"))(**f)
+    u_t, s_t = AttCLFQP(AttCLFQPConfig(qp_path="tensor"))(**f)
+    # Same active sets; the two paths' float64 arithmetic differs in order (round-off on
+    # slacks of up to a few hundred).
+    torch.testing.assert_close(u_k, u_t, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(s_k, s_t, rtol=1e-8, atol=1e-9)
+
+
 def test_leading_shape_and_output_dtype_follow_x():
     f = {k: v.reshape(2, 3, *v.shape[1:]).float() for k, v in frames(6, seed=3).items()}
     u, slack = AttCLFQP()(**f)
@@ -100,6 +110,23 @@ def test_gradcheck_where_the_clf_row_binds():
     u, _ = layer(*args)
     u[:, 1].sum().backward()
     assert (args[2].grad.abs() > 1e-6).all()  # every attention entry moves the steering
+
+
+def test_H_a_moves_the_clf_correction_from_acceleration_to_steering():
+    f = _binding_frames()
+    f["u_ref"] = torch.zeros_like(f["u_ref"])
+    u = {H_a: AttCLFQP(AttCLFQPConfig(clf=CLFQPConfig(H_a=H_a)))(**f)[0] for H_a in (1.0, 49.0)}
+    assert (u[49.0][:, 0].abs() < 0.2 * u[1.0][:, 0].abs()).all()
+    assert (u[49.0][:, 1].abs() > u[1.0][:, 1].abs()).all()
+    # The cost of the QP is 0.5 (H_a u_a^2 + H_omega u_omega^2 + w slack^2) at u_ref = 0.
+    for H_a, (uu, slack) in ((H_a, AttCLFQP(AttCLFQPConfig(clf=CLFQPConfig(H_a=H_a)))(**f)) for H_a in (1.0, 49.0)):
+        z = torch.cat((uu, slack[:, None]), -1)
+        k1, k2, c1 = f["attention"].unbind(-1)
+        c = CLFQPConfig(H_a=H_a)
+        P = clf_qp_problem(lane_keeping_clf(f["x"], f["kappa"], k1, k2, c1), f["u_ref"], c.eps, H=(c.H_a, c.H_omega),
+                           slack_weight=c.slack_weight)
+        assert torch.equal(P[0][:, 0, 0], torch.full((2,), H_a, dtype=F64))
+        torch.testing.assert_close(z, solve_qp(*P))
 
 
 @pytest.mark.parametrize("n", [1, 5])

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from attclf.evaluation import metrics
-from attclf.reporting.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
+from attclf.report.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
 
 DPI = 120
 
