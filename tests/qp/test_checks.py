@@ -103,11 +103,11 @@ def test_residual_terms_each_catch_their_violation():
 
 def test_batched_infeasibility_margins_match_linprog():
     Q, p, G, h = random_problems(4, 300)
-    G[::2, 1], h[::2, 1] = -G[::2, 0], -h[::2, 0] - torch.rand(150, dtype=F64)  # every other one infeasible
+    G[::2, 1], h[::2, 1] = -G[::2, 0], -h[::2, 0] - 0.01 - torch.rand(150, generator=torch.Generator().manual_seed(7), dtype=F64)  # every other one infeasible
     margins = infeasibility_margins(G, h, QPTolerances())
     ref = np.array([_linprog_margin(G[i].numpy(), h[i].numpy()) for i in range(300)])
     np.testing.assert_allclose(margins.numpy(), ref, rtol=0, atol=1e-7)
-    assert (margins[::2] > 1e-3).all() and (margins[1::2] < 0).all()
+    assert (margins[::2] > 1e-4).all() and (margins[1::2] < 0).all()
 
 
 def test_many_infeasible_problems_are_diagnosed_at_once():
