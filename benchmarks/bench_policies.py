@@ -7,7 +7,7 @@ float32 network under ``torch.inference_mode``, QP, numpy out) on 64 x 160 frame
 90th percentile of the wall time over ``--steps`` calls after a warm-up, and the median CPU time
 of the calling thread (``time.thread_time``, less affected by other processes on a shared
 machine), for the QP in float64 and float32.
-Targets (issue 5): att-CLF (image) <= 2.5 ms, V-E2E <= 2 ms, att-CLF (state) <= 0.5 ms.
+Targets: att-CLF (image) <= 2.5 ms, V-E2E <= 2 ms, att-CLF (state) <= 0.5 ms.
 
 Training: optimizer steps (forward, loss, backward, Adam) on batches of 8 windows x 8 frames
 of the synthetic dataset; throughput in frames per second.

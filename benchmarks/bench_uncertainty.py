@@ -99,7 +99,7 @@ def main() -> None:
     print("  omega-grid: propagate, KDE on u_omega, 101-point grid")
     print("  joint-grid: propagate, joint KDE, 29x101 grid")
     print("  policy:     att-CLF image policy step (CNN, LSTM, heads, N QPs, KDE, argmax), default options;"
-          " target (issue 6) <= 3 ms at N = 50")
+          " target <= 3 ms at N = 50")
     header = f"{'N':>5} | " + " | ".join(f"{c:>25}" for c in cols)
     print(f"(machine load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores)")
     print(header)

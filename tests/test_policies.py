@@ -210,7 +210,8 @@ def test_step_by_step_equals_the_window():
 
 
 def test_head_outputs_feed_uncertainty_propagation():
-    unc = pytest.importorskip("attclf.uncertainty")
+    import attclf.uncertainty as unc
+
     torch.manual_seed(0)
     pol = LearnedPolicy(build_policy(tiny("att_clf_image")))
     pol.reset()

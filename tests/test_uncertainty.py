@@ -222,7 +222,8 @@ def test_deterministic_under_a_seed():
 
 
 def test_wrapper_on_the_policy_heads():
-    policies = pytest.importorskip("attclf.policies")
+    import attclf.policies as policies
+
     torch.manual_seed(0)
     net = policies.build_policy(policies.PolicyConfig(kind="att_clf_image")).eval()
     bc = net.config.backbone
