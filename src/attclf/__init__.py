@@ -36,6 +36,8 @@ _LAZY = {
     "E2ECLF": "attclf.policies",
     "AttCLFState": "attclf.policies",
     "AttCLFImage": "attclf.policies",
+    "TrainConfig": "attclf.training",
+    "train": "attclf.training",
 }
 
 __all__ = ["ENV_ID", *_LAZY]
