@@ -41,6 +41,7 @@ from attclf.training import PRESETS, TrainConfig, imitation_loss, open_datasets
 from attclf.training.batches import WindowCache, loader_batches
 from attclf.training.data import in_memory
 from attclf.training.loop import train_step
+from attclf.training.trainee import Trainee
 from attclf.training.synthetic import SyntheticConfig
 
 STAGES = ("data", "cnn", "lstm", "heads", "qp", "loss", "optim")
@@ -85,6 +86,7 @@ def _clock(device: str):
 
 def real_step_fps(cfg: TrainConfig, source, steps: int) -> float:
     net, opt = _net(cfg)
+    net = Trainee(net)
     it = batches(source, cfg, 0)
     for _ in range(3):
         train_step(net, opt, next(it), cfg)

@@ -61,6 +61,13 @@ class TrainConfig:
             (L2, in units of the data's spread) from each frame alone, so the vision features
             exist before the LSTM, the Gaussian heads and the sensor inputs can settle on a
             shortcut that ignores them. Image policies only; skipped on resume.
+        detach_estimates: the QP of an image CLF policy reads its estimates of d, mu, kappa
+            detached, so only the state losses train the estimate heads (they stay calibrated)
+            and the QP's gradient trains the attention and u_ref (:mod:`attclf.training.trainee`).
+        privileged_epochs: epochs of the privileged curriculum of the image CLF policies: the
+            QP reads ``a * true + (1 - a) * estimated`` d, mu, kappa, ``a`` falling linearly
+            from 1 at the first epoch to 0 at this one (0 = none). Validation always uses the
+            estimates.
         synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
             and width are taken from seq_len and the backbone).
     """
@@ -87,13 +94,16 @@ class TrainConfig:
     progress: bool = True
     resume: bool = False
     warmup_steps: int = 0
+    detach_estimates: bool = False
+    privileged_epochs: int = 0
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def __post_init__(self) -> None:
         for name in ("seq_len", "epochs", "batch_size", "log_every"):
             if getattr(self, name) < 1:
                 raise TrainConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps"):
+        for name in ("threads", "num_workers", "max_batches", "val_max_batches", "warmup_steps",
+                     "privileged_epochs"):
             if getattr(self, name) < 0:
                 raise TrainConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not (math.isfinite(self.data_cache_gb) and self.data_cache_gb >= 0):

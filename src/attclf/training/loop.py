@@ -30,6 +30,7 @@ from attclf.training.losses import imitation_loss
 from attclf.training.runfolder import (check_batch, check_resumable, check_terms, dataset_identity, run_lock,
                                        write_config)
 from attclf.training.runlog import RunLogger, write_history
+from attclf.training.trainee import Trainee, privilege
 from attclf.training.warmup import warm_up
 
 
@@ -51,9 +52,10 @@ class FitResult:
 
 
 def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """The loss terms of ``model`` (a :class:`PolicyNet` or its DDP copy) on ``batch``."""
+    """The loss terms of ``model`` (a :class:`Trainee` or its DDP copy) on ``batch``."""
     inputs = policy_inputs(cfg.policy.kind, batch["state"], batch.get("image"))
-    return imitation_loss(model(inputs), batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
+    return imitation_loss(model(inputs, batch["state"]), batch, cfg.loss, cfg.policy.heads.scaling,
+                          cfg.policy.vehicle)
 
 
 def resolve_device(cfg: TrainConfig) -> TrainConfig:
@@ -73,7 +75,7 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch,
                ranks: Ranks = Ranks(), where: str = "training step") -> dict[str, torch.Tensor]:
     """One optimizer step on ``batch``: forward, imitation loss, backward (gradients
     all-reduced under DDP), gradient-norm clipping, Adam. ``model``: the policy or its DDP
-    copy. Returns the loss terms (detached scalars; under DDP those of the whole batch).
+    copy, through a :class:`Trainee`. Returns the loss terms (detached scalars; under DDP those of the whole batch).
     A non-finite loss raises :class:`TrainingError` (naming ``where``) before the backward
     pass, so the weights never see it."""
     terms = _forward(model, batch, cfg)
@@ -93,8 +95,10 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch,
 
 
 def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
-    """Loss terms over ``dataset``, each weighted by its batch's valid-frame count."""
+    """Loss terms over ``dataset``, each weighted by its batch's valid-frame count (the QP on
+    the network's own estimates, as deployed)."""
     device = next(net.parameters()).device
+    model = Trainee(net)
     loader = loader_batches(dataset, cfg.batch_size, num_workers=cfg.num_workers, device=device)
     sums: dict[str, float] = {}
     total = 0
@@ -105,7 +109,7 @@ def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConf
                 break
             check_batch(batch, f"validation batch {i + 1}")
             n = int(batch["valid"].sum())
-            for k, v in _forward(net, batch, cfg).items():
+            for k, v in _forward(model, batch, cfg).items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
             total += n
     return {k: v / max(total, 1) for k, v in sums.items()}
@@ -169,7 +173,8 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
         torch.set_rng_state(ckpt["rng"]["torch"])
         start_epoch, step, best_val = ckpt["epoch"], ckpt["global_step"], ckpt["best_val"]
         history = list(ckpt["history"])
-    model = wrap(net, ranks)
+    trainee = Trainee(net, cfg.detach_estimates)
+    model = wrap(trainee, ranks)
     main = ranks.is_main
     if main:
         write_config(out, cfg)
@@ -191,6 +196,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
                                     device=cfg.device, ranks=ranks)
             per_epoch = -(-len(train_set) // cfg.batch_size)
             n_batches = min(per_epoch, cfg.max_batches) if cfg.max_batches else per_epoch
+            trainee.privilege = privilege(epoch, cfg.privileged_epochs)
             net.train()
             sums: dict[str, float] = {}
             frames, t0 = 0, time.perf_counter()
@@ -214,7 +220,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
             bar.close()
             train_time = time.perf_counter() - t0
             val = evaluate_loss(net, val_set, cfg)
-            record = {"epoch": epoch + 1, "step": step, "train_s": train_time,
+            record = {"epoch": epoch + 1, "step": step, "train_s": train_time, "privilege": trainee.privilege,
                       "samples_per_s": frames / max(train_time, 1e-9),
                       **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
                       **{f"val_{k}": v for k, v in val.items()}}
