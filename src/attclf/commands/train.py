@@ -1,7 +1,8 @@
 """``attclf train``: train a policy by imitation of the expert (Sec. 5.2).
 
 ``--preset NAME`` picks the base :class:`~attclf.training.TrainConfig`; every other flag
-overrides one of its fields.
+overrides one of its fields. ``torchrun --nproc-per-node N -m attclf.cli train ...`` trains
+with DDP on N processes (:mod:`attclf.training.distributed`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(argv)
     train_set, val_set = open_datasets(cfg)
     result = fit(cfg, train_set, val_set)
+    if result.rank != 0:  # under torchrun, rank 0 writes the run folder and reports
+        return 0
     if cfg.policy.kind in ("att_clf_image", "att_clf_state"):
         from attclf.policies.attention import attention_profile, plot_attention_profile
 

@@ -43,12 +43,14 @@ class FitResult:
         history: one metrics dict per epoch (all epochs, including resumed ones).
         best_val: lowest validation control L2 (the epoch ``best.pt`` holds).
         output: the run folder.
+        rank: this process's rank under DDP (0 in a single process; only rank 0 writes).
     """
 
     net: PolicyNet
     history: list[dict]
     best_val: float
     output: Path
+    rank: int = 0
 
 
 def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
@@ -243,7 +245,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
     finally:
         if logger is not None:
             logger.close()
-    return FitResult(net=net, history=history, best_val=best_val, output=out)
+    return FitResult(net=net, history=history, best_val=best_val, output=out, rank=ranks.rank)
 
 
 def train(cfg: TrainConfig) -> FitResult:
