@@ -24,6 +24,9 @@ from attclf.evaluation.registry import (CONTROLLER_NAMES, LEARNED_NAMES, ORACLE_
                                         split_name)
 
 DEFAULT_UP_SAMPLES = 50
+# Uncertainty propagation solves one QP per sample and step, so a step's memory grows linearly
+# with the sample count; a count above this is refused before any episode starts.
+MAX_UP_SAMPLES = 1000
 
 
 class EvaluationError(UserError, ValueError):
@@ -63,9 +66,9 @@ class ControllerSpec:
             if self.base not in UP_NAMES:
                 raise EvaluationError(f"uncertainty propagation needs Gaussian state heads and a QP: only "
                                       f"{', '.join(UP_NAMES)} have them, not {self.base!r}")
-            if not (isinstance(self.uncertainty_samples, int) and self.uncertainty_samples >= 1):
-                raise EvaluationError(f"controller {self.name!r}: uncertainty samples must be an int >= 1, "
-                                      f"got {self.uncertainty_samples!r}")
+            if not (isinstance(self.uncertainty_samples, int) and 1 <= self.uncertainty_samples <= MAX_UP_SAMPLES):
+                raise EvaluationError(f"controller {self.name!r}: uncertainty samples must be an int in "
+                                      f"[1, {MAX_UP_SAMPLES}], got {self.uncertainty_samples!r}")
         if self.oracle:
             if self.base not in ORACLE_NAMES:
                 raise EvaluationError(f"the oracle probe replaces a CLF policy's state estimates: only "

@@ -17,10 +17,11 @@ Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
     history                  one dict of metrics per completed epoch
     rng                      {"torch": ByteTensor}: the global torch RNG after ``epoch``
 
-Loading checks the format, the version, the weights' checksum and that they are finite, and
-that the stored config builds a network whose parameters match the stored ones; anything else
-is a :class:`CheckpointError` naming the mismatch. Version 1 files (no checksum) still load.
-Writing refuses non-finite weights.
+Format 1 (attention ``floor + softplus(raw)``, no checksum) loads with
+``heads.attention = "floor"``. Loading checks the format, the version, the weights' checksum
+and that they are finite, and that the stored config builds a network whose parameters match
+the stored ones; anything else is a :class:`CheckpointError` naming the mismatch. Writing
+refuses non-finite weights.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import re
 import subprocess
 import typing
 from pathlib import Path
@@ -41,7 +43,10 @@ from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, 
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+# Format 1 differs in the attention parametrisation, floor + softplus(raw) (its config
+# stores attention_floor and H_a itself), and has no checksum. It loads with that
+# parametrisation made explicit.
+READABLE_VERSIONS = (1, FORMAT_VERSION)
 
 
 class CheckpointError(UserError, ValueError):
@@ -49,16 +54,40 @@ class CheckpointError(UserError, ValueError):
 
 
 def code_version() -> dict[str, str | None]:
-    """``{"attclf": __version__, "git_commit": HEAD or None}`` (None outside a git checkout)."""
-    commit = None
+    """``{"attclf": __version__, "git_commit": ...}``: the commit of attclf's own checkout
+    when the imported package is one (:func:`source_commit`), else None."""
+    return {"attclf": attclf.__version__, "git_commit": source_commit(Path(attclf.__file__).parent)}
+
+
+def _git(folder: Path, *args: str) -> str | None:
     try:
-        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(attclf.__file__).parent, capture_output=True,
-                             text=True, timeout=5)
-        if res.returncode == 0:
-            commit = res.stdout.strip() or None
+        res = subprocess.run(["git", *args], cwd=folder, capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
-        pass
-    return {"attclf": attclf.__version__, "git_commit": commit}
+        return None
+    return res.stdout.strip() if res.returncode == 0 else None
+
+
+def source_commit(package_dir: Path) -> str | None:
+    """HEAD of the git checkout that ``package_dir`` (the imported ``attclf`` folder) is part of,
+    only if that checkout is attclf's own: its top level holds ``src/attclf`` = ``package_dir``
+    under git and a ``pyproject.toml`` naming the project ``attclf``. An installed copy inside
+    some other repository (a virtualenv in a project folder) gives None, not that project's
+    commit."""
+    top = _git(package_dir, "rev-parse", "--show-toplevel")
+    if not top:
+        return None
+    root = Path(top)
+    try:
+        if (root / "src" / "attclf").resolve() != package_dir.resolve():
+            return None
+        pyproject = (root / "pyproject.toml").read_text()
+    except OSError:
+        return None
+    if not re.search(r'^name\s*=\s*"attclf"\s*$', pyproject, re.MULTILINE):
+        return None
+    if not _git(root, "ls-files", "src/attclf/__init__.py"):
+        return None
+    return _git(root, "rev-parse", "HEAD") or None
 
 
 def config_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
@@ -154,7 +183,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") not in READABLE_VERSIONS:
         raise CheckpointError(f"{path} has checkpoint format version {ckpt.get('format_version')!r}; this attclf "
-                              f"({attclf.__version__}) reads version {FORMAT_VERSION}")
+                              f"({attclf.__version__}) reads versions {READABLE_VERSIONS}")
+    if ckpt["format_version"] == 1:
+        ckpt["policy_config"] = _from_format_1(ckpt["policy_config"], path)
     for key in ("kind", "policy_config", "model", "epoch", "rng") + (("weights_sha256",) if ckpt["format_version"] >= 2 else ()):
         if key not in ckpt:
             raise CheckpointError(f"{path} lacks the entry {key!r}")
@@ -173,6 +204,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: kind {ckpt['kind']!r} disagrees with its config's kind {config.kind!r}")
     ckpt["config"] = config
     return ckpt
+
+
+def _from_format_1(policy_config: Any, path: Path) -> Any:
+    """A format-1 ``policy_config`` with its attention parametrisation named:
+    ``heads.attention = "floor"`` (format 1 had no other)."""
+    heads = policy_config.get("heads") if isinstance(policy_config, dict) else None
+    if not isinstance(heads, dict) or "attention_floor" not in heads or "attention" in heads:
+        raise CheckpointError(f"{path}: format 1 policy_config must hold heads.attention_floor and no heads.attention")
+    return {**policy_config, "heads": {**heads, "attention": "floor"}}
 
 
 def load_state(net: PolicyNet, state: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
