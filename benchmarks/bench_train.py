@@ -5,8 +5,9 @@ a step's time goes.
         [--preset demo|paper] [--device cpu|cuda] [--amp] [--streamed]
 
 For each policy kind, in one run and on the same batches: frames/s of the training step that
-``attclf train`` runs (:func:`attclf.training.loop.train_step` on batches served the way
-:func:`attclf.training.fit` serves them), and of the bare CNN of the same shape (the policy's
+``attclf train`` runs (:func:`attclf.training.loop.train_step` through a
+:class:`~attclf.training.trainee.Trainee`, on batches served the way :func:`attclf.training.fit`
+serves them), and of the bare CNN of the same shape (the policy's
 :class:`~attclf.policies.backbone.ConvEncoder`: five 3x3 convolutions + GroupNorm + ReLU on the
 cropped frame, channels_last, forward + backward + Adam on the same frames). The ratio is the
 figure of merit (timings on a shared machine drift; ratios measured side by side do not).
@@ -14,7 +15,8 @@ figure of merit (timings on a shared machine drift; ratios measured side by side
 The breakdown times the same step in stages, cut at the stage boundaries (the outputs of the
 CNN, the LSTM, the heads and the QP are detached and re-attached, so every stage's forward and
 backward is timed on its own; the arithmetic is the step's): data (the next batch), CNN, LSTM,
-heads (MLPs + decoding), QP (the CLF-QP layer), loss, optimizer (clipping + Adam).
+heads (MLPs + decoding), QP forward and backward (the att-CLF QP layer), loss, optimizer
+(clipping + Adam). Stages are forward + backward unless named.
 
 The batches: ``--data synthetic`` (default) draws the synthetic dataset at the demo preset's
 frame size; ``--data PATH`` reads a folder of ``attclf generate`` (e.g. ``attclf generate
@@ -44,7 +46,7 @@ from attclf.training.loop import train_step
 from attclf.training.trainee import Trainee
 from attclf.training.synthetic import SyntheticConfig
 
-STAGES = ("data", "cnn", "lstm", "heads", "qp", "loss", "optim")
+STAGES = ("data", "cnn", "lstm", "heads", "qp_fwd", "qp_bwd", "loss", "optim")
 
 
 def bench_config(kind: str, data: str, preset: str = "demo", device: str = "cpu", amp: bool = False) -> TrainConfig:
@@ -167,7 +169,7 @@ def staged_step(net, opt, batch, cfg: TrainConfig, times: dict[str, float]) -> N
                                for k, v in fields.items()})
     t0 = clock()
     u = net.control(cut_heads)
-    times["qp"] += clock() - t0
+    times["qp_fwd"] += clock() - t0
     u_leaf = _cut(u, cuts["qp"])
     t0 = clock()
     terms = imitation_loss(PolicyOutput(u_leaf, cut_heads, None), batch, cfg.loss, cfg.policy.heads.scaling,
@@ -180,7 +182,7 @@ def staged_step(net, opt, batch, cfg: TrainConfig, times: dict[str, float]) -> N
         if pairs:
             t0 = clock()
             torch.autograd.backward([x for x, _ in pairs], [g for _, g in pairs])
-            times[stage] += clock() - t0
+            times["qp_bwd" if stage == "qp" else stage] += clock() - t0
     t0 = clock()
     if cfg.grad_clip:
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
