@@ -328,3 +328,20 @@ def test_l2_state_mean_loss_leaves_the_mean_to_the_l2():
         LossConfig(state_mean="l1")
     with pytest.raises(ValueError, match="mean_scale"):
         LossConfig(state_mean="l2", mean_scale=(0.5, 0.0, 0.02))
+
+
+@pytest.mark.parametrize("kind", ["e2e_clf", "att_clf_image", "att_clf_state"])
+def test_float32_qp_through_a_policy_matches_float64(kind):
+    torch.manual_seed(0)
+    net64 = build_policy(tiny(kind))
+    net32 = build_policy(tiny(kind, qp_dtype="float32"))
+    net32.load_state_dict(net64.state_dict())
+    b = batch(seed=3)
+    inputs = policy_inputs(kind, b["state"], b["image"])
+    out64, out32 = net64(inputs), net32(inputs)
+    assert net32.qp.dtype == torch.float32 and net64.qp.dtype == torch.float64
+    assert out32.u.dtype == out64.u.dtype == torch.float32
+    assert not torch.equal(out32.u, out64.u)  # the float32 QP really ran
+    torch.testing.assert_close(out32.u, out64.u, atol=1e-4, rtol=1e-4)
+    out32.u.sum().backward()  # and is differentiable
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net32.parameters())

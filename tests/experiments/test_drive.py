@@ -50,3 +50,37 @@ def test_frame_layout_and_bad_input(tmp_path):
             drive(parse_controllers(["clf"])[0], steps=2, path=tmp_path / "x.mp4")
     with pytest.raises(ValueError, match=".gif or .mp4"):
         drive("clf", steps=2, path=tmp_path / "x.avi")
+
+
+class _HardLeft:
+    """Full steering rate every step: the car leaves the lane within a few seconds."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs) -> np.ndarray:
+        return np.array([0.0, 1.0])
+
+
+def test_red_border_marks_the_frames_whose_step_ended_in_an_intervention(tmp_path, monkeypatch):
+    import sys
+
+    from attclf.evaluation.episode import make_env, run_episode
+    from attclf.evaluation.suite import SuiteConfig
+
+    drive_mod = sys.modules[drive.__module__]  # the package re-exports the function under the module's name
+    seed, steps = 1_000_002, 40
+    flags: list[bool] = []
+    real_render = drive_mod.render_frame
+
+    def spy(*args, **kwargs):
+        flags.append(bool(args[6] if len(args) > 6 else kwargs.get("intervened", False)))
+        return real_render(*args, **kwargs)
+
+    monkeypatch.setattr(drive_mod, "build_controller", lambda spec: _HardLeft())
+    monkeypatch.setattr(drive_mod, "render_frame", spy)
+    drive("clf", seed=seed, steps=steps, path=tmp_path / "left.gif", scale=1, frame_stride=1)
+    rec = run_episode(_HardLeft(), make_env(SuiteConfig(episodes=1, seed=seed, steps=steps), render=False), seed,
+                      record=True)
+    expected = [bool(x) for x in rec["trajectory"]["intervened"]]
+    assert any(expected) and flags == expected
