@@ -6,7 +6,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from attclf.control.nmpc import NMPCConfig
+from attclf.control.nmpc_config import NMPCConfig
 from attclf.data.schema import EVAL_SEED_START
 from attclf.dynamics import VehicleParams
 from attclf.road import RoadConfig
