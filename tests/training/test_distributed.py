@@ -9,7 +9,7 @@ import torch.multiprocessing as mp
 
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy
 from attclf.policies.checkpoint import load_checkpoint
-from attclf.training import TrainConfig, fit
+from attclf.training import TrainConfig
 from attclf.training.synthetic import SyntheticConfig
 
 H, W = 16, 32

@@ -8,7 +8,6 @@ from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
 from attclf.evaluation.registry import POLICY_KINDS
-from attclf.report.paper import seeded
 
 # The policies a run trains, in the paper's order (attclf.evaluation.registry).
 KINDS = POLICY_KINDS

@@ -139,7 +139,6 @@ class _IPMQP(torch.autograd.Function):
     @staticmethod
     def forward(Q, p, G, h, A, b, tol):  # type: ignore[override]
         B, m, n = G.shape
-        q = A.shape[1]
         z, s, lam, nu = _iterate(Q, p, G, h, A, b, tol.ipm)
         active = lam > s
         K = _kkt(Q, G, A, active)
