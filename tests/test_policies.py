@@ -66,6 +66,8 @@ def test_shapes_and_heads(kind):
         "v_e2e": {"v", "delta", "u_direct"},
         "e2e_clf": {"v", "delta", "d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean", "kappa_logvar",
                     "v_hat", "delta_hat", "k1", "k2", "c1", "u_ref"},
+        "e2e_clf_uref": {"v", "delta", "d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean", "kappa_logvar",
+                         "v_hat", "delta_hat", "k1", "k2", "c1", "u_ref"},
         "att_clf_image": {"v", "delta", "d_mean", "d_logvar", "mu_mean", "mu_logvar", "kappa_mean",
                           "kappa_logvar", "v_hat", "delta_hat", "k1", "k2", "c1", "u_ref"},
         "att_clf_state": {"v", "delta", "d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref"},
@@ -115,6 +117,32 @@ def test_untrained_att_clf_starts_at_the_classical_attention():
         h = build_policy(tiny(kind)).heads(policy_inputs(kind, b["state"], b["image"]))[0]
         for name in ("k1", "k2", "c1"):  # exactly: the attention heads' last layer starts at zero
             assert torch.equal(getattr(h, name), torch.full_like(h.v, getattr(clf, name))), (kind, name)
+
+
+@pytest.mark.parametrize("value", [-60.0, 60.0])
+def test_e2e_clf_uref_learns_the_reference_and_keeps_the_fixed_gains(value):
+    """E2E-CLF + learned u_ref: its u_ref comes from its own heads (not E2E-CLF's speed
+    reference) and trains; k1, k2, c1 are the fixed ``clf`` gains whatever the network says."""
+    from attclf.control.clf_qp import speed_reference
+
+    clf, b = CLFQPConfig(), batch()
+    net = build_policy(tiny("e2e_clf_uref"))
+    assert not {"k1", "k2", "c1"} & set(net.mlp.names)
+    _saturate_last_layer(net, value)
+    with torch.no_grad():  # sane state means: only u_ref is pushed to an extreme
+        for name in ("d", "mu", "kappa", "v", "delta"):
+            net.mlp.biases[-1][net.mlp.names.index(name)].zero_()
+    out = net(policy_inputs("e2e_clf_uref", b["state"], b["image"]))
+    h = out.heads
+    for name in ("k1", "k2", "c1"):
+        assert torch.equal(getattr(h, name), torch.full_like(h.v, getattr(clf, name))), name
+    torch.testing.assert_close(h.u_ref[..., 1], torch.full_like(h.v, (1.0 if value > 0 else -1.0)), rtol=1e-5, atol=0)
+    assert not torch.allclose(h.u_ref, speed_reference(h.v, clf.v_target, clf.k_v, net.config.vehicle))
+    torch.testing.assert_close(out.u, qp_control(net.qp, h)[0])
+    net = build_policy(tiny("e2e_clf_uref"))
+    imitation_loss(net(policy_inputs("e2e_clf_uref", b["state"], b["image"])), b)["loss"].backward()
+    row = net.mlp.names.index("u_omega")
+    assert net.mlp.weights[-1].grad[row].abs().sum() > 0
 
 
 def test_shared_qp_reproduces_the_classical_clf_qp():

@@ -6,7 +6,7 @@ import pytest
 
 from attclf.errors import UserError
 from attclf.commands.reproduce import main
-from attclf.experiments.config import NORMAL_METHODS, ReproduceConfig
+from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 
 
@@ -17,6 +17,8 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert main(args) == 0
     results = json.loads((out / "results.json").read_text())
     assert set(results["controllers"]) == set(NORMAL_METHODS)
+    assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
+    assert "| e2e-clf-uref |" in (out / "notes.md").read_text()
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
     for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "attention_profile_state.png",
@@ -29,7 +31,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     # A second run finds every stage done and redoes none of them.
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert printed.count("done earlier, skipped") == 9
+    assert printed.count("done earlier, skipped") == 1 + len(KINDS) + 4  # data, training, 2 evaluations, figures, report
 
 
 def test_a_run_folder_refuses_another_config(tmp_path):
@@ -61,10 +63,10 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
     plan = make_plan(cfg)
     assert cfg.n_seeds == 3 and cfg.suite_episodes == 100
-    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 12
+    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
     names = [s.name for s in plan.specs["normal"]]
-    assert names[:7] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * 5
+    assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * (len(NORMAL_METHODS) - 2)
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(

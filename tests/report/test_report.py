@@ -21,9 +21,9 @@ CHROMIUM = Path("/usr/bin/chromium")
 
 # Our numbers for the fake run: the image-based order holds, the state-based one fails
 # (att-CLF (state) worse than CLF), UP helps under glare.
-DEV = {"nmpc": 0.012, "clf": 0.140, "att-clf-state": 0.160, "v-e2e": 0.50, "e2e-clf": 0.30,
+DEV = {"nmpc": 0.012, "clf": 0.140, "att-clf-state": 0.160, "v-e2e": 0.50, "e2e-clf": 0.30, "e2e-clf-uref": 0.25,
        "att-clf-image": 0.20, "att-clf-image+up": 0.19}
-MS = {"nmpc": 41.3, "clf": 0.412, "att-clf-state": 1.87, "v-e2e": 1.2, "e2e-clf": 3.3,
+MS = {"nmpc": 41.3, "clf": 0.412, "att-clf-state": 1.87, "v-e2e": 1.2, "e2e-clf": 3.3, "e2e-clf-uref": 3.4,
       "att-clf-image": 3.4, "att-clf-image+up": 12.5}
 OBS = {"nmpc": "state", "clf": "state", "att-clf-state": "state"}
 
@@ -74,7 +74,7 @@ def make_fake_run(root: Path) -> Path:
     root.mkdir(parents=True)
     (root / "results.json").write_text(json.dumps(_results()))
     (root / "results_sun-glare.json").write_text(json.dumps(_glare()))
-    for kind in ("att_clf_state", "v_e2e", "e2e_clf", "att_clf_image"):
+    for kind in ("att_clf_state", "v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image"):
         d = root / "train" / kind
         d.mkdir(parents=True)
         lines = ["epoch,step,train_loss,val_loss,train_control,val_control"]
@@ -183,6 +183,9 @@ def test_claims_on_crafted_numbers():
     assert r.ours.startswith("0.67") and r.verdict == "does not hold"  # 0.200 - 0.66 * 0.300 > 0 on every episode
     r = rows["mean deviation ratio att-CLF (image) / V-E2E at most the paper's"]
     assert r.ours.startswith("0.40") and r.verdict == "does not hold"
+    ablation = next(r for c, r in rows.items() if c.startswith("learned attention adds to a learned reference"))
+    assert ablation.verdict == "holds" and "E2E-CLF + learned u_ref 0.250 [" in ablation.ours
+    assert "att-CLF (image) − E2E-CLF + learned u_ref: -0.050 [" in ablation.detail
     up = next(r for c, r in rows.items() if c.startswith("uncertainty propagation lowers"))
     assert up.verdict == "holds" and up.ours.startswith("att-CLF (image) + UP 0.500 [")
     fewer = next(r for c, r in rows.items() if "fewer interventions" in c and "normal" in c)
@@ -225,6 +228,12 @@ def test_claims_ratio_that_holds_and_not_measured():
     assert r.verdict == "holds" and r.ours.startswith("0.50")
     glare_rows = [r for r in rows if "glare" in r.claim]
     assert glare_rows and all(r.verdict == "not measured" and r.ours == "not measured" for r in glare_rows)
+    res["controllers"]["e2e-clf-uref"] = _controller("e2e-clf-uref", 0.15, 1.0, 2.0)  # below att-CLF (image)
+    r = next(r for r in check_claims(res, None) if r.claim.startswith("learned attention adds"))
+    assert r.verdict == "does not hold"
+    del res["controllers"]["e2e-clf-uref"]
+    r = next(r for r in check_claims(res, None) if r.claim.startswith("learned attention adds"))
+    assert r.verdict == "not measured" and "E2E-CLF + learned u_ref" in r.detail
     del res["controllers"]["nmpc"]
     r = check_claims(res, None)[0]
     assert r.verdict == "not measured" and "NMPC" in r.detail

@@ -3,9 +3,9 @@
 A controller name is a base name from :data:`METHODS` optionally followed by a variant suffix:
 
 * ``NAME+up`` / ``NAME+upN``: uncertainty propagation (Sec. 4.2) with the default or N samples;
-  only policies with Gaussian state heads and a QP (``e2e-clf``, ``att-clf-image``);
+  only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``);
 * ``NAME+oracle``: the policy's own attention and ``u_ref`` with the true ``d, mu, kappa`` fed to
-  its QP instead of its estimates; only CLF policies that estimate the state (the same two).
+  its QP instead of its estimates; only CLF policies that estimate the state (the same three).
 
 This module imports nothing heavy: policies, training, reporting and the CLI read it freely.
 """
@@ -41,13 +41,15 @@ class Method:
     attention: bool = False
 
 
-# The paper's order: the expert, the classical CLF-QP, then the four learned policies.
+# The paper's order: the expert, the classical CLF-QP, then the four learned policies, with the
+# ablation E2E-CLF + learned u_ref (fixed gains) between E2E-CLF and att-CLF (image).
 METHODS: tuple[Method, ...] = (
     Method("nmpc", None, "state"),
     Method("clf", None, "state"),
     Method("att-clf-state", "att_clf_state", "state", attention=True),
     Method("v-e2e", "v_e2e", "image"),
     Method("e2e-clf", "e2e_clf", "image", uncertainty=True, oracle=True),
+    Method("e2e-clf-uref", "e2e_clf_uref", "image", uncertainty=True, oracle=True),
     Method("att-clf-image", "att_clf_image", "image", uncertainty=True, oracle=True, attention=True),
 )
 _BY_NAME = {m.name: m for m in METHODS}

@@ -12,7 +12,8 @@ from attclf.report.paper import seeded
 
 # The policies a run trains, in the paper's order (attclf.evaluation.registry).
 KINDS = POLICY_KINDS
-NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "att-clf-image", "att-clf-image+up")
+NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image",
+                  "att-clf-image+up")
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.

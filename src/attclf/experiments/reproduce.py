@@ -5,7 +5,7 @@ interrupted run picks up where it stopped (and the stages themselves resume: dat
 training epochs, evaluation episodes):
 
 1. ``data``         NMPC-labelled guided dataset (``attclf generate``)
-2. ``train-<kind>`` the four policies (``attclf train``), ``train-<kind>@k`` for the k-th
+2. ``train-<kind>`` the learned policies (``attclf train``), ``train-<kind>@k`` for the k-th
    further training seed
 3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``)
 4. ``eval-glare``   the robustness study under sun glare (``results_sun-glare.json``)
@@ -136,7 +136,8 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     from attclf.sim.contact_sheet import ContactSheetConfig, make_sheet
 
     run = cfg.run_dir
-    nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", "e2e_clf", "att_clf_image")}
+    estimating = ("e2e_clf", "e2e_clf_uref", "att_clf_image")
+    nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", *estimating)}
     net = nets["att_clf_image"]
     val = SequenceDataset(run / "data", split="val", seq_len=train_config(cfg, "att_clf_image").seq_len)
     plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
@@ -145,7 +146,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
                            run / "attention_profile_state.png",
                            title="att-CLF (state): attention against lateral offset d (validation set)")
     uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
-    perception = {controller_name(k): perception_quality(nets[k], val) for k in ("e2e_clf", "att_clf_image")}
+    perception = {controller_name(k): perception_quality(nets[k], val) for k in estimating}
     (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine")))
 
     frames = run / "frames"

@@ -5,6 +5,7 @@ kind                 input                    control
 ===================  =======================  ==========================================
 ``v_e2e``            image, (v, delta)         CNN+LSTM -> ``u`` directly (tanh-bounded)
 ``e2e_clf``          image, (v, delta)         estimated d, mu, kappa -> CLF-QP, fixed k1, k2, c1
+``e2e_clf_uref``     image, (v, delta)         estimated d, mu, kappa + u_ref -> CLF-QP, fixed k1, k2, c1
 ``att_clf_image``    image, (v, delta)         estimated d, mu, kappa + attention + u_ref -> att-CLF QP
 ``att_clf_state``    true (d, mu, v, delta,    MLP -> attention + u_ref -> att-CLF QP
                      kappa)
@@ -37,7 +38,7 @@ from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
 from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, floored,
                                    gaussian, gaussian_init)
 
-PolicyKind = Literal["v_e2e", "e2e_clf", "att_clf_image", "att_clf_state"]
+PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
 from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
@@ -54,11 +55,12 @@ class PolicyConfig:
     """One learned policy.
 
     Attributes:
-        kind: which policy: v_e2e, e2e_clf, att_clf_image or att_clf_state.
+        kind: which policy: v_e2e, e2e_clf, e2e_clf_uref, att_clf_image or att_clf_state.
         backbone: the CNN+LSTM (image policies).
         heads: the MLP heads and output maps.
         clf: QP settings: eps, H_a, H_omega and slack_weight for every QP policy; k1, k2, c1,
-            v_target and k_v are E2E-CLF's fixed CLF, and k1, k2, c1 the nominal attention of
+            v_target and k_v are E2E-CLF's fixed CLF (k1, k2, c1 also that of E2E-CLF + learned
+            u_ref), and k1, k2, c1 the nominal attention of
             the att-CLFs (the centre of the band of ``heads.attention_ratio``).
         vehicle: actuator bounds (the box of V-E2E's output and of every QP) and geometry.
         qp_dtype: precision of the CLF terms and the QP.
@@ -277,9 +279,27 @@ class E2ECLF(_ImagePolicy):
     def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
         out, hidden = super().heads(inputs, hidden)
         c = self.config.clf
-        out.k1, out.k2, out.c1 = (torch.full_like(out.d_mean, value) for value in (c.k1, c.k2, c.c1))
+        _fix_gains(out, c)
         out.u_ref = speed_reference(out.v, c.v_target, c.k_v, self.config.vehicle)
         return out, hidden
+
+
+class E2ECLFURef(_ImagePolicy):
+    """E2E-CLF + learned u_ref, the ablation between E2E-CLF and att-CLF (image): the heads of
+    att-CLF (image) without the attention, so the CLF-QP has E2E-CLF's fixed ``clf`` k1, k2, c1
+    and a learned reference control."""
+
+    head_sizes = {"u_a": 1, "u_omega": 1, "v": 1, "delta": 1, "d": 2, "mu": 2, "kappa": 2}
+
+    def heads(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> tuple[HeadOutputs, LSTMState]:
+        out, hidden = super().heads(inputs, hidden)
+        _fix_gains(out, self.config.clf)
+        return out, hidden
+
+
+def _fix_gains(out: HeadOutputs, clf: CLFQPConfig) -> None:
+    """Set ``out``'s attention to the fixed CLF gains ``clf.k1, clf.k2, clf.c1`` (shape of ``d_mean``)."""
+    out.k1, out.k2, out.c1 = (torch.full_like(out.d_mean, value) for value in (clf.k1, clf.k2, clf.c1))
 
 
 class AttCLFImage(_ImagePolicy):
@@ -326,8 +346,8 @@ def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:
     return layer(x, heads.kappa_mean, attention, heads.u_ref)
 
 
-_CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "att_clf_image": AttCLFImage,
-                                        "att_clf_state": AttCLFState}
+_CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_clf_uref": E2ECLFURef,
+                                        "att_clf_image": AttCLFImage, "att_clf_state": AttCLFState}
 
 
 def build_policy(config: PolicyConfig) -> PolicyNet:

@@ -115,6 +115,8 @@ def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None) ->
               ("nmpc", "att-clf-state", "clf")),
         _less("mean deviation: att-CLF (image) < E2E-CLF < V-E2E", "0.218 < 0.328 < 0.573", n,
               ("att-clf-image", "e2e-clf", "v-e2e")),
+        _less("learned attention adds to a learned reference: att-CLF (image) < E2E-CLF + learned u_ref "
+              "(fixed gains)", "not in the paper (our ablation)", n, ("att-clf-image", "e2e-clf-uref")),
         _ratio(n, "att-clf-state", "clf", 0.57),
         _ratio(n, "att-clf-image", "e2e-clf", 0.66),
         _ratio(n, "att-clf-image", "v-e2e", 0.38),

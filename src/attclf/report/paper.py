@@ -30,13 +30,15 @@ class Method:
     paper_inference_ms: float | None = None
 
 
-# Table 1 order; the last row is ours only (the paper measures UP on the real car, not in Table 1).
+# Table 1 order. Ours only: the ablation E2E-CLF + learned u_ref (fixed gains) and the UP row (the
+# paper measures UP on the real car, not in Table 1).
 METHODS: tuple[Method, ...] = (
     Method("nmpc", "NMPC", "state", 0.011, 818.0),
     Method("clf", "CLF", "state", 0.150, 5.0),
     Method("att-clf-state", "att-CLF (state)", "state", 0.085, 28.0),
     Method("v-e2e", "V-E2E", "image", 0.573, 2.0),
     Method("e2e-clf", "E2E-CLF", "image", 0.328, 33.0),
+    Method("e2e-clf-uref", "E2E-CLF + learned u_ref", "image", None, None),
     Method("att-clf-image", "att-CLF (image)", "image", 0.218, 32.0),
     Method("att-clf-image+up", "att-CLF (image) + UP", "image", None, None),
 )
