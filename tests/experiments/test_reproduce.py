@@ -18,7 +18,11 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     results = json.loads((out / "results.json").read_text())
     assert set(results["controllers"]) == set(NORMAL_METHODS)
     assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
-    assert "| e2e-clf-uref |" in (out / "notes.md").read_text()
+    notes_md = (out / "notes.md").read_text()
+    assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
+    table = (out / "table1.md").read_text()
+    for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state"):
+        assert f"| {row} | Image | " in table and f"| {row} | Image | — |" not in table, row
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
     for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "attention_profile_state.png",

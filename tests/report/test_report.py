@@ -22,9 +22,11 @@ CHROMIUM = Path("/usr/bin/chromium")
 # Our numbers for the fake run: the image-based order holds, the state-based one fails
 # (att-CLF (state) worse than CLF), UP helps under glare.
 DEV = {"nmpc": 0.012, "clf": 0.140, "att-clf-state": 0.160, "v-e2e": 0.50, "e2e-clf": 0.30, "e2e-clf-uref": 0.25,
-       "att-clf-image": 0.20, "att-clf-image+up": 0.19}
+       "att-clf-image": 0.20, "att-clf-image+up": 0.19, "e2e-clf+oracle": 0.11, "e2e-clf-uref+oracle": 0.09,
+       "att-clf-image+oracle": 0.08}
 MS = {"nmpc": 41.3, "clf": 0.412, "att-clf-state": 1.87, "v-e2e": 1.2, "e2e-clf": 3.3, "e2e-clf-uref": 3.4,
-      "att-clf-image": 3.4, "att-clf-image+up": 12.5}
+      "att-clf-image": 3.4, "att-clf-image+up": 12.5, "e2e-clf+oracle": 3.3, "e2e-clf-uref+oracle": 3.4,
+      "att-clf-image+oracle": 3.5}
 OBS = {"nmpc": "state", "clf": "state", "att-clf-state": "state"}
 
 
@@ -132,6 +134,14 @@ def test_table1_markdown_has_ours_and_paper():
                                      "32.0"]
     assert "| CLF | State | 0.140 | [0.1" in md and "| 1 × 3 | 0.126 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
     assert "2080Ti" in md
+    lines = md.splitlines()
+    oracle = [i for i, line in enumerate(lines) if "+ oracle state |" in line]
+    assert [lines[i].split("|")[1].strip() for i in oracle] == ["E2E-CLF + oracle state",
+                                                                "E2E-CLF + learned u_ref + oracle state",
+                                                                "att-CLF (image) + oracle state"]
+    assert lines[oracle[-1]].startswith("| att-CLF (image) + oracle state | Image | 0.080 |")
+    assert oracle[0] > next(i for i, line in enumerate(lines) if line.startswith("| att-CLF (image) + UP |"))
+    assert "oracle state = the policy's own attention and u_ref with the true d, mu, kappa" in md
 
 
 def test_table1_without_results_shows_paper_and_dashes():

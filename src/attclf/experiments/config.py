@@ -12,8 +12,9 @@ from attclf.report.paper import seeded
 
 # The policies a run trains, in the paper's order (attclf.evaluation.registry).
 KINDS = POLICY_KINDS
+# The oracle rows cost only evaluation: they drive the checkpoints of their base policies.
 NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image",
-                  "att-clf-image+up")
+                  "att-clf-image+up", "e2e-clf+oracle", "e2e-clf-uref+oracle", "att-clf-image+oracle")
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.

@@ -47,7 +47,11 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None) -> str:
                   "image-based comparisons rank policies that cannot perceive, and say nothing for or "
                   "against stability attention. The `paper` preset (200k frames, 30 epochs) is the test "
                   "of those claims.", ""]
-    lines += ["- On a curve the paper's lane-keeping CLF has no zero: steady cornering needs mu = -beta, so "
+    lines += ["- The rows \"+ oracle state\" of Table 1 drive the same checkpoint as the row without: its own "
+              "attention and u_ref (its network still sees the camera), with the true d, mu, kappa in its QP in "
+              "place of its estimates. The gap to the plain row is what the policy's state estimates cost; the "
+              "oracle row itself says whether its learned CLF stabilises the car when perception is perfect.",
+              "- On a curve the paper's lane-keeping CLF has no zero: steady cornering needs mu = -beta, so "
               "V >= c1 beta^2 and the QP's slack absorbs it (tests/test_clf.py).",
               machine_line(machine),
               "- The paper's interventions and glare numbers are from its real car; ours from the simulator."]

@@ -30,8 +30,9 @@ class Method:
     paper_inference_ms: float | None = None
 
 
-# Table 1 order. Ours only: the ablation E2E-CLF + learned u_ref (fixed gains) and the UP row (the
-# paper measures UP on the real car, not in Table 1).
+# Table 1 order. Ours only: the ablation E2E-CLF + learned u_ref (fixed gains), the UP row (the
+# paper measures UP on the real car, not in Table 1) and the oracle probes (the policy's own
+# attention and u_ref with the true d, mu, kappa in its QP).
 METHODS: tuple[Method, ...] = (
     Method("nmpc", "NMPC", "state", 0.011, 818.0),
     Method("clf", "CLF", "state", 0.150, 5.0),
@@ -41,6 +42,9 @@ METHODS: tuple[Method, ...] = (
     Method("e2e-clf-uref", "E2E-CLF + learned u_ref", "image", None, None),
     Method("att-clf-image", "att-CLF (image)", "image", 0.218, 32.0),
     Method("att-clf-image+up", "att-CLF (image) + UP", "image", None, None),
+    Method("e2e-clf+oracle", "E2E-CLF + oracle state", "image", None, None),
+    Method("e2e-clf-uref+oracle", "E2E-CLF + learned u_ref + oracle state", "image", None, None),
+    Method("att-clf-image+oracle", "att-CLF (image) + oracle state", "image", None, None),
 )
 METHOD_BY_NAME: dict[str, Method] = {m.name: m for m in METHODS}
 

@@ -86,7 +86,8 @@ def table1(results: dict[str, Any] | None) -> Table:
              "seeds resampled); inference times from the first seed's controller",
              "mean dev. charges a step that ends in an intervention as |d| = 2 m and drives on; to 1st exit = the "
              "paper's protocol, each episode ends at its first lane exit",
-             f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation"]
+             f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation; oracle state = "
+             "the policy's own attention and u_ref with the true d, mu, kappa in its QP"]
     return Table("Table 1: mean lane deviation and inference time",
                  ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "To 1st exit [m]",
                   "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]", "Paper [ms]"], rows, notes, key="table1",
