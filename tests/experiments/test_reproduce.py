@@ -76,3 +76,33 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
         ReproduceConfig(preset="demo")).data.episodes
     assert not (tmp_path / "study").exists()  # planning writes nothing
+
+
+def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_resume(tmp_path, monkeypatch):
+    import dataclasses
+    import importlib
+
+    import attclf.data
+    import attclf.evaluation
+
+    rep = importlib.import_module("attclf.experiments.reproduce")
+    summary = dataclasses.make_dataclass("Summary", [("frames", int)])
+    cfg = ReproduceConfig(preset="tiny", output=str(tmp_path / "run"), backend="ray", address="10.0.0.1:6379")
+    seen = {}
+    monkeypatch.setattr(attclf.data, "generate", lambda c: seen.setdefault("data", c) and summary(frames=3))
+    monkeypatch.setattr(attclf.evaluation, "evaluate", lambda specs, suite, c: seen.setdefault("eval", c) and {})
+    monkeypatch.setattr(attclf.evaluation, "format_table", lambda results: "")
+    assert rep.stage_data(cfg) == {"frames": 3}
+    rep.stage_evaluate(cfg, "normal", ("clf",), tmp_path / "results.json")
+    for stage in ("data", "eval"):
+        assert (seen[stage].backend, seen[stage].address) == ("ray", "10.0.0.1:6379"), stage
+    assert rep.make_plan(ReproduceConfig(preset="tiny")).data.backend == "local"
+
+    Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    Stages(tmp_path, cfg)  # another backend and address resume the same run
+    with pytest.raises(UserError, match="seed: 3 here, 0 in the run folder"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny", seed=3))
+    with pytest.raises(ValueError, match="backend must be one of local, ray, got 'dask'"):
+        ReproduceConfig(backend="dask")
+    with pytest.raises(ValueError, match="--address '10.0.0.1:6379' needs --backend ray"):
+        ReproduceConfig(address="10.0.0.1:6379")

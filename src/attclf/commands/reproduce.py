@@ -1,8 +1,9 @@
 """``attclf reproduce``: data, training, evaluation and the report in one resumable run.
 
-Stages: data, training of the four policies (every seed), evaluation under normal and sun-glare
+Stages: data, training of the learned policies (every seed), evaluation under normal and sun-glare
 scenes, figures, report; each recorded in ``<output>/stages.json`` when it finishes, so rerunning
-the same command resumes (with another --workers, or from the folder under another name, too).
+the same command resumes (with another --workers, --backend or --address, or from the folder
+under another name, too).
 """
 
 from __future__ import annotations

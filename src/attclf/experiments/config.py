@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from attclf.evaluation.backend import BACKENDS, Backend
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
 from attclf.evaluation.registry import POLICY_KINDS
 from attclf.report.paper import seeded
@@ -21,7 +22,7 @@ PRESETS = ("demo", "paper", "tiny", "study")
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
 # Fields that may differ between a run and its resumption without changing any number it reports.
-RESUME_MAY_CHANGE = frozenset({"output", "workers"})
+RESUME_MAY_CHANGE = frozenset({"output", "workers", "backend", "address"})
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,9 @@ class ReproduceConfig:
         episodes: held-out evaluation episodes per method and scenario (0: the preset's).
         steps: steps per evaluation episode.
         workers: worker processes for data generation and evaluation.
+        backend: where data generation and evaluation run their tasks: ``local`` (a process
+            pool of ``workers``) or ``ray``.
+        address: an existing Ray cluster (``backend="ray"``); empty: a local one.
         uncertainty_samples: state samples of uncertainty propagation (the ``+up`` method).
         train_epochs: training epochs per policy (0: the preset's).
         drive_steps: steps of each saved drive video (0: no videos).
@@ -48,6 +52,8 @@ class ReproduceConfig:
     episodes: int = 0
     steps: int = 300
     workers: int = 2
+    backend: Backend = "local"
+    address: str = ""
     uncertainty_samples: int = 50
     train_epochs: int = 0
     drive_steps: int = 150
@@ -66,6 +72,10 @@ class ReproduceConfig:
                 and 2 <= self.uncertainty_samples <= MAX_UNCERTAINTY_SAMPLES):
             raise ValueError(f"ReproduceConfig.uncertainty_samples must be an int in [2, {MAX_UNCERTAINTY_SAMPLES}], "
                              f"got {self.uncertainty_samples!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"ReproduceConfig.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.address and self.backend != "ray":
+            raise ValueError(f"ReproduceConfig: --address {self.address!r} needs --backend ray")
         if self.seeds > 100:
             raise ValueError(f"ReproduceConfig.seeds must be at most 100, got {self.seeds!r}")
 

@@ -39,7 +39,8 @@ def train_dir(cfg: ReproduceConfig, kind: str, k: int = 0) -> Path:
 def data_config(cfg: ReproduceConfig):
     from attclf.data import PRESETS
 
-    gen_cfg = replace(PRESETS[cfg.base_preset](), output=str(cfg.run_dir / "data"), workers=max(cfg.workers, 1))
+    gen_cfg = replace(PRESETS[cfg.base_preset](), output=str(cfg.run_dir / "data"), workers=max(cfg.workers, 1),
+                      backend=cfg.backend, address=cfg.address)
     if cfg.preset == "tiny":  # the evaluation's camera: policies see the same frames in both
         gen_cfg = replace(gen_cfg, height=64, width=160, episodes=8, split=(0.5, 0.5, 0.0), progress=False)
     return gen_cfg
@@ -121,7 +122,8 @@ def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...]
     specs = controller_specs(cfg, methods)
     suite = suite_config(cfg, scenario)
     results = evaluate(specs, suite, EvaluateConfig(output=str(output), workers=cfg.workers, record_episodes=2,
-                                                     uncertainty=cfg.uncertainty_samples))
+                                                     uncertainty=cfg.uncertainty_samples, backend=cfg.backend,
+                                                     address=cfg.address))
     print(format_table(results))
     return {"methods": len(specs), "episodes": suite.episodes}
 
