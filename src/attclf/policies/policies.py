@@ -1,4 +1,5 @@
-"""The four learned policies of the paper's Table 1 and their :class:`Controller` wrapper.
+"""The four learned policies of the paper's Table 1, our ablation E2E-CLF + learned u_ref, and
+their :class:`Controller` wrapper.
 
 ===================  =======================  ==========================================
 kind                 input                    control
@@ -126,7 +127,7 @@ class PolicyOutput(NamedTuple):
 
 
 class PolicyNet(nn.Module):
-    """Base of the four policies: ``forward(inputs, hidden) -> PolicyOutput``.
+    """Base of the learned policies: ``forward(inputs, hidden) -> PolicyOutput``.
 
     Subclasses define :meth:`heads` (network -> :class:`HeadOutputs`) and :meth:`control`
     (head outputs -> ``u``); splitting the two lets uncertainty propagation sample
