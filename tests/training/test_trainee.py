@@ -49,8 +49,9 @@ def test_detached_estimates_get_no_gradient_from_the_qp(batch):
     assert k1_detached is not None and torch.equal(k1_detached, k1_attached)  # attention still learns
 
 
-def test_privileged_qp_reads_the_true_state(batch):
-    net = _net()
+@pytest.mark.parametrize("kind", ["att_clf_image", "e2e_clf_uref"])
+def test_privileged_qp_reads_the_true_state(batch, kind):
+    net = _net(kind)
     inputs = policy_inputs(net.kind, batch["state"], batch["image"])
     trainee = Trainee(net)
     trainee.privilege = 1.0

@@ -9,8 +9,8 @@ feed the QP differently, through :class:`Trainee`, without changing the policy:
 * ``privilege`` ``a`` in [0, 1] (the privileged curriculum): the QP reads
   ``a * true + (1 - a) * estimate`` of ``d, mu, kappa``; ``a = 1`` is the oracle state.
 
-Both only concern the image CLF policies (E2E-CLF, att-CLF image); V-E2E has no QP and
-att-CLF (state) reads the true state already. The loss always sees the heads' own estimates.
+Both only concern the image CLF policies (E2E-CLF, E2E-CLF + learned u_ref, att-CLF image);
+V-E2E has no QP and att-CLF (state) reads the true state already. The loss always sees the heads' own estimates.
 """
 
 from __future__ import annotations
@@ -20,11 +20,13 @@ import dataclasses
 import torch
 from torch import Tensor, nn
 
+from attclf.evaluation.registry import ORACLE_NAMES, policy_kind
 from attclf.policies.policies import PolicyInputs, PolicyNet, PolicyOutput
 
 # Columns of the dataset's state (s, d, mu, v, delta, kappa) the QP's estimates stand for.
 _TRUE = {"d_mean": 1, "mu_mean": 2, "kappa_mean": 5}
-QP_FED_KINDS = ("e2e_clf", "att_clf_image")
+# The CLF policies whose QP reads their own estimates: those the oracle probe applies to.
+QP_FED_KINDS = tuple(policy_kind(n) for n in ORACLE_NAMES)
 
 
 def privilege(epoch: int, epochs: int) -> float:
