@@ -6,7 +6,7 @@ import pytest
 
 from attclf.errors import UserError
 from attclf.commands.reproduce import main
-from attclf.experiments.config import NORMAL_METHODS, ReproduceConfig
+from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 
 
@@ -17,6 +17,12 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert main(args) == 0
     results = json.loads((out / "results.json").read_text())
     assert set(results["controllers"]) == set(NORMAL_METHODS)
+    assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
+    notes_md = (out / "notes.md").read_text()
+    assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
+    table = (out / "table1.md").read_text()
+    for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state"):
+        assert f"| {row} | Image | " in table and f"| {row} | Image | — |" not in table, row
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
     for name in ("report.html", "table1.md", "notes.md", "attention_profile.png", "attention_profile_state.png",
@@ -29,7 +35,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     # A second run finds every stage done and redoes none of them.
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert printed.count("done earlier, skipped") == 9
+    assert printed.count("done earlier, skipped") == 1 + len(KINDS) + 4  # data, training, 2 evaluations, figures, report
 
 
 def test_a_run_folder_refuses_another_config(tmp_path):
@@ -61,12 +67,42 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
     plan = make_plan(cfg)
     assert cfg.n_seeds == 3 and cfg.suite_episodes == 100
-    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 12
+    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
     names = [s.name for s in plan.specs["normal"]]
-    assert names[:7] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * 5
+    assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * (len(NORMAL_METHODS) - 2)
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
         ReproduceConfig(preset="demo")).data.episodes
     assert not (tmp_path / "study").exists()  # planning writes nothing
+
+
+def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_resume(tmp_path, monkeypatch):
+    import dataclasses
+    import importlib
+
+    import attclf.data
+    import attclf.evaluation
+
+    rep = importlib.import_module("attclf.experiments.reproduce")
+    summary = dataclasses.make_dataclass("Summary", [("frames", int)])
+    cfg = ReproduceConfig(preset="tiny", output=str(tmp_path / "run"), backend="ray", address="10.0.0.1:6379")
+    seen = {}
+    monkeypatch.setattr(attclf.data, "generate", lambda c: seen.setdefault("data", c) and summary(frames=3))
+    monkeypatch.setattr(attclf.evaluation, "evaluate", lambda specs, suite, c: seen.setdefault("eval", c) and {})
+    monkeypatch.setattr(attclf.evaluation, "format_table", lambda results: "")
+    assert rep.stage_data(cfg) == {"frames": 3}
+    rep.stage_evaluate(cfg, "normal", ("clf",), tmp_path / "results.json")
+    for stage in ("data", "eval"):
+        assert (seen[stage].backend, seen[stage].address) == ("ray", "10.0.0.1:6379"), stage
+    assert rep.make_plan(ReproduceConfig(preset="tiny")).data.backend == "local"
+
+    Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    Stages(tmp_path, cfg)  # another backend and address resume the same run
+    with pytest.raises(UserError, match="seed: 3 here, 0 in the run folder"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny", seed=3))
+    with pytest.raises(ValueError, match="backend must be one of local, ray, got 'dask'"):
+        ReproduceConfig(backend="dask")
+    with pytest.raises(ValueError, match="--address '10.0.0.1:6379' needs --backend ray"):
+        ReproduceConfig(address="10.0.0.1:6379")
