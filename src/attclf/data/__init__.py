@@ -1,7 +1,7 @@
 """Guided datasets: generation with the NMPC expert (``attclf generate``) and reading.
 
 Public surface: :class:`SequenceDataset`, :class:`GenerateConfig` (+ presets),
-:func:`generate`, the state indices ``S, D, MU, V, DELTA, KAPPA`` and ``STATE_FIELDS``.
+:func:`generate`, the dataset-state indices ``S, D, MU, V, DELTA, KAPPA`` (from :mod:`attclf.state`) and ``STATE_FIELDS``.
 The sample schema is ``docs/dataset_schema.md``.
 """
 
@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from attclf.data.config import PRESETS, DisturbanceConfig, GenerateConfig, demo_preset, paper_preset, tiny_preset
 from attclf.data.dataset import SequenceDataset
-from attclf.data.schema import (D, DELTA, EVAL_SEED_START, FORMAT_VERSION, KAPPA, MU, S, STATE_FIELDS, V,
-                                DatasetError, split_of)
+from attclf.data.schema import EVAL_SEED_START, FORMAT_VERSION, STATE_FIELDS, DatasetError, split_of
+from attclf.state import DELTA, KAPPA, MU, D, S, V
 
 __all__ = ["D", "DELTA", "EVAL_SEED_START", "FORMAT_VERSION", "KAPPA", "MU", "PRESETS", "S", "STATE_FIELDS", "V",
            "DatasetError", "DisturbanceConfig", "GenerateConfig", "SequenceDataset", "demo_preset", "generate",

@@ -16,14 +16,14 @@ import h5py
 import numpy as np
 
 from attclf.errors import UserError
+from attclf.state import DATASET
 
 #: Bumped whenever a reader of the old layout would misread a new file.
 FORMAT_VERSION = 1
 
-#: Order of the columns of ``state`` (samples and files): [m, m, rad, m/s, rad, 1/m].
-STATE_FIELDS: tuple[str, ...] = ("s", "d", "mu", "v", "delta", "kappa")
-S, D, MU, V, DELTA, KAPPA = range(6)
-CONTROL_FIELDS: tuple[str, ...] = ("u_a", "u_omega")
+#: Order of the columns of ``state`` (samples and files): [m, m, rad, m/s, rad, 1/m]; its
+#: indices ``S, D, MU, V, DELTA, KAPPA`` are :mod:`attclf.state`'s.
+STATE_FIELDS: tuple[str, ...] = DATASET.names
 
 #: Codes of ``status/fallback`` (uint8); the names are :data:`attclf.control.nmpc.FallbackName`.
 FALLBACKS: tuple[str, ...] = ("none", "shifted_plan", "safe_default")

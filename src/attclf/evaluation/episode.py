@@ -10,6 +10,10 @@ from attclf.evaluation.controllers import attention_of, estimate_of, timed_act
 from attclf.evaluation.metrics import step_deviation
 from attclf.evaluation.smoothness import control_smoothness
 from attclf.evaluation.suite import SuiteConfig
+from attclf.state import ATTENTION, PLANT, U_A, U_OMEGA, Layout
+
+# The plant-state fields of a recorded trajectory (with t and kappa): all but the arc length.
+_RECORDED = Layout(("d", "mu", "v", "delta"))
 
 SCENE_FACTORS = ("time", "weather", "season", "center_line", "environment", "glare")
 
@@ -67,17 +71,17 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
     T = cfg.max_steps
     u_all, ms = np.zeros((T, 2)), np.zeros(T)
     d_after, intervened = np.zeros(T), np.zeros(T, dtype=bool)
-    traj: dict[str, list] = {k: [] for k in ("t", "d", "mu", "v", "delta", "kappa", "k1", "k2", "c1", "d_hat", "mu_hat")}
+    traj: dict[str, list] = {k: [] for k in ("t", *_RECORDED.names, "kappa", *ATTENTION.names, "d_hat", "mu_hat")}
     count = int(info["interventions"])
     for k in range(T):
         o = to_observation(obs, info, measured)
         u, ms[k] = timed_act(controller, o)
         u_all[k] = u
         if record:
-            for name, value in zip(("t", "d", "mu", "v", "delta", "kappa"), (o.t, *o.state[1:5], o.kappa)):
+            for name, value in zip(("t", *_RECORDED.names, "kappa"), (o.t, *o.state[PLANT.take(_RECORDED)], o.kappa)):
                 traj[name].append(float(value))
             att, est = attention_of(controller), estimate_of(controller)
-            for name, value in zip(("k1", "k2", "c1"), att or (None,) * 3):
+            for name, value in zip(ATTENTION.names, att or (None,) * 3):
                 traj[name].append(value)
             for name, value in zip(("d_hat", "mu_hat"), est or (None,) * 2):
                 traj[name].append(value)
@@ -105,7 +109,7 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
     if record:
         n = len(u_all)
         traj = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}
-        traj.update(u_a=u_all[:, 0].tolist(), u_omega=u_all[:, 1].tolist(), intervened=intervened.tolist())
+        traj.update(u_a=u_all[:, U_A].tolist(), u_omega=u_all[:, U_OMEGA].tolist(), intervened=intervened.tolist())
         out["trajectory"] = traj
     return out
 

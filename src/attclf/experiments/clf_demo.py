@@ -19,6 +19,7 @@ from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
 from attclf.experiments.threads import torch_threads
 from attclf.road import Road, RoadConfig
+from attclf.state import MU, U_A, U_OMEGA, D, S
 from attclf.evaluation.rollout import Trajectory, rollout
 
 
@@ -69,15 +70,15 @@ def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
     ax_d, ax_mu, ax_road, ax_ua, ax_uw, ax_k = axes.ravel()
     for i, (road, tr) in enumerate(runs):
         c = f"C{i}"
-        ax_d.plot(tr.t, tr.x[:, 1], c, lw=1)
-        ax_mu.plot(tr.t, tr.x[:, 2], c, lw=1)
-        ax_ua.plot(tr.t[:-1], tr.u[:, 0], c, lw=1)
-        ax_uw.plot(tr.t[:-1], tr.u[:, 1], c, lw=1)
+        ax_d.plot(tr.t, tr.x[:, D], c, lw=1)
+        ax_mu.plot(tr.t, tr.x[:, MU], c, lw=1)
+        ax_ua.plot(tr.t[:-1], tr.u[:, U_A], c, lw=1)
+        ax_uw.plot(tr.t[:-1], tr.u[:, U_OMEGA], c, lw=1)
         ax_k.plot(tr.t, tr.kappa, c, lw=1)
         g = road.grid()
-        shown = g["s"] <= tr.x[-1, 0] + 20.0
+        shown = g["s"] <= tr.x[-1, S] + 20.0
         ax_road.plot(g["x"][shown], g["y"][shown], color=c, lw=6, alpha=0.25)
-        X, Y, _ = road.to_world(torch.as_tensor(tr.x[:, 0]), torch.as_tensor(tr.x[:, 1]), torch.as_tensor(tr.x[:, 2]))
+        X, Y, _ = road.to_world(torch.as_tensor(tr.x[:, S]), torch.as_tensor(tr.x[:, D]), torch.as_tensor(tr.x[:, MU]))
         ax_road.plot(X.numpy(), Y.numpy(), c, lw=1)
     for ax, title, unit in ((ax_d, "lateral offset d", "m"), (ax_mu, "heading error mu", "rad"),
                             (ax_ua, "acceleration u_a", "m/s^2"), (ax_uw, "steering rate u_omega", "rad/s"),

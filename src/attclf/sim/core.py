@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from attclf.dynamics import CONTROL_DIM, D, DELTA, MU, S, STATE_DIM, V, VehicleParams, plant_step
+from attclf.dynamics import VehicleParams, plant_step
 from attclf.errors import UserError
 from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
 from attclf.sim.scene import Scene, SceneConfig, draw_scene
+from attclf.state import CONTROL_DIM, D, DELTA, MU, OBSERVED, PLANT, S, SENSORS, STATE_DIM
 
 ACTION_TOL = 1e-6
 _ROAD_CACHE: "OrderedDict[tuple, Road]" = OrderedDict()
@@ -214,7 +215,7 @@ class LaneKeepingCore:
         self.steps = np.zeros(n, dtype=np.int64)
         self.interventions = np.zeros(n, dtype=np.int64)
         self.at_stop = np.zeros(n, dtype=bool)
-        self.sensed = np.zeros((n, 2))
+        self.sensed = np.zeros((n, len(SENSORS)))
         self.high = config.action_high
 
     @property
@@ -331,7 +332,7 @@ class LaneKeepingCore:
         sv, sd = self.config.sensor_noise
         for i in idx:
             noise = self.rngs[i].normal(0.0, 1.0, 2) * (sv, sd) if (sv or sd) else np.zeros(2)
-            self.sensed[i] = self.x[i, [V, DELTA]] + noise
+            self.sensed[i] = self.x[i, PLANT.take(SENSORS)] + noise
 
     # -- observations -----------------------------------------------------------------------
 
@@ -340,7 +341,11 @@ class LaneKeepingCore:
 
     def states(self, kappa: np.ndarray) -> np.ndarray:
         """Observed ``(d, mu, v, delta, kappa)`` ``(n, 5)`` float32 (``v, delta`` with sensor noise)."""
-        return np.stack([self.x[:, D], self.x[:, MU], self.sensed[:, 0], self.sensed[:, 1], kappa], axis=1).astype(np.float32)
+        out = np.empty((self.n, len(OBSERVED)), dtype=np.float32)
+        out[:, OBSERVED.take(("d", "mu"))] = self.x[:, [D, MU]]
+        out[:, OBSERVED.take(SENSORS)] = self.sensed
+        out[:, OBSERVED.index("kappa")] = kappa
+        return out
 
     def images(self) -> np.ndarray:
         H, W = self.config.camera.height, self.config.camera.width

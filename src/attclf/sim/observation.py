@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from attclf.control.base import Observation
+from attclf.state import OBSERVED, PLANT, SENSORS
 
 
 def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation:
@@ -23,7 +24,7 @@ def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation
     """
     state = np.asarray(info["x"], dtype=np.float64).copy()
     if measured:
-        state[3:5] = np.asarray(obs["state"], dtype=np.float64)[2:4]
+        state[PLANT.take(SENSORS)] = np.asarray(obs["state"], dtype=np.float64)[OBSERVED.take(SENSORS)]
     return Observation(state=state, kappa=float(info["kappa"]), image=obs.get("image"), road=info.get("road"),
                        t=float(info["t"]))
 

@@ -7,6 +7,7 @@ from dataclasses import replace
 import torch
 from torch.utils.data import Dataset
 
+from attclf.state import DATASET, ESTIMATE
 from attclf.training.batches import WindowCache, item_nbytes
 from attclf.training.config import TrainConfig, TrainingError
 from attclf.training.synthetic import synthetic_splits
@@ -53,7 +54,7 @@ def state_spread(dataset: Dataset, max_windows: int = 256) -> tuple[float, float
     windows spread evenly over ``dataset`` (all their frames)."""
     step = max(1, len(dataset) // max_windows)
     states = torch.cat([dataset[i]["state"] for i in range(0, len(dataset), step)]).to(torch.float64)
-    cols = states[:, [1, 2, 5]]
+    cols = states[:, DATASET.take(ESTIMATE)]
     cols = cols[torch.isfinite(cols).all(-1)]
     # A constant quantity (e.g. straight synthetic roads) would divide by zero.
     return tuple(max(float(x), 1e-6) for x in cols.std(0))

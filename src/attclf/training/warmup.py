@@ -9,6 +9,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from attclf.policies.policies import PolicyNet
+from attclf.state import DATASET, ESTIMATE
 from attclf.training.batches import WindowCache, loader_batches
 from attclf.training.config import TrainConfig
 from attclf.training.distributed import Ranks, loss_weight, wrap
@@ -27,7 +28,7 @@ class _Probe(nn.Module):
 
 
 # Columns of the dataset's state the warm-up regresses: d [m], mu [rad], kappa [1/m].
-_TARGETS = [1, 2, 5]
+_TARGETS = DATASET.take(ESTIMATE)
 
 
 def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig, ranks: Ranks = Ranks()

@@ -14,11 +14,10 @@ from typing import Callable, Literal
 
 from torch import Tensor
 
-from attclf.dynamics import U_A, U_OMEGA
+from attclf.state import ESTIMATE, U_A, U_OMEGA
 
-# Index of d, mu, kappa in the sampled state vector (N, 3).
-SD, SMU, SKAPPA = range(3)
-SAMPLED_NAMES = ("d", "mu", "kappa")
+# Index of d, mu, kappa in a sampled state vector (N, 3), which is in the ESTIMATE layout.
+SD, SMU, SKAPPA = (ESTIMATE.index(name) for name in ("d", "mu", "kappa"))
 
 Prior = Callable[[Tensor], Tensor]
 """An unnormalized density over controls: ``u (P, 2) -> (P,)``, non-negative, pointwise."""
