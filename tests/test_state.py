@@ -48,14 +48,21 @@ def test_initial_state_config_samples_inside_its_ranges():
         InitialStateConfig(v0=14.8).check(lane_width=4.0, v_min=0.0, v_max=15.0, road_length=500.0)
 
 
-def test_initial_state_config_has_the_env_defaults():
-    """The defaults of EnvConfig, whose reset draws s, d, mu, v in the order of sample()."""
-    from attclf.sim import EnvConfig
+def test_env_draws_its_initial_state_from_its_initial_state_config():
+    """EnvConfig holds an InitialStateConfig (defaults included) and reset draws x0 from it."""
+    from attclf.sim import EnvConfig, LaneKeepingEnv
 
-    env = EnvConfig()
-    cfg = InitialStateConfig()
-    assert (cfg.d0_max, cfg.mu0_max, cfg.v0, cfg.v0_jitter, cfg.s0_max) == (
-        env.d0_max, env.mu0_max, env.v0, env.v0_jitter, env.s0_max)
+    assert EnvConfig().initial == InitialStateConfig()
+    point = InitialStateConfig(d0_max=0.0, mu0_max=0.0, v0=5.0, v0_jitter=0.0, s0_max=0.0)
+    _, info = LaneKeepingEnv(EnvConfig(render=False, initial=point)).reset(seed=3)
+    assert np.array_equal(info["x"], [0.0, 0.0, 0.0, 5.0, 0.0])
+    wide = InitialStateConfig(d0_max=1.0, mu0_max=0.2, v0=6.0, v0_jitter=1.0, s0_max=5.0)
+    env = LaneKeepingEnv(EnvConfig(render=False, initial=wide))
+    x = np.stack([env.reset(seed=s)[1]["x"] for s in range(20)])
+    assert np.all(np.abs(x[:, state.D]) <= 1.0) and np.all(x[:, state.S] <= 5.0)
+    assert np.all(np.abs(x[:, state.V] - 6.0) <= 1.0) and np.abs(x[:, state.D]).max() > 0.5
+    with pytest.raises(ValueError, match="EnvConfig.initial: d0_max"):
+        EnvConfig(initial=InitialStateConfig(d0_max=2.5))
 
 
 def test_dynamics_reads_the_same_indices():

@@ -13,6 +13,7 @@ from attclf.road import RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.core import EnvConfig
 from attclf.sim.scene import SceneConfig
+from attclf.state import InitialStateConfig
 
 
 @dataclass(frozen=True)
@@ -153,8 +154,14 @@ class GenerateConfig:
         nonsense)."""
         return EnvConfig(camera=CameraConfig(height=self.height, width=self.width),
                          scene=SceneConfig(randomize=self.randomize_scene), road=RoadConfig(),
-                         vehicle=VehicleParams(), dt=self.nmpc.dt, max_steps=self.steps, intervention=False, d0_max=self.d0_max,
-                         mu0_max=self.mu0_max, v0=self.v0, v0_jitter=self.v0_jitter)
+                         vehicle=VehicleParams(), dt=self.nmpc.dt, max_steps=self.steps, intervention=False,
+                         initial=self.initial_state)
+
+    @property
+    def initial_state(self) -> InitialStateConfig:
+        """The initial-state distribution of the episodes (the flat ``d0_max, mu0_max, v0,
+        v0_jitter`` fields keep the flags and the manifest keys as they are)."""
+        return InitialStateConfig(d0_max=self.d0_max, mu0_max=self.mu0_max, v0=self.v0, v0_jitter=self.v0_jitter)
 
     @property
     def n_chunks(self) -> int:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Literal, get_args
 
 from attclf.sim.core import EnvConfig
+from attclf.state import InitialStateConfig
 
 HELDOUT_SEED = 1_000_000
 
@@ -72,6 +73,12 @@ class SuiteConfig:
         self.env_config(render=False)
 
     @property
+    def initial_state(self) -> InitialStateConfig:
+        """The initial-state distribution of the episodes (the flat ``d0_max, mu0_max, v0``
+        fields keep the flags and the results.json keys as they are)."""
+        return InitialStateConfig(d0_max=self.d0_max, mu0_max=self.mu0_max, v0=self.v0)
+
+    @property
     def seeds(self) -> list[int]:
         """Episode seeds ``seed, seed + 1, ..., seed + episodes - 1``."""
         return [self.seed + i for i in range(self.episodes)]
@@ -84,8 +91,7 @@ class SuiteConfig:
     def env_config(self, render: bool) -> EnvConfig:
         """The environment of this suite; ``render=False`` for controllers that never look."""
         base = EnvConfig()
-        kwargs: dict = dict(max_steps=self.steps, dt=self.dt, intervention=True, d0_max=self.d0_max, mu0_max=self.mu0_max,
-                            v0=self.v0, render=render)
+        kwargs: dict = dict(max_steps=self.steps, dt=self.dt, intervention=True, initial=self.initial_state, render=render)
         if self.scenario == "sun-glare":
             kwargs["scene"] = dataclasses.replace(base.scene, glare=True)
         elif self.scenario == "imperfect":

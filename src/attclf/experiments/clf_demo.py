@@ -19,7 +19,7 @@ from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
 from attclf.experiments.threads import torch_threads
 from attclf.road import Road, RoadConfig
-from attclf.state import MU, U_A, U_OMEGA, D, S
+from attclf.state import MU, PLANT, U_A, U_OMEGA, D, InitialStateConfig, S, V
 from attclf.evaluation.rollout import Trajectory, rollout
 
 
@@ -52,12 +52,26 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if self.roads < 1 or self.steps < 1 or not self.dt > 0:
             raise ValueError(f"DemoConfig needs roads >= 1, steps >= 1, dt > 0; got {self.roads}, {self.steps}, {self.dt}")
+        try:
+            self.initial_state
+        except ValueError as exc:
+            raise ValueError(f"DemoConfig: {exc}") from None
+
+    @property
+    def initial_state(self) -> InitialStateConfig:
+        """The initial-state distribution: ``s = 0`` and exactly ``v0`` (the flat fields keep
+        the flags as they are)."""
+        return InitialStateConfig(d0_max=self.d0_max, mu0_max=self.mu0_max, v0=self.v0, v0_jitter=0.0, s0_max=0.0)
 
 
 def initial_state(rng: np.random.Generator, cfg: DemoConfig) -> np.ndarray:
-    """``(s, d, mu, v, delta)`` with ``d, mu`` uniform in the configured ranges."""
-    return np.array([0.0, rng.uniform(-cfg.d0_max, cfg.d0_max), rng.uniform(-cfg.mu0_max, cfg.mu0_max),
-                     cfg.v0, 0.0])
+    """``(s, d, mu, v, delta)`` of :attr:`DemoConfig.initial_state`, drawing only ``d, mu``
+    from ``rng``, in that order: its ``s`` and ``v`` are fixed, and ``InitialStateConfig.sample``
+    would spend a draw on each of them."""
+    init = cfg.initial_state
+    x = np.zeros(len(PLANT))
+    x[[D, MU, V]] = rng.uniform(-init.d0_max, init.d0_max), rng.uniform(-init.mu0_max, init.mu0_max), init.v0
+    return x
 
 
 def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:

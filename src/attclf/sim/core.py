@@ -29,7 +29,7 @@ from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
 from attclf.sim.scene import Scene, SceneConfig, draw_scene
-from attclf.state import CONTROL_DIM, D, DELTA, MU, OBSERVED, PLANT, S, SENSORS, STATE_DIM
+from attclf.state import CONTROL_DIM, InitialStateConfig, D, DELTA, MU, OBSERVED, PLANT, S, SENSORS, STATE_DIM
 
 ACTION_TOL = 1e-6
 _ROAD_CACHE: "OrderedDict[tuple, Road]" = OrderedDict()
@@ -64,11 +64,7 @@ class EnvConfig:
         max_steps: episode length before truncation.
         intervention: instead of ending the episode when the car leaves the lane, put it
             back on the lane centre (d = mu = delta = 0) and count an intervention.
-        d0_max: initial lateral offset drawn in ``[-d0_max, d0_max]`` [m].
-        mu0_max: initial heading error drawn in ``[-mu0_max, mu0_max]`` [rad].
-        v0: mean initial speed [m/s].
-        v0_jitter: initial speed drawn in ``v0 +- v0_jitter`` [m/s].
-        s0_max: initial arc length drawn in ``[0, s0_max]`` [m].
+        initial: the distribution of the initial state ``(s, d, mu, v, delta)``.
         render: render camera images (off: ``image`` is all zeros, for state-only runs).
         actuator_lag: time constant of a first-order lag on both controls [s]; 0 = none.
         process_noise: std of Gaussian noise added to ``(d, mu, v, delta)`` each step
@@ -83,11 +79,7 @@ class EnvConfig:
     dt: float = 0.1
     max_steps: int = 300
     intervention: bool = False
-    d0_max: float = 1.5
-    mu0_max: float = 0.3
-    v0: float = 8.0
-    v0_jitter: float = 0.5
-    s0_max: float = 20.0
+    initial: InitialStateConfig = field(default_factory=InitialStateConfig)
     render: bool = True
     actuator_lag: float = 0.0
     process_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
@@ -98,17 +90,10 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.dt must be positive, got {self.dt!r}")
         if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
             raise ValueError(f"EnvConfig.max_steps must be a positive int, got {self.max_steps!r}")
-        half = 0.5 * self.road.width
-        if not 0 <= self.d0_max < half:
-            raise ValueError(f"EnvConfig.d0_max must be in [0, {half}) (inside the lane), got {self.d0_max!r}")
-        if not 0 <= self.mu0_max < math.pi / 2:
-            raise ValueError(f"EnvConfig.mu0_max must be in [0, pi/2), got {self.mu0_max!r}")
-        vp = self.vehicle
-        if not (vp.v_min <= self.v0 - self.v0_jitter and self.v0 + self.v0_jitter <= vp.v_max and self.v0_jitter >= 0):
-            raise ValueError(f"EnvConfig initial speed {self.v0!r} +- {self.v0_jitter!r} must lie in "
-                             f"[{vp.v_min}, {vp.v_max}]")
-        if not 0 <= self.s0_max < self.road.length:
-            raise ValueError(f"EnvConfig.s0_max must be in [0, road length), got {self.s0_max!r}")
+        try:
+            self.initial.check(self.road.width, self.vehicle.v_min, self.vehicle.v_max, self.road.length)
+        except ValueError as exc:
+            raise ValueError(f"EnvConfig.initial: {exc}") from None
         if not (self.actuator_lag >= 0 and math.isfinite(self.actuator_lag)):
             raise ValueError(f"EnvConfig.actuator_lag must be >= 0, got {self.actuator_lag!r}")
         for name, n in (("process_noise", 4), ("sensor_noise", 2)):
@@ -261,8 +246,7 @@ class LaneKeepingCore:
         given = opts.get("road")
         road = given if given is not None else cached_road(road_seed, c.road)
         if "state" not in opts:
-            x = np.array([rng.uniform(0, c.s0_max), rng.uniform(-c.d0_max, c.d0_max), rng.uniform(-c.mu0_max, c.mu0_max),
-                          rng.uniform(c.v0 - c.v0_jitter, c.v0 + c.v0_jitter), 0.0])
+            x = c.initial.sample(rng)
             for k, name in enumerate(_START):
                 if name in fixed:
                     x[k] = fixed[name]
