@@ -38,6 +38,7 @@ _LAZY = {
     "E2ECLF": "attclf.policies",
     "AttCLFState": "attclf.policies",
     "AttCLFImage": "attclf.policies",
+    "TrainConfig": "attclf.training",
     "train": "attclf.training",
     "evaluate": "attclf.evaluation",
 }
