@@ -7,29 +7,15 @@ import functools
 
 import numpy as np
 import pytest
-import torch
 
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.evaluation import EvaluateConfig, EvaluationError, SuiteConfig, evaluate, make_env, parse_controllers
 from attclf.evaluation import registry, runner
 from attclf.evaluation.controllers import OracleController
 from attclf.evaluation.episode import episode_options
-from attclf.policies import PolicyConfig, build_policy
-from attclf.policies.checkpoint import save_checkpoint
 
 TIMING = ("inference_ms_median", "inference_ms_p95")
 QUIET = EvaluateConfig(output="", workers=1, progress=False, record_episodes=1)
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    paths = {}
-    for kind in ("att_clf_state", "e2e_clf"):
-        torch.manual_seed(0)
-        paths[kind] = root / f"{kind}.pt"
-        save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind)))
-    return paths
 
 
 def no_work(*args, **kwargs):

@@ -7,28 +7,14 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from attclf.commands import evaluate as cli
 from attclf.evaluation import (ControllerSpec, EvaluateConfig, EvaluationError, SuiteConfig, evaluate,
                                parse_controllers, read_results, write_results)
 from attclf.evaluation import runner
-from attclf.policies import PolicyConfig, build_policy
-from attclf.policies.checkpoint import save_checkpoint
 
 TINY = SuiteConfig(episodes=2, steps=20)
 TIMING = ("inference_ms_median", "inference_ms_p95")
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    paths = {}
-    for kind in ("att_clf_state", "att_clf_image"):
-        torch.manual_seed(0)
-        paths[kind] = root / f"{kind}.pt"
-        save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind)))
-    return paths
 
 
 def evaluate_controllers(specs, suite, workers=1, progress=False, record_episodes=0, output=""):
