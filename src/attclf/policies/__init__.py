@@ -5,8 +5,9 @@ See ``docs/policies.md``.
 
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, auto_strides
 from attclf.policies.heads import HeadConfig, HeadOutputs, MultiHeadMLP, StateScaling
+from attclf.policies.controller import LearnedPolicy
 from attclf.policies.policies import (IMAGE_KINDS, POLICY_KINDS, AttCLFImage, AttCLFState, E2ECLF, E2ECLFURef,
-                                      LearnedPolicy, PolicyConfig, PolicyInputs, PolicyKind, PolicyNet, PolicyOutput,
+                                      PolicyConfig, PolicyInputs, PolicyKind, PolicyNet, PolicyOutput,
                                       VE2E, build_policy, policy_inputs)
 
 __all__ = [

@@ -39,7 +39,8 @@ import torch
 
 import attclf
 from attclf.errors import UserError
-from attclf.policies.policies import POLICY_KINDS, LearnedPolicy, PolicyConfig, PolicyNet, build_policy
+from attclf.policies.controller import LearnedPolicy
+from attclf.policies.policies import POLICY_KINDS, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 2

@@ -1,5 +1,5 @@
-"""The four learned policies of the paper's Table 1, our ablation E2E-CLF + learned u_ref, and
-their :class:`Controller` wrapper.
+"""The four learned policies of the paper's Table 1 and our ablation E2E-CLF + learned u_ref
+(their :class:`Controller` wrapper is :class:`attclf.policies.controller.LearnedPolicy`).
 
 ===================  =======================  ==========================================
 kind                 input                    control
@@ -22,19 +22,16 @@ road; :func:`policy_inputs` is the single place that decides what each policy se
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, get_args
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from attclf.control.base import Observation
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, PLANT, SENSORS
+from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
 from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, floored,
                                    gaussian, gaussian_init)
@@ -47,7 +44,6 @@ from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table
 _DATASET_SENSORS = DATASET.take(SENSORS)
 _DATASET_OBSERVED = DATASET.take(OBSERVED)
 _OBSERVED_SENSORS = OBSERVED.take(SENSORS)
-_PLANT_SENSORS = PLANT.take(SENSORS)
 _OBSERVED_ESTIMATE = OBSERVED.take(ESTIMATE)
 
 
@@ -354,67 +350,3 @@ _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_c
 def build_policy(config: PolicyConfig) -> PolicyNet:
     """The network for ``config.kind`` (parameters drawn from torch's global RNG)."""
     return _CLASSES[config.kind](config)
-
-
-class LearnedPolicy:
-    """A trained :class:`PolicyNet` behind the :class:`attclf.control.Controller` interface.
-
-    ``act(obs)`` feeds one frame: image policies read ``obs.image (H, W, 3) uint8`` and the
-    sensors ``obs.state[3:5] = (v, delta)`` only; the state policy reads ``obs.state`` and
-    ``obs.kappa``. The LSTM memory persists until :meth:`reset`. Runs the float32 network under
-    ``torch.inference_mode``; set ``torch.set_num_threads(1)`` for batch-1 speed.
-
-    Attributes:
-        last_heads: the :class:`HeadOutputs` of the last step, leading shape ``(1, 1)``.
-        last_step_ms: wall time of the last :meth:`act` [ms].
-    """
-
-    def __init__(self, net: PolicyNet) -> None:
-        self.net = net.eval()
-        self.kind = net.kind
-        self._hidden: LSTMState | None = None
-        self.last_heads: HeadOutputs | None = None
-        self.last_step_ms = float("nan")
-
-    def reset(self) -> None:
-        self._hidden = None
-        self.last_heads = None
-        self.last_step_ms = float("nan")
-
-    def inputs(self, obs: Observation) -> PolicyInputs:
-        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs`` (what
-        :func:`policy_inputs` selects, built directly from the observation)."""
-        st = np.array(obs.state, dtype=np.float32)  # a copy: the tensors below are views of it
-        if st.shape != (5,):
-            raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
-        if self.kind not in IMAGE_KINDS:
-            row = np.append(st, np.float32(obs.kappa))  # the DATASET layout
-            state = torch.from_numpy(row[_DATASET_OBSERVED]).view(1, 1, len(OBSERVED))
-            return PolicyInputs(sensors=state[..., _OBSERVED_SENSORS], state=state)
-        sensors = torch.from_numpy(st[_PLANT_SENSORS]).view(1, 1, len(SENSORS))  # obs.state is the PLANT layout
-        if obs.image is None:
-            raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
-        bc = self.net.config.backbone
-        if obs.image.dtype != np.uint8 or obs.image.shape != (bc.height, bc.width, 3):
-            raise ValueError(f"obs.image must be uint8 ({bc.height}, {bc.width}, 3) for this policy, got "
-                             f"{obs.image.dtype} {obs.image.shape}")
-        # HWC -> CHW as a view: exactly the channels-last layout the CNN runs in.
-        image = torch.from_numpy(obs.image).permute(2, 0, 1).view(1, 1, 3, bc.height, bc.width)
-        return PolicyInputs(sensors=sensors, image=image)
-
-    def observe(self, obs: Observation) -> HeadOutputs:
-        """Feed one frame, advance the LSTM memory and return the head outputs ``(1, 1)``."""
-        with torch.inference_mode():
-            heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
-        self.last_heads = heads
-        return heads
-
-    def act(self, obs: Observation) -> np.ndarray:
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
-            u = self.net.control(heads)
-        self.last_heads = heads
-        out = u.reshape(2).to(torch.float64).numpy()
-        self.last_step_ms = (time.perf_counter() - t0) * 1e3
-        return out
