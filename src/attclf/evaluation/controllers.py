@@ -45,6 +45,8 @@ class ControllerSpec:
         oracle: feed the true ``d, mu, kappa`` to the policy's QP (:class:`OracleController`).
         dt: control period [s] an NMPC is built for (None: ``NMPCConfig``'s default); it must
             equal the suite's.
+        device: ``cpu`` or ``cuda``: where a learned controller's network runs (uncertainty
+            propagation samples and solves its QPs on the CPU either way).
     """
 
     name: str
@@ -53,8 +55,11 @@ class ControllerSpec:
     uncertainty_samples: int | None = None
     oracle: bool = False
     dt: float | None = None
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
+        if self.device not in ("cpu", "cuda"):
+            raise EvaluationError(f"controller {self.name!r}: device must be cpu or cuda, got {self.device!r}")
         if self.base not in CONTROLLER_NAMES:
             raise EvaluationError(f"unknown controller {self.base!r}; known: {', '.join(CONTROLLER_NAMES)} "
                                   f"(learned ones optionally with a +up or +oracle suffix)")
@@ -98,6 +103,8 @@ class ControllerSpec:
     def describe(self) -> dict:
         """The spec plus the checkpoint's SHA-256 (for results.json and resume keys)."""
         out = asdict(self)
+        if self.device == "cpu":  # absent on the CPU: the resume keys of CPU runs stay as they are
+            del out["device"]
         if not self.oracle:
             del out["oracle"]
         if self.dt is None or self.control_period == _default_period():  # absent at the default
@@ -231,6 +238,9 @@ class UncertaintyController:
 
     def act(self, obs: Observation) -> np.ndarray:
         heads = self.policy.observe(obs)
+        if heads.v.device.type != "cpu":  # the sampling and its QPs run on the CPU
+            heads = dataclasses.replace(heads, **{f.name: None if (t := getattr(heads, f.name)) is None else t.cpu()
+                                                  for f in dataclasses.fields(heads)})
         with torch.inference_mode():
             u = self.prop.control(heads)
         return u.reshape(2).to(torch.float64).numpy()
@@ -260,7 +270,7 @@ class OracleController:
                                    kappa_mean=truth(float(obs.kappa)).reshape(heads.kappa_mean.shape))
         with torch.inference_mode():
             u = self.policy.net.control(true)
-        return u.reshape(2).to(torch.float64).numpy()
+        return u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
 
 
 def build_controller(spec: ControllerSpec):
@@ -272,7 +282,7 @@ def build_controller(spec: ControllerSpec):
         from attclf.control.clf_qp import CLFQPConfig, CLFQPController
         return CLFQPController(CLFQPConfig())
     from attclf.policies.checkpoint import load_controller
-    policy = load_controller(spec.checkpoint, spec.kind)
+    policy = load_controller(spec.checkpoint, spec.kind, spec.device)
     if spec.uncertainty_samples is not None:
         return UncertaintyController(policy, spec.uncertainty_samples)
     if spec.oracle:

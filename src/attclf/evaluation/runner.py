@@ -25,7 +25,7 @@ import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Literal, Mapping, Sequence
 
 import torch
 
@@ -58,6 +58,9 @@ class EvaluateConfig:
         progress: show a progress bar.
         backend: ``local`` (process pool) or ``ray`` (one Ray task per episode).
         address: an existing Ray cluster to run on (``--backend ray``); empty: a local one.
+        device: where learned controllers given as specs run their networks: ``cpu``, ``cuda``
+            or ``auto`` (CUDA when torch sees a GPU); resolved once, recorded in results.json's
+            ``suite.device``. Controllers given as objects run where they were built.
     """
 
     output: str = "results.json"
@@ -68,6 +71,7 @@ class EvaluateConfig:
     progress: bool = True
     backend: Backend = "local"
     address: str = ""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
 
     def __post_init__(self) -> None:
         if not isinstance(self.output, str):
@@ -79,6 +83,18 @@ class EvaluateConfig:
         if not (isinstance(self.uncertainty, int) and self.uncertainty >= 1):
             raise ValueError(f"EvaluateConfig.uncertainty must be an int >= 1, got {self.uncertainty!r}")
         check_backend(self.backend, self.address or None)
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise EvaluationError(f"EvaluateConfig.device must be auto, cpu or cuda, got {self.device!r}")
+
+
+def resolve_device(device: str) -> str:
+    """``cpu`` or ``cuda`` for ``device`` (``auto``: CUDA when torch sees a GPU);
+    ``EvaluationError`` for ``cuda`` on a machine without one."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise EvaluationError("--device cuda: torch sees no CUDA GPU on this machine; use --device cpu or auto")
+    return device
 
 
 @dataclass(frozen=True)
@@ -125,7 +141,7 @@ def run_key(describe: dict, suite: SuiteConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _entries(controllers: Controllers, suite: SuiteConfig) -> list[_Entry]:
+def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") -> list[_Entry]:
     if isinstance(controllers, Mapping):
         items = list(controllers.items())
     else:
@@ -138,6 +154,8 @@ def _entries(controllers: Controllers, suite: SuiteConfig) -> list[_Entry]:
             raise EvaluationError(f"controllers need names (a mapping name -> controller), got {name!r}")
         if isinstance(obj, ControllerSpec):
             spec = obj if obj.name == name else dataclasses.replace(obj, name=name)
+            if spec.checkpoint and spec.device != device:  # a learned controller: its network on the device
+                spec = dataclasses.replace(spec, device=device)
             describe = spec.describe()
             out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
         elif _is_instance(obj) or callable(obj):
@@ -251,7 +269,8 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         WorkerError: a worker failed to start or died; finished episodes stay in the sidecar.
     """
     cfg = EvaluateConfig(output="") if config is None else config
-    entries = _entries(controllers, suite)
+    device = resolve_device(cfg.device)
+    entries = _entries(controllers, suite, device)
     if cfg.record_episodes > suite.episodes:
         raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {cfg.record_episodes!r}")
     for e in entries:
@@ -321,17 +340,19 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         if sink is not None:
             sink.close()
     out = assemble_results(entries, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
-                                            for si in range(len(entries))])
+                                            for si in range(len(entries))], device)
     if cfg.output:
         write_results(cfg.output, out)
         partial.unlink(missing_ok=True)
     return out
 
 
-def assemble_results(entries: list[_Entry], suite: SuiteConfig, records: list[list[dict]]) -> dict:
-    """The results.json dict from per-controller episode records (suite order)."""
+def assemble_results(entries: list[_Entry], suite: SuiteConfig, records: list[list[dict]],
+                     device: str = "cpu") -> dict:
+    """The results.json dict from per-controller episode records (suite order); ``device``:
+    where the learned controllers ran."""
     lambdas = lambda_grid()
-    out = {"suite": {**suite.describe(), "versions": versions()}, "controllers": {}}
+    out = {"suite": {**suite.describe(), "versions": versions(), "device": device}, "controllers": {}}
     for entry, recs in zip(entries, records):
         seeds = [int(r["seed"]) for r in recs]
         if seeds != suite.seeds:  # the comparison is paired: same episodes for every controller

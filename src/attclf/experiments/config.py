@@ -21,7 +21,9 @@ PRESETS = ("demo", "paper", "tiny", "study")
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
 # Fields that may differ between a run and its resumption without changing any number it reports.
-RESUME_MAY_CHANGE = frozenset({"output", "workers", "backend", "address"})
+# ``device`` among them: the training and evaluation stages check the device they resolve
+# against their own records (a training folder's config; CUDA episodes carry their own resume key).
+RESUME_MAY_CHANGE = frozenset({"output", "workers", "backend", "address", "device"})
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,8 @@ class ReproduceConfig:
         backend: where data generation and evaluation run their tasks: ``local`` (a process
             pool of ``workers``) or ``ray``.
         address: an existing Ray cluster (``backend="ray"``); empty: a local one.
+        device: where training and the learned controllers' evaluation run: ``cpu``, ``cuda``
+            or ``auto`` (CUDA when torch sees a GPU).
         uncertainty_samples: state samples of uncertainty propagation (the ``+up`` method).
         train_epochs: training epochs per policy (0: the preset's).
         drive_steps: steps of each saved drive video (0: no videos).
@@ -53,6 +57,7 @@ class ReproduceConfig:
     workers: int = 2
     backend: Backend = "local"
     address: str = ""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
     uncertainty_samples: int = 50
     train_epochs: int = 0
     drive_steps: int = 150
@@ -75,6 +80,8 @@ class ReproduceConfig:
             raise ValueError(f"ReproduceConfig.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.address and self.backend != "ray":
             raise ValueError(f"ReproduceConfig: --address {self.address!r} needs --backend ray")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"ReproduceConfig.device must be auto, cpu or cuda, got {self.device!r}")
         if self.seeds > 100:
             raise ValueError(f"ReproduceConfig.seeds must be at most 100, got {self.seeds!r}")
 

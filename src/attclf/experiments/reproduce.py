@@ -57,7 +57,7 @@ def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
         base = PRESETS[cfg.base_preset]()
     out = train_dir(cfg, kind, k)
     t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
-                seed=cfg.seed + k, resume=(out / "last.pt").exists())
+                seed=cfg.seed + k, resume=(out / "last.pt").exists(), device=cfg.device)
     return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
 
 
@@ -91,6 +91,9 @@ class Plan:
 
 
 def make_plan(cfg: ReproduceConfig) -> Plan:
+    from attclf.evaluation.runner import resolve_device
+
+    resolve_device(cfg.device)  # --device cuda without a GPU fails here, before any stage
     return Plan(data=data_config(cfg),
                 train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS},
                 suites={s: suite_config(cfg, s) for s in ("normal", "sun-glare")},
@@ -124,7 +127,7 @@ def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...]
     suite = suite_config(cfg, scenario)
     results = evaluate(specs, suite, EvaluateConfig(output=str(output), workers=cfg.workers, record_episodes=2,
                                                      uncertainty=cfg.uncertainty_samples, backend=cfg.backend,
-                                                     address=cfg.address))
+                                                     address=cfg.address, device=cfg.device))
     print(format_table(results))
     return {"methods": len(specs), "episodes": suite.episodes}
 

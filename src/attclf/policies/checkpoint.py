@@ -240,6 +240,6 @@ def load_net(path: str | Path, kind: str | None = None, device: str | torch.devi
     return net.to(device).eval()
 
 
-def load_controller(path: str | Path, kind: str | None = None) -> LearnedPolicy:
-    """A :class:`LearnedPolicy` (the ``Controller`` interface) from a checkpoint."""
-    return LearnedPolicy(load_net(path, kind))
+def load_controller(path: str | Path, kind: str | None = None, device: str | torch.device = "cpu") -> LearnedPolicy:
+    """A :class:`LearnedPolicy` (the ``Controller`` interface) from a checkpoint, its network on ``device``."""
+    return LearnedPolicy(load_net(path, kind, device), device=device)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -25,15 +26,18 @@ class LearnedPolicy:
     ``act(obs)`` feeds one frame: image policies read ``obs.image (H, W, 3) uint8`` and the
     sensors ``obs.state[3:5] = (v, delta)`` only; the state policy reads ``obs.state`` and
     ``obs.kappa``. The LSTM memory persists until :meth:`reset`. Runs the float32 network under
-    ``torch.inference_mode``; set ``torch.set_num_threads(1)`` for batch-1 speed.
+    ``torch.inference_mode`` on ``device`` (the net is moved there, each frame's inputs are
+    sent there); :meth:`act` returns a CPU float64 array whatever the device. Set
+    ``torch.set_num_threads(1)`` for batch-1 speed on the CPU.
 
     Attributes:
         last_heads: the :class:`HeadOutputs` of the last step, leading shape ``(1, 1)``.
         last_step_ms: wall time of the last :meth:`act` [ms].
     """
 
-    def __init__(self, net: PolicyNet) -> None:
-        self.net = net.eval()
+    def __init__(self, net: PolicyNet, device: str | torch.device = "cpu") -> None:
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
         self.kind = net.kind
         self._hidden: LSTMState | None = None
         self.last_heads: HeadOutputs | None = None
@@ -45,8 +49,15 @@ class LearnedPolicy:
         self.last_step_ms = float("nan")
 
     def inputs(self, obs: Observation) -> PolicyInputs:
-        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs`` (what
-        :func:`policy_inputs` selects, built directly from the observation)."""
+        """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs`` on the policy's device."""
+        inputs = self._cpu_inputs(obs)
+        if self.device.type == "cpu":
+            return inputs
+        return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(self.device)
+                               for f in dataclasses.fields(inputs)})
+
+    def _cpu_inputs(self, obs: Observation) -> PolicyInputs:
+        """What :func:`policy_inputs` selects, built directly from the observation (CPU views of it)."""
         st = np.array(obs.state, dtype=np.float32)  # a copy: the tensors below are views of it
         if st.shape != (5,):
             raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
@@ -78,6 +89,6 @@ class LearnedPolicy:
             heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
             u = self.net.control(heads)
         self.last_heads = heads
-        out = u.reshape(2).to(torch.float64).numpy()
+        out = u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
         self.last_step_ms = (time.perf_counter() - t0) * 1e3
         return out
