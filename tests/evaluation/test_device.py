@@ -12,8 +12,14 @@ import torch
 from attclf.commands import evaluate as cli
 from attclf.commands import reproduce as reproduce_cli
 from attclf.control.base import Observation
-from attclf.evaluation import EvaluateConfig, EvaluationError, SuiteConfig, evaluate, parse_controllers
-from attclf.evaluation import runner
+from attclf.evaluation import (
+    EvaluateConfig,
+    EvaluationError,
+    SuiteConfig,
+    evaluate,
+    parse_controllers,
+    runner,
+)
 from attclf.experiments.config import ReproduceConfig
 from attclf.experiments.stages import Stages
 from attclf.policies.checkpoint import load_controller
