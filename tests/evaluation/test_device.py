@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from attclf.cli import main as attclf_main
 from attclf.commands import evaluate as cli
-from attclf.commands import reproduce as reproduce_cli
 from attclf.control.base import Observation
 from attclf.evaluation import (
     EvaluateConfig,
@@ -77,8 +77,9 @@ def test_device_flags_validate(tmp_path, monkeypatch, capsys, no_cuda):
     assert "invalid choice: 'tpu'" in capsys.readouterr().err
     with pytest.raises(EvaluationError, match="device must be auto, cpu or cuda, got 'gpu'"):
         EvaluateConfig(device="gpu")
-    with pytest.raises(EvaluationError, match="--device cuda: torch sees no CUDA GPU"):
-        reproduce_cli.main(["--preset", "tiny", "--output", str(tmp_path / "run"), "--device", "cuda"])
+    assert attclf_main(["reproduce", "--preset", "tiny", "--output", str(tmp_path / "run"), "--device", "cuda"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--device cuda: torch sees no CUDA GPU" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "run").exists()
     with pytest.raises(ValueError, match="ReproduceConfig.device must be auto, cpu or cuda, got 'gpu'"):
         ReproduceConfig(device="gpu")
