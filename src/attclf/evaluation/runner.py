@@ -30,6 +30,7 @@ from typing import Any, Callable, Literal, Mapping, Sequence
 import torch
 
 from attclf.control.base import Controller
+from attclf.devices import resolve_device
 from attclf.errors import UserError
 from attclf.evaluation.backend import Backend, WorkerError, check_backend, run_tasks
 from attclf.evaluation.controllers import DEFAULT_UP_SAMPLES, ControllerSpec, EvaluationError, check_specs
@@ -85,16 +86,6 @@ class EvaluateConfig:
         check_backend(self.backend, self.address or None)
         if self.device not in ("auto", "cpu", "cuda"):
             raise EvaluationError(f"EvaluateConfig.device must be auto, cpu or cuda, got {self.device!r}")
-
-
-def resolve_device(device: str) -> str:
-    """``cpu`` or ``cuda`` for ``device`` (``auto``: CUDA when torch sees a GPU);
-    ``EvaluationError`` for ``cuda`` on a machine without one."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise EvaluationError("--device cuda: torch sees no CUDA GPU on this machine; use --device cpu or auto")
-    return device
 
 
 @dataclass(frozen=True)
@@ -269,7 +260,7 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         WorkerError: a worker failed to start or died; finished episodes stay in the sidecar.
     """
     cfg = EvaluateConfig(output="") if config is None else config
-    device = resolve_device(cfg.device)
+    device = resolve_device(cfg.device, EvaluationError)
     entries = _entries(controllers, suite, device)
     if cfg.record_episodes > suite.episodes:
         raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {cfg.record_episodes!r}")

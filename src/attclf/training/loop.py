@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 from torch.utils.data import Dataset
 
+from attclf.devices import resolve_device as _resolve
 from attclf.policies.checkpoint import load_checkpoint, load_state, save_checkpoint
 from attclf.policies.policies import PolicyNet, build_policy, policy_inputs
 from attclf.training.batches import Batch, WindowCache, loader_batches
@@ -63,11 +64,7 @@ def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig) -> dict[str
 def resolve_device(cfg: TrainConfig) -> TrainConfig:
     """``cfg`` with ``device`` ``auto`` resolved and the CPU thread count made explicit;
     raises :class:`TrainConfigError` for a device or ``amp`` this machine cannot run."""
-    device = cfg.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise TrainConfigError("--device cuda: torch sees no CUDA GPU on this machine; use --device cpu or auto")
+    device = _resolve(cfg.device, TrainConfigError)
     if cfg.amp and device != "cuda":
         raise TrainConfigError(f"--amp true needs the CUDA device, but the run is on {device!r}")
     return dataclasses.replace(cfg, device=device, threads=cfg.threads or torch.get_num_threads())
