@@ -35,7 +35,11 @@ def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
 
 def check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:
     if len(ds) == 0:
-        raise TrainingError(f"the {name} set is empty")
+        why = ("" if cfg.data == "synthetic" else
+               f": no episode of {cfg.data} in that split gives a window of --seq-len {cfg.seq_len} frames "
+               f"(episodes go to train/val/test by a hash of their seed, in the manifest's shares, so a "
+               f"dataset of few or short episodes can leave a split without any); generate more episodes")
+        raise TrainingError(f"the {name} set is empty{why}")
     item = ds[0]
     missing = {"state", "control", "valid"} - set(item)
     if missing:
