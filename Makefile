@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 tests
 
-# The paper's comparison end to end (data, four policies, seven methods, report): runs/demo/report.html.
+# The paper's comparison end to end (data, five learned policies, every method, report): runs/demo/report.html.
 demo: $(STAMP)
 	$(VENV)/bin/attclf reproduce --preset demo
 
