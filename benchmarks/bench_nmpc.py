@@ -28,7 +28,7 @@ from attclf.evaluation.rollout import rollout
 PAPER_ANCHOR = {"name": "paper NMPC (2080Ti + Ryzen, VISTA)", "median_ms": 818.0, "mean_d": 0.011}
 # Offline optimum over the same 8 roads and starts (free speed): no controller's mean |d| is lower.
 LOWER_BOUND_D = 0.0145
-# The defaults before issue #4's tuning, and the most accurate weights measured.
+# The defaults before the weights were tuned, and the most accurate weights measured.
 PREVIOUS_DEFAULT = NMPCConfig(w_d=100.0, wN_d=100.0, w_du_omega=0.01, tol=1e-6)
 MAX_ACCURACY = NMPCConfig(w_d=30000.0, wN_d=30000.0, w_du_omega=0.01)
 
