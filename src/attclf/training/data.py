@@ -23,11 +23,8 @@ def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
     if cfg.data == "synthetic":
         return synthetic_splits(replace(cfg.synthetic, seq_len=cfg.seq_len,
                                         height=cfg.policy.backbone.height, width=cfg.policy.backbone.width))
-    try:
-        from attclf.data import SequenceDataset
-    except ImportError as exc:
-        raise RuntimeError(f"--data {cfg.data!r} needs attclf.data.SequenceDataset, which this checkout "
-                           f"lacks ({exc}); use --data synthetic") from exc
+    from attclf.data import SequenceDataset  # h5py and the schema: only for a dataset on disk
+
     images = cfg.policy.uses_image
     return (SequenceDataset(cfg.data, split="train", seq_len=cfg.seq_len, images=images),
             SequenceDataset(cfg.data, split="val", seq_len=cfg.seq_len, images=images))
