@@ -4,6 +4,7 @@ flagging and fallback, config validation, dt = 1/30 s."""
 from __future__ import annotations
 
 import dataclasses
+import signal
 
 import numpy as np
 import pytest
@@ -217,3 +218,32 @@ def test_steering_rate_weight_smooths_the_labels():
         traj = rollout(NMPCController(NMPCConfig(w_du_omega=w)), road, x0, steps=60, dt=0.1)
         jumps.append(np.abs(np.diff(traj.u[:, 1])).sum())
     assert jumps[0] > jumps[1] > jumps[2]
+
+
+def test_ctrl_c_during_a_solve_is_delivered():
+    # CasADi runs Python's signal handlers inside a solve and clears the KeyboardInterrupt they
+    # raise; the controller must hand the interrupt on once the solve returns.
+    nmpc = NMPCController()
+    road = Road.random(3)
+    obs = Observation(state=np.array([0.0, 0.3, 0.05, 8.0, 0.0]), kappa=float(road.kappa_np(np.array([0.0]))[0]), road=road)
+    signal.signal(signal.SIGALRM, lambda *_: signal.raise_signal(signal.SIGINT))
+    try:
+        for trial in range(12):
+            nmpc.reset()
+            signal.setitimer(signal.ITIMER_REAL, 0.05 + 0.007 * trial)
+            with pytest.raises(KeyboardInterrupt):
+                for _ in range(2000):
+                    nmpc.act(obs)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+
+
+def test_deferred_interrupt_runs_the_previous_handler_after_the_block():
+    from attclf.control.nmpc import _interrupts_deferred
+
+    with pytest.raises(KeyboardInterrupt):
+        with _interrupts_deferred():
+            signal.raise_signal(signal.SIGINT)  # recorded, not raised, inside the block
+            reached = True
+    assert reached

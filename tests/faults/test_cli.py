@@ -78,15 +78,14 @@ def _spawn(args: list[str], cwd: Path) -> subprocess.Popen:
 
 
 def test_sigint_mid_work_gives_the_resume_hint(tmp_path):
-    """Real SIGINTs, sent once each command has started its work (its output exists; for
-    reproduce, its first dataset chunk: CasADi swallows a SIGINT while it builds the NMPC)."""
+    """Real SIGINTs, sent once each command has started its work (its output exists)."""
     jobs = {  # name: (argv, file that shows the work has started, seconds to wait after it)
         "demo": (["demo", "--roads", "100000", "--output", "demo"], "demo", 0.3),
         "contact-sheet": (["contact-sheet", "--rows", "60", "--cols", "60", "--out", "sheet/x.png"], "sheet", 0.3),
         "drive": (["drive", "--controller", "clf", "--steps", "3000", "--output", "drv/x.gif"], "drv", 0.3),
         "evaluate": (["evaluate", "--controller", "clf", "--episodes", "1000", "--workers", "1",
                       "--output", "ev/results.json"], "ev/results.json.partial.jsonl", 0.3),
-        "reproduce": (["reproduce", "--preset", "tiny", "--workers", "0", "--output", "rep"], "rep/data/chunk-*", 0.3),
+        "reproduce": (["reproduce", "--preset", "tiny", "--workers", "0", "--output", "rep"], "rep", 0.3),
     }
     procs = {name: _spawn(args, tmp_path) for name, (args, _, _) in jobs.items()}
     try:

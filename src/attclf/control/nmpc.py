@@ -24,8 +24,12 @@ says so, so that a dataset never stores an unflagged failed label.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import casadi as ca
@@ -58,6 +62,32 @@ class _Problem:
     window: int
 
 
+@contextlib.contextmanager
+def _interrupts_deferred() -> Iterator[None]:
+    """Hold SIGINT back while CasADi runs and deliver it afterwards.
+
+    CasADi runs Python's signal handlers from inside a solve or a build and then clears the
+    ``KeyboardInterrupt`` they raise, so a Ctrl-C there would be lost. Here the handler only
+    records the signal; the previous handler runs once CasADi has returned. Outside the main
+    thread, or where SIGINT is ignored or left to the OS, nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if not callable(previous):
+        yield
+        return
+    pending: list = []
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(frame))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pending:
+        previous(signal.SIGINT, pending[0])
+
+
 class _Workspace:
     """The solver's inputs and outputs as NumPy arrays bound to a CasADi ``FunctionBuffer``.
 
@@ -80,7 +110,8 @@ class _Workspace:
 
     def solve(self) -> dict:
         """Run the solver on :attr:`inputs`; returns its stats (``success`` false if it returned an error)."""
-        self._eval()
+        with _interrupts_deferred():
+            self._eval()
         stats = self.buffer.stats()
         if self.buffer.ret() != 0:
             stats["success"] = False
@@ -213,7 +244,8 @@ class NMPCController:
 
     def __init__(self, config: NMPCConfig = NMPCConfig(), params: VehicleParams = VehicleParams()) -> None:
         self.config, self.params = config, params
-        self._problem = _build(config, params)
+        with _interrupts_deferred():
+            self._problem = _build(config, params)
         self.total_counters = NMPCCounters()
         self.reset()
 
