@@ -1,5 +1,6 @@
 """``attclf reproduce --preset tiny``: every stage end to end, then a resumed run."""
 
+import dataclasses
 import json
 
 import pytest
@@ -11,10 +12,23 @@ from attclf.experiments.stages import Stages
 
 
 def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
+    import torch
+
+    from attclf.experiments.reproduce import train_config
+    from attclf.policies.checkpoint import load_checkpoint
+    from attclf.training import fit, open_datasets
+
     out = tmp_path / "run"
-    args = ["--preset", "tiny", "--output", str(out), "--workers", "0", "--drive-steps", "6",
+    args = ["--preset", "tiny", "--output", str(out), "--workers", "2", "--drive-steps", "6",
             "--uncertainty-samples", "8"]
     assert main(args) == 0
+    # The policies trained side by side on two workers have the weights of a training here.
+    for kind in ("v_e2e", "att_clf_image"):
+        cfg = dataclasses.replace(train_config(ReproduceConfig(preset="tiny", output=str(out)), kind),
+                                  output=str(tmp_path / kind), resume=False)
+        fit(cfg, *open_datasets(cfg))
+        a, b = (load_checkpoint(p / "best.pt")["model"] for p in (out / "train" / kind, tmp_path / kind))
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), kind
     results = json.loads((out / "results.json").read_text())
     assert set(results["controllers"]) == set(NORMAL_METHODS)
     assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
@@ -70,7 +84,9 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
     names = [s.name for s in plan.specs["normal"]]
     assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and len(names) == 2 + 3 * (len(NORMAL_METHODS) - 2)
+    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf") and not m.endswith("+oracle")]
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@1" not in names
+    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive seed 0 only
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
@@ -106,3 +122,4 @@ def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_
         ReproduceConfig(backend="dask")
     with pytest.raises(ValueError, match="--address '10.0.0.1:6379' needs --backend ray"):
         ReproduceConfig(address="10.0.0.1:6379")
+

@@ -6,7 +6,7 @@ training epochs, evaluation episodes):
 
 1. ``data``         NMPC-labelled guided dataset (``attclf generate``)
 2. ``train-<kind>`` the learned policies (``attclf train``), ``train-<kind>@k`` for the k-th
-   further training seed
+   further training seed; one torch thread each, ``workers`` of them side by side
 3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``)
 4. ``eval-glare``   the robustness study under sun glare (``results_sun-glare.json``)
 5. ``figures``      attention profile, uncertainty density, sample frames, drive GIFs
@@ -56,8 +56,10 @@ def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
     else:
         base = PRESETS[cfg.base_preset]()
     out = train_dir(cfg, kind, k)
+    # One thread per training: the thread count is part of a run's identity (it changes the
+    # weights), and the workers train several policies side by side instead.
     t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
-                seed=cfg.seed + k, resume=(out / "last.pt").exists(), device=cfg.device)
+                seed=cfg.seed + k, resume=(out / "last.pt").exists(), device=cfg.device, threads=1)
     return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
 
 
@@ -70,14 +72,15 @@ def suite_config(cfg: ReproduceConfig, scenario: str):
 def controller_specs(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list:
     """The specs of ``methods`` for every training seed: a learned method ``m`` is evaluated as
     ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; variants (``+up``) share
-    their base's."""
+    their base's. The oracle probes diagnose one trained network, so they drive seed 0 only."""
     from attclf.evaluation import parse_controllers
 
     learned = sorted({split_name(m)[0] for m in methods} & set(LEARNED_NAMES))
     first = parse_controllers(list(methods), [f"{b}={train_dir(cfg, policy_kind(b)) / 'best.pt'}" for b in learned],
                               uncertainty_samples=cfg.uncertainty_samples)
     return first + [replace(s, name=seeded(s.name, k), checkpoint=str(train_dir(cfg, s.kind, k) / "best.pt"))
-                    for k in range(1, cfg.n_seeds) for s in first if s.checkpoint]
+                    for k in range(1, cfg.n_seeds) for s in first
+                    if s.checkpoint and split_name(s.name)[1] != "oracle"]
 
 
 @dataclass(frozen=True)
@@ -110,14 +113,69 @@ def stage_data(cfg: ReproduceConfig) -> dict:
     return {k: v for k, v in asdict(summary).items() if isinstance(v, (int, float, str))}
 
 
-def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0) -> dict:
+def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0, progress: bool = True) -> dict:
     from attclf.training import fit, open_datasets
 
     t = train_config(cfg, kind, k)
+    t = t if progress else replace(t, progress=False)
     train_set, val_set = open_datasets(t)
     result = fit(t, train_set, val_set)
     return {"best_val": result.best_val, "epochs": len(result.history),
             "samples_per_s": float(np.mean([h["samples_per_s"] for h in result.history]))}
+
+
+_TRAIN_WORKER: dict = {}
+
+
+def _train_worker_init(cfg: ReproduceConfig) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _TRAIN_WORKER["cfg"] = cfg
+
+
+def _train_task(task: tuple[str, int]) -> dict:
+    t0 = time.perf_counter()
+    info = stage_train(_TRAIN_WORKER["cfg"], *task, progress=False)
+    return {"seconds": round(time.perf_counter() - t0, 1), **info}
+
+
+def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
+    """Every ``train-<kind>[@k]`` stage: one after another with ``workers <= 1``, else on
+    ``workers`` supervised processes (or Ray tasks), each recorded as it finishes.
+
+    A training's result depends on its config alone (one thread each), so the weights do
+    not depend on how many run at once; an interrupted stage resumes from its ``last.pt``.
+    """
+    from tqdm import tqdm
+
+    from attclf.evaluation.backend import run_tasks
+
+    tasks = [(kind, k) for k in range(cfg.n_seeds) for kind in KINDS]
+    todo = [t for t in tasks if not stages.done(f"train-{seeded(*t)}")]
+    if cfg.workers <= 1 or len(todo) <= 1:
+        for kind, k in tasks:
+            stages.run(f"train-{seeded(kind, k)}", lambda kind=kind, k=k: stage_train(cfg, kind, k))
+        return
+    for t in tasks:
+        if t not in todo:
+            print(f"[reproduce] train-{seeded(*t)}: done earlier, skipped")
+    workers = min(cfg.workers, len(todo))
+    print(f"[reproduce] training {len(todo)} policies, {workers} at a time ...", flush=True)
+    bar = tqdm(total=len(todo), desc="train", unit="policy", disable=cfg.preset == "tiny")
+
+    def record(task: tuple[str, int], info: dict) -> None:
+        name = f"train-{seeded(*task)}"
+        stages.finish(name, info.pop("seconds"), info)
+        bar.update(1)
+        bar.write(f"[reproduce] {name}: {stages.record(name)['seconds']} s")
+
+    try:
+        run_tasks(_train_task, todo, init=_train_worker_init, init_args=(cfg,), workers=workers, on_result=record,
+                  backend=cfg.backend, address=cfg.address or None, poll=bar.refresh, what="training",
+                  label=lambda t: f"training {seeded(*t)}")
+    finally:
+        bar.close()
 
 
 def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...], output: Path) -> dict:
@@ -194,9 +252,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     with run_lock(run_dir, "attclf reproduce"), torch_threads(1):
         stages = Stages(run_dir, cfg)
         stages.run("data", lambda: stage_data(cfg))
-        for k in range(cfg.n_seeds):
-            for kind in KINDS:
-                stages.run(f"train-{seeded(kind, k)}", lambda kind=kind, k=k: stage_train(cfg, kind, k))
+        stage_train_all(cfg, stages)
         stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", NORMAL_METHODS, run_dir / "results.json"))
         stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,
                                                         run_dir / "results_sun-glare.json"))

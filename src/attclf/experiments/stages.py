@@ -89,6 +89,12 @@ class Stages:
         tmp.write_text(json.dumps(self.state, indent=2))
         tmp.replace(self.path)
 
+    def finish(self, name: str, seconds: float, info: dict) -> None:
+        """Record stage ``name`` as finished after ``seconds``, with its summary ``info``."""
+        self.state["done"][name] = {"seconds": round(seconds, 1), **info,
+                                    "machine": machine_record(self.config.workers)}
+        self._write()
+
     def run(self, name: str, fn: Callable[[], dict | None]) -> None:
         if self.done(name):
             print(f"[reproduce] {name}: done earlier, skipped")
@@ -96,7 +102,5 @@ class Stages:
         print(f"[reproduce] {name} ...", flush=True)
         t0 = time.perf_counter()
         info = fn() or {}
-        self.state["done"][name] = {"seconds": round(time.perf_counter() - t0, 1), **info,
-                                    "machine": machine_record(self.config.workers)}
-        self._write()
+        self.finish(name, time.perf_counter() - t0, info)
         print(f"[reproduce] {name}: {self.state['done'][name]['seconds']} s", flush=True)
