@@ -172,7 +172,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
 
     try:
         run_tasks(_train_task, todo, init=_train_worker_init, init_args=(cfg,), workers=workers, on_result=record,
-                  backend=cfg.backend, address=cfg.address or None, poll=bar.refresh, what="training",
+                  backend=cfg.backend, address=cfg.address or None, what="training",
                   label=lambda t: f"training {seeded(*t)}")
     finally:
         bar.close()
