@@ -73,6 +73,9 @@ def test_notes_flag_blind_and_shortcut_policies():
     assert "e2e-clf did not learn to see the lane" in text and "att-clf-image did not" not in text
     assert "e2e-clf: replacing every image by one fixed frame" in text
     assert "att-clf-image: replacing" not in text
+    assert "| e2e-clf | 0.40 | 0.200 | 0.30 | 0.070 | 0.60 | 0.0100 |" in text  # RMSE kappa has a column
+    probed = notes({"e2e-clf": q}, probes={"v-e2e": {k: {"corr": 0.9, "rmse": 0.1, "std": 0.2} for k in q}})
+    assert "| v-e2e (linear probe of its features) | 0.90 | 0.100 | 0.90 | 0.100 | 0.90 | 0.1000 | — | — |" in probed
 
 
 def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):

@@ -1,5 +1,6 @@
-"""What the image policies perceive: estimate quality on a validation set, and the paper's
-Fig. 4b (uncertainty propagation) on the frame with the widest estimate."""
+"""What the image policies perceive: estimate quality on a validation set, a linear probe of
+a network's image features, and the paper's Fig. 4b (uncertainty propagation) on the frame
+with the widest estimate."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from attclf.state import DATASET, ESTIMATE
 
 
 def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[str, float]]:
@@ -45,6 +48,48 @@ def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[s
     d_hat = torch.cat(est["d"])
     out["d"]["corr_delta"] = corr(d_hat, torch.cat(true["delta"]))
     out["d"]["corr_frozen"] = corr(d_hat, torch.cat(est["frozen_d"]))
+    return out
+
+
+
+
+def _features(net, dataset, max_windows: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(F (N, hidden), Y (N, 3))``: the image features its heads see (the LSTM output, no
+    sensors) and the true ``d, mu, kappa`` of every frame of up to ``max_windows`` windows."""
+    feats, targets = [], []
+    with torch.inference_mode():
+        for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
+            item = dataset[i]
+            f, _ = net.backbone(item["image"][None])
+            feats.append(f[0].double().numpy())
+            targets.append(item["state"][:, DATASET.take(ESTIMATE)].double().numpy())
+    return np.concatenate(feats), np.concatenate(targets)
+
+
+def linear_probe(net, train_set, val_set, max_windows: int = 300, ridge: float = 1e-3) -> dict[str, dict[str, float]]:
+    """How much of ``d, mu, kappa`` an image policy's features hold, read out linearly.
+
+    A ridge regression (penalty ``ridge`` on standardised features) from the LSTM output of
+    ``net``'s backbone to the true ``d, mu, kappa``, fitted on the frames of ``train_set``
+    windows and scored on ``val_set``'s. For V-E2E, which has no state heads, it says whether
+    its features would support the estimates a CLF needs.
+
+    Returns:
+        ``{"d"|"mu"|"kappa": {"corr", "rmse", "std"}}`` on the validation frames, the fields of
+        :func:`perception_quality`.
+    """
+    F, Y = _features(net, train_set, max_windows)
+    mean, scale = F.mean(0), F.std(0) + 1e-9
+    X = np.column_stack([(F - mean) / scale, np.ones(len(F))])
+    penalty = ridge * len(F) * np.diag(np.r_[np.ones(F.shape[1]), 0.0])  # the intercept is not penalised
+    W = np.linalg.solve(X.T @ X + penalty, X.T @ Y)
+    Fv, Yv = _features(net, val_set, max_windows)
+    P = np.column_stack([(Fv - mean) / scale, np.ones(len(Fv))]) @ W
+    out = {}
+    for j, k in enumerate(ESTIMATE.names):
+        e, x = P[:, j], Yv[:, j]
+        corr = float(np.corrcoef(e, x)[0, 1]) if e.std() > 0 and x.std() > 0 else 0.0
+        out[k] = {"corr": corr, "rmse": float(np.sqrt(np.mean((e - x) ** 2))), "std": float(x.std())}
     return out
 
 

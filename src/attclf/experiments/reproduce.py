@@ -193,7 +193,7 @@ def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...]
 def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     from attclf.data import SequenceDataset
     from attclf.experiments.drive import drive
-    from attclf.experiments.perception import perception_quality, uncertainty_figure
+    from attclf.experiments.perception import linear_probe, perception_quality, uncertainty_figure
     from attclf.policies.attention import attention_profile, plot_attention_profile
     from attclf.policies.checkpoint import load_net
     from attclf.report.notes import notes
@@ -201,9 +201,10 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
 
     run = cfg.run_dir
     estimating = ("e2e_clf", "e2e_clf_uref", "att_clf_image")
-    nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", *estimating)}
+    nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", "v_e2e", *estimating)}
     net = nets["att_clf_image"]
-    val = SequenceDataset(run / "data", split="val", seq_len=train_config(cfg, "att_clf_image").seq_len)
+    seq_len = train_config(cfg, "att_clf_image").seq_len
+    val = SequenceDataset(run / "data", split="val", seq_len=seq_len)
     plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
                            title="att-CLF (image): attention against lateral offset d (validation set)")
     plot_attention_profile(attention_profile(nets["att_clf_state"], val),
@@ -211,7 +212,8 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
                            title="att-CLF (state): attention against lateral offset d (validation set)")
     uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
     perception = {controller_name(k): perception_quality(nets[k], val) for k in estimating}
-    (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine")))
+    probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len), val)}
+    (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)

@@ -18,7 +18,14 @@ def machine_line(machine: dict[str, Any] | None) -> str:
             f"evaluation worker, {machine.get('workers', '?')} worker(s); the paper's on an NVIDIA 2080Ti GPU.")
 
 
-def notes(perception: Perception, machine: dict[str, Any] | None = None) -> str:
+def _row(name: str, q: dict[str, dict[str, float]]) -> str:
+    cell = lambda v, f: "—" if v is None else format(v, f)  # noqa: E731
+    return (f"| {name} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | {q['mu']['rmse']:.3f} "
+            f"| {q['kappa']['corr']:.2f} | {q['kappa']['rmse']:.4f} | {cell(q['d'].get('corr_delta'), '.2f')} "
+            f"| {cell(q['d'].get('corr_frozen'), '.2f')} |")
+
+
+def notes(perception: Perception, machine: dict[str, Any] | None = None, probes: Perception | None = None) -> str:
     """``notes.md`` for the report.
 
     Args:
@@ -26,16 +33,21 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None) -> str:
             :func:`attclf.experiments.perception.perception_quality`.
         machine: the evaluation stage's record of the machine (platform, CPU count, torch
             threads, workers) or None.
+        probes: ``{controller name: quality}`` of linear probes of image features
+            (:func:`attclf.experiments.perception.linear_probe`), listed as extra rows.
     """
     lines = ["**Reading this run**", "",
              "Perception of the image policies on the validation set (estimate vs truth):", "",
-             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | corr(d_hat, delta) "
-             "| corr(d_hat, d_hat with a frozen image) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, q in perception.items():
-        lines.append(f"| {name} | {q['d']['corr']:.2f} | {q['d']['rmse']:.3f} | {q['mu']['corr']:.2f} | "
-                     f"{q['mu']['rmse']:.3f} | {q['kappa']['corr']:.2f} | {q['d'].get('corr_delta', float('nan')):.2f} | "
-                     f"{q['d'].get('corr_frozen', float('nan')):.2f} |")
+             "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | RMSE kappa [1/m] "
+             "| corr(d_hat, delta) | corr(d_hat, d_hat with a frozen image) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [_row(name, q) for name, q in perception.items()]
+    lines += [_row(f"{name} (linear probe of its features)", q) for name, q in (probes or {}).items()]
     lines.append("")
+    if probes:
+        lines += ["- A linear probe is a ridge regression from the network's image features (its LSTM output, "
+                  "no sensors) to d, mu, kappa, fitted on the training frames and scored on the validation "
+                  "frames: how much of the state the features hold, for a policy without state heads.", ""]
     shortcut = [name for name, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
     if shortcut:
         lines += [f"- {', '.join(shortcut)}: replacing every image by one fixed frame barely changes the d "
