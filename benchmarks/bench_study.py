@@ -5,10 +5,11 @@ Measures the CPU time of one held-out episode of ``--steps`` steps per method in
 about the same per step as trained ones; CPU time, so other load on the machine matters less),
 then projects the study's evaluation time (100 episodes; seeds x learned methods; normal and
 sun glare) on ``--workers`` processes, and adds the training time per policy given with
-``--train-s`` (seconds per policy at the demo preset, measured in a demo run's stages.json).
+``--train-s`` (seconds per policy at the demo preset, measured in a demo run's stages.json;
+``reproduce`` trains ``--workers`` policies side by side, so use a time measured that way).
 Prints a table of seconds per episode and each method's share of the evaluation.
 
-    .venv/bin/python benchmarks/bench_study.py [--steps 300] [--workers 2] [--train-s 225]
+    .venv/bin/python benchmarks/bench_study.py [--steps 300] [--workers 2] [--train-s 150]
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300, help="steps of the measured episode (default 300)")
     ap.add_argument("--workers", type=int, default=2, help="evaluation processes to project for (default 2)")
-    ap.add_argument("--train-s", type=float, default=225.0, help="training seconds per policy (default 225)")
-    ap.add_argument("--data-s", type=float, default=150.0, help="data generation seconds (default 150)")
+    ap.add_argument("--train-s", type=float, default=150.0,
+                    help="training seconds per policy, trained beside another (default 150)")
+    ap.add_argument("--data-s", type=float, default=50.0, help="data generation seconds (default 50)")
     args = ap.parse_args()
 
     import torch
@@ -69,10 +71,10 @@ def main() -> None:
     for (s, n), sec in per_episode.items():
         k = counts[s][n]
         print(f"{s:<10} {n:<18} {sec:>10.2f} {k:>12} {sec * k * cfg.suite_episodes / total_eval:>13.1%}")
-    train = args.train_s * len(KINDS) * cfg.n_seeds
+    train = args.train_s * len(KINDS) * cfg.n_seeds / args.workers
     eval_wall = total_eval / args.workers
     print(f"projected: data {args.data_s / 60:.0f} min + training {train / 60:.0f} min ({len(KINDS)} policies x "
-          f"{cfg.n_seeds} seeds x {args.train_s:.0f} s) + evaluation {eval_wall / 60:.0f} min "
+          f"{cfg.n_seeds} seeds x {args.train_s:.0f} s, {args.workers} side by side) + evaluation {eval_wall / 60:.0f} min "
           f"({total_eval / 60:.0f} CPU-min on {args.workers} workers) = {(args.data_s + train + eval_wall) / 3600:.2f} h")
 
 
