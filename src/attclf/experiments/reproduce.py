@@ -124,19 +124,9 @@ def stage_train(cfg: ReproduceConfig, kind: str, k: int = 0, progress: bool = Tr
             "samples_per_s": float(np.mean([h["samples_per_s"] for h in result.history]))}
 
 
-_TRAIN_WORKER: dict = {}
-
-
-def _train_worker_init(cfg: ReproduceConfig) -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    _TRAIN_WORKER["cfg"] = cfg
-
-
-def _train_task(task: tuple[str, int]) -> dict:
+def _train_task(task: tuple[ReproduceConfig, str, int]) -> dict:
     t0 = time.perf_counter()
-    info = stage_train(_TRAIN_WORKER["cfg"], *task, progress=False)
+    info = stage_train(*task, progress=False)
     return {"seconds": round(time.perf_counter() - t0, 1), **info}
 
 
@@ -164,16 +154,18 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
     print(f"[reproduce] training {len(todo)} policies, {workers} at a time ...", flush=True)
     bar = tqdm(total=len(todo), desc="train", unit="policy", disable=cfg.preset == "tiny")
 
-    def record(task: tuple[str, int], info: dict) -> None:
-        name = f"train-{seeded(*task)}"
+    def record(task: tuple[ReproduceConfig, str, int], info: dict) -> None:
+        name = f"train-{seeded(*task[1:])}"
         stages.finish(name, info.pop("seconds"), info)
         bar.update(1)
         bar.write(f"[reproduce] {name}: {stages.record(name)['seconds']} s")
 
+    import torch
+
     try:
-        run_tasks(_train_task, todo, init=_train_worker_init, init_args=(cfg,), workers=workers, on_result=record,
-                  backend=cfg.backend, address=cfg.address or None, what="training",
-                  label=lambda t: f"training {seeded(*t)}")
+        run_tasks(_train_task, [(cfg, kind, k) for kind, k in todo], init=torch.set_num_threads, init_args=(1,),
+                  workers=workers, on_result=record, backend=cfg.backend, address=cfg.address or None,
+                  what="training", label=lambda t: f"training {seeded(*t[1:])}")
     finally:
         bar.close()
 
