@@ -22,6 +22,10 @@ from attclf.evaluation.backend import run_tasks
 
 TIMING = ("inference_ms_median", "inference_ms_p95")
 
+# One Ray instance at a time on the machine: every test here runs on one xdist worker
+# (``make test`` distributes with ``--dist loadgroup``), which owns the module's instance.
+pytestmark = pytest.mark.xdist_group("ray")
+
 
 @pytest.fixture(scope="module")
 def ray_session():
