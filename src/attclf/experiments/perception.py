@@ -12,6 +12,13 @@ import torch
 from attclf.state import DATASET, ESTIMATE
 
 
+def _score(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """``corr``, ``rmse`` of an estimate ``(N,)`` against the truth ``(N,)``, and the truth's
+    ``std`` (sample standard deviation); ``corr`` is 0 where either side is constant."""
+    corr = float(np.corrcoef(estimate, truth)[0, 1]) if estimate.std() > 0 and truth.std() > 0 else 0.0
+    return {"corr": corr, "rmse": float(np.sqrt(np.mean((estimate - truth) ** 2))), "std": float(truth.std(ddof=1))}
+
+
 def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[str, float]]:
     """How well an image policy's state heads see the road: correlation and RMSE of the
     estimated ``d, mu, kappa`` against the truth over (up to ``max_windows``) windows.
@@ -25,7 +32,6 @@ def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[s
 
     keys = ("d", "mu", "kappa", "frozen_d", "delta")
     est, true = {k: [] for k in keys}, {k: [] for k in ("d", "mu", "kappa", "delta")}
-    cols = {"d": 1, "mu": 2, "kappa": 5, "delta": 4}
     fixed = dataset[0]["image"][:1]
     with torch.inference_mode():
         for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
@@ -36,18 +42,13 @@ def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[s
                 est[k].append(getattr(heads, f"{k}_mean")[0].double())
             est["frozen_d"].append(frozen.d_mean[0].double())
             for k in true:
-                true[k].append(item["state"][:, cols[k]].double())
+                true[k].append(item["state"][:, DATASET.index(k)].double())
 
-    def corr(a: torch.Tensor, b: torch.Tensor) -> float:
-        return float(torch.corrcoef(torch.stack((a, b)))[0, 1]) if a.std() > 0 and b.std() > 0 else 0.0
-
-    out = {}
-    for k in ("d", "mu", "kappa"):
-        e, x = torch.cat(est[k]), torch.cat(true[k])
-        out[k] = {"corr": corr(e, x), "rmse": float((e - x).pow(2).mean().sqrt()), "std": float(x.std())}
-    d_hat = torch.cat(est["d"])
-    out["d"]["corr_delta"] = corr(d_hat, torch.cat(true["delta"]))
-    out["d"]["corr_frozen"] = corr(d_hat, torch.cat(est["frozen_d"]))
+    cat = lambda parts: torch.cat(parts).numpy()  # noqa: E731
+    out = {k: _score(cat(est[k]), cat(true[k])) for k in ESTIMATE.names}
+    d_hat = cat(est["d"])
+    out["d"]["corr_delta"] = _score(d_hat, cat(true["delta"]))["corr"]
+    out["d"]["corr_frozen"] = _score(d_hat, cat(est["frozen_d"]))["corr"]
     return out
 
 
@@ -85,12 +86,7 @@ def linear_probe(net, train_set, val_set, max_windows: int = 300, ridge: float =
     W = np.linalg.solve(X.T @ X + penalty, X.T @ Y)
     Fv, Yv = _features(net, val_set, max_windows)
     P = np.column_stack([(Fv - mean) / scale, np.ones(len(Fv))]) @ W
-    out = {}
-    for j, k in enumerate(ESTIMATE.names):
-        e, x = P[:, j], Yv[:, j]
-        corr = float(np.corrcoef(e, x)[0, 1]) if e.std() > 0 and x.std() > 0 else 0.0
-        out[k] = {"corr": corr, "rmse": float(np.sqrt(np.mean((e - x) ** 2))), "std": float(x.std())}
-    return out
+    return {k: _score(P[:, j], Yv[:, j]) for j, k in enumerate(ESTIMATE.names)}
 
 
 def uncertainty_figure(net, dataset, path: Path, samples: int) -> None:

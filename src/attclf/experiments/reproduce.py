@@ -137,6 +137,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
     A training's result depends on its config alone (one thread each), so the weights do
     not depend on how many run at once; an interrupted stage resumes from its ``last.pt``.
     """
+    import torch
     from tqdm import tqdm
 
     from attclf.evaluation.backend import run_tasks
@@ -159,8 +160,6 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
         stages.finish(name, info.pop("seconds"), info)
         bar.update(1)
         bar.write(f"[reproduce] {name}: {stages.record(name)['seconds']} s")
-
-    import torch
 
     try:
         run_tasks(_train_task, [(cfg, kind, k) for kind, k in todo], init=torch.set_num_threads, init_args=(1,),
