@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from attclf.control.nmpc import NMPCConfig, NMPCController
-from attclf.road import Road
 from attclf.evaluation.rollout import rollout
+from attclf.road import Road
 
 PAPER_ANCHOR = {"name": "paper NMPC (2080Ti + Ryzen, VISTA)", "median_ms": 818.0, "mean_d": 0.011}
 # Offline optimum over the same 8 roads and starts (free speed): no controller's mean |d| is lower.

@@ -31,9 +31,15 @@ def main() -> None:
 
     import torch
 
-    from attclf.evaluation import ControllerSpec, SuiteConfig, build_controller, make_env, run_episode
-    from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
+    from attclf.evaluation import (
+        ControllerSpec,
+        SuiteConfig,
+        build_controller,
+        make_env,
+        run_episode,
+    )
     from attclf.evaluation.registry import policy_kind
+    from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
     from attclf.experiments.reproduce import controller_specs
     from attclf.experiments.threads import torch_threads
     from attclf.policies import PolicyConfig, build_policy

@@ -43,8 +43,8 @@ from attclf.training import PRESETS, TrainConfig, imitation_loss, open_datasets
 from attclf.training.batches import WindowCache, loader_batches
 from attclf.training.data import in_memory
 from attclf.training.loop import train_step
-from attclf.training.trainee import Trainee
 from attclf.training.synthetic import SyntheticConfig
+from attclf.training.trainee import Trainee
 
 STAGES = ("data", "cnn", "lstm", "heads", "qp_fwd", "qp_bwd", "loss", "optim")
 

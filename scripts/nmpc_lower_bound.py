@@ -32,8 +32,8 @@ import torch
 from attclf.control.casadi_model import rk4
 from attclf.control.nmpc import NMPCConfig, NMPCController
 from attclf.dynamics import CONTROL_DIM, STATE_DIM, D, S, V, VehicleParams
-from attclf.road import Road
 from attclf.evaluation.rollout import rollout
+from attclf.road import Road
 
 EPS = 1e-3  # smoothing of |d| [m]; IPOPT stalls at 1e-4
 

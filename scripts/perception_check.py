@@ -15,9 +15,9 @@ import time
 import torch
 
 from attclf.data import SequenceDataset
-from attclf.policies.checkpoint import load_net
 from attclf.experiments.perception import perception_quality
 from attclf.policies import policy_inputs
+from attclf.policies.checkpoint import load_net
 
 DATA = os.environ.get("ATTCLF_DATA", "runs/demo/data")
 KIND_NAME = {"v_e2e": "v-e2e", "e2e_clf": "e2e-clf", "att_clf_image": "att-clf-image", "att_clf_state": "att-clf-state"}

@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import argparse
 import itertools
+
 import numpy as np
 import torch
 
 from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import V, VehicleParams
+from attclf.evaluation.rollout import rollout_batch
 from attclf.qp import solve_qp
 from attclf.road import Road
-from attclf.evaluation.rollout import rollout_batch
 
 GRID = {"k1": (0.3, 0.5, 0.8, 1.2), "k2": (0.1, 0.3, 0.6, 1.0), "c1": (0.3, 1.0, 3.0), "eps": (0.5, 1.0, 2.0)}
 

@@ -4,8 +4,18 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.dynamics import (DELTA, MU, CurvilinearSingularityError, VehicleParams, control_affine, derivative,
-                             plant_step, rk4_step, V, D)
+from attclf.dynamics import (
+    DELTA,
+    MU,
+    CurvilinearSingularityError,
+    D,
+    V,
+    VehicleParams,
+    control_affine,
+    derivative,
+    plant_step,
+    rk4_step,
+)
 from attclf.road import Road
 
 P = VehicleParams()

@@ -14,8 +14,8 @@ from attclf.control.base import Controller, Observation
 from attclf.control.casadi_model import derivative_function, rk4_function
 from attclf.control.nmpc import NMPCConfig, NMPCController, NMPCStatus
 from attclf.dynamics import VehicleParams, derivative, rk4_step
-from attclf.road import Road
 from attclf.evaluation.rollout import rollout
+from attclf.road import Road
 
 PARAMS = VehicleParams()
 
@@ -242,8 +242,7 @@ def test_ctrl_c_during_a_solve_is_delivered():
 def test_deferred_interrupt_runs_the_previous_handler_after_the_block():
     from attclf.control.nmpc import _interrupts_deferred
 
-    with pytest.raises(KeyboardInterrupt):
-        with _interrupts_deferred():
-            signal.raise_signal(signal.SIGINT)  # recorded, not raised, inside the block
-            reached = True
+    with pytest.raises(KeyboardInterrupt), _interrupts_deferred():
+        signal.raise_signal(signal.SIGINT)  # recorded, not raised, inside the block
+        reached = True
     assert reached

@@ -8,11 +8,20 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.control.base import Controller, Observation
 from attclf.clf import CLFQPConfig
+from attclf.control.base import Controller, Observation
 from attclf.control.clf_qp import CLFQPController
-from attclf.policies import (POLICY_KINDS, BackboneConfig, HeadOutputs, LearnedPolicy, MultiHeadMLP, PolicyConfig,
-                             auto_strides, build_policy, policy_inputs)
+from attclf.policies import (
+    POLICY_KINDS,
+    BackboneConfig,
+    HeadOutputs,
+    LearnedPolicy,
+    MultiHeadMLP,
+    PolicyConfig,
+    auto_strides,
+    build_policy,
+    policy_inputs,
+)
 from attclf.policies.policies import qp_control
 from attclf.training.losses import imitation_loss
 

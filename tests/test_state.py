@@ -5,12 +5,21 @@ import pytest
 import torch
 
 from attclf import state
-from attclf.state import (ATTENTION, CONTROL, DATASET, ESTIMATE, OBSERVED, PLANT, SENSORS, InitialStateConfig,
-                          Layout)
+from attclf.state import (
+    ATTENTION,
+    CONTROL,
+    DATASET,
+    ESTIMATE,
+    OBSERVED,
+    PLANT,
+    SENSORS,
+    InitialStateConfig,
+    Layout,
+)
 
 
 def test_named_indices_follow_the_layouts():
-    assert (state.S, state.D, state.MU, state.V, state.DELTA) == tuple(PLANT.index(n) for n in PLANT.names)
+    assert tuple(PLANT.index(n) for n in PLANT.names) == (state.S, state.D, state.MU, state.V, state.DELTA)
     assert (state.U_A, state.U_OMEGA) == (0, 1) and CONTROL.names == ("u_a", "u_omega")
     assert state.STATE_DIM == 5 and state.CONTROL_DIM == 2 and DATASET.names[state.KAPPA] == "kappa"
     assert DATASET.take(ESTIMATE) == [1, 2, 5] and DATASET.take(SENSORS) == [3, 4]

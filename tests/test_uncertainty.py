@@ -10,11 +10,10 @@ import pytest
 import scipy.stats
 import torch
 
-from attclf.clf import lane_keeping_clf
-from attclf.clf import CLFQPConfig, clf_qp_problem
+from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
 from attclf.dynamics import CurvilinearSingularityError
-from attclf.qp import solve_qp
 from attclf.evaluation.smoothness import control_smoothness
+from attclf.qp import solve_qp
 from attclf.uncertainty import (
     UncertaintyConfig,
     UncertaintyPropagation,

@@ -108,16 +108,16 @@ class Road:
     # -- construction -----------------------------------------------------------------------
 
     @classmethod
-    def straight(cls, length: float = 500.0, width: float = 4.0) -> "Road":
+    def straight(cls, length: float = 500.0, width: float = 4.0) -> Road:
         return cls(np.array([0.0, length]), np.zeros(2), width)
 
     @classmethod
-    def arc(cls, kappa: float, length: float = 500.0, width: float = 4.0) -> "Road":
+    def arc(cls, kappa: float, length: float = 500.0, width: float = 4.0) -> Road:
         """A road of constant curvature ``kappa`` [1/m]."""
         return cls(np.array([0.0, length]), np.full(2, float(kappa)), width)
 
     @classmethod
-    def random(cls, seed: int, config: RoadConfig = RoadConfig()) -> "Road":
+    def random(cls, seed: int, config: RoadConfig = RoadConfig()) -> Road:
         """Draw a road: a lead-in straight, then straights, gentle and sharp curves and
         S-bends joined by clothoid transitions, ending on a straight.
 
@@ -135,7 +135,7 @@ class Road:
                            f"loosen RoadConfig (length {config.length}, kappa_sharp {config.kappa_sharp})")
 
     @classmethod
-    def _draw(cls, rng: np.random.Generator, c: RoadConfig) -> "Road":
+    def _draw(cls, rng: np.random.Generator, c: RoadConfig) -> Road:
         s, kappa = [0.0, c.lead_in], [0.0, 0.0]
         heading = 0.0
         weights = np.asarray(c.weights, dtype=np.float64) / sum(c.weights)

@@ -27,8 +27,25 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "ATTENTION", "CONTROL", "CONTROL_DIM", "D", "DATASET", "DELTA", "ESTIMATE", "InitialStateConfig", "KAPPA", "Layout",
-    "MU", "OBSERVED", "PLANT", "S", "SENSORS", "STATE_DIM", "U_A", "U_OMEGA", "V",
+    "ATTENTION",
+    "CONTROL",
+    "CONTROL_DIM",
+    "DATASET",
+    "DELTA",
+    "ESTIMATE",
+    "KAPPA",
+    "MU",
+    "OBSERVED",
+    "PLANT",
+    "SENSORS",
+    "STATE_DIM",
+    "U_A",
+    "U_OMEGA",
+    "D",
+    "InitialStateConfig",
+    "Layout",
+    "S",
+    "V",
 ]
 
 
@@ -56,7 +73,7 @@ class Layout:
         except ValueError:
             raise KeyError(f"layout {self.names} has no field {name!r}") from None
 
-    def take(self, other: "Layout | tuple[str, ...]") -> list[int]:
+    def take(self, other: Layout | tuple[str, ...]) -> list[int]:
         """Positions in this layout of ``other``'s fields, in ``other``'s order (an index list
         for ``array[..., idx]``)."""
         names = other.names if isinstance(other, Layout) else tuple(other)

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from attclf.clf import CLFTerms, StateFeedbackCLF, clf_constraint, lane_keeping_clf
-from attclf.dynamics import D, MU, VehicleParams, control_affine, derivative
+from attclf.dynamics import MU, D, VehicleParams, control_affine, derivative
 
 P = VehicleParams()
 DT = torch.float64

@@ -16,9 +16,22 @@ import pytest
 import torch
 
 from attclf.commands.generate import main, parse_config
-from attclf.data import (EVAL_SEED_START, STATE_FIELDS, DatasetError, GenerateConfig, SequenceDataset, generate,
-                         split_of, tiny_preset)
-from attclf.data import D, DELTA, KAPPA, MU, S, V
+from attclf.data import (
+    DELTA,
+    EVAL_SEED_START,
+    KAPPA,
+    MU,
+    STATE_FIELDS,
+    D,
+    DatasetError,
+    GenerateConfig,
+    S,
+    SequenceDataset,
+    V,
+    generate,
+    split_of,
+    tiny_preset,
+)
 from attclf.data.schema import FRAME_DATASETS, chunk_name
 
 # Flags of the small dataset every test here shares (also given to the killed subprocess).
@@ -65,7 +78,7 @@ def _assert_same(a: dict, b: dict) -> None:
 
 
 def test_file_and_items_follow_schema(reference: Path) -> None:
-    assert STATE_FIELDS == ("s", "d", "mu", "v", "delta", "kappa") and (S, D, MU, V, DELTA, KAPPA) == tuple(range(6))
+    assert STATE_FIELDS == ("s", "d", "mu", "v", "delta", "kappa") and tuple(range(6)) == (S, D, MU, V, DELTA, KAPPA)
     with h5py.File(reference / chunk_name(0), "r") as f:
         assert f.attrs["format_version"] == 1 and f.attrs["complete"]
         assert f["image"].dtype == np.uint8 and f["image"].shape[1:] == (3, 16, 32)

@@ -19,7 +19,6 @@ from attclf.data.schema import FRAME_DATASETS
 from attclf.evaluation import EvaluateConfig, SuiteConfig, WorkerError, evaluate, parse_controllers
 from attclf.evaluation.backend import run_tasks
 
-
 TIMING = ("inference_ms_median", "inference_ms_p95")
 
 # One Ray instance at a time on the machine: every test here runs on one xdist worker

@@ -9,8 +9,16 @@ import numpy as np
 import pytest
 
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
-from attclf.evaluation import EvaluateConfig, EvaluationError, SuiteConfig, evaluate, make_env, parse_controllers
-from attclf.evaluation import registry, runner
+from attclf.evaluation import (
+    EvaluateConfig,
+    EvaluationError,
+    SuiteConfig,
+    evaluate,
+    make_env,
+    parse_controllers,
+    registry,
+    runner,
+)
 from attclf.evaluation.controllers import OracleController
 from attclf.evaluation.episode import episode_options
 

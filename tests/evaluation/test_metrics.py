@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from attclf.evaluation.metrics import deviation_auc, deviation_curve, step_deviation, summarize, until_exit
+from attclf.evaluation.metrics import (
+    deviation_auc,
+    deviation_curve,
+    step_deviation,
+    summarize,
+    until_exit,
+)
 
 
 def test_until_exit_keeps_the_steps_up_to_the_first_exit():

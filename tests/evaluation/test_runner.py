@@ -9,9 +9,17 @@ import numpy as np
 import pytest
 
 from attclf.commands import evaluate as cli
-from attclf.evaluation import (ControllerSpec, EvaluateConfig, EvaluationError, SuiteConfig, evaluate,
-                               parse_controllers, read_results, write_results)
-from attclf.evaluation import runner
+from attclf.evaluation import (
+    ControllerSpec,
+    EvaluateConfig,
+    EvaluationError,
+    SuiteConfig,
+    evaluate,
+    parse_controllers,
+    read_results,
+    runner,
+    write_results,
+)
 
 TINY = SuiteConfig(episodes=2, steps=20)
 TIMING = ("inference_ms_median", "inference_ms_p95")

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from attclf.commands.drive import main as drive_main
-from attclf.experiments.drive import drive, render_frame
 from attclf.evaluation import EvaluationError, parse_controllers
+from attclf.experiments.drive import drive, render_frame
 from attclf.policies import PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
 

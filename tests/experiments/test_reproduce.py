@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from attclf.errors import UserError
 from attclf.commands.reproduce import main
+from attclf.errors import UserError
 from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 

@@ -41,7 +41,7 @@ def test_onnx_export_of_the_plain_policy_is_right_or_raises(dynamo):
                 torch.onnx.export(policy, (_states(0),), dynamo=True, verbose=False).save(buf)  # type: ignore[union-attr]
             else:
                 torch.onnx.export(policy, (_states(0),), buf, dynamo=False)
-    except Exception:  # noqa: BLE001 - refusing to export is one of the two allowed outcomes
+    except Exception:
         return
     session = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
     assert len(session.get_inputs()) == 1, "the exported plain policy ignores its input: a baked-in constant"

@@ -2,7 +2,14 @@ import pytest
 import torch
 
 from attclf.export import policy_step
-from attclf.policies import POLICY_KINDS, BackboneConfig, HeadConfig, PolicyConfig, PolicyInputs, build_policy
+from attclf.policies import (
+    POLICY_KINDS,
+    BackboneConfig,
+    HeadConfig,
+    PolicyConfig,
+    PolicyInputs,
+    build_policy,
+)
 
 
 def tiny_net(kind: str, seed: int = 0):

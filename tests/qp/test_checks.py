@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.qp import InfeasibleQPError, QPSolverError, QPTolerances, solve_qp, solve_qp_full, tensor_solve
-from attclf.qp import _kernel
+from attclf.qp import (
+    InfeasibleQPError,
+    QPSolverError,
+    QPTolerances,
+    _kernel,
+    solve_qp,
+    solve_qp_full,
+    tensor_solve,
+)
 from attclf.qp._checks import kkt_residual
 from attclf.qp._diagnose import _linprog_margin, infeasibility_margins
 

@@ -13,7 +13,14 @@ import torch
 from attclf import qp
 from attclf.qp import InfeasibleQPError, QPInputError, solve_qp, solve_qp_full
 
-from .test_solve import F64, assert_kkt, att_clf_problems, nondegenerate, problem_from_kkt, random_problems
+from .test_solve import (
+    F64,
+    assert_kkt,
+    att_clf_problems,
+    nondegenerate,
+    problem_from_kkt,
+    random_problems,
+)
 
 # --------------------------------------------------------------------------- kernel vs tensor path
 # Both paths must pick the same active set and solution; "auto" is the kernel on the CPU.

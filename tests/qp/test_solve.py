@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import clarabel
 import cvxpy as cp
 import numpy as np
@@ -55,8 +54,7 @@ def problem_from_kkt(gen: torch.Generator, n: int, G: torch.Tensor, lam: torch.T
 
 def att_clf_problems(gen: torch.Generator, B: int):
     """The project's CLF-QP (eq. 3): z = (u_a, u_omega, slack), CLF row plus the box."""
-    from attclf.clf import clf_qp_problem
-    from attclf.clf import CLFTerms
+    from attclf.clf import CLFTerms, clf_qp_problem
 
     V = 3 * torch.rand(B, generator=gen, dtype=F64)
     LfV = 10 * torch.randn(B, generator=gen, dtype=F64)

@@ -14,7 +14,15 @@ import pytest
 
 from attclf.commands.report import main
 from attclf.errors import UserError
-from attclf.report import check_claims, claims_table, load_run, table1, table1_text, table2, write_report
+from attclf.report import (
+    check_claims,
+    claims_table,
+    load_run,
+    table1,
+    table1_text,
+    table2,
+    write_report,
+)
 from attclf.report.html import markdown_to_html
 
 CHROMIUM = Path("/usr/bin/chromium")

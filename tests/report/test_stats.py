@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from attclf.report.stats import (Interval, bootstrap_difference, bootstrap_mean, combine, episode_values,
-                                 paired_matrices, verdict)
+from attclf.report.stats import (
+    Interval,
+    bootstrap_difference,
+    bootstrap_mean,
+    combine,
+    episode_values,
+    paired_matrices,
+    verdict,
+)
 
 
 def test_interval_of_a_mean_covers_the_truth_about_95_percent():

@@ -7,7 +7,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-
 from gymnasium.wrappers import GrayscaleObservation, ResizeObservation
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -15,7 +14,14 @@ from attclf import ENV_ID
 from attclf.control import Controller, Observation
 from attclf.errors import UserError
 from attclf.road import Road, RoadConfig
-from attclf.sim import CameraConfig, EnvConfig, LaneKeepingEnv, ResetNeeded, ResetOptionError, to_observation
+from attclf.sim import (
+    CameraConfig,
+    EnvConfig,
+    LaneKeepingEnv,
+    ResetNeeded,
+    ResetOptionError,
+    to_observation,
+)
 from attclf.sim.core import cached_road
 
 SMALL = CameraConfig(height=24, width=60)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
+from attclf.commands.contact_sheet import main as contact_sheet
 from attclf.road import Road
 from attclf.sim.camera import CameraConfig
-from attclf.commands.contact_sheet import main as contact_sheet
 from attclf.sim.render import Renderer
 from attclf.sim.scene import CENTER_STYLES, TIMES, SceneConfig, draw_scene
 

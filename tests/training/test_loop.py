@@ -9,13 +9,19 @@ import math
 import pytest
 import torch
 
-from attclf.policies import BackboneConfig, PolicyConfig, build_policy, policy_inputs
-from attclf.policies.checkpoint import CheckpointError, load_checkpoint, load_controller, load_net, save_checkpoint
-from attclf.training.losses import imitation_loss
-from attclf.training.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
 from attclf.commands.train import main, parse_config
+from attclf.policies import BackboneConfig, PolicyConfig, build_policy, policy_inputs
+from attclf.policies.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_controller,
+    load_net,
+    save_checkpoint,
+)
 from attclf.training import TrainConfig, fit, plot_training_curves
 from attclf.training.config import TrainingError
+from attclf.training.losses import imitation_loss
+from attclf.training.synthetic import SyntheticConfig, SyntheticLaneDataset, synthetic_splits
 
 H, W = 16, 32
 
@@ -197,8 +203,8 @@ def test_data_flag_opens_the_sequence_dataset(monkeypatch):
 def test_warm_up_and_l2_state_means(tmp_path, data):
     """The perception options: sensor-free estimate heads, L2 means in data units, warm-up."""
     from attclf.policies import HeadConfig
-    from attclf.training.losses import LossConfig
     from attclf.training import state_spread
+    from attclf.training.losses import LossConfig
 
     train, val = data
     policy = PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W),

@@ -7,7 +7,13 @@
 
 from attclf.clf.builder import clf_qp_problem
 from attclf.clf.layer import AttCLFQP, AttCLFQPConfig, CLFQPConfig
-from attclf.clf.lyapunov import CLFTerms, StateFeedbackCLF, clf_constraint, lane_keeping_clf, lane_keeping_terms
+from attclf.clf.lyapunov import (
+           CLFTerms,
+           StateFeedbackCLF,
+           clf_constraint,
+           lane_keeping_clf,
+           lane_keeping_terms,
+)
 
 __all__ = ["AttCLFQP", "AttCLFQPConfig", "CLFQPConfig", "CLFTerms", "StateFeedbackCLF", "clf_constraint",
            "clf_qp_problem", "lane_keeping_clf", "lane_keeping_terms"]

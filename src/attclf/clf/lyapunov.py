@@ -17,8 +17,8 @@ piece-wise constant between control steps, as in the paper).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import torch
 from torch import Tensor

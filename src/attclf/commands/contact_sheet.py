@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 from attclf.commands._output import writable_file
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.sim.contact_sheet import ContactSheetConfig, make_sheet

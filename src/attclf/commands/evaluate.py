@@ -19,7 +19,13 @@ from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
 from attclf.evaluation.controllers import parse_controllers
 from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
-from attclf.evaluation.runner import EvaluateConfig, read_partial, evaluate, format_table, partial_path_for
+from attclf.evaluation.runner import (
+    EvaluateConfig,
+    evaluate,
+    format_table,
+    partial_path_for,
+    read_partial,
+)
 from attclf.evaluation.suite import SuiteConfig
 
 __all__ = ["build_parser", "main"]

@@ -16,7 +16,19 @@ from types import SimpleNamespace
 
 import casadi as ca
 
-from attclf.dynamics import CONTROL_DIM, DELTA, MU, STATE_DIM, U_A, U_OMEGA, D, S, V, VehicleParams, rhs
+from attclf.dynamics import (
+    CONTROL_DIM,
+    DELTA,
+    MU,
+    STATE_DIM,
+    U_A,
+    U_OMEGA,
+    D,
+    S,
+    V,
+    VehicleParams,
+    rhs,
+)
 from attclf.dynamics import rk4 as dynamics_rk4
 
 CASADI_OPS = SimpleNamespace(sin=ca.sin, cos=ca.cos, tan=ca.tan, atan=ca.atan)

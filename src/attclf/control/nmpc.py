@@ -38,7 +38,7 @@ import numpy as np
 from attclf.control.base import Observation
 from attclf.control.casadi_model import kappa_table, rk4
 from attclf.control.nmpc_config import FallbackName, NMPCConfig, NMPCCounters, NMPCStatus
-from attclf.dynamics import CONTROL_DIM, STATE_DIM, U_A, U_OMEGA, D, MU, S, V, VehicleParams
+from attclf.dynamics import CONTROL_DIM, MU, STATE_DIM, U_A, U_OMEGA, D, S, V, VehicleParams
 
 
 @dataclass

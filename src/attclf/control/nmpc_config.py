@@ -9,7 +9,6 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-
 SolverName = Literal["sqp-qrqp", "sqp-hpipm", "ipopt"]
 FallbackName = Literal["none", "shifted_plan", "safe_default"]
 

@@ -7,14 +7,39 @@ The sample schema is ``docs/dataset_schema.md``.
 
 from __future__ import annotations
 
-from attclf.data.config import PRESETS, DisturbanceConfig, GenerateConfig, demo_preset, paper_preset, tiny_preset
+from attclf.data.config import (
+    PRESETS,
+    DisturbanceConfig,
+    GenerateConfig,
+    demo_preset,
+    paper_preset,
+    tiny_preset,
+)
 from attclf.data.dataset import SequenceDataset
 from attclf.data.schema import EVAL_SEED_START, FORMAT_VERSION, STATE_FIELDS, DatasetError, split_of
 from attclf.state import DELTA, KAPPA, MU, D, S, V
 
-__all__ = ["D", "DELTA", "EVAL_SEED_START", "FORMAT_VERSION", "KAPPA", "MU", "PRESETS", "S", "STATE_FIELDS", "V",
-           "DatasetError", "DisturbanceConfig", "GenerateConfig", "SequenceDataset", "demo_preset", "generate",
-           "paper_preset", "split_of", "tiny_preset"]
+__all__ = [
+    "DELTA",
+    "EVAL_SEED_START",
+    "FORMAT_VERSION",
+    "KAPPA",
+    "MU",
+    "PRESETS",
+    "STATE_FIELDS",
+    "D",
+    "DatasetError",
+    "DisturbanceConfig",
+    "GenerateConfig",
+    "S",
+    "SequenceDataset",
+    "V",
+    "demo_preset",
+    "generate",
+    "paper_preset",
+    "split_of",
+    "tiny_preset",
+]
 
 
 def generate(cfg: GenerateConfig):

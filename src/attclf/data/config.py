@@ -126,7 +126,7 @@ class GenerateConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"GenerateConfig.{name} must be an integer >= 1, got {v!r}")
-        if not (isinstance(self.seed, int) and 0 <= self.seed and self.seed + self.episodes <= EVAL_SEED_START):
+        if not (isinstance(self.seed, int) and self.seed >= 0 and self.seed + self.episodes <= EVAL_SEED_START):
             raise ValueError(f"GenerateConfig: episode seeds [{self.seed}, {self.seed + self.episodes}) must lie in "
                              f"[0, {EVAL_SEED_START}); seeds from {EVAL_SEED_START} up are evaluation's")
         if len(self.split) != 3 or min(self.split) < 0 or not math.isclose(sum(self.split), 1.0, abs_tol=1e-9):

@@ -3,17 +3,24 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import h5py
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from attclf.data.schema import (CHUNK_GLOB, SPLITS, DatasetError, chunk_name, episode_table, open_chunk,
-                                read_manifest, split_of)
-
+from attclf.data.schema import (
+    CHUNK_GLOB,
+    SPLITS,
+    DatasetError,
+    chunk_name,
+    episode_table,
+    open_chunk,
+    read_manifest,
+    split_of,
+)
 
 # At most _MAX_OPEN chunk files open per process, each with a _CHUNK_CACHE-byte HDF5 chunk cache
 # (a few image chunks): bounded memory however many files a paper-size dataset has.

@@ -29,8 +29,18 @@ import numpy as np
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
 from attclf.data.config import RESUME_MAY_CHANGE, RUN_ONLY, GenerateConfig
-from attclf.data.schema import (CHUNK_GLOB, FALLBACKS, FORMAT_VERSION, MANIFEST, TMP_SUFFIX, DatasetError, chunk_name,
-                                open_chunk, read_manifest, write_json_atomic)
+from attclf.data.schema import (
+    CHUNK_GLOB,
+    FALLBACKS,
+    FORMAT_VERSION,
+    MANIFEST,
+    TMP_SUFFIX,
+    DatasetError,
+    chunk_name,
+    open_chunk,
+    read_manifest,
+    write_json_atomic,
+)
 from attclf.dynamics import STATE_DIM, VehicleParams
 from attclf.evaluation.backend import run_tasks
 from attclf.sim.core import LaneKeepingCore

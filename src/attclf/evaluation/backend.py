@@ -19,8 +19,9 @@ import functools
 import multiprocessing as mp
 import signal
 import uuid
+from collections.abc import Callable, Iterable
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable, Iterable, Literal, get_args
+from typing import Any, Literal, get_args
 
 from attclf.errors import UserError
 
@@ -57,7 +58,7 @@ def _guarded_init(init: Callable, init_args: tuple, token: str) -> None:
     _INIT.clear()
     try:
         init(*init_args)
-    except BaseException as exc:  # noqa: BLE001 - reported by the first task instead of killing the worker
+    except BaseException as exc:
         _INIT["error"] = f"{type(exc).__name__}: {exc}"
     _INIT["token"] = token
 
@@ -177,7 +178,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
         opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
         try:
             ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
-        except Exception as exc:  # noqa: BLE001 - connection, permissions, resources: all end the run here
+        except Exception as exc:
             where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
             raise WorkerError(f"could not start or reach {where}: {type(exc).__name__}: {exc}") from exc
     refs: dict[Any, Any] = {}
@@ -207,7 +208,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
         for ref in refs:
             try:
                 ray.cancel(ref, force=True)
-            except Exception:  # noqa: BLE001 - finished refs cannot be cancelled
+            except Exception:
                 pass
         if started:
             ray.shutdown()

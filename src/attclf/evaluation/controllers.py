@@ -18,10 +18,16 @@ import numpy as np
 import torch
 
 from attclf.control.base import Observation
-from attclf.dynamics import D, MU
+from attclf.dynamics import MU, D
 from attclf.errors import UserError
-from attclf.evaluation.registry import (CONTROLLER_NAMES, LEARNED_NAMES, ORACLE_NAMES, UP_NAMES, method,
-                                        split_name)
+from attclf.evaluation.registry import (
+    CONTROLLER_NAMES,
+    LEARNED_NAMES,
+    ORACLE_NAMES,
+    UP_NAMES,
+    method,
+    split_name,
+)
 
 DEFAULT_UP_SAMPLES = 50
 # Uncertainty propagation solves one QP per sample and step, so a step's memory grows linearly

@@ -16,8 +16,21 @@ import re
 from dataclasses import dataclass
 from typing import Literal
 
-__all__ = ["METHODS", "Method", "CONTROLLER_NAMES", "LEARNED_NAMES", "UP_NAMES", "ORACLE_NAMES", "POLICY_KINDS",
-           "IMAGE_KINDS", "ATTENTION_KINDS", "controller_name", "method", "policy_kind", "split_name"]
+__all__ = [
+    "ATTENTION_KINDS",
+    "CONTROLLER_NAMES",
+    "IMAGE_KINDS",
+    "LEARNED_NAMES",
+    "METHODS",
+    "ORACLE_NAMES",
+    "POLICY_KINDS",
+    "UP_NAMES",
+    "Method",
+    "controller_name",
+    "method",
+    "policy_kind",
+    "split_name",
+]
 
 
 @dataclass(frozen=True)

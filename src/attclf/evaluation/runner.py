@@ -23,9 +23,10 @@ import json
 import math
 import os
 import pickle
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence
+from typing import Any, Literal
 
 import torch
 
@@ -33,7 +34,12 @@ from attclf.control.base import Controller
 from attclf.devices import resolve_device
 from attclf.errors import UserError
 from attclf.evaluation.backend import Backend, WorkerError, check_backend, run_tasks
-from attclf.evaluation.controllers import DEFAULT_UP_SAMPLES, ControllerSpec, EvaluationError, check_specs
+from attclf.evaluation.controllers import (
+    DEFAULT_UP_SAMPLES,
+    ControllerSpec,
+    EvaluationError,
+    check_specs,
+)
 from attclf.evaluation.episode import make_env, run_episode
 from attclf.evaluation.metrics import lambda_grid, summarize
 from attclf.evaluation.registry import POLICY_KINDS, controller_name, method
@@ -289,7 +295,7 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         for e in entries:
             try:
                 pickle.dumps(e.source)
-            except Exception as exc:  # noqa: BLE001 - any pickling failure means the same thing
+            except Exception as exc:
                 raise EvaluationError(f"controller {e.name!r} cannot be sent to worker processes "
                                       f"({type(exc).__name__}: {exc}); pass a picklable factory, or workers=1") from exc
     total = len(entries) * suite.episodes

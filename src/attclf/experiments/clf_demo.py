@@ -17,10 +17,10 @@ import torch
 
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
+from attclf.evaluation.rollout import Trajectory, rollout
 from attclf.experiments.threads import torch_threads
 from attclf.road import Road, RoadConfig
 from attclf.state import MU, PLANT, U_A, U_OMEGA, D, InitialStateConfig, S, V
-from attclf.evaluation.rollout import Trajectory, rollout
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from attclf.evaluation import (DEFAULT_UP_SAMPLES, HELDOUT_SEED, ControllerSpec, EvaluationError, SuiteConfig,
-                               build_controller, check_specs, make_env, parse_controllers, run_episode)
+from attclf.evaluation import (
+    DEFAULT_UP_SAMPLES,
+    HELDOUT_SEED,
+    ControllerSpec,
+    EvaluationError,
+    SuiteConfig,
+    build_controller,
+    check_specs,
+    make_env,
+    parse_controllers,
+    run_episode,
+)
 from attclf.evaluation.controllers import attention_of, estimate_of
 from attclf.evaluation.suite import Scenario
 from attclf.experiments.config import MAX_UNCERTAINTY_SAMPLES

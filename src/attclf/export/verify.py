@@ -7,9 +7,9 @@ replay feeds each its own memory exactly as a deployment would (zeros at an epis
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Callable, Literal, Mapping, Sequence
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -277,7 +278,7 @@ class HeadOutputs:
     u_ref: Tensor | None = None
     u_direct: Tensor | None = None
 
-    def map(self, fn: Callable[[Tensor], Tensor]) -> "HeadOutputs":
+    def map(self, fn: Callable[[Tensor], Tensor]) -> HeadOutputs:
         """Apply ``fn`` to every present tensor (for ``u_ref``/``u_direct`` to the leading
         dimensions only: ``fn`` sees them with the last axis moved first)."""
         out = {}
@@ -291,7 +292,7 @@ class HeadOutputs:
                 out[f.name] = fn(t)
         return HeadOutputs(**out)
 
-    def flatten(self) -> "HeadOutputs":
+    def flatten(self) -> HeadOutputs:
         """Leading dimensions merged into one ``(N,)``."""
         return self.map(lambda t: t.reshape(-1))
 

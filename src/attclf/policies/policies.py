@@ -31,10 +31,19 @@ from torch import Tensor, nn
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
-from attclf.policies.heads import (HeadConfig, HeadOutputs, MultiHeadMLP, affine, band, bounded, floored,
-                                   gaussian, gaussian_init)
+from attclf.policies.heads import (
+    HeadConfig,
+    HeadOutputs,
+    MultiHeadMLP,
+    affine,
+    band,
+    bounded,
+    floored,
+    gaussian,
+    gaussian_init,
+)
+from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)

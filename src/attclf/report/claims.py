@@ -14,8 +14,16 @@ from dataclasses import dataclass
 from typing import Any
 
 from attclf.report.paper import METHOD_BY_NAME, label
-from attclf.report.stats import (LEVEL, Interval, bootstrap_difference, bootstrap_mean, combine, episode_values,
-                                 paired_matrices, verdict)
+from attclf.report.stats import (
+    LEVEL,
+    Interval,
+    bootstrap_difference,
+    bootstrap_mean,
+    combine,
+    episode_values,
+    paired_matrices,
+    verdict,
+)
 from attclf.report.table import NOT_MEASURED, Controllers, Table
 
 HOLDS, DOES_NOT_HOLD, INCONCLUSIVE = "holds", "does not hold", "inconclusive"

@@ -8,8 +8,9 @@ from __future__ import annotations
 import html
 import math
 import statistics
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 MISSING = "—"
 NOT_MEASURED = "not measured"

@@ -6,11 +6,35 @@ from __future__ import annotations
 
 from typing import Any
 
-from attclf.report.paper import (METHOD_BY_NAME, METHODS, PAPER_GLARE_DEVIATION, PAPER_HARDWARE,
-                                 PAPER_INTERVENTIONS, PAPER_REAL_CAR_DEVIATION, ROBUSTNESS_METHODS, label)
-from attclf.report.paper import split_seed
-from attclf.report.stats import LEVEL, bootstrap_mean, episode_values, paired_matrices, seed_variants
-from attclf.report.table import MISSING, Controllers, Table, episode_sd, fmt, fmt_ms, fmt_pct, fmt_pm, number
+from attclf.report.paper import (
+    METHOD_BY_NAME,
+    METHODS,
+    PAPER_GLARE_DEVIATION,
+    PAPER_HARDWARE,
+    PAPER_INTERVENTIONS,
+    PAPER_REAL_CAR_DEVIATION,
+    ROBUSTNESS_METHODS,
+    label,
+    split_seed,
+)
+from attclf.report.stats import (
+    LEVEL,
+    bootstrap_mean,
+    episode_values,
+    paired_matrices,
+    seed_variants,
+)
+from attclf.report.table import (
+    MISSING,
+    Controllers,
+    Table,
+    episode_sd,
+    fmt,
+    fmt_ms,
+    fmt_pct,
+    fmt_pm,
+    number,
+)
 
 # ---------------------------------------------------------------------------- helpers
 

@@ -12,8 +12,13 @@ from pathlib import Path
 from attclf.report import figures
 from attclf.report.claims import check_claims, claims_table
 from attclf.report.html import Page, render
-from attclf.report.run_folder import (ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY, RunFolder,
-                                      load_run)
+from attclf.report.run_folder import (
+    ATTENTION_PROFILE,
+    ATTENTION_PROFILE_STATE,
+    UNCERTAINTY_DENSITY,
+    RunFolder,
+    load_run,
+)
 from attclf.report.tables import metrics_table, table1, table2
 from attclf.training.curves import plot_training_curves
 

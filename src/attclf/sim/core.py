@@ -29,10 +29,21 @@ from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
 from attclf.sim.scene import Scene, SceneConfig, draw_scene
-from attclf.state import CONTROL_DIM, InitialStateConfig, D, DELTA, MU, OBSERVED, PLANT, S, SENSORS, STATE_DIM
+from attclf.state import (
+    CONTROL_DIM,
+    DELTA,
+    MU,
+    OBSERVED,
+    PLANT,
+    SENSORS,
+    STATE_DIM,
+    D,
+    InitialStateConfig,
+    S,
+)
 
 ACTION_TOL = 1e-6
-_ROAD_CACHE: "OrderedDict[tuple, Road]" = OrderedDict()
+_ROAD_CACHE: OrderedDict[tuple, Road] = OrderedDict()
 _ROAD_CACHE_SIZE = 128
 
 

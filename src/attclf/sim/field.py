@@ -26,7 +26,7 @@ from torch import Tensor
 
 from attclf.road import Road
 
-_CACHE: "weakref.WeakKeyDictionary[Road, dict]" = weakref.WeakKeyDictionary()
+_CACHE: weakref.WeakKeyDictionary[Road, dict] = weakref.WeakKeyDictionary()
 
 
 class RoadField:

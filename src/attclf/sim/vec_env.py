@@ -28,7 +28,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from attclf.sim.core import EnvConfig, LaneKeepingCore, check_actions
-from attclf.sim.env import ResetNeeded, action_space, check_obs_mode, make_config, observation_space, select
+from attclf.sim.env import (
+    ResetNeeded,
+    action_space,
+    check_obs_mode,
+    make_config,
+    observation_space,
+    select,
+)
 
 _ARRAY_KEYS = ("s", "x", "kappa", "world_pose", "t", "step", "interventions", "u_applied", "at_steering_stop",
                "road_seed")

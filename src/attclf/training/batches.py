@@ -39,7 +39,7 @@ class WindowCache:
     def __len__(self) -> int:
         return next(iter(self.tensors.values())).shape[0]
 
-    def to(self, device: str | torch.device) -> "WindowCache":
+    def to(self, device: str | torch.device) -> WindowCache:
         """Move every tensor to ``device`` (once, so batches are gathered there)."""
         self.tensors = {k: v.to(device) for k, v in self.tensors.items()}
         return self

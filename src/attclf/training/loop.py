@@ -28,8 +28,14 @@ from attclf.training.config import TrainConfig, TrainConfigError, TrainingError
 from attclf.training.data import check_dataset, in_memory, with_data_spread
 from attclf.training.distributed import Ranks, join, leave, loss_weight, wrap
 from attclf.training.losses import imitation_loss
-from attclf.training.runfolder import (check_batch, check_resumable, check_terms, dataset_identity, run_lock,
-                                       write_config)
+from attclf.training.runfolder import (
+    check_batch,
+    check_resumable,
+    check_terms,
+    dataset_identity,
+    run_lock,
+    write_config,
+)
 from attclf.training.runlog import RunLogger, write_history
 from attclf.training.trainee import Trainee, privilege
 from attclf.training.warmup import warm_up

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from attclf.dynamics import DELTA, MU, V, D, VehicleParams, rk4_step
+from attclf.dynamics import DELTA, MU, D, V, VehicleParams, rk4_step
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,9 @@ returns), the :data:`Prior` type (an unnormalized density over controls), and th
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 from torch import Tensor
 

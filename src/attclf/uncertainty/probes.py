@@ -17,7 +17,12 @@ from torch import Tensor
 
 from attclf.dynamics import CONTROL_DIM, U_A, U_OMEGA, VehicleParams
 from attclf.uncertainty.config import Prior, UncertaintyConfig
-from attclf.uncertainty.kde import _degenerate_log_density, _np_kde_log_density, _np_scott_cov, _regular
+from attclf.uncertainty.kde import (
+    _degenerate_log_density,
+    _np_kde_log_density,
+    _np_scott_cov,
+    _regular,
+)
 
 
 def control_grid(grid_size: tuple[int, int], params: VehicleParams = VehicleParams(),

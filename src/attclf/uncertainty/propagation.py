@@ -173,7 +173,7 @@ def _solve(states: Tensor, per: list[Tensor], u_ref: Tensor, N: int, eps: Any, H
     """The ``B*N`` att-CLF QPs of the samples as one batch -> controls ``(B, N, 2)``."""
     B = states.shape[0]
     flat = states.reshape(B * N, 3)
-    rep = (lambda t: t.expand(N)) if B == 1 else (lambda t: t.repeat_interleave(N, dim=0))  # noqa: E731
+    rep = (lambda t: t.expand(N)) if B == 1 else (lambda t: t.repeat_interleave(N, dim=0))
     v, delta, k1, k2, c1 = (rep(t) for t in per)
     u_ref_n = u_ref.expand(N, CONTROL_DIM) if B == 1 else u_ref.repeat_interleave(N, dim=0)
     H_ = tuple(H.tolist()) if isinstance(H, Tensor) and not H.requires_grad else H
