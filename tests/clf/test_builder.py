@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from attclf.clf import CLFTerms, clf_qp_problem
+from attclf.clf.builder import clf_qp_arrays
 from attclf.dynamics import VehicleParams
 
 
@@ -46,3 +47,15 @@ def test_bad_shapes_are_named():
     V = torch.zeros(3, dtype=torch.float64)
     with pytest.raises(ValueError, match="u_ref"):
         clf_qp_problem(CLFTerms(V, V, torch.zeros(3, 2, dtype=torch.float64)), torch.zeros(2, 2), 1.0)
+
+
+def test_arrays_of_one_frame_equal_the_tensor_matrices():
+    P, H, w, eps = VehicleParams(u_a_max=5.0, u_omega_max=0.8), (2.0, 3.0), 50.0, 1.5
+    V, LfV, LgV, u_ref = 0.7, -1.3, (0.4, -2.1), (0.25, -0.6)
+    f64 = torch.float64
+    t = lambda *a: torch.tensor([a], dtype=f64)  # noqa: E731
+    ref = clf_qp_problem(CLFTerms(t(V)[0], t(LfV)[0], t(*LgV)), t(*u_ref), eps, P, H, w)
+    ours = clf_qp_arrays(V, LfV, LgV, u_ref, eps, P, H, w)
+    for a, b in zip(ours, ref):
+        assert a.dtype == np.float64 and a.flags.c_contiguous
+        np.testing.assert_array_equal(a, b.numpy())

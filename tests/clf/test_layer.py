@@ -153,3 +153,68 @@ def test_config_is_validated():
         AttCLFQPConfig(dtype="float16")
     with pytest.raises(ValueError, match="H_a"):
         CLFQPConfig(H_a=0.0)
+
+
+def _one(f: dict, i: int) -> tuple:
+    """Frame ``i`` of ``frames`` as solve_one's floats."""
+    return f["x"][i].tolist(), float(f["kappa"][i]), f["attention"][i].tolist(), f["u_ref"][i].tolist()
+
+
+@pytest.mark.parametrize("config", [AttCLFQPConfig(), AttCLFQPConfig(clf=CLFQPConfig(H_a=3.0, eps=1.5, slack_weight=40.0),
+                                                                      vehicle=VehicleParams(u_a_max=5.0))])
+def test_solve_one_equals_the_forward(config):
+    """The float path (CLF terms in math, the kernel called directly) against the batched forward
+    on random frames, including binding ones: the same QP, so the same active sets; the CLF
+    terms differ by the round-off of the two libms only (an ulp of sin or atan, which the QP's
+    solution can amplify a few times: slacks here reach ~20)."""
+    layer = AttCLFQP(config)
+    f = frames(400, seed=7)
+    f["u_ref"] = f["u_ref"].clamp(-config.vehicle.u_a_max, config.vehicle.u_a_max)
+    f = {k: torch.cat((v, b)) for (k, v), b in zip(f.items(), _binding_frames().values())}
+    u, slack = layer(**f)
+    ones = torch.tensor([layer.solve_one(*_one(f, i)) for i in range(u.shape[0])], dtype=F64)
+    torch.testing.assert_close(ones[:, :2], u, rtol=1e-11, atol=1e-11)
+    torch.testing.assert_close(ones[:, 2], slack, rtol=1e-11, atol=1e-11)
+    assert (ones[:, 2] > 1e-3).sum() > 10  # frames where the CLF row needs its slack were among them
+    x, kappa, attention, u_ref = _one(f, 0)
+    assert layer.solve_one(np.array(x), np.float64(kappa), np.array(attention), np.array(u_ref)) == tuple(ones[0].tolist())
+
+
+@pytest.mark.parametrize("config", [AttCLFQPConfig(dtype="float32"), AttCLFQPConfig(qp_path="tensor")])
+def test_solve_one_of_a_float32_or_tensor_path_layer_is_its_forward(config):
+    layer = AttCLFQP(config)
+    f = frames(5, seed=8)
+    u, slack = layer(**f)
+    for i in range(5):
+        assert layer.solve_one(*_one(f, i)) == (*u[i].tolist(), float(slack[i]))
+
+
+def test_solve_one_raises_the_errors_of_the_forward():
+    layer = AttCLFQP()
+    cases = [("singularity", lambda f: f["x"][0].__setitem__(1, 10.0) or f["kappa"].fill_(0.1)),
+             ("k2", lambda f: f["attention"][0].__setitem__(1, -1.0)),
+             ("non-finite", lambda f: f["u_ref"][0].__setitem__(0, float("nan"))),
+             ("non-finite", lambda f: f["x"][0].__setitem__(0, float("inf")))]  # s is checked too
+    for match, spoil in cases:
+        f = frames(1, seed=9)
+        spoil(f)
+        with pytest.raises(ValueError, match=match) as batched:
+            layer(**f)
+        with pytest.raises(ValueError, match=match) as one:
+            layer.solve_one(*_one(f, 0))
+        assert str(one.value) == str(batched.value)
+    with pytest.raises(ValueError, match="x \\(5,\\)"):
+        layer.solve_one([0.0, 0.1, 0.0, 8.0], 0.0, [0.5, 0.1, 0.3], [0.0, 0.0])
+
+
+def test_solve_one_hands_a_problem_the_kernel_did_not_solve_to_the_forward():
+    """Without the checks a NaN reaches the QP: the kernel reports it and the forward's solver
+    names it, as for a batch."""
+    layer = AttCLFQP(AttCLFQPConfig(check=False))
+    f = frames(1, seed=10)
+    f["u_ref"][0, 1] = float("nan")
+    with pytest.raises(ValueError) as batched:
+        layer(**f)
+    with pytest.raises(ValueError) as one:
+        layer.solve_one(*_one(f, 0))
+    assert type(one.value) is type(batched.value) and str(one.value) == str(batched.value)

@@ -8,7 +8,7 @@ import torch
 
 from attclf.clf import CLFQPConfig, lane_keeping_terms
 from attclf.control.base import Observation
-from attclf.control.clf_qp import CLFQPController, speed_reference
+from attclf.control.clf_qp import CLFQPController, speed_reference, speed_reference_one
 from attclf.dynamics import MATH_OPS, VehicleParams
 from attclf.qp import solve_qp
 
@@ -21,14 +21,18 @@ def random_states(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return x, 0.2 * torch.rand(n, generator=g, dtype=torch.float64) - 0.1
 
 
-def test_act_equals_the_batched_control_exactly():
+def test_act_equals_the_batched_control():
+    """act (the layer's float path) against control (its batched forward): the same QP; the
+    CLF terms differ only by the round-off of math's and torch's sin, cos, atan."""
     ctrl = CLFQPController()
-    x, kappa = random_states(20, seed=1)
+    x, kappa = random_states(200, seed=1)
     batched = ctrl.control(x, kappa)
-    for i in range(20):
+    for i in range(200):
         u = ctrl.act(Observation(state=x[i].numpy(), kappa=float(kappa[i])))
-        np.testing.assert_array_equal(u, batched[i].numpy())
+        assert u.dtype == np.float64 and u.shape == (2,)
+        np.testing.assert_allclose(u, batched[i].numpy(), rtol=1e-12, atol=1e-12)
         assert math.isfinite(ctrl.last_slack) and ctrl.last_slack >= -1e-12
+        assert ctrl.last_solve_ms > 0
     with pytest.raises(ValueError, match="singularity"):
         ctrl.act(Observation(state=np.array([0.0, 11.0, 0.0, 8.0, 0.0]), kappa=0.1))
     with pytest.raises(ValueError, match="shape"):
@@ -55,8 +59,10 @@ def test_controller_equals_the_scalar_formulas_of_one_frame():
 
 def test_speed_reference_holds_the_target_within_the_actuator_bound():
     P = VehicleParams(u_a_max=3.0)
-    u = speed_reference(torch.tensor([0.0, 7.5, 8.0, 20.0]), 8.0, 2.0, P)
-    torch.testing.assert_close(u, torch.tensor([[3.0, 0.0], [1.0, 0.0], [0.0, 0.0], [-3.0, 0.0]]))
+    v = torch.tensor([0.0, 7.5, 8.0, 20.0, 7.9], dtype=torch.float64)
+    u = speed_reference(v, 8.0, 2.0, P)
+    torch.testing.assert_close(u[:4], torch.tensor([[3.0, 0.0], [1.0, 0.0], [0.0, 0.0], [-3.0, 0.0]], dtype=torch.float64))
+    assert [speed_reference_one(float(s), 8.0, 2.0, P) for s in v] == [tuple(r) for r in u.tolist()]
 
 
 def test_float32_controller_returns_float64_actions_close_to_float64():

@@ -13,13 +13,14 @@ relaxes the CLF constraint"). The constant ``0.5 u_ref' H u_ref`` is dropped fro
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from attclf.clf.lyapunov import CLFTerms
 from attclf.dynamics import VehicleParams
 
-__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "clf_qp_problem"]
+__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "clf_qp_arrays", "clf_qp_problem"]
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -61,4 +62,27 @@ def clf_qp_problem(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float, params: 
     bounds = torch.tensor([params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max],
                           dtype=dtype, device=device)
     h = torch.cat(((-LfV - eps * V_).unsqueeze(-1), bounds.expand(B, 4)), dim=-1)
+    return Q, p, G, h
+
+
+def clf_qp_arrays(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[float, float], eps: float,
+                  params: VehicleParams = VehicleParams(), H: tuple[float, float] = (1.0, 1.0),
+                  slack_weight: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`clf_qp_problem` of one frame given as Python floats, as NumPy arrays (no gradients).
+
+    The same entries with the same float64 arithmetic (``p = -H u_ref``, ``h_0 = -LfV - eps V``),
+    laid out as the compiled QP kernel reads them.
+
+    Args:
+        V, LfV: the CLF value and drift term; LgV: ``(LgV_a, LgV_omega)``; u_ref
+            ``(u_a, u_omega)`` [m/s^2, rad/s]; eps [1/s]; params, H, slack_weight as
+            :func:`clf_qp_problem` (floats).
+
+    Returns:
+        ``Q (1, 3, 3)``, ``p (1, 3)``, ``G (1, 5, 3)``, ``h (1, 5)``, float64, C-contiguous.
+    """
+    Q = np.array([[[H[0], 0.0, 0.0], [0.0, H[1], 0.0], [0.0, 0.0, slack_weight]]])
+    p = np.array([[-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0]])
+    G = np.array([[[LgV[0], LgV[1], -1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]])
+    h = np.array([[-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max]])
     return Q, p, G, h

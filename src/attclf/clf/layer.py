@@ -9,21 +9,31 @@
 Its forward is the same computation in training and under ``no_grad``: the CLF terms of
 :func:`attclf.clf.lane_keeping_clf`, the matrices of :func:`attclf.clf.clf_qp_problem`, and
 :func:`attclf.qp.solve_qp` (exact, differentiable, batched).
+
+A control step solves one QP of a few dozen numbers, where each of the forward's ~100 tensor
+operations costs more than its arithmetic. :meth:`AttCLFQP.solve_one` is that one frame on
+Python floats, for a caller that asks for it (a controller's ``act``): the same closed form
+(:func:`attclf.clf.lane_keeping_terms` over ``math``), the same matrices
+(:func:`attclf.clf.builder.clf_qp_arrays`) and the same compiled solve
+(:func:`attclf.qp.solve_qp_arrays`), without gradients; its controls equal the forward's to
+round-off (the two libms' ``sin``/``atan``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 import torch
 from torch import Tensor, nn
 
-from attclf.clf.builder import clf_qp_problem
-from attclf.clf.lyapunov import lane_keeping_clf
-from attclf.dynamics import VehicleParams
-from attclf.qp import solve_qp
+from attclf.clf.builder import clf_qp_arrays, clf_qp_problem
+from attclf.clf.lyapunov import lane_keeping_clf, lane_keeping_terms
+from attclf.dynamics import MATH_OPS, VehicleParams
+from attclf.qp import _kernel, solve_qp
+from attclf.qp._tolerances import DEFAULT_TOLERANCES
 from attclf.state import ATTENTION, CONTROL_DIM, STATE_DIM, D
 
 __all__ = ["AttCLFQP", "AttCLFQPConfig", "CLFQPConfig", "QPPath"]
@@ -109,7 +119,7 @@ class AttCLFQP(nn.Module):
     * ``u_ref (..., 2)`` = ``(u_a, u_omega)`` [m/s^2, rad/s];
 
     returns ``u (..., 2)`` and the CLF ``slack (...)`` in the dtype of ``x``, differentiable
-    w.r.t. every input.
+    w.r.t. every input. :meth:`solve_one` is one frame of it on floats, without gradients.
     """
 
     def __init__(self, config: AttCLFQPConfig = AttCLFQPConfig()) -> None:
@@ -118,6 +128,59 @@ class AttCLFQP(nn.Module):
         self.dtype = getattr(torch, config.dtype)
         c = config.clf
         self._H = (c.H_a, c.H_omega)
+        # solve_one computes in Python floats (float64) and solves on the compiled kernel; a
+        # float32 layer, one told to solve on the tensor path, or a missing numba runs the
+        # forward instead.
+        self._float_path = config.dtype == "float64" and config.qp_path != "tensor" and _kernel.AVAILABLE
+        self._kernel_tol = DEFAULT_TOLERANCES.kernel_args()  # what solve_qp passes the kernel
+
+    def solve_one(self, x: Sequence[float], kappa: float, attention: Sequence[float],
+                  u_ref: Sequence[float]) -> tuple[float, float, float]:
+        """The forward of one frame, on floats: ``(u_a, u_omega, slack)`` [m/s^2, rad/s, -].
+
+        Args:
+            x: ``(s, d, mu, v, delta)`` [m, m, rad, m/s, rad], five floats (a sequence or a
+                ``(5,)`` array).
+            kappa: curvature [1/m].
+            attention: ``(k1, k2, c1)`` [s, s, -].
+            u_ref: ``(u_a, u_omega)`` [m/s^2, rad/s].
+
+        The same checks and errors as :meth:`forward` (``config.check``). A float64 layer
+        computes the CLF terms in ``math`` and calls the compiled QP kernel (a few
+        microseconds); a float32 one, or ``qp_path="tensor"``, runs :meth:`forward` on a batch
+        of one. No gradients: training and anything that differentiates call :meth:`forward`.
+        """
+        if len(x) != STATE_DIM or len(attention) != len(ATTENTION) or len(u_ref) != CONTROL_DIM:
+            raise ValueError(f"AttCLFQP.solve_one expects x (5,), attention (3,), u_ref (2,); got {len(x)}, "
+                             f"{len(attention)}, {len(u_ref)} values")
+        if not self._float_path:
+            return self._forward_one(x, kappa, attention, u_ref)
+        s, d, mu, v, delta = (float(a) for a in x)
+        k1, k2, c1 = (float(a) for a in attention)
+        ua_ref, uo_ref = float(u_ref[0]), float(u_ref[1])
+        kappa = float(kappa)
+        cfg = self.config
+        if cfg.check:
+            _check_one((s, d, mu, v, delta), kappa, (k1, k2, c1), (ua_ref, uo_ref), cfg.vehicle.singularity_margin)
+        V, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, k1, k2, c1, cfg.vehicle, MATH_OPS)
+        Q, p, G, h = clf_qp_arrays(V, LfV, (LgV_v, LgV_delta), (ua_ref, uo_ref), cfg.clf.eps, cfg.vehicle, self._H,
+                                   cfg.clf.slack_weight)
+        found = _kernel.forward(Q, p, G, h, self._kernel_tol)
+        if found[7][0] != _kernel.SOLVED:
+            # Not solved to tolerance on the kernel: the forward retries on the interior-point
+            # path or names the cause, as it does for a batch.
+            return self._forward_one(x, kappa, attention, u_ref)
+        u_a, u_omega, slack = found[4][0].tolist()
+        return u_a, u_omega, slack
+
+    def _forward_one(self, x: Sequence[float], kappa: float, attention: Sequence[float],
+                     u_ref: Sequence[float]) -> tuple[float, float, float]:
+        """:meth:`forward` on a batch of one frame given as floats (float64 inputs)."""
+        t = lambda v: torch.tensor(v, dtype=torch.float64).unsqueeze(0)  # noqa: E731
+        with torch.no_grad():
+            u, slack = self(t([float(a) for a in x]), t(float(kappa)), t([float(a) for a in attention]),
+                            t([float(a) for a in u_ref]))
+        return float(u[0, 0]), float(u[0, 1]), float(slack[0])
 
     def forward(self, x: Tensor, kappa: Tensor, attention: Tensor, u_ref: Tensor) -> tuple[Tensor, Tensor]:
         lead = x.shape[:-1]
@@ -150,17 +213,40 @@ class AttCLFQP(nn.Module):
                 return
             if not bool((denom >= margin).all()):
                 i = int(torch.nan_to_num(denom, nan=-float("inf")).argmin())
-                raise ValueError(f"att-CLF QP: 1 - d*kappa = {float(denom[i]):.4g} (d = {float(d[i]):.4g} m, "
-                                 f"kappa = {float(kappa[i]):.4g} 1/m, frame {i}) is below the singularity margin "
-                                 f"{margin}")
+                raise _singularity_error(float(denom[i]), float(d[i]), float(kappa[i]), i, margin)
             for k, name in enumerate(ATTENTION.names):
                 a = attention[:, k]
                 if not bool((a > 0).all()):
-                    raise ValueError(f"att-CLF QP: attention {name} must be positive and finite (Sec. 4.1), "
-                                     f"got min {float(a.min()):.4g}")
-            raise ValueError("att-CLF QP: non-finite state or reference control input")
+                    raise _attention_error(name, float(a.min()))
+            raise ValueError(_NON_FINITE)
 
     def extra_repr(self) -> str:
         c = self.config
         return (f"eps={c.clf.eps}, H=({c.clf.H_a}, {c.clf.H_omega}), slack_weight={c.clf.slack_weight}, "
                 f"qp_path={c.qp_path!r}, dtype={c.dtype}")
+
+
+_NON_FINITE = "att-CLF QP: non-finite state or reference control input"
+
+
+def _singularity_error(denom: float, d: float, kappa: float, frame: int, margin: float) -> ValueError:
+    return ValueError(f"att-CLF QP: 1 - d*kappa = {denom:.4g} (d = {d:.4g} m, kappa = {kappa:.4g} 1/m, frame {frame}) "
+                      f"is below the singularity margin {margin}")
+
+
+def _attention_error(name: str, minimum: float) -> ValueError:
+    return ValueError(f"att-CLF QP: attention {name} must be positive and finite (Sec. 4.1), got min {minimum:.4g}")
+
+
+def _check_one(x: tuple[float, ...], kappa: float, attention: tuple[float, float, float], u_ref: tuple[float, float],
+               margin: float) -> None:
+    """:meth:`AttCLFQP._check` of one frame on floats: the same conditions, order and errors."""
+    d = x[D]
+    denom = 1 - d * kappa
+    if not denom >= margin:  # NaN fails too, as in the batched check
+        raise _singularity_error(denom, d, kappa, 0, margin)
+    for name, a in zip(ATTENTION.names, attention):
+        if not a > 0:
+            raise _attention_error(name, a)
+    if not all(map(math.isfinite, (*x, *u_ref))):
+        raise ValueError(_NON_FINITE)

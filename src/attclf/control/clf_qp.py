@@ -2,12 +2,15 @@
 
 Fixed attention ``(k1, k2, c1)`` and decay rate from :class:`attclf.clf.CLFQPConfig`, a
 speed-holding reference control (:func:`speed_reference`), the true state, and the QP of
-:class:`attclf.clf.AttCLFQP` (the same layer every CLF policy uses).
+:class:`attclf.clf.AttCLFQP` (the same layer every CLF policy uses): its batched forward in
+:meth:`CLFQPController.control`, its one-frame float path (:meth:`AttCLFQP.solve_one`) in
+:meth:`CLFQPController.act`, the control step.
 """
 
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import numpy as np
 import torch
@@ -17,11 +20,11 @@ from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.clf.layer import QPPath
 from attclf.control.base import Observation
 from attclf.dynamics import VehicleParams
-from attclf.state import CONTROL_DIM, STATE_DIM, V
+from attclf.state import STATE_DIM, V
 
-__all__ = ["CLFQPConfig", "CLFQPController", "speed_reference"]
+__all__ = ["CLFQPConfig", "CLFQPController", "speed_reference", "speed_reference_one"]
 
-_DTYPE_NAMES = {torch.float32: "float32", torch.float64: "float64"}
+_DTYPE_NAMES: dict[torch.dtype, Literal["float32", "float64"]] = {torch.float32: "float32", torch.float64: "float64"}
 
 
 def speed_reference(v: Tensor, v_target: float, k_v: float, params: VehicleParams) -> Tensor:
@@ -34,12 +37,19 @@ def speed_reference(v: Tensor, v_target: float, k_v: float, params: VehicleParam
     return torch.stack((u_a, torch.zeros_like(u_a)), dim=-1)
 
 
+def speed_reference_one(v: float, v_target: float, k_v: float, params: VehicleParams) -> tuple[float, float]:
+    """:func:`speed_reference` of one speed ``v`` [m/s] on floats: ``(u_a, 0.0)``, the same arithmetic."""
+    return min(max(k_v * (v_target - v), -params.u_a_max), params.u_a_max), 0.0
+
+
 class CLFQPController:
     """The classical CLF-QP lane keeper: fixed ``k1, k2, c1, eps``, state known.
 
-    Implements :class:`attclf.control.Controller`. ``last_solve_ms`` holds the time of the
-    last control computation (CLF terms, QP build and solve); ``last_slack`` the CLF slack of
-    the last single-frame control.
+    Implements :class:`attclf.control.Controller`. :meth:`act` runs the layer's one-frame
+    float path (:meth:`attclf.clf.AttCLFQP.solve_one`: the controls of :meth:`control` to
+    round-off, without tensors); :meth:`control` the batched, differentiable forward.
+    ``last_solve_ms`` holds the time of the last :meth:`act` (CLF terms, QP build and solve);
+    ``last_slack`` the CLF slack of the last single-frame control.
 
     Args:
         config: gains, decay rate, speed reference and QP weights.
@@ -57,6 +67,7 @@ class CLFQPController:
         self.config, self.params, self.dtype = config, params, dtype
         self.layer = AttCLFQP(AttCLFQPConfig(clf=config, vehicle=params, qp_path=qp_path, dtype=_DTYPE_NAMES[dtype]))
         self._attention = torch.tensor([config.k1, config.k2, config.c1], dtype=dtype)
+        self._attention_one = (config.k1, config.k2, config.c1)
         self.last_solve_ms = float("nan")
         self.last_slack = float("nan")
 
@@ -77,7 +88,8 @@ class CLFQPController:
         state = np.asarray(obs.state, dtype=np.float64)
         if state.shape != (STATE_DIM,):
             raise ValueError(f"obs.state must have shape ({STATE_DIM},) = (s, d, mu, v, delta), got {state.shape}")
-        x = torch.from_numpy(state).to(self.dtype).unsqueeze(0)
-        u = self.control(x, torch.tensor([obs.kappa], dtype=self.dtype))
+        c = self.config
+        u_ref = speed_reference_one(float(state[V]), c.v_target, c.k_v, self.params)
+        u_a, u_omega, self.last_slack = self.layer.solve_one(state.tolist(), obs.kappa, self._attention_one, u_ref)
         self.last_solve_ms = (time.perf_counter() - t0) * 1e3
-        return u.reshape(CONTROL_DIM).to(torch.float64).numpy()
+        return np.array([u_a, u_omega])
