@@ -81,8 +81,10 @@ def clf_qp_arrays(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[f
     Returns:
         ``Q (1, 3, 3)``, ``p (1, 3)``, ``G (1, 5, 3)``, ``h (1, 5)``, float64, C-contiguous.
     """
-    Q = np.array([[[H[0], 0.0, 0.0], [0.0, H[1], 0.0], [0.0, 0.0, slack_weight]]])
-    p = np.array([[-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0]])
-    G = np.array([[[LgV[0], LgV[1], -1.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]])
-    h = np.array([[-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max]])
+    # flat tuples reshaped: NumPy converts those faster than nested lists
+    Q = np.array((H[0], 0.0, 0.0, 0.0, H[1], 0.0, 0.0, 0.0, slack_weight)).reshape(1, NUM_VARIABLES, NUM_VARIABLES)
+    p = np.array(((-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0),))
+    G = np.array((LgV[0], LgV[1], -1.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0)).reshape(
+        1, NUM_ROWS, NUM_VARIABLES)
+    h = np.array(((-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max),))
     return Q, p, G, h

@@ -87,8 +87,7 @@ class LearnedPolicy:
         t0 = time.perf_counter()
         with torch.inference_mode():
             heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
-            u = self.net.control(heads)
+        out = np.array(self.net.control_one(heads))  # the QP of one frame on floats
         self.last_heads = heads
-        out = u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
         self.last_step_ms = (time.perf_counter() - t0) * 1e3
         return out

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, get_args
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -160,6 +161,15 @@ class PolicyNet(nn.Module):
         """``u (..., 2)`` from the head outputs (through the QP for the CLF policies)."""
         return qp_control(self.qp, heads)[0]
 
+    def control_one(self, heads: HeadOutputs) -> tuple[float, float]:
+        """:meth:`control` of one frame (heads of one element), on floats, without gradients:
+        ``(u_a, u_omega)`` through the QP layer's float path (:meth:`AttCLFQP.solve_one`),
+        rounded to the heads' dtype as :meth:`control` returns it."""
+        u_a, u_omega, _ = qp_control_one(self.qp, heads)
+        if heads.v.dtype == torch.float32:
+            return float(np.float32(u_a)), float(np.float32(u_omega))
+        return u_a, u_omega
+
     def forward(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> PolicyOutput:
         heads, hidden = self.heads(inputs, hidden)
         return PolicyOutput(self.control(heads), heads, hidden)
@@ -205,12 +215,12 @@ class PolicyNet(nn.Module):
         c = self.config.clf
         self.register_buffer("_attention_nominal", col([c.k1, c.k2, c.c1]), persistent=False)
 
-    def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
-        """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
-        :class:`HeadOutputs` in physical units, each group through its map of
-        :mod:`attclf.policies.heads` with the group's scales stacked along the head axis."""
+    def _decode(self, raw: Tensor, v: Tensor, delta: Tensor) -> HeadOutputs:
+        """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) and
+        the sensors ``v, delta (B, T)`` -> :class:`HeadOutputs` in physical units, each group
+        through its map of :mod:`attclf.policies.heads` with the group's scales stacked along
+        the head axis."""
         cfg = self.config.heads
-        v, delta = sensors.unbind(-1)
         out = HeadOutputs(v=v, delta=delta)
         sl = self._slices
         if "control" in sl:
@@ -264,7 +274,7 @@ class _ImagePolicy(PolicyNet):
             raise ValueError(f"policy {self.kind!r} needs inputs.image")
         feats, hidden = self.backbone(inputs.image, hidden)
         x = torch.cat((feats, self._standardized_sensors(inputs.sensors)), dim=-1)
-        return self._decode(self.mlp.packed(x), inputs.sensors), hidden
+        return self._decode(self.mlp.packed(x), *inputs.sensors.unbind(-1)), hidden
 
 
 class VE2E(_ImagePolicy):
@@ -274,6 +284,12 @@ class VE2E(_ImagePolicy):
 
     def control(self, heads: HeadOutputs) -> Tensor:
         return heads.u_direct
+
+    def control_one(self, heads: HeadOutputs) -> tuple[float, float]:
+        if heads.u_direct is None:
+            raise ValueError("V-E2E's control needs the head output u_direct, which is None")
+        u_a, u_omega = heads.u_direct.reshape(2).tolist()
+        return u_a, u_omega
 
 
 class E2ECLF(_ImagePolicy):
@@ -335,8 +351,9 @@ class AttCLFState(PolicyNet):
             raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
         s = inputs.state
         z = (s - self._state_offset) / self._state_scale
-        out = self._decode(self.mlp.packed(z), s[..., _OBSERVED_SENSORS])
-        out.d_mean, out.mu_mean, out.kappa_mean = s[..., _OBSERVED_ESTIMATE].unbind(-1)
+        cols = s.unbind(-1)  # one view per column: cheaper than gathering columns by index lists
+        out = self._decode(self.mlp.packed(z), *(cols[i] for i in _OBSERVED_SENSORS))
+        out.d_mean, out.mu_mean, out.kappa_mean = (cols[i] for i in _OBSERVED_ESTIMATE)
         return out, None
 
 
@@ -350,6 +367,22 @@ def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:
     x = torch.stack((torch.zeros_like(heads.d_mean), heads.d_mean, heads.mu_mean, heads.v, heads.delta), dim=-1)
     attention = torch.stack((heads.k1, heads.k2, heads.c1), dim=-1)
     return layer(x, heads.kappa_mean, attention, heads.u_ref)
+
+
+def qp_control_one(layer: AttCLFQP, heads: HeadOutputs) -> tuple[float, float, float]:
+    """:func:`qp_control` of heads holding one frame, through :meth:`AttCLFQP.solve_one`:
+    ``(u_a, u_omega, slack)``."""
+    names = ("d_mean", "mu_mean", "v", "delta", "kappa_mean", "k1", "k2", "c1")
+    values = [getattr(heads, n) for n in names]
+    u_ref = heads.u_ref
+    if any(t is None for t in values) or u_ref is None:
+        qp_control(layer, heads)  # raises, naming the missing heads
+        raise AssertionError("qp_control accepted heads with missing outputs")
+    if heads.v.numel() != 1:
+        raise ValueError(f"qp_control_one needs heads of one frame, got leading shape {tuple(heads.v.shape)}")
+    # one stack and one host copy for the eight scalars (s does not enter the CLF)
+    d, mu, v, delta, kappa, k1, k2, c1 = torch.stack(values).view(-1).tolist()
+    return layer.solve_one((0.0, d, mu, v, delta), kappa, (k1, k2, c1), u_ref.view(2).tolist())
 
 
 _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_clf_uref": E2ECLFURef,
