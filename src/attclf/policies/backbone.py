@@ -192,7 +192,3 @@ class CNNLSTM(nn.Module):
         h = ifo[:, 3 * n:] * torch.tanh(c)
         return h.unsqueeze(1), (h.unsqueeze(0), c.unsqueeze(0))
 
-
-def num_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-

@@ -213,10 +213,6 @@ def affine(raw: Tensor, scale: tuple[float, float] | tuple[Tensor, Tensor]) -> T
     return scale[0] + scale[1] * raw[..., 0]
 
 
-def standardize(q: Tensor, scale: tuple[float, float]) -> Tensor:
-    return (q - scale[0]) / scale[1]
-
-
 def band(raw: Tensor, nominal: Tensor | float, ratio: float) -> Tensor:
     """Raw ``(..., 1)`` -> ``nominal * exp(ln(ratio) * tanh(raw))`` ``(...)``.
 
