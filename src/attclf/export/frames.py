@@ -2,8 +2,10 @@
 
 The trained policy (:class:`attclf.policies.LearnedPolicy`, the controller the evaluation
 runs) drives :class:`attclf.sim.LaneKeepingEnv` on roads drawn from ``seed``; every step's
-network inputs (exactly what the policy was fed) and its control are recorded, so the
-exported graph can be replayed over the same frames and compared control by control.
+network inputs (exactly what the policy was fed), the LSTM memory it started from and its
+control are recorded, so the exported graph can be replayed over the same frames (one car,
+memory carried) or fed any batch of them (each frame with its recorded memory) and compared
+control by control.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from attclf.control.base import Observation
 from attclf.policies import IMAGE_KINDS, LearnedPolicy, PolicyNet
@@ -28,12 +29,15 @@ class Frames:
         starts: ``(N,)`` bool, True at the first frame of an episode (memory reset to zeros).
         u: ``(N, 2)`` float64, the PyTorch policy's control at each frame [m/s^2, rad/s].
         observations: the :class:`Observation` of each frame (for timing the PyTorch policy).
+        memory: ``h (N, L)`` and ``c (N, L)`` float32, the LSTM memory the policy started each
+            frame from (zeros at a start); empty for a policy without memory.
     """
 
     inputs: dict[str, np.ndarray]
     starts: np.ndarray
     u: np.ndarray
     observations: list[Observation]
+    memory: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.starts)
@@ -57,6 +61,8 @@ def drive(net: PolicyNet, steps: int, seed: int = 0, episode_steps: int = 100) -
     policy = LearnedPolicy(net)
     names = ("image", "sensors") if uses_image else ("state",)
     cols: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    memory: dict[str, list[np.ndarray]] = {"h": [], "c": []} if uses_image else {}
+    lstm = net.config.backbone.lstm_hidden
     starts, us, observations = [], [], []
     obs, info = env.reset(seed=seed)
     start = True
@@ -66,6 +72,10 @@ def drive(net: PolicyNet, steps: int, seed: int = 0, episode_steps: int = 100) -
         pin = policy.inputs(o)
         for name in names:
             cols[name].append(np.ascontiguousarray(getattr(pin, name)[0, 0].numpy()))
+        if uses_image:
+            state = policy.memory
+            for k, name in enumerate(("h", "c")):
+                memory[name].append(np.zeros(lstm, np.float32) if state is None else state[k][0, 0].cpu().numpy().copy())
         u = policy.act(o)
         starts.append(start)
         us.append(u)
@@ -75,9 +85,5 @@ def drive(net: PolicyNet, steps: int, seed: int = 0, episode_steps: int = 100) -
         if start:
             obs, info = env.reset()
             policy.reset()
-    return Frames({n: np.stack(v) for n, v in cols.items()}, np.array(starts), np.array(us), observations)
-
-
-def torch_inputs(frames: Frames, i: int) -> dict[str, torch.Tensor]:
-    """Frame ``i``'s inputs as batch-1 tensors (without the memory)."""
-    return {n: torch.from_numpy(a[i:i + 1]) for n, a in frames.inputs.items()}
+    return Frames({n: np.stack(v) for n, v in cols.items()}, np.array(starts), np.array(us), observations,
+                  {n: np.stack(v) for n, v in memory.items()})

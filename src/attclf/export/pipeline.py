@@ -11,7 +11,10 @@ The check drives the PyTorch policy in closed loop on roads drawn from ``seed``
 (:func:`attclf.export.frames.drive`), replays the recorded frames through onnxruntime, the
 ``.pt2`` program and the step module in eager PyTorch, each with its own LSTM memory, and
 records the largest control difference and the median step time of each next to the PyTorch
-policy's own step (:meth:`attclf.policies.LearnedPolicy.act`).
+policy's own step (:meth:`attclf.policies.LearnedPolicy.act`). Then it feeds the same frames
+``B`` at a time for each batch size of ``ExportConfig.batches`` (each frame with the memory the
+PyTorch policy started it from) to onnxruntime, the ``.pt2`` program and the PyTorch policy's
+batched forward, and records each one's largest control difference and steps per second.
 """
 
 from __future__ import annotations
@@ -27,7 +30,17 @@ import torch
 from attclf.errors import UserError
 from attclf.export.frames import drive
 from attclf.export.step import PolicyStep, policy_step
-from attclf.export.verify import Check, compare, module_runner, onnx_runner, replay, time_pytorch
+from attclf.export.verify import (
+    BatchCheck,
+    Check,
+    compare,
+    compare_batched,
+    module_runner,
+    onnx_runner,
+    policy_runner,
+    replay,
+    time_pytorch,
+)
 from attclf.export.writer import ONNX_OPSET, export_program, write_onnx, write_program
 from attclf.policies import PolicyNet
 
@@ -45,12 +58,14 @@ class ExportConfig:
         seed: seed of the roads of the check drive (choose one the policy was not trained on).
         episode_steps: steps per episode of the check drive (the memory restarts with each).
         tolerance: largest accepted ``|u_exported - u_pytorch|`` [m/s^2 or rad/s].
+        batches: batch sizes ``B`` at which the frames are also fed ``B`` at a time.
     """
 
     frames: int = 200
     seed: int = 2_000_000
     episode_steps: int = 100
     tolerance: float = 1e-5
+    batches: tuple[int, ...] = (1, 8, 64)
 
     def __post_init__(self) -> None:
         if self.frames < 1:
@@ -59,16 +74,20 @@ class ExportConfig:
             raise ValueError(f"ExportConfig.episode_steps must be >= 1, got {self.episode_steps}")
         if not self.tolerance > 0:
             raise ValueError(f"ExportConfig.tolerance must be > 0, got {self.tolerance}")
+        if any(b < 1 for b in self.batches):
+            raise ValueError(f"ExportConfig.batches must be sizes >= 1, got {self.batches}")
 
 
 @dataclass(frozen=True)
 class ExportResult:
-    """Paths written and the checks (the first is the PyTorch policy itself, difference 0)."""
+    """Paths written and the checks (the first is the PyTorch policy itself, difference 0);
+    ``batched``: one per runtime and batch size of ``ExportConfig.batches``."""
 
     onnx: Path
     program: Path
     report: Path
     checks: tuple[Check, ...]
+    batched: tuple[BatchCheck, ...] = ()
 
 
 def _signature(step: PolicyStep) -> dict[str, dict[str, object]]:
@@ -78,9 +97,8 @@ def _signature(step: PolicyStep) -> dict[str, dict[str, object]]:
     outs = out if isinstance(out, tuple) else (out,)
     spec = lambda t, batch_axis: {"shape": ["B" if i == batch_axis else n for i, n in enumerate(t.shape)],  # noqa: E731
                                   "dtype": str(t.dtype).removeprefix("torch.")}
-    axis = lambda name: 1 if name.startswith(("h", "c")) else 0  # noqa: E731
-    return {"inputs": {n: spec(t, axis(n)) for n, t in zip(step.input_names, example)},
-            "outputs": {n: spec(t, axis(n)) for n, t in zip(step.output_names, outs)}}
+    return {"inputs": {n: spec(t, step.batch_axes[n]) for n, t in zip(step.input_names, example)},
+            "outputs": {n: spec(t, step.batch_axes[n]) for n, t in zip(step.output_names, outs)}}
 
 
 def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = ExportConfig(),
@@ -108,6 +126,9 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
     for name, run in runners.items():
         u, ms = replay(run, step, frames)
         checks.append(compare(name, u, ms, frames))
+    batched_runners = {"pytorch policy": policy_runner(step), "onnxruntime": runners["onnxruntime"],
+                       "torch.export (.pt2)": runners["torch.export (.pt2)"]}
+    batched = [compare_batched(name, run, frames, b) for b in config.batches for name, run in batched_runners.items()]
 
     report = output / "export.json"
     report.write_text(json.dumps({
@@ -116,11 +137,13 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
         "check": {**dataclasses.asdict(config), "frames_replayed": len(frames),
                   "episodes": int(np.sum(frames.starts)),
                   "runtimes": [{**dataclasses.asdict(c), "time_ratio": c.median_ms / checks[0].median_ms}
-                               for c in checks]},
+                               for c in checks],
+                  "batched": [dataclasses.asdict(c) for c in batched]},
         "source": source, "code_version": code_version(),
     }, indent=2) + "\n")
-    worst = max(checks[1:], key=lambda c: c.max_abs_diff)
+    worst: Check | BatchCheck = max([*checks[1:], *batched], key=lambda c: c.max_abs_diff)
     if worst.max_abs_diff > config.tolerance:
-        raise ExportError(f"{worst.name} differs from the PyTorch policy by {worst.max_abs_diff:.3g} "
+        at = f" at batch {worst.batch}" if isinstance(worst, BatchCheck) else ""
+        raise ExportError(f"{worst.name}{at} differs from the PyTorch policy by {worst.max_abs_diff:.3g} "
                           f"(tolerance {config.tolerance:g}) over {len(frames)} frames; files kept in {output}")
-    return ExportResult(onnx_path, pt2, report, tuple(checks))
+    return ExportResult(onnx_path, pt2, report, tuple(checks), tuple(batched))

@@ -13,15 +13,18 @@ kind                inputs                                               outputs
 ``att_clf_state``   state ``(B, 5)`` = ``(d, mu, v, delta, kappa)``       u
 ==================  ===================================================  ======================
 
-``sensors = (v, delta)`` [m/s, rad] are the car's own sensors; ``u (B, 2) = (u_a, u_omega)``
-[m/s^2, rad/s] float32; ``h, c`` are the LSTM memory (``L = lstm_hidden``; zeros at the first
-frame of an episode give exactly the policy's fresh start). The network is the policy's own
-modules (``net.heads``); the CLF-QP (Sec. 5.2, eq. 3 with eq. 9) is built from the heads with
-the constants of the policy's own QP layer (``net.qp``, :class:`attclf.clf.AttCLFQP`) by the
-one builder (:func:`attclf.clf.clf_qp_problem`) and solved in pure tensor ops
-(:func:`attclf.qp.tensor_solve`), so the graph holds the whole controller. Where the QP is not
-solved to tolerance, or the state is at the curvilinear singularity (``1 - d kappa`` below the
-margin), ``u`` is NaN: a deployment sees a failure, never a silently wrong control.
+``B`` is the batch (cars, or frames, stepped at once; any size, the exported graphs keep it
+dynamic: :attr:`PolicyStep.batch_axes`). ``sensors = (v, delta)`` [m/s, rad] are the car's
+own sensors; ``u (B, 2) = (u_a, u_omega)`` [m/s^2, rad/s] float32; ``h, c`` are the LSTM
+memory, batch on axis 1 as ``nn.LSTM`` keeps it (``L = lstm_hidden``; zeros at the first frame
+of an episode give exactly the policy's fresh start). The network is the policy's own modules
+(``net.heads``); the CLF-QP (Sec. 5.2, eq. 3 with eq. 9) is built from the heads with the
+constants of the policy's own QP layer (``net.qp``, :class:`attclf.clf.AttCLFQP`) by the one
+builder (:func:`attclf.clf.clf_qp_problem`) and solved in pure tensor ops (the tensor path of
+:mod:`attclf.qp`, the solve of :func:`attclf.qp.tensor_solve`), so the graph holds the whole
+controller. Where the QP is not solved to tolerance, or the state is at the curvilinear
+singularity (``1 - d kappa`` below the margin), ``u`` is NaN: a deployment sees a failure,
+never a silently wrong control.
 """
 
 from __future__ import annotations
@@ -32,7 +35,12 @@ from torch import Tensor, nn
 from attclf.clf import CLFTerms, clf_qp_problem, lane_keeping_terms
 from attclf.export._ops import EXPORT_OPS
 from attclf.policies import IMAGE_KINDS, HeadOutputs, PolicyInputs, PolicyNet
-from attclf.qp import tensor_solve
+from attclf.qp import _tensor
+from attclf.qp._tolerances import DEFAULT_TOLERANCES
+
+# Largest batch the exported graphs are declared for (torch.export needs a bound to reason
+# about sizes; far above any fleet or replay batch).
+MAX_BATCH = 1 << 16
 
 
 class PolicyStep(nn.Module):
@@ -40,6 +48,8 @@ class PolicyStep(nn.Module):
 
     input_names: tuple[str, ...] = ()
     output_names: tuple[str, ...] = ()
+    # the batch axis of every input and output, by name
+    batch_axes: dict[str, int] = {}
 
     def __init__(self, net: PolicyNet) -> None:
         super().__init__()
@@ -49,6 +59,12 @@ class PolicyStep(nn.Module):
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         """Random inputs of the right shapes and dtypes (a plausible state, not a real frame)."""
         raise NotImplementedError
+
+    def dynamic_shapes(self) -> dict[str, dict[int, torch.export.Dim]]:
+        """``torch.export``'s ``dynamic_shapes``: one dimension ``B`` (1 to :data:`MAX_BATCH`)
+        on the batch axis of every input."""
+        B = torch.export.Dim("B", min=1, max=MAX_BATCH)
+        return {name: {self.batch_axes[name]: B} for name in self.input_names}
 
     def control(self, heads: HeadOutputs) -> Tensor:
         """``u (B, 1, 2)`` from the heads: the direct output (V-E2E) or the CLF-QP's."""
@@ -63,8 +79,11 @@ class PolicyStep(nn.Module):
         terms = CLFTerms(V, LfV, torch.stack((LgV_v, LgV_delta), dim=-1))
         Q, p, G, h = clf_qp_problem(terms, u_ref.reshape(-1, 2).to(dt), cfg.clf.eps, cfg.vehicle,
                                     (cfg.clf.H_a, cfg.clf.H_omega), cfg.clf.slack_weight)
-        z, ok = tensor_solve(Q, p, G, h)  # NaN where not ok
-        ok = ok & (1 - d * kappa >= cfg.vehicle.singularity_margin)
+        # The tensor path's batch-first solve on the builder's (B, ...) matrices, which is what
+        # tensor_solve runs after its broadcast; that broadcast reads the sizes as ints, which
+        # would fix the exported batch to the example's.
+        z, _, _, status, _ = _tensor.solve(Q, p, G, h, DEFAULT_TOLERANCES)
+        ok = (status == _tensor.SOLVED) & (1 - d * kappa >= cfg.vehicle.singularity_margin)
         u = torch.where(ok.unsqueeze(-1), z[:, :2], torch.full_like(z[:, :2], float("nan")))
         return u.to(out_dtype).reshape(*lead, 2)
 
@@ -74,6 +93,7 @@ class ImagePolicyStep(PolicyStep):
 
     input_names = ("image", "sensors", "h", "c")
     output_names = ("u", "h_out", "c_out")
+    batch_axes = {"image": 0, "sensors": 0, "h": 1, "c": 1, "u": 0, "h_out": 1, "c_out": 1}
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         if batch < 1:
@@ -98,6 +118,7 @@ class StatePolicyStep(PolicyStep):
 
     input_names = ("state",)
     output_names = ("u",)
+    batch_axes = {"state": 0, "u": 0}
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         if batch < 1:

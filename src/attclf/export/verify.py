@@ -1,7 +1,10 @@
 """Replay recorded frames through an exported policy; compare and time it against PyTorch.
 
-Every runner takes one frame's inputs and the memory and returns ``(u, memory)``, so the
-replay feeds each its own memory exactly as a deployment would (zeros at an episode start).
+Every runner takes a batch of frames' inputs ``(B, ...)`` and their memory ``(1, B, L)`` and
+returns ``(u (B, 2), memory)``. :func:`replay` feeds one car's frames one at a time, each
+runner carrying its own memory exactly as a deployment would (zeros at an episode start);
+:func:`replay_batched` feeds the frames ``B`` at a time, each with the memory the PyTorch
+policy started it from, so every batch element is an independent check.
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ import torch
 
 from attclf.export.frames import Frames
 from attclf.export.step import PolicyStep
-from attclf.policies import LearnedPolicy
+from attclf.policies import LearnedPolicy, PolicyInputs
+from attclf.state import OBSERVED, SENSORS
+
+_OBSERVED_SENSORS = OBSERVED.take(SENSORS)
 
 Memory = tuple[np.ndarray, np.ndarray] | None
 Runner = Callable[[dict[str, np.ndarray], Memory], tuple[np.ndarray, Memory]]
@@ -60,6 +66,26 @@ def module_runner(module: Callable[..., object], step: PolicyStep) -> Runner:
     return run
 
 
+def policy_runner(step: PolicyStep) -> Runner:
+    """The PyTorch policy itself, batched: ``net(inputs, memory)`` (its regular forward, the QP
+    on the compiled kernel) under ``inference_mode``, with the step's signature."""
+    net = step.net
+
+    def run(inputs: dict[str, np.ndarray], memory: Memory) -> tuple[np.ndarray, Memory]:
+        t = {n: torch.from_numpy(a).unsqueeze(1) for n, a in inputs.items()}  # (B, T=1, ...)
+        if "state" in t:
+            pin = PolicyInputs(sensors=t["state"][..., _OBSERVED_SENSORS], state=t["state"])
+        else:
+            pin = PolicyInputs(sensors=t["sensors"], image=t["image"])
+        hidden = None if memory is None else (torch.from_numpy(memory[0]), torch.from_numpy(memory[1]))
+        with torch.inference_mode():
+            out = net(pin, hidden)
+        u = out.u[:, 0].numpy()
+        return u, None if out.hidden is None else (out.hidden[0].numpy(), out.hidden[1].numpy())
+
+    return run
+
+
 def zero_memory(step: PolicyStep) -> Memory:
     if "h" not in step.input_names:
         return None
@@ -80,6 +106,26 @@ def replay(run: Runner, step: PolicyStep, frames: Frames) -> tuple[np.ndarray, n
         ms.append((time.perf_counter() - t0) * 1e3)
         us.append(u[0])
     return np.array(us, dtype=np.float64), np.array(ms)
+
+
+def replay_batched(run: Runner, frames: Frames, batch: int) -> tuple[np.ndarray, float]:
+    """``u (N, 2)`` of ``run`` fed the frames ``batch`` at a time (each with its recorded
+    memory; the last batch wraps around to the first frames so every call has ``batch``) and
+    the median wall time of one call [ms]."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    n = len(frames)
+    order = np.arange(-(-n // batch) * batch) % n
+    us = np.empty((n, 2))
+    ms = []
+    for idx in order.reshape(-1, batch):
+        inputs = {name: np.ascontiguousarray(a[idx]) for name, a in frames.inputs.items()}
+        memory = (frames.memory["h"][idx][None], frames.memory["c"][idx][None]) if frames.memory else None
+        t0 = time.perf_counter()
+        u, _ = run(inputs, memory)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        us[idx] = u
+    return us, float(np.median(ms))
 
 
 def time_pytorch(step: PolicyStep, frames: Frames) -> np.ndarray:
@@ -115,3 +161,29 @@ def compare(name: str, u: np.ndarray, ms: np.ndarray, frames: Frames) -> Check:
     diff = np.abs(u - frames.u)
     diff = np.where(np.isnan(diff), np.inf, diff)
     return Check(name, float(diff.max()), float(np.median(ms)))
+
+
+@dataclass(frozen=True)
+class BatchCheck:
+    """One runtime at one batch size: agreement with the PyTorch policy's controls and throughput.
+
+    Attributes:
+        name: the runtime.
+        batch: frames per call ``B``.
+        max_abs_diff: as :attr:`Check.max_abs_diff`, over every frame.
+        median_ms: median wall time of one call of ``B`` frames [ms].
+        steps_per_s: control steps per second, ``B / median_ms * 1000``.
+    """
+
+    name: str
+    batch: int
+    max_abs_diff: float
+    median_ms: float
+    steps_per_s: float
+
+
+def compare_batched(name: str, run: Runner, frames: Frames, batch: int) -> BatchCheck:
+    u, ms = replay_batched(run, frames, batch)
+    diff = np.abs(u - frames.u)
+    diff = np.where(np.isnan(diff), np.inf, diff)
+    return BatchCheck(name, batch, float(diff.max()), ms, batch / ms * 1e3)

@@ -1,7 +1,7 @@
 """Write a :class:`~attclf.export.step.PolicyStep` as a ``torch.export`` program and an ONNX graph.
 
-Both are traced once at batch 1, the control loop of one car (the QP solve specialises the
-batch size, so a graph runs the batch it was traced with); the ONNX graph is converted from
+Both are traced once with a dynamic batch axis (:meth:`PolicyStep.dynamic_shapes`), so one
+graph runs one car's control loop (batch 1) or many at once; the ONNX graph is converted from
 the same exported program, so the two hold the same computation.
 """
 
@@ -18,10 +18,11 @@ ONNX_OPSET = 18
 
 
 def export_program(step: PolicyStep) -> torch.export.ExportedProgram:
-    """``torch.export`` of one step of one car (batch 1: inputs ``(1, ...)``, memory ``(1, 1, L)``)."""
-    example = step.example_inputs(1, torch.Generator().manual_seed(0))
+    """``torch.export`` of one step of ``B`` cars, ``B`` dynamic (inputs ``(B, ...)``, memory
+    ``(1, B, L)``); traced at B = 2, since torch.export fixes a dimension that is 1 in the example."""
+    example = step.example_inputs(2, torch.Generator().manual_seed(0))
     with torch.no_grad():
-        return torch.export.export(step, example, strict=False)
+        return torch.export.export(step, example, dynamic_shapes=step.dynamic_shapes(), strict=False)
 
 
 def write_program(program: torch.export.ExportedProgram, path: str | Path) -> Path:
@@ -46,5 +47,19 @@ def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: st
         registration.setLevel(level)
     if onnx_program is None:  # only the TorchScript-based exporter returns None
         raise RuntimeError("torch.onnx.export returned no ONNX program")
+    _name_batch_axis(onnx_program, step)
     onnx_program.save(str(path), external_data=False)
     return path
+
+
+def _name_batch_axis(onnx_program: torch.onnx.ONNXProgram, step: PolicyStep) -> None:
+    """Call the batch axis of the graph's inputs and outputs ``B``, as export.json does (the
+    exporter names it after torch.export's internal symbol)."""
+    import onnx_ir as ir
+
+    graph = onnx_program.model.graph
+    for value in (*graph.inputs, *graph.outputs):
+        if value.shape is not None and value.name in step.batch_axes:
+            dims = list(value.shape)
+            dims[step.batch_axes[value.name]] = ir.SymbolicDim("B")
+            value.shape = ir.Shape(dims)

@@ -43,6 +43,12 @@ class LearnedPolicy:
         self.last_heads: HeadOutputs | None = None
         self.last_step_ms = float("nan")
 
+    @property
+    def memory(self) -> LSTMState | None:
+        """The LSTM memory the next :meth:`act` starts from (``(h, c)``, each ``(1, 1, L)``;
+        None at the start of an episode and for the state policy)."""
+        return self._hidden
+
     def reset(self) -> None:
         self._hidden = None
         self.last_heads = None
