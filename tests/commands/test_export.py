@@ -32,15 +32,20 @@ def test_export_writes_verified_graphs(tmp_path, capsys):
     assert set(runtimes) == {"pytorch policy", "onnxruntime", "torch.export (.pt2)", "step module (eager)"}
     assert report["check"]["frames_replayed"] == 6 and report["check"]["episodes"] == 2
     assert all(r["max_abs_diff"] <= 1e-5 for r in runtimes.values())
+    batched = report["check"]["batched"]
+    assert {(r["name"], r["batch"]) for r in batched} == {
+        (n, b) for n in ("pytorch policy", "onnxruntime", "torch.export (.pt2)") for b in (1, 8, 64)}
+    assert all(r["max_abs_diff"] <= 1e-5 and r["steps_per_s"] > 0 for r in batched)
+    assert report["inputs"]["state"]["shape"] == ["B", 5] and report["outputs"]["u"]["shape"] == ["B", 2]
     assert "onnxruntime" in capsys.readouterr().out
 
     session = ort.InferenceSession(str(out / "policy.onnx"), providers=["CPUExecutionProvider"])
     program = torch.export.load(out / "policy.pt2").module()
-    state = torch.tensor([[0.3, 0.05, 9.0, 0.02, 0.01]])
+    state = torch.tensor([[0.3, 0.05, 9.0, 0.02, 0.01], [-0.4, 0.0, 7.0, -0.05, -0.02], [0.0, 0.1, 8.0, 0.0, 0.0]])
     got = session.run(None, {"state": state.numpy()})[0]
     with torch.no_grad():
         ref = program(state)
-    assert got.shape == (1, 2) and np.isfinite(got).all() and np.abs(got - ref.numpy()).max() <= 1e-5
+    assert got.shape == (3, 2) and np.isfinite(got).all() and np.abs(got - ref.numpy()).max() <= 1e-5
 
 
 def test_export_names_a_missing_checkpoint(tmp_path, capsys):

@@ -5,6 +5,7 @@ import torch
 
 from attclf.export import policy_step
 from attclf.export.writer import export_program, write_onnx, write_program
+
 from .test_step import tiny_net
 
 # One policy per step graph: without QP (V-E2E), QP and LSTM (att-CLF image: E2E-CLF and E2E-CLF

@@ -4,7 +4,8 @@
 
 Writes ``policy.onnx``, ``policy.pt2`` and ``export.json`` into the output folder, replays a
 closed-loop drive of the PyTorch policy through onnxruntime and the program, and prints the
-largest control difference and the step time of each runtime next to the PyTorch policy's.
+largest control difference and the step time of each runtime next to the PyTorch policy's,
+then the same frames fed B at a time (``--batches``): difference and steps per second.
 See docs/export.md.
 """
 
@@ -42,4 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     base = result.checks[0].median_ms
     for c in result.checks:
         print(f"{c.name:<22} {c.max_abs_diff:>10.2e} {c.median_ms:>9.3f} {c.median_ms / base:>7.2f}")
+    print(f"{'runtime':<22} {'B':>5} {'max |du|':>10} {'ms/call':>9} {'steps/s':>10}")
+    for b in result.batched:
+        print(f"{b.name:<22} {b.batch:>5} {b.max_abs_diff:>10.2e} {b.median_ms:>9.3f} {b.steps_per_s:>10.0f}")
     return 0

@@ -141,7 +141,8 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
                   "batched": [dataclasses.asdict(c) for c in batched]},
         "source": source, "code_version": code_version(),
     }, indent=2) + "\n")
-    worst: Check | BatchCheck = max([*checks[1:], *batched], key=lambda c: c.max_abs_diff)
+    candidates: list[Check | BatchCheck] = [*checks[1:], *batched]
+    worst = max(candidates, key=lambda c: c.max_abs_diff)
     if worst.max_abs_diff > config.tolerance:
         at = f" at batch {worst.batch}" if isinstance(worst, BatchCheck) else ""
         raise ExportError(f"{worst.name}{at} differs from the PyTorch policy by {worst.max_abs_diff:.3g} "
