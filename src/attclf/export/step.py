@@ -29,6 +29,8 @@ never a silently wrong control.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 from torch import Tensor, nn
 
@@ -38,8 +40,9 @@ from attclf.policies import IMAGE_KINDS, HeadOutputs, PolicyInputs, PolicyNet
 from attclf.qp import _tensor
 from attclf.qp._tolerances import DEFAULT_TOLERANCES
 
-# Largest batch the exported graphs are declared for (torch.export needs a bound to reason
-# about sizes; far above any fleet or replay batch).
+# Largest batch the exported graphs are declared for: a bound lets torch.export decide branches
+# on the size statically (B >= 1 is never an empty batch; at most 65 536 problems the tensor
+# path solves in one piece), and it is far above any fleet or replay batch.
 MAX_BATCH = 1 << 16
 
 
@@ -49,7 +52,7 @@ class PolicyStep(nn.Module):
     input_names: tuple[str, ...] = ()
     output_names: tuple[str, ...] = ()
     # the batch axis of every input and output, by name
-    batch_axes: dict[str, int] = {}
+    batch_axes: ClassVar[dict[str, int]] = {}
 
     def __init__(self, net: PolicyNet) -> None:
         super().__init__()
@@ -93,7 +96,7 @@ class ImagePolicyStep(PolicyStep):
 
     input_names = ("image", "sensors", "h", "c")
     output_names = ("u", "h_out", "c_out")
-    batch_axes = {"image": 0, "sensors": 0, "h": 1, "c": 1, "u": 0, "h_out": 1, "c_out": 1}
+    batch_axes: ClassVar[dict[str, int]] = {"image": 0, "sensors": 0, "h": 1, "c": 1, "u": 0, "h_out": 1, "c_out": 1}
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         if batch < 1:
@@ -118,7 +121,7 @@ class StatePolicyStep(PolicyStep):
 
     input_names = ("state",)
     output_names = ("u",)
-    batch_axes = {"state": 0, "u": 0}
+    batch_axes: ClassVar[dict[str, int]] = {"state": 0, "u": 0}
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None) -> tuple[Tensor, ...]:
         if batch < 1:
