@@ -24,7 +24,7 @@ from attclf.report.stats import (
     paired_matrices,
     verdict,
 )
-from attclf.report.table import NOT_MEASURED, Controllers, Table
+from attclf.report.tables import NOT_MEASURED, Controllers, Table
 
 HOLDS, DOES_NOT_HOLD, INCONCLUSIVE = "holds", "does not hold", "inconclusive"
 

@@ -19,7 +19,7 @@ from urllib.parse import quote
 
 from attclf.report.claims import ClaimRow, claims_table
 from attclf.report.run_folder import RunFolder
-from attclf.report.table import Table
+from attclf.report.tables import Table
 
 e = html.escape
 
