@@ -1,32 +1,44 @@
-"""The paper's claims checked on our numbers, each with a verdict from a confidence interval.
+"""The paper's claims checked on our numbers, each with a verdict from an interval, corrected for
+multiplicity over the claims table.
 
-Every claim is a sign of a paired difference: "A < B" is ``mean(A) - mean(B) < 0``, "A / B at
-most the paper's ratio r" is ``mean(A) - r mean(B) <= 0``. The verdict comes from the paired
-bootstrap interval of that difference over episodes and training seeds
-(:mod:`attclf.report.stats`): ``holds`` when the interval is below 0, ``does not hold`` when it
-is above, ``inconclusive`` when it contains 0; never from two point estimates. A claim whose
-numbers are absent is ``not measured``.
+Every claim is the sign of a statistic of per-episode numbers: "A < B" is ``mean(A) - mean(B) <
+0``, "A / B at most the paper's ratio r" is ``mean(A) / mean(B) <= r`` (the ratio's own
+interval). Intervals and p-values come from :mod:`attclf.report.stats` (training seeds and
+episodes resampled, a variant paired with its base on seeds as well as episodes). A claim's
+p-value: for an order ``a < b < c`` the largest of its parts' when every part points the claimed
+way (all must hold), else the smallest of those pointing against, times their number.
+
+The family is the claims of one table that get a verdict (measured, and backed by at least
+:data:`~attclf.report.stats.MIN_SEEDS` training seeds of every learned method in them); their
+p-values are Holm-Bonferroni adjusted, and a claim ``holds`` / ``does not hold`` when its
+adjusted p-value is below ``1 - LEVEL`` (familywise error at most 5 %), else ``inconclusive``.
+With fewer seeds the verdict reads ``"<n> seeds: not a verdict"``; a claim whose numbers are
+absent is ``not measured``. Never from two point estimates.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from itertools import pairwise
 from typing import Any
 
 from attclf.report.paper import METHOD_BY_NAME, label
 from attclf.report.stats import (
     LEVEL,
+    MIN_SEEDS,
     Interval,
-    bootstrap_difference,
-    bootstrap_mean,
-    combine,
-    episode_values,
-    paired_matrices,
-    verdict,
+    arms,
+    difference_interval,
+    holm,
+    is_trained,
+    mean_interval,
+    not_a_verdict,
+    ratio_interval,
 )
-from attclf.report.tables import NOT_MEASURED, Controllers, Table
+from attclf.report.tables import MISSING, NOT_MEASURED, Controllers, Table
 
 HOLDS, DOES_NOT_HOLD, INCONCLUSIVE = "holds", "does not hold", "inconclusive"
+ALPHA = 1 - LEVEL
 
 
 @dataclass(frozen=True)
@@ -36,9 +48,14 @@ class ClaimRow:
     Attributes:
         claim: the claim in words.
         paper: the paper's numbers.
-        ours: our numbers: the means with their intervals (or :data:`NOT_MEASURED`).
-        verdict: ``holds``, ``does not hold``, ``inconclusive`` or ``not measured``.
-        detail: the paired difference(s) with their intervals, or why the claim is not measured.
+        ours: our numbers: the means (or the ratio) with their intervals (or :data:`NOT_MEASURED`).
+        verdict: ``holds``, ``does not hold``, ``inconclusive``, ``"<n> seeds: not a verdict"`` or
+            ``not measured``.
+        detail: the paired statistic(s) with their intervals, or why the claim is not measured.
+        p: the claim's p-value before the correction (None when not measured).
+        p_holm: its Holm-adjusted p-value within the family (None outside the family).
+        seeds: the fewest training seeds of a learned method in the claim (None without one).
+        direction: ``holds`` or ``does not hold``: where the point estimates point.
     """
 
     claim: str
@@ -46,48 +63,52 @@ class ClaimRow:
     ours: str
     verdict: str
     detail: str = ""
+    p: float | None = None
+    p_holm: float | None = None
+    seeds: int | None = None
+    direction: str = ""
 
     @property
     def holds(self) -> bool | None:
-        """True / False when the interval decides, None when inconclusive or not measured."""
+        """True / False when the (corrected) interval decides, None otherwise."""
         return {HOLDS: True, DOES_NOT_HOLD: False}.get(self.verdict)
 
-
-def _missing(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], key: str) -> ClaimRow | None:
-    absent = [label(n) for n in names if not episode_values(ctrls, n, key)]
-    if absent:
-        return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, f"no per-episode {key} for {', '.join(absent)}")
-    return None
+    @property
+    def in_family(self) -> bool:
+        """Whether the claim gets a verdict (and so is one of the family Holm corrects over)."""
+        return self.p is not None and (self.seeds is None or self.seeds >= MIN_SEEDS)
 
 
-def _pair(ctrls: Controllers, a: str, b: str, key: str, scale: float = 1.0) -> tuple[Interval, Interval, Interval]:
-    A, B = paired_matrices(episode_values(ctrls, a, key), episode_values(ctrls, b, key))
-    if A.shape[1] == 0:
-        raise ValueError(f"{label(a)} and {label(b)} share no episode")
-    return bootstrap_mean(A), bootstrap_mean(B), bootstrap_difference(A, B, scale)
+def _seeds_text(d: Interval) -> str:
+    seeds = f"{d.seeds} seed{'' if d.seeds == 1 else 's'}"
+    how = "paired on seeds and episodes" if d.paired_seeds else "paired episodes, seeds drawn per method"
+    return f"{seeds} × {d.episodes} episodes, {how}"
 
 
-def _diff_text(a: str, b: str, d: Interval, scale: float = 1.0, digits: int = 3) -> str:
-    rhs = label(b) if scale == 1.0 else f"{scale:g} × {label(b)}"
-    return (f"{label(a)} − {rhs}: {d.text(digits)} ({d.seeds} seed(s) × {d.episodes} paired episodes)")
+def _measured(claim: str, paper: str, ours: str, detail: str, parts: list[tuple[Interval, float]],
+              names: tuple[str, ...]) -> ClaimRow:
+    """A measured claim from its parts ``(interval, null)`` (the claim: each statistic < its null)."""
+    against = [d.p_value(null) for d, null in parts if d.mean >= null]
+    if against:
+        p, direction = min(1.0, len(against) * min(against)), DOES_NOT_HOLD
+    else:
+        p, direction = max(d.p_value(null) for d, null in parts), HOLDS
+    seeds = min(d.seeds for d, _ in parts) if any(is_trained(n) for n in names) else None
+    return ClaimRow(claim, paper, ours, INCONCLUSIVE, detail, p, None, seeds, direction)
 
 
 def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], key: str = "mean_abs_d",
           digits: int = 3, unit: str = "") -> ClaimRow:
     """``names[0] < names[1] < ...`` in the per-episode ``key``."""
-    if (row := _missing(claim, paper, ctrls, names, key)) is not None:
-        return row
-    parts, means = [], {}
-    for a, b in zip(names, names[1:]):
-        try:
-            ma, mb, d = _pair(ctrls, a, b, key)
-        except ValueError as exc:
-            return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
-        means.setdefault(a, ma)
-        means[b] = mb
-        parts.append((verdict(d), _diff_text(a, b, d, digits=digits)))
-    ours = "; ".join(f"{label(n)} {m.text(digits)}{unit}" for n, m in means.items())
-    return ClaimRow(claim, paper, ours, combine([v for v, _ in parts]), "; ".join(t for _, t in parts))
+    try:
+        arm = dict(zip(names, arms(ctrls, names, key, label)))
+        parts = [(difference_interval(arm[a], arm[b]), 0.0) for a, b in pairwise(names)]
+    except ValueError as exc:
+        return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
+    ours = "; ".join(f"{label(n)} {mean_interval(arm[n]).text(digits)}{unit}" for n in names)
+    detail = "; ".join(f"{label(a)} − {label(b)}: {d.text(digits)} ({_seeds_text(d)})"
+                       for (a, b), (d, _) in zip(pairwise(names), parts))
+    return _measured(claim, paper, ours, detail, parts, names)
 
 
 def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float) -> ClaimRow:
@@ -95,19 +116,35 @@ def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float) -> ClaimR
     claim = f"mean deviation ratio {label(num)} / {label(den)} at most the paper's"
     pn, pd = METHOD_BY_NAME[num].paper_mean_deviation_m, METHOD_BY_NAME[den].paper_mean_deviation_m
     paper = f"{paper_ratio:.2f} ({pn:.3f} / {pd:.3f})"
-    if (row := _missing(claim, paper, ctrls, (num, den), "mean_abs_d")) is not None:
-        return row
     try:
-        ma, mb, d = _pair(ctrls, num, den, "mean_abs_d", scale=paper_ratio)
+        a, b = arms(ctrls, (num, den), "mean_abs_d", label)
+        r = ratio_interval(a, b)
     except ValueError as exc:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
-    ours = (f"{ma.mean / mb.mean:.2f} ({ma.mean:.3f} / {mb.mean:.3f})" if mb.mean > 0
-            else f"{ma.mean:.3f} / {mb.mean:.3f}")
-    return ClaimRow(claim, paper, ours, verdict(d), _diff_text(num, den, d, scale=paper_ratio))
+    ours = f"{r.text(2)} ({a.X.mean():.3f} / {b.X.mean():.3f})"
+    detail = f"{label(num)} / {label(den)}: {r.text(3)} against the paper's {paper_ratio:g} ({_seeds_text(r)})"
+    return _measured(claim, paper, ours, detail, [(r, paper_ratio)], (num, den))
+
+
+def decide(rows: list[ClaimRow]) -> list[ClaimRow]:
+    """The verdicts of a claims table: Holm-Bonferroni over the rows in the family
+    (:attr:`ClaimRow.in_family`), ``"<n> seeds: not a verdict"`` for measured rows with too few
+    seeds; ``not measured`` rows unchanged."""
+    family = [i for i, r in enumerate(rows) if r.in_family]
+    adjusted = dict(zip(family, holm([rows[i].p for i in family])))  # type: ignore[misc]
+    out = []
+    for i, r in enumerate(rows):
+        if i in adjusted:
+            out.append(replace(r, p_holm=adjusted[i], verdict=r.direction if adjusted[i] < ALPHA else INCONCLUSIVE))
+        elif r.p is not None and r.seeds is not None:
+            out.append(replace(r, verdict=not_a_verdict(r.seeds)))
+        else:
+            out.append(r)
+    return out
 
 
 def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> list[ClaimRow]:
-    """The paper's claims evaluated on our numbers, with verdicts from paired bootstrap intervals.
+    """The paper's claims evaluated on our numbers, with Holm-corrected verdicts.
 
     Args:
         normal: parsed ``results.json`` (normal scenario) or None.
@@ -118,7 +155,7 @@ def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None) ->
     """
     n: Controllers = dict((normal or {}).get("controllers") or {})
     g: Controllers = dict((glare or {}).get("controllers") or {})
-    return [
+    return decide([
         _less("mean deviation: NMPC < att-CLF (state) < CLF", "0.011 < 0.085 < 0.150", n,
               ("nmpc", "att-clf-state", "clf")),
         _less("mean deviation: att-CLF (image) < E2E-CLF < V-E2E", "0.218 < 0.328 < 0.573", n,
@@ -137,17 +174,37 @@ def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None) ->
         _less("uncertainty propagation smooths the steering under sun glare (steering TV, with UP vs without)",
               "qualitative (Fig. 6b)", g, ("att-clf-image+up", "att-clf-image"), "smoothness.steering_tv",
               unit=" rad"),
-    ]
+    ])
 
 
-def claims_table(rows: list[ClaimRow]) -> Table:
-    """The claims check as a :class:`Table`."""
+def _p_text(p: float | None) -> str:
+    return MISSING if p is None else "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def family_line(rows: list[ClaimRow]) -> str:
+    """One sentence: the family the verdicts are corrected over, and how."""
+    k = sum(r.in_family for r in rows)
+    few = [r for r in rows if r.p is not None and not r.in_family]
+    line = (f"multiplicity: the family is the {k} claim(s) of this table with a verdict; their p-values are "
+            f"Holm-Bonferroni adjusted (p (Holm)) and a verdict needs adjusted p < {ALPHA:.2f}, so the chance of "
+            f"any false verdict in the table is at most {100 * ALPHA:.0f} %")
+    if few:
+        line += (f"; {len(few)} measured claim(s) rest on fewer than {MIN_SEEDS} training seeds of a learned "
+                 "method: no verdict, the spread between trainings is not measured")
+    return line
+
+
+def claims_table(rows: list[ClaimRow], extra_notes: list[str] | None = None) -> Table:
+    """The claims check as a :class:`Table`; ``extra_notes`` go below the standard notes."""
     pct = f"{100 * LEVEL:.0f} %"
     return Table("Claims of the paper, checked on our simulator",
-                 ["Claim", "Paper", "Ours", "Verdict", "Paired difference"],
-                 [[r.claim, r.paper, r.ours, r.verdict, r.detail] for r in rows],
-                 [f"ours: mean [{pct} interval] over training seeds and held-out episodes; the verdict is read "
-                  f"from the {pct} paired bootstrap interval of the difference (episodes resampled jointly, "
-                  "seeds per method): holds = all below 0, does not hold = all above 0, inconclusive = contains 0",
-                  "the paper's interventions and glare numbers come from its real car, ours from the simulator"],
-                 key="claims", align="lllll")
+                 ["Claim", "Paper", "Ours", "Verdict", "p (Holm)", "Paired statistic"],
+                 [[r.claim, r.paper, r.ours, r.verdict, _p_text(r.p_holm), r.detail] for r in rows],
+                 [f"ours: mean [{pct} interval] over training seeds and held-out episodes (a ratio: the ratio "
+                  f"[{pct} interval of the ratio]); intervals are not adjusted for multiplicity, the verdicts are",
+                  "intervals: training seeds and episodes resampled (a variant with its base on the same seeds and "
+                  "episodes, other methods on the same episodes), small-sample t correction (docs/report.md)",
+                  family_line(rows),
+                  "the paper's interventions and glare numbers come from its real car, ours from the simulator",
+                  *(extra_notes or [])],
+                 key="claims", align="llllrl")

@@ -17,8 +17,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from attclf.report.claims import ClaimRow, claims_table
+from attclf.report.claims import ClaimRow, claims_table, family_line
 from attclf.report.run_folder import RunFolder
+from attclf.report.stats import MIN_SEEDS
 from attclf.report.tables import Table
 
 e = html.escape
@@ -76,6 +77,7 @@ class Page:
         claims: the claims rows.
         figures: ``{figure key: relative path or None}`` for the generated and found figures.
         embed: inline images as data URIs instead of relative paths.
+        claims_notes: extra lines under the claims table (e.g. episode counts that differ).
     """
 
     run: RunFolder
@@ -85,6 +87,7 @@ class Page:
     claims: list[ClaimRow]
     figures: dict[str, str | None] = field(default_factory=dict)
     embed: bool = False
+    claims_notes: list[str] = field(default_factory=list)
 
 
 def _src(run: RunFolder, rel: str, embed: bool) -> str:
@@ -271,11 +274,13 @@ def render(page: Page) -> str:
 
     add('<h2 id="claims">Reading the results: the paper\'s claims on our simulator</h2>')
     counts = [sum(r.verdict == v for r in page.claims) for v in ("holds", "does not hold", "inconclusive")]
-    unmeasured = len(page.claims) - sum(counts)
+    few = sum(r.verdict.endswith("not a verdict") for r in page.claims)
+    unmeasured = len(page.claims) - sum(counts) - few
     add(f"<p><strong>{counts[0]}</strong> of {len(page.claims)} claims hold on our numbers, "
-        f"<strong>{counts[1]}</strong> do not, {counts[2]} inconclusive (the interval contains 0), "
-        f"{unmeasured} not measured.</p>")
-    add(_claims_html(claims_table(page.claims)))
+        f"<strong>{counts[1]}</strong> do not, {counts[2]} inconclusive (after the Holm correction), "
+        f"{few} without a verdict (fewer than {MIN_SEEDS} training seeds), {unmeasured} not measured.</p>")
+    add(f"<p>{e(family_line(page.claims))}.</p>")
+    add(_claims_html(claims_table(page.claims, page.claims_notes)))
     add('<h2 id="notes">Notes</h2>')
     if run.notes and run.notes.strip():
         add('<div class="notes-md">' + markdown_to_html(run.notes) + "</div>")

@@ -24,13 +24,7 @@ from attclf.report.paper import (
     label,
     split_seed,
 )
-from attclf.report.stats import (
-    LEVEL,
-    bootstrap_mean,
-    episode_values,
-    paired_matrices,
-    seed_variants,
-)
+from attclf.report.stats import LEVEL, arms, mean_interval, seed_variants
 
 MISSING = "—"
 NOT_MEASURED = "not measured"
@@ -190,11 +184,10 @@ def deviation_interval(controllers: Controllers, name: str) -> tuple[str, str, s
     if not means:
         return MISSING, MISSING, MISSING
     mean = fmt(means[0] if len(means) == 1 else sum(means) / len(means))
-    rows = episode_values(controllers, name, "mean_abs_d")
-    X = paired_matrices(rows, rows)[0] if rows else None
-    if X is None or X.shape[1] == 0:
+    try:
+        ci = mean_interval(arms(controllers, (name,), "mean_abs_d")[0])
+    except ValueError:
         return mean, MISSING, MISSING
-    ci = bootstrap_mean(X)
     return mean, f"[{ci.lo:.3f}, {ci.hi:.3f}]", f"{ci.seeds} × {ci.episodes}"
 
 
@@ -210,6 +203,23 @@ def _suite_line(results: dict[str, Any] | None) -> str:
     parts = [f"{suite.get('episodes', '?')} episodes", f"at most {suite.get('steps', '?')} steps",
              f"scenario {suite.get('scenario', '?')}", f"first seed {suite.get('seed', '?')}"]
     return f"ours: suite {suite.get('name', '?')!s}, " + ", ".join(parts)
+
+
+def episode_count_line(results: dict[str, Any] | None, scenario: str = "") -> str | None:
+    """A line for the report when the controllers of one results file ran different numbers of
+    episodes (an interrupted or extended run); None when they agree. Table 1's mean is then over
+    each controller's own episodes, while its interval and every claim use the episodes common to
+    the methods they compare, so the two can disagree: the line says so."""
+    counts = {n: len(c.get("episodes") or []) for n, c in ((results or {}).get("controllers") or {}).items()
+              if isinstance(c, dict) and c.get("episodes")}
+    if len(set(counts.values())) <= 1:
+        return None
+    usual = max(set(counts.values()), key=list(counts.values()).count)
+    odd = ", ".join(f"{label(n)} {k}" for n, k in counts.items() if k != usual)
+    where = f" ({scenario})" if scenario else ""
+    return (f"episode counts differ{where}: {usual} episodes for most controllers, but {odd}; Table 1's mean "
+            "dev. is over each controller's own episodes, its interval and every claim over the episodes the "
+            "compared controllers have in common (the episode counts they state)")
 
 
 # ---------------------------------------------------------------------------- Table 1
@@ -234,12 +244,14 @@ def table1(results: dict[str, Any] | None) -> Table:
     notes = [f"paper: VISTA, 100 episodes of at most 300 steps, on an {PAPER_HARDWARE} "
              "(the paper prints seconds; here milliseconds)",
              _suite_line(results) + "; inference = per-step time of the controller alone, on the CPU the suite ran on (no GPU)",
-             f"ours: mean over training seeds and episodes, {100 * LEVEL:.0f} % bootstrap interval (episodes and "
-             "seeds resampled); inference times from the first seed's controller",
+             f"ours: mean over training seeds and episodes, {100 * LEVEL:.0f} % interval (training seeds and "
+             "episodes resampled, small-sample t correction; docs/report.md); with 1 training seed it covers the "
+             "episodes only, the spread between trainings is not measured; inference times from the first seed",
              "mean dev. charges a step that ends in an intervention as |d| = 2 m and drives on; to 1st exit = the "
              "paper's protocol, each episode ends at its first lane exit",
              f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation; oracle state = "
              "the policy's own attention and u_ref with the true d, mu, kappa in its QP"]
+    notes += [line] if (line := episode_count_line(results)) else []
     return Table("Table 1: mean lane deviation and inference time",
                  ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "To 1st exit [m]",
                   "Paper [m]", "Infer. median [ms]", "Infer. p95 [ms]", "Paper [ms]"], rows, notes, key="table1",

@@ -19,7 +19,7 @@ from attclf.report.run_folder import (
     RunFolder,
     load_run,
 )
-from attclf.report.tables import metrics_table, table1, table2
+from attclf.report.tables import episode_count_line, metrics_table, table1, table2
 from attclf.training.curves import plot_training_curves
 
 TABLE1_MD = "table1.md"
@@ -34,6 +34,12 @@ REPORT_HTML = "report.html"
 def table1_text(run_dir: str | Path) -> str:
     """Table 1 of ``run_dir/results.json`` as fixed-width text (paper column beside ours)."""
     return table1(load_run(run_dir).results).to_text()
+
+
+def claims_notes(run: RunFolder) -> list[str]:
+    """The lines the claims table adds about this run: episode counts that differ between controllers."""
+    lines = (episode_count_line(run.results, "normal"), episode_count_line(run.results_glare, "sun glare"))
+    return [line for line in lines if line]
 
 
 def _generated(run: RunFolder, name: str, made: Path | None, what: str) -> str | None:
@@ -73,7 +79,7 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
 
     (root / TABLE1_MD).write_text(t1.to_markdown())
     (root / TABLE2_MD).write_text(t2[0].to_markdown() + "\n" + t2[1].to_markdown())
-    (root / CLAIMS_MD).write_text(claims_table(claims).to_markdown())
+    (root / CLAIMS_MD).write_text(claims_table(claims, claims_notes(run)).to_markdown())
 
     figs: dict[str, str | None] = {
         "deviation_curve": _generated(run, DEVIATION_CURVE, figures.plot_deviation_curves(
@@ -88,5 +94,5 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
     }
     out = root / REPORT_HTML
     out.write_text(render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
-                               figures=figs, embed=embed)), encoding="utf-8")
+                               figures=figs, embed=embed, claims_notes=claims_notes(run))), encoding="utf-8")
     return out
