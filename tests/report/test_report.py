@@ -23,6 +23,7 @@ from attclf.report import (
     table2,
     write_report,
 )
+from attclf.report.claims import ClaimRow, decide, family_line
 from attclf.report.html import markdown_to_html
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -57,16 +58,41 @@ def _suite(scenario: str) -> dict:
             "versions": {"attclf": "0.1.0", "torch": "2.13.0", "machine": "2-core CPU"}}
 
 
-def _results() -> dict:
-    return {"suite": _suite("normal"),
-            "controllers": {n: _controller(n, d, 1.0 if "att" in n else 3.0, 2.0) for n, d in DEV.items()}}
+# Further training seeds of a learned method: every episode of seed k scaled by SPREAD[k] (their
+# mean is 1, so a method's mean over seeds is its DEV), interventions unchanged.
+SPREAD = (1.0, 1.01, 0.99)
 
 
-def _glare() -> dict:
+def _with_seeds(controllers: dict, seeds: int) -> dict:
+    """``controllers`` plus ``name@k`` (k < seeds) for every learned one, as ``attclf reproduce --seeds`` names them."""
+    out = dict(controllers)
+    for name, c in controllers.items():
+        if name in OBS and name != "att-clf-state":
+            continue
+        for k in range(1, seeds):
+            ck = json.loads(json.dumps(c))
+            for ep in ck["episodes"]:
+                ep["mean_abs_d"] *= SPREAD[k]
+            ck["mean_deviation_m"] *= SPREAD[k]
+            out[f"{name}@{k}"] = ck
+    return out
+
+
+def _variants(results: dict, name: str) -> list[dict]:
+    """The controllers of method ``name`` for every training seed."""
+    return [c for n, c in results["controllers"].items() if n == name or n.startswith(f"{name}@")]
+
+
+def _results(seeds: int = 3) -> dict:
+    return {"suite": _suite("normal"), "controllers": _with_seeds(
+        {n: _controller(n, d, 1.0 if "att" in n else 3.0, 2.0) for n, d in DEV.items()}, seeds)}
+
+
+def _glare(seeds: int = 3) -> dict:
     c = {"v-e2e": _controller("v-e2e", 0.9, 5.0, 6.0),
          "att-clf-image": _controller("att-clf-image", 0.7, 2.0, 5.0),
          "att-clf-image+up": _controller("att-clf-image+up", 0.5, 1.0, 3.0)}
-    return {"suite": _suite("sun-glare"), "controllers": c}
+    return {"suite": _suite("sun-glare"), "controllers": _with_seeds(c, seeds)}
 
 
 def _png(path: Path, color: tuple[int, int, int]) -> None:
@@ -134,11 +160,12 @@ def test_table1_markdown_has_ours_and_paper():
     row = next(line for line in md.splitlines() if line.startswith("| NMPC "))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:3] + cells[4:] == ["NMPC", "State", "0.012", "1 × 3", "0.011", "0.011", "41.3", "53.7", "818"]
-    lo, hi = (float(x) for x in cells[3].strip("[]").split(","))  # episodes 0.0108, 0.012, 0.0132
-    assert 0.0105 <= lo < 0.012 < hi <= 0.0135
+    lo, hi = (float(x) for x in cells[3].strip("[]").split(","))
+    # episodes 0.0108, 0.012, 0.0132 (sd 0.0012): 0.012 ± t(2 df) 4.30 x 0.0012 / sqrt(3) = ± 0.0030
+    assert hi - 0.012 == pytest.approx(0.012 - lo, abs=2e-4) and 0.0026 <= hi - 0.012 <= 0.0034
     row = next(line for line in md.splitlines() if line.startswith("| att-CLF (image) |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[:3] + cells[4:] == ["att-CLF (image)", "Image", "0.200", "1 × 3", "0.180", "0.218", "3.40", "4.42",
+    assert cells[:3] + cells[4:] == ["att-CLF (image)", "Image", "0.200", "3 × 3", "0.180", "0.218", "3.40", "4.42",
                                      "32.0"]
     assert "| CLF | State | 0.140 | [0.1" in md and "| 1 × 3 | 0.126 | 0.150 | 0.412 | 0.536 | 5.00 |" in md
     assert "2080Ti" in md
@@ -190,15 +217,19 @@ def test_claims_on_crafted_numbers():
     image = rows["mean deviation: att-CLF (image) < E2E-CLF < V-E2E"]
     assert image.verdict == "holds" and image.holds is True
     assert image.ours.startswith("att-CLF (image) 0.200 [") and "V-E2E 0.500 [" in image.ours
-    assert "att-CLF (image) − E2E-CLF: -0.100 [" in image.detail and "1 seed(s) × 3 paired episodes" in image.detail
+    assert "att-CLF (image) − E2E-CLF: -0.100 [" in image.detail
+    assert "3 seeds × 3 episodes, paired episodes, seeds drawn per method" in image.detail
     state = rows["mean deviation: NMPC < att-CLF (state) < CLF"]
     assert state.verdict == "does not hold" and state.holds is False
     assert "att-CLF (state) − CLF: 0.020 [" in state.detail
     r = rows["mean deviation ratio att-CLF (state) / CLF at most the paper's"]
     assert r.verdict == "does not hold" and r.ours.startswith("1.14") and r.paper.startswith("0.57")
-    assert "att-CLF (state) − 0.57 × CLF: 0.080 [" in r.detail
+    # the ratio carries its own interval, next to the point estimate
+    assert re.fullmatch(r"1\.14 \[1\.1\d, 1\.1\d\] \(0\.160 / 0\.140\)", r.ours), r.ours
+    assert "att-CLF (state) / CLF: 1.143 [" in r.detail and "against the paper's 0.57" in r.detail
     r = rows["mean deviation ratio att-CLF (image) / E2E-CLF at most the paper's"]
-    assert r.ours.startswith("0.67") and r.verdict == "does not hold"  # 0.200 - 0.66 * 0.300 > 0 on every episode
+    # 0.667 against 0.66: above on every episode, but the seed spread (±1 %) keeps 0.66 in the interval
+    assert r.ours.startswith("0.67 [") and r.verdict == "inconclusive" and r.p_holm >= r.p > 0.05
     r = rows["mean deviation ratio att-CLF (image) / V-E2E at most the paper's"]
     assert r.ours.startswith("0.40") and r.verdict == "does not hold"
     ablation = next(r for c, r in rows.items() if c.startswith("learned attention adds to a learned reference"))
@@ -206,6 +237,7 @@ def test_claims_on_crafted_numbers():
     assert "att-CLF (image) − E2E-CLF + learned u_ref: -0.050 [" in ablation.detail
     up = next(r for c, r in rows.items() if c.startswith("uncertainty propagation lowers"))
     assert up.verdict == "holds" and up.ours.startswith("att-CLF (image) + UP 0.500 [")
+    assert "paired on seeds and episodes" in up.detail
     fewer = next(r for c, r in rows.items() if "fewer interventions" in c and "normal" in c)
     assert fewer.verdict == "holds" and fewer.paper.startswith("1.6 vs 4.0")
 
@@ -213,16 +245,16 @@ def test_claims_on_crafted_numbers():
 def test_claim_with_overlapping_episodes_is_inconclusive():
     res = _results()
     # att-CLF (image) better on one episode, worse on another: the paired interval contains 0.
-    for ep, d in zip(res["controllers"]["att-clf-image"]["episodes"], (0.1, 0.5, 0.3)):
-        ep["mean_abs_d"] = d
-    for ep, d in zip(res["controllers"]["e2e-clf"]["episodes"], (0.3, 0.3, 0.3)):
-        ep["mean_abs_d"] = d
+    for name, devs in (("att-clf-image", (0.1, 0.5, 0.3)), ("e2e-clf", (0.3, 0.3, 0.3))):
+        for c in _variants(res, name):
+            for ep, d in zip(c["episodes"], devs):
+                ep["mean_abs_d"] = d
     row = check_claims(res, None)[1]
     assert row.verdict == "inconclusive" and row.holds is None
 
 
 def test_claims_use_every_training_seed():
-    res = _results()
+    res = _results(seeds=1)
     for k, shift in ((1, 0.05), (2, -0.05)):
         c = json.loads(json.dumps(res["controllers"]["att-clf-state"]))
         for ep in c["episodes"]:
@@ -234,22 +266,25 @@ def test_claims_use_every_training_seed():
     row = next(line for line in md.splitlines() if line.startswith("| att-CLF (state) |"))
     assert "| 3 × 3 |" in row and "| 0.160 |" in row
     state = check_claims(res, None)[0]
-    assert "3 seed(s) × 3 paired episodes" in state.detail
+    assert "3 seeds × 3 episodes" in state.detail and not state.verdict.endswith("not a verdict")
 
 
 def test_claims_ratio_that_holds_and_not_measured():
     res = _results()
-    for ep in res["controllers"]["att-clf-state"]["episodes"]:
-        ep["mean_abs_d"] *= 0.07 / 0.16  # 0.07 / 0.14 = 0.50 <= 0.57 on every episode
+    for c in _variants(res, "att-clf-state"):
+        for ep in c["episodes"]:
+            ep["mean_abs_d"] *= 0.07 / 0.16  # 0.07 / 0.14 = 0.50 <= 0.57 on every episode
     rows = check_claims(res, None)
     r = next(r for r in rows if r.claim.startswith("mean deviation ratio att-CLF (state) / CLF"))
     assert r.verdict == "holds" and r.ours.startswith("0.50")
     glare_rows = [r for r in rows if "glare" in r.claim]
     assert glare_rows and all(r.verdict == "not measured" and r.ours == "not measured" for r in glare_rows)
-    res["controllers"]["e2e-clf-uref"] = _controller("e2e-clf-uref", 0.15, 1.0, 2.0)  # below att-CLF (image)
+    uref = _with_seeds({"e2e-clf-uref": _controller("e2e-clf-uref", 0.15, 1.0, 2.0)}, 3)  # below att-CLF (image)
+    res["controllers"].update(uref)
     r = next(r for r in check_claims(res, None) if r.claim.startswith("learned attention adds"))
     assert r.verdict == "does not hold"
-    del res["controllers"]["e2e-clf-uref"]
+    for name in uref:
+        del res["controllers"][name]
     r = next(r for r in check_claims(res, None) if r.claim.startswith("learned attention adds"))
     assert r.verdict == "not measured" and "E2E-CLF + learned u_ref" in r.detail
     del res["controllers"]["nmpc"]
@@ -257,7 +292,67 @@ def test_claims_ratio_that_holds_and_not_measured():
     assert r.verdict == "not measured" and "NMPC" in r.detail
     assert all(r.holds is None for r in check_claims(None, None))
     md = claims_table(rows).to_markdown()
-    assert "| Claim | Paper | Ours | Verdict | Paired difference |" in md and "not measured" in md
+    assert "| Claim | Paper | Ours | Verdict | p (Holm) | Paired statistic |" in md and "not measured" in md
+
+
+def test_one_seed_is_not_a_verdict_anywhere(tmp_path: Path):
+    """The demo trains each policy once: no claim about a learned method gets a verdict, in the
+    rows, in claims.md and in report.html."""
+    rows = check_claims(_results(seeds=1), _glare(seeds=1))
+    measured = [r for r in rows if r.verdict != "not measured"]
+    assert measured and all(r.verdict == "1 seed: not a verdict" and r.holds is None and r.p_holm is None
+                            for r in measured)
+    root = make_fake_run(tmp_path / "demo")
+    (root / "results.json").write_text(json.dumps(_results(seeds=1)))
+    (root / "results_sun-glare.json").write_text(json.dumps(_glare(seeds=1)))
+    html_text = write_report(root).read_text()
+    claims_md = (root / "claims.md").read_text()
+    for text in (claims_md, html_text):
+        assert "1 seed: not a verdict" in text and "the family is the 0 claim(s)" in text
+    assert "| holds |" not in claims_md and "| does not hold |" not in claims_md
+    assert '<span class="verdict">holds</span>' not in html_text
+    assert "9 without a verdict (fewer than 3 training seeds)" in html_text
+
+
+def test_two_seeds_is_not_a_verdict():
+    rows = check_claims(_results(seeds=2), None)
+    assert rows[0].verdict == "2 seeds: not a verdict" and rows[0].seeds == 2
+
+
+def test_holm_over_the_family_of_verdicts():
+    def row(p: float, seeds: int | None = 3, direction: str = "holds") -> ClaimRow:
+        return ClaimRow("c", "", "", "inconclusive", "", p, None, seeds, direction)
+
+    # raw p 0.001, 0.01, 0.03, 0.04: Holm gives 0.004, 0.03, 0.06, 0.06; the 1-seed row is outside the family
+    # (it does not make the family larger) and the not-measured one too
+    # (it does not make the family larger), the not-measured one too; a claim between methods
+    # without training (seeds None) needs no seeds
+    out = decide([row(0.04), row(0.01, direction="does not hold"), row(0.03), row(1e-6, seeds=1),
+                  ClaimRow("c", "", "not measured", "not measured"), row(0.001, seeds=None)])
+    assert [r.verdict for r in out] == ["inconclusive", "does not hold", "inconclusive", "1 seed: not a verdict",
+                                        "not measured", "holds"]
+    assert [r.p_holm for r in out] == [pytest.approx(0.06), pytest.approx(0.03), pytest.approx(0.06), None, None,
+                                       pytest.approx(0.004)]
+    assert "the family is the 4 claim(s)" in family_line(out) and "Holm-Bonferroni" in family_line(out)
+    # without the correction 0.03 and 0.04 would be verdicts too
+    assert sum(r.p < 0.05 for r in out if r.in_family) == 4
+
+
+def test_episode_counts_that_differ_are_stated(tmp_path: Path):
+    res = _results()
+    for c in _variants(res, "att-clf-image"):
+        c["episodes"] = c["episodes"][:2]  # an interrupted evaluation
+    line = "episode counts differ"
+    assert not any(line in n for n in table1(_results()).notes)
+    note = next(n for n in table1(res).notes if n.startswith(line))
+    assert "3 episodes for most controllers" in note and "att-CLF (image) 2" in note
+    row = check_claims(res, None)[1]
+    assert "3 seeds × 2 episodes" in row.detail  # the claim compares on the common episodes ...
+    root = make_fake_run(tmp_path / "run")
+    (root / "results.json").write_text(json.dumps(res))
+    html_text = write_report(root).read_text()
+    assert (root / "claims.md").read_text().count(f"{line} (normal)") == 1  # ... and says so
+    assert f"{line} (normal)" in html_text and f"{line}:" in (root / "table1.md").read_text()
 
 
 # ---------------------------------------------------------------------------- report
