@@ -87,9 +87,11 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
     names = [s.name for s in plan.specs["normal"]]
     assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf") and not m.endswith("+oracle")]
-    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@1" not in names
-    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive seed 0 only
+    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf")]
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@2" in names
+    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive every seed
+    oracle = next(s for s in plan.specs["normal"] if s.name == "e2e-clf+oracle@1")
+    assert oracle.checkpoint.endswith("train/e2e_clf@1/best.pt")  # its base's network at that seed
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(

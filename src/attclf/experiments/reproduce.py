@@ -72,15 +72,14 @@ def suite_config(cfg: ReproduceConfig, scenario: str):
 def controller_specs(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list:
     """The specs of ``methods`` for every training seed: a learned method ``m`` is evaluated as
     ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; variants (``+up``) share
-    their base's. The oracle probes diagnose one trained network, so they drive seed 0 only."""
+    their base's (``+up``, ``+oracle``: on every seed, so each pairs with its base seed by seed)."""
     from attclf.evaluation import parse_controllers
 
     learned = sorted({split_name(m)[0] for m in methods} & set(LEARNED_NAMES))
     first = parse_controllers(list(methods), [f"{b}={train_dir(cfg, policy_kind(b)) / 'best.pt'}" for b in learned],
                               uncertainty_samples=cfg.uncertainty_samples)
     return first + [replace(s, name=seeded(s.name, k), checkpoint=str(train_dir(cfg, s.kind, k) / "best.pt"))
-                    for k in range(1, cfg.n_seeds) for s in first
-                    if s.checkpoint and split_name(s.name)[1] != "oracle"]
+                    for k in range(1, cfg.n_seeds) for s in first if s.checkpoint]
 
 
 @dataclass(frozen=True)
