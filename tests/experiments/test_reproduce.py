@@ -11,17 +11,29 @@ from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 
 
-def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
+def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
     import torch
 
+    import attclf.data
     from attclf.experiments.reproduce import train_config
     from attclf.policies.checkpoint import load_checkpoint
     from attclf.training import fit, open_datasets
 
+    opened: list[str] = []  # the splits this process reads (the trainings run on the workers)
+
+    class Recorded(attclf.data.SequenceDataset):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            opened.append(self.split)
+
+    monkeypatch.setattr(attclf.data, "SequenceDataset", Recorded)
     out = tmp_path / "run"
     args = ["--preset", "tiny", "--output", str(out), "--workers", "2", "--drive-steps", "6",
             "--uncertainty-samples", "8"]
     assert main(args) == 0
+    # the numbers about the networks come from the test split, never from the one that chose best.pt
+    assert "test" in opened and "val" not in opened
+    monkeypatch.undo()
     # The policies trained side by side on two workers have the weights of a training here.
     for kind in ("v_e2e", "att_clf_image"):
         cfg = dataclasses.replace(train_config(ReproduceConfig(preset="tiny", output=str(out)), kind),
@@ -34,6 +46,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
     notes_md = (out / "notes.md").read_text()
     assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
+    assert "test split" in notes_md and "validation" not in notes_md
     table = (out / "table1.md").read_text()
     for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state"):
         assert f"| {row} | Image | " in table and f"| {row} | Image | — |" not in table, row

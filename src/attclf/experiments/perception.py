@@ -1,6 +1,7 @@
-"""What the image policies perceive: estimate quality on a validation set, a linear probe of
-a network's image features, and the paper's Fig. 4b (uncertainty propagation) on the frame
-with the widest estimate."""
+"""What the image policies perceive: estimate quality on held-out frames, a linear probe of a
+network's image features, and the paper's Fig. 4b (uncertainty propagation) on the frame with
+the widest estimate. ``attclf reproduce`` passes the dataset's test split: the validation split
+chose ``best.pt``, so scores on it would flatter the checkpoint."""
 
 from __future__ import annotations
 
@@ -72,11 +73,11 @@ def linear_probe(net, train_set, val_set, max_windows: int = 300, ridge: float =
 
     A ridge regression (penalty ``ridge`` on standardised features) from the LSTM output of
     ``net``'s backbone to the true ``d, mu, kappa``, fitted on the frames of ``train_set``
-    windows and scored on ``val_set``'s. For V-E2E, which has no state heads, it says whether
+    windows and scored on ``val_set``'s (the test split in ``attclf reproduce``). For V-E2E, which has no state heads, it says whether
     its features would support the estimates a CLF needs.
 
     Returns:
-        ``{"d"|"mu"|"kappa": {"corr", "rmse", "std"}}`` on the validation frames, the fields of
+        ``{"d"|"mu"|"kappa": {"corr", "rmse", "std"}}`` on the ``val_set`` frames, the fields of
         :func:`perception_quality`.
     """
     F, Y = _features(net, train_set, max_windows)
@@ -90,7 +91,7 @@ def linear_probe(net, train_set, val_set, max_windows: int = 300, ridge: float =
 
 
 def uncertainty_figure(net, dataset, path: Path, samples: int) -> None:
-    """The paper's Fig. 4b on one validation frame: the frame with the widest d estimate."""
+    """The paper's Fig. 4b on one frame of ``dataset``: the frame with the widest d estimate."""
     from attclf.policies import policy_inputs
     from attclf.uncertainty import UncertaintyConfig, plot_propagation, propagate
 

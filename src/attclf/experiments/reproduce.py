@@ -43,7 +43,8 @@ def data_config(cfg: ReproduceConfig):
     gen_cfg = replace(PRESETS[cfg.base_preset](), output=str(cfg.run_dir / "data"), workers=max(cfg.workers, 1),
                       backend=cfg.backend, address=cfg.address)
     if cfg.preset == "tiny":  # the evaluation's camera: policies see the same frames in both
-        gen_cfg = replace(gen_cfg, height=64, width=160, episodes=8, split=(0.5, 0.5, 0.0), progress=False)
+        gen_cfg = replace(gen_cfg, height=64, width=160, episodes=8, split=(0.5, 0.25, 0.25),
+                          progress=False)
     return gen_cfg
 
 
@@ -181,7 +182,7 @@ def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...]
 
 
 def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
-    from attclf.data import SequenceDataset
+    from attclf.data import DatasetError, SequenceDataset
     from attclf.experiments.drive import drive
     from attclf.experiments.perception import linear_probe, perception_quality, uncertainty_figure
     from attclf.policies.attention import attention_profile, plot_attention_profile
@@ -194,15 +195,21 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     nets = {k: load_net(train_dir(cfg, k) / "best.pt") for k in ("att_clf_state", "v_e2e", *estimating)}
     net = nets["att_clf_image"]
     seq_len = train_config(cfg, "att_clf_image").seq_len
-    val = SequenceDataset(run / "data", split="val", seq_len=seq_len)
-    plot_attention_profile(attention_profile(net, val), run / "attention_profile.png",
-                           title="att-CLF (image): attention against lateral offset d (validation set)")
-    plot_attention_profile(attention_profile(nets["att_clf_state"], val),
+    # The validation split chose best.pt; what the report says about the networks comes from
+    # the test split, which neither training nor the choice of checkpoint has seen.
+    test = SequenceDataset(run / "data", split="test", seq_len=seq_len)
+    if len(test) == 0:
+        raise DatasetError(f"{run / 'data'}: the test split has no window of {seq_len} frames; the figures and "
+                           "the perception scores need one (more episodes, or a larger test share)")
+    plot_attention_profile(attention_profile(net, test), run / "attention_profile.png",
+                           title="att-CLF (image): attention against lateral offset d (test split)")
+    plot_attention_profile(attention_profile(nets["att_clf_state"], test),
                            run / "attention_profile_state.png",
-                           title="att-CLF (state): attention against lateral offset d (validation set)")
-    uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
-    perception = {controller_name(k): perception_quality(nets[k], val) for k in estimating}
-    probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len), val)}
+                           title="att-CLF (state): attention against lateral offset d (test split)")
+    uncertainty_figure(net, test, run / "uncertainty_density.png", cfg.uncertainty_samples)
+    perception = {controller_name(k): perception_quality(nets[k], test) for k in estimating}
+    probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len),
+                                    test)}
     (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
 
     frames = run / "frames"

@@ -37,7 +37,8 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None, probes:
             (:func:`attclf.experiments.perception.linear_probe`), listed as extra rows.
     """
     lines = ["**Reading this run**", "",
-             "Perception of the image policies on the validation set (estimate vs truth):", "",
+             "Perception of the image policies on the dataset's test split (estimate vs truth; episodes that "
+             "neither training nor the choice of `best.pt` saw):", "",
              "| policy | corr(d) | RMSE d [m] | corr(mu) | RMSE mu [rad] | corr(kappa) | RMSE kappa [1/m] "
              "| corr(d_hat, delta) | corr(d_hat, d_hat with a frozen image) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -46,7 +47,7 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None, probes:
     lines.append("")
     if probes:
         lines += ["- A linear probe is a ridge regression from the network's image features (its LSTM output, "
-                  "no sensors) to d, mu, kappa, fitted on the training frames and scored on the validation "
+                  "no sensors) to d, mu, kappa, fitted on the training frames and scored on the test-split "
                   "frames: how much of the state the features hold, for a policy without state heads.", ""]
     shortcut = [name for name, q in perception.items() if q["d"].get("corr_frozen", 0.0) > 0.8]
     if shortcut:
