@@ -57,6 +57,8 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
         assert (out / name).exists(), name
     html = (out / "report.html").read_text()
     assert "Table 1" in html
+    claims_md = (out / "claims.md").read_text()  # one training seed: intervals, no verdict
+    assert "1 seed: not a verdict" in claims_md and "| holds |" not in claims_md and "| does not hold |" not in claims_md
     capsys.readouterr()
 
     # A second run finds every stage done and redoes none of them.
