@@ -11,17 +11,29 @@ from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 
 
-def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
+def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
     import torch
 
+    import attclf.data
     from attclf.experiments.reproduce import train_config
     from attclf.policies.checkpoint import load_checkpoint
     from attclf.training import fit, open_datasets
 
+    opened: list[str] = []  # the splits this process reads (the trainings run on the workers)
+
+    class Recorded(attclf.data.SequenceDataset):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            opened.append(self.split)
+
+    monkeypatch.setattr(attclf.data, "SequenceDataset", Recorded)
     out = tmp_path / "run"
     args = ["--preset", "tiny", "--output", str(out), "--workers", "2", "--drive-steps", "6",
             "--uncertainty-samples", "8"]
     assert main(args) == 0
+    # the numbers about the networks come from the test split, never from the one that chose best.pt
+    assert "test" in opened and "val" not in opened
+    monkeypatch.undo()
     # The policies trained side by side on two workers have the weights of a training here.
     for kind in ("v_e2e", "att_clf_image"):
         cfg = dataclasses.replace(train_config(ReproduceConfig(preset="tiny", output=str(out)), kind),
@@ -34,6 +46,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
     notes_md = (out / "notes.md").read_text()
     assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
+    assert "test split" in notes_md and "validation" not in notes_md
     table = (out / "table1.md").read_text()
     for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state"):
         assert f"| {row} | Image | " in table and f"| {row} | Image | — |" not in table, row
@@ -44,6 +57,8 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
         assert (out / name).exists(), name
     html = (out / "report.html").read_text()
     assert "Table 1" in html
+    claims_md = (out / "claims.md").read_text()  # one training seed: intervals, no verdict
+    assert "1 seed: not a verdict" in claims_md and "| holds |" not in claims_md and "| does not hold |" not in claims_md
     capsys.readouterr()
 
     # A second run finds every stage done and redoes none of them.
@@ -87,9 +102,11 @@ def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
     assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
     names = [s.name for s in plan.specs["normal"]]
     assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf") and not m.endswith("+oracle")]
-    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@1" not in names
-    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive seed 0 only
+    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf")]
+    assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@2" in names
+    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive every seed
+    oracle = next(s for s in plan.specs["normal"] if s.name == "e2e-clf+oracle@1")
+    assert oracle.checkpoint.endswith("train/e2e_clf@1/best.pt")  # its base's network at that seed
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
