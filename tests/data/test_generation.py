@@ -80,7 +80,8 @@ def _assert_same(a: dict, b: dict) -> None:
 def test_file_and_items_follow_schema(reference: Path) -> None:
     assert STATE_FIELDS == ("s", "d", "mu", "v", "delta", "kappa") and tuple(range(6)) == (S, D, MU, V, DELTA, KAPPA)
     with h5py.File(reference / chunk_name(0), "r") as f:
-        assert f.attrs["format_version"] == 1 and f.attrs["complete"]
+        assert f.attrs["format_version"] == 2 and f.attrs["complete"]
+        assert f.attrs["identity/kind"] == "guided" and f.attrs["identity/chunk"] == 0
         assert f["image"].dtype == np.uint8 and f["image"].shape[1:] == (3, 16, 32)
         assert f["image"].compression == "gzip" and f["image"].fletcher32
         n = f.attrs["n_frames"]

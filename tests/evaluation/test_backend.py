@@ -1,4 +1,4 @@
-"""attclf.evaluation.backend on Ray (a local instance with 2 CPUs, one per module): the same
+"""attclf.workers on Ray (a local instance with 2 CPUs, one per module): the same
 dataset and the same results.json as a run in this process, which the local process pool
 matches too (tests/evaluation/test_runner.py, tests/data/test_generation.py); failures as
 one-line errors."""
@@ -17,7 +17,7 @@ import ray
 from attclf.data import generate, tiny_preset
 from attclf.data.schema import FRAME_DATASETS
 from attclf.evaluation import EvaluateConfig, SuiteConfig, WorkerError, evaluate, parse_controllers
-from attclf.evaluation.backend import run_tasks
+from attclf.workers import run_tasks
 
 TIMING = ("inference_ms_median", "inference_ms_p95")
 

@@ -16,7 +16,7 @@ import pytest
 from attclf.commands.generate import main as generate_main
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.evaluation import EvaluateConfig, SuiteConfig, WorkerError, evaluate, runner
-from attclf.evaluation.backend import run_tasks
+from attclf.workers import run_tasks
 
 GEN = ["--preset", "tiny", "--episodes", "4", "--steps", "6", "--episodes-per-chunk", "1", "--progress", "false"]
 

@@ -13,8 +13,11 @@ from torch.utils.data import Dataset
 
 from attclf.data.schema import (
     CHUNK_GLOB,
+    MANIFEST,
     SPLITS,
     DatasetError,
+    check_identity,
+    check_manifest_identity,
     chunk_name,
     episode_table,
     open_chunk,
@@ -28,22 +31,27 @@ _MAX_OPEN = 16
 _CHUNK_CACHE = 8 << 20
 
 
-def _resolve(path_or_paths: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[list[Path], tuple[float, ...]]:
-    """Chunk files and split shares of one dataset folder, one chunk file, or a list of them."""
+def _resolve(path_or_paths: str | os.PathLike | Sequence[str | os.PathLike]
+             ) -> tuple[list[Path], tuple[float, ...], dict[Path, dict]]:
+    """Chunk files, split shares and, for the files of a dataset folder, the identity its
+    manifest says they carry; of one dataset folder, one chunk file, or a list of them."""
     items = [path_or_paths] if isinstance(path_or_paths, (str, os.PathLike)) else list(path_or_paths)
     if not items:
         raise DatasetError("SequenceDataset needs at least one dataset folder or chunk file")
     files: list[Path] = []
+    identities: dict[Path, dict] = {}
     shares: tuple[float, ...] | None = None
     for item in map(Path, items):
         if item.is_dir():
             manifest = read_manifest(item)
+            identity = check_manifest_identity(item / MANIFEST, manifest)
             want = [item / chunk_name(c) for c in range(int(manifest["n_chunks"]))]
             missing = [p.name for p in want if not p.exists()]
             if missing:
                 raise DatasetError(f"{item}: incomplete dataset, {len(missing)} of {len(want)} chunk files missing "
                                    f"(first: {missing[0]}); rerun `attclf generate` with the same settings to finish")
             files += want
+            identities.update({p: identity for p in want})
             s = tuple(manifest["config"]["split"])
         elif item.is_file():
             files.append(item)
@@ -55,7 +63,22 @@ def _resolve(path_or_paths: str | os.PathLike | Sequence[str | os.PathLike]) -> 
             if shares is not None and s != shares:
                 raise DatasetError(f"{item}: split shares {s} differ from those of the other folders {shares}")
             shares = s
-    return files, shares or (0.8, 0.1, 0.1)
+    return files, shares or (0.8, 0.1, 0.1), identities
+
+
+def _check_chunk_identity(path: Path, f: h5py.File, table: dict[str, np.ndarray], expected: dict | None) -> None:
+    """A chunk of a folder carries the folder's identity and its own index; any chunk's
+    episodes have the seeds its identity says (``seed + id``)."""
+    chunk = int(path.name[len("chunk-"):-len(".h5")]) if expected is not None else None
+    if expected is not None:
+        check_identity(path, f.attrs, expected, chunk)
+    elif "identity/seed" not in f.attrs:
+        raise DatasetError(f"{path}: no identity/seed attribute; not a chunk of this format")
+    seed0 = int(f.attrs["identity/seed"])
+    wrong = [int(i) for i, s in zip(table["id"], table["seed"]) if int(s) != seed0 + int(i)]
+    if wrong:
+        raise DatasetError(f"{path}: episodes/seed of episodes {wrong[:5]} is not identity/seed + episodes/id "
+                           f"= {seed0} + id; the file is malformed")
 
 
 def _check_finite(path: Path, row: int, **arrays: np.ndarray) -> None:
@@ -106,7 +129,7 @@ class SequenceDataset(Dataset):
         stride = seq_len if stride is None else stride
         if not (isinstance(stride, int) and stride >= 1):
             raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
-        self.files, shares = _resolve(path_or_paths)
+        self.files, shares, identities = _resolve(path_or_paths)
         self.split_shares = tuple(split_shares) if split_shares is not None else shares
         self.split, self.seq_len, self.stride, self.images = split, seq_len, stride, images
         # (file index, first row, episode id) per window; episodes_by_split for inspection.
@@ -117,6 +140,7 @@ class SequenceDataset(Dataset):
         for fi, path in enumerate(self.files):
             with open_chunk(path) as f:
                 table = episode_table(f)
+                _check_chunk_identity(path, f, table, identities.get(path))
                 shape = tuple(f["image"].shape[1:])
             if self.image_shape is None:
                 self.image_shape = shape

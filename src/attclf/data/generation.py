@@ -2,9 +2,11 @@
 
 The unit of work is a *chunk*: ``episodes_per_chunk`` consecutive episodes driven side by side
 in one :class:`~attclf.sim.core.LaneKeepingCore` (so one renderer call draws all their frames)
-and written together as ``chunk-NNNNNN.h5``. A chunk is written to ``*.h5.<pid>.tmp``, flushed,
-fsynced and then renamed into place, so a chunk file either exists complete or not at all; a
-restart skips chunks whose file exists and discards ``*.tmp`` leftovers. A chunk's content is
+and written together as ``chunk-NNNNNN.h5``. A chunk is written atomically
+(:mod:`attclf.atomic`), so a chunk file either exists complete or not at all; a restart
+discards temporary leftovers and skips chunks whose file exists, after checking that each
+carries this dataset's identity (kind, schema, config hash, seed, chunk index): a chunk of
+another dataset is refused, naming the file and the field. A chunk's content is
 a function of the config and the chunk index alone (not of the worker or of what ran before),
 so an interrupted and resumed run gives the same frames as an uninterrupted one.
 """
@@ -26,6 +28,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from attclf.atomic import atomic_path, stale_temps
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
 from attclf.data.config import RESUME_MAY_CHANGE, RUN_ONLY, GenerateConfig
@@ -34,17 +37,23 @@ from attclf.data.schema import (
     FALLBACKS,
     FORMAT_VERSION,
     MANIFEST,
-    TMP_SUFFIX,
     DatasetError,
+    check_identity,
+    check_manifest_identity,
     chunk_name,
     open_chunk,
     read_manifest,
+    run_identity,
+    stamp_identity,
     write_json_atomic,
 )
 from attclf.dynamics import STATE_DIM, VehicleParams
-from attclf.evaluation.backend import run_tasks
 from attclf.sim.core import LaneKeepingCore
 from attclf.sim.render import Renderer
+from attclf.workers import in_process, run_tasks
+
+#: The dataset kind in a guided dataset's identity.
+KIND = "guided"
 
 
 def _clones(base: NMPCController, n: int) -> list[NMPCController]:
@@ -84,9 +93,100 @@ class ChunkResult:
     elapsed_s: float
 
 
+_RECORDED = ("image", "state", "control", "action", "valid", "disturbed", "step", "success", "return_status",
+             "fallback", "iterations", "solve_ms")
+
+
+@dataclass
+class _Episodes:
+    """The episodes of one chunk, driven side by side: the simulator, one expert and one
+    disturbance stream per episode."""
+
+    ids: list[int]
+    seeds: list[int]
+    core: LaneKeepingCore
+    experts: list[NMPCController]
+    rngs: list[np.random.Generator]
+
+
+def _start_episodes(cfg: GenerateConfig, chunk: int, expert: NMPCController, renderer: Renderer | None) -> _Episodes:
+    """Reset one car per episode of ``chunk``; road and scene seeds are the episode seed
+    itself, so training roads and scenes are exactly those with seeds below EVAL_SEED_START."""
+    ids = list(cfg.chunk_episodes(chunk))
+    core = LaneKeepingCore(len(ids), cfg.env_config(), renderer=renderer)
+    seeds = [cfg.seed + e for e in ids]
+    for i, seed in enumerate(seeds):
+        core.reset_car(i, np.random.default_rng([seed, 0]), {"road_seed": seed, "scene_seed": seed})
+    return _Episodes(ids, seeds, core, _clones(expert, len(ids)), [np.random.default_rng([s, 1]) for s in seeds])
+
+
+class _Disturbances:
+    """Executed action = label + noise + (now and then) a constant offset for a few steps,
+    clipped to the action box; one episode's draws come from its own generator only."""
+
+    def __init__(self, cfg: GenerateConfig, n: int) -> None:
+        self.dc, self.high = cfg.disturbance, cfg.env_config().action_high
+        self.noise_std = np.asarray(self.dc.noise_std)
+        self.amp = np.array([self.dc.u_a_amp, self.dc.u_omega_amp])
+        self.left = np.zeros(n, dtype=np.int64)  # steps left of the running disturbance
+        self.offset = np.zeros((n, 2))
+
+    def apply(self, i: int, t: int, u: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, bool]:
+        """The executed action of episode ``i`` at step ``t`` for label ``u``, and whether a
+        disturbance is running."""
+        dc = self.dc
+        if self.left[i] == 0 and t >= dc.warmup and rng.random() < dc.p_start:
+            self.left[i] = rng.integers(dc.duration[0], dc.duration[1] + 1)
+            self.offset[i] = rng.uniform(-1.0, 1.0, 2) * self.amp
+        disturbed = bool(self.left[i] > 0)
+        a = u + rng.normal(0.0, 1.0, 2) * self.noise_std + (self.offset[i] if disturbed else 0.0)
+        # The executed action is ours to choose; keeping it in the action box is part of the
+        # disturbance's definition (the label u is never altered).
+        self.left[i] = max(self.left[i] - 1, 0)
+        return np.clip(a, -self.high, self.high), disturbed
+
+
+def _record(r: dict[str, list], t: int, image: np.ndarray, state: np.ndarray, u: np.ndarray, a: np.ndarray,
+            disturbed: bool, st: Any) -> None:
+    """Append one frame of one episode: the camera frame (HWC -> CHW), the state with kappa,
+    the label, the executed action and the expert's status."""
+    values = (image.transpose(2, 0, 1), state, u, a, bool(st.success and st.fallback == "none"), disturbed, t,
+              bool(st.success), st.return_status, FALLBACKS.index(st.fallback), st.iterations, st.solve_ms)
+    for key, value in zip(_RECORDED, values):
+        r[key].append(value)
+
+
+def _assemble(eps: _Episodes, rec: list[dict[str, list]], terminated: np.ndarray) -> dict[str, Any]:
+    """The chunk's arrays, episode-major, under the names of the file format."""
+    lengths = np.array([len(r["step"]) for r in rec], dtype=np.int64)
+    cat = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
+           else [s for r in rec for s in r[k]] for k in _RECORDED}
+    return {
+        "image": np.ascontiguousarray(cat["image"], dtype=np.uint8),
+        "state": cat["state"].astype(np.float32).reshape(-1, STATE_DIM + 1),
+        "control": cat["control"].astype(np.float32).reshape(-1, 2),
+        "action": cat["action"].astype(np.float32).reshape(-1, 2),
+        "valid": cat["valid"].astype(bool), "disturbed": cat["disturbed"].astype(bool),
+        "episode": np.repeat(np.asarray(eps.ids, dtype=np.int64), lengths),
+        "step": cat["step"].astype(np.int64),
+        "status/success": cat["success"].astype(bool), "status/return_status": cat["return_status"],
+        "status/fallback": cat["fallback"].astype(np.uint8), "status/iterations": cat["iterations"].astype(np.int32),
+        "status/solve_ms": cat["solve_ms"].astype(np.float32),
+        "episodes/id": np.asarray(eps.ids, dtype=np.int64), "episodes/seed": np.asarray(eps.seeds, dtype=np.int64),
+        "episodes/start": np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64),
+        "episodes/length": lengths, "episodes/terminated": terminated,
+        "episodes/failures": np.array([len(r["valid"]) - sum(r["valid"]) for r in rec], dtype=np.int64),
+        "episodes/scene": [json.dumps(s, sort_keys=True, default=_jsonable) for s in eps.core.scene_info],
+    }
+
+
 def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, renderer: Renderer | None = None,
                   progress: Any = None) -> dict[str, Any]:
     """Drive the episodes of ``chunk`` side by side; label every frame with the expert.
+
+    Stages: :func:`_start_episodes` (cars, experts, generators), per step the expert's label,
+    :class:`_Disturbances` for the executed action and :func:`_record`, then one batched
+    simulator step; :func:`_assemble` concatenates the frames.
 
     Args:
         cfg: the dataset config.
@@ -100,61 +200,20 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
         second's, ...) under the names of :data:`attclf.data.schema.FRAME_DATASETS` and the
         episode table under ``episodes/...``.
     """
-    ec = cfg.env_config()
-    eps = list(cfg.chunk_episodes(chunk))
-    n = len(eps)
-    core = LaneKeepingCore(n, ec, renderer=renderer)
-    experts = _clones(expert, n)
-    seeds = [cfg.seed + e for e in eps]
-    dist_rngs = []
-    for i, seed in enumerate(seeds):
-        # Road and scene seeds are the episode seed itself, so training roads and scenes are
-        # exactly those with seeds below EVAL_SEED_START.
-        core.reset_car(i, np.random.default_rng([seed, 0]), {"road_seed": seed, "scene_seed": seed})
-        dist_rngs.append(np.random.default_rng([seed, 1]))
-    dc, high = cfg.disturbance, ec.action_high
-    noise_std = np.asarray(dc.noise_std)
-    amp = np.array([dc.u_a_amp, dc.u_omega_amp])
-    left = np.zeros(n, dtype=np.int64)       # steps left of the running disturbance
-    offset = np.zeros((n, 2))
+    eps = _start_episodes(cfg, chunk, expert, renderer)
+    core, n, dt = eps.core, len(eps.ids), cfg.nmpc.dt
+    noise = _Disturbances(cfg, n)
     alive = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
-    rec: list[dict[str, list]] = [{k: [] for k in ("image", "state", "control", "action", "valid", "disturbed", "step",
-                                                   "success", "return_status", "fallback", "iterations", "solve_ms")}
-                                  for _ in range(n)]
+    rec: list[dict[str, list]] = [{k: [] for k in _RECORDED} for _ in range(n)]
     for t in range(cfg.steps):
-        kappa = core.kappa()
-        images = core.images()
+        kappa, images = core.kappa(), core.images()
         actions = np.zeros((n, 2))
         for i in np.flatnonzero(alive):
             x = core.x[i].copy()
-            obs = Observation(state=x, kappa=float(kappa[i]), image=None, road=core.roads[i], t=t * ec.dt)
-            u = experts[i].act(obs)
-            st = experts[i].last_status
-            rng = dist_rngs[i]
-            if left[i] == 0 and t >= dc.warmup and rng.random() < dc.p_start:
-                left[i] = rng.integers(dc.duration[0], dc.duration[1] + 1)
-                offset[i] = rng.uniform(-1.0, 1.0, 2) * amp
-            disturbed = left[i] > 0
-            a = u + rng.normal(0.0, 1.0, 2) * noise_std + (offset[i] if disturbed else 0.0)
-            # The executed action is ours to choose; keeping it in the action box is part of
-            # the disturbance's definition (the label u is never altered).
-            a = np.clip(a, -high, high)
-            left[i] = max(left[i] - 1, 0)
-            actions[i] = a
-            r = rec[i]
-            r["image"].append(images[i].transpose(2, 0, 1))
-            r["state"].append(np.r_[x, kappa[i]])
-            r["control"].append(u)
-            r["action"].append(a)
-            r["valid"].append(bool(st.success and st.fallback == "none"))
-            r["disturbed"].append(bool(disturbed))
-            r["step"].append(t)
-            r["success"].append(bool(st.success))
-            r["return_status"].append(st.return_status)
-            r["fallback"].append(FALLBACKS.index(st.fallback))
-            r["iterations"].append(st.iterations)
-            r["solve_ms"].append(st.solve_ms)
+            u = eps.experts[i].act(Observation(state=x, kappa=float(kappa[i]), image=None, road=core.roads[i], t=t * dt))
+            actions[i], disturbed = noise.apply(i, t, u, eps.rngs[i])
+            _record(rec[i], t, images[i], np.r_[x, kappa[i]], u, actions[i], disturbed, eps.experts[i].last_status)
         if progress is not None:
             progress.add(int(alive.sum()))
         if t == cfg.steps - 1:
@@ -164,27 +223,7 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
         alive &= ~off
         if not alive.any():
             break
-    lengths = np.array([len(r["step"]) for r in rec], dtype=np.int64)
-    cat = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
-           else [s for r in rec for s in r[k]] for k in rec[0]}
-    out: dict[str, Any] = {
-        "image": np.ascontiguousarray(cat["image"], dtype=np.uint8),
-        "state": cat["state"].astype(np.float32).reshape(-1, STATE_DIM + 1),
-        "control": cat["control"].astype(np.float32).reshape(-1, 2),
-        "action": cat["action"].astype(np.float32).reshape(-1, 2),
-        "valid": cat["valid"].astype(bool), "disturbed": cat["disturbed"].astype(bool),
-        "episode": np.repeat(np.asarray(eps, dtype=np.int64), lengths),
-        "step": cat["step"].astype(np.int64),
-        "status/success": cat["success"].astype(bool), "status/return_status": cat["return_status"],
-        "status/fallback": cat["fallback"].astype(np.uint8), "status/iterations": cat["iterations"].astype(np.int32),
-        "status/solve_ms": cat["solve_ms"].astype(np.float32),
-        "episodes/id": np.asarray(eps, dtype=np.int64), "episodes/seed": np.asarray(seeds, dtype=np.int64),
-        "episodes/start": np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64),
-        "episodes/length": lengths, "episodes/terminated": terminated,
-        "episodes/failures": np.array([len(r["valid"]) - sum(r["valid"]) for r in rec], dtype=np.int64),
-        "episodes/scene": [json.dumps(s, sort_keys=True, default=_jsonable) for s in core.scene_info],
-    }
-    return out
+    return _assemble(eps, rec, terminated)
 
 
 def _jsonable(v: Any) -> Any:
@@ -195,17 +234,29 @@ def _jsonable(v: Any) -> Any:
     raise TypeError(f"cannot store {type(v).__name__} in the scene record")
 
 
+def dataset_identity(cfg: GenerateConfig) -> dict[str, Any]:
+    """The identity every chunk of ``cfg``'s dataset carries (:func:`attclf.data.schema.run_identity`)."""
+    return run_identity(KIND, _comparable(_stored_config(cfg)), cfg.seed)
+
+
+def _stored_config(cfg: GenerateConfig) -> dict[str, Any]:
+    # tuples -> lists, as stored; how the run is executed is not part of the dataset
+    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+
+
 def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: int, elapsed_s: float) -> ChunkResult:
-    """Write one chunk atomically: ``path.tmp``, flush, fsync, rename to ``path``."""
-    # A name of its own per process: an orphaned worker of a killed run can never write into
-    # the file the resumed run is writing (both would commit identical content anyway).
-    tmp = path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    """Write one chunk atomically (:func:`attclf.atomic.atomic_path`: a per-process temporary
+    file, flushed, fsynced, renamed), stamped with the dataset's identity."""
     n = int(arrays["state"].shape[0])
-    comp = {"compression": cfg.compression}
+    comp: dict[str, Any] = {"compression": cfg.compression}
     if cfg.compression == "gzip":
         comp["compression_opts"] = cfg.compression_level
     str_dt = h5py.string_dtype()
-    with h5py.File(tmp, "w") as f:
+    failures = int(n - arrays["valid"].sum())
+    terminated = int(arrays["episodes/terminated"].sum())
+    # A temporary name of its own per process: an orphaned worker of a killed run can never
+    # write into the file the resumed run is writing.
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for key, value in arrays.items():
             if key in ("status/return_status", "episodes/scene"):
                 f.create_dataset(key, data=np.array(value, dtype=object), dtype=str_dt)
@@ -215,20 +266,15 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
                                  fletcher32=True, **comp)
             else:
                 f.create_dataset(key, data=value, fletcher32=True, compression="gzip", compression_opts=4)
-        failures = int(n - arrays["valid"].sum())
-        terminated = int(arrays["episodes/terminated"].sum())
         f.attrs.update({"format_version": FORMAT_VERSION, "chunk": chunk, "n_frames": n,
                         "n_episodes": len(arrays["episodes/id"]), "failures": failures, "terminated": terminated,
                         "state_fields": json.dumps(["s", "d", "mu", "v", "delta", "kappa"]),
                         "fallbacks": json.dumps(list(FALLBACKS)), "elapsed_s": elapsed_s,
-                        "config": json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY},
-                                             sort_keys=True)})
+                        "config": json.dumps(_stored_config(cfg), sort_keys=True)})
+        stamp_identity(f.attrs, dataset_identity(cfg), chunk)
         # Written last: a reader that finds it knows every dataset above is whole.
         f.attrs["complete"] = True
         f.flush()
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
     return ChunkResult(chunk, len(arrays["episodes/id"]), n, failures, terminated, elapsed_s)
 
 
@@ -253,6 +299,17 @@ class _Counter:
             return
         with self.value.get_lock():
             self.value.value += n
+
+
+class _Bar(_Counter):
+    """Progress straight onto a tqdm bar (in-process runs)."""
+
+    def __init__(self, bar: Any) -> None:
+        super().__init__()
+        self.bar = bar
+
+    def add(self, n: int) -> None:
+        self.bar.update(n)
 
 
 def _init_worker(cfg: GenerateConfig, counter: Any) -> None:
@@ -312,17 +369,19 @@ def _comparable(config: dict) -> dict:
 
 
 def _check_or_write_manifest(cfg: GenerateConfig, out: Path) -> None:
-    # tuples -> lists, as stored; how the run is executed is not part of the dataset
-    mine = json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+    mine = _stored_config(cfg)
     if (out / MANIFEST).exists():
-        theirs = read_manifest(out)["config"]
+        manifest = read_manifest(out)
+        check_manifest_identity(out / MANIFEST, manifest)
+        theirs = manifest["config"]
         diff = sorted(k for k in set(_comparable(mine)) | set(_comparable(theirs)) if mine.get(k) != theirs.get(k))
         if diff:
             raise DatasetError(f"{out / MANIFEST}: the folder holds a dataset made with another config (fields "
                                f"{diff} differ); choose another --output or the same settings to resume")
         return
     write_json_atomic(out / MANIFEST, {"format_version": FORMAT_VERSION, "config": mine, "n_chunks": cfg.n_chunks,
-                                       "episodes": cfg.episodes, "chunk_glob": CHUNK_GLOB})
+                                       "episodes": cfg.episodes, "chunk_glob": CHUNK_GLOB,
+                                       "identity": dataset_identity(cfg)})
 
 
 def generate(cfg: GenerateConfig) -> GenerateSummary:
@@ -343,13 +402,16 @@ def generate(cfg: GenerateConfig) -> GenerateSummary:
         raise DatasetError(f"{out}: another `attclf generate` is writing this folder") from exc
     try:
         _check_or_write_manifest(cfg, out)
-        for stale in out.glob("*" + TMP_SUFFIX):
+        for stale in stale_temps(out):
             stale.unlink()  # a chunk of a killed run: redone from scratch below
         done = []
+        identity = dataset_identity(cfg)
         for c in range(cfg.n_chunks):
             path = out / chunk_name(c)
             if path.exists():
-                open_chunk(path).close()  # a complete-named but unreadable file is an error, not redone silently
+                # A complete-named but unreadable or foreign file is an error, not redone or reused silently.
+                with open_chunk(path) as f:
+                    check_identity(path, f.attrs, identity, c)
                 done.append(c)
         pending = [c for c in range(cfg.n_chunks) if c not in set(done)]
         expected = sum(len(cfg.chunk_episodes(c)) for c in pending) * cfg.steps
@@ -378,17 +440,13 @@ def _run(cfg: GenerateConfig, pending: list[int], expected: int) -> list[ChunkRe
     results: list[ChunkResult] = []
     try:
         if workers == 1 and cfg.backend == "local":
-            # In-process: no spawn start-up (a few seconds of imports) for small runs.
-            _init_worker(cfg, counter)
-
-            class _Bar(_Counter):
-                def add(self, n: int) -> None:
-                    bar.update(n)
-
-            _WORKER["progress"] = _Bar()
-            for c in pending:
-                results.append(_work(c))
-                bar.set_postfix(chunks=f"{len(results)}/{len(pending)}", failures=sum(r.failures for r in results))
+            # In-process: no spawn start-up (a few seconds of imports) for small runs; what the
+            # worker initialiser sets (torch threads, the worker state) is undone afterwards.
+            with in_process(_init_worker, (cfg, None), _WORKER.clear):
+                _WORKER["progress"] = _Bar(bar)
+                for c in pending:
+                    results.append(_work(c))
+                    bar.set_postfix(chunks=f"{len(results)}/{len(pending)}", failures=sum(r.failures for r in results))
         else:
             def on_result(chunk: int, result: ChunkResult) -> None:
                 results.append(result)

@@ -8,18 +8,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
+from collections.abc import Mapping, MutableMapping
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from attclf import atomic
 from attclf.errors import UserError
 from attclf.state import DATASET
 
-#: Bumped whenever a reader of the old layout would misread a new file.
-FORMAT_VERSION = 1
+#: Bumped whenever a reader of the old layout would misread a new file (2: every chunk
+#: carries the identity of the run that wrote it).
+FORMAT_VERSION = 2
 
 #: Order of the columns of ``state`` (samples and files): [m, m, rad, m/s, rad, 1/m]; its
 #: indices ``S, D, MU, V, DELTA, KAPPA`` are :mod:`attclf.state`'s.
@@ -36,7 +38,12 @@ EVAL_SEED_START = 1_000_000
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 MANIFEST = "manifest.json"
 CHUNK_GLOB = "chunk-*.h5"
-TMP_SUFFIX = ".tmp"
+TMP_SUFFIX = atomic.TMP_MARK
+#: What identifies the run that wrote a file: dataset kind, schema (``FORMAT_VERSION``), the
+#: hash of the config fields that change the data, the seed of its first episode; a chunk adds
+#: its index. Stored as ``identity/<field>`` attributes of every chunk file and as
+#: ``identity`` in the manifest.
+IDENTITY_FIELDS: tuple[str, ...] = ("kind", "schema", "config_hash", "seed")
 
 #: Per-frame datasets of a chunk file and their dtypes (``image`` is uint8 ``(N, 3, H, W)``).
 FRAME_DATASETS: dict[str, str] = {
@@ -93,12 +100,64 @@ def read_manifest(folder: Path) -> dict[str, Any]:
 
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON so that a reader sees the old file or the whole new one, never a part."""
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, allow_nan=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic.write_json(path, obj, sort_keys=True, allow_nan=False)
+
+
+# ----------------------------------------------------------------------------- identity
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """A short stable hash of a JSON-able config (tuples and lists hash alike)."""
+    blob = json.dumps(json.loads(json.dumps(dict(config))), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def run_identity(kind: str, config: Mapping[str, Any], seed: int) -> dict[str, Any]:
+    """The identity of a dataset run (see :data:`IDENTITY_FIELDS`); ``config`` holds only the
+    fields that change the data (the caller leaves out workers, paths, progress)."""
+    return {"kind": kind, "schema": FORMAT_VERSION, "config_hash": config_hash(config), "seed": int(seed)}
+
+
+def stamp_identity(attrs: MutableMapping[str, Any], identity: Mapping[str, Any], chunk: int | None = None) -> None:
+    """Store ``identity`` (and the chunk index) as ``identity/<field>`` attributes of a file."""
+    for key in IDENTITY_FIELDS:
+        attrs[f"identity/{key}"] = identity[key]
+    if chunk is not None:
+        attrs["identity/chunk"] = int(chunk)
+
+
+def check_identity(path: Path, attrs: Mapping[str, Any], expected: Mapping[str, Any], chunk: int | None = None) -> None:
+    """:class:`DatasetError` naming ``path`` and the field unless the file's identity
+    attributes equal ``expected`` (and its chunk index ``chunk``): a chunk of another dataset
+    (another seed, config or schema), or one with a missing or malformed identity, is refused
+    before it is reused."""
+    want: dict[str, Any] = {k: expected[k] for k in IDENTITY_FIELDS}
+    if chunk is not None:
+        want["chunk"] = int(chunk)
+    for key, value in want.items():
+        name = f"identity/{key}"
+        if name not in attrs:
+            raise DatasetError(f"{path}: no {name} attribute; not a chunk of this dataset (or of another format)")
+        got = attrs[name]
+        got = got.item() if isinstance(got, np.generic) else got
+        got = got.decode() if isinstance(got, bytes) else got
+        if type(got) is not type(value) or got != value:
+            raise DatasetError(f"{path}: {name} is {got!r}, this dataset's is {value!r}: the file belongs to "
+                               f"another run; remove it or use that run's settings")
+
+
+def check_manifest_identity(path: Path, manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest's ``identity``, checked for its fields and types; ``DatasetError`` naming
+    the file and the field otherwise."""
+    ident = manifest.get("identity")
+    if not isinstance(ident, dict):
+        raise DatasetError(f"{path}: no identity in the manifest")
+    types = {"kind": str, "schema": int, "config_hash": str, "seed": int}
+    for key, tp in types.items():
+        if type(ident.get(key)) is not tp:
+            raise DatasetError(f"{path}: identity.{key} is {ident.get(key)!r}, expected a {tp.__name__}")
+    if ident["schema"] != FORMAT_VERSION:
+        raise DatasetError(f"{path}: identity.schema {ident['schema']!r}, this reader knows {FORMAT_VERSION}")
+    return ident
 
 
 def open_chunk(path: Path, rdcc_nbytes: int = 8 << 20) -> h5py.File:

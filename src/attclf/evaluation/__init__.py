@@ -8,7 +8,8 @@
 * :mod:`~attclf.evaluation.rollout`: closed-loop rollouts on the car model alone (no camera);
 * :mod:`~attclf.evaluation.metrics`, :mod:`~attclf.evaluation.smoothness`: what is measured;
 * :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
-* :mod:`~attclf.evaluation.backend`: supervised local process pool or Ray.
+* :mod:`attclf.workers` (below this package, shared with data generation): the supervised
+  local process pool or Ray; ``BACKENDS`` and ``WorkerError`` are re-exported here.
 
 Names are imported on first use, so ``attclf.evaluation.registry`` stays cheap to import.
 """
@@ -18,7 +19,7 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "backend": ("BACKENDS", "WorkerError"),
+    "attclf.workers": ("BACKENDS", "WorkerError"),
     "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "OracleController",
                     "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
     "episode": ("make_env", "run_episode"),
@@ -36,7 +37,8 @@ __all__ = sorted(_WHERE)
 def __getattr__(name: str):
     if name not in _WHERE:
         raise AttributeError(f"module 'attclf.evaluation' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"attclf.evaluation.{_WHERE[name]}"), name)
+    module = _WHERE[name]
+    value = getattr(importlib.import_module(module if "." in module else f"attclf.evaluation.{module}"), name)
     globals()[name] = value
     return value
 

@@ -6,7 +6,7 @@ or factories (zero-argument callables that build one, such as a
 It checks everything first (unknown names, missing or wrong-kind checkpoints, image sizes, a
 controller's control period against the suite's ``dt``, the output path), then runs every
 (controller, episode) pair in this process or on supervised workers
-(:mod:`attclf.evaluation.backend`: a local process pool or Ray). Each worker builds each
+(:mod:`attclf.workers`: a local process pool or Ray). Each worker builds each
 controller once (the NMPC's CasADi problem, a policy network) and one environment per
 "renders or not" (state controllers skip the camera: the episode is the same, the seed fixes
 road, scene and pose). Each finished episode is appended to a sidecar JSON-lines file, so an
@@ -33,7 +33,7 @@ import torch
 from attclf.control.base import Controller
 from attclf.devices import resolve_device
 from attclf.errors import UserError
-from attclf.evaluation.backend import Backend, WorkerError, check_backend, run_tasks
+from attclf.workers import Backend, WorkerError, check_backend, run_tasks
 from attclf.evaluation.controllers import (
     DEFAULT_UP_SAMPLES,
     ControllerSpec,

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from attclf.evaluation.backend import BACKENDS, Backend
+from attclf.workers import BACKENDS, Backend
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
 from attclf.evaluation.registry import POLICY_KINDS
 

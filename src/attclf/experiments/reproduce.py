@@ -140,7 +140,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
     import torch
     from tqdm import tqdm
 
-    from attclf.evaluation.backend import run_tasks
+    from attclf.workers import run_tasks
 
     tasks = [(kind, k) for k in range(cfg.n_seeds) for kind in KINDS]
     todo = [t for t in tasks if not stages.done(f"train-{seeded(*t)}")]

@@ -1,4 +1,4 @@
-"""Supervised worker pools for data generation and evaluation: a local process pool or Ray.
+"""Supervised worker pools for data generation, training and evaluation: a local process pool or Ray.
 
 :func:`run_tasks` runs ``fn(task)`` for every task on workers that first ran
 ``init(*init_args)``, and hands each result to ``on_result(task, result)`` in the calling
@@ -10,22 +10,42 @@ error and the run ends (:class:`WorkerError`). A worker that dies (``kill -9``, 
 out-of-memory killer) ends the run with a :class:`WorkerError` naming the signal or exit code.
 Nothing is retried or respawned; what ``on_result`` saw is kept by the caller, so a rerun
 resumes. Ray tasks run with ``max_retries=0`` for the same reason.
+
+No orphans: a local worker asks the kernel for SIGKILL when its parent dies
+(``prctl(PR_SET_PDEATHSIG)`` on Linux) and also watches its parent's pid from a thread, so a
+``kill -9`` of the run takes its workers with it within about a second. A Ray cluster address
+is probed with a bounded TCP connect before ``ray.init``, so an unreachable ``--address`` is
+one line after at most :data:`RAY_CONNECT_TIMEOUT_S` instead of a hang.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import ctypes
 import functools
 import multiprocessing as mp
+import os
 import signal
+import socket
+import sys
+import threading
+import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Literal, get_args
 
 from attclf.errors import UserError
 
-__all__ = ["BACKENDS", "Backend", "WorkerError", "check_backend", "run_tasks"]
+__all__ = ["BACKENDS", "RAY_CONNECT_TIMEOUT_S", "Backend", "WorkerError", "check_backend", "in_process",
+           "run_tasks"]
+
+#: Seconds a connection to a Ray cluster (``--address host:port``) may take to open.
+RAY_CONNECT_TIMEOUT_S = 10.0
+#: How often a worker's watchdog looks at its parent's pid [s].
+_WATCH_S = 0.5
+_PR_SET_PDEATHSIG = 1
 
 Backend = Literal["local", "ray"]
 BACKENDS: tuple[str, ...] = get_args(Backend)
@@ -52,6 +72,30 @@ def check_backend(backend: str, address: str | None) -> None:
 # ------------------------------------------------------------------------ in the worker
 
 _INIT: dict[str, Any] = {}
+
+
+def _die_with_parent() -> None:
+    """SIGKILL this process when the process that started it dies: the kernel's parent-death
+    signal where there is one, and a watchdog thread on the parent's pid everywhere (the
+    signal follows the parent *thread*, the pid check the process)."""
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent or parent == 1:  # already orphaned before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_WATCH_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="attclf-parent-watchdog", daemon=True).start()
+
+
+def _local_init(init: Callable, init_args: tuple, token: str) -> None:
+    _die_with_parent()
+    _guarded_init(init, init_args, token)
 
 
 def _guarded_init(init: Callable, init_args: tuple, token: str) -> None:
@@ -131,7 +175,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_arg
 
 def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name) -> None:
     ctx = mp.get_context("spawn")  # fork after torch/CasADi initialised threads can deadlock
-    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_guarded_init,
+    pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_local_init,
                                   initargs=(init, init_args, uuid.uuid4().hex))
     call = functools.partial(_guarded_call, fn)
     futures: dict[cf.Future, Any] = {}
@@ -169,11 +213,55 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name)
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _ray_host_port(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of ``ray://host:port`` or ``host:port``; None for ``auto`` and the like."""
+    rest = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = rest.rpartition(":")
+    if not sep or not port.isdigit():
+        return None
+    return host.strip("[]") or "127.0.0.1", int(port)
+
+
+def _probe_ray(address: str, timeout: float | None = None) -> None:
+    """:class:`WorkerError` unless a TCP connection to the cluster at ``address`` opens within
+    ``timeout`` seconds (``ray.init`` itself retries an unreachable address for minutes)."""
+    hp = _ray_host_port(address)
+    if hp is None:
+        return
+    timeout = RAY_CONNECT_TIMEOUT_S if timeout is None else timeout
+    try:
+        with socket.create_connection(hp, timeout=timeout):
+            pass
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        raise WorkerError(f"could not reach the Ray cluster at {address!r} within {timeout:g} s ({reason}); "
+                          f"check --address") from exc
+
+
+@contextlib.contextmanager
+def in_process(init: Callable, init_args: tuple, teardown: Callable[[], None]) -> Iterator[None]:
+    """Run ``init(*init_args)`` in this process for the ``with`` body, as a worker would, and
+    undo it afterwards: ``teardown()`` (which clears the caller's worker state) and torch's
+    intra-op thread count, which a worker initialiser may set."""
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
+    try:
+        init(*init_args)
+        yield
+    finally:
+        teardown()
+        torch = sys.modules.get("torch")
+        if torch is not None and threads is not None:
+            torch.set_num_threads(threads)
+
+
 def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what, name) -> None:
     import ray
     from ray import exceptions as rx
 
     started = not ray.is_initialized()
+    if started and address:
+        _probe_ray(address)
     if started:
         opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
         try:
@@ -206,9 +294,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
                 done += 1
     finally:
         for ref in refs:
-            try:
+            with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
-            except Exception:
-                pass
         if started:
             ray.shutdown()
