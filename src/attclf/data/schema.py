@@ -43,7 +43,7 @@ TMP_SUFFIX = atomic.TMP_MARK
 #: hash of the config fields that change the data, the seed of its first episode; a chunk adds
 #: its index. Stored as ``identity/<field>`` attributes of every chunk file and as
 #: ``identity`` in the manifest.
-IDENTITY_FIELDS: tuple[str, ...] = ("kind", "schema", "config_hash", "seed")
+IDENTITY_FIELDS: tuple[str, ...] = ("kind", "schema", "seed", "config_hash")
 
 #: Per-frame datasets of a chunk file and their dtypes (``image`` is uint8 ``(N, 3, H, W)``).
 FRAME_DATASETS: dict[str, str] = {
