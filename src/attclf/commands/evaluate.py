@@ -24,7 +24,6 @@ from attclf.evaluation.runner import (
     evaluate,
     format_table,
     partial_path_for,
-    read_partial,
 )
 from attclf.evaluation.suite import SuiteConfig
 
@@ -58,9 +57,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"attclf evaluate: warning: --seed {suite.seed} < 1000000: the suite may share episode seeds "
                   f"with training data (seeds from 0 upward)", file=sys.stderr)
         partial = partial_path_for(cfg.output) if cfg.output else None
-        kept = len(read_partial(partial)) if partial is not None and cfg.resume else 0
-        if kept:
-            print(f"attclf evaluate: resuming from {partial} ({kept} episode records)", file=sys.stderr)
         t0 = time.perf_counter()
         results = evaluate({s.name: s for s in specs}, suite, cfg)
     except (UserError, ValueError) as exc:

@@ -23,6 +23,7 @@ import json
 import math
 import os
 import pickle
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,10 +31,10 @@ from typing import Any, Literal
 
 import torch
 
+from attclf import atomic
 from attclf.control.base import Controller
 from attclf.devices import resolve_device
 from attclf.errors import UserError
-from attclf.workers import Backend, WorkerError, check_backend, run_tasks
 from attclf.evaluation.controllers import (
     DEFAULT_UP_SAMPLES,
     ControllerSpec,
@@ -43,10 +44,9 @@ from attclf.evaluation.controllers import (
 from attclf.evaluation.episode import make_env, run_episode
 from attclf.evaluation.metrics import lambda_grid, summarize
 from attclf.evaluation.registry import POLICY_KINDS, controller_name, method
+from attclf.evaluation.sidecar import RECORD_VERSION, read_sidecar, sidecar_row, write_row
 from attclf.evaluation.suite import SuiteConfig, versions
-
-#: Part of every resume key: sidecar rows of another episode-record layout are not reused.
-RECORD_VERSION = 2
+from attclf.workers import Backend, WorkerError, check_backend, run_tasks
 
 ControllerFactory = Callable[[], Controller]
 Controllers = Mapping[str, "Controller | ControllerFactory"] | Sequence[ControllerSpec]
@@ -227,19 +227,6 @@ def _run_task(task: tuple[int, int]) -> tuple[int, int, dict]:
 
 # --------------------------------------------------------------------------- resume
 
-def read_partial(path: Path) -> dict[tuple[str, int], dict]:
-    done: dict[tuple[str, int], dict] = {}
-    if not path.is_file():
-        return done
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-            done[(row["key"], int(row["episode"]))] = row["record"]
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            continue  # a line cut short by an interruption
-    return done
-
-
 def partial_path_for(output: str | Path) -> Path:
     """The sidecar of ``output``: ``results.json`` -> ``results.json.partial.jsonl``."""
     output = Path(output)
@@ -281,12 +268,15 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
             partial.unlink()
     results: dict[tuple[int, int], dict] = {}
     if partial is not None:
-        done = read_partial(partial)
+        # Checked before any episode runs: a malformed row is refused naming file, line, field.
+        resume = read_sidecar(partial, {e.key: e.name for e in entries if e.key is not None}, suite)
         for si, e in enumerate(entries):
             for ei in range(suite.episodes):
-                rec = done.get((e.key, ei)) if e.key is not None else None
+                rec = resume.records.get((e.key, ei)) if e.key is not None else None
                 if rec is not None and (ei >= cfg.record_episodes or "trajectory" in rec):
                     results[(si, ei)] = rec
+        if resume.records or resume.foreign or resume.cut:
+            print(f"attclf evaluate: {resume.describe(partial, len(results))}", file=sys.stderr)
     # Episode-major order: an interrupted run has some of every controller.
     tasks = [(si, ei) for ei in range(suite.episodes) for si in range(len(entries)) if (si, ei) not in results]
     workers = cfg.workers or min(os.cpu_count() or 1, max(len(tasks), 1))
@@ -312,9 +302,7 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         si, ei, rec = out
         results[(si, ei)] = rec
         if sink is not None and entries[si].key is not None:
-            sink.write(json.dumps({"key": entries[si].key, "episode": ei, "name": entries[si].name,
-                                   "record": rec}) + "\n")
-            sink.flush()
+            write_row(sink, sidecar_row(entries[si].key, ei, entries[si].name, suite.seeds[ei], rec))
         bar.update(1)
 
     try:
@@ -366,10 +354,7 @@ def write_results(path: str | Path, results: dict) -> Path:
     """Write results.json atomically (a crash mid-write keeps the previous file)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic.write_json(path, results, indent=1)
 
 
 def read_results(path: str | Path) -> dict:

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from attclf.workers import BACKENDS, Backend
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
 from attclf.evaluation.registry import POLICY_KINDS
+from attclf.workers import BACKENDS, Backend
 
 # The policies a run trains, in the paper's order (attclf.evaluation.registry).
 KINDS = POLICY_KINDS
