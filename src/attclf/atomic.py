@@ -31,7 +31,7 @@ __all__ = ["TMP_MARK", "NoSpaceError", "atomic_path", "is_no_space", "stale_temp
 
 TMP_MARK = ".attclf-tmp"
 #: Free bytes below which a failed write is taken for a full disk [bytes].
-_NEARLY_FULL = 256 << 10
+_NEARLY_FULL = 64 << 10
 _NO_SPACE = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
 

@@ -3,7 +3,7 @@
 Each subcommand lives in its own module as ``main(argv) -> int``; this file dispatches,
 importing lazily so ``attclf --help`` stays fast, and is the one place where errors become
 what the user sees: a user error (:class:`attclf.errors.UserError`, a bad config value, a path
-that is missing, a folder, or not writable) is one line on stderr and exit code 2; Ctrl-C is
+that is missing, a folder, or not writable, a full disk) is one line on stderr and exit code 2; Ctrl-C is
 ``interrupted; rerun the same command to resume`` and exit code 130. ``ATTCLF_TRACEBACK=1`` in
 the environment re-raises instead, for a full traceback.
 """
@@ -14,6 +14,7 @@ import importlib
 import os
 import sys
 
+from attclf.atomic import is_no_space
 from attclf.errors import UserError
 
 # subcommand -> ("module:function", one-line help)
@@ -91,6 +92,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except USER_MISTAKES as exc:
         print(f"attclf {name}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except OSError as exc:  # a full disk outside an atomic write (a log line, a lock file)
+        if not is_no_space(exc):
+            raise
+        where = f" on {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"attclf {name}: error: no space left{where}", file=sys.stderr)
         return EXIT_USER_ERROR
     except MemoryError:
         print(f"attclf {name}: error: out of memory; use a smaller configuration", file=sys.stderr)

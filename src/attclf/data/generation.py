@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import fcntl
+import io
 import json
 import math
 import multiprocessing as mp
@@ -28,7 +29,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from attclf.atomic import atomic_path, stale_temps
+from attclf.atomic import stale_temps, write_bytes
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
 from attclf.data.config import RESUME_MAY_CHANGE, RUN_ONLY, GenerateConfig
@@ -254,9 +255,12 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
     str_dt = h5py.string_dtype()
     failures = int(n - arrays["valid"].sum())
     terminated = int(arrays["episodes/terminated"].sum())
-    # A temporary name of its own per process: an orphaned worker of a killed run can never
-    # write into the file the resumed run is writing.
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    # Built in memory and written by Python: HDF5's own writer can crash
+    # the process on a full disk; this way a full disk is one error and nothing is left behind.
+    # The temporary name is per process, so an orphaned worker of a killed run never writes
+    # into the file the resumed run is writing.
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as f:
         for key, value in arrays.items():
             if key in ("status/return_status", "episodes/scene"):
                 f.create_dataset(key, data=np.array(value, dtype=object), dtype=str_dt)
@@ -274,7 +278,7 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
         stamp_identity(f.attrs, dataset_identity(cfg), chunk)
         # Written last: a reader that finds it knows every dataset above is whole.
         f.attrs["complete"] = True
-        f.flush()
+    write_bytes(path, buffer.getvalue())
     return ChunkResult(chunk, len(arrays["episodes/id"]), n, failures, terminated, elapsed_s)
 
 
@@ -434,7 +438,9 @@ def _run(cfg: GenerateConfig, pending: list[int], expected: int) -> list[ChunkRe
     if not pending:
         return []
     workers = min(cfg.workers, len(pending))
-    counter = mp.get_context("spawn").Value("q", 0)
+    # A shared frame counter only where local worker processes count into it.
+    local_pool = cfg.backend == "local" and workers > 1
+    counter = mp.get_context("spawn").Value("q", 0) if local_pool else None
     bar = tqdm(total=expected, unit="frame", desc=f"generate ({workers} worker{'s' * (workers > 1)}, {cfg.backend})",
                disable=not cfg.progress, smoothing=0.1)
     results: list[ChunkResult] = []
@@ -455,11 +461,11 @@ def _run(cfg: GenerateConfig, pending: list[int], expected: int) -> list[ChunkRe
                 bar.set_postfix(chunks=f"{len(results)}/{len(pending)}", failures=sum(r.failures for r in results))
 
             def poll() -> None:
-                if cfg.backend == "local":
+                if counter is not None:
                     bar.update(counter.value - bar.n)
 
             # A Ray worker has no shared counter: it gets None and counts nothing.
-            run_tasks(_work, pending, init=_init_worker, init_args=(cfg, counter if cfg.backend == "local" else None),
+            run_tasks(_work, pending, init=_init_worker, init_args=(cfg, counter),
                       workers=workers, on_result=on_result, backend=cfg.backend, address=cfg.address or None,
                       poll=poll, what="chunk")
     finally:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from attclf import atomic
 from attclf.evaluation import (
     DEFAULT_UP_SAMPLES,
     HELDOUT_SEED,
@@ -176,7 +177,11 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
     import imageio.v3 as iio
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, np.stack(frames), **writer_kwargs)
+    if writer_kwargs["extension"] == ".gif":  # encoded in memory: a full disk is one error of ours
+        atomic.write_bytes(path, iio.imwrite("<bytes>", np.stack(frames), **writer_kwargs))
+    else:
+        with atomic.atomic_path(path) as tmp:
+            iio.imwrite(tmp, np.stack(frames), **writer_kwargs)
     return path
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from attclf import atomic
 from attclf.errors import UserError
 from attclf.experiments.config import RESUME_MAY_CHANGE, ReproduceConfig
 
@@ -86,9 +87,7 @@ class Stages:
         return self.state["done"].get(name)
 
     def _write(self) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.state, indent=2))
-        tmp.replace(self.path)
+        atomic.write_json(self.path, self.state)
 
     def finish(self, name: str, seconds: float, info: dict) -> None:
         """Record stage ``name`` as finished after ``seconds``, with its summary ``info``."""

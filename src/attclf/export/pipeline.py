@@ -17,13 +17,13 @@ policy's own step (:meth:`attclf.policies.LearnedPolicy.act`).
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from attclf import atomic
 from attclf.errors import UserError
 from attclf.export.frames import drive
 from attclf.export.step import PolicyStep, policy_step
@@ -110,7 +110,7 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
         checks.append(compare(name, u, ms, frames))
 
     report = output / "export.json"
-    report.write_text(json.dumps({
+    atomic.write_json(report, {
         "kind": net.kind, "onnx": onnx_path.name, "program": pt2.name, "onnx_opset": ONNX_OPSET,
         **_signature(step),
         "check": {**dataclasses.asdict(config), "frames_replayed": len(frames),
@@ -118,7 +118,7 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
                   "runtimes": [{**dataclasses.asdict(c), "time_ratio": c.median_ms / checks[0].median_ms}
                                for c in checks]},
         "source": source, "code_version": code_version(),
-    }, indent=2) + "\n")
+    })
     worst = max(checks[1:], key=lambda c: c.max_abs_diff)
     if worst.max_abs_diff > config.tolerance:
         raise ExportError(f"{worst.name} differs from the PyTorch policy by {worst.max_abs_diff:.3g} "

@@ -7,11 +7,13 @@ the same exported program, so the two hold the same computation.
 
 from __future__ import annotations
 
+import io
 import logging
 from pathlib import Path
 
 import torch
 
+from attclf import atomic
 from attclf.export.step import PolicyStep
 
 ONNX_OPSET = 18
@@ -26,9 +28,9 @@ def export_program(step: PolicyStep) -> torch.export.ExportedProgram:
 
 def write_program(program: torch.export.ExportedProgram, path: str | Path) -> Path:
     """Save ``program`` as ``.pt2`` (load with ``torch.export.load(path).module()``)."""
-    path = Path(path)
-    torch.export.save(program, path)
-    return path
+    buffer = io.BytesIO()  # serialised in memory: a full disk is then an OSError of ours, not an abort
+    torch.export.save(program, buffer)
+    return atomic.write_bytes(path, buffer.getvalue())
 
 
 def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: str | Path) -> Path:
@@ -46,5 +48,6 @@ def write_onnx(step: PolicyStep, program: torch.export.ExportedProgram, path: st
         registration.setLevel(level)
     if onnx_program is None:  # only the TorchScript-based exporter returns None
         raise RuntimeError("torch.onnx.export returned no ONNX program")
-    onnx_program.save(str(path), external_data=False)
-    return path
+    # The proto serialised in memory and written by Python: a full disk is one error, no
+    # partial file (the exporter's own file writer is C++).
+    return atomic.write_bytes(path, onnx_program.model_proto.SerializeToString())

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from attclf import atomic
 from attclf.policies.policies import PolicyNet, policy_inputs
 from attclf.state import ATTENTION, DATASET
 
@@ -102,6 +103,6 @@ def plot_attention_profile(profile: AttentionProfile, path: str | Path | None = 
         fig.suptitle(title)
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=120)
+        atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=120))
         plt.close(fig)
     return fig

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
 import re
 import subprocess
 import typing
@@ -38,6 +37,7 @@ from typing import Any
 import torch
 
 import attclf
+from attclf.atomic import atomic_path
 from attclf.errors import UserError
 from attclf.policies.controller import LearnedPolicy
 from attclf.policies.policies import POLICY_KINDS, PolicyConfig, PolicyNet, build_policy
@@ -166,9 +166,8 @@ def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Opt
         "history": list(history or []),
         "rng": {"torch": torch.get_rng_state()},
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

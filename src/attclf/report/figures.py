@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from attclf import atomic
 from attclf.evaluation import metrics
 from attclf.report.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
 
@@ -82,7 +83,7 @@ def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) ->
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     ax.set_title("Deviation from the lane centre (AUC: area / range of $\\lambda$; larger is better)", fontsize=10)
-    fig.savefig(path, dpi=DPI)
+    atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=DPI))
     plt.close(fig)
     return path
 
@@ -123,6 +124,6 @@ def plot_robustness(normal: dict[str, dict[str, Any]], glare: dict[str, dict[str
         ax.margins(y=0.15)
     axes[0].legend(fontsize=8)
     fig.suptitle("Robustness: normal vs sun-glare scenes (plain bars: normal, hatched: glare)", fontsize=10)
-    fig.savefig(path, dpi=DPI)
+    atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=DPI))
     plt.close(fig)
     return path

@@ -6,14 +6,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.data import Dataset
 
-from attclf import runlock
+from attclf import atomic, runlock
 from attclf.policies.checkpoint import CheckpointError
 from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig, TrainingError
 
@@ -116,4 +115,4 @@ def check_terms(terms: dict[str, torch.Tensor], where: str) -> None:
 
 
 def write_config(folder: Path, cfg: TrainConfig) -> None:
-    (folder / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    atomic.write_json(folder / "config.json", dataclasses.asdict(cfg))

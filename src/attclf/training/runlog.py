@@ -7,6 +7,8 @@ import csv
 import json
 from pathlib import Path
 
+from attclf.atomic import atomic_path
+
 
 class RunLogger:
     """``metrics.jsonl`` always; TensorBoard scalars as well when ``tensorboard`` imports."""
@@ -36,7 +38,7 @@ class RunLogger:
 
 def write_history(path: Path, history: list[dict]) -> None:
     keys = sorted({k for rec in history for k in rec})
-    with path.open("w", newline="") as f:
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(history)
