@@ -181,6 +181,7 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name)
     futures: dict[cf.Future, Any] = {}
     procs: list = []
     done = 0
+    finished_all = False
     try:
         futures = {pool.submit(call, task): task for task in tasks}
         # Kept here: the pool forgets a process once it is gone, and its exit code with it.
@@ -203,13 +204,17 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name)
                     raise _task_error(exc, name(futures[fut])) from exc
                 on_result(futures[fut], result)
                 done += 1
+        finished_all = True
     finally:
         for fut in futures:
             fut.cancel()
-        # Our own children only: a task still running when the run ends (error, Ctrl-C) stops now.
-        for proc in procs or list(getattr(pool, "_processes", {}).values()):
-            if proc.is_alive():
-                proc.terminate()
+        if not finished_all:
+            # Our own children only: a task still running when the run ends (error, Ctrl-C)
+            # stops now. After a complete run the workers exit on their own instead, running
+            # their finalizers (a SIGTERM would leak the semaphores they registered).
+            for proc in procs or list(getattr(pool, "_processes", {}).values()):
+                if proc.is_alive():
+                    proc.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -18,6 +20,7 @@ from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.evaluation import EvaluateConfig, SuiteConfig, WorkerError, evaluate, runner
 from attclf.workers import run_tasks
 
+SRC = Path(__file__).parents[2] / "src"
 GEN = ["--preset", "tiny", "--episodes", "4", "--steps", "6", "--episodes-per-chunk", "1", "--progress", "false"]
 
 
@@ -60,13 +63,78 @@ def test_generate_config_is_checked_before_any_worker_or_manifest(tmp_path, caps
     assert "is a file, not a folder" in capsys.readouterr().err
 
 
-def _workers_of(pid: int) -> list[int]:
+def _children(pid: int) -> list[int]:
     out = []
-    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-        cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
-        if b"spawn_main" in cmdline:
-            out.append(int(child))
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
     return out
+
+
+def _workers_of(pid: int) -> list[int]:
+    return [c for c in _children(pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return False
+    return "\nState:\tZ" not in status  # a zombie has exited; only its exit status is left
+
+
+POOL_SCRIPT = """
+import multiprocessing as mp, sys, time
+from attclf.workers import run_tasks
+
+_KEPT = []
+
+
+def init():  # a worker that holds a semaphore, as tqdm's lock does in every worker with a bar
+    _KEPT.append(mp.get_context("spawn").Lock())
+
+
+if __name__ == "__main__":
+    seconds = float(sys.argv[1])
+    run_tasks(time.sleep, [seconds] * 4, init=init, init_args=(), workers=2, on_result=lambda t, r: None)
+    print("done", flush=True)
+"""
+
+
+def _pool_script(tmp_path: Path, seconds: float) -> subprocess.Popen:
+    script = tmp_path / "pool.py"
+    script.write_text(POOL_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    return subprocess.Popen([sys.executable, str(script), str(seconds)], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def test_a_complete_run_leaks_no_semaphore(tmp_path):
+    proc = _pool_script(tmp_path, 0.0)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and out.strip() == "done", err
+    assert "leaked semaphore" not in err, err
+
+
+def test_workers_die_with_a_killed_parent(tmp_path):
+    proc = _pool_script(tmp_path, 60.0)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_workers_of(proc.pid)) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.05)
+        time.sleep(0.5)  # past the initialiser: the workers are in their 60 s task
+        descendants = _children(proc.pid)  # the workers and multiprocessing's resource tracker
+    finally:
+        proc.kill()  # SIGKILL: no finally, no atexit in the parent
+        proc.wait()
+    t0 = time.monotonic()
+    while any(_alive(p) for p in descendants) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    left = [p for p in descendants if _alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"processes {left} outlived their killed parent by 10 s"
+    assert len(descendants) >= 2
 
 
 def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, capsys):
