@@ -14,7 +14,7 @@ resumes. Ray tasks run with ``max_retries=0`` for the same reason.
 No orphans: a local worker asks the kernel for SIGKILL when its parent dies
 (``prctl(PR_SET_PDEATHSIG)`` on Linux) and also watches its parent's pid from a thread, so a
 ``kill -9`` of the run takes its workers with it within about a second. A Ray cluster address
-is probed with a bounded TCP connect before ``ray.init``, so an unreachable ``--address`` is
+is probed (a bounded connect and HTTP/2 handshake) before ``ray.init``, so an unreachable ``--address`` is
 one line after at most :data:`RAY_CONNECT_TIMEOUT_S` instead of a hang.
 """
 
@@ -141,6 +141,17 @@ def _death(codes: Iterable[int | None]) -> str:
     return f"exit code {first}"
 
 
+def _exit_codes(procs: list, timeout: float = 5.0) -> list[int | None]:
+    """The exit codes of ``procs``, waiting up to ``timeout`` seconds for each: the pool's own
+    thread may be reaping a dead worker at this moment, and until it has, the exit code reads
+    as None (and a SIGTERM the pool sent a survivor would be taken for the cause)."""
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        while p.exitcode is None and time.monotonic() < deadline:
+            p.join(timeout=0.05)
+    return [p.exitcode for p in procs]
+
+
 def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_args: tuple, workers: int,
               on_result: Callable[[Any, Any], None], backend: Backend = "local", address: str | None = None,
               poll: Callable[[], None] | None = None, what: str = "task",
@@ -195,9 +206,7 @@ def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name)
                 try:
                     result = fut.result()
                 except BrokenProcessPool as exc:
-                    for p in procs:
-                        p.join(timeout=1.0)
-                    codes = [p.exitcode for p in procs]
+                    codes = _exit_codes(procs)
                     raise WorkerError(f"a worker process died ({_death(codes)}); {done} of {len(tasks)} {what}s "
                                       f"finished and are kept; rerun the same command to resume") from exc
                 except Exception as exc:
@@ -227,20 +236,65 @@ def _ray_host_port(address: str) -> tuple[str, int] | None:
     return host.strip("[]") or "127.0.0.1", int(port)
 
 
+#: An HTTP/2 client preface and an empty SETTINGS frame: Ray's endpoints (GCS, Ray Client)
+#: are gRPC servers, which answer with a SETTINGS frame of their own.
+_H2_HELLO = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+_H2_SETTINGS = 0x04
+
+
 def _probe_ray(address: str, timeout: float | None = None) -> None:
-    """:class:`WorkerError` unless a TCP connection to the cluster at ``address`` opens within
-    ``timeout`` seconds (``ray.init`` itself retries an unreachable address for minutes)."""
+    """:class:`WorkerError` unless a gRPC (HTTP/2) server answers at ``address`` within
+    ``timeout`` seconds: ``ray.init`` itself retries an unreachable address for minutes, and a
+    bare TCP connect is not proof (a proxy may accept any connection)."""
     hp = _ray_host_port(address)
     if hp is None:
         return
     timeout = RAY_CONNECT_TIMEOUT_S if timeout is None else timeout
+    deadline = time.monotonic() + timeout
+    reason = ""
     try:
-        with socket.create_connection(hp, timeout=timeout):
-            pass
+        with socket.create_connection(hp, timeout=timeout) as sock:
+            sock.settimeout(max(deadline - time.monotonic(), 0.01))
+            sock.sendall(_H2_HELLO)
+            head = b""
+            while len(head) < 9:
+                part = sock.recv(9 - len(head))
+                if not part:
+                    break
+                head += part
+        if len(head) < 9:
+            reason = "the connection was closed without an answer"
+        elif head[3] != _H2_SETTINGS:
+            reason = "the server there does not speak gRPC"
+    except TimeoutError:
+        reason = "no answer"
     except OSError as exc:
-        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        reason = exc.strerror or type(exc).__name__
+    if reason:
         raise WorkerError(f"could not reach the Ray cluster at {address!r} within {timeout:g} s ({reason}); "
-                          f"check --address") from exc
+                          f"check --address")
+
+
+def _bounded(call: Callable[[], Any], timeout: float, what: str) -> Any:
+    """``call()`` on a daemon thread, waited for at most ``timeout`` seconds: a connection that
+    hangs (a proxy that accepts anything, a half-open cluster) is :class:`WorkerError` ``what``
+    instead of a hang. A call that never returns is left behind on its daemon thread."""
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["value"] = call()
+        except BaseException as exc:
+            out["error"] = exc
+
+    thread = threading.Thread(target=run, name="attclf-bounded-call", daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        raise WorkerError(f"{what} within {timeout:g} s; check --address")
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
 
 
 @contextlib.contextmanager
@@ -270,7 +324,13 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
     if started:
         opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
         try:
-            ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
+            if address:
+                _bounded(lambda: ray.init(address=address, **opts), 3 * RAY_CONNECT_TIMEOUT_S,
+                         f"no answer from the Ray cluster at {address!r}")
+            else:
+                ray.init(num_cpus=workers, **opts)
+        except WorkerError:
+            raise
         except Exception as exc:
             where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
             raise WorkerError(f"could not start or reach {where}: {type(exc).__name__}: {exc}") from exc

@@ -9,16 +9,18 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from attclf import workers
+from attclf.atomic import stale_temps
 from attclf.commands.generate import main as generate_main
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
+from attclf.data import generation
 from attclf.evaluation import EvaluateConfig, SuiteConfig, WorkerError, evaluate, runner
-from attclf.workers import run_tasks
+from attclf.workers import _probe_ray, run_tasks
 
 SRC = Path(__file__).parents[2] / "src"
 GEN = ["--preset", "tiny", "--episodes", "4", "--steps", "6", "--episodes-per-chunk", "1", "--progress", "false"]
@@ -26,19 +28,29 @@ GEN = ["--preset", "tiny", "--episodes", "4", "--steps", "6", "--episodes-per-ch
 
 class Mortal(CLFQPController):
     """The classical CLF-QP, except that its process dies of SIGKILL (as under the out-of-memory
-    killer) when it starts episode ``seed`` while the file ``flag`` exists."""
+    killer) when it starts episode ``seed`` while the file ``flag`` exists, once the sidecar
+    ``sidecar`` holds the ``others`` episodes of the other workers."""
 
-    def __init__(self, seed: int, flag: Path) -> None:
+    def __init__(self, seed: int, flag: Path, sidecar: Path, others: int) -> None:
         super().__init__(CLFQPConfig())
-        self.deadly_seed, self.flag = seed, str(flag)
+        self.deadly_seed, self.flag, self.sidecar, self.others = seed, str(flag), str(sidecar), others
 
     def describe(self) -> dict:
         return {"kind": "mortal"}
 
     def reseed(self, seed: int) -> None:
         if seed == self.deadly_seed and os.path.exists(self.flag):
-            time.sleep(2.0)  # the other episodes finish first
+            deadline = time.monotonic() + 120
+            while _lines(self.sidecar) < self.others and time.monotonic() < deadline:
+                time.sleep(0.02)
             os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _lines(path: str) -> int:
+    try:
+        return len(Path(path).read_text().splitlines())
+    except FileNotFoundError:
+        return 0
 
 
 def test_worker_that_fails_to_start_ends_the_run_without_respawning():
@@ -84,7 +96,8 @@ def _alive(pid: int) -> bool:
 
 POOL_SCRIPT = """
 import multiprocessing as mp, sys, time
-from attclf.workers import run_tasks
+from attclf import workers
+from attclf.workers import _probe_ray, run_tasks
 
 _KEPT = []
 
@@ -137,41 +150,39 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     assert len(descendants) >= 2
 
 
-def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, capsys):
+def test_generate_worker_killed_is_one_line_and_the_rerun_resumes(tmp_path, capsys, monkeypatch):
     out = tmp_path / "data"
     killed: list[int] = []
-    finished = threading.Event()
+    real = generation.run_tasks
 
-    def killer() -> None:  # kill -9 one worker once the first chunk is committed
-        while not (killed or finished.is_set()):
-            if list(out.glob("chunk-*.h5")):
-                victims = _workers_of(os.getpid())
-                if victims:
-                    os.kill(victims[0], signal.SIGKILL)
-                    killed.append(victims[0])
-            time.sleep(0.02)
+    def run_tasks(*args, on_result, **kwargs):
+        def on_first_result(task, result):  # kill -9 a worker once the first chunk is committed
+            if not killed:
+                victim = _workers_of(os.getpid())[0]
+                os.kill(victim, signal.SIGKILL)
+                killed.append(victim)
+            on_result(task, result)
 
-    thread = threading.Thread(target=killer, daemon=True)
-    thread.start()
+        return real(*args, on_result=on_first_result, **kwargs)
+
+    # The kill happens in the run's own process while chunks are pending: the run cannot finish first.
+    monkeypatch.setattr(generation, "run_tasks", run_tasks)
     code = generate_main(GEN + ["--workers", "2", "--output", str(out)])
-    finished.set()
-    thread.join()
+    monkeypatch.undo()
     err = capsys.readouterr().err.strip()
-    if code == 0:
-        pytest.skip("the run finished before the kill reached a worker")
     assert code == 2 and killed
     lines = err.splitlines()
-    assert len(lines) == 1 and "worker process died (killed by SIGKILL" in lines[0] and "resume" in lines[0]
+    assert len(lines) == 1 and "worker process died (killed by SIGKILL" in lines[0] and "resume" in lines[0], lines
     done = len(list(out.glob("chunk-*.h5")))
     assert generate_main(GEN + ["--workers", "1", "--output", str(out)]) == 0
-    assert len(list(out.glob("chunk-*.h5"))) == 4 and done >= 1 and not list(out.glob("*.tmp"))
+    assert len(list(out.glob("chunk-*.h5"))) == 4 and 1 <= done < 4 and not stale_temps(out)
 
 
 def test_evaluate_worker_killed_keeps_finished_episodes_and_resumes(tmp_path, monkeypatch):
     suite = SuiteConfig(episodes=4, steps=3)
     flag, out = tmp_path / "die", tmp_path / "results.json"
     flag.touch()
-    mortal = Mortal(suite.seeds[-1], flag)
+    mortal = Mortal(suite.seeds[-1], flag, runner.partial_path_for(out), suite.episodes - 1)
     with pytest.raises(WorkerError, match=r"worker process died \(killed by SIGKILL"):
         evaluate({"m": mortal}, suite, EvaluateConfig(output=str(out), workers=2, progress=False))
     kept = runner.partial_path_for(out).read_text().splitlines()
@@ -185,3 +196,61 @@ def test_evaluate_worker_killed_keeps_finished_episodes_and_resumes(tmp_path, mo
     monkeypatch.undo()
     fresh = evaluate({"m": CLFQPController(CLFQPConfig())}, suite, EvaluateConfig(output="", workers=1, progress=False))
     assert again["controllers"]["m"]["episodes"] == fresh["controllers"]["m"]["episodes"]
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:9", "ray://127.0.0.1:9"])
+def test_an_unreachable_ray_address_is_one_line_in_bounded_time(address):
+    t0 = time.monotonic()
+    with pytest.raises(WorkerError, match=rf"could not reach the Ray cluster at '{address}' within 1 s") as info:
+        _probe_ray(address, timeout=1.0)
+    assert time.monotonic() - t0 < 5 and len(str(info.value).splitlines()) == 1
+
+
+def test_run_tasks_probes_the_ray_address_before_connecting(monkeypatch):
+    monkeypatch.setattr(workers, "RAY_CONNECT_TIMEOUT_S", 1.0)
+    with pytest.raises(WorkerError, match=r"could not reach the Ray cluster at '127.0.0.1:9'"):
+        run_tasks(abs, [1], init=abs, init_args=(1,), workers=1, on_result=lambda t, r: None, backend="ray",
+                  address="127.0.0.1:9")
+
+
+HANGING_SCRIPT = """
+import sys, time
+from attclf import workers
+
+workers.RAY_CONNECT_TIMEOUT_S = 1.0
+t0 = time.monotonic()
+try:
+    workers.run_tasks(abs, [1], init=abs, init_args=(1,), workers=1, on_result=lambda t, r: None,
+                      backend="ray", address=sys.argv[1])
+except workers.WorkerError as exc:
+    print(f"{time.monotonic() - t0:.1f} {exc}")
+"""
+
+
+def test_a_ray_address_that_accepts_but_never_answers_is_bounded(tmp_path):
+    """A listener that accepts the connection and says nothing (as a half-open host or a
+    firewall's proxy does): the probe's wait is bounded; and ``ray.init`` itself would be too."""
+    import socket as _socket
+
+    server = _socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    script = tmp_path / "hang.py"
+    script.write_text(HANGING_SCRIPT)
+    try:
+        proc = subprocess.run([sys.executable, str(script), f"ray://127.0.0.1:{server.getsockname()[1]}"],
+                              env={**os.environ, "PYTHONPATH": str(SRC)}, capture_output=True, text=True, timeout=60)
+    finally:
+        server.close()
+    lines = proc.stdout.strip().splitlines()
+    assert proc.returncode == 0 and len(lines) == 1, proc.stdout + proc.stderr
+    seconds, message = lines[0].split(" ", 1)
+    assert float(seconds) < 10 and "within 1 s (no answer)" in message, lines
+
+
+def test_a_connection_that_hangs_is_cut_at_the_bound():
+    t0 = time.monotonic()
+    with pytest.raises(WorkerError, match=r"^no answer from x within 0.5 s; check --address$"):
+        workers._bounded(lambda: time.sleep(30), 0.5, "no answer from x")
+    assert time.monotonic() - t0 < 5
+    assert workers._bounded(lambda: 7, 5.0, "x") == 7
