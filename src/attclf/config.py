@@ -21,7 +21,11 @@ class ArgumentParser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` whose errors are one line (``prog: error: ...``) and exit code 2."""
 
     def error(self, message: str) -> typing.NoReturn:
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+        text = " ".join(message.split())
+        # argparse says "argument --flag: problem"; the flag leads the line.
+        if text.startswith("argument ") and ": " in text:
+            text = text[len("argument "):]
+        self.exit(2, f"{self.prog}: error: {text} (see {self.prog} --help)\n")
 
 
 def _field_help(cls: type) -> dict[str, str]:

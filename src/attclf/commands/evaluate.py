@@ -15,7 +15,7 @@ import argparse
 import sys
 import time
 
-from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
 from attclf.evaluation.controllers import parse_controllers
 from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
@@ -31,7 +31,7 @@ __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="attclf evaluate", description=__doc__.split("\n\n")[0],
         epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
                f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "

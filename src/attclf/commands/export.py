@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import argparse
 
-from attclf.commands._output import writable_dir
+from attclf.commands._output import OutputError, writable_dir
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.export import ExportConfig, export_policy
+
+#: Frames the check drive replays at most (``--frames``).
+MAX_FRAMES = 10_000
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +27,9 @@ def main(argv: list[str] | None = None) -> int:
     add_dataclass_args(p, ExportConfig)
     ns = p.parse_args(argv)
     config = dataclass_from_args(ns, ExportConfig)
+    if config.frames > MAX_FRAMES:
+        raise OutputError(f"--frames {config.frames}: at most {MAX_FRAMES} frames are replayed (each through four "
+                          f"runtimes, about 10 ms a frame); the check needs far fewer")
     output = writable_dir(ns.output)
 
     import torch

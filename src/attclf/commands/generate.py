@@ -9,10 +9,9 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.data.config import PRESETS, GenerateConfig
 from attclf.errors import UserError
 
@@ -21,10 +20,10 @@ __all__ = ["main", "parse_config"]
 
 def parse_config(argv: list[str] | None) -> GenerateConfig:
     """``--preset NAME`` picks the base config; every other flag overrides one field."""
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = ArgumentParser(prog="attclf generate", add_help=False)
     pre.add_argument("--preset", choices=sorted(PRESETS), default="demo")
     known, _ = pre.parse_known_args(argv)
-    parser = argparse.ArgumentParser(prog="attclf generate",
+    parser = ArgumentParser(prog="attclf generate",
                                      description="Generate an NMPC-labelled guided dataset (paper Sec. 5.1). "
                                                  "Rerunning with the same settings resumes an interrupted run.")
     add_dataclass_args(parser, GenerateConfig)

@@ -7,24 +7,32 @@ with DDP on N processes (:mod:`attclf.training.distributed`).
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
 
-from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.training import PRESETS, TrainConfig, fit, open_datasets
+from attclf.training.config import TrainConfigError
 
 
 def parse_config(argv: list[str] | None) -> TrainConfig:
     """``--preset NAME`` picks the base config; every other flag overrides one field."""
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = ArgumentParser(prog="attclf train", add_help=False)
     pre.add_argument("--preset", choices=sorted(PRESETS), default="demo",
                      help="base configuration the other flags override (default: demo)")
     known, _ = pre.parse_known_args(argv)
-    parser = argparse.ArgumentParser(prog="attclf train", parents=[pre],
+    parser = ArgumentParser(prog="attclf train", parents=[pre],
                                      description="Train a policy by imitation of the expert (Sec. 5.2).")
+    parser.add_argument("--force-threads", action="store_true",
+                        help="allow --threads above this machine's CPU count (oversubscribed)")
     add_dataclass_args(parser, TrainConfig)
     ns = parser.parse_args(argv)
-    return dataclass_from_args(ns, TrainConfig, base=PRESETS[known.preset]())
+    cfg = dataclass_from_args(ns, TrainConfig, base=PRESETS[known.preset]())
+    cpus = os.cpu_count() or 1
+    if cfg.threads > cpus and not ns.force_threads:
+        raise TrainConfigError(f"--threads {cfg.threads} is more than the {cpus} CPUs here; oversubscribed threads "
+                               f"only slow training down (--force-threads to insist)")
+    return cfg
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,10 @@ from attclf.experiments.threads import torch_threads
 from attclf.road import Road, RoadConfig
 from attclf.state import MU, PLANT, U_A, U_OMEGA, D, InitialStateConfig, S, V
 
+#: Longest control period of the demo [s]: on 3 random roads x 100 steps, mean |d| is
+#: 0.08-0.11 m for dt <= 0.2 s and 0.79 m at 0.3 s (the zero-order hold outruns the CLF).
+MAX_DT = 0.2
+
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -31,7 +35,7 @@ class DemoConfig:
         roads: number of random roads.
         seed: seed of the first road; road i uses seed + i.
         steps: control steps per run.
-        dt: control period [s].
+        dt: control period [s], in (0, MAX_DT].
         d0_max: largest initial lateral offset |d0| [m].
         mu0_max: largest initial heading error |mu0| [rad].
         v0: initial speed [m/s].
@@ -50,8 +54,11 @@ class DemoConfig:
     controller: CLFQPConfig = field(default_factory=CLFQPConfig)
 
     def __post_init__(self) -> None:
-        if self.roads < 1 or self.steps < 1 or not self.dt > 0:
-            raise ValueError(f"DemoConfig needs roads >= 1, steps >= 1, dt > 0; got {self.roads}, {self.steps}, {self.dt}")
+        if self.roads < 1 or self.steps < 1:
+            raise ValueError(f"DemoConfig needs roads >= 1, steps >= 1; got {self.roads}, {self.steps}")
+        if not 0 < self.dt <= MAX_DT:
+            raise ValueError(f"DemoConfig.dt must be in (0, {MAX_DT}] s, got {self.dt!r}: the CLF-QP holds its "
+                             f"control for dt, and past {MAX_DT} s the car drifts off the lane between steps")
         try:
             self.initial_state
         except ValueError as exc:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import pickle
 import re
 import subprocess
 import typing
@@ -177,8 +178,14 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"no checkpoint at {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's message is several lines of advice on weights_only; the cause fits in one.
+        raise CheckpointError(f"{path} is not an attclf policy checkpoint: it holds objects other than tensors and "
+                              f"plain types, which torch.load(weights_only=True) refuses to run") from exc
     except Exception as exc:
-        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint: {exc}") from exc
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint ({type(exc).__name__}: "
+                              f"{first})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") not in READABLE_VERSIONS:
