@@ -56,7 +56,8 @@ def bench_config(kind: str, data: str, preset: str = "demo", device: str = "cpu"
     base = PRESETS[preset]()
     return replace(base, policy=replace(base.policy, kind=kind), data=data, progress=False, device=device, amp=amp,
                    synthetic=SyntheticConfig(episodes=24, episode_len=64, seq_len=base.seq_len,
-                                             window_stride=base.seq_len))
+                                             window_stride=base.seq_len, height=base.policy.backbone.height,
+                                             width=base.policy.backbone.width))
 
 
 def batches(source, cfg: TrainConfig, seed: int):

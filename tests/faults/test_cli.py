@@ -81,7 +81,7 @@ def test_sigint_mid_work_gives_the_resume_hint(tmp_path):
     """Real SIGINTs, sent once each command has started its work (its output exists)."""
     jobs = {  # name: (argv, file that shows the work has started, seconds to wait after it)
         "demo": (["demo", "--roads", "100000", "--output", "demo"], "demo", 0.3),
-        "contact-sheet": (["contact-sheet", "--rows", "60", "--cols", "60", "--out", "sheet/x.png"], "sheet", 0.3),
+        "contact-sheet": (["contact-sheet", "--rows", "20", "--cols", "20", "--out", "sheet/x.png"], "sheet", 0.3),
         "drive": (["drive", "--controller", "clf", "--steps", "3000", "--output", "drv/x.gif"], "drv", 0.3),
         "evaluate": (["evaluate", "--controller", "clf", "--episodes", "1000", "--workers", "1",
                       "--output", "ev/results.json"], "ev/results.json.partial.jsonl", 0.3),
@@ -211,3 +211,67 @@ def test_one_reproduce_per_run_folder(tmp_path, capsys):
         _one_line_error(*_run_cli(["reproduce", "--preset", "tiny", "--workers", "0", "--output", str(out)], capsys),
                         "reproduce", "in use by another attclf reproduce (pid ")
     assert not (out / "stages.json").exists()
+
+
+# ---------------------------------------------------------------------------- one line, bounds
+
+
+@pytest.mark.parametrize(("args", "flag"), [
+    (["train", "--epochs", "x"], "--epochs"),
+    (["generate", "--steps", "1.5"], "--steps"),
+    (["evaluate", "--episodes", "many"], "--episodes"),
+    (["reproduce", "--workers", "two"], "--workers"),
+    (["train", "--preset", "huge"], "--preset"),
+    (["demo", "--dt", "fast"], "--dt"),
+])
+def test_a_wrong_type_flag_is_one_line_naming_the_flag(args, flag, capsys):
+    rc = cli.main(args)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, lines
+    assert lines[0].startswith(f"attclf {args[0]}: error: {flag}: "), lines[0]
+
+
+def test_an_unreadable_checkpoint_is_one_line_naming_the_file(tmp_path, capsys):
+    import torch
+
+    ckpt = tmp_path / "evil.pt"
+    torch.save({"format": "attclf-policy", "payload": Path("x")}, ckpt)  # an object weights_only refuses
+    _one_line_error(*_run_cli(["export", str(ckpt), "--output", str(tmp_path / "e")], capsys), "export",
+                    str(ckpt), "weights_only")
+    (tmp_path / "junk.pt").write_bytes(b"\x80\x02not a zip")
+    _one_line_error(*_run_cli(["export", str(tmp_path / "junk.pt"), "--output", str(tmp_path / "e")], capsys),
+                    "export", "junk.pt", "not a readable attclf policy checkpoint")
+
+
+def test_work_size_flags_are_bounded(tmp_path, capsys):
+    _one_line_error(*_run_cli(["contact-sheet", "--out", str(tmp_path / "noext")], capsys), "contact-sheet",
+                    "noext", ".png")
+    _one_line_error(*_run_cli(["contact-sheet", "--rows", "200", "--cols", "200", "--out", str(tmp_path / "s.png")],
+                              capsys), "contact-sheet", "40000", "400")
+    _one_line_error(*_run_cli(["demo", "--dt", "10", "--output", str(tmp_path / "d")], capsys), "demo",
+                    "dt must be in (0, 0.2]")
+    _one_line_error(*_run_cli(["train", "--data", "synthetic", "--threads", "1000", "--output", str(tmp_path / "t")],
+                              capsys), "train", "--threads 1000", "--force-threads")
+    _one_line_error(*_run_cli(["export", str(tmp_path / "x.pt"), "--frames", "100000", "--output",
+                               str(tmp_path / "e")], capsys), "export", "--frames 100000")
+    assert not any(tmp_path.iterdir())
+
+
+def test_synthetic_frames_obey_the_policy_image_size_check(tmp_path, capsys):
+    _one_line_error(*_run_cli(["train", "--data", "synthetic", "--policy.backbone.width", "80", "--output",
+                               str(tmp_path / "t"), "--progress", "false"], capsys), "train",
+                    "(3, 64, 160)", "(3, 64, 80)")
+    assert not (tmp_path / "t" / "last.pt").exists()
+
+
+def test_presets_record_their_effective_steps():
+    from attclf.experiments.stages import config_difference
+
+    tiny = ReproduceConfig(preset="tiny")
+    assert tiny.steps == tiny.suite_steps == 20 and ReproduceConfig(preset="demo").steps == 300
+    assert ReproduceConfig(preset="tiny", steps=30).suite_steps == 30  # a given --steps is honoured
+    from dataclasses import asdict
+
+    assert config_difference(asdict(tiny), asdict(ReproduceConfig(preset="tiny", steps=20))) == []
+    assert config_difference(asdict(ReproduceConfig(preset="tiny", steps=50)), asdict(tiny)) == [
+        "steps: 50 here, 20 in the run folder"]

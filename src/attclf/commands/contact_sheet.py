@@ -20,13 +20,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="attclf contact-sheet", description=__doc__)
     add_dataclass_args(parser, ContactSheetConfig)
     cfg = dataclass_from_args(parser.parse_args(argv), ContactSheetConfig)
+    writable_file(cfg.out, "--out")
     suffix = Path(cfg.out).suffix.lower()
     if suffix not in IMAGE_SUFFIXES:
         raise OutputError(f"--out {cfg.out!r}: name an image file ending in {', '.join(IMAGE_SUFFIXES)}")
     if cfg.rows * cfg.cols > MAX_CELLS:
         raise OutputError(f"--rows {cfg.rows} x --cols {cfg.cols} = {cfg.rows * cfg.cols} scenes; at most {MAX_CELLS} "
                           f"fit one sheet (each is a full render)")
-    writable_file(cfg.out, "--out")
     sheet, factors = make_sheet(cfg)
     write_bytes(cfg.out, iio.imwrite("<bytes>", sheet, extension=Path(cfg.out).suffix))
     for k, f in enumerate(factors):

@@ -19,6 +19,8 @@ GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
+# Per preset: steps per held-out episode when --steps is not given.
+PRESET_STEPS = {"demo": 300, "paper": 300, "tiny": 20, "study": 300}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
 # Fields that may differ between a run and its resumption without changing any number it reports.
 # ``device`` among them: the training and evaluation stages check the device they resolve
@@ -36,7 +38,8 @@ class ReproduceConfig:
             ``paper`` (the paper's scale) or ``tiny`` (a smoke run of every stage; tests).
         output: run folder (default ``runs/<preset>``).
         episodes: held-out evaluation episodes per method and scenario (0: the preset's).
-        steps: steps per evaluation episode.
+        steps: steps per evaluation episode (None: the preset's, 20 for ``tiny``, else 300);
+            the effective number is what the config holds and the run folder records.
         workers: worker processes for data generation and evaluation.
         backend: where data generation and evaluation run their tasks: ``local`` (a process
             pool of ``workers``) or ``ray``.
@@ -53,7 +56,7 @@ class ReproduceConfig:
     preset: Literal["demo", "paper", "tiny", "study"] = "demo"
     output: str = ""
     episodes: int = 0
-    steps: int = 300
+    steps: int | None = None
     workers: int = 2
     backend: Backend = "local"
     address: str = ""
@@ -70,6 +73,8 @@ class ReproduceConfig:
         for name in ("episodes", "train_epochs", "drive_steps", "seeds", "workers"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
                 raise ValueError(f"ReproduceConfig.{name} must be an int >= 0, got {getattr(self, name)!r}")
+        if self.steps is None:  # recorded as the number that runs, so a resume compares like with like
+            object.__setattr__(self, "steps", PRESET_STEPS[self.preset])
         if not (isinstance(self.steps, int) and self.steps >= 1):
             raise ValueError(f"ReproduceConfig.steps must be an int >= 1, got {self.steps!r}")
         if not (isinstance(self.uncertainty_samples, int)
@@ -96,7 +101,8 @@ class ReproduceConfig:
 
     @property
     def suite_steps(self) -> int:
-        return 20 if self.preset == "tiny" else self.steps
+        assert self.steps is not None  # resolved in __post_init__
+        return self.steps
 
     @property
     def suite_episodes(self) -> int:

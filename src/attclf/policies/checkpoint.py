@@ -178,12 +178,16 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"no checkpoint at {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        # torch's message is several lines of advice on weights_only; the cause fits in one.
-        raise CheckpointError(f"{path} is not an attclf policy checkpoint: it holds objects other than tensors and "
-                              f"plain types, which torch.load(weights_only=True) refuses to run") from exc
     except Exception as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in str(exc):
+            # torch's message is several lines of advice on weights_only; the cause fits in one.
+            raise CheckpointError(f"{path} is not an attclf policy checkpoint: it holds objects other than tensors "
+                                  f"and plain types, which torch.load(weights_only=True) refuses to run") from exc
+        # torch's weights_only advice around the cause: keep the cause alone
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        causes = [ln for ln in lines if "Weights only load failed" not in ln and "torch.load" not in ln
+                  and "weights_only" not in ln]
+        first = (causes or lines or [type(exc).__name__])[0][:200]
         raise CheckpointError(f"{path} is not a readable attclf policy checkpoint ({type(exc).__name__}: "
                               f"{first})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:

@@ -16,13 +16,15 @@ from attclf.training.synthetic import synthetic_splits
 def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
     """Training and validation sets in the schema of ``docs/dataset_schema.md``.
 
-    ``data == "synthetic"``: :func:`attclf.training.synthetic.synthetic_splits`. Otherwise
+    ``data == "synthetic"``: :func:`attclf.training.synthetic.synthetic_splits` of
+    ``cfg.synthetic`` (its image size, not the policy's). Otherwise
     ``attclf.data.SequenceDataset(path, split=..., seq_len=...)`` for the ``train`` and
     ``val`` splits.
     """
     if cfg.data == "synthetic":
-        return synthetic_splits(replace(cfg.synthetic, seq_len=cfg.seq_len,
-                                        height=cfg.policy.backbone.height, width=cfg.policy.backbone.width))
+        # The frames are --synthetic.height x --synthetic.width, checked against the policy
+        # like a dataset's (check_dataset), never bent to the policy's size.
+        return synthetic_splits(replace(cfg.synthetic, seq_len=cfg.seq_len))
     from attclf.data import SequenceDataset  # h5py and the schema: only for a dataset on disk
 
     images = cfg.policy.uses_image
