@@ -322,7 +322,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
     if started and address:
         _probe_ray(address)
     if started:
-        opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
+        opts: dict[str, Any] = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
         try:
             if address:
                 _bounded(lambda: ray.init(address=address, **opts), 3 * RAY_CONNECT_TIMEOUT_S,

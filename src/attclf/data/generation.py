@@ -160,7 +160,7 @@ def _record(r: dict[str, list], t: int, image: np.ndarray, state: np.ndarray, u:
 def _assemble(eps: _Episodes, rec: list[dict[str, list]], terminated: np.ndarray) -> dict[str, Any]:
     """The chunk's arrays, episode-major, under the names of the file format."""
     lengths = np.array([len(r["step"]) for r in rec], dtype=np.int64)
-    cat = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
+    cat: dict[str, Any] = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
            else [s for r in rec for s in r[k]] for k in _RECORDED}
     return {
         "image": np.ascontiguousarray(cat["image"], dtype=np.uint8),

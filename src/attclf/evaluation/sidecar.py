@@ -145,7 +145,7 @@ def _row_problem(row: Any, keys: Mapping[str, str], suite: SuiteConfig) -> str |
     if row.get("schema") != RECORD_VERSION:
         return f"schema: {row.get('schema')!r}, this reader writes {RECORD_VERSION}"
     ep = row.get("episode")
-    if not (_is_int(ep) and 0 <= ep < suite.episodes):
+    if not (isinstance(ep, int) and _is_int(ep) and 0 <= ep < suite.episodes):
         return f"episode: {ep!r} is not an index in [0, {suite.episodes})"
     seed = suite.seeds[ep]
     if row.get("seed") != seed or not _is_int(row.get("seed")):
