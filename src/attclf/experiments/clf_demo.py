@@ -8,13 +8,13 @@ the roads with the driven paths) and ``<output>/clf_qp_demo.json``, and returns 
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from attclf import atomic
 from attclf.control.clf_qp import CLFQPConfig, CLFQPController
 from attclf.dynamics import VehicleParams
 from attclf.evaluation.rollout import Trajectory, rollout
@@ -114,7 +114,7 @@ def plot(runs: list[tuple[Road, Trajectory]], path: Path) -> None:
     ax_road.set_ylabel("y [m]")
     fig.suptitle("CLF-QP lane keeping, state known")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
 
 
@@ -146,5 +146,5 @@ def _run(cfg: DemoConfig) -> dict:
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     plot(runs, out / "clf_qp_demo.png")
-    (out / "clf_qp_demo.json").write_text(json.dumps(summary, indent=2))
+    atomic.write_json(out / "clf_qp_demo.json", summary)
     return summary

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from attclf import atomic
 from attclf.evaluation.registry import LEARNED_NAMES, controller_name, policy_kind, split_name
 from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
@@ -204,7 +205,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     uncertainty_figure(net, val, run / "uncertainty_density.png", cfg.uncertainty_samples)
     perception = {controller_name(k): perception_quality(nets[k], val) for k in estimating}
     probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len), val)}
-    (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
+    atomic.write_text(run / "notes.md", notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)
@@ -212,7 +213,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
 
     for scenario, glare_rows in (("normal", 0), ("sun-glare", 2)):
         sheet, _ = make_sheet(ContactSheetConfig(rows=2, cols=4, glare_rows=glare_rows, seed=1_000_000))
-        iio.imwrite(frames / f"{scenario}.png", sheet)
+        atomic.write_bytes(frames / f"{scenario}.png", iio.imwrite("<bytes>", sheet, extension=".png"))
     videos = 0
     if cfg.drive_steps:
         drives = run / "drives"

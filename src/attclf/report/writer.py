@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from attclf import atomic
 from attclf.report import figures
 from attclf.report.claims import check_claims, claims_table
 from attclf.report.html import Page, render
@@ -71,9 +72,9 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
         (run.results, "All metrics: normal scenario", "metrics-normal"),
         (run.results_glare, "All metrics: sun glare", "metrics-glare")) if res is not None]
 
-    (root / TABLE1_MD).write_text(t1.to_markdown())
-    (root / TABLE2_MD).write_text(t2[0].to_markdown() + "\n" + t2[1].to_markdown())
-    (root / CLAIMS_MD).write_text(claims_table(claims).to_markdown())
+    atomic.write_text(root / TABLE1_MD, t1.to_markdown())
+    atomic.write_text(root / TABLE2_MD, t2[0].to_markdown() + "\n" + t2[1].to_markdown())
+    atomic.write_text(root / CLAIMS_MD, claims_table(claims).to_markdown())
 
     figs: dict[str, str | None] = {
         "deviation_curve": _generated(run, DEVIATION_CURVE, figures.plot_deviation_curves(
@@ -87,6 +88,6 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
         "uncertainty_density": UNCERTAINTY_DENSITY if run.has(UNCERTAINTY_DENSITY) else None,
     }
     out = root / REPORT_HTML
-    out.write_text(render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
-                               figures=figs, embed=embed)), encoding="utf-8")
+    atomic.write_text(out, render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
+                                       figures=figs, embed=embed)))
     return out

@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
+from attclf import atomic
+
 DPI = 120
 
 
@@ -56,6 +58,6 @@ def plot_training_curves(histories: Mapping[str, list[dict[str, float]]], path: 
         ax.legend(fontsize=7)
     for ax in flat[n:]:
         ax.set_visible(False)
-    fig.savefig(path, dpi=DPI)
+    atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=DPI))
     plt.close(fig)
     return path

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import torch
 
+from attclf import atomic
 from attclf.dynamics import U_OMEGA
 from attclf.uncertainty.config import SD, SMU, PropagationResult
 from attclf.uncertainty.kde import kde_log_density
@@ -56,5 +57,5 @@ def plot_propagation(result: PropagationResult, path: str | None = None, title: 
         fig.suptitle(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path, dpi=120)
+        atomic.write_with(path, lambda tmp: fig.savefig(tmp, dpi=120))
     return fig
