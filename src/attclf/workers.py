@@ -74,15 +74,14 @@ def check_backend(backend: str, address: str | None) -> None:
 _INIT: dict[str, Any] = {}
 
 
-def _die_with_parent() -> None:
-    """SIGKILL this process when the process that started it dies: the kernel's parent-death
-    signal where there is one, and a watchdog thread on the parent's pid everywhere (the
-    signal follows the parent *thread*, the pid check the process)."""
-    parent = os.getppid()
+def _die_with_parent(parent: int) -> None:
+    """SIGKILL this process when ``parent``, the process that started it, dies: the kernel's
+    parent-death signal where there is one, and a watchdog thread on the parent's pid
+    everywhere (the signal follows the parent *thread*, the pid check the process)."""
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    if os.getppid() != parent or parent == 1:  # already orphaned before the signal was armed
+    if os.getppid() != parent:  # orphaned before the signal was armed
         os._exit(1)
 
     def watch() -> None:
@@ -93,8 +92,8 @@ def _die_with_parent() -> None:
     threading.Thread(target=watch, name="attclf-parent-watchdog", daemon=True).start()
 
 
-def _local_init(init: Callable, init_args: tuple, token: str) -> None:
-    _die_with_parent()
+def _local_init(init: Callable, init_args: tuple, token: str, parent: int) -> None:
+    _die_with_parent(parent)
     _guarded_init(init, init_args, token)
 
 
@@ -187,7 +186,7 @@ def run_tasks(fn: Callable[[Any], Any], tasks: list, *, init: Callable, init_arg
 def _run_local(fn, tasks, init, init_args, workers, on_result, poll, what, name) -> None:
     ctx = mp.get_context("spawn")  # fork after torch/CasADi initialised threads can deadlock
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_local_init,
-                                  initargs=(init, init_args, uuid.uuid4().hex))
+                                  initargs=(init, init_args, uuid.uuid4().hex, os.getpid()))
     call = functools.partial(_guarded_call, fn)
     futures: dict[cf.Future, Any] = {}
     procs: list = []

@@ -288,17 +288,13 @@ _WORKER: dict[str, Any] = {}
 
 
 class _Counter:
-    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``, or nothing when None);
-    also where a worker notices that its parent was killed, and stops instead of finishing
-    orphaned work."""
+    """``add(n)`` onto a shared integer (a ``multiprocessing.Value``, or nothing when None).
+    A worker whose parent dies is ended by :mod:`attclf.workers`, not here."""
 
     def __init__(self, value: Any = None) -> None:
         self.value = value
-        self.parent = os.getppid()
 
     def add(self, n: int) -> None:
-        if os.getppid() != self.parent:
-            os._exit(1)
         if self.value is None:
             return
         with self.value.get_lock():
