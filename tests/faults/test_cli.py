@@ -258,8 +258,9 @@ def test_work_size_flags_are_bounded(tmp_path, capsys):
 
 
 def test_synthetic_frames_obey_the_policy_image_size_check(tmp_path, capsys):
-    _one_line_error(*_run_cli(["train", "--data", "synthetic", "--policy.backbone.width", "80", "--output",
-                               str(tmp_path / "t"), "--progress", "false"], capsys), "train",
+    _one_line_error(*_run_cli(["train", "--data", "synthetic", "--policy.backbone.width", "80", "--synthetic.episodes",
+                               "3", "--synthetic.episode-len", "8", "--output", str(tmp_path / "t"), "--progress",
+                               "false"], capsys), "train",
                     "(3, 64, 160)", "(3, 64, 80)")
     assert not (tmp_path / "t" / "last.pt").exists()
 
