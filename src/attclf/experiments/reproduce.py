@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from attclf import atomic
 from attclf.evaluation.registry import LEARNED_NAMES, controller_name, policy_kind, split_name
 from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
@@ -140,7 +141,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
     import torch
     from tqdm import tqdm
 
-    from attclf.evaluation.backend import run_tasks
+    from attclf.workers import run_tasks
 
     tasks = [(kind, k) for k in range(cfg.n_seeds) for kind in KINDS]
     todo = [t for t in tasks if not stages.done(f"train-{seeded(*t)}")]
@@ -210,7 +211,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     perception = {controller_name(k): perception_quality(nets[k], test) for k in estimating}
     probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len),
                                     test)}
-    (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
+    atomic.write_text(run / "notes.md", notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)
@@ -218,7 +219,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
 
     for scenario, glare_rows in (("normal", 0), ("sun-glare", 2)):
         sheet, _ = make_sheet(ContactSheetConfig(rows=2, cols=4, glare_rows=glare_rows, seed=1_000_000))
-        iio.imwrite(frames / f"{scenario}.png", sheet)
+        atomic.write_bytes(frames / f"{scenario}.png", iio.imwrite("<bytes>", sheet, extension=".png"))
     videos = 0
     if cfg.drive_steps:
         drives = run / "drives"

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
+import pickle
 import re
 import subprocess
 import typing
@@ -38,6 +38,7 @@ from typing import Any
 import torch
 
 import attclf
+from attclf.atomic import atomic_path
 from attclf.errors import UserError
 from attclf.policies.controller import LearnedPolicy
 from attclf.policies.policies import POLICY_KINDS, PolicyConfig, PolicyNet, build_policy
@@ -166,9 +167,8 @@ def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Opt
         "history": list(history or []),
         "rng": {"torch": torch.get_rng_state()},
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -179,7 +179,17 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint: {exc}") from exc
+        if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in str(exc):
+            # torch's message is several lines of advice on weights_only; the cause fits in one.
+            raise CheckpointError(f"{path} is not an attclf policy checkpoint: it holds objects other than tensors "
+                                  f"and plain types, which torch.load(weights_only=True) refuses to run") from exc
+        # torch's weights_only advice around the cause: keep the cause alone
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        causes = [ln for ln in lines if "Weights only load failed" not in ln and "torch.load" not in ln
+                  and "weights_only" not in ln]
+        first = (causes or lines or [type(exc).__name__])[0][:200]
+        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint ({type(exc).__name__}: "
+                              f"{first})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") not in READABLE_VERSIONS:
