@@ -20,13 +20,13 @@ batched forward, and records each one's largest control difference and steps per
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from attclf import atomic
 from attclf.errors import UserError
 from attclf.export.frames import drive
 from attclf.export.step import PolicyStep, policy_step
@@ -131,7 +131,7 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
     batched = [compare_batched(name, run, frames, b) for b in config.batches for name, run in batched_runners.items()]
 
     report = output / "export.json"
-    report.write_text(json.dumps({
+    atomic.write_json(report, {
         "kind": net.kind, "onnx": onnx_path.name, "program": pt2.name, "onnx_opset": ONNX_OPSET,
         **_signature(step),
         "check": {**dataclasses.asdict(config), "frames_replayed": len(frames),
@@ -140,7 +140,7 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
                                for c in checks],
                   "batched": [dataclasses.asdict(c) for c in batched]},
         "source": source, "code_version": code_version(),
-    }, indent=2) + "\n")
+    })
     candidates: list[Check | BatchCheck] = [*checks[1:], *batched]
     worst = max(candidates, key=lambda c: c.max_abs_diff)
     if worst.max_abs_diff > config.tolerance:
