@@ -72,6 +72,17 @@ def check_candidate_count(m: int, n: int) -> None:
         )
 
 
+def _no_rows(x: Tensor | None, dims: int) -> bool:
+    """No constraint rows in ``x`` (``dims`` = 2 for a matrix, 1 for a right side): None, or an
+    empty tensor whose row axis is empty (qpth passes ``torch.Tensor()``; a batch of zero
+    problems, ``(0, m, n)``, still has m rows)."""
+    if x is None:
+        return True
+    if not isinstance(x, Tensor) or x.numel():
+        return False
+    return x.ndim < dims or x.shape[x.ndim - dims] == 0
+
+
 def prepare(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: Tensor | None,
             b: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, bool, int]:
     """:func:`broadcast` with equality rows ``A z = b`` and empty ``G``/``h`` (qpth's signature).
@@ -83,13 +94,12 @@ def prepare(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: Tensor 
     if not isinstance(Q, Tensor) or Q.ndim not in (2, 3):
         return broadcast(Q, p, G, h) + (None, None, False, 0)  # type: ignore[operator]  # raises
     n = int(Q.shape[-1])
-    empty = lambda x: x is None or (isinstance(x, Tensor) and x.numel() == 0)  # noqa: E731
-    m_given = 0 if empty(G) and empty(h) else None
+    m_given = 0 if _no_rows(G, 2) and _no_rows(h, 1) else None
     if m_given == 0:
         G, h = Q.new_zeros(1, n), Q.new_ones(1)
     Q, p, G, h, batched = broadcast(Q, p, G, h)
     B = G.shape[0]
-    if empty(A) and empty(b):
+    if _no_rows(A, 2) and _no_rows(b, 1):
         A, b = G.new_zeros(B, 0, n), G.new_zeros(B, 0)
     else:
         for name, x in (("A", A), ("b", b)):

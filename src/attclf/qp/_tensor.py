@@ -25,7 +25,10 @@ from attclf.qp._checks import kkt_residual
 from attclf.qp._inputs import broadcast, check_candidate_count
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, QPTolerances
 
-__all__ = ["backward", "solve", "tensor_solve"]
+__all__ = ["CHUNK", "backward", "solve", "tensor_solve"]
+
+# problems per chunk of an eager call (the bound on the path's working memory)
+CHUNK = 1 << 16
 
 # status codes, shared with the kernel
 SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = (_kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD,
@@ -61,9 +64,22 @@ def solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor,
     ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``,
     ``NOT_ACCURATE``: the absolute KKT check failed) and ``residual (B,)`` float64 (the relative
     KKT residual). Entries of unsolved problems are meaningless. Differentiable through z and lam."""
+    B, m, n = G.shape
+    if B == 0:  # no problems: empty outputs (still in the graph, so a backward pass runs)
+        zero = (Q.sum() + p.sum() + G.sum() + h.sum()) * 0
+        f64 = torch.float64
+        return (zero.expand(0, n), zero.expand(0, m), torch.zeros(0, m, dtype=torch.bool, device=G.device),
+                torch.zeros(0, dtype=torch.int8, device=G.device), torch.zeros(0, dtype=f64, device=G.device))
     # The TorchScript tracer records an autograd.Function as one opaque node, which the ONNX
     # exporter does not map back reliably: a traced graph gets the forward's ops themselves.
-    run = _TensorQP.forward if torch.jit.is_tracing() else _TensorQP.apply
+    traced = torch.jit.is_tracing()
+    run = _TensorQP.forward if traced else _TensorQP.apply
+    if B > CHUNK and not (traced or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()):
+        # chunks bound the memory: the candidate tableaus take ~7 KB per problem at n = 3,
+        # m = 5, so a whole batch of 1e6 would need ~7 GB at once (a traced graph stays one
+        # piece: its batch size is symbolic)
+        parts = [run(*(x[i:i + CHUNK] for x in (Q, p, G, h)), tol)[:5] for i in range(0, B, CHUNK)]
+        return tuple(torch.cat(part) for part in zip(*parts))  # type: ignore[return-value]
     return run(Q, p, G, h, tol)[:5]
 
 
