@@ -9,50 +9,82 @@ import torch
 from scipy.optimize import linprog
 from torch import Tensor
 
-from attclf.qp._errors import InfeasibleQPError, QPInputError, QPSolverError
-from attclf.qp._ipm import ipm_solve
+from attclf.qp._errors import InfeasibleQPError, QPInputError, QPSolverError, UnboundedQPError
+from attclf.qp._ipm import _RANK, ipm_solve
 from attclf.qp._tolerances import QPTolerances
 
 _MAX_LISTED = 10
 _MARGIN_RESIDUAL = 1e-6
+_EQ_GAP = 1e-9  # relative distance of b from the range of A past round-off
+_DESCENT = 1e-9  # relative slope of a direction of unbounded descent
 # status codes of both paths
 SOLVED, NOT_FINITE, NOT_PD = 0, 1, 2
 
 
 def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, residual: Tensor,
-             tol: QPTolerances) -> None:
+             tol: QPTolerances, A: Tensor | None = None, b: Tensor | None = None, rows: bool = True) -> None:
     """Raise the error that explains the failures in ``status (B,)`` (nonzero = not solved).
 
-    Order: non-finite inputs (naming the argument), Q not positive definite, infeasibility
-    (confirmed by a linear program, all failing problems at once), else a feasible problem not
-    solved to tolerance (naming its relative KKT ``residual (B,)``).
+    ``A (B,q,n), b (B,q)`` are the equality rows (None: none); ``rows`` is False when no
+    inequality rows were given (G, h are then the stand-in ``0 z <= 1``).
+    Order: non-finite inputs (naming the argument), Q not positive definite, inconsistent
+    equality rows, infeasibility (confirmed by a linear program, all failing problems at once),
+    unboundedness (a feasible direction of descent along which the objective is linear), else a
+    feasible problem not solved to tolerance (naming its relative KKT ``residual (B,)``).
+    Every message is one line naming the batch indices.
     """
     status = status.cpu()
+    eq = A is not None and b is not None and A.shape[1] > 0
+    named = (("Q", Q), ("p", p), ("G", G), ("h", h)) + ((("A", A), ("b", b)) if eq else ())
     bad_finite = [
         f"{name} at batch indices {fmt(nonzero(~torch.isfinite(x).flatten(1).all(1)))}"
-        for name, x in (("Q", Q), ("p", p), ("G", G), ("h", h))
-        if not bool(torch.isfinite(x).all())
+        for name, x in named if not bool(torch.isfinite(x).all())
     ]
     if bad_finite:
         raise QPInputError("non-finite values in " + "; ".join(bad_finite), nonzero(status == NOT_FINITE))
     bad_q = nonzero(status == NOT_PD)
     if bad_q:
         raise QPInputError(
-            f"Q is not positive definite (or numerically singular) at batch indices {fmt(bad_q)}",
+            f"Q is not positive definite (or numerically singular) at batch indices {fmt(bad_q)} "
+            "(the enumeration paths need it; path='ipm' takes a positive semidefinite Q)",
             bad_q,
         )
     unsolved = torch.nonzero(status != SOLVED).flatten()
-    margins = infeasibility_margins(G.detach().index_select(0, unsolved.to(G.device)),
-                                    h.detach().index_select(0, unsolved.to(G.device)), tol).cpu()
+    if eq:
+        assert A is not None and b is not None
+        gap = equality_gaps(A.detach().index_select(0, unsolved.to(A.device)),
+                            b.detach().index_select(0, unsolved.to(A.device))).cpu()
+        inconsistent = tuple(unsolved[gap > _EQ_GAP].tolist())
+        if inconsistent:
+            raise InfeasibleQPError(
+                f"QP infeasible at batch indices {fmt(inconsistent)}: the equality rows A z = b are inconsistent "
+                f"(dependent rows with incompatible right sides; relative gap {fmt(gap[gap > _EQ_GAP].tolist())})",
+                inconsistent)
+        Ga, ha = torch.cat([G, A, -A], 1), torch.cat([h, b, -b], 1)
+    else:
+        Ga, ha = G, h
+    margins = infeasibility_margins(Ga.detach().index_select(0, unsolved.to(G.device)),
+                                    ha.detach().index_select(0, unsolved.to(G.device)), tol).cpu()
     is_infeasible = margins > tol.infeasible_margin
     infeasible = tuple(unsolved[is_infeasible].tolist())
     failed = tuple(unsolved[~is_infeasible].tolist())
     if infeasible:
+        what = " and ".join((["G z <= h"] if rows else []) + (["A z = b"] if eq else []))
         also = f"; not solved to tolerance at batch indices {fmt(failed)}" if failed else ""
         raise InfeasibleQPError(
-            f"QP infeasible at batch indices {fmt(infeasible)}: no z satisfies G z <= h "
+            f"QP infeasible at batch indices {fmt(infeasible)}: no z satisfies {what} "
             f"(smallest possible largest violation of a unit-norm row: {fmt(margins[is_infeasible].tolist())}){also}",
             infeasible,
+        )
+    unbounded = tuple(i for i in failed if _unbounded(*(x[i].detach().cpu().numpy().astype(np.float64) for x in (
+        Q, p, G, A if eq else G[:, :0], ))))
+    if unbounded:
+        rest = tuple(i for i in failed if i not in unbounded)
+        also = f"; not solved to tolerance at batch indices {fmt(rest)}" if rest else ""
+        raise UnboundedQPError(
+            f"QP unbounded at batch indices {fmt(list(unbounded))}: the objective decreases without bound along a "
+            f"feasible direction d (Q d = 0, p'd < 0){also}",
+            unbounded,
         )
     res = residual.detach().cpu()[list(failed)]
     raise QPSolverError(
@@ -62,6 +94,27 @@ def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, residua
         "nearly dependent rows or extreme scaling?",
         failed,
     )
+
+
+def equality_gaps(A: Tensor, b: Tensor) -> Tensor:
+    """How far ``b (B,q)`` is from the range of ``A (B,q,n)``, relative to ``1 + |b|_inf``
+    (``(B,)`` float64): above round-off the equality rows are inconsistent."""
+    A, b = A.to(torch.float64), b.to(torch.float64)
+    U, S, _ = torch.linalg.svd(A, full_matrices=False)
+    kept = (S > _RANK * S.amax(1, keepdim=True).clamp(min=1e-300)).to(torch.float64)
+    coef = (U.mT @ b[..., None])[..., 0] * kept
+    return (b - (U @ coef[..., None])[..., 0]).abs().amax(1) / (1 + b.abs().amax(1))
+
+
+def _unbounded(Q: np.ndarray, p: np.ndarray, G: np.ndarray, A: np.ndarray) -> bool:
+    """Whether a direction ``d`` with ``Q d = 0``, ``G d <= 0``, ``A d = 0`` has ``p'd < 0``
+    (then the objective is unbounded below on a nonempty feasible set): the LP
+    ``min p'd`` over those with ``|d|_inf <= 1``."""
+    n = len(p)
+    Q = 0.5 * (Q + Q.T)
+    res = linprog(p, A_ub=G, b_ub=np.zeros(len(G)), A_eq=np.vstack([A, Q]), b_eq=np.zeros(len(A) + n),
+                  bounds=[(-1.0, 1.0)] * n, method="highs")
+    return res.status == 0 and res.fun < -_DESCENT * (1 + np.abs(p).max())
 
 
 def infeasibility_margins(G: Tensor, h: Tensor, tol: QPTolerances) -> Tensor:

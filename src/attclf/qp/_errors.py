@@ -23,3 +23,8 @@ class InfeasibleQPError(QPError, UserError):
 
 class QPSolverError(QPError):
     """The problem is feasible but no candidate active set passed the KKT check."""
+
+
+class UnboundedQPError(QPError, UserError):
+    """The objective decreases without bound on the feasible set (Q singular along a feasible
+    direction of descent)."""

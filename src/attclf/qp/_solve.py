@@ -118,8 +118,7 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: T
     ok = status == SOLVED
     if not bool(ok.all()):
         if on_failure == "raise":
-            Ga, ha = (torch.cat([G, A, -A], 1), torch.cat([h, b, -b], 1)) if q else (G, h)
-            diagnose(Q, p, Ga, ha, status, residual, tolerances)
+            diagnose(Q, p, G, h, status, residual, tolerances, A, b, rows=m_given > 0)
         z = torch.where(ok[:, None], z, torch.nan)
     if m_given == 0:  # the stand-in row
         lam, active = lam[:, :0], active[:, :0]

@@ -290,7 +290,8 @@ def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Ten
     subset = tree.subset.index_select(0, best).T  # (k, B)
     rhs = torch.cat([r, zero]).gather(0, subset)
     aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
-    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
+    # out of place: under torch.func (vmap of grad, jacrev) the cotangents are batched, the zeros not
+    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add(0, subset, aug[:, k])
     v = v[:m] * s
 
     vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
