@@ -109,3 +109,20 @@ def test_solve_qp_refuses_to_be_traced(path):
         torch.export.export(Regular(), args)
     with pytest.raises(RuntimeError, match="cannot be traced by torch.jit.trace"):
         torch.jit.trace(Regular(), args)
+
+
+def test_chunked_batches_equal_the_whole_batch(monkeypatch):
+    from attclf.qp import _tensor
+    from attclf.qp._problems import random_feasible
+
+    args = [x.requires_grad_() for x in random_feasible(30, 3, 5, seed=21)[:4]]
+    w = torch.randn(30, 3, dtype=torch.float64)
+    whole = solve_qp_full(*args, path="tensor")
+    grads_whole = torch.autograd.grad((whole.z * w).sum(), args)
+    monkeypatch.setattr(_tensor, "CHUNK", 7)  # 5 chunks, the last one short
+    chunked = solve_qp_full(*args, path="tensor")
+    grads_chunked = torch.autograd.grad((chunked.z * w).sum(), args)
+    assert torch.equal(whole.active, chunked.active) and chunked.ok.all()
+    # the same arithmetic; only the vector loops' tails differ (round-off)
+    for a, b in zip((whole.z, whole.lam, *grads_whole), (chunked.z, chunked.lam, *grads_chunked)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
