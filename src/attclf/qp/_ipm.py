@@ -31,14 +31,16 @@ the enumeration paths. Tensors are batch first, float64, on the inputs' device.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from attclf.qp import _ipm_kernel
 from attclf.qp._checks import _amax, kkt_residual
 from attclf.qp._tolerances import QPTolerances
 
-__all__ = ["ipm_solve", "reduce_equalities"]
+__all__ = ["ipm_forward", "ipm_solve", "reduce_equalities"]
 
 _MAX_ITER = 60
 _STEP = 0.99  # fraction of the step to the boundary of s, lam > 0
@@ -61,6 +63,12 @@ def ipm_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor,
     Needs ``m >= 1`` (a zero row ``0 z <= 1`` stands in for none).
     Differentiable through z, lam and nu (implicit differentiation of the polished KKT system)."""
     return _IPMQP.apply(Q, p, G, h, A, b, tol)[:6]
+
+
+def ipm_forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor,
+                tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """:func:`ipm_solve` without an autograd node (for callers that need no gradients)."""
+    return _IPMQP.forward(Q, p, G, h, A, b, tol)[:6]
 
 
 def reduce_equalities(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -162,17 +170,21 @@ def _iterate(d: _Data, fill: Tensor, tol: float) -> tuple[Tensor, Tensor, Tensor
     return z, s, lam, nu
 
 
-def _kkt(d: _Data, active: Tensor, fill: Tensor, reg: Tensor | float) -> Tensor:
+def _kkt(Q: Tensor, G: Tensor, A: Tensor, active: Tensor, fill: Tensor, reg: Tensor | float) -> Tensor:
     """The KKT matrix of the active set, ``[[Q + r I, G_S', A'], [G_S, I_off - r I_S, 0],
-    [A, 0, I_fill - r I]]`` with ``r = reg``: rows off S (and dropped equality rows) get an
-    identity block so that their multiplier is 0; ``reg = 0`` is the exact matrix."""
-    M = active.to(d.Q.dtype)
-    Gs = M[..., None] * d.G
+    [A, 0, I_fill - r I]]`` with ``r = reg`` (``(B, 1)`` or a float): rows off S (and dropped
+    equality rows) get an identity block so that their multiplier is 0; ``reg = 0`` is the
+    exact matrix."""
+    B, m, n = G.shape
+    q = A.shape[1]
+    M = active.to(Q.dtype)
+    Gs = M[..., None] * G
     r = reg if isinstance(reg, float) else reg[..., None]
+    zeros = lambda *s: Q.new_zeros(B, *s)  # noqa: E731
     return torch.cat([
-        torch.cat([d.Q + r * d.eye_n, Gs.mT, d.A.mT], 2),
-        torch.cat([Gs, torch.diag_embed(1 - M) - r * torch.diag_embed(M), d.zeros(d.m, d.q)], 2),
-        torch.cat([d.A, d.zeros(d.q, d.m), torch.diag_embed(fill) - r * torch.diag_embed(1 - fill)], 2),
+        torch.cat([Q + r * torch.eye(n, dtype=Q.dtype, device=Q.device), Gs.mT, A.mT], 2),
+        torch.cat([Gs, torch.diag_embed(1 - M) - r * torch.diag_embed(M), zeros(m, q)], 2),
+        torch.cat([A, zeros(q, m), torch.diag_embed(fill) - r * torch.diag_embed(1 - fill)], 2),
     ], 1)
 
 
@@ -218,8 +230,8 @@ def _polish(d: _Data, fill: Tensor, z: Tensor, s: Tensor, lam: Tensor, nu: Tenso
     tries = _candidates(d, s, lam, z)
     for it in range(len(tries) + _POLISH):
         active = tries[it] if it < len(tries) else active
-        K = _kkt(d, active, fill, 0.0)
-        LU = torch.linalg.lu_factor_ex(_kkt(d, active, fill, d.reg))[:2]
+        K = _kkt(d.Q, d.G, d.A, active, fill, 0.0)
+        LU = torch.linalg.lu_factor_ex(_kkt(d.Q, d.G, d.A, active, fill, d.reg))[:2]
         x = _refined_solve(K, LU, torch.cat([-d.p, active * d.h, d.b], 1))
         zp, lp, np_ = x[:, :n], x[:, n:n + m] * active, x[:, n + m:]
         res = kkt_residual(d.Q, d.p, d.G, d.h, zp, lp, d.A, d.b, np_)
@@ -240,33 +252,45 @@ def _polish(d: _Data, fill: Tensor, z: Tensor, s: Tensor, lam: Tensor, nu: Tenso
     return best
 
 
+def _arrays(*xs: Tensor) -> list[np.ndarray]:
+    return [np.ascontiguousarray(x.detach().numpy(), dtype=np.float64) for x in xs]
+
+
 class _IPMQP(torch.autograd.Function):
-    """``(Q, p, G, h, A, b, tol) -> (z, lam, nu, active, polished, residual, K, LU, pivots)``; K is
-    the polished KKT matrix (in the reduced equality rows) the backward pass solves with, LU and
-    pivots the factors of its regularised version."""
+    """``(Q, p, G, h, A, b, tol) -> (z, lam, nu, active, polished, residual, Ar, fill, reg, U)``: the
+    reduced equality rows, their fill and the regularisation are kept for the backward pass,
+    which factors the polished KKT system again."""
 
     @staticmethod
     def forward(Q, p, G, h, A, b, tol):  # type: ignore[override]
-        q = A.shape[1]
+        B, q = A.shape[0], A.shape[1]
         if q:
             Ar, br, kept, U = reduce_equalities(A, b)
             fill = (~kept).to(Q.dtype)
         else:
-            Ar, br, U, fill = A, b, A.new_zeros(A.shape[0], 0, 0), A.new_zeros(A.shape[0], 0)
-        d = _Data(Q, p, G, h, Ar, br)
-        z, s, lam, nu = _iterate(d, fill, tol.ipm)
-        z, lam, nu_r, active, polished, _ = _polish(d, fill, z, s, lam, nu, tol.residual)
-        nu = _mv(U, nu_r) if q else nu_r
-        residual = kkt_residual(Q, p, G, h, z, lam, A, b, nu)
-        K = _kkt(d, active, fill, 0.0)
-        LU, pivots = torch.linalg.lu_factor_ex(_kkt(d, active, fill, d.reg))[:2]
-        return z, lam, nu, active, polished, residual, K, LU, pivots, U
+            Ar, br, U, fill = A.new_zeros(A.shape), b, A.new_zeros(B, 0, 0), A.new_zeros(B, 0)
+        size = torch.cat([Q.abs().flatten(1), G.abs().flatten(1), Ar.abs().flatten(1)], 1).amax(1)
+        reg = (_REG * (1 + size))[:, None]
+        if Q.device.type == "cpu" and _ipm_kernel.AVAILABLE:
+            # the compiled loop of :mod:`attclf.qp._ipm_kernel`: the same stages for one problem
+            # at a time (batched ops cost more than the arithmetic at these sizes)
+            consts = (_REG, tol.ipm, tol.residual, _MAX_ITER, _STEP, _MU, _SPLIT, _REFINE, _POLISH)
+            out = _ipm_kernel.forward(*_arrays(Q, p, G, h, Ar, br, fill, U, A, b), consts)
+            z, lam, nu, active, polished, residual = (torch.from_numpy(x) for x in out)
+        else:
+            d = _Data(Q, p, G, h, Ar, br)
+            z, s, lam, nu = _iterate(d, fill, tol.ipm)
+            z, lam, nu_r, active, polished, _ = _polish(d, fill, z, s, lam, nu, tol.residual)
+            nu = _mv(U, nu_r) if q else nu_r
+            residual = kkt_residual(Q, p, G, h, z, lam, A, b, nu)
+        return z, lam, nu, active, polished, residual, Ar, fill, reg, U
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
-        z, lam, nu, active, polished, residual, K, LU, pivots, U = output
-        ctx.save_for_backward(z, lam, nu, active, K, LU, pivots, U)
-        ctx.mark_non_differentiable(active, polished, residual, K, LU, pivots, U)
+        Q, G = inputs[0], inputs[2]
+        z, lam, nu, active, polished, residual, Ar, fill, reg, U = output
+        ctx.save_for_backward(Q, G, z, lam, nu, active, Ar, fill, reg, U)
+        ctx.mark_non_differentiable(active, polished, residual, Ar, fill, reg, U)
 
     @staticmethod
     @once_differentiable
@@ -274,10 +298,12 @@ class _IPMQP(torch.autograd.Function):
         # K [vz; vlam; vnu_r] = [gz; glam_S; U' gnu] (K is symmetric), vnu = U vnu_r, then as in
         # the enumeration paths: dp = -vz, dQ = -sym(vz z'), dG = -(lam vz' + vlam z'),
         # dh = vlam, dA = -(nu vz' + vnu z'), db = vnu.
-        z, lam, nu, active, K, LU, pivots, U = ctx.saved_tensors
+        Q, G, z, lam, nu, active, Ar, fill, reg, U = ctx.saved_tensors
         n, m, q = z.shape[1], lam.shape[1], nu.shape[1]
+        K = _kkt(Q, G, Ar, active, fill, 0.0)
+        LU = torch.linalg.lu_factor_ex(_kkt(Q, G, Ar, active, fill, reg))[:2]
         gnu_r = _mv(U.mT, gnu) if q else gnu
-        v = _refined_solve(K, (LU, pivots), torch.cat([gz, glam * active, gnu_r], 1))
+        v = _refined_solve(K, LU, torch.cat([gz, glam * active, gnu_r], 1))
         vz, vlam = v[:, :n], v[:, n:n + m] * active
         vnu = _mv(U, v[:, n + m:]) if q else v[:, n + m:]
         outer = lambda a, c: a[..., :, None] * c[..., None, :]  # noqa: E731

@@ -14,7 +14,7 @@ from attclf.qp import _kernel, _tensor
 from attclf.qp._diagnose import diagnose
 from attclf.qp._errors import QPInputError
 from attclf.qp._inputs import candidate_count, prepare
-from attclf.qp._ipm import ipm_solve
+from attclf.qp._ipm import ipm_forward, ipm_solve
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, MAX_CANDIDATES, QPTolerances
 
 SOLVED, NOT_FINITE, NOT_ACCURATE = _kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_ACCURATE
@@ -153,9 +153,13 @@ def _solve_ipm(Q, p, G, h, A, b, tol: QPTolerances) -> tuple[Tensor, ...]:
     f64 = torch.float64
     args = [x.to(f64) for x in (Q, p, G, h, A, b)]
     args[0] = 0.5 * (args[0] + args[0].mT)
-    finite = torch.stack([x.flatten(1).isfinite().all(1) for x in args]).all(0)
-    args = [torch.where(finite.view(-1, *[1] * (x.ndim - 1)), x, 0.0) for x in args]
-    z, lam, nu, active, _, residual = ipm_solve(*args, tol)
+    # one sum per problem: a non-finite entry makes it non-finite
+    finite = sum(x.flatten(1).sum(1) for x in args).isfinite()  # type: ignore[union-attr]
+    if not bool(finite.all()):
+        args = [torch.where(finite.view(-1, *[1] * (x.ndim - 1)), x, 0.0) for x in args]
+    needs_grad = torch.is_grad_enabled() and any(x.requires_grad or is_gradtrackingtensor(x) for x in args)
+    # without gradients no autograd node (as on the kernel path): the same numbers, less overhead
+    z, lam, nu, active, _, residual = (ipm_solve if needs_grad else ipm_forward)(*args, tol)
     status = torch.where(~finite, NOT_FINITE, torch.where(residual <= tol.residual, SOLVED, NOT_ACCURATE)).to(torch.int8)
     residual = torch.where(finite, residual, torch.inf)
     dtype = Q.dtype
