@@ -1,8 +1,14 @@
-"""Speed and accuracy of attclf.qp against qpth, proxsuite and cvxpylayers.
+"""Speed and accuracy of attclf.qp against qpth, proxsuite, cvxpylayers and Clarabel.
 
-Two tables. The first is the att-CLF QP; the second random dense QPs with n = 10 variables and
+Four tables. The first is the att-CLF QP; the second random dense QPs with n = 10 variables and
 m = 20 rows, past the enumeration's limit, which attclf.qp solves by its interior-point path
-(``path="auto"`` picks it), against qpth and cvxpylayers.
+(``path="auto"`` picks it), against qpth and cvxpylayers. The third times the interior-point
+path against Clarabel's own Python API (one ``DefaultSolver`` per problem, its default
+settings and tolerances 1e-10) at several sizes; the fourth counts, per hard problem family
+(``attclf.qp._problems``: random, clustered rows, near-degenerate, redundant equalities, nearly
+parallel rows; 1 000 problems each, n = 10, m = 20), the problems each solver did not solve
+and the largest relative KKT residual of the answers (``attclf.qp._checks.kkt_residual``,
+Clarabel's from its own multipliers).
 
 The att-CLF problem is the project's CLF-QP (paper eq. 3): z = (u_a, u_omega, slack), n = 3 variables,
 m = 5 rows (relaxed CLF row and the box |u_a| <= 7, |u_omega| <= 1), built from random
@@ -14,6 +20,7 @@ batched torch code that runs on a GPU (the default on the CPU is the compiled ke
 
     .venv/bin/python benchmarks/bench_qp.py            # both tables
     .venv/bin/python benchmarks/bench_qp.py --large    # only the n=10, m=20 table
+    .venv/bin/python benchmarks/bench_qp.py --ipm      # only the Clarabel tables
 """
 
 from __future__ import annotations
@@ -30,7 +37,9 @@ import torch
 from attclf.clf import clf_qp_problem, lane_keeping_clf
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.qp import solve_qp
+from attclf.qp import solve_qp, solve_qp_full
+from attclf.qp._checks import kkt_residual
+from attclf.qp._problems import FAMILIES
 
 BATCHES = (1, 50, 1024)
 LARGE = (10, 20)  # n, m of the second table
@@ -214,12 +223,101 @@ def others(makers) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- against Clarabel
+
+IPM_SIZES = ((3, 5), (10, 20), (20, 40), (40, 80))
+IPM_BATCHES = (1, 256)
+FAMILY_SIZE, FAMILY_COUNT = (10, 20), 1000
+
+
+def clarabel_solve(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, A: np.ndarray, b: np.ndarray,
+                   tol: float = 1e-10) -> tuple[str, np.ndarray, np.ndarray, np.ndarray]:
+    """One problem by Clarabel's Python API: ``(status, z, lam, nu)`` (rows ``[A; G]``, the zero
+    cone first)."""
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = tol
+    q = len(b)
+    cones = ([clarabel.ZeroConeT(q)] if q else []) + [clarabel.NonnegativeConeT(len(h))]
+    sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(Q)), p, sp.csc_matrix(np.vstack([A, G])), np.concatenate([b, h]),
+                                 cones, s).solve()
+    y = np.asarray(sol.z)
+    return str(sol.status), np.asarray(sol.x), y[q:], y[:q]
+
+
+def clarabel_batch(Q, p, G, h, A, b) -> list:
+    return [clarabel_solve(*(x[i] for x in (Q, p, G, h, A, b))) for i in range(len(Q))]
+
+
+def ipm_speed_table() -> None:
+    """Median ms per call, ours (``path="auto"``, no gradients) and Clarabel (a loop over the
+    batch), alternating by rounds as in :func:`time_cell`."""
+    rows = []
+    for n, m in IPM_SIZES:
+        row = [f"n={n}, m={m}"]
+        for B in IPM_BATCHES:
+            args = FAMILIES["random"](B, n, m, seed=B)
+            arrays = [x.numpy() for x in args]
+
+            def ours_run(args=args) -> None:
+                with torch.no_grad():
+                    solve_qp(*args, path="ipm")
+
+            cell = time_cell({"ours": ours_run, "clarabel": lambda arrays=arrays: clarabel_batch(*arrays)})
+            row += [f"{cell['ours']:.3f}", f"{cell['clarabel']:.3f}", f"{cell['clarabel'] / cell['ours']:.2f}x"]
+        rows.append(row)
+    head = ["size"] + [f"{w} B={B}" for B in IPM_BATCHES for w in ("ours", "Clarabel", "Clarabel/ours")]
+    print(f"interior point (path='ipm') vs Clarabel {clarabel.__version__} (Python API, loop over the batch), "
+          f"float64, 1 thread, median ms; torch {torch.__version__}")
+    _print_table(head, rows)
+
+
+def family_table() -> None:
+    """Per family: problems not solved and the largest relative KKT residual, both solvers."""
+    n, m = FAMILY_SIZE
+    rows = []
+    for name, make in FAMILIES.items():
+        args = make(FAMILY_COUNT, n, m, seed=2026)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            sol = solve_qp_full(*args, path="ipm", on_failure="report")
+        ours_s = time.perf_counter() - t0
+        arrays = [x.numpy() for x in args]
+        t0 = time.perf_counter()
+        found = clarabel_batch(*arrays)
+        clarabel_s = time.perf_counter() - t0
+        solved = np.array([st == "Solved" for st, *_ in found])
+        z, lam, nu = (torch.from_numpy(np.stack([f[k] for f in found])) for k in (1, 2, 3))
+        res_c = kkt_residual(*args[:4], z, lam, args[4], args[5], nu)
+        diff = (sol.z - z).abs().amax(1)
+        rows.append([name, f"{int((~sol.ok).sum())}/{FAMILY_COUNT}", f"{float(sol.residual.max()):.1e}",
+                     f"{1e3 * ours_s:.0f}", f"{int((~solved).sum())}/{FAMILY_COUNT}",
+                     f"{float(res_c.max()):.1e}", f"{1e3 * clarabel_s:.0f}", f"{float(diff.max()):.1e}"])
+    head = ["family", "ours failed", "ours max residual", "ours ms (batch)", "Clarabel not Solved",
+            "Clarabel max residual", "Clarabel ms (loop)", "max |z - z_Clarabel|"]
+    print(f"hard families, n={n}, m={m}, {FAMILY_COUNT} problems each: failures and relative KKT residuals")
+    _print_table(head, rows)
+
+
+def _print_table(head: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    for r in [head, ["-" * w for w in widths], *rows]:
+        print(" | ".join(c.ljust(w) for c, w in zip(r, widths)))
+    print()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--large", action="store_true", help="only the n=10, m=20 table")
-    large_only = parser.parse_args().large
+    parser.add_argument("--ipm", action="store_true", help="only the tables against Clarabel")
+    opts = parser.parse_args()
+    large_only = opts.large
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
+    if opts.ipm:
+        ipm_speed_table()
+        family_table()
+        return
     if not large_only:
         solvers = {"attclf.qp": ours, "attclf.qp (tensor path)": ours_tensor_path}
         solvers |= others((("qpth", make_qpth), ("proxsuite", make_proxsuite), ("cvxpylayers", make_cvxpylayers)))
@@ -230,6 +328,9 @@ def main() -> None:
     solvers |= others((("qpth", make_qpth), ("cvxpylayers", lambda: make_cvxpylayers(n, m))))
     table(f"random dense QP (n={n}, m={m})", solvers, lambda B, seed: random_problems(B, seed, n, m), LARGE_BATCHES,
           random_problems(LARGE_CHECK, 12345, n, m), lambda name, B: name == "cvxpylayers" and B > CVXPYLAYERS_MAX_BATCH)
+    if not large_only:
+        ipm_speed_table()
+        family_table()
 
 
 if __name__ == "__main__":
