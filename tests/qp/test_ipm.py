@@ -231,3 +231,21 @@ def test_jacrev_matches_finite_differences():
 
         fd = torch.stack([(z_at(x + eps * e) - z_at(x - eps * e)) / (2 * eps) for e in torch.eye(len(x), dtype=F64)], 1)
         torch.testing.assert_close(Jx, fd, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_torch_iteration_equals_the_compiled_loop(family, monkeypatch):
+    """The batched torch stages (what a GPU runs) and the compiled CPU loop solve alike."""
+    from attclf.qp import _ipm_kernel
+
+    args = FAMILIES[family](100, 10, 20, seed=15)
+    compiled = solve_qp_full(*args, path="ipm", on_failure="report")
+    monkeypatch.setattr(_ipm_kernel, "AVAILABLE", False)
+    batched = solve_qp_full(*args, path="ipm", on_failure="report")
+    assert compiled.ok.all() and batched.ok.all() and (batched.residual <= 1e-8).all()
+    torch.testing.assert_close(batched.z, compiled.z, rtol=0, atol=1e-7)
+    if family in ("near-degenerate", "nearly parallel"):
+        return  # built at degenerate points: a finite difference changes the active set
+    Q, p, G, h, A, b = (x[:1] for x in args)
+    ph = [p.clone().requires_grad_(), h.clone().requires_grad_()]
+    assert torch.autograd.gradcheck(lambda p, h: solve_qp(Q, p, G, h, A, b, path="ipm"), ph, atol=1e-6, rtol=1e-5)
