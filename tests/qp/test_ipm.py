@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.qp import InfeasibleQPError, QPInputError, UnboundedQPError, solve_qp, solve_qp_full, tensor_solve
+from attclf.qp import (
+    InfeasibleQPError,
+    QPInputError,
+    UnboundedQPError,
+    solve_qp,
+    solve_qp_full,
+    tensor_solve,
+)
 from attclf.qp._problems import FAMILIES
 
 F64 = torch.float64
@@ -226,7 +233,7 @@ def test_jacrev_matches_finite_differences():
     eps = 1e-6
     for arg, Jx in ((0, J[0]), (1, J[1])):
         x = (p, h)[arg]
-        def z_at(x):
+        def z_at(x, arg=arg):
             return (tensor_solve(Q, x, G, h) if arg == 0 else tensor_solve(Q, p, G, x))[0]
 
         fd = torch.stack([(z_at(x + eps * e) - z_at(x - eps * e)) / (2 * eps) for e in torch.eye(len(x), dtype=F64)], 1)

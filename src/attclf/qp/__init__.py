@@ -37,7 +37,13 @@ tensor path (:mod:`attclf.qp._tensor`, batched torch ops on any device, traceabl
 (:mod:`attclf.qp._ipm`) solves. Failures are diagnosed on the host (:mod:`attclf.qp._diagnose`).
 """
 
-from attclf.qp._errors import InfeasibleQPError, QPError, QPInputError, QPSolverError, UnboundedQPError
+from attclf.qp._errors import (
+    InfeasibleQPError,
+    QPError,
+    QPInputError,
+    QPSolverError,
+    UnboundedQPError,
+)
 from attclf.qp._solve import QPSolution, solve_qp, solve_qp_arrays, solve_qp_full
 from attclf.qp._tensor import tensor_solve
 from attclf.qp._tolerances import QPTolerances
@@ -49,9 +55,9 @@ __all__ = [
     "QPSolution",
     "QPSolverError",
     "QPTolerances",
+    "UnboundedQPError",
     "solve_qp",
     "solve_qp_arrays",
     "solve_qp_full",
-    "UnboundedQPError",
     "tensor_solve",
 ]

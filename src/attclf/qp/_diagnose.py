@@ -35,7 +35,9 @@ def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, residua
     """
     status = status.cpu()
     eq = A is not None and b is not None and A.shape[1] > 0
-    named = (("Q", Q), ("p", p), ("G", G), ("h", h)) + ((("A", A), ("b", b)) if eq else ())
+    named: tuple[tuple[str, Tensor], ...] = (("Q", Q), ("p", p), ("G", G), ("h", h))
+    if A is not None and b is not None and eq:
+        named += (("A", A), ("b", b))
     bad_finite = [
         f"{name} at batch indices {fmt(nonzero(~torch.isfinite(x).flatten(1).all(1)))}"
         for name, x in named if not bool(torch.isfinite(x).all())
@@ -76,8 +78,9 @@ def diagnose(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, status: Tensor, residua
             f"(smallest possible largest violation of a unit-norm row: {fmt(margins[is_infeasible].tolist())}){also}",
             infeasible,
         )
-    unbounded = tuple(i for i in failed if _unbounded(*(x[i].detach().cpu().numpy().astype(np.float64) for x in (
-        Q, p, G, A if eq else G[:, :0], ))))
+    A_eq = A if A is not None and eq else G[:, :0]
+    unbounded = tuple(i for i in failed if _unbounded(*(x[i].detach().cpu().numpy().astype(np.float64)
+                                                         for x in (Q, p, G, A_eq))))
     if unbounded:
         rest = tuple(i for i in failed if i not in unbounded)
         also = f"; not solved to tolerance at batch indices {fmt(rest)}" if rest else ""
@@ -101,7 +104,7 @@ def equality_gaps(A: Tensor, b: Tensor) -> Tensor:
     (``(B,)`` float64): above round-off the equality rows are inconsistent."""
     A, b = A.to(torch.float64), b.to(torch.float64)
     U, S, _ = torch.linalg.svd(A, full_matrices=False)
-    kept = (S > _RANK * S.amax(1, keepdim=True).clamp(min=1e-300)).to(torch.float64)
+    kept = (S / S.amax(1, keepdim=True).clamp(min=1e-300) > _RANK).to(torch.float64)
     coef = (U.mT @ b[..., None])[..., 0] * kept
     return (b - (U @ coef[..., None])[..., 0]).abs().amax(1) / (1 + b.abs().amax(1))
 

@@ -76,7 +76,7 @@ def reduce_equalities(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor, Ten
     ``k = min(q, n)``: ``Ar z = br`` holds the independent part of ``A z = b`` (rows not kept
     are zero), and ``nu = U nu_r`` maps the reduced rows' multipliers back (``A' U = Ar'``)."""
     U, S, Vh = torch.linalg.svd(A, full_matrices=False)
-    kept = S > _RANK * S.amax(1, keepdim=True).clamp(min=1e-300)
+    kept = S / S.amax(1, keepdim=True).clamp(min=1e-300) > _RANK
     Sk = torch.where(kept, S, 0.0)
     return Sk[..., None] * Vh, torch.where(kept, _mv(U.mT, b), 0.0), kept, U
 
@@ -225,11 +225,13 @@ def _polish(d: _Data, fill: Tensor, z: Tensor, s: Tensor, lam: Tensor, nu: Tenso
     relative KKT residual among the iterate and the polished points."""
     n, m = d.n, d.m
     g_inf = d.G.abs().amax(2)
-    best = (z, lam, nu, torch.zeros_like(lam, dtype=torch.bool), torch.zeros(d.B, dtype=torch.bool, device=z.device),
+    best: tuple[Tensor, ...] = (z, lam, nu, torch.zeros_like(lam, dtype=torch.bool), torch.zeros(d.B, dtype=torch.bool, device=z.device),
             kkt_residual(d.Q, d.p, d.G, d.h, z, lam, d.A, d.b, nu))
     tries = _candidates(d, s, lam, z)
+    active = tries[0]
     for it in range(len(tries) + _POLISH):
-        active = tries[it] if it < len(tries) else active
+        if it < len(tries):
+            active = tries[it]
         K = _kkt(d.Q, d.G, d.A, active, fill, 0.0)
         LU = torch.linalg.lu_factor_ex(_kkt(d.Q, d.G, d.A, active, fill, d.reg))[:2]
         x = _refined_solve(K, LU, torch.cat([-d.p, active * d.h, d.b], 1))

@@ -17,12 +17,12 @@ import numpy as np
 
 try:
     import numba
+
+    AVAILABLE = True
 except ImportError:  # pragma: no cover - numba is a dependency; without it the torch iteration runs
-    numba = None
+    AVAILABLE = False
 
 __all__ = ["AVAILABLE", "forward"]
-
-AVAILABLE = numba is not None
 _TINY = 1e-300
 
 
@@ -474,5 +474,5 @@ def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, A: np.nd
     q0 = A0.shape[1]
     out = (np.zeros((B, n)), np.zeros((B, m)), np.zeros((B, q0)), np.zeros((B, m), dtype=np.bool_),
            np.zeros(B, dtype=np.bool_), np.full(B, np.inf))
-    _forward(Q, p, G, h, A, b, fill, U, A0, b0, *consts, *out)
+    _forward(Q, p, G, h, A, b, fill, U, A0, b0, *consts, *out)  # type: ignore[call-arg]
     return out

@@ -78,7 +78,7 @@ def solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor,
         # chunks bound the memory: the candidate tableaus take ~7 KB per problem at n = 3,
         # m = 5, so a whole batch of 1e6 would need ~7 GB at once (a traced graph stays one
         # piece: its batch size is symbolic)
-        parts = [run(*(x[i:i + CHUNK] for x in (Q, p, G, h)), tol)[:5] for i in range(0, B, CHUNK)]
+        parts = [run(Q[i:i + CHUNK], p[i:i + CHUNK], G[i:i + CHUNK], h[i:i + CHUNK], tol)[:5] for i in range(0, B, CHUNK)]
         return tuple(torch.cat(part) for part in zip(*parts))  # type: ignore[return-value]
     return run(Q, p, G, h, tol)[:5]
 
