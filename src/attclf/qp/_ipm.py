@@ -49,6 +49,7 @@ _REG = 1e-11  # static regularisation of the Newton and polish systems, relative
 _REFINE = 3  # refinement steps of a polish solve on the exact KKT matrix
 _POLISH = 6  # active-set corrections of the polish
 _MU, _SPLIT = 1e-3, 0.75
+_TARGET = 1e-4  # the polish goes on until the residual is this fraction of the tolerance
 
 
 def _mv(M: Tensor, x: Tensor) -> Tensor:
@@ -222,7 +223,8 @@ def _candidates(d: _Data, s: Tensor, lam: Tensor, z: Tensor) -> list[Tensor]:
 def _polish(d: _Data, fill: Tensor, z: Tensor, s: Tensor, lam: Tensor, nu: Tensor,
             residual_tol: float) -> tuple[Tensor, ...]:
     """The active-set polish: ``z, lam, nu, active, polished, residual``, the best point by
-    relative KKT residual among the iterate and the polished points."""
+    relative KKT residual among the iterate and the polished points (tried until every
+    problem's is below ``residual_tol``, or the tries run out)."""
     n, m = d.n, d.m
     g_inf = d.G.abs().amax(2)
     best: tuple[Tensor, ...] = (z, lam, nu, torch.zeros_like(lam, dtype=torch.bool), torch.zeros(d.B, dtype=torch.bool, device=z.device),
@@ -276,13 +278,13 @@ class _IPMQP(torch.autograd.Function):
         if Q.device.type == "cpu" and _ipm_kernel.AVAILABLE:
             # the compiled loop of :mod:`attclf.qp._ipm_kernel`: the same stages for one problem
             # at a time (batched ops cost more than the arithmetic at these sizes)
-            consts = (_REG, tol.ipm, tol.residual, _MAX_ITER, _STEP, _MU, _SPLIT, _REFINE, _POLISH)
+            consts = (_REG, tol.ipm, _TARGET * tol.residual, _MAX_ITER, _STEP, _MU, _SPLIT, _REFINE, _POLISH)
             out = _ipm_kernel.forward(*_arrays(Q, p, G, h, Ar, br, fill, U, A, b), consts)
             z, lam, nu, active, polished, residual = (torch.from_numpy(x) for x in out)
         else:
             d = _Data(Q, p, G, h, Ar, br)
             z, s, lam, nu = _iterate(d, fill, tol.ipm)
-            z, lam, nu_r, active, polished, _ = _polish(d, fill, z, s, lam, nu, tol.residual)
+            z, lam, nu_r, active, polished, _ = _polish(d, fill, z, s, lam, nu, _TARGET * tol.residual)
             nu = _mv(U, nu_r) if q else nu_r
             residual = kkt_residual(Q, p, G, h, z, lam, A, b, nu)
         return z, lam, nu, active, polished, residual, Ar, fill, reg, U

@@ -38,7 +38,7 @@ class QPTolerances:
     accept: float = 1e-8
     residual: float = 1e-8
     infeasible_margin: float = 1e-9
-    ipm: float = 1e-10
+    ipm: float = 1e-12
 
     def __post_init__(self) -> None:
         for f in fields(self):
