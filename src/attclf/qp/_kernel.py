@@ -73,134 +73,6 @@ def node_tables(m: int, kmax: int) -> tuple[np.ndarray, ...]:
     return np.array(parent), np.array(pivot), internal.astype(np.int64), subset, active
 
 
-def _eliminate(Q, p, G, h, b, tol_q, aug, U):
-    """Stage 1, problem b: ``[sym(Q) | I | G' | p] -> [I | Q^{-1} | Q^{-1} G' | Q^{-1} p]`` in ``aug``, with
-    ``U = [G' | p]`` kept; the problem's status (SOLVED if it can go on)."""
-    m, n = G.shape[1], G.shape[2]
-    total = 0.0
-    for i in range(n):
-        for j in range(n):
-            aug[i, j] = 0.5 * (Q[b, i, j] + Q[b, j, i])
-            aug[i, n + j] = 1.0 if i == j else 0.0
-        for k in range(m):
-            aug[i, 2 * n + k] = G[b, k, i]
-        aug[i, 2 * n + m] = p[b, i]
-        for j in range(2 * n + m + 1):
-            total += aug[i, j]
-    for k in range(m):
-        total += h[b, k]
-    if not math.isfinite(total):
-        return NOT_FINITE
-    for i in range(n):
-        for k in range(m + 1):
-            U[i, k] = aug[i, 2 * n + k]
-    for j in range(n):
-        if not aug[j, j] > tol_q * abs(Q[b, j, j]):
-            return NOT_PD
-        piv = aug[j, j]
-        for c in range(2 * n + m + 1):
-            aug[j, c] = aug[j, c] / piv
-        for i in range(n):
-            a = aug[i, j]
-            if i != j and a != 0.0:
-                for c in range(2 * n + m + 1):
-                    aug[i, c] = aug[i, c] - a * aug[j, c]
-    return SOLVED
-
-
-def _dual_lcp(aug, U, h, b, W, s, Mn, cn):
-    """Stage 2, problem b: the dual LCP ``W = U'V`` (summed over l in order), rows scaled to unit
-    ``Q^{-1}``-norm into ``s[b]``, ``Mn[b]``, ``cn``; returns the tolerances' scale."""
-    n = aug.shape[0]
-    m = W.shape[0]
-    for i in range(m):
-        for c in range(m + 1):
-            acc = U[0, i] * aug[0, 2 * n + c]
-            for l in range(1, n):
-                acc += U[l, i] * aug[l, 2 * n + c]
-            W[i, c] = acc
-    for i in range(m):
-        s[b, i] = 1.0 / math.sqrt(W[i, i] if W[i, i] > 0 else 1.0)
-    scale = 1.0
-    for i in range(m):
-        for j in range(m):
-            Mn[b, i, j] = W[i, j] * (s[b, i] * s[b, j])
-        cn[i] = (h[b, i] + W[i, m]) * s[b, i]
-        scale = max(scale, abs(cn[i]) + 1.0)
-    return scale
-
-
-def _search(Mn, b, cn, parent, pivot, internal, tol_pivot, tie, T, basic, best_basic, dead):
-    """Stage 3, problem b: principal pivots over the candidate tree, stopping at the first node within
-    ``tie``; ``T[slot, c]`` is column c of a kept tableau. Returns ``(best node, its violation)``
-    with its basic solution in ``best_basic``."""
-    m = cn.shape[0]
-    n_nodes = parent.shape[0]
-    viol = -cn[0]
-    for i in range(m):
-        viol = max(viol, -cn[i])
-        best_basic[i] = cn[i]
-    best, best_viol = 0, viol
-    if viol <= tie:
-        return best, best_viol
-    for c in range(m):
-        for i in range(m):
-            T[0, c, i] = Mn[b, i, c]
-    for i in range(m):
-        T[0, m, i] = cn[i]
-    dead[:] = False
-    for t in range(1, n_nodes):
-        a = parent[t]
-        if dead[a]:
-            dead[t] = True
-            continue
-        j, pa = pivot[t], internal[a]
-        piv = T[pa, j, j]
-        if not piv > tol_pivot:  # dependent rows: the node and its subtree are out
-            dead[t] = True
-            continue
-        r = T[pa, m, j] / piv
-        for i in range(m):
-            basic[i] = T[pa, m, i] - T[pa, j, i] * r
-        basic[j] = T[pa, m, j] - (piv + 1.0) * r
-        viol = -basic[0]
-        for i in range(1, m):
-            viol = max(viol, -basic[i])
-        if viol < best_viol or viol <= tie:
-            best, best_viol = t, viol
-            for i in range(m):
-                best_basic[i] = basic[i]
-            if viol <= tie:
-                break
-        slot = internal[t]
-        if slot >= 0:
-            for c in range(j + 1, m):
-                rc = T[pa, c, j] / piv
-                for i in range(m):
-                    T[slot, c, i] = T[pa, c, i] - T[pa, j, i] * rc
-                T[slot, c, j] = T[pa, c, j] - (piv + 1.0) * rc
-            for i in range(m):
-                T[slot, m, i] = basic[i]
-    return best, best_viol
-
-
-def _recover(aug, Y, s, b, best_basic, subset, best, lam, z):
-    """Stage 4, problem b: ``lam`` on the chosen subset (unscaled) and ``z = -Q^{-1}(p + G' lam)``."""
-    n = aug.shape[0]
-    m = lam.shape[1]
-    for i in range(m):
-        lam[b, i] = 0.0
-    for a in range(subset.shape[1]):
-        i = subset[best, a]
-        if i < m:
-            lam[b, i] = best_basic[i] * s[b, i]
-    for l in range(n):
-        acc = aug[l, 2 * n + m]
-        for i in range(m):
-            acc += Y[b, l, i] * lam[b, i]
-        z[b, l] = -acc
-
-
 def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_tie, tol_accept, tol_residual,
              Qinv, Y, Mn, s, z, lam, best_node, status, residual):
     B, m, n = G.shape
@@ -215,22 +87,125 @@ def _forward(Q, p, G, h, parent, pivot, internal, subset, tol_pivot, tol_q, tol_
     best_basic = np.empty(m)
     dead = np.empty(n_nodes, dtype=np.bool_)
     for b in range(B):
-        status[b] = _eliminate(Q, p, G, h, b, tol_q, aug, U)
-        if status[b] != SOLVED:
+        # [sym(Q) | I | G' | p] -> [I | Q^{-1} | Q^{-1} G' | Q^{-1} p]
+        total = 0.0
+        for i in range(n):
+            for j in range(n):
+                aug[i, j] = 0.5 * (Q[b, i, j] + Q[b, j, i])
+                aug[i, n + j] = 1.0 if i == j else 0.0
+            for k in range(m):
+                aug[i, 2 * n + k] = G[b, k, i]
+            aug[i, 2 * n + m] = p[b, i]
+            for j in range(2 * n + m + 1):
+                total += aug[i, j]
+        for k in range(m):
+            total += h[b, k]
+        if not math.isfinite(total):
+            status[b] = NOT_FINITE
+            continue
+        for i in range(n):
+            for k in range(m + 1):
+                U[i, k] = aug[i, 2 * n + k]
+        pd = True
+        for j in range(n):
+            if not aug[j, j] > tol_q * abs(Q[b, j, j]):
+                pd = False
+                break
+            piv = aug[j, j]
+            for c in range(2 * n + m + 1):
+                aug[j, c] = aug[j, c] / piv
+            for i in range(n):
+                a = aug[i, j]
+                if i != j and a != 0.0:
+                    for c in range(2 * n + m + 1):
+                        aug[i, c] = aug[i, c] - a * aug[j, c]
+        if not pd:
+            status[b] = NOT_PD
             continue
         for i in range(n):
             for j in range(n):
                 Qinv[b, i, j] = aug[i, n + j]
             for k in range(m):
                 Y[b, i, k] = aug[i, 2 * n + k]
-        scale = _dual_lcp(aug, U, h, b, W, s, Mn, cn)
-        best, best_viol = _search(Mn, b, cn, parent, pivot, internal, tol_pivot, tol_tie * scale, T, basic,
-                                  best_basic, dead)
-        if not best_viol <= tol_accept * scale:
+
+        # dual LCP: W = U'V summed over l in order, rows scaled to unit Q^{-1}-norm
+        for i in range(m):
+            for c in range(m + 1):
+                acc = U[0, i] * aug[0, 2 * n + c]
+                for l in range(1, n):
+                    acc += U[l, i] * aug[l, 2 * n + c]
+                W[i, c] = acc
+        for i in range(m):
+            s[b, i] = 1.0 / math.sqrt(W[i, i] if W[i, i] > 0 else 1.0)
+        scale = 1.0
+        for i in range(m):
+            for j in range(m):
+                Mn[b, i, j] = W[i, j] * (s[b, i] * s[b, j])
+            cn[i] = (h[b, i] + W[i, m]) * s[b, i]
+            scale = max(scale, abs(cn[i]) + 1.0)
+        tie, accept = tol_tie * scale, tol_accept * scale
+
+        # principal pivots over the tree; T[slot, c] is column c of a kept tableau
+        viol = -cn[0]
+        for i in range(m):
+            viol = max(viol, -cn[i])
+            best_basic[i] = cn[i]
+        best, best_viol = 0, viol
+        if viol > tie:
+            for c in range(m):
+                for i in range(m):
+                    T[0, c, i] = Mn[b, i, c]
+            for i in range(m):
+                T[0, m, i] = cn[i]
+            dead[:] = False
+            for t in range(1, n_nodes):
+                a = parent[t]
+                if dead[a]:
+                    dead[t] = True
+                    continue
+                j, pa = pivot[t], internal[a]
+                piv = T[pa, j, j]
+                if not piv > tol_pivot:  # dependent rows: the node and its subtree are out
+                    dead[t] = True
+                    continue
+                r = T[pa, m, j] / piv
+                for i in range(m):
+                    basic[i] = T[pa, m, i] - T[pa, j, i] * r
+                basic[j] = T[pa, m, j] - (piv + 1.0) * r
+                viol = -basic[0]
+                for i in range(1, m):
+                    viol = max(viol, -basic[i])
+                if viol < best_viol or viol <= tie:
+                    best, best_viol = t, viol
+                    for i in range(m):
+                        best_basic[i] = basic[i]
+                    if viol <= tie:
+                        break
+                slot = internal[t]
+                if slot >= 0:
+                    for c in range(j + 1, m):
+                        rc = T[pa, c, j] / piv
+                        for i in range(m):
+                            T[slot, c, i] = T[pa, c, i] - T[pa, j, i] * rc
+                        T[slot, c, j] = T[pa, c, j] - (piv + 1.0) * rc
+                    for i in range(m):
+                        T[slot, m, i] = basic[i]
+        if not best_viol <= accept:
             status[b] = NO_CANDIDATE
             continue
+        status[b] = SOLVED
         best_node[b] = best
-        _recover(aug, Y, s, b, best_basic, subset, best, lam, z)
+        for i in range(m):
+            lam[b, i] = 0.0
+        for a in range(kmax):
+            i = subset[best, a]
+            if i < m:
+                lam[b, i] = best_basic[i] * s[b, i]
+        for l in range(n):
+            acc = aug[l, 2 * n + m]
+            for i in range(m):
+                acc += Y[b, l, i] * lam[b, i]
+            z[b, l] = -acc
         residual[b] = _residual(Q[b], p[b], G[b], h[b], z[b], lam[b])
         if not residual[b] <= tol_residual:
             status[b] = NOT_ACCURATE
@@ -324,11 +299,6 @@ def _backward(Qinv, Y, Mn, s, z, lam, best_node, subset, gz, glam, gQ, gp, gG, g
 
 if AVAILABLE:
     _residual = numba.njit(cache=True, nogil=True)(_residual)
-    # the stages are inlined into the loop (as separate calls they cost 10-50% at n = 3, m = 5)
-    _eliminate = numba.njit(cache=True, nogil=True, inline="always")(_eliminate)
-    _dual_lcp = numba.njit(cache=True, nogil=True, inline="always")(_dual_lcp)
-    _search = numba.njit(cache=True, nogil=True, inline="always")(_search)
-    _recover = numba.njit(cache=True, nogil=True, inline="always")(_recover)
     _forward = numba.njit(cache=True, nogil=True)(_forward)
     _backward = numba.njit(cache=True, nogil=True)(_backward)
 
