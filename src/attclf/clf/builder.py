@@ -19,7 +19,7 @@ from torch import Tensor
 from attclf.clf.lyapunov import CLFTerms
 from attclf.dynamics import VehicleParams
 
-__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "clf_qp_problem"]
+__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "cbf_clf_qp_problem", "clf_qp_problem"]
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
@@ -62,3 +62,44 @@ def clf_qp_problem(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float, params: 
                           dtype=dtype, device=device)
     h = torch.cat(((-LfV - eps * V_).unsqueeze(-1), bounds.expand(B, 4)), dim=-1)
     return Q, p, G, h
+
+
+def cbf_clf_qp_problem(clf_qp: tuple[Tensor, Tensor, Tensor, Tensor], G_cbf: Tensor, h_cbf: Tensor,
+                       cbf_slack: bool = False) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The CLF-QP of :func:`clf_qp_problem` with ``K`` barrier rows appended (rows ``5 .. 5+K-1``).
+
+    The barrier rows are hard: their slack column is zero, so the CLF gives way (its slack
+    grows) and the barrier does not. With ``cbf_slack`` a fourth variable ``sigma >= 0``,
+    shared by the barrier rows and penalised ``0.5 * 1e4 * sigma^2``, relaxes them: the
+    least-violating control when the hard problem is infeasible (callers count those frames).
+
+    Args:
+        clf_qp: ``(Q (B, 3, 3), p (B, 3), G (B, 5, 3), h (B, 5))`` of :func:`clf_qp_problem`.
+        G_cbf: ``(B, K, 2)`` and h_cbf ``(B, K)``: ``G_cbf u <= h_cbf`` of
+            :func:`attclf.clf.barrier.hocbf_constraint`.
+        cbf_slack: add the barrier slack ``sigma`` (``n = 4``, one more row ``-sigma <= 0``).
+
+    Returns:
+        ``Q (B, n, n)``, ``p (B, n)``, ``G (B, 5+K(+1), n)``, ``h (B, 5+K(+1))`` with
+        ``n = 3`` (``4`` with ``cbf_slack``).
+    """
+    Q, p, G, h = clf_qp
+    B, K = h_cbf.shape
+    if G_cbf.shape != (B, K, 2) or G.shape[0] != B:
+        raise ValueError(f"expected G_cbf (B, K, 2), h_cbf (B, K) for the CLF-QP's B = {G.shape[0]}; "
+                         f"got {tuple(G_cbf.shape)}, {tuple(h_cbf.shape)}")
+    zeros = torch.zeros(B, K, 1, dtype=G.dtype, device=G.device)
+    rows = torch.cat((G_cbf, zeros), dim=-1)
+    if not cbf_slack:
+        return Q, p, torch.cat((G, rows), dim=1), torch.cat((h, h_cbf), dim=1)
+    Q4 = torch.zeros(B, 4, 4, dtype=Q.dtype, device=Q.device)
+    Q4[:, :3, :3] = Q
+    Q4[:, 3, 3] = 1e4
+    p4 = torch.cat((p, torch.zeros(B, 1, dtype=p.dtype, device=p.device)), dim=-1)
+    G4 = torch.cat((G, torch.zeros(B, G.shape[1], 1, dtype=G.dtype, device=G.device)), dim=-1)
+    rows4 = torch.cat((rows, -torch.ones(B, K, 1, dtype=G.dtype, device=G.device)), dim=-1)
+    sigma_row = torch.zeros(B, 1, 4, dtype=G.dtype, device=G.device)
+    sigma_row[:, 0, 3] = -1.0
+    G_all = torch.cat((G4, rows4, sigma_row), dim=1)
+    h_all = torch.cat((h, h_cbf, torch.zeros(B, 1, dtype=h.dtype, device=h.device)), dim=1)
+    return Q4, p4, G_all, h_all

@@ -25,6 +25,9 @@ class Observation:
         road: the road, for controllers with privileged preview (the NMPC expert); learned
             policies must not use it.
         t: time since the episode start [s].
+        obstacles: obstacle truths ``(K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] in
+            the curvilinear frame, for controllers with a barrier on the true state; ``None``
+            where the world has none.
     """
 
     state: np.ndarray
@@ -32,6 +35,7 @@ class Observation:
     image: np.ndarray | None = None
     road: Road | None = None
     t: float = 0.0
+    obstacles: np.ndarray | None = None
 
 
 @runtime_checkable

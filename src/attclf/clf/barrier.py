@@ -1,0 +1,176 @@
+"""Obstacle barriers: a high-order control barrier function (HOCBF) per obstacle, in closed form.
+
+An obstacle sits at ``(s_o, d_o)`` in the road's curvilinear frame with half-extents
+``(a_s, a_d)`` that already include the car's own half-size and a margin. Its barrier is the
+normalised ellipse
+
+    b(x) = ((s - s_o) / a_s)^2 + ((d - d_o) / a_d)^2 - 1          (b >= 0: outside the obstacle)
+
+``s`` and ``d`` are moved by the controls only through ``v`` and ``delta`` (eq. 12), so ``b`` has
+relative degree 2 for both ``u_a`` and ``u_omega``: ``L_g b = 0`` and the control first shows in
+``b''``. With linear class-K functions ``alpha_1(b) = p1 b`` and ``alpha_2(psi) = p2 psi`` the
+HOCBF of Xiao & Belta (2019) is
+
+    psi_0 = b,   psi_1 = b' + p1 b,   psi_2 = psi_1' + p2 psi_1 >= 0
+    <=>  L_f^2 b + L_g L_f b u + (p1 + p2) L_f b + p1 p2 b >= 0            (one QP row, hard)
+
+and any control that meets it keeps ``{b >= 0} & {psi_1 >= 0}`` forward invariant (Theorem 4
+there) under these assumptions, which every user of the row should know:
+
+* the state is observed exactly, and ``kappa`` and the obstacle are held constant between control
+  steps (the paper's piecewise-constant observation, as for the CLF row, eq. 9); with a sampled
+  control the invariance holds up to the step's discretisation error;
+* the actuator box ``|u_a| <= u_a_max``, ``|u_omega| <= u_omega_max`` sits in the same QP, so the
+  row can be *infeasible*: close to an obstacle at speed no admissible control satisfies it.
+  That is reported, never papered over (:class:`attclf.control.cbf_clf_qp.CBFCLFQPController`
+  counts it per frame);
+* the steering stop ``|delta| <= delta_max`` and ``v >= v_min`` of the plant are not in the QP: a
+  control that drives the wheel into its stop is not applied as commanded;
+* the ellipse is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line has
+  ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
+  pulls the car back to it, so the barrier's gradient picks a side.
+
+The gains ``p1, p2`` [1/s] may come from a network (BarrierNet, Xiao et al. 2021), as the
+attention ``k1, k2, c1`` does for the CLF: every term here is differentiable in them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from attclf.dynamics import TORCH_OPS, VehicleParams, slip_angle
+from attclf.state import DELTA, MU, STATE_DIM, D, S, V
+
+__all__ = ["OBSTACLE_DIM", "BarrierTerms", "hocbf_constraint", "obstacle_barrier", "obstacle_barrier_terms", "psi1"]
+
+# An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
+OBSTACLE_DIM = 4
+
+
+@dataclass
+class BarrierTerms:
+    """A barrier and its Lie derivatives at a batch of states, one column per obstacle.
+
+    Attributes:
+        b: ``(..., K)``, the barrier value (>= 0 outside the obstacle).
+        Lfb: ``(..., K)``, ``b'`` (``L_g b = 0``: relative degree 2).
+        Lf2b: ``(..., K)``, ``L_f^2 b``.
+        LgLfb: ``(..., K, 2)``, ``L_g L_f b`` for ``u = (u_a, u_omega)``.
+    """
+
+    b: Tensor
+    Lfb: Tensor
+    Lf2b: Tensor
+    LgLfb: Tensor
+
+    def __iter__(self) -> Iterator[Tensor]:
+        return iter((self.b, self.Lfb, self.Lf2b, self.LgLfb))
+
+
+def _check_obstacles(x: Tensor, obstacles: Tensor) -> None:
+    if x.shape[-1:] != (STATE_DIM,):
+        raise ValueError(f"state x must have shape (..., {STATE_DIM}), got {tuple(x.shape)}")
+    if obstacles.ndim < 1 or obstacles.shape[-1:] != (OBSTACLE_DIM,):
+        raise ValueError(f"obstacles must have shape (..., K, {OBSTACLE_DIM}) = (s_o, d_o, a_s, a_d), "
+                         f"got {tuple(obstacles.shape)}")
+    if not torch.isfinite(obstacles).all():
+        raise ValueError("obstacles have non-finite entries")
+    if (obstacles[..., 2:] <= 0).any():
+        raise ValueError(f"obstacle half-extents a_s, a_d must be positive, got min {float(obstacles[..., 2:].min()):.4g}")
+
+
+def obstacle_barrier(x: Tensor, obstacles: Tensor) -> Tensor:
+    """``b(x)`` of the module docstring, ``(..., K)``.
+
+    Args:
+        x: state ``(..., 5)`` = ``(s, d, mu, v, delta)``.
+        obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m], broadcast against ``x``.
+    """
+    _check_obstacles(x, obstacles)
+    ds = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
+    dd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) / obstacles[..., 3]
+    return ds**2 + dd**2 - 1
+
+
+def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
+                           params: VehicleParams = VehicleParams(), check: bool = True) -> BarrierTerms:
+    """``b``, ``L_f b``, ``L_f^2 b`` and ``L_g L_f b`` of every obstacle, in closed form.
+
+    With ``theta = mu + beta``, ``D = 1 - d kappa`` and eq. 12 (``kappa`` constant):
+    ``s' = v cos(theta) / D``, ``d' = v sin(theta)``, ``mu'_f = v sin(beta) / l_r - kappa s'``,
+    ``theta' = mu' + beta'(delta) u_omega``, ``v' = u_a``, so
+
+        d'' = v cos(theta) mu' + sin(theta) u_a + v cos(theta) beta' u_omega
+        s'' = (-v sin(theta) mu' + v cos(theta) kappa d' / D) / D
+              + cos(theta) / D u_a - v sin(theta) beta' / D u_omega
+
+    and ``b'' = 2 q_s (s'^2 + Ds s'') + 2 q_d (d'^2 + Dd d'')`` with ``q = 1 / a^2``.
+
+    Args:
+        x: state ``(..., 5)``.
+        kappa: road curvature at ``s`` ``(...)`` [1/m].
+        obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m].
+        params: vehicle geometry.
+        check: validate the inputs and the curvilinear singularity.
+
+    Returns:
+        :class:`BarrierTerms`; differentiable w.r.t. ``x``, ``kappa`` and ``obstacles``.
+    """
+    kappa = torch.as_tensor(kappa, dtype=x.dtype, device=x.device)
+    if check:
+        _check_obstacles(x, obstacles)
+        if float((1 - x[..., D] * kappa).min()) < params.singularity_margin:
+            raise ValueError("1 - d*kappa is below the singularity margin")
+    s, d, mu, v, delta = (x[..., i].unsqueeze(-1) for i in (S, D, MU, V, DELTA))
+    kappa = kappa.unsqueeze(-1)
+    a = params.l_r / params.wheelbase
+    beta = slip_angle(delta, params, TORCH_OPS)
+    tan_d = torch.tan(delta)
+    dbeta = a / torch.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
+    sin_t, cos_t = torch.sin(mu + beta), torch.cos(mu + beta)
+    inv_D = 1 / (1 - d * kappa)
+
+    s_dot = v * cos_t * inv_D
+    d_dot = v * sin_t
+    mu_dot = v * torch.sin(beta) / params.l_r - kappa * s_dot
+    d_dd0 = v * cos_t * mu_dot
+    s_dd0 = (-v * sin_t * mu_dot + v * cos_t * kappa * d_dot * inv_D) * inv_D
+    # d(s'', d'') / d(u_a, u_omega)
+    ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
+    dd_ua, dd_uw = sin_t, v * cos_t * dbeta
+
+    q_s, q_d = obstacles[..., 2] ** -2, obstacles[..., 3] ** -2
+    Ds, Dd = s - obstacles[..., 0], d - obstacles[..., 1]
+    b = q_s * Ds**2 + q_d * Dd**2 - 1
+    Lfb = 2 * q_s * Ds * s_dot + 2 * q_d * Dd * d_dot
+    Lf2b = 2 * q_s * (s_dot**2 + Ds * s_dd0) + 2 * q_d * (d_dot**2 + Dd * d_dd0)
+    LgLfb = torch.stack((2 * q_s * Ds * ds_ua + 2 * q_d * Dd * dd_ua,
+                         2 * q_s * Ds * ds_uw + 2 * q_d * Dd * dd_uw), dim=-1)
+    return BarrierTerms(b, Lfb, Lf2b, LgLfb)
+
+
+def hocbf_constraint(terms: BarrierTerms, p1: Tensor | float, p2: Tensor | float) -> tuple[Tensor, Tensor]:
+    """The HOCBF condition ``psi_2 >= 0`` of every obstacle as QP rows ``G u <= h``.
+
+    Args:
+        terms: :class:`BarrierTerms` with ``K`` obstacles.
+        p1, p2: class-K gains [1/s], positive, float or broadcastable to ``(..., K)``.
+
+    Returns:
+        ``G (..., K, 2) = -L_g L_f b`` and ``h (..., K) = L_f^2 b + (p1 + p2) L_f b + p1 p2 b``.
+    """
+    b, Lfb, Lf2b, LgLfb = terms
+    p1 = torch.as_tensor(p1, dtype=b.dtype, device=b.device)
+    p2 = torch.as_tensor(p2, dtype=b.dtype, device=b.device)
+    if not (torch.isfinite(p1).all() and torch.isfinite(p2).all()) or (p1 <= 0).any() or (p2 <= 0).any():
+        raise ValueError("HOCBF gains p1, p2 must be positive and finite")
+    return -LgLfb, Lf2b + (p1 + p2) * Lfb + p1 * p2 * b
+
+
+def psi1(terms: BarrierTerms, p1: Tensor | float) -> Tensor:
+    """``psi_1 = b' + p1 b`` ``(..., K)``: the second set whose invariance the HOCBF keeps."""
+    return terms.Lfb + torch.as_tensor(p1, dtype=terms.b.dtype, device=terms.b.device) * terms.b

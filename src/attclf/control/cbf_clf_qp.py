@@ -1,0 +1,150 @@
+"""The classical CBF-CLF-QP: lane keeping (relaxed CLF, eq. 3) with a hard barrier row per obstacle.
+
+    min  0.5 |u - u_ref|_H^2 + 0.5 w slack^2
+    s.t. LfV + LgV u + eps V <= slack                                  (CLF, eq. 9: gives way)
+         L_f^2 b + L_g L_f b u + (p1 + p2) L_f b + p1 p2 b >= 0       (HOCBF per obstacle: hard)
+         |u_a| <= u_a_max,  |u_omega| <= u_omega_max
+
+The barrier is :mod:`attclf.clf.barrier` (its docstring states the assumptions under which the
+rows keep the car out of every obstacle). When the hard rows and the actuator box admit no
+control, the frame is *barrier-infeasible*: the controller then solves the same QP with the
+barrier rows relaxed by one heavily penalised slack (the least-violating control), counts the
+frame in ``infeasible_frames`` and sets ``last_infeasible``. It never returns such a control
+without saying so.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
+from attclf.clf.barrier import OBSTACLE_DIM, hocbf_constraint, obstacle_barrier_terms
+from attclf.clf.builder import cbf_clf_qp_problem
+from attclf.control.base import Observation
+from attclf.control.clf_qp import speed_reference
+from attclf.dynamics import VehicleParams
+from attclf.qp import InfeasibleQPError, solve_qp
+from attclf.state import CONTROL_DIM, STATE_DIM, V
+
+__all__ = ["CBFCLFQPController", "CBFConfig", "inflate"]
+
+
+@dataclass(frozen=True)
+class CBFConfig:
+    """The barrier's constants.
+
+    Attributes:
+        p1, p2: linear class-K gains of the HOCBF [1/s] (module docstring): larger lets the car
+            come closer before the barrier acts.
+        car_half_length: half the car's length [m], added to each obstacle's half-length.
+        car_half_width: half the car's width [m], added to each obstacle's half-width.
+        margin: clearance kept beyond the touching distance [m], added to both half-extents.
+    """
+
+    # On sampled approaches (tests/clf/test_barrier.py) (1, 2) held the car far back, creeping;
+    # (2, 4) let it come up to the boundary with every frame feasible; (4, 8) lost
+    # feasibility in most approaches (too late to brake or swerve within the actuator box).
+    p1: float = 2.0
+    p2: float = 4.0
+    car_half_length: float = 2.3
+    car_half_width: float = 0.9
+    margin: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("p1", "p2", "car_half_length", "car_half_width"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"CBFConfig.{name} must be positive and finite, got {value!r}")
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"CBFConfig.margin must be >= 0 and finite, got {self.margin!r}")
+
+
+def inflate(obstacles: Tensor, config: CBFConfig) -> Tensor:
+    """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] -> the
+    barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's half-size and the margin."""
+    grow = torch.tensor([0.0, 0.0, config.car_half_length + config.margin, config.car_half_width + config.margin],
+                        dtype=obstacles.dtype, device=obstacles.device)
+    return obstacles + grow
+
+
+class CBFCLFQPController:
+    """Lane keeping with obstacle barriers on the true state (the classical CBF-CLF-QP).
+
+    Implements :class:`attclf.control.Controller`; reads ``obs.state``, ``obs.kappa`` and
+    ``obs.obstacles`` (``(K, 4)`` truths; ``None`` or ``K = 0``: the plain CLF-QP).
+
+    Attributes:
+        infeasible_frames: frames since :meth:`reset` whose hard barrier rows had no solution.
+        last_infeasible: whether the last frame was one of them.
+        last_solve_ms: time of the last control computation [ms].
+    """
+
+    observation = "state"
+
+    def __init__(self, clf: CLFQPConfig = CLFQPConfig(), cbf: CBFConfig = CBFConfig(),
+                 params: VehicleParams = VehicleParams()) -> None:
+        self.clf, self.cbf, self.params = clf, cbf, params
+        self._attention = (clf.k1, clf.k2, clf.c1)
+        self.reset()
+
+    def reset(self) -> None:
+        self.infeasible_frames = 0
+        self.last_infeasible = False
+        self.last_solve_ms = float("nan")
+
+    def control(self, x: Tensor, kappa: Tensor, obstacles: Tensor) -> tuple[Tensor, Tensor]:
+        """Batched controls for states ``x (B, 5)``, curvatures ``kappa (B,)`` and obstacle truths
+        ``obstacles (B, K, 4)`` (float64).
+
+        Returns:
+            ``u (B, 2)`` and ``infeasible (B,)`` bool: the frames whose hard barrier rows admitted
+            no control (their ``u`` is the least-violating one).
+        """
+        if x.ndim != 2 or x.shape[1] != STATE_DIM or kappa.shape != x.shape[:1]:
+            raise ValueError(f"expected x (B, 5) and kappa (B,), got {tuple(x.shape)}, {tuple(kappa.shape)}")
+        if obstacles.ndim != 3 or obstacles.shape[0] != x.shape[0] or obstacles.shape[2] != OBSTACLE_DIM:
+            raise ValueError(f"expected obstacles (B, K, 4), got {tuple(obstacles.shape)}")
+        c, B = self.clf, x.shape[0]
+        u_ref = speed_reference(x[:, V], c.v_target, c.k_v, self.params)
+        terms = lane_keeping_clf(x, kappa, *self._attention, self.params)
+        qp = clf_qp_problem(terms, u_ref, c.eps, self.params, (c.H_a, c.H_omega), c.slack_weight)
+        infeasible = torch.zeros(B, dtype=torch.bool)
+        if obstacles.shape[1] == 0:
+            return solve_qp(*qp)[:, :CONTROL_DIM], infeasible
+        barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf), self.params)
+        G_cbf, h_cbf = hocbf_constraint(barrier, self.cbf.p1, self.cbf.p2)
+        try:
+            return solve_qp(*cbf_clf_qp_problem(qp, G_cbf, h_cbf))[:, :CONTROL_DIM], infeasible
+        except InfeasibleQPError as exc:
+            infeasible[list(exc.indices)] = True
+        u = torch.empty(B, CONTROL_DIM, dtype=x.dtype)
+        ok = ~infeasible
+        if ok.any():
+            sub = tuple(t[ok] for t in qp)
+            u[ok] = solve_qp(*cbf_clf_qp_problem(sub, G_cbf[ok], h_cbf[ok]))[:, :CONTROL_DIM]  # type: ignore[arg-type]
+        sub = tuple(t[infeasible] for t in qp)
+        relaxed = cbf_clf_qp_problem(sub, G_cbf[infeasible], h_cbf[infeasible], cbf_slack=True)  # type: ignore[arg-type]
+        u[infeasible] = solve_qp(*relaxed)[:, :CONTROL_DIM]
+        return u, infeasible
+
+    def act(self, obs: Observation) -> np.ndarray:
+        t0 = time.perf_counter()
+        state = np.asarray(obs.state, dtype=np.float64)
+        if state.shape != (STATE_DIM,):
+            raise ValueError(f"obs.state must have shape ({STATE_DIM},) = (s, d, mu, v, delta), got {state.shape}")
+        obstacles = np.zeros((0, OBSTACLE_DIM)) if obs.obstacles is None else np.asarray(obs.obstacles, np.float64)
+        if obstacles.ndim != 2 or obstacles.shape[1] != OBSTACLE_DIM:
+            raise ValueError(f"obs.obstacles must have shape (K, 4) = (s_o, d_o, half_length, half_width), "
+                             f"got {obstacles.shape}")
+        u, infeasible = self.control(torch.from_numpy(state).unsqueeze(0), torch.tensor([obs.kappa], dtype=torch.float64),
+                                     torch.from_numpy(obstacles).unsqueeze(0))
+        self.last_infeasible = bool(infeasible[0])
+        self.infeasible_frames += int(self.last_infeasible)
+        self.last_solve_ms = (time.perf_counter() - t0) * 1e3
+        return u.reshape(CONTROL_DIM).numpy()
