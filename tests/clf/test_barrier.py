@@ -7,9 +7,15 @@ import pytest
 import torch
 
 from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
-from attclf.clf.barrier import hocbf_constraint, obstacle_barrier, obstacle_barrier_terms, psi1
+from attclf.clf.barrier import (
+    hocbf_constraint,
+    inflate,
+    obstacle_barrier,
+    obstacle_barrier_terms,
+    psi1,
+)
 from attclf.clf.builder import cbf_clf_qp_problem
-from attclf.control.cbf_clf_qp import CBFCLFQPController, CBFConfig, inflate
+from attclf.control.cbf_clf_qp import CBFCLFQPController, CBFConfig
 from attclf.control.clf_qp import CLFQPController
 from attclf.dynamics import VehicleParams, control_affine, plant_step
 from attclf.qp import solve_qp
@@ -108,7 +114,7 @@ def _roll(ctrl: CBFCLFQPController, x: torch.Tensor, kappa: float, obstacles: to
     """Closed loop on a constant-curvature road; returns the barrier values (steps+1, B, K) of
     the inflated obstacles and the per-step infeasible flags (steps, B)."""
     k = torch.full((x.shape[0],), kappa, dtype=torch.float64)
-    inflated = inflate(obstacles, ctrl.cbf)
+    inflated = inflate(obstacles, ctrl.cbf.footprint)
     bs, flags = [obstacle_barrier(x, inflated)], []
     for _ in range(steps):
         u, infeasible = ctrl.control(x, k, obstacles)
@@ -131,7 +137,7 @@ def test_forward_invariance_on_sampled_states(kappa):
     obstacles = torch.stack((r(25, 35), r(-1.2, 1.2), torch.full((n,), 2.2, dtype=torch.float64),
                              torch.full((n,), 0.9, dtype=torch.float64)), dim=-1).unsqueeze(1)
     ctrl = CBFCLFQPController(cbf=CBFConfig(p1=2.0, p2=4.0))
-    start = obstacle_barrier_terms(x, torch.full((n,), kappa, dtype=torch.float64), inflate(obstacles, ctrl.cbf), P)
+    start = obstacle_barrier_terms(x, torch.full((n,), kappa, dtype=torch.float64), inflate(obstacles, ctrl.cbf.footprint), P)
     assert (start.b > 0).all() and (psi1(start, ctrl.cbf.p1) >= 0).all()
     bs, flags = _roll(ctrl, x, kappa, obstacles, steps=500, dt=0.01)
     feasible = ~flags.any(0)
@@ -144,7 +150,7 @@ def test_forward_invariance_on_sampled_states(kappa):
     hit = torch.zeros(n, dtype=torch.bool)
     for _ in range(500):
         free = plant_step(free, clf.control(free, k), 0.01, lambda s: k, P)
-        hit |= obstacle_barrier(free, inflate(obstacles, ctrl.cbf))[:, 0] < 0
+        hit |= obstacle_barrier(free, inflate(obstacles, ctrl.cbf.footprint))[:, 0] < 0
     assert hit.sum() >= n // 4
 
 

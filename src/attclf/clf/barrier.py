@@ -36,19 +36,56 @@ attention ``k1, k2, c1`` does for the CLF: every term here is differentiable in 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from attclf.dynamics import TORCH_OPS, VehicleParams, slip_angle
 from attclf.state import DELTA, MU, STATE_DIM, D, S, V
 
-__all__ = ["OBSTACLE_DIM", "BarrierTerms", "hocbf_constraint", "obstacle_barrier", "obstacle_barrier_terms", "psi1"]
+ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
+
+__all__ = ["OBSTACLE_DIM", "BarrierTerms", "Footprint", "hocbf_constraint", "inflate", "obstacle_barrier",
+           "obstacle_barrier_terms", "psi1"]
 
 # An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
 OBSTACLE_DIM = 4
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The car's footprint and the clearance every obstacle constraint keeps.
+
+    Attributes:
+        half_length: half the car's length [m].
+        half_width: half the car's width [m].
+        margin: clearance kept beyond touching [m].
+    """
+
+    half_length: float = 2.3
+    half_width: float = 0.9
+    margin: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name in ("half_length", "half_width", "margin"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"Footprint.{name} must be finite and >= 0, got {value!r}")
+
+
+def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
+    """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] (NumPy or
+    torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's
+    half-size and the margin, so the car's centre must stay outside the grown ellipse."""
+    grow = [0.0, 0.0, footprint.half_length + footprint.margin, footprint.half_width + footprint.margin]
+    if isinstance(truths, Tensor):
+        return truths + torch.tensor(grow, dtype=truths.dtype, device=truths.device)  # type: ignore[return-value]
+    return truths + np.asarray(grow)  # type: ignore[return-value]
 
 
 @dataclass

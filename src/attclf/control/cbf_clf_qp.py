@@ -17,14 +17,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
-from attclf.clf.barrier import OBSTACLE_DIM, hocbf_constraint, obstacle_barrier_terms
+from attclf.clf.barrier import (
+    OBSTACLE_DIM,
+    Footprint,
+    hocbf_constraint,
+    inflate,
+    obstacle_barrier_terms,
+)
 from attclf.clf.builder import cbf_clf_qp_problem
 from attclf.control.base import Observation
 from attclf.control.clf_qp import speed_reference
@@ -32,7 +38,7 @@ from attclf.dynamics import VehicleParams
 from attclf.qp import InfeasibleQPError, solve_qp
 from attclf.state import CONTROL_DIM, STATE_DIM, V
 
-__all__ = ["CBFCLFQPController", "CBFConfig", "inflate"]
+__all__ = ["CBFCLFQPController", "CBFConfig"]
 
 
 @dataclass(frozen=True)
@@ -42,9 +48,7 @@ class CBFConfig:
     Attributes:
         p1, p2: linear class-K gains of the HOCBF [1/s] (module docstring): larger lets the car
             come closer before the barrier acts.
-        car_half_length: half the car's length [m], added to each obstacle's half-length.
-        car_half_width: half the car's width [m], added to each obstacle's half-width.
-        margin: clearance kept beyond the touching distance [m], added to both half-extents.
+        footprint: the car's half-size and the clearance, added to each obstacle's half-extents.
     """
 
     # On sampled approaches (tests/clf/test_barrier.py) (1, 2) held the car far back, creeping;
@@ -52,25 +56,13 @@ class CBFConfig:
     # feasibility in most approaches (too late to brake or swerve within the actuator box).
     p1: float = 2.0
     p2: float = 4.0
-    car_half_length: float = 2.3
-    car_half_width: float = 0.9
-    margin: float = 0.3
+    footprint: Footprint = field(default_factory=Footprint)
 
     def __post_init__(self) -> None:
-        for name in ("p1", "p2", "car_half_length", "car_half_width"):
+        for name in ("p1", "p2"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"CBFConfig.{name} must be positive and finite, got {value!r}")
-        if not (math.isfinite(self.margin) and self.margin >= 0):
-            raise ValueError(f"CBFConfig.margin must be >= 0 and finite, got {self.margin!r}")
-
-
-def inflate(obstacles: Tensor, config: CBFConfig) -> Tensor:
-    """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] -> the
-    barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's half-size and the margin."""
-    grow = torch.tensor([0.0, 0.0, config.car_half_length + config.margin, config.car_half_width + config.margin],
-                        dtype=obstacles.dtype, device=obstacles.device)
-    return obstacles + grow
 
 
 class CBFCLFQPController:
@@ -117,7 +109,7 @@ class CBFCLFQPController:
         infeasible = torch.zeros(B, dtype=torch.bool)
         if obstacles.shape[1] == 0:
             return solve_qp(*qp)[:, :CONTROL_DIM], infeasible
-        barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf), self.params)
+        barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf.footprint), self.params)
         G_cbf, h_cbf = hocbf_constraint(barrier, self.cbf.p1, self.cbf.p2)
         try:
             return solve_qp(*cbf_clf_qp_problem(qp, G_cbf, h_cbf))[:, :CONTROL_DIM], infeasible
