@@ -53,7 +53,7 @@ def test_second_derivative_matches_finite_differences_along_the_plant():
     """b'' = L_f^2 b + L_g L_f b u against a central difference of b over a short RK4 step."""
     x, kappa, obstacles = _states(32, seed=1)
     u = torch.stack((torch.linspace(-3, 3, 32), torch.linspace(0.5, -0.5, 32)), dim=-1).double()
-    h = 1e-3
+    h = 2e-4
     mid = plant_step(x, u, h, lambda s: kappa, P)
     end = plant_step(mid, u, h, lambda s: kappa, P)
     terms = obstacle_barrier_terms(mid, kappa, obstacles, P)
@@ -136,7 +136,7 @@ def test_forward_invariance_on_sampled_states(kappa):
                      torch.zeros(n, dtype=torch.float64)), dim=-1)
     obstacles = torch.stack((r(25, 35), r(-1.2, 1.2), torch.full((n,), 2.2, dtype=torch.float64),
                              torch.full((n,), 0.9, dtype=torch.float64)), dim=-1).unsqueeze(1)
-    ctrl = CBFCLFQPController(cbf=CBFConfig(p1=2.0, p2=4.0))
+    ctrl = CBFCLFQPController(cbf=CBFConfig(p1=1.0, p2=2.0))
     start = obstacle_barrier_terms(x, torch.full((n,), kappa, dtype=torch.float64), inflate(obstacles, ctrl.cbf.footprint), P)
     assert (start.b > 0).all() and (psi1(start, ctrl.cbf.p1) >= 0).all()
     bs, flags = _roll(ctrl, x, kappa, obstacles, steps=500, dt=0.01)
@@ -144,7 +144,7 @@ def test_forward_invariance_on_sampled_states(kappa):
     assert feasible.sum() >= n * 3 // 4
     closest = bs[:, feasible].min(0).values
     assert float(closest.min()) >= -1e-3
-    assert float(closest.median()) < 0.1  # within 5 % of the ellipse: the barrier, not distance, kept them out
+    assert float(closest.median()) < 0.15  # within 15 % of the grown half-extents: the barrier kept them out
     k = torch.full((n,), kappa, dtype=torch.float64)
     clf, free = CLFQPController(), x
     hit = torch.zeros(n, dtype=torch.bool)

@@ -1,10 +1,20 @@
 """Obstacle barriers: a high-order control barrier function (HOCBF) per obstacle, in closed form.
 
 An obstacle sits at ``(s_o, d_o)`` in the road's curvilinear frame with half-extents
-``(a_s, a_d)`` that already include the car's own half-size and a margin. Its barrier is the
-normalised ellipse
+``(a_s, a_d)`` that already include the car's own half-size and a margin (:func:`inflate`). Its
+barrier is the superellipse norm of even power ``p = POWER`` minus one
 
-    b(x) = ((s - s_o) / a_s)^2 + ((d - d_o) / a_d)^2 - 1          (b >= 0: outside the obstacle)
+    b(x) = ( ((s - s_o) / a_s)^p + ((d - d_o) / a_d)^p )^(1/p) - 1     (b >= 0: outside the obstacle)
+
+The norm (not its ``p``-th power) grows like a distance, so ``b' / b`` stays of the order of
+``v / distance`` far away and the class-K gains keep one meaning at every range; its ``p``-th
+power would decay like ``distance^8`` and need gains of ``8 v / distance``.
+
+An ellipse (``p = 2``) through the half-extents misses the corners of the rectangle the car's
+centre must avoid (the obstacle grown by the car's footprint): a car passing diagonally would
+touch it with ``b > 0``. :func:`inflate` therefore scales the half-extents by ``2^(1/p)``, so
+the superellipse passes through the rectangle's corners and contains it; ``p = 8`` keeps that
+scale at 1.09 (an ellipse would need 1.41, wider than the free part of a lane).
 
 ``s`` and ``d`` are moved by the controls only through ``v`` and ``delta`` (eq. 12), so ``b`` has
 relative degree 2 for both ``u_a`` and ``u_omega``: ``L_g b = 0`` and the control first shows in
@@ -26,8 +36,10 @@ there) under these assumptions, which every user of the row should know:
   counts it per frame);
 * the steering stop ``|delta| <= delta_max`` and ``v >= v_min`` of the plant are not in the QP: a
   control that drives the wheel into its stop is not applied as commanded;
-* the ellipse is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line has
-  ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
+* the car is a rectangle aligned with the road; turned by ``mu`` it reaches further by about
+  ``half_length * |sin(mu)|``, which the margin must cover (0.3 m: ``|mu| <~ 0.13 rad``);
+* the barrier is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line
+  has ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
   pulls the car back to it, so the barrier's gradient picks a side.
 
 The gains ``p1, p2`` [1/s] may come from a network (BarrierNet, Xiao et al. 2021), as the
@@ -50,11 +62,13 @@ from attclf.state import DELTA, MU, STATE_DIM, D, S, V
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 
-__all__ = ["OBSTACLE_DIM", "BarrierTerms", "Footprint", "hocbf_constraint", "inflate", "obstacle_barrier",
+__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "hocbf_constraint", "inflate", "obstacle_barrier",
            "obstacle_barrier_terms", "psi1"]
 
 # An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
 OBSTACLE_DIM = 4
+# The superellipse's power (module docstring): even, so b is smooth and symmetric.
+POWER = 8
 
 
 @dataclass(frozen=True)
@@ -80,12 +94,15 @@ class Footprint:
 
 def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
     """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] (NumPy or
-    torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's
-    half-size and the margin, so the car's centre must stay outside the grown ellipse."""
-    grow = [0.0, 0.0, footprint.half_length + footprint.margin, footprint.half_width + footprint.margin]
+    torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's half-size
+    and the margin, then scaled by ``2^(1/POWER)`` so the superellipse contains that rectangle."""
+    scale = 2.0 ** (1.0 / POWER)
+    grow = np.array([0.0, 0.0, footprint.half_length + footprint.margin, footprint.half_width + footprint.margin])
+    gain = np.array([1.0, 1.0, scale, scale])
     if isinstance(truths, Tensor):
-        return truths + torch.tensor(grow, dtype=truths.dtype, device=truths.device)  # type: ignore[return-value]
-    return truths + np.asarray(grow)  # type: ignore[return-value]
+        g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
+        return (truths + g) * k  # type: ignore[return-value]
+    return (truths + grow) * gain  # type: ignore[return-value]
 
 
 @dataclass
@@ -128,9 +145,9 @@ def obstacle_barrier(x: Tensor, obstacles: Tensor) -> Tensor:
         obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m], broadcast against ``x``.
     """
     _check_obstacles(x, obstacles)
-    ds = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
-    dd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) / obstacles[..., 3]
-    return ds**2 + dd**2 - 1
+    rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
+    rd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) / obstacles[..., 3]
+    return torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1) - 1
 
 
 def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
@@ -145,7 +162,11 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
         s'' = (-v sin(theta) mu' + v cos(theta) kappa d' / D) / D
               + cos(theta) / D u_a - v sin(theta) beta' / D u_omega
 
-    and ``b'' = 2 q_s (s'^2 + Ds s'') + 2 q_d (d'^2 + Dd d'')`` with ``q = 1 / a^2``.
+    With ``r_s = (s - s_o) / a_s``, ``r_d`` likewise, ``N = |(r_s, r_d)|_p = b + 1`` and
+    ``t = r / N`` (``|t| <= 1``, so no power overflows):
+    ``b_s = t_s^(p-1) / a_s``, ``b_ss = (p-1) t_s^(p-2) (1 - t_s^p) / (N a_s^2)``,
+    ``b_sd = -(p-1) t_s^(p-1) t_d^(p-1) / (N a_s a_d)`` (and ``b_d``, ``b_dd`` likewise), then
+    ``b' = b_s s' + b_d d'`` and ``b'' = b_ss s'^2 + 2 b_sd s' d' + b_dd d'^2 + b_s s'' + b_d d''``.
 
     Args:
         x: state ``(..., 5)``.
@@ -180,13 +201,19 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
     ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
     dd_ua, dd_uw = sin_t, v * cos_t * dbeta
 
-    q_s, q_d = obstacles[..., 2] ** -2, obstacles[..., 3] ** -2
-    Ds, Dd = s - obstacles[..., 0], d - obstacles[..., 1]
-    b = q_s * Ds**2 + q_d * Dd**2 - 1
-    Lfb = 2 * q_s * Ds * s_dot + 2 * q_d * Dd * d_dot
-    Lf2b = 2 * q_s * (s_dot**2 + Ds * s_dd0) + 2 * q_d * (d_dot**2 + Dd * d_dd0)
-    LgLfb = torch.stack((2 * q_s * Ds * ds_ua + 2 * q_d * Dd * dd_ua,
-                         2 * q_s * Ds * ds_uw + 2 * q_d * Dd * dd_uw), dim=-1)
+    n, a_s, a_d = POWER, obstacles[..., 2], obstacles[..., 3]
+    rs, rd = (s - obstacles[..., 0]) / a_s, (d - obstacles[..., 1]) / a_d  # scaled offsets (..., K)
+    # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
+    N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=n, dim=-1).clamp(min=1e-9)
+    ts, td = rs / N, rd / N
+    b = N - 1
+    b_s, b_d = ts ** (n - 1) / a_s, td ** (n - 1) / a_d
+    b_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / (N * a_s**2)
+    b_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / (N * a_d**2)
+    b_sd = -(n - 1) * (ts * td) ** (n - 1) / (N * a_s * a_d)
+    Lfb = b_s * s_dot + b_d * d_dot
+    Lf2b = b_ss * s_dot**2 + 2 * b_sd * s_dot * d_dot + b_dd * d_dot**2 + b_s * s_dd0 + b_d * d_dd0
+    LgLfb = torch.stack((b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw), dim=-1)
     return BarrierTerms(b, Lfb, Lf2b, LgLfb)
 
 

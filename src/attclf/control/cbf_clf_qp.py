@@ -51,11 +51,12 @@ class CBFConfig:
         footprint: the car's half-size and the clearance, added to each obstacle's half-extents.
     """
 
-    # On sampled approaches (tests/clf/test_barrier.py) (1, 2) held the car far back, creeping;
-    # (2, 4) let it come up to the boundary with every frame feasible; (4, 8) lost
-    # feasibility in most approaches (too late to brake or swerve within the actuator box).
-    p1: float = 2.0
-    p2: float = 4.0
+    # On 32 sampled approaches at 5-10 m/s (tests/clf/test_barrier.py's set): (0.5, 1) kept
+    # the cars at b >= 0.2 (far back); (1, 2) brought them to b ~ 0.04 with every frame
+    # feasible; (2, 4) and (3, 6) lost feasibility in every approach (too late to brake or
+    # swerve within the actuator box).
+    p1: float = 1.0
+    p2: float = 2.0
     footprint: Footprint = field(default_factory=Footprint)
 
     def __post_init__(self) -> None:

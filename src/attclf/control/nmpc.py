@@ -9,6 +9,7 @@ At each step it solves, warm-started from the previous solution,
     s.t.  x_0 = x(t),  x_{k+1} = RK4(x_k, u_k)            (multiple shooting, eq. 12)
           |u_a| <= u_a_max, |u_omega| <= u_omega_max, |delta_k| <= delta_max, v_min <= v_k <= v_max
           1 - d_k kappa(s_k) >= singularity_margin          (k = 1..N)
+          b_j(x_k) >= 0,  |d_k| <= d_max                      (obstacles j, road edges; optional)
 
 with ``u_{-1}`` the control applied last step and ``kappa(s_k)`` the road curvature at the
 *predicted* ``s_k``, interpolated from a table of the road ahead (:mod:`casadi_model`).
@@ -35,6 +36,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from attclf.clf.barrier import OBSTACLE_DIM, POWER, Footprint, inflate
 from attclf.control.base import Observation
 from attclf.control.casadi_model import kappa_table, rk4
 from attclf.control.nmpc_config import FallbackName, NMPCConfig, NMPCCounters, NMPCStatus
@@ -60,6 +62,7 @@ class _Problem:
     lbg: np.ndarray
     ubg: np.ndarray
     window: int
+    ng_stage: int
 
 
 @contextlib.contextmanager
@@ -120,10 +123,12 @@ class _Workspace:
 
 # Decision vector layout w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N): stage-interleaved,
 # so the KKT matrix is banded; x_0 is pinned to x(t) by its bounds. Constraints g, per k:
-# the shooting gap x_{k+1} - RK4(x_k, u_k) (5), then the singularity margin at x_{k+1} (1).
+# the shooting gap x_{k+1} - RK4(x_k, u_k) (5), the singularity margin at x_{k+1} (1), then one
+# collision row per obstacle slot at x_{k+1} (NMPCConfig.max_obstacles).
 _NXU = STATE_DIM + CONTROL_DIM
-_NG_STAGE = STATE_DIM + 1
 _P_HEAD = CONTROL_DIM + 1
+# An unused obstacle slot: far behind the start of every road, unit size.
+_NO_OBSTACLE = np.array([-1e4, 0.0, 1.0, 1.0])
 _WINDOW_ATTEMPTS = 3
 
 
@@ -152,10 +157,13 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
     w = ca.SX.sym("w", N * _NXU + STATE_DIM)
     # p = (u_prev (2), v_target, origins (N), tables (N*m)): step k looks the
     # curvature up in its own window of m samples, kappa(origin_k + j*h), j < m.
-    p = ca.SX.sym("p", _P_HEAD + N + N * m)
+    # ... then the grown obstacles (K*4) = (s_o, d_o, a_s, a_d) per slot.
+    K = cfg.max_obstacles
+    p = ca.SX.sym("p", _P_HEAD + N + N * m + K * OBSTACLE_DIM)
     u_prev, v_ref = p[:CONTROL_DIM], p[CONTROL_DIM]
     origins = p[_P_HEAD:_P_HEAD + N]
-    tables = p[_P_HEAD + N:]
+    tables = p[_P_HEAD + N:_P_HEAD + N + N * m]
+    obstacles = p[_P_HEAD + N + N * m:]
 
     xs = [w[k * _NXU:k * _NXU + STATE_DIM] for k in range(N + 1)]
     us = [w[k * _NXU + STATE_DIM:(k + 1) * _NXU] for k in range(N)]
@@ -178,6 +186,11 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
         nxt = xs[k + 1]
         g.append(nxt - rk4(x, u, dt, kappa_fn, params))
         g.append(1 - nxt[D] * kappa_fn(nxt[S]))
+        for j in range(K):
+            s_o, d_o, a_s, a_d = (obstacles[j * OBSTACLE_DIM + i] for i in range(OBSTACLE_DIM))
+            # b of attclf.clf.barrier; the 1e-12 keeps the root differentiable at the centre.
+            norm_p = ((nxt[S] - s_o) / a_s) ** POWER + ((nxt[D] - d_o) / a_d) ** POWER + 1e-12
+            g.append(norm_p ** (1.0 / POWER) - 1)
     xN = xs[N]
     residuals += [math.sqrt(cfg.wN_d) * xN[D], math.sqrt(cfg.wN_mu) * xN[MU],
                   math.sqrt(cfg.wN_v) * (xN[V] - v_ref)]
@@ -186,15 +199,15 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
     g = ca.vertcat(*g)
 
     inf = np.inf
-    x_lo = np.array([-inf, -inf, -inf, params.v_min, -params.delta_max])
-    x_hi = np.array([inf, inf, inf, params.v_max, params.delta_max])
+    x_lo = np.array([-inf, -cfg.d_max, -inf, params.v_min, -params.delta_max])
+    x_hi = np.array([inf, cfg.d_max, inf, params.v_max, params.delta_max])
     u_lo = np.array([-params.u_a_max, -params.u_omega_max])
     u_hi = -u_lo
     # x_0's bounds are set to x(t) at each step (see act).
     lbx = np.concatenate([np.concatenate((x_lo, u_lo)) for k in range(N)] + [x_lo])
     ubx = np.concatenate([np.concatenate((x_hi, u_hi)) for k in range(N)] + [x_hi])
-    lbg = np.tile(np.r_[np.zeros(STATE_DIM), params.singularity_margin], N)
-    ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf], N)
+    lbg = np.tile(np.r_[np.zeros(STATE_DIM), params.singularity_margin, np.zeros(K)], N)
+    ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf, np.full(K, inf)], N)
 
     nlp = {"x": w, "p": p, "f": f, "g": g}
     common: dict = {"print_time": False}
@@ -223,7 +236,7 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
                 "print_header": False, "print_iteration": False, "print_status": False,
                 "error_on_fail": False}
         solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
-    return _Problem(solver, lbx, ubx, lbg, ubg, m)
+    return _Problem(solver, lbx, ubx, lbg, ubg, m, STATE_DIM + 1 + K)
 
 
 class NMPCController:
@@ -286,6 +299,8 @@ class NMPCController:
         inp["lbx"][:STATE_DIM] = inp["ubx"][:STATE_DIM] = x
         p = inp["p"]
         p[:CONTROL_DIM], p[CONTROL_DIM] = self._u_prev, cfg.v_target
+        if cfg.max_obstacles:
+            p[-cfg.max_obstacles * OBSTACLE_DIM:] = self._obstacle_slots(x, obs.obstacles)
         offsets = cfg.kappa_step * np.arange(pb.window)
         iterations, solve_ms = 0, 0.0
         status_text, cost, success = "not solved", float("nan"), False
@@ -296,7 +311,7 @@ class NMPCController:
             solves += 1
             origins = self._window_origins(_split(w0, cfg.N)[0][:, S])
             p[_P_HEAD:_P_HEAD + cfg.N] = origins
-            p[_P_HEAD + cfg.N:] = obs.road.kappa_np(origins[:, None] + offsets).ravel()
+            p[_P_HEAD + cfg.N:_P_HEAD + cfg.N + cfg.N * pb.window] = obs.road.kappa_np(origins[:, None] + offsets).ravel()
             inp["x0"][:] = w0
             if lam_x0 is None:
                 inp["lam_x0"][:], inp["lam_g0"][:] = 0.0, 0.0
@@ -337,6 +352,23 @@ class NMPCController:
         self.total_counters.add(status)
         return u
 
+    def _obstacle_slots(self, x: np.ndarray, truths: np.ndarray | None) -> np.ndarray:
+        """The obstacle parameters ``(K*4,)``: the ``K`` nearest obstacles not yet passed (their
+        grown ellipse reaches ``s`` or lies ahead), grown by the footprint and margin; the rest
+        of the slots out of reach."""
+        K = self.config.max_obstacles
+        slots = np.tile(_NO_OBSTACLE, (K, 1))
+        if truths is None or not len(truths):
+            return slots.ravel()
+        t = np.asarray(truths, dtype=np.float64)
+        if t.ndim != 2 or t.shape[1] != OBSTACLE_DIM or not np.all(np.isfinite(t)):
+            raise ValueError(f"Observation.obstacles must be finite (K, {OBSTACLE_DIM}), got shape {t.shape}")
+        grown = inflate(t, Footprint(margin=self.config.obstacle_margin))
+        ahead = grown[grown[:, 0] + grown[:, 2] >= x[S]]
+        ahead = ahead[np.argsort(ahead[:, 0] - x[S], kind="stable")][:K]
+        slots[:len(ahead)] = ahead
+        return slots.ravel()
+
     def _window_origins(self, s_guess: np.ndarray) -> np.ndarray:
         """Origins ``(N,)`` [m] of the steps' curvature windows, on a road-fixed grid of
         ``kappa_step`` so that a window's samples do not move between solves."""
@@ -374,5 +406,5 @@ class NMPCController:
         X[0] = x
         lam_X, lam_U = _split(plan.lam_x, N)
         lam_x = _join(lam_X[idx_x], lam_U[idx_u])
-        lam_g = plan.lam_g.reshape(N, _NG_STAGE)[idx_u].ravel()
+        lam_g = plan.lam_g.reshape(N, self._problem.ng_stage)[idx_u].ravel()
         return _join(X, U), lam_x, lam_g

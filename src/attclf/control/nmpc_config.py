@@ -46,6 +46,13 @@ class NMPCConfig:
             PATH; ~45 s once; measured no faster than the SX virtual machine here, docs/nmpc.md).
         brake_decel: the safe default's deceleration [m/s^2], used when a solve fails and no
             plan is left to follow.
+        max_obstacles: obstacle slots of the problem (0: the lane-keeping expert). Each slot is
+            one collision constraint per predicted state, ``b(x_k) >= 0`` with the ellipse of
+            :mod:`attclf.clf.barrier` grown by the car's footprint and ``obstacle_margin``;
+            ``Observation.obstacles`` fills the slots (unused ones are placed out of reach).
+        obstacle_margin: clearance the plan keeps from every obstacle beyond touching [m].
+        d_max: road edges for the plan, ``|d_k| <= d_max`` [m] (``inf``: none). Used with
+            obstacles: swerving stays on the road.
     """
 
     N: int = 20
@@ -69,8 +76,17 @@ class NMPCConfig:
     warm_start: bool = True
     jit: bool = False
     brake_decel: float = 1.0
+    max_obstacles: int = 0
+    obstacle_margin: float = 0.3
+    d_max: float = math.inf
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 8):
+            raise ValueError(f"NMPCConfig.max_obstacles must be an integer in [0, 8], got {self.max_obstacles!r}")
+        if not (math.isfinite(self.obstacle_margin) and self.obstacle_margin >= 0):
+            raise ValueError(f"NMPCConfig.obstacle_margin must be finite and >= 0, got {self.obstacle_margin!r}")
+        if not self.d_max > 0:
+            raise ValueError(f"NMPCConfig.d_max must be positive (inf: no road edges), got {self.d_max!r}")
         if not (isinstance(self.N, int) and self.N >= 1):
             raise ValueError(f"NMPCConfig.N must be an integer >= 1, got {self.N!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
