@@ -43,6 +43,12 @@ class LearnedPolicy:
         self.last_heads: HeadOutputs | None = None
         self.last_step_ms = float("nan")
 
+    @property
+    def memory(self) -> LSTMState | None:
+        """The LSTM memory the next :meth:`act` starts from (``(h, c)``, each ``(1, 1, L)``;
+        None at the start of an episode and for the state policy)."""
+        return self._hidden
+
     def reset(self) -> None:
         self._hidden = None
         self.last_heads = None
@@ -87,8 +93,7 @@ class LearnedPolicy:
         t0 = time.perf_counter()
         with torch.inference_mode():
             heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
-            u = self.net.control(heads)
+        out = np.array(self.net.control_one(heads))  # the QP of one frame on floats
         self.last_heads = heads
-        out = u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
         self.last_step_ms = (time.perf_counter() - t0) * 1e3
         return out
