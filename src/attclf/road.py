@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 
@@ -64,6 +65,20 @@ class RoadConfig:
                 raise ValueError(f"RoadConfig.{name} must be an ordered non-negative range, got {(lo, hi)}")
         if len(self.weights) != 4 or min(self.weights) < 0 or sum(self.weights) <= 0:
             raise ValueError(f"RoadConfig.weights must be 4 non-negative numbers, got {self.weights}")
+
+
+def choice_cdf(p) -> np.ndarray:
+    """The normalised cumulative weights that :func:`weighted_index` draws from."""
+    cdf = np.asarray(p, dtype=np.float64).cumsum()
+    cdf /= cdf[-1]
+    return cdf
+
+
+def weighted_index(rng: np.random.Generator, cdf: np.ndarray) -> int:
+    """An index drawn with weights ``p`` (``cdf = choice_cdf(p)``): the draw and the stream of
+    ``rng.choice(len(p), p=p)`` (NumPy's algorithm: one uniform, a search in the cdf),
+    without its argument checks, which cost 10x the draw."""
+    return int(cdf.searchsorted(rng.random(), side="right"))
 
 
 def wrap_angle(a):
@@ -129,7 +144,7 @@ class Road:
         rng = np.random.default_rng(seed)
         for _ in range(config.max_attempts):
             road = cls._draw(rng, config)
-            if road.self_clearance() >= config.min_clearance:
+            if road.clears(config.min_clearance):
                 return road
         raise RuntimeError(f"no self-avoiding road after {config.max_attempts} draws for seed {seed}; "
                            f"loosen RoadConfig (length {config.length}, kappa_sharp {config.kappa_sharp})")
@@ -138,7 +153,7 @@ class Road:
     def _draw(cls, rng: np.random.Generator, c: RoadConfig) -> Road:
         s, kappa = [0.0, c.lead_in], [0.0, 0.0]
         heading = 0.0
-        weights = np.asarray(c.weights, dtype=np.float64) / sum(c.weights)
+        cdf = choice_cdf(np.asarray(c.weights, dtype=np.float64) / sum(c.weights))
 
         def ramp_to(target: float) -> None:
             nonlocal heading
@@ -159,7 +174,7 @@ class Road:
             return float(rng.choice([-1.0, 1.0]))
 
         while s[-1] < c.length:
-            kind = rng.choice(4, p=weights)
+            kind = weighted_index(rng, cdf)
             sign = turn_sign()
             if kind == 0:
                 ramp_to(0.0)
@@ -186,15 +201,32 @@ class Road:
             kk = np.append(kk[keep], end_kappa)
         return cls(ks, kk, c.width, c.grid_step)
 
-    def self_clearance(self, separation: float = 40.0, step: float = 1.0) -> float:
-        """Smallest distance [m] between two centerline points more than ``separation`` [m]
-        of arc length apart (inf for a road shorter than that)."""
+    def _clearance_points(self, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         g = self._grid
         stride = max(1, int(round(step / self.grid_step)))
-        s, x, y = g["s"][::stride], g["x"][::stride], g["y"][::stride]
+        return g["s"][::stride], g["x"][::stride], g["y"][::stride]
+
+    def self_clearance(self, separation: float = 40.0, step: float = 1.0) -> float:
+        """Smallest distance [m] between two centerline points more than ``separation`` [m]
+        of arc length apart (inf for a road shorter than that); centerline sampled every
+        ``step`` [m]. All pairs, ``O(N^2)`` in memory: :meth:`clears` answers the threshold
+        question without it."""
+        s, x, y = self._clearance_points(step)
         dist = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
         far = np.abs(s[:, None] - s[None, :]) > separation
         return float(dist[far].min()) if far.any() else math.inf
+
+    def clears(self, min_clearance: float, separation: float = 40.0, step: float = 1.0) -> bool:
+        """``self_clearance(separation, step) >= min_clearance``, decided from the point pairs
+        closer than ``min_clearance`` only (a k-d tree query, ``O(N log N)``)."""
+        s, x, y = self._clearance_points(step)
+        # The tree's radius is padded so that its own rounding cannot drop a pair that the
+        # exact distance below (the one self_clearance computes) puts inside the threshold.
+        r = min_clearance * (1 + 1e-9) + 1e-9
+        pairs = cKDTree(np.stack([x, y], axis=1)).query_pairs(r, output_type="ndarray")
+        i, j = pairs[:, 0], pairs[:, 1]
+        far = np.abs(s[i] - s[j]) > separation
+        return not bool(np.any(np.hypot(x[i[far]] - x[j[far]], y[i[far]] - y[j[far]]) < min_clearance))
 
     # -- geometry ---------------------------------------------------------------------------
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from attclf.road import Road
+from attclf.road import Road, choice_cdf, weighted_index
 
 TIMES = ("day", "dusk", "night")
 WEATHERS = ("clear", "overcast", "fog", "rain")
@@ -140,7 +140,8 @@ def _choice(rng: np.random.Generator, names, p):
 
 
 def _jitter(rng, rgb, amount):
-    return tuple(float(np.clip(c * (1 + rng.uniform(-amount, amount)), 0, 1)) for c in rgb)
+    # Scalar min/max, not np.clip: the same values at a twentieth of the cost per call.
+    return tuple(min(max(float(c * (1 + rng.uniform(-amount, amount))), 0.0), 1.0) for c in rgb)
 
 
 def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), heading: float = 0.0) -> Scene:
@@ -281,9 +282,10 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     if time_ == "night":
         v["hill_rgb"] = tuple(0.5 * x for x in v["sky_horizon"])
 
-    params = torch.zeros(PARAM_DIM, dtype=torch.float32)
+    packed = np.zeros(PARAM_DIM, dtype=np.float32)
     for name, n in PARAM_LAYOUT:
-        params[PARAM_SLICES[name]] = torch.as_tensor(v[name], dtype=torch.float32).reshape(n)
+        packed[PARAM_SLICES[name]] = np.asarray(v[name], dtype=np.float32).reshape(n)
+    params = torch.from_numpy(packed)
     objects = _draw_objects(rng, road, environment, season, v, c.object_density, c.randomize)
     factors = {"time": time_, "weather": weather, "season": season, "center_line": center,
                "environment": environment, "glare": glare}
@@ -302,7 +304,7 @@ def _draw_objects(rng, road: Road, environment: str, season: str, v: dict, densi
                     "forest": (6.0, (0.35, 0.6, 0.05, 0.0, 0.0)),
                     "suburban": (12.0, (0.3, 0.05, 0.2, 0.3, 0.15)),
                     "open": (30.0, (0.3, 0.1, 0.5, 0.1, 0.0))}[environment]
-    weights = np.asarray(weights) / sum(weights)
+    cdf = choice_cdf(np.asarray(weights) / sum(weights))
     road_left = road.width * (1.5 if v["edge_c"] > 0 else 0.5)
     road_right = -0.5 * road.width
     clear = v["shoulder_w"] + 1.0
@@ -311,7 +313,7 @@ def _draw_objects(rng, road: Road, environment: str, season: str, v: dict, densi
     for side in (1.0, -1.0):
         s = -30.0 + rng.exponential(gap / density)
         while s < road.length + 60.0:
-            kind = int(rng.choice(5, p=weights))
+            kind = weighted_index(rng, cdf)
             edge = road_left if side > 0 else road_right
             if kind == FENCE:
                 # A fence is a run of straight panels along the road.
