@@ -215,7 +215,11 @@ def test_step_before_reset_and_after_the_episode_ended_raises():
     ({"state": [0.0, 0.0, float("inf"), 8.0, 0.0]}, r"state must be 5 finite numbers"),
     ({"state": [600.0, 0.0, 0.0, 8.0, 0.0]}, r"s = 600.0 must be in"),
     ({"state": [0.0] * 5, "d": 1.0}, r"state fixes the whole start"),
-    ({"road_seed": -3}, r"road_seed must be a non-negative int, got -3"),
+    ({"road_seed": -3}, r"road_seed must be an int in \[0, 2\*\*63\), got -3"),
+    ({"road_seed": 2**70}, r"road_seed must be an int in \[0, 2\*\*63\), got 1180591620717411303424$"),
+    ({"scene_seed": 2**63}, r"scene_seed must be an int in \[0, 2\*\*63\)"),
+    ("x", r"reset options must be a dict with keys from \['d', .*\], got str 'x'$"),
+    ([("d", 1.0)], r"reset options must be a dict .*, got list"),
     ({"road": "straight"}, r"road must be an attclf.road.Road"),
     ({"speed": 3.0}, r"unknown reset options \['speed'\]"),
 ])

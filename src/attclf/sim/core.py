@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +44,9 @@ from attclf.state import (
 )
 
 ACTION_TOL = 1e-6
+# The reward is the sum of these terms; info["reward_terms"] holds each by name.
+# centering: 1 - (d / (w/2))^2, with d clipped to the lane (1 on the centre line, 0 at its edge).
+REWARD_TERMS = ("centering",)
 _ROAD_CACHE: OrderedDict[tuple, Road] = OrderedDict()
 _ROAD_CACHE_SIZE = 128
 
@@ -81,6 +85,15 @@ class EnvConfig:
         process_noise: std of Gaussian noise added to ``(d, mu, v, delta)`` each step
             [m, rad, m/s, rad].
         sensor_noise: std of Gaussian noise on the observed ``(v, delta)`` [m/s, rad].
+        normalize_actions: the action box is ``[-1, 1]^2``, scaled to the physical box
+            ``[-u_a_max, u_a_max] x [-u_omega_max, u_omega_max]`` before the plant
+            (``info["u_applied"]`` stays physical).
+        road_pool: 0: every reset without a ``road``/``road_seed`` option draws a new road
+            (seed in ``[0, 2**31)`` from the car's stream). ``N > 0``: it draws one of the
+            ``N`` roads with seeds ``road_pool_seed .. road_pool_seed + N - 1``; each is built
+            on first use and kept with its render field for the environment's lifetime, so
+            later resets onto it skip the road's and the field's construction.
+        road_pool_seed: first road seed of the pool.
     """
 
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -95,6 +108,9 @@ class EnvConfig:
     actuator_lag: float = 0.0
     process_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     sensor_noise: tuple[float, float] = (0.0, 0.0)
+    normalize_actions: bool = False
+    road_pool: int = 0
+    road_pool_seed: int = 0
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and math.isfinite(self.dt)):
@@ -111,31 +127,56 @@ class EnvConfig:
             val = getattr(self, name)
             if len(val) != n or any(not (x >= 0 and math.isfinite(x)) for x in val):
                 raise ValueError(f"EnvConfig.{name} must be {n} non-negative stds, got {val!r}")
+        if not isinstance(self.normalize_actions, bool):
+            raise ValueError(f"EnvConfig.normalize_actions must be a bool, got {self.normalize_actions!r}")
+        for name in ("road_pool", "road_pool_seed"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or not isinstance(val, int) or val < 0:
+                raise ValueError(f"EnvConfig.{name} must be a non-negative int, got {val!r}")
+        if self.road_pool_seed + self.road_pool > SEED_LIMIT:
+            raise ValueError(f"EnvConfig road pool seeds must stay below 2**63, got road_pool_seed "
+                             f"{self.road_pool_seed} + road_pool {self.road_pool}")
 
     @property
     def action_high(self) -> np.ndarray:
+        """The physical action bound ``(u_a_max, u_omega_max)`` [m/s^2, rad/s]."""
         return np.array([self.vehicle.u_a_max, self.vehicle.u_omega_max])
+
+    @property
+    def action_box_high(self) -> np.ndarray:
+        """The action space's upper bound: ``(1, 1)`` with ``normalize_actions``, else physical."""
+        return np.ones(CONTROL_DIM) if self.normalize_actions else self.action_high
+
+
+class ActionError(UserError, ValueError):
+    """An action of the wrong shape, not finite, or outside the action box."""
 
 
 def check_actions(u, n: int, high: np.ndarray) -> np.ndarray:
     """Validate actions ``(n, 2)`` against the box ``[-high, high]``; returns float64 ``(n, 2)``.
 
     Values within ``ACTION_TOL`` outside the box (float round-off) are moved onto it; anything
-    else raises ``ValueError`` naming the value.
+    else raises :class:`ActionError`, one line naming the car (for ``n > 1``) and the value.
     """
-    arr = np.asarray(u, dtype=np.float64)
+    try:
+        arr = np.asarray(u, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ActionError(f"action must be numbers of shape ({n}, {CONTROL_DIM}), got {type(u).__name__}") from None
     if arr.shape != (n, CONTROL_DIM):
         want = f"({CONTROL_DIM},)" if n == 1 else f"({n}, {CONTROL_DIM})"
-        raise ValueError(f"action must have shape {want} (u_a [m/s^2], u_omega [rad/s]), got shape "
-                         f"{tuple(np.shape(u))}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"action must be finite, got {arr.tolist()}")
+        raise ActionError(f"action must have shape {want} (u_a [m/s^2], u_omega [rad/s]), got shape "
+                          f"{tuple(np.shape(u))}")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        where = f" of car {i}" + (f" (and {int(bad.sum()) - 1} more cars)" if bad.sum() > 1 else "") if n > 1 else ""
+        raise ActionError(f"action{where} must be finite, got {arr[i].tolist()}")
     over = np.abs(arr) > high + ACTION_TOL
     if over.any():
         i, j = np.argwhere(over)[0]
         name = ("u_a", "u_omega")[j]
-        raise ValueError(f"action {name} = {float(arr[i, j])!r} is outside the action box [-{high[j]}, {high[j]}]"
-                         + (f" (car {i})" if n > 1 else ""))
+        raise ActionError(f"action {name} = {float(arr[i, j])!r} is outside the action box [-{high[j]:g}, {high[j]:g}]"
+                          + (f" (car {i})" if n > 1 else ""))
     return np.clip(arr, -high, high)
 
 
@@ -145,6 +186,26 @@ class ResetOptionError(UserError, ValueError):
 
 _START = ("s", "d", "mu", "v", "delta")
 _OPTIONS = {"road", "road_seed", "scene", "scene_seed", "state", *_START}
+SEED_LIMIT = 2**63  # seeds are stored as int64 (road_seeds, info["road_seed"])
+
+
+def check_options(options, known) -> dict:
+    """``options`` as a dict (``None``: empty); anything but a mapping with string keys from
+    ``known`` raises :class:`ResetOptionError`."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ResetOptionError(f"reset options must be a dict with keys from {sorted(known)}, got "
+                               f"{type(options).__name__} {_short(options)}")
+    unknown = [k for k in options if k not in known]
+    if unknown:
+        raise ResetOptionError(f"unknown reset options {sorted(map(str, unknown))}; known: {sorted(known)}")
+    return dict(options)
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _number(name: str, value) -> float:
@@ -157,8 +218,8 @@ def _number(name: str, value) -> float:
 
 
 def _seed(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise ResetOptionError(f"reset option {name} must be a non-negative int, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value < SEED_LIMIT:
+        raise ResetOptionError(f"reset option {name} must be an int in [0, 2**63), got {_short(value)}")
     return int(value)
 
 
@@ -213,6 +274,9 @@ class LaneKeepingCore:
         self.at_stop = np.zeros(n, dtype=bool)
         self.sensed = np.zeros((n, len(SENSORS)))
         self.high = config.action_high
+        # Reward terms of the last step, one column per REWARD_TERMS name.
+        self.reward_terms = np.zeros((n, len(REWARD_TERMS)))
+        self._pool: dict[int, Road] = {}
 
     @property
     def renderer(self) -> Renderer | None:
@@ -229,10 +293,7 @@ class LaneKeepingCore:
 
         Raises :class:`ResetOptionError` (one line, naming the option) for an unknown option or
         a start that is not on the road (see :func:`check_start`)."""
-        c, opts = self.config, dict(options or {})
-        unknown = set(opts) - _OPTIONS
-        if unknown:
-            raise ResetOptionError(f"unknown reset options {sorted(unknown)}; known: {sorted(_OPTIONS)}")
+        c, opts = self.config, check_options(options, _OPTIONS)
         if "state" in opts and set(opts) & set(_START):
             raise ResetOptionError(f"reset option state fixes the whole start; drop {sorted(set(opts) & set(_START))}")
         for name in ("road_seed", "scene_seed"):
@@ -252,10 +313,15 @@ class LaneKeepingCore:
             if x.shape != (STATE_DIM,) or not np.all(np.isfinite(x)):
                 raise ResetOptionError(f"reset option state must be 5 finite numbers (s, d, mu, v, delta), got "
                                        f"{opts['state']!r}")
-        road_seed = int(opts.get("road_seed", rng.integers(2**31)))
+        if "road_seed" in opts:
+            road_seed = int(opts["road_seed"])
+        elif c.road_pool:
+            road_seed = c.road_pool_seed + int(rng.integers(c.road_pool))
+        else:
+            road_seed = int(rng.integers(2**31))
         scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
         given = opts.get("road")
-        road = given if given is not None else cached_road(road_seed, c.road)
+        road = given if given is not None else self._road(road_seed)
         if "state" not in opts:
             x = c.initial.sample(rng)
             for k, name in enumerate(_START):
@@ -273,9 +339,23 @@ class LaneKeepingCore:
         self.steps[i] = 0
         self.interventions[i] = 0
         self.at_stop[i] = False
+        self.reward_terms[i] = 0.0
         self._sense(np.array([i]))
 
+    def _road(self, seed: int) -> Road:
+        road = self._pool.get(seed)
+        if road is None:
+            road = cached_road(seed, self.config.road)
+            pool = self.config.road_pool
+            if pool and 0 <= seed - self.config.road_pool_seed < pool:
+                self._pool[seed] = road  # held here, so the road and its field outlive the LRU
+        return road
+
     # -- stepping ---------------------------------------------------------------------------
+
+    def physical(self, u: np.ndarray) -> np.ndarray:
+        """Checked actions ``(n, 2)`` of the action space in physical units [m/s^2, rad/s]."""
+        return u * self.high if self.config.normalize_actions else u
 
     def step(self, u: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Apply validated controls ``u (n, 2)`` to the cars in ``active`` (default all).
@@ -318,8 +398,9 @@ class LaneKeepingCore:
             self.u_applied[off] = 0.0
             self.interventions[off] += 1
             intervened, off = off, np.zeros(self.n, dtype=bool)
+        self.reward_terms[idx, 0] = 1.0 - (np.clip(self.x[idx, D], -half, half) / half) ** 2
         reward = np.zeros(self.n)
-        reward[idx] = 1.0 - (np.clip(self.x[idx, D], -half, half) / half) ** 2
+        reward[idx] = self.reward_terms[idx].sum(axis=1)
         self._sense(idx)
         return reward, off, intervened
 
@@ -361,7 +442,8 @@ class LaneKeepingCore:
                "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
                "interventions": int(self.interventions[i]), "u_applied": self.u_applied[i].copy(),
                "at_steering_stop": bool(self.at_stop[i]), "scene": dict(self.scene_info[i]),
-               "road_seed": int(self.road_seeds[i])}
+               "road_seed": int(self.road_seeds[i]),
+               "reward_terms": {name: float(r) for name, r in zip(REWARD_TERMS, self.reward_terms[i])}}
         if road:
             out["road"] = r
         return out

@@ -9,17 +9,21 @@ Observation, by ``obs_mode``:
   carry the optional sensor noise); no frame is rendered unless ``render_mode="rgb_array"``.
 
 Action ``Box``: ``(u_a, u_omega)`` within ``[-u_a_max, u_a_max] x [-u_omega_max, u_omega_max]``
-[m/s^2, rad/s]; out-of-box (beyond 1e-6), NaN and wrongly shaped actions raise ``ValueError``.
+[m/s^2, rad/s], or ``[-1, 1]^2`` scaled to that box with ``normalize_actions=True``; out-of-box
+(beyond 1e-6), NaN and wrongly shaped actions raise :class:`~attclf.sim.core.ActionError` (a
+``ValueError``), one line.
 
 ``info`` is the ground truth: ``s``, ``x`` (full state), ``kappa``, ``world_pose``
 ``(X, Y, psi)``, ``t``, ``step``, ``interventions``, ``u_applied``, ``at_steering_stop``,
-``scene`` (factors and parameters) and ``road_seed`` (the road is
+``scene`` (factors and parameters), ``reward_terms`` (each term of the reward by name) and
+``road_seed`` (the road is
 ``attclf.sim.core.cached_road(road_seed, config.road)``; ``-1`` when it was passed as a reset
 option). With ``road_in_info=True`` it also holds ``road``, the :class:`attclf.road.Road`
 (geometry, about 0.8 MB pickled; the NMPC expert's preview needs it); :attr:`LaneKeepingEnv.road`
 is the current road either way.
 
-Reward ``1 - (d / (w/2))^2``. Termination when ``|d| > w/2`` (the car left the lane), unless
+Reward: the sum of :data:`~attclf.sim.core.REWARD_TERMS`, today the one term ``centering``,
+``1 - (d / (w/2))^2``. Termination when ``|d| > w/2`` (the car left the lane), unless
 ``intervention`` mode is on; truncation after ``max_steps``. Stepping before the first
 :meth:`~LaneKeepingEnv.reset` or after the episode ended raises :class:`ResetNeeded`.
 """
@@ -28,6 +32,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
@@ -36,25 +42,74 @@ from gymnasium.error import ResetNeeded as _GymResetNeeded
 
 from attclf.errors import UserError
 from attclf.road import Road
-from attclf.sim.core import EnvConfig, LaneKeepingCore, check_actions
+from attclf.sim.core import ActionError, EnvConfig, LaneKeepingCore, check_actions
 
 OBS_MODES = ("dict", "image", "state")
+T = TypeVar("T")
 
 
 class ResetNeeded(UserError, _GymResetNeeded):
     """``step`` called before ``reset`` or after the episode ended."""
 
 
-def make_config(config: EnvConfig | None, overrides: dict) -> EnvConfig:
-    """``config`` (default :class:`EnvConfig`) with keyword overrides of its top-level fields."""
-    config = config or EnvConfig()
-    if overrides:
-        names = {f.name for f in dataclasses.fields(EnvConfig)}
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise TypeError(f"unknown environment arguments {unknown}; EnvConfig fields are {sorted(names)}")
-        config = dataclasses.replace(config, **overrides)
-    return config
+class EnvConfigError(UserError, ValueError):
+    """An environment config override that names no field or that the config refuses."""
+
+
+def override(base: T, changes: Mapping, where: str) -> T:
+    """The dataclass ``base`` with ``changes`` applied: keys are field names, nested dicts (or
+    dotted keys, ``"camera.height"``) reach nested dataclasses, lists become tuples; the
+    result is validated by the dataclasses' own checks. Raises :class:`EnvConfigError` (one
+    line, naming the key) for an unknown key or a refused value."""
+    fields = {f.name for f in dataclasses.fields(base) if f.init}  # type: ignore[arg-type]
+    kwargs: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = str(key).partition(".")
+        if head not in fields:
+            raise EnvConfigError(f"unknown config key {where}.{head}; {type(base).__name__} fields are "
+                                 f"{sorted(fields)}")
+        current = kwargs.get(head, getattr(base, head))
+        if rest:
+            value = {rest: value}
+        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+            value = override(current, value, f"{where}.{head}")
+        elif isinstance(value, list) and isinstance(current, tuple):
+            value = tuple(value)
+        elif not _same_kind(current, value):
+            raise EnvConfigError(f"config key {where}.{head} must be {_KINDS[type(current)]}, got {value!r}")
+        kwargs[head] = value
+    try:
+        return dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise EnvConfigError(f"config {where}: {' '.join(str(exc).split())}") from None
+
+
+_KINDS = {bool: "a bool", int: "an int", float: "a number", str: "a string"}
+
+
+def _same_kind(current: Any, value: Any) -> bool:
+    """Whether ``value`` may replace the scalar field value ``current`` (other types: the
+    dataclass checks decide)."""
+    kind = type(current)
+    if kind not in _KINDS:
+        return True
+    if kind is bool or isinstance(value, bool):
+        return kind is bool and isinstance(value, (bool, np.bool_))
+    if kind is float:
+        return isinstance(value, (int, float, np.integer, np.floating))
+    return isinstance(value, (int, np.integer) if kind is int else str)
+
+
+def make_config(config: EnvConfig | Mapping | None, overrides: Mapping) -> EnvConfig:
+    """The environment config: ``config`` (an :class:`EnvConfig`, a dict of overrides of the
+    default one as in HighwayEnv's ``config={...}``, or ``None``), then keyword overrides."""
+    if config is None:
+        config = EnvConfig()
+    elif isinstance(config, Mapping):
+        config = override(EnvConfig(), config, "EnvConfig")
+    elif not isinstance(config, EnvConfig):
+        raise EnvConfigError(f"config must be an EnvConfig or a dict of overrides, got {type(config).__name__}")
+    return override(config, overrides, "EnvConfig") if overrides else config
 
 
 def check_obs_mode(obs_mode: str) -> str:
@@ -80,7 +135,8 @@ def select(obs_mode: str, image, state):
 
 
 def action_space(config: EnvConfig) -> spaces.Box:
-    high = config.action_high.astype(np.float32)
+    """``(u_a, u_omega)``: the physical box, or ``[-1, 1]^2`` with ``config.normalize_actions``."""
+    high = config.action_box_high.astype(np.float32)
     return spaces.Box(-high, high, dtype=np.float32)
 
 
@@ -88,8 +144,11 @@ class LaneKeepingEnv(gym.Env):
     """Single-car lane keeping with a camera (see the module docstring).
 
     Args:
-        config: the environment config; keyword overrides of its top-level fields are
-            accepted too (``gym.make("attclf/LaneKeeping-v0", intervention=True)``).
+        config: an :class:`EnvConfig`, or a dict of overrides of the default one, nested for
+            nested configs (``config={"camera": {"height": 32}, "normalize_actions": True}``,
+            or dotted keys ``"camera.height"``); keyword overrides are accepted too
+            (``gym.make("attclf/LaneKeeping-v0", intervention=True)``). An unknown key or a
+            refused value raises :class:`EnvConfigError`, one line naming it.
         render_mode: ``None`` or ``"rgb_array"`` (:meth:`render` returns the last frame).
         obs_mode: ``"dict"``, ``"image"`` or ``"state"``.
         road_in_info: put the :class:`~attclf.road.Road` into ``info["road"]``.
@@ -97,7 +156,7 @@ class LaneKeepingEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, obs_mode: str = "dict",
+    def __init__(self, config: EnvConfig | Mapping | None = None, render_mode: str | None = None, obs_mode: str = "dict",
                  road_in_info: bool = False, **overrides) -> None:
         config = make_config(config, overrides)
         if render_mode not in (None, "rgb_array"):
@@ -128,9 +187,9 @@ class LaneKeepingEnv(gym.Env):
             raise ResetNeeded("LaneKeepingEnv.step before reset: call reset() first" if self.core.roads[0] is None
                               else "LaneKeepingEnv.step after the episode ended (terminated or truncated): call reset()")
         if np.shape(action) != (2,):
-            raise ValueError(f"action must have shape (2,) (u_a [m/s^2], u_omega [rad/s]), got shape {np.shape(action)}")
-        u = check_actions(np.asarray(action, dtype=np.float64)[None], 1, self.config.action_high)
-        reward, terminated, _ = self.core.step(u)
+            raise ActionError(f"action must have shape (2,) (u_a [m/s^2], u_omega [rad/s]), got shape {np.shape(action)}")
+        u = check_actions(np.asarray(action, dtype=np.float64)[None], 1, self.config.action_box_high)
+        reward, terminated, _ = self.core.step(self.core.physical(u))
         obs, info = self._observe()
         terminated = bool(terminated[0])
         truncated = bool(self.core.steps[0] >= self.config.max_steps) and not terminated

@@ -8,7 +8,8 @@ restarts only the cars where ``m`` is true.
 Observations are batched as in :class:`~attclf.sim.env.LaneKeepingEnv`'s ``obs_mode``: ``image
 (n, H, W, 3)`` uint8 and/or ``state (n, 5)`` float32. ``infos`` holds arrays over cars (``s``,
 ``x (n, 5)``, ``kappa``, ``world_pose (n, 3)``, ``t``, ``step``, ``interventions``,
-``u_applied``, ``at_steering_stop``, ``road_seed``) plus the list ``scene`` (and the list
+``u_applied``, ``at_steering_stop``, ``road_seed``), ``reward_terms`` (a dict of ``(n,)`` arrays,
+each reward term by name) plus the list ``scene`` (and the list
 ``road`` with ``road_in_info=True``).
 
 Registered as the vector entry point of ``attclf/LaneKeeping-v0``:
@@ -23,11 +24,20 @@ Usage::
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from attclf.sim.core import EnvConfig, LaneKeepingCore, check_actions
+from attclf.sim.core import (
+    REWARD_TERMS,
+    EnvConfig,
+    LaneKeepingCore,
+    ResetOptionError,
+    check_actions,
+    check_options,
+)
 from attclf.sim.env import (
     ResetNeeded,
     action_space,
@@ -51,7 +61,7 @@ class LaneKeepingVecEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, config: EnvConfig | None = None, obs_mode: str = "dict",
+    def __init__(self, num_envs: int, config: EnvConfig | Mapping | None = None, obs_mode: str = "dict",
                  road_in_info: bool = False, **overrides) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -75,13 +85,11 @@ class LaneKeepingVecEnv(VectorEnv):
         ``options``: ``reset_mask`` and per-car options under ``per_env`` (a list of dicts
         as for :meth:`LaneKeepingEnv.reset`).
         """
-        opts = dict(options or {})
+        opts = check_options(options, ("reset_mask", "per_env"))
         mask = np.asarray(opts.pop("reset_mask", np.ones(self.num_envs, dtype=bool)), dtype=bool)
         per_env = opts.pop("per_env", None) or [None] * self.num_envs
-        if opts:
-            raise ValueError(f"unknown vector reset options {sorted(opts)}")
         if mask.shape != (self.num_envs,) or len(per_env) != self.num_envs:
-            raise ValueError(f"reset_mask and per_env must have {self.num_envs} entries")
+            raise ResetOptionError(f"reset_mask and per_env must have {self.num_envs} entries")
         if isinstance(seed, (list, tuple, np.ndarray)):
             seeds = [int(x) for x in seed]
             if len(seeds) != self.num_envs:
@@ -102,7 +110,7 @@ class LaneKeepingVecEnv(VectorEnv):
         if not self._started.all():
             raise ResetNeeded(f"LaneKeepingVecEnv.step before reset of cars {np.flatnonzero(~self._started).tolist()}: "
                               "call reset() first")
-        u = check_actions(actions, self.num_envs, self.config.action_high)
+        u = self.core.physical(check_actions(actions, self.num_envs, self.config.action_box_high))
         restart = self._needs_reset.copy()
         for i in np.flatnonzero(restart):
             self.core.reset_car(int(i), np.random.default_rng(self._seed_rng.integers(2**63)))
@@ -122,6 +130,7 @@ class LaneKeepingVecEnv(VectorEnv):
         per = [self.core.info(i, float(kappa[i]), road=self.road_in_info) for i in range(self.num_envs)]
         infos = {k: np.stack([p[k] for p in per]) for k in _ARRAY_KEYS}
         infos["scene"] = [p["scene"] for p in per]
+        infos["reward_terms"] = {name: np.array([p["reward_terms"][name] for p in per]) for name in REWARD_TERMS}
         if self.road_in_info:
             infos["road"] = [p["road"] for p in per]
         return obs, infos
