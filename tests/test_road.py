@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.road import Road, RoadConfig, wrap_angle
+from attclf.road import Road, RoadConfig, choice_cdf, weighted_index, wrap_angle
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -122,3 +122,36 @@ def test_multi_road_curvature_numpy_path_equals_torch():
     s.requires_grad_(True)
     MultiRoadCurvature(roads)(s).sum().backward()  # the differentiable path
     assert s.grad is not None and torch.isfinite(s.grad).all()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_clears_decides_as_self_clearance_does(seed):
+    road = Road._draw(np.random.default_rng(seed), RoadConfig())
+    exact = road.self_clearance()
+    for threshold in (0.0, 5.0, 15.0, 40.0, 200.0, exact, np.nextafter(exact, 0), np.nextafter(exact, np.inf)):
+        assert road.clears(threshold) == (exact >= threshold), threshold
+
+
+def test_clears_on_a_road_shorter_than_the_separation():
+    assert Road.straight(30.0).clears(15.0) and Road.straight(30.0).self_clearance() == math.inf
+
+
+def test_weighted_index_draws_what_generator_choice_draws():
+    p = np.array([0.25, 0.35, 0.2, 0.2])
+    a, b = np.random.default_rng(3), np.random.default_rng(3)
+    cdf = choice_cdf(p)
+    assert [weighted_index(a, cdf) for _ in range(2000)] == [int(b.choice(4, p=p)) for _ in range(2000)]
+    assert a.random() == b.random()  # the streams stay in step
+
+
+@pytest.mark.parametrize("seed, n, s, kappa", [
+    (0, 24, [15.330553, 64.165426, 478.195949], [0.04245841, 0.04245841, 0.06736174]),
+    (7, 23, [19.504144, 43.463282, 493.250439], [0.08654114, 0.08654114, -0.0520364]),
+])
+def test_random_roads_are_the_roads_they_always_were(seed, n, s, kappa):
+    # Knots 2, 3 and -2 of Road.random(seed) (default RoadConfig) as drawn before the
+    # close-pairs self-avoidance test: a change here changes every seed-keyed result.
+    r = Road.random(seed)
+    assert r.knots_s.size == n
+    np.testing.assert_allclose(r.knots_s[[2, 3, -2]], s, atol=1e-6)
+    np.testing.assert_allclose(r.knots_kappa[[2, 3, -2]], kappa, atol=1e-8)

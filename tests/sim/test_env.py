@@ -22,7 +22,9 @@ from attclf.sim import (
     ResetOptionError,
     to_observation,
 )
-from attclf.sim.core import cached_road
+from attclf.sim.core import REWARD_TERMS, cached_road
+from attclf.sim.env import EnvConfigError
+from attclf.sim.inputs import ActionError
 
 SMALL = CameraConfig(height=24, width=60)
 
@@ -248,3 +250,72 @@ def test_reset_checks_s_against_the_given_road():
     with pytest.raises(ResetOptionError, match=r"s = 150.0 must be in \[0, 100\)"):
         env.reset(seed=0, options={"s": 150.0})
     env.reset(seed=0, options={"road": Road.straight(300.0), "s": 150.0})
+
+
+def test_config_dict_overrides_nested_and_dotted_keys():
+    env = gym.make(ENV_ID, config={"camera": {"height": 24, "width": 60}, "road.width": 5.0, "process_noise": [0.0] * 4,
+                                   "intervention": True}, obs_mode="state")
+    c = env.unwrapped.config
+    assert (c.camera.height, c.camera.width, c.road.width, c.intervention) == (24, 60, 5.0, True)
+    assert c.process_noise == (0.0, 0.0, 0.0, 0.0) and c.scene == EnvConfig().scene
+    assert LaneKeepingEnv(small(), max_steps=7).config.max_steps == 7  # keyword overrides of an EnvConfig
+
+
+@pytest.mark.parametrize("config, match", [
+    ({"camera": {"heigth": 32}}, r"^unknown config key EnvConfig\.camera\.heigth; CameraConfig fields are \["),
+    ({"nope": 1}, r"^unknown config key EnvConfig\.nope;"),
+    ({"road": {"width": "wide"}}, r"^config key EnvConfig\.road\.width must be a number, got 'wide'$"),
+    ({"intervention": 1}, r"must be a bool, got 1$"),
+    ({"dt": -1.0}, r"^config EnvConfig: EnvConfig\.dt must be positive, got -1\.0$"),
+    ({"road_pool": -2}, r"road_pool must be a non-negative int"),
+    ("camera", r"config must be an EnvConfig or a dict of overrides, got str"),
+])
+def test_bad_config_overrides_are_one_line_errors_naming_the_key(config, match):
+    with pytest.raises(EnvConfigError, match=match) as err:
+        gym.make(ENV_ID, config=config)
+    assert isinstance(err.value, UserError) and "\n" not in str(err.value)
+
+
+def test_normalized_actions_scale_to_the_physical_box():
+    unit = LaneKeepingEnv(small(render=False, normalize_actions=True), obs_mode="state")
+    phys = LaneKeepingEnv(small(render=False), obs_mode="state")
+    assert unit.action_space.low.tolist() == [-1, -1] and unit.action_space.high.tolist() == [1, 1]
+    assert phys.action_space.high.tolist() == [7, 1]
+    unit.reset(seed=3)
+    phys.reset(seed=3)
+    for _ in range(3):
+        a, b = unit.step(np.array([0.5, -0.25])), phys.step(np.array([3.5, -0.25]))
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[-1]["u_applied"].tolist() == [3.5, -0.25]
+    with pytest.raises(ActionError, match=r"u_a = 1.5 is outside the action box \[-1, 1\]"):
+        unit.step(np.array([1.5, 0.0]))
+
+
+def test_reward_terms_in_info_sum_to_the_reward():
+    env = LaneKeepingEnv(small(render=False), obs_mode="state")
+    _, info = env.reset(seed=0, options={"d": 1.0})
+    assert set(info["reward_terms"]) == set(REWARD_TERMS)
+    _, reward, *_, info = env.step(np.zeros(2))
+    assert sum(info["reward_terms"].values()) == reward and 0 < info["reward_terms"]["centering"] < 1
+
+
+def test_a_road_pool_keeps_its_roads_and_draws_from_them_only():
+    env = LaneKeepingEnv(small(render=False, road_pool=3, road_pool_seed=40), obs_mode="state")
+    seen = {}
+    for k in range(12):
+        _, info = env.reset(seed=k)
+        seen.setdefault(info["road_seed"], env.road)
+        assert env.road is seen[info["road_seed"]]  # built once, then reused
+    assert set(seen) == {40, 41, 42}
+    assert env.reset(options={"road_seed": 7})[1]["road_seed"] == 7  # an explicit seed still wins
+    a, b = LaneKeepingEnv(small(render=False)), LaneKeepingEnv(small(render=False, road_pool=3))
+    assert a.reset(seed=5)[1]["road_seed"] != b.reset(seed=5)[1]["road_seed"] < 3
+
+
+def test_a_nan_or_unnumeric_action_is_one_line():
+    env = LaneKeepingEnv(small(render=False), obs_mode="state")
+    env.reset(seed=0)
+    with pytest.raises(ActionError, match=r"^action must be finite, got \[nan, 0\.0\]$"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ActionError, match=r"^action must have shape \(2,\)"):
+        env.step(np.zeros(3))

@@ -49,3 +49,15 @@ def test_contact_sheet_command(tmp_path, capsys):
     img = iio.imread(out)
     assert img.shape == (2 * 24 + 2, 2 * 60 + 2, 3) and np.ptp(img) > 50
     assert "glare=True" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("seed, glare, params_sum, n_objects, objects_sum", [
+    (5, False, 521.1590566381346, 124, 51430.022576510906),
+    (11, True, 1002.6422690844629, 116, 49722.28634805232),
+])
+def test_scenes_are_the_scenes_they_always_were(seed, glare, params_sum, n_objects, objects_sum):
+    # Sums of draw_scene's float32 outputs as drawn with NumPy's own choice and clip: the
+    # cheaper draws keep every value (a change here changes every seed-keyed frame).
+    scene = draw_scene(seed, Road.random(0), SceneConfig(glare=glare), heading=0.2)
+    assert float(scene.params.double().sum()) == params_sum and scene.objects.shape[0] == n_objects
+    assert float(scene.objects.double().sum()) == objects_sum

@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from attclf import ENV_ID
-from attclf.sim import CameraConfig, EnvConfig, LaneKeepingVecEnv, ResetNeeded, to_observations
+from attclf.sim import (
+    CameraConfig,
+    EnvConfig,
+    LaneKeepingVecEnv,
+    ResetNeeded,
+    ResetOptionError,
+    to_observations,
+)
+from attclf.sim.inputs import ActionError
 
 SMALL = CameraConfig(height=24, width=60)
 
@@ -116,3 +124,34 @@ def test_forked_workers_do_not_hang():
         pytest.fail(f"forked vector env hung (no result in 90 s); output so far: {exc.stdout!r}")
     assert out.returncode == 0, out.stderr[-2000:]
     assert "async ok" in out.stdout and "sb3 ok" in out.stdout
+
+
+def test_a_bad_action_of_one_car_is_one_short_line_naming_the_car():
+    env = LaneKeepingVecEnv(5, small(render=False, road_pool=1), obs_mode="state")
+    env.reset(seed=0)
+    actions = np.zeros((5, 2))
+    actions[3, 0] = np.nan
+    with pytest.raises(ActionError, match=r"^action of car 3 must be finite, got \[nan, 0\.0\]$"):
+        env.step(actions)
+    actions[3, 0], actions[1, 1] = 0.0, 5.0
+    with pytest.raises(ActionError, match=r"^action u_omega = 5\.0 is outside the action box \[-1, 1\] \(car 1\)$"):
+        env.step(actions)
+
+
+@pytest.mark.parametrize("options, match", [
+    ("x", r"^reset options must be a dict with keys from \['per_env', 'reset_mask'\], got str 'x'$"),
+    ({"mask": [True]}, r"^unknown reset options \['mask'\]"),
+    ({"per_env": ["x", None]}, r"^reset options must be a dict"),
+    ({"per_env": [{"road_seed": 2**70}, None]}, r"^reset option road_seed must be an int in \[0, 2\*\*63\)"),
+])
+def test_bad_vector_reset_options_are_one_line(options, match):
+    env = LaneKeepingVecEnv(2, small(render=False), obs_mode="state")
+    with pytest.raises(ResetOptionError, match=match):
+        env.reset(seed=0, options=options)
+
+
+def test_vector_infos_hold_the_reward_terms():
+    env = LaneKeepingVecEnv(3, small(render=False, road_pool=2), obs_mode="state")
+    env.reset(seed=1)
+    _, reward, _, _, infos = env.step(np.zeros((3, 2)))
+    np.testing.assert_array_equal(infos["reward_terms"]["centering"], reward)

@@ -10,7 +10,7 @@ Observation, by ``obs_mode``:
 
 Action ``Box``: ``(u_a, u_omega)`` within ``[-u_a_max, u_a_max] x [-u_omega_max, u_omega_max]``
 [m/s^2, rad/s], or ``[-1, 1]^2`` scaled to that box with ``normalize_actions=True``; out-of-box
-(beyond 1e-6), NaN and wrongly shaped actions raise :class:`~attclf.sim.core.ActionError` (a
+(beyond 1e-6), NaN and wrongly shaped actions raise :class:`~attclf.sim.inputs.ActionError` (a
 ``ValueError``), one line.
 
 ``info`` is the ground truth: ``s``, ``x`` (full state), ``kappa``, ``world_pose``
@@ -42,7 +42,8 @@ from gymnasium.error import ResetNeeded as _GymResetNeeded
 
 from attclf.errors import UserError
 from attclf.road import Road
-from attclf.sim.core import ActionError, EnvConfig, LaneKeepingCore, check_actions
+from attclf.sim.core import EnvConfig, LaneKeepingCore
+from attclf.sim.inputs import ActionError, check_actions
 
 OBS_MODES = ("dict", "image", "state")
 T = TypeVar("T")

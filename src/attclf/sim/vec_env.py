@@ -30,14 +30,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from attclf.sim.core import (
-    REWARD_TERMS,
-    EnvConfig,
-    LaneKeepingCore,
-    ResetOptionError,
-    check_actions,
-    check_options,
-)
+from attclf.sim.core import REWARD_TERMS, EnvConfig, LaneKeepingCore
 from attclf.sim.env import (
     ResetNeeded,
     action_space,
@@ -46,6 +39,7 @@ from attclf.sim.env import (
     observation_space,
     select,
 )
+from attclf.sim.inputs import ResetOptionError, check_actions, check_options
 
 _ARRAY_KEYS = ("s", "x", "kappa", "world_pose", "t", "step", "interventions", "u_applied", "at_steering_stop",
                "road_seed")
