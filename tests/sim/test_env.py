@@ -319,3 +319,14 @@ def test_a_nan_or_unnumeric_action_is_one_line():
         env.step(np.array([np.nan, 0.0]))
     with pytest.raises(ActionError, match=r"^action must have shape \(2,\)"):
         env.step(np.zeros(3))
+
+
+def test_sb3_has_no_action_space_advice_with_normalized_actions():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_check_env(LaneKeepingEnv(small(render=False, normalize_actions=True), obs_mode="state"), warn=True)
+        normalized = [str(w.message) for w in caught if "action" in str(w.message).lower()]
+        caught.clear()
+        sb3_check_env(LaneKeepingEnv(small(render=False), obs_mode="state"), warn=True)
+        physical = [str(w.message) for w in caught if "action" in str(w.message).lower()]
+    assert not normalized and physical  # the physical box draws SB3's advice to normalise
