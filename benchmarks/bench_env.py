@@ -11,15 +11,24 @@ step times. Wall clock and process CPU time per call (CPU time is less sensitive
 on the machine). Torch runs one intra-op thread; 64x160 frames (the default camera).
 
     .venv/bin/python benchmarks/bench_env.py
+    .venv/bin/python benchmarks/bench_env.py --sb3 state 16384   # SB3 PPO steps/s and returns
+    .venv/bin/python benchmarks/bench_env.py --sb3 image 768
+
+``--sb3 MODE STEPS`` instead trains SB3's PPO (defaults; ``CnnPolicy`` with ``n_steps=256``,
+``batch_size=64`` for images) for STEPS steps with ``normalize_actions`` and a 64-road pool,
+and prints steps/s and the episode returns at the start and the end.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 
+import gymnasium as gym
 import numpy as np
 import torch
 
+import attclf  # noqa: F401  (registers attclf/LaneKeeping-v0)
 from attclf.road import Road, RoadConfig
 from attclf.sim.env import LaneKeepingEnv
 from attclf.sim.field import RoadField
@@ -58,8 +67,26 @@ def ms(t: np.ndarray) -> str:
 HEAD = f"{'median ms':>9} {'p90 ms':>9} {'cpu med':>9} {'cpu p90':>9}"
 
 
+def sb3(mode: str, steps: int) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make("attclf/LaneKeeping-v0", obs_mode=mode, config={"normalize_actions": True, "road_pool": 64}))
+    extra = {} if mode == "state" else {"n_steps": 256, "batch_size": 64}
+    model = PPO("MlpPolicy" if mode == "state" else "CnnPolicy", env, seed=0, verbose=0, device="cpu", **extra)
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    wall, done = time.perf_counter() - t, model.num_timesteps  # whole rollouts: at least `steps`
+    r = np.asarray(env.get_episode_rewards())
+    print(f"PPO {mode}: {done} steps in {wall:.0f} s = {done / wall:.1f} steps/s, {r.size} episodes; return "
+          f"mean of the first 20 {r[:20].mean():.1f}, of the last 20 {r[-20:].mean():.1f}, best {r.max():.1f}")
+
+
 def main() -> None:
     torch.set_num_threads(1)
+    if sys.argv[1:2] == ["--sb3"]:
+        sb3(sys.argv[2], int(sys.argv[3]))
+        return
     print(f"{'reset':<28} {'n':>4} {HEAD}")
     for mode in ("image", "state"):
         for pool, repeat in ((0, 15 if mode == "image" else 40), (16, 60)):
