@@ -147,6 +147,8 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
     suite = SuiteConfig(episodes=1, seed=seed, steps=steps, scenario=scenario)
     path = Path(path)
     writer_kwargs = _writer(path, suite.env_config(render=True).dt * frame_stride)
+    # The folder before the episode: an unwritable output fails before any work is done.
+    path.parent.mkdir(parents=True, exist_ok=True)
     cam = suite.env_config(render=True).camera
     check_specs([spec], (cam.height, cam.width))
     frames: list[np.ndarray] = []
@@ -176,7 +178,6 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
         _emit(intervened=rec["interventions"] > counter["interventions"])
     import imageio.v3 as iio
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     if writer_kwargs["extension"] == ".gif":  # encoded in memory: a full disk is one error of ours
         atomic.write_bytes(path, iio.imwrite("<bytes>", np.stack(frames), **writer_kwargs))
     else:
