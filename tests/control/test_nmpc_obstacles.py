@@ -50,7 +50,7 @@ def test_without_obstacles_in_view_the_slots_are_out_of_reach():
         ctrl._obstacle_slots(x, np.array([[1.0, np.nan, 1.0, 1.0]]))
 
 
-@pytest.mark.parametrize("field, value", [("max_obstacles", -1), ("obstacle_margin", -0.1), ("d_max", 0.0)])
+@pytest.mark.parametrize("field, value", [("max_obstacles", -1), ("obstacle_margin", -0.1), ("d_max", -1.0)])
 def test_obstacle_config_is_validated(field, value):
     with pytest.raises(ValueError, match=field):
         NMPCConfig(**{field: value})

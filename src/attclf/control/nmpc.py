@@ -199,8 +199,9 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
     g = ca.vertcat(*g)
 
     inf = np.inf
-    x_lo = np.array([-inf, -cfg.d_max, -inf, params.v_min, -params.delta_max])
-    x_hi = np.array([inf, cfg.d_max, inf, params.v_max, params.delta_max])
+    d_max = cfg.d_max or inf
+    x_lo = np.array([-inf, -d_max, -inf, params.v_min, -params.delta_max])
+    x_hi = np.array([inf, d_max, inf, params.v_max, params.delta_max])
     u_lo = np.array([-params.u_a_max, -params.u_omega_max])
     u_hi = -u_lo
     # x_0's bounds are set to x(t) at each step (see act).

@@ -51,7 +51,7 @@ class NMPCConfig:
             :mod:`attclf.clf.barrier` grown by the car's footprint and ``obstacle_margin``;
             ``Observation.obstacles`` fills the slots (unused ones are placed out of reach).
         obstacle_margin: clearance the plan keeps from every obstacle beyond touching [m].
-        d_max: road edges for the plan, ``|d_k| <= d_max`` [m] (``inf``: none). Used with
+        d_max: road edges for the plan, ``|d_k| <= d_max`` [m] (0: none). Used with
             obstacles: swerving stays on the road.
     """
 
@@ -78,15 +78,15 @@ class NMPCConfig:
     brake_decel: float = 1.0
     max_obstacles: int = 0
     obstacle_margin: float = 0.3
-    d_max: float = math.inf
+    d_max: float = 0.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.max_obstacles, int) and 0 <= self.max_obstacles <= 8):
             raise ValueError(f"NMPCConfig.max_obstacles must be an integer in [0, 8], got {self.max_obstacles!r}")
         if not (math.isfinite(self.obstacle_margin) and self.obstacle_margin >= 0):
             raise ValueError(f"NMPCConfig.obstacle_margin must be finite and >= 0, got {self.obstacle_margin!r}")
-        if not self.d_max > 0:
-            raise ValueError(f"NMPCConfig.d_max must be positive (inf: no road edges), got {self.d_max!r}")
+        if not (math.isfinite(self.d_max) and self.d_max >= 0):
+            raise ValueError(f"NMPCConfig.d_max must be finite and >= 0 (0: no road edges), got {self.d_max!r}")
         if not (isinstance(self.N, int) and self.N >= 1):
             raise ValueError(f"NMPCConfig.N must be an integer >= 1, got {self.N!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
