@@ -54,15 +54,16 @@ def main() -> None:
             layer = AttCLFQP(AttCLFQPConfig(qp_path=path))
             grad_args = tuple(a.clone().requires_grad_() for a in args)
 
-            def forward():
+            # defaults bind this iteration's layer, inputs and path into each timed closure
+            def forward(layer=layer, args=args):
                 with torch.no_grad():
                     layer(*args)
 
-            def backward():
+            def backward(layer=layer, grad_args=grad_args):
                 u, _ = layer(*grad_args)
                 u.sum().backward()
 
-            def solve():
+            def solve(P=P, path=path):
                 with torch.no_grad():
                     solve_qp(*P, path=path)
 

@@ -39,7 +39,7 @@ def main() -> None:
         nets = [(f"random {kind}", build_policy(PolicyConfig(kind=kind)).eval()) for kind in POLICY_KINDS]
     config = ExportConfig(frames=ns.frames, seed=ns.seed)
     print(f"{'policy':<16} {'runtime':<22} {'max |du|':>10} {'ms/step':>9} {'ratio':>7}")
-    for name, net in nets:
+    for _name, net in nets:
         with tempfile.TemporaryDirectory() as out:
             checks = export_policy(net, out, config).checks
         base = checks[0].median_ms

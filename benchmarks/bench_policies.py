@@ -110,7 +110,7 @@ def compare_worker(steps: int) -> dict[str, list[list[float]]]:
         torch.manual_seed(0)
         pol = LearnedPolicy(build_policy(PolicyConfig(kind=kind)))
         pol.reset()
-        out[kind] = run(lambda t: pol.act(obs[t % len(obs)]))
+        out[kind] = run(lambda t, pol=pol: pol.act(obs[t % len(obs)]))
     try:
         from attclf.uncertainty import UncertaintyConfig, UncertaintyPropagation
     except ImportError:
@@ -121,7 +121,7 @@ def compare_worker(steps: int) -> dict[str, list[list[float]]]:
         prop = UncertaintyPropagation(UncertaintyConfig(num_samples=n), clf=pol.net.config.clf)
         pol.reset()
 
-        def step(t: int) -> None:
+        def step(t: int, prop: UncertaintyPropagation = prop) -> None:
             heads = pol.observe(obs[t % len(obs)])
             with torch.inference_mode():
                 prop.control(heads)

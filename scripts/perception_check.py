@@ -31,8 +31,13 @@ def ve2e_quality(net, ds, max_windows=200):
             it = ds[i]
             o = net(policy_inputs(net.kind, it["state"][None], it["image"][None]))
             f = net(policy_inputs(net.kind, it["state"][None], fixed.expand_as(it["image"])[None]))
-            us.append(o.u[0, :, 1].double()); fr.append(f.u[0, :, 1].double()); dl.append(it["state"][:, 4].double())
-    c = lambda a, b: float(torch.corrcoef(torch.stack((torch.cat(a), torch.cat(b))))[0, 1])
+            us.append(o.u[0, :, 1].double())
+            fr.append(f.u[0, :, 1].double())
+            dl.append(it["state"][:, 4].double())
+
+    def c(a, b):
+        return float(torch.corrcoef(torch.stack((torch.cat(a), torch.cat(b))))[0, 1])
+
     return {"u_omega": {"corr_frozen": c(us, fr), "corr_delta": c(us, dl)}}
 
 def feats(net, ds, max_windows=200):
@@ -41,7 +46,8 @@ def feats(net, ds, max_windows=200):
         for i in range(0, len(ds), max(1, len(ds) // max_windows)):
             it = ds[i]
             f, _ = net.backbone(it["image"][None])
-            F.append(f[0].double()); D.append(it["state"][:, 1].double())
+            F.append(f[0].double())
+            D.append(it["state"][:, 1].double())
     return torch.cat(F), torch.cat(D)
 
 def probe_d(net, tr, va):
@@ -98,7 +104,8 @@ def main() -> None:
             print(f"{name:28s} closed loop {a.episodes}x{a.steps}: mean|d| {c['mean_deviation_m']:.3f} m, "
                   f"interventions/ep {c['interventions_per_episode']:.2f}, per-ep {[round(e['mean_abs_d'],3) for e in c['episodes']]} ({time.time()-t0:.0f}s)", flush=True)
     if a.out:
-        json.dump(res, open(a.out, "w"), indent=1)
+        with open(a.out, "w") as fh:
+            json.dump(res, fh, indent=1)
 
 
 if __name__ == "__main__":

@@ -109,7 +109,7 @@ def test_residual_terms_each_catch_their_violation():
 
 
 def test_batched_infeasibility_margins_match_linprog():
-    Q, p, G, h = random_problems(4, 300)
+    _Q, _p, G, h = random_problems(4, 300)
     gap = 0.1 + torch.rand(150, generator=torch.Generator().manual_seed(5), dtype=F64)
     G[::2, 1], h[::2, 1] = -G[::2, 0], -h[::2, 0] - gap  # every other one infeasible, by a clear gap
     margins = infeasibility_margins(G, h, QPTolerances())

@@ -80,7 +80,7 @@ def test_spaces_and_info():
 
 def _rollout(seed, steps=4):
     env = LaneKeepingEnv(small())
-    obs, info = env.reset(seed=seed)
+    obs, _info = env.reset(seed=seed)
     out = [(obs["image"].copy(), obs["state"].copy())]
     for k in range(steps):
         obs, *_ = env.step(np.array([0.5, 0.1 * (-1) ** k]))
@@ -119,7 +119,7 @@ def test_action_on_box_edge_within_tolerance_is_accepted():
 def test_options_termination_and_intervention():
     opts = {"road": Road.straight(), "state": [5.0, 1.9, 0.3, 8.0, 0.0]}
     env = LaneKeepingEnv(small(render=False))
-    obs, info = env.reset(seed=0, options=opts)
+    _obs, info = env.reset(seed=0, options=opts)
     assert info["x"][1] == pytest.approx(1.9)
     _, _, terminated, truncated, info = env.step(np.zeros(2))
     assert terminated and not truncated and abs(info["x"][1]) > 2.0
@@ -171,7 +171,7 @@ def test_any_controller_can_drive_through_the_helper():
     for _ in range(3):
         o = to_observation(obs, info)
         assert o.state[0] == info["s"] and o.t == info["t"]
-        obs, _, term, trunc, info = env.step(ctrl.act(o))
+        obs, _, _term, _trunc, info = env.step(ctrl.act(o))
 
 
 def test_info_is_light_and_the_road_comes_on_request():

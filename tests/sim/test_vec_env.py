@@ -24,10 +24,10 @@ def test_vector_env_batches_and_autoresets():
     obs, infos = venv.reset(seed=5)
     assert obs["image"].shape == (3, 24, 60, 3) and obs["state"].shape == (3, 5)
     assert venv.observation_space.contains(obs)
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))
+    obs, rew, _term, trunc, infos = venv.step(np.zeros((3, 2)))
+    obs, rew, _term, trunc, infos = venv.step(np.zeros((3, 2)))
     assert trunc.all()
-    obs, rew, term, trunc, infos = venv.step(np.zeros((3, 2)))  # next-step autoreset
+    obs, rew, _term, trunc, infos = venv.step(np.zeros((3, 2)))  # next-step autoreset
     assert (infos["step"] == 0).all() and (rew == 0).all()
     assert len(to_observations(obs, infos)) == 3
     with pytest.raises(ValueError, match="shape"):
@@ -69,7 +69,7 @@ def test_make_vec_in_every_mode(mode):
         obs, infos = env.reset(seed=3)
         assert obs.shape == (2, 5)
         for _ in range(2):
-            obs, reward, terminated, truncated, infos = env.step(np.zeros((2, 2), dtype=np.float32))
+            obs, reward, _terminated, _truncated, infos = env.step(np.zeros((2, 2), dtype=np.float32))
         assert obs.shape == (2, 5) and reward.shape == (2,) and np.all(np.isfinite(obs))
         assert np.asarray(infos["step"]).tolist() == [2, 2]
     finally:

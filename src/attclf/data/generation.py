@@ -335,7 +335,7 @@ def generate(cfg: GenerateConfig) -> GenerateSummary:
     if not os.access(existing, os.W_OK | os.X_OK):
         raise DatasetError(f"--output {cfg.output!r}: {existing} is not writable")
     out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")
+    lock = open(out / ".lock", "w")  # noqa: SIM115 - the flock lives as long as this handle, closed in `finally`
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError as exc:

@@ -15,6 +15,7 @@ resumes. Ray tasks run with ``max_retries=0`` for the same reason.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import functools
 import multiprocessing as mp
 import signal
@@ -206,9 +207,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
                 done += 1
     finally:
         for ref in refs:
-            try:
+            with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
-            except Exception:
-                pass
         if started:
             ray.shutdown()

@@ -53,7 +53,7 @@ class DemoConfig:
         if self.roads < 1 or self.steps < 1 or not self.dt > 0:
             raise ValueError(f"DemoConfig needs roads >= 1, steps >= 1, dt > 0; got {self.roads}, {self.steps}, {self.dt}")
         try:
-            self.initial_state
+            _ = self.initial_state  # the property validates the start state
         except ValueError as exc:
             raise ValueError(f"DemoConfig: {exc}") from None
 

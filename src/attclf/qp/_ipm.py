@@ -119,7 +119,7 @@ def _iterate(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor, t
 def _kkt(Q: Tensor, G: Tensor, A: Tensor, active: Tensor) -> Tensor:
     """The KKT matrix of the active set: ``[[Q, G_S', A'], [G_S, I_off, 0], [A, 0, 0]]``; rows off
     S get an identity block so that their multiplier is 0."""
-    B, m, n = G.shape
+    B, m, _n = G.shape
     q = A.shape[1]
     f64 = torch.float64
     M = active.to(f64)
@@ -138,7 +138,7 @@ class _IPMQP(torch.autograd.Function):
 
     @staticmethod
     def forward(Q, p, G, h, A, b, tol):  # type: ignore[override]
-        B, m, n = G.shape
+        _B, m, n = G.shape
         z, s, lam, nu = _iterate(Q, p, G, h, A, b, tol.ipm)
         active = lam > s
         K = _kkt(Q, G, A, active)

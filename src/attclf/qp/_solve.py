@@ -95,7 +95,7 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: T
     if on_failure not in ("raise", "report"):
         raise QPInputError(f"on_failure must be 'raise' or 'report', got {on_failure!r}")
     Q, p, G, h, A, b, batched, m_given = prepare(Q, p, G, h, A, b)
-    B, m, n = G.shape
+    _B, m, n = G.shape
     q = A.shape[1]
     method = _method(path, G.device, candidate_count(m + 2 * q, n))
     _refuse_tracing(method, (Q, p, G, h, A, b))

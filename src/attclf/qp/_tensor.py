@@ -261,7 +261,7 @@ class _TensorQP(torch.autograd.Function):
 def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor, tree: _Tree,
              gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(dQ, dp, dG, dh)`` from the saved factors (batch last) and ``dz (B, n)``, ``dlam (B, m)``."""
-    n, m, B = Y.shape
+    _n, m, B = Y.shape
     f64 = torch.float64
     gz_t = _relayout(gz.T, f64)
     r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
@@ -294,7 +294,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     ``q_pivot |Q_jj|``). Batched LAPACK calls cost ~1 us per matrix on CPU, so the
     elimination is elementwise over the whole batch instead.
     """
-    B, m, n = G.shape
+    B, _m, n = G.shape
     f64 = torch.float64
     Q = Q.to(f64)
     # [sym(Q) | I | G' | p], batch last

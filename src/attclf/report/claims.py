@@ -10,6 +10,7 @@ numbers are absent is ``not measured``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -78,7 +79,7 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
     if (row := _missing(claim, paper, ctrls, names, key)) is not None:
         return row
     parts, means = [], {}
-    for a, b in zip(names, names[1:]):
+    for a, b in itertools.pairwise(names):
         try:
             ma, mb, d = _pair(ctrls, a, b, key)
         except ValueError as exc:

@@ -100,7 +100,7 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
         nll, l2 = 0.0, 0.0
         split = cfg.state_mean == "l2"
         for i, (name, col) in enumerate((("d", _D), ("mu", _MU), ("kappa", _KAPPA))):
-            offset, scale = getattr(scaling, name)
+            _offset, scale = getattr(scaling, name)
             mean, logvar = getattr(h, name + "_mean"), getattr(h, name + "_logvar")
             y = state[..., col].to(mean.dtype)
             s = logvar - 2 * math.log(scale)
