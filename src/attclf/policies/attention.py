@@ -52,7 +52,8 @@ def attention_profile(net: PolicyNet, dataset: Dataset, bins: int = 8, batch_siz
     """Evaluate ``net``'s attention heads over ``dataset`` (schema of docs/dataset_schema.md)."""
     if net.kind not in ("att_clf_image", "att_clf_state"):
         raise ValueError(f"policy {net.kind!r} has no attention heads")
-    ds, vals = [], {k: [] for k in ATTENTION.names}
+    ds: list[np.ndarray] = []
+    vals: dict[str, list[np.ndarray]] = {k: [] for k in ATTENTION.names}
     net.eval()
     with torch.no_grad():
         for i, batch in enumerate(DataLoader(dataset, batch_size=batch_size, shuffle=False)):

@@ -11,7 +11,9 @@ least ``min_feature`` pixels on its short side, stride 1 after that.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -124,7 +126,7 @@ class ConvEncoder(nn.Module):
         self.pool = nn.AdaptiveAvgPool2d(config.pool)
         self.out_dim = c_in * config.pool[0] * config.pool[1]
         self.autocast_dtype: torch.dtype | None = None
-        self.to(memory_format=torch.channels_last)
+        self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
 
     def forward(self, image: Tensor) -> Tensor:
         if self.autocast_dtype is None:
@@ -142,7 +144,8 @@ class ConvEncoder(nn.Module):
         # The layers are called functionally, not through nn.Sequential: at batch 1 the
         # module-call overhead of 15 small modules is ~10% of the CNN's time.
         layers = iter(self.layers)  # (Sequential[i] costs a few us per lookup)
-        for conv, norm, _ in zip(layers, layers, layers):
+        blocks = cast("Iterator[tuple[nn.Conv2d, nn.GroupNorm, nn.ReLU]]", zip(layers, layers, layers))
+        for conv, norm, _ in blocks:
             x = F.conv2d(x, conv.weight, conv.bias, conv.stride, conv.padding)
             x = F.group_norm(x, norm.num_groups, norm.weight, norm.bias, norm.eps).relu_()
         return F.adaptive_avg_pool2d(x, self.config.pool).flatten(1)
@@ -179,11 +182,14 @@ class CNNLSTM(nn.Module):
         of a single cell cost ~0.04 ms. Differentiable; used whenever ``T == 1``.
         """
         lstm, n = self.lstm, self.config.lstm_hidden
-        gates = torch.addmm(lstm.bias_ih_l0, x, lstm.weight_ih_l0.t())
+        # nn.LSTM registers its weights by name at run time; to the type checker they are Tensors
+        w_ih, w_hh = cast(Tensor, lstm.weight_ih_l0), cast(Tensor, lstm.weight_hh_l0)
+        b_ih, b_hh = cast(Tensor, lstm.bias_ih_l0), cast(Tensor, lstm.bias_hh_l0)
+        gates = torch.addmm(b_ih, x, w_ih.t())
         if hidden is None:
-            gates = gates + lstm.bias_hh_l0
+            gates = gates + b_hh
         else:
-            gates = torch.addmm(gates + lstm.bias_hh_l0, hidden[0][0], lstm.weight_hh_l0.t())
+            gates = torch.addmm(gates + b_hh, hidden[0][0], w_hh.t())
         ifo = torch.sigmoid(gates)
         g = torch.tanh(gates[:, 2 * n:3 * n])
         c = ifo[:, :n] * g

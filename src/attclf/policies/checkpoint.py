@@ -106,7 +106,7 @@ def config_from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
     kwargs = {}
     for name in names & set(data):
         tp, value = hints[name], data[name]
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             value = config_from_dict(tp, value, f"{where}.{name}")
         elif isinstance(value, list):
             value = tuple(value)

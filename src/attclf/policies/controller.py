@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -53,8 +52,10 @@ class LearnedPolicy:
         inputs = self._cpu_inputs(obs)
         if self.device.type == "cpu":
             return inputs
-        return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(self.device)
-                               for f in dataclasses.fields(inputs)})
+        image, state = inputs.image, inputs.state
+        return PolicyInputs(sensors=inputs.sensors.to(self.device),
+                            image=None if image is None else image.to(self.device),
+                            state=None if state is None else state.to(self.device))
 
     def _cpu_inputs(self, obs: Observation) -> PolicyInputs:
         """What :func:`policy_inputs` selects, built directly from the observation (CPU views of it)."""

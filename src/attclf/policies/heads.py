@@ -16,9 +16,9 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -152,7 +152,9 @@ class MultiHeadMLP(nn.Module):
         h = F.linear(x.reshape(-1, x.shape[-1]), W, self.first.bias).relu_()  # (N, n*h0)
         h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
         # ParameterList's own iteration looks every entry up by name (~4 us each).
-        weights, biases = self.weights._parameters.values(), self.biases._parameters.values()
+        # (every entry is a Parameter: the lists are filled in __init__, never with None)
+        weights = cast("Iterable[Tensor]", self.weights._parameters.values())
+        biases = cast("Iterable[Tensor]", self.biases._parameters.values())
         last = len(self.weights) - 1
         for i, (W, b) in enumerate(zip(weights, biases)):
             h = torch.baddbmm(b, h, W)
@@ -282,7 +284,7 @@ class HeadOutputs:
     def map(self, fn: Callable[[Tensor], Tensor]) -> HeadOutputs:
         """Apply ``fn`` to every present tensor (for ``u_ref``/``u_direct`` to the leading
         dimensions only: ``fn`` sees them with the last axis moved first)."""
-        out = {}
+        out: dict[str, Any] = {}  # field name -> value of that field's type
         for f in dataclasses.fields(self):
             t = getattr(self, f.name)
             if t is None:

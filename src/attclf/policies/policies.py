@@ -140,6 +140,16 @@ class PolicyNet(nn.Module):
     """
 
     head_sizes: dict[str, int] = {}
+    # buffers (registered in __init__ and _init_decoder)
+    u_max: Tensor
+    _u_bound: Tensor
+    _aux_offset: Tensor
+    _aux_scale: Tensor
+    _mean_offset: Tensor
+    _mean_scale: Tensor
+    _sensor_offset: Tensor
+    _sensor_scale: Tensor
+    _attention_nominal: Tensor
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
@@ -273,6 +283,8 @@ class VE2E(_ImagePolicy):
     head_sizes = {"u_a": 1, "u_omega": 1}
 
     def control(self, heads: HeadOutputs) -> Tensor:
+        if heads.u_direct is None:
+            raise ValueError("V-E2E's control needs head output u_direct, which is None")
         return heads.u_direct
 
 
@@ -305,7 +317,10 @@ class E2ECLFURef(_ImagePolicy):
 
 def _fix_gains(out: HeadOutputs, clf: CLFQPConfig) -> None:
     """Set ``out``'s attention to the fixed CLF gains ``clf.k1, clf.k2, clf.c1`` (shape of ``d_mean``)."""
-    out.k1, out.k2, out.c1 = (torch.full_like(out.d_mean, value) for value in (clf.k1, clf.k2, clf.c1))
+    if out.d_mean is None:
+        raise ValueError("fixed CLF gains take the shape of head output d_mean, which is None")
+    d_mean = out.d_mean
+    out.k1, out.k2, out.c1 = (torch.full_like(d_mean, value) for value in (clf.k1, clf.k2, clf.c1))
 
 
 class AttCLFImage(_ImagePolicy):
@@ -321,6 +336,8 @@ class AttCLFState(PolicyNet):
     (no LSTM: the state is Markov), then the att-CLF QP on the same true state."""
 
     head_sizes = {"u_a": 1, "u_omega": 1, "k1": 1, "k2": 1, "c1": 1}
+    _state_offset: Tensor
+    _state_scale: Tensor
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
@@ -343,13 +360,15 @@ class AttCLFState(PolicyNet):
 def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:
     """``layer`` on the estimates ``(d, mu, kappa)``, the sensors ``(v, delta)``, the attention
     and ``u_ref`` of ``heads``: ``u (..., 2)`` and ``slack (...)`` over the heads' leading shape."""
-    missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
-    if missing:
+    d, mu, kappa = heads.d_mean, heads.mu_mean, heads.kappa_mean
+    k1, k2, c1, u_ref = heads.k1, heads.k2, heads.c1, heads.u_ref
+    if d is None or mu is None or kappa is None or k1 is None or k2 is None or c1 is None or u_ref is None:
+        missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
         raise ValueError(f"the att-CLF QP needs head outputs {missing}, which are None")
     # s does not enter the CLF.
-    x = torch.stack((torch.zeros_like(heads.d_mean), heads.d_mean, heads.mu_mean, heads.v, heads.delta), dim=-1)
-    attention = torch.stack((heads.k1, heads.k2, heads.c1), dim=-1)
-    return layer(x, heads.kappa_mean, attention, heads.u_ref)
+    x = torch.stack((torch.zeros_like(d), d, mu, heads.v, heads.delta), dim=-1)
+    attention = torch.stack((k1, k2, c1), dim=-1)
+    return layer(x, kappa, attention, u_ref)
 
 
 _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_clf_uref": E2ECLFURef,
