@@ -1,28 +1,21 @@
-"""Uncertainty propagation (Sec. 4.2): KDE against scipy, known answers, determinism."""
+"""Uncertainty propagation (Sec. 4.2, attclf.uncertainty.propagation): the QP at the samples, determinism, gradients, input checks."""
 
 from __future__ import annotations
 
 import math
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
-import scipy.stats
 import torch
 
 from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
 from attclf.dynamics import CurvilinearSingularityError
-from attclf.evaluation.smoothness import control_smoothness
 from attclf.qp import solve_qp
 from attclf.uncertainty import (
     UncertaintyConfig,
     UncertaintyPropagation,
-    control_grid,
-    kde_log_density,
     most_likely_control,
-    plot_propagation,
     propagate,
-    scott_kernel_covariance,
 )
 
 torch.set_num_threads(1)
@@ -46,148 +39,6 @@ def plain_qp(mean: torch.Tensor) -> torch.Tensor:
     c = CLFQPConfig()  # propagate's defaults: the CLF baseline's constants
     return solve_qp(*clf_qp_problem(terms, ARGS["u_ref"].unsqueeze(0), c.eps, H=(c.H_a, c.H_omega),
                                      slack_weight=c.slack_weight))[0, :2]
-
-
-# --------------------------------------------------------------------------- KDE vs scipy
-
-
-@pytest.mark.parametrize("k", [1, 2])
-@pytest.mark.parametrize("n", [2, 7, 50, 200])
-def test_kde_matches_scipy(k, n):
-    if n <= k:
-        pytest.skip("n <= k samples have a singular covariance (scipy raises; see the degenerate tests)")
-    rng = np.random.default_rng(n + 10 * k)
-    data = rng.normal(size=(n, k)) @ (np.array([[1.0, 0.0], [0.6, 0.2]])[:k, :k]) + rng.normal(size=k)
-    points = rng.normal(size=(300, k)) * 1.5
-    ref = scipy.stats.gaussian_kde(data.T)
-    samples, pts = torch.from_numpy(data), torch.from_numpy(points)
-    cov = scott_kernel_covariance(samples)
-    np.testing.assert_allclose(cov.numpy(), ref.covariance, rtol=1e-13, atol=0)
-    np.testing.assert_allclose(kde_log_density(samples, pts).exp().numpy(), ref(points.T), rtol=1e-11, atol=1e-300)
-    np.testing.assert_allclose(kde_log_density(samples, pts).numpy(), ref.logpdf(points.T), rtol=1e-11)
-
-
-@pytest.mark.parametrize("dims", ["joint", "omega"])
-@pytest.mark.parametrize("probes", ["samples", "grid"])
-def test_density_at_probes_matches_scipy(dims, probes):
-    cfg = UncertaintyConfig(num_samples=60, dims=dims, probes=probes)
-    r = run(cfg)
-    cols = [0, 1] if dims == "joint" else [1]
-    ref = scipy.stats.gaussian_kde(r.control_samples[:, cols].numpy().T)
-    assert int(r.kde_rank) == len(cols)
-    np.testing.assert_allclose(r.kernel_cov.numpy(), ref.covariance, rtol=1e-12)
-    np.testing.assert_allclose(r.density.numpy(), ref(r.probes[:, cols].numpy().T), rtol=1e-10, atol=1e-300)
-    # The answer is the argmax of the density over the probes (uniform prior).
-    assert torch.equal(r.u, r.probes[int(np.argmax(ref(r.probes[:, cols].numpy().T)))])
-
-
-@pytest.mark.parametrize("dims", ["joint", "omega"])
-def test_box_grid_density_matches_scipy(dims):
-    g = torch.Generator().manual_seed(2)
-    controls = torch.randn(40, 2, generator=g, dtype=F64) * torch.tensor([2.0, 0.3], dtype=F64)
-    out = most_likely_control(controls, UncertaintyConfig(dims=dims, probes="grid", grid_extent="box"))
-    cols = [0, 1] if dims == "joint" else [1]
-    grid = control_grid((29, 101))
-    if dims == "joint":
-        assert torch.equal(out["probes"], grid)
-    else:
-        assert torch.equal(out["probes"][:, 1], torch.linspace(-1, 1, 101, dtype=F64))
-    ref = scipy.stats.gaussian_kde(controls[:, cols].numpy().T)
-    np.testing.assert_allclose(out["density"].numpy(), ref(out["probes"][:, cols].numpy().T), rtol=1e-10, atol=1e-300)
-
-
-def test_support_grid_resolves_a_narrow_u_a_spread():
-    # QP solutions often differ in u_a by ~1e-4 m/s^2: a grid over the whole box misses that
-    # kernel entirely, the support grid does not.
-    r = run(UncertaintyConfig(num_samples=60, probes="grid"))
-    assert float(r.control_samples[:, 0].std()) < 1e-2
-    assert float(r.density.max()) > 1.0
-    assert r.probes[:, 0].min() >= r.control_samples[:, 0].min() - 1e-2
-
-
-def test_batched_kde_equals_per_element():
-    g = torch.Generator().manual_seed(3)
-    controls = torch.randn(4, 30, 2, generator=g, dtype=F64) * torch.tensor([2.0, 0.3], dtype=F64)
-    for cfg in (UncertaintyConfig(), UncertaintyConfig(probes="grid", dims="omega")):
-        batched = most_likely_control(controls, cfg)
-        for b in range(4):
-            single = most_likely_control(controls[b], cfg)
-            torch.testing.assert_close(batched["index"][b], single["index"], rtol=0, atol=0)
-            torch.testing.assert_close(batched["u"][b], single["u"], rtol=0, atol=1e-15)
-            torch.testing.assert_close(batched["density"][b], single["density"], rtol=1e-14, atol=0)
-
-
-# --------------------------------------------------------------------------- known answers
-
-
-@pytest.mark.parametrize("dims", ["joint", "omega"])
-@pytest.mark.parametrize("probes", ["samples", "grid", "box"])
-def test_all_samples_equal_gives_that_control(dims, probes):
-    common = torch.tensor([1.25, -0.4], dtype=F64)
-    cfg = UncertaintyConfig(dims=dims, probes="grid" if probes == "box" else probes,
-                            grid_extent="box" if probes == "box" else "support")
-    out = most_likely_control(common.expand(20, 2).clone(), cfg)
-    torch.testing.assert_close(out["u"], common, rtol=0, atol=1e-15)
-    assert int(out["kde_rank"]) == 0
-    assert torch.all(out["kernel_cov"] == 0)
-
-
-def test_zero_variance_in_one_dim_is_a_line_kde():
-    # Every QP saturates u_omega at the bound while u_a still varies.
-    g = torch.Generator().manual_seed(1)
-    ua = torch.cat((torch.randn(30, generator=g, dtype=F64) * 0.2 + 1.0, torch.randn(10, generator=g, dtype=F64) * 0.2 - 2))
-    controls = torch.stack((ua, torch.ones_like(ua)), dim=-1)
-    for probes in ("samples", "grid"):
-        out = most_likely_control(controls, UncertaintyConfig(probes=probes))
-        assert int(out["kde_rank"]) == 1
-        assert float(out["u"][1]) == 1.0
-        assert abs(float(out["u"][0]) - 1.0) < 0.3
-        ref = scipy.stats.gaussian_kde(ua.numpy())
-        np.testing.assert_allclose(out["density"].numpy(), ref(out["probes"][:, 0].numpy()), rtol=1e-10)
-        assert torch.all(out["probes"][:, 1] == 1.0)
-
-
-def test_two_samples_lie_on_a_line():
-    controls = torch.tensor([[0.5, 0.2], [1.5, 0.6]], dtype=F64)
-    out = most_likely_control(controls, UncertaintyConfig(probes="grid"))
-    assert int(out["kde_rank"]) == 1
-    # Equal modes: the maximum of the line KDE is between them (or at one), on the segment.
-    t = (out["u"] - controls[0]) / (controls[1] - controls[0])
-    assert abs(float(t[0] - t[1])) < 1e-9 and -0.05 <= float(t[0]) <= 1.05
-
-
-@pytest.mark.parametrize("dims", ["joint", "omega"])
-@pytest.mark.parametrize("probes", ["samples", "grid"])
-def test_larger_mode_wins(dims, probes):
-    g = torch.Generator().manual_seed(0)
-    big = torch.randn(70, 2, generator=g, dtype=F64) * torch.tensor([0.3, 0.05], dtype=F64) + torch.tensor([0.5, 0.5], dtype=F64)
-    small = torch.randn(30, 2, generator=g, dtype=F64) * torch.tensor([0.3, 0.05], dtype=F64) + torch.tensor([0.5, -0.5], dtype=F64)
-    cfg = UncertaintyConfig(dims=dims, probes=probes, grid_size=(57, 201))
-    out = most_likely_control(torch.cat((small, big)), cfg)
-    assert abs(float(out["u"][1]) - 0.5) < 0.05
-
-
-def test_prior_changes_the_answer_when_it_should():
-    g = torch.Generator().manual_seed(0)
-    big = torch.randn(70, 2, generator=g, dtype=F64) * 0.05 + torch.tensor([0.0, 0.5], dtype=F64)
-    small = torch.randn(30, 2, generator=g, dtype=F64) * 0.05 + torch.tensor([0.0, -0.5], dtype=F64)
-    controls = torch.cat((big, small))
-    cfg = UncertaintyConfig()
-    assert float(most_likely_control(controls, cfg)["u"][1]) > 0
-    # A prior that mildly prefers left steering does not overturn a 70/30 split...
-    mild = lambda u: torch.exp(-0.2 * u[:, 1])  # noqa: E731
-    assert float(most_likely_control(controls, cfg, prior=mild)["u"][1]) > 0
-    # ...a strong one does; a constant prior changes nothing.
-    strong = lambda u: torch.exp(-10.0 * u[:, 1])  # noqa: E731
-    assert float(most_likely_control(controls, cfg, prior=strong)["u"][1]) < 0
-    const = lambda u: torch.full((u.shape[0],), 3.0, dtype=u.dtype)  # noqa: E731
-    assert torch.equal(most_likely_control(controls, cfg, prior=const)["u"], most_likely_control(controls, cfg)["u"])
-    with pytest.raises(ValueError, match="zero"):
-        most_likely_control(controls, cfg, prior=lambda u: torch.zeros(u.shape[0], dtype=u.dtype))
-    with pytest.raises(ValueError, match="negative or NaN"):
-        most_likely_control(controls, cfg, prior=lambda u: -torch.ones(u.shape[0], dtype=u.dtype))
-    with pytest.raises(ValueError, match=r"\(P, 2\) -> \(P,\)"):
-        most_likely_control(controls, cfg, prior=lambda u: torch.ones(3))
 
 
 # --------------------------------------------------------------------------- propagate
@@ -294,62 +145,6 @@ def test_config_validation():
                 dict(singularity="clip"), dict(degenerate_tol=0.0)):
         with pytest.raises(ValueError):
             UncertaintyConfig(**bad)
-
-
-def test_grid_covers_the_actuator_box():
-    g = control_grid((29, 101))
-    assert g.shape == (29 * 101, 2)
-    assert float(g[:, 0].min()) == -7 and float(g[:, 0].max()) == 7 and float(g[:, 1].abs().max()) == 1
-
-
-def test_plot(tmp_path):
-    r = run(UncertaintyConfig(num_samples=50))
-    path = tmp_path / "fig4b.png"
-    fig = plot_propagation(r, str(path), title="test")
-    assert path.stat().st_size > 1000 and len(fig.axes) == 3
-
-
-# --------------------------------------------------------------------------- smoothness
-
-
-def test_smoothness_known_sequences():
-    u = np.array([[0.0, 0.0], [1.0, 0.5], [1.0, -0.5], [0.0, -0.5]])
-    m = control_smoothness(u, dt=0.1)
-    assert m.mean_abs_du_omega == pytest.approx((0.5 + 1.0 + 0.0) / 3)
-    assert m.mean_abs_du_a == pytest.approx((1.0 + 0.0 + 1.0) / 3)
-    assert m.steering_tv == pytest.approx(0.1 * 1.5)
-    delta = np.array([0.0, 0.05, 0.0, -0.05, -0.1])
-    assert control_smoothness(u, delta=delta).steering_tv == pytest.approx(0.2)
-    const = control_smoothness(np.tile([2.0, 0.1], (10, 1)), dt=0.1)
-    assert const.mean_abs_du_omega == 0 and const.mean_abs_du_a == 0
-    assert control_smoothness(torch.zeros(1, 2), dt=0.1).mean_abs_du_omega == 0
-    with pytest.raises(ValueError):
-        control_smoothness(u)  # neither delta nor dt
-    with pytest.raises(ValueError):
-        control_smoothness(u, delta=np.zeros(7))
-
-
-# --------------------------------------------------------------------------- NumPy path
-
-
-def test_numpy_kde_equals_the_torch_kde_and_scipy():
-    """most_likely_control runs in NumPy; its densities equal the public torch KDE and scipy,
-    batched with regular and degenerate elements mixed."""
-    g = torch.Generator().manual_seed(4)
-    controls = torch.randn(3, 40, 2, generator=g, dtype=F64) * torch.tensor([0.5, 0.2], dtype=F64)
-    controls[1, :, 1] = 1.0  # u_omega at the bound: a line KDE
-    for cfg in (UncertaintyConfig(), UncertaintyConfig(probes="grid"), UncertaintyConfig(dims="omega", probes="grid")):
-        out = most_likely_control(controls, cfg)
-        cols = [0, 1] if cfg.dims == "joint" else [1]
-        for b in (0, 2):
-            ref = kde_log_density(controls[b][:, cols], out["probes"][b][:, cols])
-            torch.testing.assert_close(out["log_posterior"][b], ref, rtol=1e-12, atol=1e-12)
-            kde = scipy.stats.gaussian_kde(controls[b][:, cols].numpy().T)
-            np.testing.assert_allclose(out["density"][b].numpy(), kde(out["probes"][b][:, cols].numpy().T), rtol=1e-10,
-                                       atol=1e-300)
-            single = most_likely_control(controls[b], cfg)
-            assert int(single["index"]) == int(out["index"][b])
-        assert int(out["kde_rank"][1]) == (1 if cfg.dims == "joint" else 0)
 
 
 def test_propagated_control_is_differentiable_through_the_chosen_qp():

@@ -2,7 +2,7 @@
 
 Nothing here re-derives eq. 12: :func:`casadi_rhs` calls :func:`attclf.dynamics.rhs` with a
 CasADi math namespace, so the torch model and the NMPC's model are one piece of code (and
-``tests/test_nmpc.py`` checks they agree to rounding).
+``tests/control/test_nmpc.py`` checks they agree to rounding).
 
 The road ahead enters as a *curvature table*: ``M`` samples ``kappa_j = kappa(s_origin + j*h)``
 on a uniform grid of step ``h`` [m], interpolated piecewise linearly in the predicted ``s``
