@@ -38,10 +38,10 @@ def main() -> None:
         make_env,
         run_episode,
     )
-    from attclf.evaluation.registry import policy_kind
     from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
     from attclf.experiments.reproduce import controller_specs
     from attclf.experiments.threads import torch_threads
+    from attclf.methods import policy_kind
     from attclf.policies import PolicyConfig, build_policy
     from attclf.policies.checkpoint import save_checkpoint
 

@@ -1,5 +1,4 @@
-"""attclf.evaluation.controllers and registry: one table of names and kinds, controllers as
-objects, the control-period check, the oracle probe, paired episodes."""
+"""attclf.evaluation.controllers: controllers as objects, the control-period check, the oracle probe, paired episodes."""
 
 from __future__ import annotations
 
@@ -16,7 +15,6 @@ from attclf.evaluation import (
     evaluate,
     make_env,
     parse_controllers,
-    registry,
     runner,
 )
 from attclf.evaluation.controllers import OracleController
@@ -32,27 +30,6 @@ def no_work(*args, **kwargs):
 
 def metrics(result: dict, name: str) -> dict:
     return {k: v for k, v in result["controllers"][name].items() if k not in (*TIMING, "spec")}
-
-
-def test_registry_is_the_one_table_of_names_and_kinds():
-    import attclf.policies.policies as policies
-    from attclf.experiments import config as reproduce
-    from attclf.report import run_folder as run
-
-    assert set(registry.POLICY_KINDS) == set(policies.POLICY_KINDS)
-    assert policies.IMAGE_KINDS is registry.IMAGE_KINDS and run.POLICY_KINDS is registry.POLICY_KINDS
-    assert reproduce.KINDS is registry.POLICY_KINDS
-    for kind in registry.POLICY_KINDS:
-        name = registry.controller_name(kind)
-        assert registry.policy_kind(name) == kind and registry.policy_kind(name + "+oracle") == kind
-        assert (registry.method(name).observation == "image") == (kind in policies.IMAGE_KINDS)
-    assert registry.controller_name("att_clf_image") == "att-clf-image"
-    assert registry.split_name("att-clf-image+up8") == ("att-clf-image", "up", 8)
-    assert registry.split_name("e2e-clf+oracle") == ("e2e-clf", "oracle", None)
-    with pytest.raises(ValueError, match="NAME\\+oracle"):
-        registry.split_name("clf+what")
-    with pytest.raises(KeyError, match="unknown policy kind"):
-        registry.controller_name("pid")
 
 
 def test_a_controller_object_gives_the_same_episodes_as_its_name():

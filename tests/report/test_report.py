@@ -384,8 +384,8 @@ def test_report_renders_in_headless_chromium(written: Path, tmp_path: Path):
 
 
 def test_labels_and_auc_fallback():
+    from attclf.methods import label
     from attclf.report.figures import deviation_auc
-    from attclf.report.paper import label
 
     assert label("att-clf-image+up") == "att-CLF (image) + UP"
     assert label("e2e-clf+up10") == "E2E-CLF + UP (10)"

@@ -11,8 +11,8 @@ import argparse
 from attclf.commands._output import writable_file
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.evaluation import parse_controllers
-from attclf.evaluation.registry import CONTROLLER_NAMES
 from attclf.experiments.drive import DriveConfig, drive
+from attclf.methods import CONTROLLER_NAMES
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@
 
 Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
 logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
-from their names through the registry.
+from their names through :mod:`attclf.methods`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import time
 from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
 from attclf.evaluation.controllers import parse_controllers
-from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
 from attclf.evaluation.runner import (
     EvaluateConfig,
     evaluate,
@@ -26,7 +25,8 @@ from attclf.evaluation.runner import (
     partial_path_for,
     read_partial,
 )
-from attclf.evaluation.suite import SuiteConfig
+from attclf.evaluation.suite import HELDOUT_SEED, SuiteConfig
+from attclf.methods import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
 
 __all__ = ["build_parser", "main"]
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclass_from_args(ns, EvaluateConfig)
         specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
         if suite.overlaps_training:
-            print(f"attclf evaluate: warning: --seed {suite.seed} < 1000000: the suite may share episode seeds "
+            print(f"attclf evaluate: warning: --seed {suite.seed} < {HELDOUT_SEED}: the suite may share episode seeds "
                   f"with training data (seeds from 0 upward)", file=sys.stderr)
         partial = partial_path_for(cfg.output) if cfg.output else None
         kept = len(read_partial(partial)) if partial is not None and cfg.resume else 0

@@ -1,6 +1,5 @@
 """Closed-loop evaluation over a fixed held-out suite (paper Sec. 5.3-5.4); see docs/evaluation.md.
 
-* :mod:`~attclf.evaluation.registry`: the one table of controller names and policy kinds;
 * :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
 * :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
   the uncertainty-propagation and oracle-probe wrappers;
@@ -10,7 +9,8 @@
 * :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
 * :mod:`~attclf.evaluation.backend`: supervised local process pool or Ray.
 
-Names are imported on first use, so ``attclf.evaluation.registry`` stays cheap to import.
+Names are imported on first use. Controller names, policy kinds and variants are those of
+:mod:`attclf.methods`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ _EXPORTS = {
                     "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
     "episode": ("make_env", "run_episode"),
     "metrics": ("deviation_auc", "deviation_curve", "lambda_grid", "step_deviation", "summarize"),
-    "registry": ("CONTROLLER_NAMES",),
     "runner": ("EvaluateConfig", "evaluate", "format_table", "partial_path_for", "read_results", "write_results"),
     "smoothness": ("SmoothnessMetrics", "control_smoothness"),
     "suite": ("HELDOUT_SEED", "SCENARIOS", "SuiteConfig"),

@@ -1,6 +1,6 @@
 """Controllers by name: parsing ``--controller`` / ``--checkpoint``, checking, building.
 
-The names, kinds and variants are those of :mod:`attclf.evaluation.registry`. A
+The names, kinds and variants are those of :mod:`attclf.methods`. A
 :class:`ControllerSpec` is a picklable factory: ``spec()`` builds its controller (in a worker
 process, so an NMPC's CasADi problem or a network is built where it runs).
 """
@@ -20,7 +20,7 @@ import torch
 from attclf.control.base import Observation
 from attclf.dynamics import MU, D
 from attclf.errors import UserError
-from attclf.evaluation.registry import (
+from attclf.methods import (
     CONTROLLER_NAMES,
     LEARNED_NAMES,
     ORACLE_NAMES,
@@ -45,7 +45,7 @@ class ControllerSpec:
 
     Attributes:
         name: the key in results.json, e.g. ``att-clf-image+up``.
-        base: one of :data:`~attclf.evaluation.registry.CONTROLLER_NAMES`.
+        base: one of :data:`~attclf.methods.CONTROLLER_NAMES`.
         checkpoint: policy checkpoint path (learned controllers only).
         uncertainty_samples: uncertainty propagation with this many samples, or None (off).
         oracle: feed the true ``d, mu, kappa`` to the policy's QP (:class:`OracleController`).

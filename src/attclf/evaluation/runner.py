@@ -42,8 +42,8 @@ from attclf.evaluation.controllers import (
 )
 from attclf.evaluation.episode import make_env, run_episode
 from attclf.evaluation.metrics import lambda_grid, summarize
-from attclf.evaluation.registry import POLICY_KINDS, controller_name, method
 from attclf.evaluation.suite import SuiteConfig, versions
+from attclf.methods import POLICY_KINDS, controller_name, method
 
 #: Part of every resume key: sidecar rows of another episode-record layout are not reused.
 RECORD_VERSION = 2

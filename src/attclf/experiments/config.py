@@ -8,9 +8,9 @@ from typing import Literal
 
 from attclf.evaluation.backend import BACKENDS, Backend
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
-from attclf.evaluation.registry import POLICY_KINDS
+from attclf.methods import POLICY_KINDS
 
-# The policies a run trains, in the paper's order (attclf.evaluation.registry).
+# The policies a run trains, in the paper's order (attclf.methods).
 KINDS = POLICY_KINDS
 # The oracle rows cost only evaluation: they drive the checkpoints of their base policies.
 NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image",

@@ -24,11 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from attclf.evaluation.registry import LEARNED_NAMES, controller_name, policy_kind, split_name
 from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
 from attclf.experiments.stages import Stages
 from attclf.experiments.threads import torch_threads
-from attclf.report.paper import seeded
+from attclf.methods import LEARNED_NAMES, controller_name, policy_kind, seeded, split_name
 from attclf.runlock import run_lock
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from attclf.control.base import Observation
-from attclf.evaluation.registry import IMAGE_KINDS
+from attclf.methods import IMAGE_KINDS
 from attclf.policies.backbone import LSTMState
 from attclf.policies.heads import HeadOutputs
 from attclf.policies.policies import PolicyInputs, PolicyNet

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
+from attclf.methods import IMAGE_KINDS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
 from attclf.policies.heads import (
     HeadConfig,
@@ -47,7 +48,6 @@ from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
-from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
 # What each policy reads of a dataset state row and of an observed state (attclf.state).
 _DATASET_SENSORS = DATASET.take(SENSORS)

@@ -14,7 +14,7 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from attclf.report.paper import METHOD_BY_NAME, label
+from attclf.methods import label, method
 from attclf.report.stats import (
     LEVEL,
     Interval,
@@ -94,7 +94,7 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
 def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float) -> ClaimRow:
     """``mean(num) / mean(den) <= paper_ratio``: an improvement at least as large as the paper's."""
     claim = f"mean deviation ratio {label(num)} / {label(den)} at most the paper's"
-    pn, pd = METHOD_BY_NAME[num].paper_mean_deviation_m, METHOD_BY_NAME[den].paper_mean_deviation_m
+    pn, pd = method(num).paper_mean_deviation_m, method(den).paper_mean_deviation_m
     paper = f"{paper_ratio:.2f} ({pn:.3f} / {pd:.3f})"
     if (row := _missing(claim, paper, ctrls, (num, den), "mean_abs_d")) is not None:
         return row

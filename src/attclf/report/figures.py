@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from attclf.evaluation import metrics
-from attclf.report.paper import METHOD_BY_NAME, METHODS, ROBUSTNESS_METHODS, label
+from attclf.methods import COMPARISON_NAMES, ROBUSTNESS_NAMES, find, label
 
 DPI = 120
 
@@ -28,9 +28,9 @@ def _plt():
 
 def _style(name: str) -> dict[str, Any]:
     """Same colour per method in every figure; dashed for state-based, solid for image-based."""
-    names = [m.name for m in METHODS]
+    names = COMPARISON_NAMES
     i = names.index(name) if name in names else len(names) + zlib.crc32(name.encode()) % 3
-    obs = METHOD_BY_NAME[name].observation if name in METHOD_BY_NAME else "image"
+    obs = m.observation if (m := find(name)) else "image"
     return {"color": f"C{i % 10}", "linestyle": "--" if obs == "state" else "-"}
 
 
@@ -61,7 +61,7 @@ def deviation_auc(ctrl: dict[str, Any]) -> float | None:
 def plot_deviation_curves(controllers: dict[str, dict[str, Any]], path: Path) -> Path | None:
     """P(|d| < lambda) against lambda for every controller with a recorded curve, the area
     under it in the legend (the paper's Fig. 3 right). None if no controller has a curve."""
-    order = [m.name for m in METHODS] + [n for n in controllers if n not in METHOD_BY_NAME]
+    order = [*COMPARISON_NAMES, *(n for n in controllers if n not in COMPARISON_NAMES)]
     curves = [(n, c) for n in order if n in controllers and (c := _curve(controllers[n])) is not None]
     if not curves:
         return None
@@ -97,7 +97,7 @@ def plot_robustness(normal: dict[str, dict[str, Any]], glare: dict[str, dict[str
     """Grouped bars (normal vs sun glare) of interventions per episode, mean deviation and
     steering total variation for V-E2E and att-CLF (image) without / with UP. None if neither
     scenario has any of these controllers."""
-    names = list(ROBUSTNESS_METHODS)
+    names = list(ROBUSTNESS_NAMES)
     if not any(n in normal or n in glare for n in names):
         return None
     panels = [("interventions_per_episode", None, "interventions / episode"),

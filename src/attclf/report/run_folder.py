@@ -23,8 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from attclf.errors import UserError
-from attclf.evaluation.registry import POLICY_KINDS
-from attclf.report.paper import METHODS, ROBUSTNESS_METHODS
+from attclf.methods import COMPARISON_NAMES, POLICY_KINDS, ROBUSTNESS_NAMES
 
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
@@ -160,8 +159,8 @@ def load_run(run_dir: str | Path) -> RunFolder:
     run = RunFolder(root=root)
     run.results = _read_results(root / RESULTS, run.missing)
     run.results_glare = _read_results(root / RESULTS_GLARE, run.missing)
-    for res, fname, names in ((run.results, RESULTS, [m.name for m in METHODS]),
-                              (run.results_glare, RESULTS_GLARE, list(ROBUSTNESS_METHODS))):
+    for res, fname, names in ((run.results, RESULTS, list(COMPARISON_NAMES)),
+                              (run.results_glare, RESULTS_GLARE, list(ROBUSTNESS_NAMES))):
         if res is not None:
             run.missing += [f"{fname}: controller {n!r} (not evaluated)" for n in names
                             if n not in res["controllers"]]

@@ -16,7 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from attclf.report.paper import split_seed
+from attclf.methods import split_seed
 
 Verdict = Literal["holds", "does not hold", "inconclusive"]
 N_BOOT = 4000

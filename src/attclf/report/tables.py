@@ -6,14 +6,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from attclf.report.paper import (
-    METHOD_BY_NAME,
-    METHODS,
+from attclf.methods import (
+    COMPARISON_NAMES,
+    CONTROLLER_NAMES,
     PAPER_GLARE_DEVIATION,
     PAPER_HARDWARE,
     PAPER_INTERVENTIONS,
     PAPER_REAL_CAR_DEVIATION,
-    ROBUSTNESS_METHODS,
+    ROBUSTNESS_NAMES,
+    find,
     label,
     split_seed,
 )
@@ -42,9 +43,9 @@ from attclf.report.table import (
 def _ordered(controllers: Controllers, wanted: tuple[str, ...] | None = None, seeds: bool = True) -> list[str]:
     """Known methods in the paper's order, then any other controllers in the results (without
     the further training seeds ``name@k`` when ``seeds`` is False)."""
-    names = list(wanted) if wanted is not None else [m.name for m in METHODS]
+    names = list(wanted) if wanted is not None else list(COMPARISON_NAMES)
     if wanted is None:
-        names += [n for n in controllers if n not in METHOD_BY_NAME and (seeds or split_seed(n)[1] == 0)]
+        names += [n for n in controllers if n not in COMPARISON_NAMES and (seeds or split_seed(n)[1] == 0)]
     return names
 
 
@@ -71,7 +72,7 @@ def deviation_interval(controllers: Controllers, name: str) -> tuple[str, str, s
 
 
 def _observation(name: str, ctrl: dict[str, Any] | None) -> str:
-    obs = (ctrl or {}).get("observation") or (METHOD_BY_NAME[name].observation if name in METHOD_BY_NAME else "")
+    obs = (ctrl or {}).get("observation") or (m.observation if (m := find(name)) else "")
     return str(obs).capitalize() if obs else MISSING
 
 
@@ -98,7 +99,7 @@ def table1(results: dict[str, Any] | None) -> Table:
     rows = []
     for name in _ordered(ctrls, seeds=False):
         c = ctrls.get(name)
-        m = METHOD_BY_NAME.get(name)
+        m = find(name) if name in CONTROLLER_NAMES else None  # the paper's numbers are per base method
         rows.append([label(name), _observation(name, c), *deviation_interval(ctrls, name),
                      _pooled(ctrls, name, "mean_deviation_until_exit_m"), fmt(m.paper_mean_deviation_m) if m else MISSING,
                      fmt_ms((c or {}).get("inference_ms_median")), fmt_ms((c or {}).get("inference_ms_p95")),
@@ -152,7 +153,7 @@ def table2(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> tuple
     n_ctrls: Controllers = dict((normal or {}).get("controllers") or {})
     g_ctrls: Controllers = dict((glare or {}).get("controllers") or {})
     rows_a, rows_b = [], []
-    for name in ROBUSTNESS_METHODS:
+    for name in ROBUSTNESS_NAMES:
         n, g = n_ctrls.get(name) or {}, g_ctrls.get(name) or {}
         rows_a.append([
             label(name),

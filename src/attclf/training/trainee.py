@@ -20,7 +20,7 @@ import dataclasses
 import torch
 from torch import Tensor, nn
 
-from attclf.evaluation.registry import ORACLE_NAMES, policy_kind
+from attclf.methods import ORACLE_NAMES, policy_kind
 from attclf.policies.policies import PolicyInputs, PolicyNet, PolicyOutput
 
 # Columns of the dataset's state (s, d, mu, v, delta, kappa) the QP's estimates stand for.

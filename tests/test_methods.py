@@ -1,0 +1,48 @@
+"""attclf.methods: the one table of names, kinds, variants and labels, one name grammar."""
+
+from __future__ import annotations
+
+import pytest
+
+from attclf import methods
+
+
+def test_registry_is_the_one_table_of_names_and_kinds():
+    import attclf.policies.policies as policies
+    from attclf.experiments import config as reproduce
+    from attclf.report import run_folder as run
+
+    assert set(methods.POLICY_KINDS) == set(policies.POLICY_KINDS)
+    assert policies.IMAGE_KINDS is methods.IMAGE_KINDS and run.POLICY_KINDS is methods.POLICY_KINDS
+    assert reproduce.KINDS is methods.POLICY_KINDS
+    for kind in methods.POLICY_KINDS:
+        name = methods.controller_name(kind)
+        assert methods.policy_kind(name) == kind and methods.policy_kind(name + "+oracle") == kind
+        assert (methods.method(name).observation == "image") == (kind in policies.IMAGE_KINDS)
+    assert methods.controller_name("att_clf_image") == "att-clf-image"
+    assert methods.split_name("att-clf-image+up8") == ("att-clf-image", "up", 8)
+    assert methods.split_name("e2e-clf+oracle") == ("e2e-clf", "oracle", None)
+    with pytest.raises(ValueError, match="NAME\\+oracle"):
+        methods.split_name("clf+what")
+    with pytest.raises(KeyError, match="unknown policy kind"):
+        methods.controller_name("pid")
+
+
+def test_names_labels_and_seeds_share_one_grammar():
+    assert methods.COMPARISON_NAMES[:len(methods.CONTROLLER_NAMES)] == methods.CONTROLLER_NAMES
+    assert methods.label("att-clf-image") == "att-CLF (image)"
+    assert methods.label("e2e-clf-uref+oracle") == "E2E-CLF + learned u_ref + oracle state"
+    assert methods.label("att-clf-image+up@2") == "att-CLF (image) + UP (seed 2)"
+    assert methods.label("pid@3") == "pid (seed 3)"
+    assert methods.seeded("v-e2e", 0) == "v-e2e" and methods.seeded("v-e2e", 2) == "v-e2e@2"
+    assert methods.split_seed("e2e-clf+up8@4") == ("e2e-clf+up8", 4)
+    assert methods.split_seed("clf@0") == ("clf@0", 0)  # seeds count from 1; @0 is no seed suffix
+    found = methods.find("att-clf-state@1")
+    assert found is not None and found.observation == "state" and methods.find("pid") is None
+    with pytest.raises(ValueError, match="is not NAME"):
+        methods.split_name("clf@1")  # a seeded name is a results.json key, not a controller
+    with pytest.raises(KeyError, match="unknown controller"):
+        methods.policy_kind("pid")
+    # only the base methods carry the paper's Table 1 numbers
+    assert methods.method("att-clf-image").paper_mean_deviation_m == 0.218
+    assert methods.method("e2e-clf-uref").paper_mean_deviation_m is None
