@@ -42,6 +42,7 @@ def kkt_residual(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, z: Tensor, lam: Ten
     c = mv(Q.abs(), z.abs()) + p.abs() + mv(G.abs().transpose(1, 2), lam.abs())
     primal = _amax((-slack).clamp(min=0) / row)
     if A is not None:
+        assert b is not None and nu is not None, "equality rows A need b and their multipliers nu"
         row_e = (b.abs() + A.abs().sum(2) * z_inf).clamp(min=_TINY)
         primal = torch.maximum(primal, _amax((mv(A, z) - b).abs() / row_e))
         stat = stat + mv(A.transpose(1, 2), nu)

@@ -12,15 +12,16 @@ from attclf.qp._errors import QPInputError
 from attclf.qp._tolerances import MAX_CANDIDATES
 
 
-def broadcast(Q: Tensor, p: Tensor, G: Tensor, h: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
+def broadcast(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor, bool]:
     """Validate shapes/dtypes and broadcast to ``(B, n, n), (B, n), (B, m, n), (B, m)``.
 
     Returns the four tensors and whether any input had a batch dimension.
     """
-    args = {"Q": Q, "p": p, "G": G, "h": h}
-    for name, x in args.items():
+    args: dict[str, Tensor] = {}
+    for name, x in (("Q", Q), ("p", p), ("G", G), ("h", h)):
         if not isinstance(x, Tensor):
             raise QPInputError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        args[name] = x
         if x.dtype not in (torch.float32, torch.float64):
             raise QPInputError(f"{name} must be float32 or float64, got {x.dtype}")
     if len({x.dtype for x in args.values()}) > 1 or len({x.device for x in args.values()}) > 1:
@@ -81,7 +82,8 @@ def prepare(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: Tensor 
     ``0 z <= 1``, which no solution depends on).
     """
     if not isinstance(Q, Tensor) or Q.ndim not in (2, 3):
-        return broadcast(Q, p, G, h) + (None, None, False, 0)  # type: ignore[operator]  # raises
+        broadcast(Q, p, G, h)  # raises the error for this Q
+        raise AssertionError(f"broadcast accepted Q of shape {getattr(Q, 'shape', None)}")
     n = int(Q.shape[-1])
     empty = lambda x: x is None or (isinstance(x, Tensor) and x.numel() == 0)  # noqa: E731
     m_given = 0 if empty(G) and empty(h) else None
@@ -98,6 +100,7 @@ def prepare(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: Tensor 
             if x.dtype != Q.dtype or x.device != Q.device:
                 raise QPInputError(f"{name} must share dtype and device with Q ({Q.dtype} on {Q.device}), "
                                    f"got {x.dtype} on {x.device}")
+        assert isinstance(A, Tensor) and isinstance(b, Tensor)  # (checked just above)
         if A.ndim not in (2, 3) or A.shape[-1] != n:
             raise QPInputError(f"A: expected shape (q, {n}) or (B, q, {n}) (n={n} from Q), got {tuple(A.shape)}")
         q = int(A.shape[-2])

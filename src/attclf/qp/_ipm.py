@@ -34,7 +34,7 @@ def _mv(M: Tensor, x: Tensor) -> Tensor:
 
 
 def ipm_solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, A: Tensor, b: Tensor,
-              tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+              tol: QPTolerances) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Batch-first float64 ``Q (B,n,n), p (B,n), G (B,m,n), h (B,m), A (B,q,n), b (B,q)`` ->
     ``z (B,n)``, ``lam (B,m)``, ``nu (B,q)``, ``active (B,m)`` bool, ``polished (B,)`` bool and
     ``residual (B,)``, the relative KKT residual of the result (:func:`attclf.qp._checks.kkt_residual`).
@@ -137,7 +137,7 @@ class _IPMQP(torch.autograd.Function):
     matrix the backward pass solves with."""
 
     @staticmethod
-    def forward(Q, p, G, h, A, b, tol):  # type: ignore[override]
+    def forward(Q, p, G, h, A, b, tol):
         _B, m, n = G.shape
         z, s, lam, nu = _iterate(Q, p, G, h, A, b, tol.ipm)
         active = lam > s
@@ -155,14 +155,14 @@ class _IPMQP(torch.autograd.Function):
         return z, lam, nu, active, polished, torch.where(polished, after, before), K
 
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+    def setup_context(ctx, inputs, output) -> None:
         z, lam, nu, active, polished, residual, K = output
         ctx.save_for_backward(z, lam, nu, active, K)
         ctx.mark_non_differentiable(active, polished, residual, K)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz, glam, gnu, *_unused):  # type: ignore[override]
+    def backward(ctx, gz, glam, gnu, *_unused):
         # K [vz; vlam; vnu] = [gz; glam_S; gnu] (K is symmetric), then as in the enumeration
         # paths: dp = -vz, dQ = -sym(vz z'), dG = -(lam vz' + vlam z'), dh = vlam,
         # dA = -(nu vz' + vnu z'), db = vnu.

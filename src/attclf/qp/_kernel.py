@@ -29,7 +29,7 @@ import numpy as np
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a dependency; without it "auto" takes the tensor path
-    numba = None
+    numba = None  # type: ignore[assignment]  # the optional-import idiom: AVAILABLE says which
 
 __all__ = ["AVAILABLE", "backward", "forward", "node_tables"]
 
@@ -51,9 +51,9 @@ def node_tables(m: int, kmax: int) -> tuple[np.ndarray, ...]:
     """
     sets: list[tuple[int, ...]] = [()]
     parent, pivot = [-1], [-1]
-    start, level = 0, [()]
+    start, level = 0, list(sets)  # the root, ()
     for _ in range(kmax):
-        children = []
+        children: list[tuple[int, ...]] = []
         for a, s in enumerate(level):
             for j in range(s[-1] + 1 if s else 0, m):
                 parent.append(start + a)
@@ -303,7 +303,7 @@ if AVAILABLE:
     _backward = numba.njit(cache=True, nogil=True)(_backward)
 
 
-def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tuple[float, float, float, float]) -> tuple:
+def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tuple[float, float, float, float, float]) -> tuple:
     """Solve every problem of a batch.
 
     Args:

@@ -123,8 +123,9 @@ def solve_qp_full(Q: Tensor, p: Tensor, G: Tensor | None, h: Tensor | None, A: T
         z = torch.where(ok[:, None], z, torch.nan)
     if m_given == 0:  # the stand-in row
         lam, active = lam[:, :0], active[:, :0]
-    sol = QPSolution(z, lam, active, nu, ok, residual)
-    return sol if batched else QPSolution(*(x[0] for x in sol))
+    if not batched:
+        z, lam, active, nu, ok, residual = (x[0] for x in (z, lam, active, nu, ok, residual))
+    return QPSolution(z, lam, active, nu, ok, residual)
 
 
 def solve_qp_arrays(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, *,
@@ -156,7 +157,8 @@ def _solve_ipm(Q, p, G, h, A, b, tol: QPTolerances) -> tuple[Tensor, ...]:
     args[0] = 0.5 * (args[0] + args[0].mT)
     finite = torch.stack([x.flatten(1).isfinite().all(1) for x in args]).all(0)
     args = [torch.where(finite.view(-1, *[1] * (x.ndim - 1)), x, 0.0) for x in args]
-    z, lam, nu, active, _, residual = ipm_solve(*args, tol)
+    Q64, p64, G64, h64, A64, b64 = args
+    z, lam, nu, active, _, residual = ipm_solve(Q64, p64, G64, h64, A64, b64, tol)
     status = torch.where(~finite, NOT_FINITE, torch.where(residual <= tol.residual, SOLVED, NOT_ACCURATE)).to(torch.int8)
     residual = torch.where(finite, residual, torch.inf)
     dtype = Q.dtype
@@ -169,7 +171,8 @@ def _retry_with_ipm(data: tuple[Tensor, ...], found: tuple[Tensor, ...], tol: QP
     works on the data themselves; its results replace those that then pass."""
     status = found[4]
     idx = torch.nonzero(status == NOT_ACCURATE).flatten()
-    again = _solve_ipm(*(x.index_select(0, idx) for x in data), tol)
+    Qs, ps, Gs, hs, As, bs = (x.index_select(0, idx) for x in data)
+    again = _solve_ipm(Qs, ps, Gs, hs, As, bs, tol)
     better = torch.zeros_like(status, dtype=torch.bool).index_fill(0, idx[again[4] == SOLVED], True)
     out = []
     for old, new in zip(found, again):
@@ -242,7 +245,7 @@ class _KernelQP(torch.autograd.Function):
     ``saved`` are the kernel's own arrays, which its backward pass reads."""
 
     @staticmethod
-    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):  # type: ignore[override]
+    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):
         found = _kernel.forward(_array(Q), _array(p), _array(G), _array(h), tol.kernel_args())
         z, lam, best, status, residual = found[4:]
         m, n = lam.shape[1], z.shape[1]
@@ -253,13 +256,13 @@ class _KernelQP(torch.autograd.Function):
                 torch.from_numpy(status), torch.from_numpy(residual), *(torch.from_numpy(a) for a in found[:7]))
 
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+    def setup_context(ctx, inputs, output) -> None:
         ctx.save_for_backward(*output[5:])  # the kernel's own arrays: nothing else changes them
         ctx.mark_non_differentiable(*output[2:])
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):  # type: ignore[override]
+    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):
         saved = ctx.saved_tensors
         if is_functorch_wrapped_tensor(saved[0]):
             # under torch.func the backward must be tensor ops: the tensor path's, on the
@@ -270,5 +273,6 @@ class _KernelQP(torch.autograd.Function):
             grads = _tensor.backward(Qinv.permute(1, 2, 0), Y.permute(1, 2, 0), Mn.permute(1, 2, 0), s.T, z.T, lam.T,
                                      best, tree, gz, glam)
             return (*grads, None)
-        grads = _kernel.backward(*(t.numpy() for t in saved), _array(gz), _array(glam))
-        return (*(torch.from_numpy(g).to(gz.dtype) for g in grads), None)
+        Qinv, Y, Mn, s, z, lam, best = (t.numpy() for t in saved)
+        arrays = _kernel.backward(Qinv, Y, Mn, s, z, lam, best, _array(gz), _array(glam))
+        return (*(torch.from_numpy(g).to(gz.dtype) for g in arrays), None)

@@ -213,7 +213,7 @@ class _TensorQP(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):  # type: ignore[override]
+    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):
         B, m, n = G.shape
         tree = _tree(m, min(m, n), G.device)
         Qinv, V, W, finite, q_ok = _factor(Q, p, G, tol.q_pivot)
@@ -241,7 +241,7 @@ class _TensorQP(torch.autograd.Function):
                 Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
 
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+    def setup_context(ctx, inputs, output) -> None:
         G = inputs[2]
         m, n = G.shape[-2:]
         ctx.save_for_backward(*output[5:])
@@ -250,12 +250,13 @@ class _TensorQP(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):  # type: ignore[override]
+    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):
         # Implicit differentiation of the KKT system of the active set S (rows of S as
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
-        return (*backward(*ctx.saved_tensors, ctx.tree, gz, glam), None)
+        Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
+        return (*backward(Qinv, Y, Mn, s, z, lam, best, ctx.tree, gz, glam), None)
 
 
 def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor, tree: _Tree,
@@ -303,6 +304,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     finite = aug.sum((0, 1)).isfinite()
     U = aug[:, 2 * n :]  # [G' | p]
     aug, q_ok = _gauss_jordan(aug, q_pivot * _diag(aug[:, :n]).abs())
+    assert q_ok is not None  # (given min_pivot, the elimination reports the pivots)
     V = aug[:, 2 * n :]
     W = U[0, :, None] * V[0, None]
     for l in range(1, n):
