@@ -134,9 +134,9 @@ def _np_eigvalsh2(c: np.ndarray) -> np.ndarray:
     if c.shape[-1] == 1:
         return c[:, 0]
     if c.shape[0] == 1:
-        a, b, d = float(c[0, 0, 0]), float(c[0, 0, 1]), float(c[0, 1, 1])
-        m, r = 0.5 * (a + d), math.hypot(0.5 * (a - d), b)
-        return np.array([[m - r, m + r]])
+        a0, b0, d0 = float(c[0, 0, 0]), float(c[0, 0, 1]), float(c[0, 1, 1])
+        m0, r0 = 0.5 * (a0 + d0), math.hypot(0.5 * (a0 - d0), b0)
+        return np.array([[m0 - r0, m0 + r0]])
     a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
     m, r = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
     return np.stack((m - r, m + r), axis=-1)

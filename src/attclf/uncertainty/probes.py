@@ -128,8 +128,8 @@ def _np_most_likely_control(c: np.ndarray, cfg: UncertaintyConfig, prior: Prior 
     log_post = log_density.copy()
     if prior is not None:
         flat = torch.from_numpy(probes.reshape(B * P, CONTROL_DIM))
-        pr = prior(flat)
-        pr = np.asarray(pr.detach().cpu() if isinstance(pr, Tensor) else pr, dtype=c.dtype)
+        raw = prior(flat)
+        pr = np.asarray(raw.detach().cpu() if isinstance(raw, Tensor) else raw, dtype=c.dtype)
         if pr.shape != (B * P,):
             raise ValueError(f"prior must map (P, 2) -> (P,), got {tuple(pr.shape)} for P = {B * P}")
         if np.isnan(pr).any() or (pr < 0).any():

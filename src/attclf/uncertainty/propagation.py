@@ -9,7 +9,8 @@ policies' stateful wrapper: a seeded generator, the QP constants, and head outpu
 from __future__ import annotations
 
 import functools
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,12 +44,14 @@ def _is_scalar(x: Any) -> bool:
     return not isinstance(x, (Tensor, np.ndarray)) or x.ndim == 0
 
 
-_NP_DTYPE = {torch.float64: np.dtype(np.float64), torch.float32: np.dtype(np.float32),
-             torch.float16: np.dtype(np.float16)}
+_NP_DTYPE: dict[torch.dtype, np.dtype] = {torch.float64: np.dtype(np.float64), torch.float32: np.dtype(np.float32),
+                                           torch.float16: np.dtype(np.float16)}
+#: a tensor or a NumPy array (the computation runs in its floating dtype)
+Array = Tensor | np.ndarray
 
 
-def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | float,
-              k1: Tensor | float, k2: Tensor | float, c1: Tensor | float, u_ref: Tensor,
+def propagate(mean: Array, log_var: Array, v: Array | float, delta: Array | float,
+              k1: Array | float, k2: Array | float, c1: Array | float, u_ref: Array,
               cfg: UncertaintyConfig = UncertaintyConfig(), generator: torch.Generator | None = None, *,
               prior: Prior | None = None, eps: Tensor | float = _DEFAULT_QP.eps,
               H: tuple[float, float] | Tensor = (_DEFAULT_QP.H_a, _DEFAULT_QP.H_omega),
@@ -87,11 +90,46 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
     needs_grad = torch.is_grad_enabled() and any(
         isinstance(x, Tensor) and x.requires_grad for x in (mean, log_var, v, delta, k1, k2, c1, u_ref, eps, H,
                                                               slack_weight))
+    x = _checked_inputs(mean, log_var, v, delta, k1, k2, c1, u_ref)
+    N = cfg.num_samples
+    _check_mean(x.mean, params)
+    std, noise, redrawn = _draw_noise(x, N, cfg, generator, params)
+    if needs_grad:  # the reparameterized samples and the QP in torch, with autograd
+        states, per, u_ref_t = _samples_with_grad(mean, log_var, (v, delta, k1, k2, c1), u_ref, noise, x)
+    else:
+        states, per, u_ref_t = _samples(x, std, noise)
+    controls = _solve(states, per, u_ref_t, N, eps, H, slack_weight, params, x.torch_dtype)  # (B, N, 2)
+    return _result(controls, states, x, cfg, prior, params, needs_grad, redrawn)
+
+
+@dataclass(frozen=True)
+class _Checked:
+    """The inputs of :func:`propagate`, checked, in NumPy and batched: ``mean, log_var (B, 3)``,
+    ``per`` the five ``(B,)`` arrays ``v, delta, k1, k2, c1``, ``u_ref (B, 2)``; whether the
+    input was one estimate, its device and floating dtype."""
+
+    mean: np.ndarray
+    log_var: np.ndarray
+    per: list[np.ndarray]
+    u_ref: np.ndarray
+    unbatched: bool
+    device: torch.device
+    torch_dtype: torch.dtype
+
+    @property
+    def B(self) -> int:
+        return int(self.mean.shape[0])
+
+
+def _checked_inputs(mean: Array, log_var: Array, v: Array | float, delta: Array | float, k1: Array | float,
+                    k2: Array | float, c1: Array | float, u_ref: Array) -> _Checked:
+    """Stage 1: shapes, dtype, finiteness and positive attention (Sec. 4.1), one test for all
+    and the messages on failure only."""
     device = mean.device if isinstance(mean, Tensor) else torch.device("cpu")
     torch_dtype = mean.dtype if isinstance(mean, Tensor) else torch.from_numpy(np.asarray(mean)).dtype
     if not torch_dtype.is_floating_point:
         raise ValueError(f"mean must be a floating-point tensor, got {torch_dtype}")
-    dtype = _NP_DTYPE.get(torch_dtype) or torch.empty(0, dtype=torch_dtype).numpy().dtype
+    dtype: np.dtype = _NP_DTYPE.get(torch_dtype) or torch.empty(0, dtype=torch_dtype).numpy().dtype
     mean_np, log_var_np = _np(mean, dtype), _np(log_var, dtype)
     unbatched = mean_np.ndim == 1
     mean_b = mean_np[None] if unbatched else mean_np
@@ -114,53 +152,75 @@ def propagate(mean: Tensor, log_var: Tensor, v: Tensor | float, delta: Tensor | 
         for name, a in zip(("k1", "k2", "c1"), per_np[2:]):
             if not (a > 0).all():
                 raise ValueError(f"attention {name} must be positive (Sec. 4.1), got min {float(a.min()):.4g}")
+    return _Checked(mean_b, log_var_b, per_np, u_ref_b, unbatched, device, torch_dtype)
 
-    N = cfg.num_samples
-    _check_mean(mean_b, params)
+
+def _draw_noise(x: _Checked, N: int, cfg: UncertaintyConfig, generator: torch.Generator | None,
+                params: VehicleParams) -> tuple[np.ndarray | None, np.ndarray | None, int]:
+    """Stage 2: ``std (B, 3)`` and the standard-normal draws ``(B, N, 3)`` that keep the samples
+    off the singularity, and how many were redrawn; ``(None, None, 0)`` for one sample (the mean)."""
     if N == 1:
-        noise, redrawn = None, 0
-    else:
-        with np.errstate(over="ignore"):
-            std = np.exp(0.5 * log_var_b)
-        _check_finite("exp(0.5 * log_var) (log_var too large)", std)
-        noise, redrawn = _sample_noise(mean_b, std, N, cfg, generator, params, torch_dtype)
+        return None, None, 0
+    with np.errstate(over="ignore"):
+        std = np.exp(0.5 * x.log_var)
+    _check_finite("exp(0.5 * log_var) (log_var too large)", std)
+    noise, redrawn = _sample_noise(x.mean, std, N, cfg, generator, params, x.torch_dtype)
+    return std, noise, redrawn
 
-    if needs_grad:  # the reparameterized samples and the QP in torch, with autograd
-        as_t = lambda x: torch.as_tensor(x, dtype=torch_dtype, device=device)  # noqa: E731
-        mean_t, log_var_t = as_t(mean).reshape(B, 3), as_t(log_var).reshape(B, 3)
-        states = mean_t.unsqueeze(1) if N == 1 else \
-            mean_t.unsqueeze(1) + torch.exp(0.5 * log_var_t).unsqueeze(1) * torch.from_numpy(noise).to(device)
-        per = [as_t(x).reshape(-1).expand(B) if _is_scalar(x) else as_t(x).reshape(B) for x in (v, delta, k1, k2, c1)]
-        u_ref_t = as_t(u_ref).expand(B, CONTROL_DIM)
-    else:
-        states = torch.from_numpy(mean_b[:, None].copy() if N == 1 else mean_b[:, None] + std[:, None] * noise)
-        per = [torch.from_numpy(x) for x in per_np]
-        u_ref_t = torch.from_numpy(np.ascontiguousarray(u_ref_b))
-    controls = _solve(states, per, u_ref_t, N, eps, H, slack_weight, params, torch_dtype)  # (B, N, 2)
 
+def _samples(x: _Checked, std: np.ndarray | None, noise: np.ndarray | None) -> tuple[Tensor, list[Tensor], Tensor]:
+    """Stage 3 without gradients: the state samples ``(B, N, 3)``, the five ``(B,)`` QP inputs
+    and ``u_ref (B, 2)`` as CPU tensors of the NumPy arrays."""
+    if std is None or noise is None:
+        states = torch.from_numpy(x.mean[:, None].copy())
+    else:
+        states = torch.from_numpy(x.mean[:, None] + std[:, None] * noise)
+    return states, [torch.from_numpy(a) for a in x.per], torch.from_numpy(np.ascontiguousarray(x.u_ref))
+
+
+def _samples_with_grad(mean: Array, log_var: Array, per: tuple[Array | float, ...], u_ref: Array,
+                       noise: np.ndarray | None, x: _Checked) -> tuple[Tensor, list[Tensor], Tensor]:
+    """Stage 3 with gradients: the reparameterized samples ``mean + exp(log_var / 2) * noise``
+    and the QP inputs as torch tensors on the inputs' device, differentiable w.r.t. them."""
+    B = x.B
+
+    def as_t(a: Array | float) -> Tensor:
+        return torch.as_tensor(a, dtype=x.torch_dtype, device=x.device)
+
+    mean_t, log_var_t = as_t(mean).reshape(B, 3), as_t(log_var).reshape(B, 3)
+    states = mean_t.unsqueeze(1) if noise is None else \
+        mean_t.unsqueeze(1) + torch.exp(0.5 * log_var_t).unsqueeze(1) * torch.from_numpy(noise).to(x.device)
+    per_t = [as_t(a).reshape(-1).expand(B) if _is_scalar(a) else as_t(a).reshape(B) for a in per]
+    return states, per_t, as_t(u_ref).expand(B, CONTROL_DIM)
+
+
+def _result(controls: Tensor, states: Tensor, x: _Checked, cfg: UncertaintyConfig, prior: Prior | None,
+            params: VehicleParams, needs_grad: bool, redrawn: int) -> PropagationResult:
+    """Stage 4: the KDE over the control samples, its most likely probe (eq. 11) and, with
+    ``probes="samples"`` under autograd, the chosen sample's gradient attached to ``u``."""
     c_np = controls.detach().cpu().numpy()
     if not np.isfinite(c_np).all():
         raise ValueError("control samples contain non-finite values")
-    out = _np_most_likely_control(c_np, cfg, prior, params)
-    if unbatched:
-        out = {key: val[0] for key, val in out.items()}
-    out = _wrap(out, device)
+    found = _np_most_likely_control(c_np, cfg, prior, params)
+    if x.unbatched:
+        found = {key: val[0] for key, val in found.items()}
+    out = _wrap(found, x.device)
     if not needs_grad:
         controls, states = controls.detach(), states.detach()
     elif cfg.probes == "samples":
-        out["u"] = _attach_grad(out["u"], controls[0] if unbatched else controls, out["index"], cfg)
-    if unbatched:
+        out["u"] = _attach_grad(out["u"], controls[0] if x.unbatched else controls, out["index"], cfg)
+    if x.unbatched:
         controls, states = controls[0], states[0]
-    return PropagationResult(control_samples=controls.to(device), state_samples=states.to(device),
+    return PropagationResult(control_samples=controls.to(x.device), state_samples=states.to(x.device),
                              num_resampled=redrawn, **out)
 
 
-_QP_DTYPES = {torch.float32: "float32", torch.float64: "float64"}
+_QP_DTYPES: dict[torch.dtype, Literal["float32", "float64"]] = {torch.float32: "float32", torch.float64: "float64"}
 
 
 @functools.lru_cache(maxsize=64)
 def _qp_layer(eps: float, H_a: float, H_omega: float, slack_weight: float, params: VehicleParams,
-              dtype: str) -> AttCLFQP:
+              dtype: Literal["float32", "float64"]) -> AttCLFQP:
     """The layer for one set of QP constants (built once per set; the layer holds no state).
     The singularity margin is enforced by the sampling and attention checked on the B
     values before the QP, so the layer does not check again."""
@@ -243,11 +303,12 @@ class UncertaintyPropagation:
                                   self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
                                   slack_weight=c.slack_weight, params=self.params)
             return self.last
-        values = {}
+        values: dict[str, Array] = {}
         for name in self.FIELDS:
             value = overrides[name] if name in overrides else getattr(heads, name, None)
             if value is None:
                 raise ValueError(f"uncertainty propagation needs head output {name!r}, which is missing or None")
+            t: Array
             if isinstance(value, Tensor) and value.requires_grad and grad:
                 t = value.to(self.dtype)
             else:  # no gradient: NumPy (the arrays are tiny; a NumPy op is several times cheaper)
@@ -258,9 +319,9 @@ class UncertaintyPropagation:
             if t.shape[0] != B and _numel(t) != 1:
                 raise ValueError(f"head output {name!r} has {t.shape[0]} frames, u_ref has {B}")
         stack = lambda names: _stack([_expand(values[n], B) for n in names])  # noqa: E731
+        v, delta, k1, k2, c1 = (_expand(values[n], B) for n in ("v", "delta", "k1", "k2", "c1"))
         self.last = propagate(stack(("d_mean", "mu_mean", "kappa_mean")), stack(("d_logvar", "mu_logvar", "kappa_logvar")),
-                              *(_expand(values[n], B) for n in ("v", "delta", "k1", "k2", "c1")), values["u_ref"],
-                              self.cfg, self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
+                              v, delta, k1, k2, c1, values["u_ref"], self.cfg, self.generator, prior=self.prior, eps=c.eps, H=(c.H_a, c.H_omega),
                               slack_weight=c.slack_weight, params=self.params)
         return self.last
 
@@ -268,8 +329,8 @@ class UncertaintyPropagation:
         """The eleven per-frame fields as one ``(11, B)`` array (FIELDS order) and ``u_ref
         (B, 2)``, when they are CPU tensors of one shape and dtype that need no gradient (one
         stack instead of a conversion per field); None otherwise."""
-        fields = [getattr(heads, name, None) for name in self.FIELDS]
-        if not all(isinstance(t, Tensor) for t in fields):
+        fields = [t for name in self.FIELDS if isinstance(t := getattr(heads, name, None), Tensor)]
+        if len(fields) != len(self.FIELDS):
             return None
         *scalars, u_ref = fields
         first = scalars[0]
