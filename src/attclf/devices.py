@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 
 from attclf.errors import UserError
 
+#: the values of ``--device``
+Device = Literal["auto", "cpu", "cuda"]
 
-def resolve_device(device: str, error: type[Exception] = UserError) -> str:
+
+def resolve_device(device: Device, error: type[Exception] = UserError) -> Literal["cpu", "cuda"]:
     """``"cpu"`` or ``"cuda"`` for ``device`` (``"auto"``: CUDA when torch sees a GPU).
 
     Raises:

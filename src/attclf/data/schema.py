@@ -59,7 +59,7 @@ def chunk_name(index: int) -> str:
     return f"chunk-{index:06d}.h5"
 
 
-def split_of(seed: int, fractions: tuple[float, float, float]) -> str:
+def split_of(seed: int, fractions: tuple[float, ...]) -> str:
     """The split (``train``/``val``/``test``) of the episode with this seed.
 
     A hash of the seed alone decides, so an episode's split never depends on which other

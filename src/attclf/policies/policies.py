@@ -32,7 +32,7 @@ from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
 from attclf.methods import IMAGE_KINDS
-from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
+from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, LSTMState
 from attclf.policies.heads import (
     HeadConfig,
     HeadOutputs,
@@ -355,6 +355,14 @@ class AttCLFState(PolicyNet):
         out = self._decode(self.mlp.packed(z), s[..., _OBSERVED_SENSORS])
         out.d_mean, out.mu_mean, out.kappa_mean = s[..., _OBSERVED_ESTIMATE].unbind(-1)
         return out, None
+
+
+def image_encoder(net: PolicyNet) -> ConvEncoder:
+    """The CNN of an image policy; ``ValueError`` for a policy without a camera."""
+    backbone = getattr(net, "backbone", None)
+    if not isinstance(backbone, CNNLSTM):
+        raise ValueError(f"policy {net.kind!r} has no image encoder")
+    return backbone.encoder
 
 
 def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:

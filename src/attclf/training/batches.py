@@ -11,6 +11,7 @@ so the cached and the streamed path train the same weights bit for bit.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Protocol, cast
 
 import torch
 from torch import Tensor
@@ -21,13 +22,23 @@ from attclf.training.distributed import Ranks, share
 Batch = dict[str, Tensor]
 
 
+class Windows(Protocol):
+    """A map-style dataset of training windows, ``len`` and ``[i] -> {key: tensor}``: a
+    ``torch.utils.data.Dataset`` with a length (``SequenceDataset``, ``SyntheticLaneDataset``)
+    or a :class:`WindowCache`."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int) -> Batch: ...
+
+
 class WindowCache:
     """Every item of ``dataset`` stacked along a new first axis: ``tensors[key] (N, ...)``.
 
     Items must be dicts of tensors of one shape per key (``docs/dataset_schema.md``).
     """
 
-    def __init__(self, dataset: Dataset) -> None:
+    def __init__(self, dataset: Windows) -> None:
         n = len(dataset)
         first = dataset[0]
         self.tensors: dict[str, Tensor] = {k: torch.empty((n, *v.shape), dtype=v.dtype) for k, v in first.items()}
@@ -52,7 +63,7 @@ class WindowCache:
         return {k: v.index_select(0, index) for k, v in self.tensors.items()}
 
 
-def item_nbytes(dataset: Dataset) -> int:
+def item_nbytes(dataset: Windows) -> int:
     """Bytes of one item of ``dataset`` (all its tensors)."""
     return sum(t.numel() * t.element_size() for t in dataset[0].values())
 
@@ -72,7 +83,7 @@ def _order(n: int, batch_size: int, shuffle: bool, gen: torch.Generator | None) 
         yield perm[full * batch_size:]
 
 
-def loader_batches(data: Dataset | WindowCache, batch_size: int, *, shuffle: bool = False,
+def loader_batches(data: Windows, batch_size: int, *, shuffle: bool = False,
                    gen: torch.Generator | None = None, num_workers: int = 0,
                    device: str | torch.device = "cpu", ranks: Ranks = Ranks()) -> Iterator[Batch]:
     """One pass over ``data`` in batches of ``batch_size`` windows (the last may be smaller).
@@ -91,7 +102,8 @@ def loader_batches(data: Dataset | WindowCache, batch_size: int, *, shuffle: boo
         return
     device = torch.device(device)
     # The order is drawn above; the loader's own generator only feeds its worker seeds.
-    loader = DataLoader(data, batch_sampler=[index.tolist() for index in order], num_workers=num_workers,
+    # (a DataLoader reads any map-style dataset; its annotation asks for the Dataset class)
+    loader = DataLoader(cast("Dataset[Batch]", data), batch_sampler=[index.tolist() for index in order], num_workers=num_workers,
                         generator=torch.Generator(), pin_memory=device.type == "cuda")
     for batch in loader:
         yield batch if device.type == "cpu" else {k: v.to(device, non_blocking=True) for k, v in batch.items()}

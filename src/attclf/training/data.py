@@ -5,15 +5,14 @@ from __future__ import annotations
 from dataclasses import replace
 
 import torch
-from torch.utils.data import Dataset
 
 from attclf.state import DATASET, ESTIMATE
-from attclf.training.batches import WindowCache, item_nbytes
+from attclf.training.batches import WindowCache, Windows, item_nbytes
 from attclf.training.config import TrainConfig, TrainingError
 from attclf.training.synthetic import synthetic_splits
 
 
-def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
+def open_datasets(cfg: TrainConfig) -> tuple[Windows, Windows]:
     """Training and validation sets in the schema of ``docs/dataset_schema.md``.
 
     ``data == "synthetic"``: :func:`attclf.training.synthetic.synthetic_splits`. Otherwise
@@ -30,7 +29,7 @@ def open_datasets(cfg: TrainConfig) -> tuple[Dataset, Dataset]:
             SequenceDataset(cfg.data, split="val", seq_len=cfg.seq_len, images=images))
 
 
-def check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:
+def check_dataset(ds: Windows, cfg: TrainConfig, name: str) -> None:
     if len(ds) == 0:
         why = ("" if cfg.data == "synthetic" else
                f": no episode of {cfg.data} in that split gives a window of --seq-len {cfg.seq_len} frames "
@@ -50,7 +49,7 @@ def check_dataset(ds: Dataset, cfg: TrainConfig, name: str) -> None:
 
 
 
-def state_spread(dataset: Dataset, max_windows: int = 256) -> tuple[float, float, float]:
+def state_spread(dataset: Windows, max_windows: int = 256) -> tuple[float, float, float]:
     """Standard deviations of ``(d, mu, kappa)`` [m, rad, 1/m] over up to ``max_windows``
     windows spread evenly over ``dataset`` (all their frames)."""
     step = max(1, len(dataset) // max_windows)
@@ -58,10 +57,11 @@ def state_spread(dataset: Dataset, max_windows: int = 256) -> tuple[float, float
     cols = states[:, DATASET.take(ESTIMATE)]
     cols = cols[torch.isfinite(cols).all(-1)]
     # A constant quantity (e.g. straight synthetic roads) would divide by zero.
-    return tuple(max(float(x), 1e-6) for x in cols.std(0))
+    d, mu, kappa = (max(float(x), 1e-6) for x in cols.std(0))
+    return d, mu, kappa
 
 
-def with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
+def with_data_spread(cfg: TrainConfig, train_set: Windows) -> TrainConfig:
     """``cfg`` with ``loss.mean_scale`` measured on ``train_set`` where the loss needs it."""
     if cfg.loss.state_mean != "l2" or cfg.loss.mean_scale is not None or not cfg.policy.uses_image:
         return cfg
@@ -70,7 +70,7 @@ def with_data_spread(cfg: TrainConfig, train_set: Dataset) -> TrainConfig:
 
 
 
-def in_memory(dataset: Dataset, cfg: TrainConfig) -> Dataset | WindowCache:
+def in_memory(dataset: Windows, cfg: TrainConfig) -> Windows:
     """``dataset`` decoded once into a :class:`WindowCache` when its windows fit in
     ``cfg.data_cache_gb`` GiB, else ``dataset`` itself (streamed every epoch)."""
     if isinstance(dataset, WindowCache) or not cfg.data_cache_gb:

@@ -16,14 +16,14 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
-from torch.utils.data import Dataset
 
 from attclf.devices import resolve_device as _resolve
 from attclf.policies.checkpoint import load_checkpoint, load_state, save_checkpoint
-from attclf.policies.policies import PolicyNet, build_policy, policy_inputs
-from attclf.training.batches import Batch, WindowCache, loader_batches
+from attclf.policies.policies import PolicyNet, build_policy, image_encoder, policy_inputs
+from attclf.training.batches import Batch, WindowCache, Windows, loader_batches
 from attclf.training.config import TrainConfig, TrainConfigError, TrainingError
 from attclf.training.data import check_dataset, in_memory, with_data_spread
 from attclf.training.distributed import Ranks, join, leave, loss_weight, wrap
@@ -99,7 +99,7 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch,
     return terms
 
 
-def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConfig) -> dict[str, float]:
+def evaluate_loss(net: PolicyNet, dataset: Windows, cfg: TrainConfig) -> dict[str, float]:
     """Loss terms over ``dataset``, each weighted by its batch's valid-frame count (the QP on
     the network's own estimates, as deployed)."""
     device = next(net.parameters()).device
@@ -120,11 +120,11 @@ def evaluate_loss(net: PolicyNet, dataset: Dataset | WindowCache, cfg: TrainConf
     return {k: v / max(total, 1) for k, v in sums.items()}
 
 
-def _on_device(data: Dataset | WindowCache, device: str) -> Dataset | WindowCache:
+def _on_device(data: Windows, device: str) -> Windows:
     return data.to(device) if isinstance(data, WindowCache) else data
 
 
-def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
+def fit(cfg: TrainConfig, train_set: Windows, val_set: Windows) -> FitResult:
     """Train ``cfg.policy`` on ``train_set``; validate on ``val_set`` after every epoch.
 
     With ``cfg.loss.state_mean == "l2"`` and no ``mean_scale`` the data's spread is measured
@@ -141,7 +141,7 @@ def fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset) -> FitResult:
         torch.set_num_threads(threads)
 
 
-def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset, ranks: Ranks) -> FitResult:
+def _fit(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks) -> FitResult:
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
     data_id = {"train": dataset_identity(train_set), "val": dataset_identity(val_set)}
@@ -158,7 +158,7 @@ def _fit(cfg: TrainConfig, train_set: Dataset, val_set: Dataset, ranks: Ranks) -
         return _train(cfg, train_set, val_set, ranks, data_id)
 
 
-def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset | WindowCache, ranks: Ranks,
+def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
            data_id: dict) -> FitResult:
     from tqdm import tqdm
 
@@ -167,7 +167,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
     torch.manual_seed(cfg.seed)
     net = build_policy(cfg.policy).to(cfg.device)
     if cfg.amp and cfg.policy.uses_image:
-        net.backbone.encoder.autocast_dtype = torch.bfloat16
+        image_encoder(net).autocast_dtype = torch.bfloat16
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start_epoch, step, best_val, history = 0, 0, float("inf"), []
     if cfg.resume:
@@ -185,11 +185,11 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
         write_config(out, cfg)
     logger = RunLogger(out) if main else None
     progress = cfg.progress and main
-    saved = dict(train_config=cfg, dataset=data_id)
+    saved: dict[str, Any] = dict(train_config=cfg, dataset=data_id)
     try:
         if cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
             warm = warm_up(net, train_set, cfg, ranks)
-            if main:
+            if logger is not None:
                 logger.log("warmup", 0, warm)
             if progress:
                 print(f"[{cfg.policy.kind}] warm-up: {warm['steps']} steps, L2 {warm['loss']:.4f} "
@@ -218,7 +218,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
                 values = {k: float(v) for k, v in terms.items()}
                 for k, v in values.items():
                     sums[k] = sums.get(k, 0.0) + v
-                if main and step % cfg.log_every == 0:
+                if logger is not None and step % cfg.log_every == 0:
                     logger.log("train_step", step, values)
                 bar.set_postfix(loss=f"{values['loss']:.4f}")
                 bar.update()
@@ -230,7 +230,7 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
                       **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
                       **{f"val_{k}": v for k, v in val.items()}}
             history.append(record)
-            if not main:
+            if logger is None:  # (not the main rank)
                 continue
             logger.log("epoch", step, record)
             # The one term every policy's loss shares and the one that drives: the control L2.

@@ -68,7 +68,7 @@ class LossConfig:
             raise ValueError(f"LossConfig.mean_scale must be three positive spreads, got {self.mean_scale!r}")
 
 
-def _masked_mean(per_frame: Tensor, mask: Tensor) -> Tensor:
+def _masked_mean(per_frame: Tensor | float, mask: Tensor) -> Tensor:
     return torch.where(mask, per_frame, 0.0).sum() / mask.sum().clamp(min=1)
 
 
@@ -97,7 +97,8 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
     loss = cfg.control * terms["control"]
     h: HeadOutputs = out.heads
     if h.d_logvar is not None:
-        nll, l2 = 0.0, 0.0
+        nll: Tensor | float = 0.0
+        l2: Tensor | float = 0.0
         split = cfg.state_mean == "l2"
         for i, (name, col) in enumerate((("d", _D), ("mu", _MU), ("kappa", _KAPPA))):
             _offset, scale = getattr(scaling, name)
@@ -115,8 +116,10 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
             terms["mean_l2"] = _masked_mean(l2 / 3, valid)
             loss = loss + cfg.nll * terms["mean_l2"]
     if h.v_hat is not None:
-        aux = 0.0
+        aux: Tensor | float = 0.0
         for name, col, est in (("v", _V, h.v_hat), ("delta", _DELTA, h.delta_hat)):
+            if est is None:
+                raise ValueError(f"the auxiliary loss needs head output {name}_hat, which is None")
             scale = getattr(scaling, name)[1]
             aux = aux + ((state[..., col].to(est.dtype) - est) / scale) ** 2
         terms["aux"] = _masked_mean(aux / 2, valid)

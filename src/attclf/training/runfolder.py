@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils.data import Dataset
 
 from attclf import runlock
 from attclf.policies.checkpoint import CheckpointError
+from attclf.training.batches import Windows
 from attclf.training.config import RESUME_MAY_CHANGE, TrainConfig, TrainingError
 
 LOCK_NAME = "train.lock"
@@ -35,7 +35,7 @@ def _sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def dataset_identity(dataset: Dataset) -> dict[str, Any]:
+def dataset_identity(dataset: Windows) -> dict[str, Any]:
     """What identifies the data a run trains on: the sha256 of each dataset folder's
     ``manifest.json`` (or of a bare chunk file) for ``attclf generate`` data, the config of the
     synthetic dataset, and the number of windows."""
@@ -46,7 +46,7 @@ def dataset_identity(dataset: Dataset) -> dict[str, Any]:
         ident["synthetic"] = dataclasses.asdict(dataset.config)
         return ident
     files = [Path(f) for f in getattr(dataset, "files", [])]
-    sources = {}
+    sources: dict[str, str] = {}
     for f in files:
         manifest = f.parent / "manifest.json"
         if manifest.is_file():

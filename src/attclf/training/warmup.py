@@ -6,11 +6,11 @@ import time
 
 import torch
 from torch import nn
-from torch.utils.data import Dataset
 
-from attclf.policies.policies import PolicyNet
+from attclf.policies.backbone import ConvEncoder
+from attclf.policies.policies import PolicyNet, image_encoder
 from attclf.state import DATASET, ESTIMATE
-from attclf.training.batches import WindowCache, loader_batches
+from attclf.training.batches import Windows, loader_batches
 from attclf.training.config import TrainConfig
 from attclf.training.distributed import Ranks, loss_weight, wrap
 
@@ -18,7 +18,7 @@ from attclf.training.distributed import Ranks, loss_weight, wrap
 class _Probe(nn.Module):
     """The policy's CNN and a throw-away linear layer: ``image (N, 3, H, W) -> (N, 3)``."""
 
-    def __init__(self, encoder: nn.Module, out: int) -> None:
+    def __init__(self, encoder: ConvEncoder, out: int) -> None:
         super().__init__()
         self.encoder = encoder
         self.head = nn.Linear(encoder.out_dim, out)
@@ -31,15 +31,15 @@ class _Probe(nn.Module):
 _TARGETS = DATASET.take(ESTIMATE)
 
 
-def warm_up(net: PolicyNet, train_set: Dataset | WindowCache, cfg: TrainConfig, ranks: Ranks = Ranks()
+def warm_up(net: PolicyNet, train_set: Windows, cfg: TrainConfig, ranks: Ranks = Ranks()
             ) -> dict[str, float]:
     """``cfg.warmup_steps`` Adam steps at ``cfg.lr`` (3e-3 measured no better on the demo data)
     on the CNN of ``net`` alone: single frames ``(N, 3, H, W)`` -> ``(d, mu, kappa)``, the
     state the CLF needs, through a throw-away linear layer, L2 in units of the data's spread
     (``cfg.loss.mean_scale``, else the heads' scaling). Returns the first and the last step's
     loss, the wall time [s] and the steps run."""
-    encoder = net.backbone.encoder
-    device = encoder.layers[0].weight.device
+    encoder = image_encoder(net)
+    device = next(encoder.parameters()).device
     probe = _Probe(encoder, len(_TARGETS)).to(device)
     model = wrap(probe, ranks)
     sc = cfg.policy.heads.scaling
