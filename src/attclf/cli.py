@@ -52,7 +52,7 @@ def one_line(exc: BaseException) -> str:
     return " ".join(text.split())
 
 
-def _interrupted(exc: BaseException) -> bool:
+def _interrupted(exc: BaseException | None) -> bool:
     """Whether ``exc`` is, or was caused by, Ctrl-C (Python wraps a KeyboardInterrupt raised
     while a class body is set up, as in a lazy import, in a RuntimeError)."""
     seen: set[int] = set()

@@ -63,7 +63,7 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, prefix: str =
             continue
         tp = hints[f.name]
         name = prefix + f.name
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             add_dataclass_args(parser, tp, prefix=name + ".")
             continue
         default = f.default if f.default is not dataclasses.MISSING else (
@@ -94,6 +94,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, prefix: str =
 
 def dataclass_from_args(ns: argparse.Namespace, cls: type[T], prefix: str = "", base: T | None = None) -> T:
     """Build ``cls`` from parsed flags; fields not given keep ``base``'s (or the default)."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls.__name__} is not a dataclass")
     values = vars(ns)
     hints = typing.get_type_hints(cls)
     kwargs: dict[str, Any] = {}
@@ -102,7 +104,7 @@ def dataclass_from_args(ns: argparse.Namespace, cls: type[T], prefix: str = "", 
             continue
         name = prefix + f.name
         tp = hints[f.name]
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             inner_base = getattr(base, f.name) if base is not None else None
             kwargs[f.name] = dataclass_from_args(ns, tp, prefix=name + ".", base=inner_base)
         elif name in values:

@@ -297,10 +297,10 @@ class LaneKeepingCore:
         kappa_fn = MultiRoadCurvature([self.roads[i] for i in idx])
         noise = None
         if any(c.process_noise):
-            noise = np.zeros((idx.size, STATE_DIM))
+            draws = np.zeros((idx.size, STATE_DIM))
             for k, i in enumerate(idx):
-                noise[k, 1:] = self.rngs[i].normal(0.0, 1.0, 4) * np.asarray(c.process_noise)
-            noise = torch.as_tensor(noise)
+                draws[k, 1:] = self.rngs[i].normal(0.0, 1.0, 4) * np.asarray(c.process_noise)
+            noise = torch.as_tensor(draws)
         x_new = plant_step(xs, us, c.dt, kappa_fn, vp, noise=noise).numpy()
         # plant_step holds delta at the stop: a held value sits exactly on it.
         self.at_stop[idx] = np.abs(x_new[:, DELTA]) >= vp.delta_max
@@ -332,7 +332,13 @@ class LaneKeepingCore:
     # -- observations -----------------------------------------------------------------------
 
     def kappa(self) -> np.ndarray:
-        return np.array([float(r.kappa_np(x[S])) for r, x in zip(self.roads, self.x)])
+        return np.array([float(self._road(i).kappa_np(x[S])) for i, x in enumerate(self.x)])
+
+    def _road(self, i: int) -> Road:
+        road = self.roads[i]
+        if road is None:
+            raise RuntimeError(f"car {i} has no road yet: reset it first")
+        return road
 
     def states(self, kappa: np.ndarray) -> np.ndarray:
         """Observed ``(d, mu, v, delta, kappa)`` ``(n, 5)`` float32 (``v, delta`` with sensor noise)."""
@@ -348,14 +354,18 @@ class LaneKeepingCore:
             return np.zeros((self.n, H, W, 3), dtype=np.uint8)
         x = torch.as_tensor(self.x)
         frames = torch.as_tensor(self.steps, dtype=torch.float32)
-        return self.renderer.render(self.roads, self.scenes, x[:, S], x[:, D], x[:, MU], frames).numpy()
+        scenes = [s for s in self.scenes if s is not None]
+        if len(scenes) != self.n:
+            raise RuntimeError("a car has no scene yet: reset every car first")
+        roads = [self._road(i) for i in range(self.n)]
+        return self.renderer.render(roads, scenes, x[:, S], x[:, D], x[:, MU], frames).numpy()
 
     def info(self, i: int, kappa: float, road: bool = False) -> dict:
         """Ground truth of car ``i``; the road by its seed (``road_seed``, ``-1`` when it was
         passed as an option), the :class:`~attclf.road.Road` itself under ``"road"`` only with
         ``road=True`` (its geometry pickles to about 0.8 MB)."""
         x = self.x[i]
-        r = self.roads[i]
+        r = self._road(i)
         X, Y, psi = (float(a) for a in r.to_world_np(x[S], x[D], x[MU]))
         out = {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
                "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),

@@ -130,9 +130,9 @@ class LaneKeepingEnv(gym.Env):
         if np.shape(action) != (2,):
             raise ValueError(f"action must have shape (2,) (u_a [m/s^2], u_omega [rad/s]), got shape {np.shape(action)}")
         u = check_actions(np.asarray(action, dtype=np.float64)[None], 1, self.config.action_high)
-        reward, terminated, _ = self.core.step(u)
+        reward, ended, _ = self.core.step(u)
         obs, info = self._observe()
-        terminated = bool(terminated[0])
+        terminated = bool(ended[0])
         truncated = bool(self.core.steps[0] >= self.config.max_steps) and not terminated
         self._needs_reset = terminated or truncated
         return obs, float(reward[0]), terminated, truncated, info

@@ -157,15 +157,15 @@ class Objects:
                 torch.where(drawn[:, k], r1b[:, k], -inf), torch.where(drawn[:, k], r2b[:, k], -inf)).amax()]).tolist()
             if not math.isfinite(ends[0]):
                 continue
-            lo, hi = max(0, int(ends[0] / 4.0 - 1)), min(self.H, int(ends[1] / 4.0 + 2))
-            if lo >= hi:
+            row0, row1 = max(0, int(ends[0] / 4.0 - 1)), min(self.H, int(ends[1] / 4.0 + 2))
+            if row0 >= row1:
                 continue
-            v = vK[:, lo:hi]
+            v = vK[:, row0:row1]
             m1 = box_coverage(v, r1a[:, k, None], r1b[:, k, None])  # (B, hi - lo, W)
             m2 = box_coverage(v, r2a[:, k, None], r2b[:, k, None])
             c1, c2 = col1[:, :, k, None], col2[:, :, k, None]  # (B, 3, 1, W)
             colour = torch.addcmul(c2, m1[:, None], c1 - c2)
-            img[:, :, lo:hi].lerp_(colour, m1.add_(m2).clamp_(max=1)[:, None])
+            img[:, :, row0:row1].lerp_(colour, m1.add_(m2).clamp_(max=1)[:, None])
 
 
 def box_coverage(v: Tensor, a: Tensor, b: Tensor) -> Tensor:

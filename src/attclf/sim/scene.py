@@ -287,7 +287,7 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     objects = _draw_objects(rng, road, environment, season, v, c.object_density, c.randomize)
     factors = {"time": time_, "weather": weather, "season": season, "center_line": center,
                "environment": environment, "glare": glare}
-    values = {k: (float(x) if np.isscalar(x) else tuple(float(y) for y in x)) for k, x in v.items()}
+    values = {k: (tuple(float(y) for y in x) if isinstance(x, (tuple, list, np.ndarray)) else float(x)) for k, x in v.items()}
     return Scene(seed=int(seed), factors=factors, values=values, params=params, objects=objects)
 
 

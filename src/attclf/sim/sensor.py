@@ -70,8 +70,8 @@ class Sensor:
         y = torch.addcmul(noise[:, None], flat, gain.sqrt_().mul_(255.0)[:, None]).clamp_(0.5, 255.5)
         # To uint8 (truncation), channels-last: one strided write per channel is the cheapest
         # transpose torch has on CPU here (permute + copy costs about twice as much).
-        for c in range(3):
-            dst[..., c] = y[:, c].view(B, H, W)
+        for ch in range(3):
+            dst[..., ch] = y[:, ch].view(B, H, W)
 
 
 def noise_offsets(frame: Tensor, seed: Tensor) -> Tensor:
