@@ -20,7 +20,9 @@ lie beyond. Lane-edge line positions follow ``road.width`` (the ego lane is the 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -155,6 +157,35 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     """
     rng = np.random.default_rng(seed)
     c = config
+    time_, weather, season, center, environment, glare = _draw_factors(rng, c)
+    u: _Uniform = rng.uniform if c.randomize else _midpoint
+    # The stages draw from ``rng`` in this order; a scene depends on it.
+    v: dict[str, Any] = {}
+    _light_and_sky(v, rng, u, time_, weather, glare, heading)
+    _ground(v, rng, u, season, glare, c.randomize)
+    _markings(v, rng, u, road, center, c.randomize)
+    _shadows_and_camera(v, rng, u, time_, weather, season, environment, c.randomize, c.camera_effects)
+
+    params = torch.zeros(PARAM_DIM, dtype=torch.float32)
+    for name, n in PARAM_LAYOUT:
+        params[PARAM_SLICES[name]] = torch.as_tensor(v[name], dtype=torch.float32).reshape(n)
+    objects = _draw_objects(rng, road, environment, season, v, c.object_density, c.randomize)
+    factors = {"time": time_, "weather": weather, "season": season, "center_line": center,
+               "environment": environment, "glare": glare}
+    values = {k: (tuple(float(y) for y in x) if isinstance(x, (tuple, list, np.ndarray)) else float(x)) for k, x in v.items()}
+    return Scene(seed=int(seed), factors=factors, values=values, params=params, objects=objects)
+
+
+_Uniform = Callable[[float, float], float]
+
+
+def _midpoint(lo: float, hi: float) -> float:
+    """The fixed scene's stand-in for a uniform draw."""
+    return 0.5 * (lo + hi)
+
+
+def _draw_factors(rng: np.random.Generator, c: SceneConfig) -> tuple[str, str, str, str, str, bool]:
+    """The scene's factors ``(time, weather, season, centre line, environment, glare)``."""
     if c.randomize:
         time_ = _choice(rng, TIMES, c.p_time)
         weather = _choice(rng, WEATHERS, c.p_weather)
@@ -167,10 +198,12 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     if glare:
         # The paper's failure case: low winter sun straight ahead, snow on the roadside.
         time_, weather, season = "day", "clear", "winter"
-    u = rng.uniform if c.randomize else (lambda lo, hi, *a: 0.5 * (lo + hi))
-    v: dict = {}
+    return time_, weather, season, center, environment, glare
 
-    # -- light and sky ----------------------------------------------------------------------
+
+def _light_and_sky(v: dict[str, Any], rng: np.random.Generator, u: _Uniform, time_: str, weather: str,
+                   glare: bool, heading: float) -> None:
+    """Sun, ambient light, sky, clouds, fog and wetness into ``v``."""
     if time_ == "day":
         v["sun_el"] = u(0.03, 0.12) if glare else u(0.35, 1.2)
         v["sun_rgb"] = (1.0, 0.96, 0.88)
@@ -213,7 +246,10 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
         v["wet"] = u(0.6, 1.0)
     v["fog_rgb"] = v["sky_horizon"]
 
-    # -- ground -----------------------------------------------------------------------------
+
+def _ground(v: dict[str, Any], rng: np.random.Generator, u: _Uniform, season: str, glare: bool,
+            randomize: bool) -> None:
+    """Asphalt, patches, snow, verge, shoulder and texture into ``v``."""
     grey = u(0.16, 0.36)
     tint = u(-0.03, 0.03)
     wet_dark = 1 - 0.45 * v["wet"]
@@ -228,7 +264,7 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     if v["snow"] > 0:
         verge = tuple((1 - v["snow"]) * a + v["snow"] * b for a, b in zip(verge, (0.92, 0.94, 0.97)))
     v["verge_rgb"] = verge
-    shoulder_kind = rng.integers(3) if c.randomize else 1
+    shoulder_kind = rng.integers(3) if randomize else 1
     v["shoulder_rgb"] = [(0.45, 0.42, 0.37), v["asphalt_rgb"], tuple(0.7 * x + 0.1 for x in verge)][shoulder_kind]
     if v["snow"] > 0.8:
         v["shoulder_rgb"] = tuple(0.5 * a + 0.5 * b for a, b in zip(v["shoulder_rgb"], verge))
@@ -237,14 +273,17 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     v["tex_verge"] = u(0.1, 0.35)
     v["tex_phase"] = (u(0, 6.3), u(0, 6.3), u(0, 6.3))
 
-    # -- markings ---------------------------------------------------------------------------
+
+def _markings(v: dict[str, Any], rng: np.random.Generator, u: _Uniform, road: Road, center: str,
+              randomize: bool) -> None:
+    """Edge and centre lines (colour, width, offsets, dashes) into ``v``."""
     half = 0.5 * road.width
     white = _jitter(rng, (0.88, 0.88, 0.85), 0.05)
     yellow = _jitter(rng, (0.85, 0.65, 0.12), 0.1)
     v["edge_rgb"] = white
-    v["center_rgb"] = yellow if (rng.uniform() < 0.6 or not c.randomize) else white
+    v["center_rgb"] = yellow if (rng.uniform() < 0.6 or not randomize) else white
     v["edge_hw"] = u(0.05, 0.1)
-    v["edge_alpha"] = (u(0.35, 1.0) if rng.uniform() < 0.85 else 0.0) if c.randomize else 1.0
+    v["edge_alpha"] = (u(0.35, 1.0) if rng.uniform() < 0.85 else 0.0) if randomize else 1.0
     if center == "single_lane":
         v["edge_c"], v["edge_e"] = 0.0, half
     else:
@@ -259,14 +298,17 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     v["dash_duty"] = u(0.25, 0.45) if dashed else 1.0
     v["dash_phase"] = u(0.0, 1.0)
 
-    # -- shadows and camera -----------------------------------------------------------------
+
+def _shadows_and_camera(v: dict[str, Any], rng: np.random.Generator, u: _Uniform, time_: str, weather: str,
+                        season: str, environment: str, randomize: bool, camera_effects: bool) -> None:
+    """Tree shadows, exposure, noise, blur, vignetting and the distant hills into ``v``."""
     sunny = weather == "clear" and time_ != "night"
-    v["shadow_strength"] = u(0.4, 0.8) if (sunny and (rng.uniform() < 0.6 or not c.randomize)) else 0.0
+    v["shadow_strength"] = u(0.4, 0.8) if (sunny and (rng.uniform() < 0.6 or not randomize)) else 0.0
     v["shadow_period"] = u(6.0, 25.0)
     v["shadow_duty"] = u(0.15, 0.5)
     v["shadow_shear"] = u(-1.5, 1.5)
     v["shadow_phase"] = u(0.0, 1.0)
-    fx = c.camera_effects and c.randomize
+    fx = camera_effects and randomize
     v["exposure"] = (u(0.75, 1.35) if fx else 1.0) * (1.6 if time_ == "night" else 1.0)
     v["noise_std"] = u(0.0, 0.03) if fx else 0.0
     v["blur"] = (u(0.2, 1.0) if rng.uniform() < 0.35 else 0.0) if fx else 0.0
@@ -280,15 +322,6 @@ def draw_scene(seed: int, road: Road, config: SceneConfig = SceneConfig(), headi
     v["hill_rgb"] = tuple(0.55 * a + 0.45 * b for a, b in zip(hill, v["sky_horizon"]))
     if time_ == "night":
         v["hill_rgb"] = tuple(0.5 * x for x in v["sky_horizon"])
-
-    params = torch.zeros(PARAM_DIM, dtype=torch.float32)
-    for name, n in PARAM_LAYOUT:
-        params[PARAM_SLICES[name]] = torch.as_tensor(v[name], dtype=torch.float32).reshape(n)
-    objects = _draw_objects(rng, road, environment, season, v, c.object_density, c.randomize)
-    factors = {"time": time_, "weather": weather, "season": season, "center_line": center,
-               "environment": environment, "glare": glare}
-    values = {k: (tuple(float(y) for y in x) if isinstance(x, (tuple, list, np.ndarray)) else float(x)) for k, x in v.items()}
-    return Scene(seed=int(seed), factors=factors, values=values, params=params, objects=objects)
 
 
 def _draw_objects(rng, road: Road, environment: str, season: str, v: dict, density: float,
