@@ -74,8 +74,24 @@ class Ground:
 
     def __call__(self, p: Params, roads, pose: Tensor, sun_az: Tensor) -> Tensor:
         """Ground pixels ``(B, 3, Pg)``; ``sun_az (B, 1)`` sun azimuth in the car frame."""
-        B = p.P.shape[0]
         s, lat, absl = self._sample_field(roads, pose)
+        w, asp, nl = self._surface_weights(p, roads, s, lat, absl)
+        names = ("verge_rgb", "shoulder_rgb", "asphalt_rgb", "edge_rgb", "center_rgb", "patch_rgb")[: w.shape[1]]
+        albedo = torch.bmm(torch.stack([p[n] for n in names], dim=2), w)  # (B, 3, Pg)
+        shade = self._texture(p, s, lat, asp, nl)
+        # Fog: share of the surface left (keep), the rest is fog colour.
+        keep = torch.mul(self.g_dist, -(p["fog_density"] + 0.002)).exp_()
+        torch.minimum(keep, self.g_near, out=keep)
+        col = albedo.mul_(self._light(p, s, lat, shade, keep))
+        E, G = self._emission(p, s, lat, w, asp, keep, sun_az)
+        return col.baddbmm_(torch.stack(E, dim=2), torch.stack(G, dim=1))
+
+    def _surface_weights(self, p: Params, roads, s: Tensor, lat: Tensor, absl: Tensor
+                         ) -> tuple[Tensor, Tensor, Tensor]:
+        """Weights ``w (B, 5 | 6, Pg)`` of the surface colours (verge, shoulder, asphalt, edge,
+        centre and, where a scene has them, patches), the asphalt coverage ``asp (B, Pg)`` and
+        ``1 - lines`` ``(B, Pg)``."""
+        B = p.P.shape[0]
         inv_fp, neg_inv_fp = self.g_inv_fp, self.g_neg_inv_fp
 
         def dist_to(c: Tensor) -> Tensor:
@@ -89,7 +105,6 @@ class Ground:
             dist.sub_(hw).mul_(neg_inv_fp).add_(0.5).clamp_(0, 1)
             torch.mul(dist, fade, out=out)
 
-        # Weights of the surface colours (verge, shoulder, asphalt, edge, centre, patch).
         patches = p.rows("patch_prob")
         w = torch.empty(B, 6 if patches.size else 5, s.shape[1])
         # The centre line sits at l = w/2, and so does the edge of a two-lane road: one
@@ -122,19 +137,22 @@ class Ground:
             torch.mul(patch, nl, out=w[:, 5])
         else:
             torch.mul(asp, nl, out=w[:, 2])
-        names = ("verge_rgb", "shoulder_rgb", "asphalt_rgb", "edge_rgb", "center_rgb", "patch_rgb")[: w.shape[1]]
-        albedo = torch.bmm(torch.stack([p[n] for n in names], dim=2), w)  # (B, 3, Pg)
-        # Texture: a few sinusoids in (s, l), faded where a pixel spans a period.
+        return w, asp, nl
+
+    def _texture(self, p: Params, s: Tensor, lat: Tensor, asp: Tensor, nl: Tensor) -> Tensor:
+        """Shade ``(B, Pg)`` of the surface texture: a few sinusoids in (s, l), faded where a
+        pixel spans a period, stronger on the verge than on asphalt, none on the lines."""
         ph = p["tex_phase"]
-        tex = None
-        for k, (fs, fl) in enumerate(_TEX):
+        (fs, fl), *rest = _TEX
+        tex = torch.add(ph[:, 0:1], s, alpha=fs).add_(lat, alpha=fl).sin_().mul_(self.g_tex_att[0])
+        for k, (fs, fl) in enumerate(rest, start=1):
             arg = torch.add(ph[:, k:k + 1], s, alpha=fs).add_(lat, alpha=fl).sin_()
-            tex = arg.mul_(self.g_tex_att[k]) if tex is None else tex.addcmul_(arg, self.g_tex_att[k])
+            tex.addcmul_(arg, self.g_tex_att[k])
         amp = torch.addcmul(p["tex_verge"], asp, p["tex_asphalt"] - p["tex_verge"])
-        shade = tex.mul_(amp).mul_(nl).add_(1)
-        # Fog: share of the surface left (keep), the rest is fog colour.
-        keep = torch.mul(self.g_dist, -(p["fog_density"] + 0.002)).exp_()
-        torch.minimum(keep, self.g_near, out=keep)
+        return tex.mul_(amp).mul_(nl).add_(1)
+
+    def _light(self, p: Params, s: Tensor, lat: Tensor, shade: Tensor, keep: Tensor) -> Tensor:
+        """Light ``(B, 3, Pg)`` on the surface, shade and fog included."""
         # Light = ambient + sun * direct + headlights, times shade and fog, as one matmul of
         # per-scene colours with single-channel maps; shadows and headlights where present.
         sun_up = torch.sin(p["sun_el"]).clamp(min=0) + 0.15 * (p["sun_el"] > 0).float()
@@ -148,8 +166,12 @@ class Ground:
         if lights.size:
             L.append(self._beam_rgb * p["headlights"])
             F.append(torch.mul(F[0], self.g_beam))
-        col = albedo.mul_(torch.bmm(torch.stack(L, dim=2), torch.stack(F, dim=1)))
-        # Emission: fog; wet asphalt mirrors the sky and the sun in a streak below it; snow
+        return torch.bmm(torch.stack(L, dim=2), torch.stack(F, dim=1))
+
+    def _emission(self, p: Params, s: Tensor, lat: Tensor, w: Tensor, asp: Tensor, keep: Tensor,
+                  sun_az: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """Emitted light as per-scene colours ``E`` ``(B, 3)`` and their maps ``G`` ``(B, Pg)``."""
+        # Fog; wet asphalt mirrors the sky and the sun in a streak below it; snow
         # sparkles in glare.
         E, G = [p["fog_rgb"]], [torch.add(self._one, keep, alpha=-1)]
         wet = p.rows("wet")
@@ -169,7 +191,7 @@ class Ground:
             sp[g] = spark.mul_(w[g, 0]).mul_(keep[g])
             E.append(p["sun_rgb"] * (p["snow"] * p["glare"]))
             G.append(sp)
-        return col.baddbmm_(torch.stack(E, dim=2), torch.stack(G, dim=1))
+        return E, G
 
     def _sample_field(self, roads, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``s, l, |l|`` ``(B, Pg)`` [m] of every ground pixel's ground point."""
