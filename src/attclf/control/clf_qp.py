@@ -8,6 +8,7 @@ speed-holding reference control (:func:`speed_reference`), the true state, and t
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from attclf.state import CONTROL_DIM, STATE_DIM, V
 
 __all__ = ["CLFQPConfig", "CLFQPController", "speed_reference"]
 
-_DTYPE_NAMES = {torch.float32: "float32", torch.float64: "float64"}
+_DTYPE_NAMES: dict[torch.dtype, Literal["float32", "float64"]] = {torch.float32: "float32", torch.float64: "float64"}
 
 
 def speed_reference(v: Tensor, v_target: float, k_v: float, params: VehicleParams) -> Tensor:

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -103,10 +104,12 @@ class _Workspace:
         self.outputs = {f.name_out(i): np.zeros(f.size1_out(i)) for i in range(f.n_out())}
         self.inputs["lbg"][:], self.inputs["ubg"][:] = pb.lbg, pb.ubg
         self.buffer, self._eval = f.buffer()
+        # (casadi's stub asks for a size the binding reads from the buffer, and for a Buffer
+        # where it takes any memoryview)
         for i, a in enumerate(self.inputs.values()):
-            self.buffer.set_arg(i, memoryview(a))
+            self.buffer.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
         for i, a in enumerate(self.outputs.values()):
-            self.buffer.set_res(i, memoryview(a))
+            self.buffer.set_res(i, memoryview(a))  # type: ignore[call-arg, arg-type]
 
     def solve(self) -> dict:
         """Run the solver on :attr:`inputs`; returns its stats (``success`` false if it returned an error)."""
@@ -183,7 +186,7 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
                   math.sqrt(cfg.wN_v) * (xN[V] - v_ref)]
     r = ca.vertcat(*residuals)
     f = ca.sumsqr(r)
-    g = ca.vertcat(*g)
+    g_all = ca.vertcat(*g)
 
     inf = np.inf
     x_lo = np.array([-inf, -inf, -inf, params.v_min, -params.delta_max])
@@ -196,21 +199,21 @@ def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
     lbg = np.tile(np.r_[np.zeros(STATE_DIM), params.singularity_margin], N)
     ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf], N)
 
-    nlp = {"x": w, "p": p, "f": f, "g": g}
-    common: dict = {"print_time": False}
+    nlp = {"x": w, "p": p, "f": f, "g": g_all}
+    common: dict[str, Any] = {"print_time": False}
     if cfg.jit:
         # Compiles the NLP's functions (mostly the constraint Jacobian) to C with the system
         # compiler; CasADi's SX virtual machine is otherwise about half the solve time.
         common.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False})
     if cfg.solver == "ipopt":
-        opts = {**common, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
+        opts: dict[str, Any] = {**common, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
                                     "warm_start_init_point": "yes" if cfg.warm_start else "no",
                                     "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                                     "warm_start_slack_bound_push": 1e-9, "mu_init": 1e-3 if cfg.warm_start else 0.1}}
         solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
     else:
         # Gauss-Newton: Hessian of the Lagrangian ~ lam_f * 2 J_r' J_r, constant here.
-        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.numel())
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_all.numel())
         J = ca.jacobian(r, w)
         H = lam_f * 2 * ca.mtimes(J.T, J)
         hess = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [H],
@@ -322,6 +325,7 @@ class NMPCController:
                 break
             success, status_text = False, "curvature window exceeded"
             w0, lam_x0, lam_g0 = w, out["lam_x"].copy(), out["lam_g"].copy()
+        fallback: FallbackName
         if success:
             X, U = _split(w, cfg.N)
             self._plan = _Plan(X, U, out["lam_x"].copy(), out["lam_g"].copy())

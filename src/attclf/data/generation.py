@@ -165,7 +165,8 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
         if not alive.any():
             break
     lengths = np.array([len(r["step"]) for r in rec], dtype=np.int64)
-    cat = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
+    # arrays, but the return-status texts stay a list of str
+    cat: dict[str, Any] = {k: np.concatenate([np.asarray(r[k]) for r in rec]) if k != "return_status"
            else [s for r in rec for s in r[k]] for k in rec[0]}
     out: dict[str, Any] = {
         "image": np.ascontiguousarray(cat["image"], dtype=np.uint8),
@@ -201,7 +202,7 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
     # the file the resumed run is writing (both would commit identical content anyway).
     tmp = path.with_name(f"{path.name}.{os.getpid()}{TMP_SUFFIX}")
     n = int(arrays["state"].shape[0])
-    comp = {"compression": cfg.compression}
+    comp: dict[str, Any] = {"compression": cfg.compression}
     if cfg.compression == "gzip":
         comp["compression_opts"] = cfg.compression_level
     str_dt = h5py.string_dtype()

@@ -176,7 +176,7 @@ def _run_ray(fn, tasks, init, init_args, workers, address, on_result, poll, what
 
     started = not ray.is_initialized()
     if started:
-        opts = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
+        opts: dict[str, Any] = dict(include_dashboard=False, configure_logging=False, log_to_driver=False)
         try:
             ray.init(address=address, **opts) if address else ray.init(num_cpus=workers, **opts)
         except Exception as exc:

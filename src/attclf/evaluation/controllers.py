@@ -288,6 +288,8 @@ def build_controller(spec: ControllerSpec):
         from attclf.control.clf_qp import CLFQPConfig, CLFQPController
         return CLFQPController(CLFQPConfig())
     from attclf.policies.checkpoint import load_controller
+    if spec.checkpoint is None:
+        raise EvaluationError(f"controller {spec.base!r} needs a checkpoint")
     policy = load_controller(spec.checkpoint, spec.kind, spec.device)
     if spec.uncertainty_samples is not None:
         return UncertaintyController(policy, spec.uncertainty_samples)

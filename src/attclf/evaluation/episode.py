@@ -108,9 +108,10 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
     }
     if record:
         n = len(u_all)
-        traj = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}
-        traj.update(u_a=u_all[:, U_A].tolist(), u_omega=u_all[:, U_OMEGA].tolist(), intervened=intervened.tolist())
-        out["trajectory"] = traj
+        recorded: dict[str, list | None] = {k: (v[:n] if any(x is not None for x in v) else None)
+                                            for k, v in traj.items()}
+        recorded.update(u_a=u_all[:, U_A].tolist(), u_omega=u_all[:, U_OMEGA].tolist(), intervened=intervened.tolist())
+        out["trajectory"] = recorded
     return out
 
 

@@ -139,6 +139,7 @@ def run_key(describe: dict, suite: SuiteConfig) -> str:
 
 
 def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") -> list[_Entry]:
+    items: list[tuple[object, object]]
     if isinstance(controllers, Mapping):
         items = list(controllers.items())
     else:
@@ -156,13 +157,14 @@ def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") 
             describe = spec.describe()
             out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
         elif _is_instance(obj) or callable(obj):
-            describe = obj.describe() if callable(getattr(obj, "describe", None)) else None
+            describe_fn = getattr(obj, "describe", None)
+            described = describe_fn() if callable(describe_fn) else None
             # What it is: the class of an instance, the class or function a factory calls.
             kind = getattr(obj, "func", obj) if not _is_instance(obj) else type(obj)
-            spec = {"name": name, "type": f"{kind.__module__}.{getattr(kind, '__qualname__', repr(kind))}",
-                    **(describe or {})}
-            out.append(_Entry(name, obj, _observation(obj), spec,
-                              run_key(spec, suite) if describe is not None else None,
+            desc = {"name": name, "type": f"{kind.__module__}.{getattr(kind, '__qualname__', repr(kind))}",
+                    **(described or {})}
+            out.append(_Entry(name, obj, _observation(obj), desc,
+                              run_key(desc, suite) if described is not None else None,
                               _period(obj) if _is_instance(obj) else None))
         else:
             raise EvaluationError(f"controller {name!r}: expected a Controller (reset, act) or a factory "
@@ -277,7 +279,7 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
     partial = partial_path_for(cfg.output) if cfg.output else None
     if cfg.output:
         check_output(cfg.output)
-        if not cfg.resume and partial.exists():
+        if not cfg.resume and partial is not None and partial.exists():
             partial.unlink()
     results: dict[tuple[int, int], dict] = {}
     if partial is not None:
@@ -340,7 +342,8 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
                                             for si in range(len(entries))], device)
     if cfg.output:
         write_results(cfg.output, out)
-        partial.unlink(missing_ok=True)
+        if partial is not None:
+            partial.unlink(missing_ok=True)
     return out
 
 
