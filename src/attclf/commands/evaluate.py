@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"attclf evaluate: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        kept = f"finished episodes are kept in {partial}; " if partial is not None else ""
-        print(f"\nattclf evaluate: interrupted; {kept}rerun the same command to resume", file=sys.stderr)
+        where = f"finished episodes are kept in {partial}; " if partial is not None else ""
+        print(f"\nattclf evaluate: interrupted; {where}rerun the same command to resume", file=sys.stderr)
         return 130
     print(format_table(results))
     if cfg.output:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -129,7 +130,7 @@ def render_frame(image: np.ndarray, scale: int, state: np.ndarray, u: np.ndarray
     return np.asarray(canvas)
 
 
-def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = "normal", steps: int = 300,
+def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: Scenario = "normal", steps: int = 300,
           path: str | Path = "drive.gif", scale: int = 2, frame_stride: int = 2) -> Path:
     """Drive ``spec`` for ``steps`` steps in the episode ``seed`` of ``scenario``; save a video.
 
@@ -149,7 +150,7 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
     cam = suite.env_config(render=True).camera
     check_specs([spec], (cam.height, cam.width))
     frames: list[np.ndarray] = []
-    counter = {"interventions": 0}
+    counter: dict[str, Any] = {"interventions": 0}  # and "last": the step not yet drawn
 
     def on_step(k, obs, info, u, controller):
         counter["last"] = (k, obs["image"], info, u, attention_of(controller), estimate_of(controller))

@@ -31,7 +31,8 @@ def perception_quality(net, dataset, max_windows: int = 200) -> dict[str, dict[s
     from attclf.policies import policy_inputs
 
     keys = ("d", "mu", "kappa", "frozen_d", "delta")
-    est, true = {k: [] for k in keys}, {k: [] for k in ("d", "mu", "kappa", "delta")}
+    est: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+    true: dict[str, list[torch.Tensor]] = {k: [] for k in ("d", "mu", "kappa", "delta")}
     fixed = dataset[0]["image"][:1]
     with torch.inference_mode():
         for i in range(0, len(dataset), max(1, len(dataset) // max_windows)):
@@ -107,7 +108,8 @@ def uncertainty_figure(net, dataset, path: Path, samples: int) -> None:
     mean = torch.stack([h["d_mean"], h["mu_mean"], h["kappa_mean"]])
     log_var = torch.stack([h["d_logvar"], h["mu_logvar"], h["kappa_logvar"]])
     c = net.config.clf
-    result = propagate(mean, log_var, *(float(h[k]) for k in ("v", "delta", "k1", "k2", "c1")), h["u_ref"],
+    v, delta, k1, k2, c1 = (float(h[k]) for k in ("v", "delta", "k1", "k2", "c1"))
+    result = propagate(mean, log_var, v, delta, k1, k2, c1, h["u_ref"],
                        UncertaintyConfig(num_samples=max(samples, 100)), torch.Generator().manual_seed(0),
                        eps=c.eps, H=(c.H_a, c.H_omega), slack_weight=c.slack_weight, params=net.config.vehicle)
     plot_propagation(result, path)

@@ -18,6 +18,7 @@ folder is touched; the folder is locked for the run.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -31,8 +32,11 @@ from attclf.methods import LEARNED_NAMES, controller_name, policy_kind, seeded, 
 from attclf.runlock import run_lock
 
 
-def train_dir(cfg: ReproduceConfig, kind: str, k: int = 0) -> Path:
-    """The training folder of policy ``kind`` with the k-th seed."""
+def train_dir(cfg: ReproduceConfig, kind: str | None, k: int = 0) -> Path:
+    """The training folder of policy ``kind`` with the k-th seed (None: a method that is not
+    learned, which has none)."""
+    if kind is None:
+        raise ValueError("nmpc and clf are not trained: they have no training folder")
     return cfg.run_dir / "train" / seeded(kind, k)
 
 
@@ -145,7 +149,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
     todo = [t for t in tasks if not stages.done(f"train-{seeded(*t)}")]
     if cfg.workers <= 1 or len(todo) <= 1:
         for kind, k in tasks:
-            stages.run(f"train-{seeded(kind, k)}", lambda kind=kind, k=k: stage_train(cfg, kind, k))
+            stages.run(f"train-{seeded(kind, k)}", functools.partial(stage_train, cfg, kind, k))
         return
     for t in tasks:
         if t not in todo:
@@ -158,7 +162,8 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
         name = f"train-{seeded(*task[1:])}"
         stages.finish(name, info.pop("seconds"), info)
         bar.update(1)
-        bar.write(f"[reproduce] {name}: {stages.record(name)['seconds']} s")
+        done = stages.record(name)
+        bar.write(f"[reproduce] {name}: {done['seconds'] if done else '?'} s")
 
     try:
         run_tasks(_train_task, [(cfg, kind, k) for kind, k in todo], init=torch.set_num_threads, init_args=(1,),

@@ -18,6 +18,7 @@ from attclf.methods import label, method
 from attclf.report.stats import (
     LEVEL,
     Interval,
+    Verdict,
     bootstrap_difference,
     bootstrap_mean,
     combine,
@@ -78,7 +79,8 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
     """``names[0] < names[1] < ...`` in the per-episode ``key``."""
     if (row := _missing(claim, paper, ctrls, names, key)) is not None:
         return row
-    parts, means = [], {}
+    parts: list[tuple[Verdict, str]] = []
+    means: dict[str, Interval] = {}
     for a, b in itertools.pairwise(names):
         try:
             ma, mb, d = _pair(ctrls, a, b, key)

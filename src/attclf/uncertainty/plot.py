@@ -7,6 +7,8 @@ imported when called).
 
 from __future__ import annotations
 
+import os
+
 import torch
 
 from attclf.dynamics import U_OMEGA
@@ -14,7 +16,7 @@ from attclf.uncertainty.config import SD, SMU, PropagationResult
 from attclf.uncertainty.kde import kde_log_density
 
 
-def plot_propagation(result: PropagationResult, path: str | None = None, title: str | None = None,
+def plot_propagation(result: PropagationResult, path: str | os.PathLike[str] | None = None, title: str | None = None,
                      num_points: int = 400):
     """The paper's Fig. 4b: state samples in ``(d, mu)`` (coloured by their ``u_omega``) and
     the density over the steering rate ``u_omega``.
