@@ -20,12 +20,9 @@ DOC = ROOT / "docs" / "ARCHITECTURE.md"
 
 # (importing module, imported package) -> why the upward import is right. Each entry must still
 # be needed: a stale one fails the test.
-ALLOWED: dict[tuple[str, str], str] = {
-    ("attclf.data.generation", "evaluation"):
-        "run_tasks, the worker pool, is in evaluation.backend until attclf.workers holds it",
-}
+ALLOWED: dict[tuple[str, str], str] = {}
 # Layer units the order names before their module exists -> why. Stale entries fail too.
-PLANNED: dict[str, str] = {"workers": "the worker pool's own module (run_tasks), below data and evaluation"}
+PLANNED: dict[str, str] = {}
 
 
 @dataclass(frozen=True)

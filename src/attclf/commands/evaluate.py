@@ -15,7 +15,7 @@ import argparse
 import sys
 import time
 
-from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
 from attclf.evaluation.controllers import parse_controllers
 from attclf.evaluation.runner import (
@@ -23,7 +23,6 @@ from attclf.evaluation.runner import (
     evaluate,
     format_table,
     partial_path_for,
-    read_partial,
 )
 from attclf.evaluation.suite import HELDOUT_SEED, SuiteConfig
 from attclf.methods import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
@@ -32,7 +31,7 @@ __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="attclf evaluate", description=__doc__.split("\n\n")[0],
         epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
                f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "
@@ -58,9 +57,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"attclf evaluate: warning: --seed {suite.seed} < {HELDOUT_SEED}: the suite may share episode seeds "
                   f"with training data (seeds from 0 upward)", file=sys.stderr)
         partial = partial_path_for(cfg.output) if cfg.output else None
-        kept = len(read_partial(partial)) if partial is not None and cfg.resume else 0
-        if kept:
-            print(f"attclf evaluate: resuming from {partial} ({kept} episode records)", file=sys.stderr)
         t0 = time.perf_counter()
         results = evaluate({s.name: s for s in specs}, suite, cfg)
     except (UserError, ValueError) as exc:
