@@ -101,8 +101,8 @@ def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
     gain = np.array([1.0, 1.0, scale, scale])
     if isinstance(truths, Tensor):
         g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
-        return (truths + g) * k  # type: ignore[return-value]
-    return (truths + grow) * gain  # type: ignore[return-value]
+        return (truths + g) * k
+    return (truths + grow) * gain
 
 
 @dataclass

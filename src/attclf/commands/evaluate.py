@@ -6,7 +6,7 @@
 
 Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
 logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
-from their names through the registry.
+from their names through :mod:`attclf.methods`.
 """
 
 from __future__ import annotations
@@ -18,14 +18,14 @@ import time
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
 from attclf.evaluation.controllers import parse_controllers
-from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
 from attclf.evaluation.runner import (
     EvaluateConfig,
     evaluate,
     format_table,
     partial_path_for,
 )
-from attclf.evaluation.suite import SuiteConfig
+from attclf.evaluation.suite import HELDOUT_SEED, SuiteConfig
+from attclf.methods import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
 
 __all__ = ["build_parser", "main"]
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = dataclass_from_args(ns, EvaluateConfig)
         specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
         if suite.overlaps_training:
-            print(f"attclf evaluate: warning: --seed {suite.seed} < 1000000: the suite may share episode seeds "
+            print(f"attclf evaluate: warning: --seed {suite.seed} < {HELDOUT_SEED}: the suite may share episode seeds "
                   f"with training data (seeds from 0 upward)", file=sys.stderr)
         partial = partial_path_for(cfg.output) if cfg.output else None
         t0 = time.perf_counter()
@@ -63,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"attclf evaluate: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        kept = f"finished episodes are kept in {partial}; " if partial is not None else ""
-        print(f"\nattclf evaluate: interrupted; {kept}rerun the same command to resume", file=sys.stderr)
+        where = f"finished episodes are kept in {partial}; " if partial is not None else ""
+        print(f"\nattclf evaluate: interrupted; {where}rerun the same command to resume", file=sys.stderr)
         return 130
     print(format_table(results))
     if cfg.output:

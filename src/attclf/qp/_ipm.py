@@ -266,7 +266,7 @@ class _IPMQP(torch.autograd.Function):
     which factors the polished KKT system again."""
 
     @staticmethod
-    def forward(Q, p, G, h, A, b, tol):  # type: ignore[override]
+    def forward(Q, p, G, h, A, b, tol):
         B, q = A.shape[0], A.shape[1]
         if q:
             Ar, br, kept, U = reduce_equalities(A, b)
@@ -279,7 +279,8 @@ class _IPMQP(torch.autograd.Function):
             # the compiled loop of :mod:`attclf.qp._ipm_kernel`: the same stages for one problem
             # at a time (batched ops cost more than the arithmetic at these sizes)
             consts = (_REG, tol.ipm, _TARGET * tol.residual, _MAX_ITER, _STEP, _MU, _SPLIT, _REFINE, _POLISH)
-            out = _ipm_kernel.forward(*_arrays(Q, p, G, h, Ar, br, fill, U, A, b), consts)
+            Qa, pa, Ga, ha, Ara, bra, filla, Ua, Aa, ba = _arrays(Q, p, G, h, Ar, br, fill, U, A, b)
+            out = _ipm_kernel.forward(Qa, pa, Ga, ha, Ara, bra, filla, Ua, Aa, ba, consts)
             z, lam, nu, active, polished, residual = (torch.from_numpy(x) for x in out)
         else:
             d = _Data(Q, p, G, h, Ar, br)
@@ -290,7 +291,7 @@ class _IPMQP(torch.autograd.Function):
         return z, lam, nu, active, polished, residual, Ar, fill, reg, U
 
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+    def setup_context(ctx, inputs, output) -> None:
         Q, G = inputs[0], inputs[2]
         z, lam, nu, active, polished, residual, Ar, fill, reg, U = output
         ctx.save_for_backward(Q, G, z, lam, nu, active, Ar, fill, reg, U)
@@ -298,7 +299,7 @@ class _IPMQP(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz, glam, gnu, *_unused):  # type: ignore[override]
+    def backward(ctx, gz, glam, gnu, *_unused):
         # K [vz; vlam; vnu_r] = [gz; glam_S; U' gnu] (K is symmetric), vnu = U vnu_r, then as in
         # the enumeration paths: dp = -vz, dQ = -sym(vz z'), dG = -(lam vz' + vlam z'),
         # dh = vlam, dA = -(nu vz' + vnu z'), db = vnu.

@@ -249,8 +249,8 @@ def _one(Q, p, G, h, A, b, fill, reg, tol, residual_tol, max_iter, step_frac, mu
     scale_d, scale_p = 1.0, 1.0
     for j in range(n):
         scale_d = max(scale_d, 1 + abs(p[j]))
-        for c in range(n):
-            scale_d = max(scale_d, 1 + abs(Q[j, c]))
+        for jj in range(n):
+            scale_d = max(scale_d, 1 + abs(Q[j, jj]))
     for i in range(m):
         scale_p = max(scale_p, 1 + abs(h[i]))
     for i in range(q):

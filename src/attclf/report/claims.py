@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 from itertools import pairwise
 from typing import Any
 
-from attclf.report.paper import METHOD_BY_NAME, label
+from attclf.methods import label, method
 from attclf.report.stats import (
     LEVEL,
     MIN_SEEDS,
@@ -114,7 +114,7 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
 def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float) -> ClaimRow:
     """``mean(num) / mean(den) <= paper_ratio``: an improvement at least as large as the paper's."""
     claim = f"mean deviation ratio {label(num)} / {label(den)} at most the paper's"
-    pn, pd = METHOD_BY_NAME[num].paper_mean_deviation_m, METHOD_BY_NAME[den].paper_mean_deviation_m
+    pn, pd = method(num).paper_mean_deviation_m, method(den).paper_mean_deviation_m
     paper = f"{paper_ratio:.2f} ({pn:.3f} / {pd:.3f})"
     try:
         a, b = arms(ctrls, (num, den), "mean_abs_d", label)

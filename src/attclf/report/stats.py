@@ -10,7 +10,7 @@ The scheme (a two-level bootstrap; docs/report.md, "The statistics"):
 * **Seed level** (the upper level): the training seeds of an arm are resampled with
   replacement, ``S`` draws, each drawn seed keeping all its episodes. Two arms that share a
   checkpoint (a variant ``+up``, ``+upN``, ``+oracle`` and its base: same base name by
-  :func:`attclf.evaluation.registry.split_name`, a learned kind by ``policy_kind``, and no
+  :func:`attclf.methods.split_name`, a learned kind by ``policy_kind``, and no
   contradicting ``checkpoint_sha256`` in results.json) form one *seed group*: they are resampled
   with the same draw of seed indices, on the seed indices both ran. Arms that do not share a
   checkpoint (different networks) are separate groups, drawn independently. An arm without
@@ -49,10 +49,9 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy import stats as sps  # type: ignore[import-untyped]
+from scipy import stats as sps
 
-from attclf.evaluation.registry import policy_kind, split_name
-from attclf.report.paper import split_seed
+from attclf.methods import policy_kind, split_name, split_seed
 
 Verdict = Literal["holds", "does not hold", "inconclusive"]
 N_BOOT = 4000
@@ -174,7 +173,7 @@ def paired_matrices(a: list[dict[int, float]], b: list[dict[int, float]]) -> tup
 
 def checkpoint_group(name: str) -> str:
     """The base name of a learned controller (its variants drive the same checkpoint); ``""``
-    for nmpc, clf and names the registry does not know."""
+    for nmpc, clf and names attclf.methods does not know."""
     try:
         return split_name(name)[0] if policy_kind(name) is not None else ""
     except (KeyError, ValueError):
