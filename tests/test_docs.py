@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from attclf import cli
-from attclf.evaluation.registry import POLICY_KINDS
+from attclf.methods import POLICY_KINDS
 
 ROOT = Path(__file__).parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

@@ -233,7 +233,7 @@ class LaneKeepingCore:
             road_seed = int(rng.integers(2**31))
         scene_seed = int(opts.get("scene_seed", rng.integers(2**31)))
         given = opts.get("road")
-        road = given if given is not None else self._road(road_seed)
+        road = given if given is not None else self._road_of_seed(road_seed)
         if "state" not in opts:
             x = c.initial.sample(rng)
             for k, name in enumerate(_START):
@@ -254,7 +254,7 @@ class LaneKeepingCore:
         self.reward_terms[i] = 0.0
         self._sense(np.array([i]))
 
-    def _road(self, seed: int) -> Road:
+    def _road_of_seed(self, seed: int) -> Road:
         road = self._pool.get(seed)
         if road is None:
             road = cached_road(seed, self.config.road)
@@ -325,9 +325,9 @@ class LaneKeepingCore:
     # -- observations -----------------------------------------------------------------------
 
     def kappa(self) -> np.ndarray:
-        return np.array([float(self._road(i).kappa_np(x[S])) for i, x in enumerate(self.x)])
+        return np.array([float(self._road_of(i).kappa_np(x[S])) for i, x in enumerate(self.x)])
 
-    def _road(self, i: int) -> Road:
+    def _road_of(self, i: int) -> Road:
         road = self.roads[i]
         if road is None:
             raise RuntimeError(f"car {i} has no road yet: reset it first")
@@ -350,7 +350,7 @@ class LaneKeepingCore:
         scenes = [s for s in self.scenes if s is not None]
         if len(scenes) != self.n:
             raise RuntimeError("a car has no scene yet: reset every car first")
-        roads = [self._road(i) for i in range(self.n)]
+        roads = [self._road_of(i) for i in range(self.n)]
         return self.renderer.render(roads, scenes, x[:, S], x[:, D], x[:, MU], frames).numpy()
 
     def info(self, i: int, kappa: float, road: bool = False) -> dict:
@@ -358,7 +358,7 @@ class LaneKeepingCore:
         passed as an option), the :class:`~attclf.road.Road` itself under ``"road"`` only with
         ``road=True`` (its geometry pickles to about 0.8 MB)."""
         x = self.x[i]
-        r = self._road(i)
+        r = self._road_of(i)
         X, Y, psi = (float(a) for a in r.to_world_np(x[S], x[D], x[MU]))
         out = {"s": float(x[S]), "x": x.copy(), "kappa": kappa, "world_pose": np.array([X, Y, psi]),
                "t": float(self.steps[i] * self.config.dt), "step": int(self.steps[i]),
