@@ -198,3 +198,161 @@ def tiny_preset() -> GenerateConfig:
 
 
 PRESETS = {"demo": demo_preset, "paper": paper_preset, "tiny": tiny_preset}
+
+
+# ------------------------------------------------------------------ perception frames
+
+
+#: Seed of the first road of the perception frames: far from the driving data's seeds (which
+#: start at 0), so no perception road is a road of the driving data's test split.
+PERCEPTION_SEED = 500_000
+
+
+@dataclass(frozen=True)
+class PerceptionDataConfig:
+    """Perception frames (``attclf generate --kind perception``): camera frames rendered
+    without the expert, at car poses drawn independently across the road.
+
+    Road ``r`` (``0 <= r < roads``) has seed ``seed + r``: its road is ``Road.random(seed + r)``
+    and its scene ``draw_scene(seed + r, ...)``, the driving data's distributions (lighting,
+    weather, season, markings, roadside objects, camera effects); its ``frames_per_road`` poses
+    are drawn uniformly from the ranges below with the generator ``[seed + r, 2]``. A road is
+    stored as one "episode" of the expert data's file format, so splits (by seed hash), chunks,
+    checksums and resumption are the expert data's.
+
+    Attributes:
+        preset: the preset the other values started from.
+        kind: always ``perception`` (recorded in the manifest, so readers tell the kinds apart).
+        output: dataset folder.
+        roads: roads (and scenes).
+        frames_per_road: poses rendered per road.
+        roads_per_chunk: roads per chunk file (the unit of work and resumption).
+        workers: worker processes.
+        seed: seed of road 0 (``seed + roads <= EVAL_SEED_START``).
+        height, width: camera image size [px] (the driving data's, so one encoder reads both).
+        d_max: lateral offset drawn in ``[-d_max, d_max]`` [m] (at most the road's half width).
+        mu_max: heading error drawn in ``[-mu_max, mu_max]`` [rad].
+        v_range: speed drawn in this interval [m/s] (labels only: the image does not show it).
+        delta_max: steering angle drawn in ``[-delta_max, delta_max]`` [rad] (labels only).
+        s_margin: poses keep this distance from both road ends [m].
+        p_glare: probability of the sun-glare scene (the driving data's is 0).
+        render_batch: frames per renderer call.
+        split, compression, compression_level, image_chunk, progress, backend, address:
+            as :class:`GenerateConfig`.
+    """
+
+    preset: Literal["demo", "paper", "tiny"] = "demo"
+    kind: Literal["perception"] = "perception"
+    output: str = "data/demo-perception"
+    roads: int = 150
+    frames_per_road: int = 200
+    roads_per_chunk: int = 10
+    workers: int = 2
+    seed: int = PERCEPTION_SEED
+    height: int = 64
+    width: int = 160
+    d_max: float = 2.0
+    mu_max: float = 0.35
+    v_range: tuple[float, float] = (6.0, 10.0)
+    delta_max: float = 0.3
+    s_margin: float = 20.0
+    p_glare: float = 0.0
+    render_batch: int = 250
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    compression: Literal["gzip", "lzf"] = "gzip"
+    compression_level: int = 1
+    image_chunk: int = 16
+    progress: bool = True
+    backend: Literal["local", "ray"] = "local"
+    address: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("roads", "frames_per_road", "roads_per_chunk", "workers", "image_chunk", "render_batch"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"PerceptionDataConfig.{name} must be an integer >= 1, got {v!r}")
+        if self.kind != "perception":
+            raise ValueError(f"PerceptionDataConfig.kind must be 'perception', got {self.kind!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0 and self.seed + self.roads <= EVAL_SEED_START):
+            raise ValueError(f"PerceptionDataConfig: road seeds [{self.seed}, {self.seed + self.roads}) must lie in "
+                             f"[0, {EVAL_SEED_START}); seeds from {EVAL_SEED_START} up are evaluation's")
+        vehicle, road = VehicleParams(), RoadConfig()
+        if not (math.isfinite(self.d_max) and 0 <= self.d_max <= 0.5 * road.width):
+            raise ValueError(f"PerceptionDataConfig.d_max must be in [0, {0.5 * road.width:g}] m (on the road), "
+                             f"got {self.d_max!r}")
+        if not (math.isfinite(self.mu_max) and 0 <= self.mu_max < 1.2):
+            raise ValueError(f"PerceptionDataConfig.mu_max must be in [0, 1.2) rad, got {self.mu_max!r}")
+        lo, hi = self.v_range
+        if not (vehicle.v_min <= lo <= hi <= vehicle.v_max):
+            raise ValueError(f"PerceptionDataConfig.v_range must lie in [{vehicle.v_min:g}, {vehicle.v_max:g}] m/s "
+                             f"and be ordered, got {self.v_range!r}")
+        if not (math.isfinite(self.delta_max) and 0 <= self.delta_max <= vehicle.delta_max):
+            raise ValueError(f"PerceptionDataConfig.delta_max must be in [0, {vehicle.delta_max:g}] rad, "
+                             f"got {self.delta_max!r}")
+        if not (math.isfinite(self.s_margin) and 0 <= self.s_margin < 0.5 * road.length):
+            raise ValueError(f"PerceptionDataConfig.s_margin must be in [0, {0.5 * road.length:g}) m, "
+                             f"got {self.s_margin!r}")
+        if not 0.0 <= self.p_glare <= 1.0:
+            raise ValueError(f"PerceptionDataConfig.p_glare must be in [0, 1], got {self.p_glare!r}")
+        if len(self.split) != 3 or min(self.split) < 0 or not math.isclose(sum(self.split), 1.0, abs_tol=1e-9):
+            raise ValueError(f"PerceptionDataConfig.split must be three shares >= 0 summing to 1, got {self.split!r}")
+        if self.compression not in ("gzip", "lzf"):
+            raise ValueError(f"PerceptionDataConfig.compression must be 'gzip' or 'lzf', got {self.compression!r}")
+        if not 1 <= self.compression_level <= 9:
+            raise ValueError(f"PerceptionDataConfig.compression_level must be in 1..9, got {self.compression_level!r}")
+        if not self.output:
+            raise ValueError("PerceptionDataConfig.output must name a folder")
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"PerceptionDataConfig.backend must be 'local' or 'ray', got {self.backend!r}")
+        if self.address and self.backend != "ray":
+            raise ValueError(f"PerceptionDataConfig: --address {self.address!r} needs --backend ray")
+
+    def env_config(self) -> EnvConfig:
+        """The simulator configuration whose camera, road and scene distributions the frames use."""
+        return EnvConfig(camera=CameraConfig(height=self.height, width=self.width),
+                         scene=SceneConfig(randomize=True, p_glare=self.p_glare), road=RoadConfig(),
+                         vehicle=VehicleParams())
+
+    # The names the shared chunk and manifest machinery reads (attclf.data.generation).
+    @property
+    def episodes(self) -> int:
+        return self.roads
+
+    @property
+    def episodes_per_chunk(self) -> int:
+        return self.roads_per_chunk
+
+    @property
+    def steps(self) -> int:
+        return self.frames_per_road
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.roads // self.roads_per_chunk)
+
+    def chunk_episodes(self, chunk: int) -> range:
+        """Road indices of chunk ``chunk``."""
+        lo = chunk * self.roads_per_chunk
+        return range(lo, min(lo + self.roads_per_chunk, self.roads))
+
+
+def perception_demo_preset() -> PerceptionDataConfig:
+    """30,000 frames (150 roads x 200 poses, 64 x 160); the road's field (built once per road)
+    costs about as much as 200 renders, so more poses per road are the cheaper frames."""
+    return PerceptionDataConfig(preset="demo", output="data/demo-perception", roads=150, frames_per_road=200)
+
+
+def perception_paper_preset() -> PerceptionDataConfig:
+    """200,000 frames at the paper preset's 200 x 320 camera."""
+    return PerceptionDataConfig(preset="paper", output="data/paper-perception", roads=2000, frames_per_road=100,
+                                height=200, width=320)
+
+
+def perception_tiny_preset() -> PerceptionDataConfig:
+    """Seconds: 4 roads of 6 small frames, for tests."""
+    return PerceptionDataConfig(preset="tiny", output="data/tiny-perception", roads=4, frames_per_road=6,
+                                roads_per_chunk=2, workers=1, height=16, width=32, image_chunk=8, render_batch=5)
+
+
+PERCEPTION_PRESETS = {"demo": perception_demo_preset, "paper": perception_paper_preset,
+                      "tiny": perception_tiny_preset}
