@@ -29,7 +29,15 @@ import numpy as np
 import torch
 
 from attclf.data.config import PerceptionDataConfig
-from attclf.data.schema import TMP_SUFFIX, DatasetError, chunk_name, episode_table, open_chunk, read_manifest, split_of
+from attclf.data.schema import (
+    TMP_SUFFIX,
+    DatasetError,
+    chunk_name,
+    episode_table,
+    open_chunk,
+    read_manifest,
+    split_of,
+)
 from attclf.road import Road
 from attclf.sim.core import cached_road
 from attclf.sim.render import Renderer
@@ -189,7 +197,7 @@ def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
     if not existing.is_dir():
         raise DatasetError(f"--output {cfg.output!r}: {existing} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")
+    lock = open(out / ".lock", "w")  # noqa: SIM115  (held across the whole call, released in finally)
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError as exc:
@@ -272,19 +280,24 @@ def load_frames(folder: str | os.PathLike, split: str, every: int = 1) -> FrameS
                                "with the same settings to finish")
         with open_chunk(path) as f:
             table = episode_table(f)
-            for seed, start, length, scene, eid in zip(table["seed"], table["start"], table["length"],
-                                                       table["scene"], table["id"]):
-                if split != "all" and split_of(int(seed), shares) != split:
+            keep = [split == "all" or split_of(int(seed), shares) == split for seed in table["seed"]]
+            if not any(keep):
+                continue
+            # One read of the whole file: decompressing its image chunks once is cheaper than
+            # one read per episode.
+            images, states = f["image"][()], f["state"][()]
+            for ok, start, length, scene, eid in zip(keep, table["start"], table["length"], table["scene"],
+                                                     table["id"]):
+                if not ok:
                     continue
                 rows = slice(int(start), int(start) + int(length), every)
-                image = f["image"][rows]
-                state = f["state"][rows]
+                image, state = images[rows], states[rows]
                 if not np.isfinite(state).all():
                     raise DatasetError(f"{path}: non-finite state in episode {int(eid)}")
                 text = scene.decode() if isinstance(scene, bytes) else str(scene)
                 visible = lane_visibility(json.loads(text))["visible"]
                 n = image.shape[0]
-                parts.append(FrameSet(torch.from_numpy(image), torch.from_numpy(state),
+                parts.append(FrameSet(torch.from_numpy(np.ascontiguousarray(image)), torch.from_numpy(state.copy()),
                                       torch.full((n,), visible, dtype=torch.bool),
                                       torch.full((n,), int(eid), dtype=torch.int64)))
     if not parts:

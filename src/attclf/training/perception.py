@@ -1,0 +1,307 @@
+"""The perception stage: the image policies' encoder and estimate heads trained as a state
+estimator before imitation starts.
+
+An :class:`~attclf.policies.AttCLFImage` network of the imitation's policy config is trained on
+single frames only through its estimate path: image ``(N, 1, 3, H, W)`` -> CNN -> one LSTM step
+from the zero state -> the Gaussian heads of ``d, mu, kappa`` (the sensors stay out of those
+heads, ``HeadConfig.sensors_to_estimates=False``). Its batches mix perception frames
+(:mod:`attclf.data.perception`, poses drawn across the road) with frames of the expert data's
+training split, and (optionally) windows of consecutive expert frames, so the LSTM's recurrence
+is trained for the windows imitation feeds it.
+
+Loss, in standardized units (the spread of the training frames):
+
+* the means: L2, ``mean_j ((y_j - m_j) / sigma_j)^2`` over ``d, mu, kappa``;
+* the variances, after ``variance_from`` of the steps: the Gaussian NLL around the *detached*
+  mean (Kendall & Gal 2017 with the mean's gradient removed, the ``beta = 1`` end of Seitzer et
+  al. 2022's beta-NLL), so fitting the variance never pulls on the mean.
+
+Adam with cosine learning-rate decay to ``lr_final`` (a constant rate leaves a checkpoint drift
+of several cm in d). The result, ``perception.pt``, initialises every image policy of a seed
+(:func:`load_perception`): the backbone (CNN + LSTM) of all of them, V-E2E included, and the
+estimate heads of those that have them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from attclf.data.perception import FrameSet, load_frames
+from attclf.policies.heads import MultiHeadMLP
+from attclf.policies.policies import PolicyConfig, PolicyInputs, PolicyNet, build_policy
+from attclf.state import DATASET, ESTIMATE
+
+#: Columns of the dataset's state the stage estimates: d [m], mu [rad], kappa [1/m].
+TARGETS = DATASET.take(ESTIMATE)
+#: Heads :func:`load_perception` copies into a policy (where the policy has them).
+PERCEIVED_HEADS = ESTIMATE.names
+#: Edges of the |d| bins of :func:`score` [m].
+D_BINS = (0.0, 0.25, 0.5, 1.0, math.inf)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """One perception stage.
+
+    Attributes:
+        frames: perception-frames folder (``attclf generate --kind perception``); empty: the
+            expert frames alone.
+        data: the expert dataset folder; its ``train`` split's frames join the batches.
+        output: where ``perception.pt`` and ``perception.json`` go.
+        policy: the image policies' config (backbone, heads, scaling); the network is built as
+            ``att_clf_image`` of it.
+        steps: Adam steps.
+        batch_size: single frames per step.
+        expert_share: share of each batch's single frames drawn from the expert frames.
+        windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
+            through the LSTM from the zero state like imitation's.
+        seq_len: frames per window.
+        lr: Adam's initial learning rate.
+        lr_final: learning rate at the last step (cosine decay from ``lr``).
+        variance_from: share of the steps after which the variance NLL joins the loss.
+        weight_decay: Adam weight decay.
+        grad_clip: largest gradient norm (0: none).
+        seed: initialisation and sampling seed.
+        threads: torch CPU threads.
+    """
+
+    frames: str = ""
+    data: str = "data/demo"
+    output: str = "runs/perception"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    steps: int = 1200
+    batch_size: int = 64
+    expert_share: float = 0.25
+    windows: int = 0
+    seq_len: int = 8
+    lr: float = 1e-3
+    lr_final: float = 0.0
+    variance_from: float = 0.5
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0
+    seed: int = 0
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "seq_len", "threads"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"PerceptionConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not (isinstance(self.windows, int) and self.windows >= 0):
+            raise ValueError(f"PerceptionConfig.windows must be an integer >= 0, got {self.windows!r}")
+        if not 0.0 <= self.expert_share <= 1.0:
+            raise ValueError(f"PerceptionConfig.expert_share must be in [0, 1], got {self.expert_share!r}")
+        if not self.frames and self.expert_share < 1.0:
+            raise ValueError("PerceptionConfig: without perception frames, expert_share must be 1")
+        if not (0.0 <= self.variance_from <= 1.0):
+            raise ValueError(f"PerceptionConfig.variance_from must be in [0, 1], got {self.variance_from!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0 and 0 <= self.lr_final <= self.lr):
+            raise ValueError(f"PerceptionConfig needs lr > 0 and 0 <= lr_final <= lr, got {self.lr!r}, "
+                             f"{self.lr_final!r}")
+        if not self.policy.uses_image:
+            raise ValueError("PerceptionConfig.policy must be an image policy's config")
+        if self.policy.heads.sensors_to_estimates:
+            raise ValueError("PerceptionConfig: the estimate heads must not see the sensors "
+                             "(policy.heads.sensors_to_estimates=False), or single frames teach them nothing")
+
+
+def estimator(cfg: PerceptionConfig) -> PolicyNet:
+    """The network the stage trains: ``att_clf_image`` of ``cfg.policy`` (seeded by ``cfg.seed``)."""
+    from dataclasses import replace
+
+    torch.manual_seed(cfg.seed)
+    return build_policy(replace(cfg.policy, kind="att_clf_image"))
+
+
+def estimates(net: PolicyNet, image: Tensor) -> tuple[Tensor, Tensor]:
+    """``(mean, logvar)`` ``(B, T, 3)`` of ``d, mu, kappa`` [m, rad, 1/m] from ``image (B, T, 3, H, W)``
+    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads)."""
+    sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
+    h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
+    mean = torch.stack([h.d_mean, h.mu_mean, h.kappa_mean], -1)
+    logvar = torch.stack([h.d_logvar, h.mu_logvar, h.kappa_logvar], -1)
+    return mean, logvar
+
+
+def perception_loss(mean: Tensor, logvar: Tensor, target: Tensor, spread: Tensor, variance: bool
+                    ) -> dict[str, Tensor]:
+    """``mean_l2`` (standardized L2 of the means), ``nll`` (detached-mean Gaussian NLL, in the
+    same units) and their sum ``loss`` (the NLL only with ``variance``); inputs ``(..., 3)``."""
+    r = (target - mean) / spread
+    mean_l2 = (r**2).mean()
+    s = logvar - 2 * torch.log(spread)
+    nll = (0.5 * (torch.exp(-s) * ((target - mean.detach()) / spread) ** 2 + s)).mean()
+    return {"mean_l2": mean_l2, "nll": nll, "loss": mean_l2 + nll if variance else mean_l2}
+
+
+def window_starts(fs: FrameSet, seq_len: int) -> Tensor:
+    """First rows of every window of ``seq_len`` consecutive frames of one road (episode) in
+    ``fs`` (frames of an episode are stored in order, as :func:`load_frames` reads them)."""
+    if len(fs) < seq_len:
+        return torch.zeros(0, dtype=torch.int64)
+    starts = torch.arange(len(fs) - seq_len + 1)
+    return starts[fs.road[starts] == fs.road[starts + seq_len - 1]]
+
+
+def train_perception(cfg: PerceptionConfig) -> dict:
+    """Run the stage; writes ``<output>/perception.pt`` (the estimator's weights and config)
+    and returns (and writes to ``perception.json``) its record: losses, the validation
+    scores of the expert data (single frames), wall time."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _train(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(cfg: PerceptionConfig) -> dict:
+    import json
+
+    t0 = time.perf_counter()
+    expert = load_frames(cfg.data, "train")
+    frames = load_frames(cfg.frames, "train") if cfg.frames else None
+    starts = window_starts(expert, cfg.seq_len) if cfg.windows else torch.zeros(0, dtype=torch.int64)
+    load_s = time.perf_counter() - t0
+    pool = FrameSet.concat([x for x in (frames, expert) if x is not None])
+    spread = pool.state[:, TARGETS].to(torch.float64).std(0).clamp(min=1e-6).to(torch.float32)
+    net = estimator(cfg)
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed * 7919 + 17)
+    n_expert = round(cfg.batch_size * cfg.expert_share) if frames is not None else cfg.batch_size
+    n_frames = cfg.batch_size - n_expert
+    history: list[dict] = []
+    t1 = time.perf_counter()
+    for step in range(cfg.steps):
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * step / cfg.steps))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        parts = []
+        if n_frames:
+            parts.append(_sample(frames, n_frames, gen))
+        if n_expert:
+            parts.append(_sample(expert, n_expert, gen))
+        image = torch.cat([p[0] for p in parts])[:, None]
+        target = torch.cat([p[1] for p in parts])[:, None]
+        if len(starts):
+            rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
+            w_img, w_state = expert.image[rows], expert.state[rows][..., TARGETS]
+        variance = step >= cfg.variance_from * cfg.steps
+        mean, logvar = estimates(net, image)
+        terms = perception_loss(mean, logvar, target, spread, variance)
+        loss = terms["loss"]
+        if len(starts):
+            wm, wl = estimates(net, w_img)
+            w_terms = perception_loss(wm, wl, w_state, spread, variance)
+            loss = loss + w_terms["loss"]
+        if not torch.isfinite(loss):
+            from attclf.training.config import TrainingError
+
+            raise TrainingError(f"perception stage: non-finite loss at step {step + 1}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        opt.step()
+        if (step + 1) % 50 == 0 or step == 0:
+            history.append({"step": step + 1, "lr": lr, **{k: float(v.detach()) for k, v in terms.items()}})
+    train_s = time.perf_counter() - t1
+    net.eval()
+    val = score(net, load_frames(cfg.data, "val"))
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {"steps": cfg.steps, "load_s": round(load_s, 1), "train_s": round(train_s, 1),
+              "frames": len(frames) if frames is not None else 0, "expert_frames": len(expert),
+              "spread": spread.tolist(), "final": history[-1], "val_expert": val}
+    tmp = out / "perception.pt.tmp"
+    torch.save({"model": net.state_dict(), "config": asdict(cfg), "record": record}, tmp)
+    tmp.replace(out / "perception.pt")
+    (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
+    return record
+
+
+def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+    idx = torch.randint(len(fs), (n,), generator=gen)
+    return fs.image[idx], fs.state[idx][:, TARGETS]
+
+
+# ------------------------------------------------------------------------------ scoring
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
+
+
+def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -> dict:
+    """RMSE of ``d, mu, kappa`` estimates ``(N, 3)`` against the truth ``(N, 3)``: over all
+    frames, per |d| bin (:data:`D_BINS`) and for roads with and without a visible lane.
+    Every group records its frame count ``n``."""
+    err = est - truth
+
+    def group(mask: np.ndarray) -> dict:
+        return {"n": int(mask.sum()), **{k: _rmse(err[mask, j]) for j, k in enumerate(ESTIMATE.names)}}
+
+    absd = np.abs(truth[:, 0])
+    bins = {f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}": group((absd >= lo) & (absd < hi))
+            for lo, hi in itertools.pairwise(D_BINS)}
+    return {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
+            "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
+
+
+@torch.inference_mode()
+def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
+    """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
+    net.eval()
+    est = torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
+    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
+
+
+# ---------------------------------------------------------------------- initialising policies
+
+
+def load_perception(net: PolicyNet, path: str | Path) -> list[str]:
+    """Initialise image policy ``net`` from the stage's ``perception.pt``: its backbone (CNN +
+    LSTM) entirely, and its estimate heads (:data:`PERCEIVED_HEADS`) where it has them.
+    Returns the heads copied. Raises ``ValueError`` when the estimator's shapes differ from
+    the policy's (another backbone or head config)."""
+    from dataclasses import replace
+
+    saved = torch.load(path, map_location="cpu", weights_only=True)
+    src = build_policy(replace(net.config, kind="att_clf_image"))
+    try:
+        src.load_state_dict(saved["model"])
+    except RuntimeError as exc:
+        raise ValueError(f"{path}: the estimator does not fit the policy's config ({exc})") from None
+    net.backbone.load_state_dict(src.backbone.state_dict())
+    copied = [h for h in PERCEIVED_HEADS if h in net.mlp.names]
+    for h in copied:
+        copy_head(src.mlp, net.mlp, h)
+    return copied
+
+
+@torch.no_grad()
+def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
+    """Copy head ``name``'s weights from ``src`` into ``dst`` (same input and hidden sizes)."""
+    i, j = src.names.index(name), dst.names.index(name)
+    h0 = dst.hidden[0]
+    if src.hidden != dst.hidden or src.first.weight.shape[1] != dst.first.weight.shape[1]:
+        raise ValueError(f"head {name!r}: hidden sizes {src.hidden} / {dst.hidden} or inputs differ")
+    dst.first.weight[j * h0:(j + 1) * h0] = src.first.weight[i * h0:(i + 1) * h0]
+    dst.first.bias[j * h0:(j + 1) * h0] = src.first.bias[i * h0:(i + 1) * h0]
+    size = dst.sizes[j]
+    last = len(dst.weights) - 1
+    for layer, (ws, bs, wd, bd) in enumerate(zip(src.weights, src.biases, dst.weights, dst.biases)):
+        if layer < last:
+            wd[j] = ws[i]
+            bd[j] = bs[i]
+        else:
+            wd[j, :, :size] = ws[i, :, :size]
+            bd[j, :, :size] = bs[i, :, :size]
