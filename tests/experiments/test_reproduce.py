@@ -49,7 +49,8 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys):
     # A second run finds every stage done and redoes none of them.
     assert main(args) == 0
     printed = capsys.readouterr().out
-    assert printed.count("done earlier, skipped") == 1 + len(KINDS) + 4  # data, training, 2 evaluations, figures, report
+    # data, perception frames, training, 2 evaluations, figures, report
+    assert printed.count("done earlier, skipped") == 2 + len(KINDS) + 4
 
 
 def test_a_run_folder_refuses_another_config(tmp_path):

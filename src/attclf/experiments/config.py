@@ -20,6 +20,11 @@ PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
+# How the image policies start: from a perception stage of their seed, or from scratch (the paper).
+PERCEPTION_MODES = ("pretrained", "none")
+# Imitation epochs of the image policies that start from a perception stage (the preset's
+# training epochs otherwise): their encoder already sees the lane.
+PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4}
 # Fields that may differ between a run and its resumption without changing any number it reports.
 # ``device`` among them: the training and evaluation stages check the device they resolve
 # against their own records (a training folder's config; CUDA episodes carry their own resume key).
@@ -48,6 +53,10 @@ class ReproduceConfig:
         drive_steps: steps of each saved drive video (0: no videos).
         seed: seed of the first training run of each policy; the k-th uses ``seed + k``.
         seeds: training seeds per learned policy (0: the preset's).
+        perception: ``pretrained``: one perception stage per training seed
+            (:mod:`attclf.training.perception`, on perception frames rendered without the
+            expert plus the expert frames) initialises every image policy of that seed, V-E2E
+            included; ``none``: every policy from scratch, the paper's protocol.
     """
 
     preset: Literal["demo", "paper", "tiny", "study"] = "demo"
@@ -63,6 +72,7 @@ class ReproduceConfig:
     drive_steps: int = 150
     seed: int = 0
     seeds: int = 0
+    perception: Literal["pretrained", "none"] = "pretrained"
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -82,6 +92,9 @@ class ReproduceConfig:
             raise ValueError(f"ReproduceConfig: --address {self.address!r} needs --backend ray")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"ReproduceConfig.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.perception not in PERCEPTION_MODES:
+            raise ValueError(f"ReproduceConfig.perception must be one of {', '.join(PERCEPTION_MODES)}, "
+                             f"got {self.perception!r}")
         if self.seeds > 100:
             raise ValueError(f"ReproduceConfig.seeds must be at most 100, got {self.seeds!r}")
 

@@ -5,6 +5,9 @@ interrupted run picks up where it stopped (and the stages themselves resume: dat
 training epochs, evaluation episodes):
 
 1. ``data``         NMPC-labelled guided dataset (``attclf generate``)
+   ``perception-data`` perception frames rendered without the expert (``--perception pretrained``)
+   ``perception[@k]`` the perception stage of training seed k, shared by every image policy of
+   that seed (run side by side with the ``att_clf_state`` trainings, which need no images)
 2. ``train-<kind>`` the learned policies (``attclf train``), ``train-<kind>@k`` for the k-th
    further training seed; one torch thread each, ``workers`` of them side by side
 3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``)
@@ -19,13 +22,25 @@ folder is touched; the folder is locked for the run.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from attclf.evaluation.registry import LEARNED_NAMES, controller_name, policy_kind, split_name
-from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
+from attclf.evaluation.registry import (
+    IMAGE_KINDS,
+    LEARNED_NAMES,
+    controller_name,
+    policy_kind,
+    split_name,
+)
+from attclf.experiments.config import (
+    GLARE_METHODS,
+    KINDS,
+    NORMAL_METHODS,
+    PRETRAINED_EPOCHS,
+    ReproduceConfig,
+)
 from attclf.experiments.stages import Stages
 from attclf.experiments.threads import torch_threads
 from attclf.report.paper import seeded
@@ -60,6 +75,7 @@ def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
     # weights), and the workers train several policies side by side instead.
     t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
                 seed=cfg.seed + k, resume=(out / "last.pt").exists(), device=cfg.device, threads=1)
+    t = with_perception(cfg, t, kind, k)
     return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
 
 
@@ -91,6 +107,7 @@ class Plan:
     train: dict[tuple[str, int], object]
     suites: dict[str, object]
     specs: dict[str, list]
+    perception: dict[int, object] = field(default_factory=dict)
 
 
 def make_plan(cfg: ReproduceConfig) -> Plan:
@@ -100,7 +117,120 @@ def make_plan(cfg: ReproduceConfig) -> Plan:
     return Plan(data=data_config(cfg),
                 train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS},
                 suites={s: suite_config(cfg, s) for s in ("normal", "sun-glare")},
-                specs={"normal": controller_specs(cfg, NORMAL_METHODS), "sun-glare": controller_specs(cfg, GLARE_METHODS)})
+                specs={"normal": controller_specs(cfg, NORMAL_METHODS), "sun-glare": controller_specs(cfg, GLARE_METHODS)},
+                perception=perception_plan(cfg))
+
+
+# ------------------------------------------------------------------ the perception stage
+
+
+def perception_dir(cfg: ReproduceConfig, k: int = 0) -> Path:
+    """The folder of the perception stage of the k-th training seed."""
+    return cfg.run_dir / "train" / seeded("perception", k)
+
+
+def perception_data_config(cfg: ReproduceConfig):
+    """The perception frames of the run (the preset's, at the driving data's camera)."""
+    from attclf.data.config import PERCEPTION_PRESETS
+
+    gen = data_config(cfg)
+    p = replace(PERCEPTION_PRESETS[cfg.base_preset](), output=str(cfg.run_dir / "perception-frames"),
+                workers=max(cfg.workers, 1), backend=cfg.backend, address=cfg.address, height=gen.height,
+                width=gen.width, progress=False)
+    if cfg.preset == "tiny":
+        p = replace(p, roads=8, frames_per_road=6, roads_per_chunk=4, split=(0.5, 0.5, 0.0))
+    return p
+
+
+def perception_config(cfg: ReproduceConfig, k: int = 0):
+    """The perception stage of the k-th seed: the image policies' backbone and heads config."""
+    from attclf.training.perception import PRESETS as PERCEPTION
+
+    policy = train_config_base(cfg).policy
+    return PERCEPTION[cfg.base_preset](policy, frames=str(cfg.run_dir / "perception-frames"),
+                                       data=str(cfg.run_dir / "data"), output=str(perception_dir(cfg, k)),
+                                       seed=cfg.seed + k, threads=1)
+
+
+def perception_plan(cfg: ReproduceConfig) -> dict[int, object]:
+    if cfg.perception == "none":
+        return {}
+    perception_data_config(cfg)
+    return {k: perception_config(cfg, k) for k in range(cfg.n_seeds)}
+
+
+def train_config_base(cfg: ReproduceConfig):
+    """The training preset of the run, before the per-policy fields."""
+    from attclf.training import PRESETS
+
+    if cfg.preset == "tiny":
+        return replace(PRESETS["demo"](), epochs=1, max_batches=2, seq_len=4, batch_size=2, warmup_steps=2,
+                       progress=False)
+    return PRESETS[cfg.base_preset]()
+
+
+def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
+    """Training config ``t`` of image policy ``kind`` started from its seed's perception stage
+    (and trained for the preset's :data:`PRETRAINED_EPOCHS`); ``t`` itself otherwise."""
+    if cfg.perception == "none" or kind not in IMAGE_KINDS:
+        return t
+    return replace(t, perception=str(perception_dir(cfg, k) / "perception.pt"), warmup_steps=0,
+                   epochs=PRETRAINED_EPOCHS[cfg.preset])
+
+
+def _perception_task(task: tuple) -> dict:
+    t0 = time.perf_counter()
+    if task[0] == "perception":
+        from attclf.training.perception import train_perception
+
+        record = train_perception(perception_config(task[1], task[2]))
+        info = {"train_s": record["train_s"], "load_s": record["load_s"], "steps": record["steps"],
+                **{f"val_rmse_{q}": record["val_expert"]["all"][q] for q in ("d", "mu", "kappa")}}
+    else:
+        info = stage_train(*task[1:], progress=False)
+    return {"seconds": round(time.perf_counter() - t0, 1), **info}
+
+
+def _task_stage(task: tuple) -> str:
+    return seeded("perception", task[2]) if task[0] == "perception" else f"train-{seeded(task[2], task[3])}"
+
+
+def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
+    """``perception-data``, then every seed's ``perception[@k]`` stage, side by side on the
+    workers with the ``train-att_clf_state[@k]`` stages (the one policy that needs no encoder)."""
+    import torch
+
+    from attclf.evaluation.backend import run_tasks
+
+    if cfg.perception == "none":
+        return
+
+    def frames() -> dict:
+        from attclf.data.perception import generate_perception
+
+        s = generate_perception(perception_data_config(cfg))
+        return {"frames": s.total_frames, "frames_per_s": round(s.frames_per_s, 1) if s.frames else None}
+
+    stages.run("perception-data", frames)
+    tasks = [("perception", cfg, k) for k in range(cfg.n_seeds)]
+    tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS if kind not in IMAGE_KINDS]
+    todo = [t for t in tasks if not stages.done(_task_stage(t))]
+    if not todo:
+        return
+    print(f"[reproduce] perception stages and state-policy trainings: {len(todo)} task(s) ...", flush=True)
+
+    def record(task: tuple, info: dict) -> None:
+        name = _task_stage(task)
+        stages.finish(name, info.pop("seconds"), info)
+        print(f"[reproduce] {name}: {stages.record(name)['seconds']} s", flush=True)
+
+    if cfg.workers <= 1:
+        for t in todo:
+            record(t, _perception_task(t))
+        return
+    run_tasks(_perception_task, todo, init=torch.set_num_threads, init_args=(1,), workers=min(cfg.workers, len(todo)),
+              on_result=record, backend=cfg.backend, address=cfg.address or None, what="task",
+              label=_task_stage)
 
 
 # ------------------------------------------------------------------------------ stages
@@ -245,6 +375,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
     with run_lock(run_dir, "attclf reproduce"), torch_threads(1):
         stages = Stages(run_dir, cfg)
         stages.run("data", lambda: stage_data(cfg))
+        stage_perception_all(cfg, stages)
         stage_train_all(cfg, stages)
         stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", NORMAL_METHODS, run_dir / "results.json"))
         stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,

@@ -68,6 +68,10 @@ class TrainConfig:
             QP reads ``a * true + (1 - a) * estimated`` d, mu, kappa, ``a`` falling linearly
             from 1 at the first epoch to 0 at this one (0 = none). Validation always uses the
             estimates.
+        perception: a perception stage's ``perception.pt`` (:mod:`attclf.training.perception`)
+            the image policy starts from: its backbone and, where the policy has them, its
+            estimate heads (empty: from scratch, the paper's protocol). The warm-up is skipped
+            then. Image policies only; ignored on resume (the weights are in ``last.pt``).
         synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
             and width are taken from seq_len and the backbone).
     """
@@ -96,6 +100,7 @@ class TrainConfig:
     warmup_steps: int = 0
     detach_estimates: bool = False
     privileged_epochs: int = 0
+    perception: str = ""
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def __post_init__(self) -> None:
@@ -149,4 +154,4 @@ PRESETS = {"demo": demo_preset, "paper": paper_preset}
 
 # Fields that may differ between a run and its resumption without changing its numbers.
 RESUME_MAY_CHANGE = {"epochs", "resume", "progress", "output", "data", "num_workers", "log_every",
-                     "data_cache_gb"}
+                     "data_cache_gb", "perception"}

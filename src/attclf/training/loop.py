@@ -187,7 +187,9 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
     progress = cfg.progress and main
     saved = dict(train_config=cfg, dataset=data_id)
     try:
-        if cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
+        if cfg.perception and cfg.policy.uses_image and start_epoch == 0:
+            start_from_perception(net, cfg, logger, progress)
+        elif cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
             warm = warm_up(net, train_set, cfg, ranks)
             if main:
                 logger.log("warmup", 0, warm)
@@ -249,6 +251,22 @@ def _train(cfg: TrainConfig, train_set: Dataset | WindowCache, val_set: Dataset 
         if logger is not None:
             logger.close()
     return FitResult(net=net, history=history, best_val=best_val, output=out, rank=ranks.rank)
+
+
+def start_from_perception(net: PolicyNet, cfg: TrainConfig, logger: RunLogger | None, progress: bool) -> None:
+    """Load the perception stage's weights into ``net`` (:func:`attclf.training.perception.load_perception`)."""
+    from attclf.training.perception import load_perception
+
+    if not Path(cfg.perception).is_file():
+        raise TrainingError(f"--perception {cfg.perception!r}: no such perception.pt (run the perception stage first)")
+    try:
+        heads = load_perception(net, cfg.perception)
+    except ValueError as exc:
+        raise TrainingError(str(exc)) from None
+    if logger is not None:
+        logger.log("perception", 0, {"path": cfg.perception, "heads": ",".join(heads)})
+    if progress:
+        print(f"[{cfg.policy.kind}] starts from {cfg.perception} (backbone{''.join(', ' + h for h in heads)})")
 
 
 def train(cfg: TrainConfig) -> FitResult:

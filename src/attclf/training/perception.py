@@ -54,7 +54,8 @@ class PerceptionConfig:
     Attributes:
         frames: perception-frames folder (``attclf generate --kind perception``); empty: the
             expert frames alone.
-        data: the expert dataset folder; its ``train`` split's frames join the batches.
+        data: the expert dataset folder; its ``train`` split's frames join the batches (empty:
+            the perception frames alone).
         output: where ``perception.pt`` and ``perception.json`` go.
         policy: the image policies' config (backbone, heads, scaling); the network is built as
             ``att_clf_image`` of it.
@@ -100,6 +101,10 @@ class PerceptionConfig:
             raise ValueError(f"PerceptionConfig.expert_share must be in [0, 1], got {self.expert_share!r}")
         if not self.frames and self.expert_share < 1.0:
             raise ValueError("PerceptionConfig: without perception frames, expert_share must be 1")
+        if not self.data and (self.expert_share > 0.0 or self.windows):
+            raise ValueError("PerceptionConfig: without expert data, expert_share and windows must be 0")
+        if not (self.frames or self.data):
+            raise ValueError("PerceptionConfig needs perception frames, expert data, or both")
         if not (0.0 <= self.variance_from <= 1.0):
             raise ValueError(f"PerceptionConfig.variance_from must be in [0, 1], got {self.variance_from!r}")
         if not (math.isfinite(self.lr) and self.lr > 0 and 0 <= self.lr_final <= self.lr):
@@ -166,9 +171,9 @@ def _train(cfg: PerceptionConfig) -> dict:
     import json
 
     t0 = time.perf_counter()
-    expert = load_frames(cfg.data, "train")
+    expert = load_frames(cfg.data, "train") if cfg.data else None
     frames = load_frames(cfg.frames, "train") if cfg.frames else None
-    starts = window_starts(expert, cfg.seq_len) if cfg.windows else torch.zeros(0, dtype=torch.int64)
+    starts = window_starts(expert, cfg.seq_len) if cfg.windows and expert is not None else torch.zeros(0, dtype=torch.int64)
     load_s = time.perf_counter() - t0
     pool = FrameSet.concat([x for x in (frames, expert) if x is not None])
     spread = pool.state[:, TARGETS].to(torch.float64).std(0).clamp(min=1e-6).to(torch.float32)
@@ -177,6 +182,7 @@ def _train(cfg: PerceptionConfig) -> dict:
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed * 7919 + 17)
     n_expert = round(cfg.batch_size * cfg.expert_share) if frames is not None else cfg.batch_size
+    n_expert = n_expert if expert is not None else 0
     n_frames = cfg.batch_size - n_expert
     history: list[dict] = []
     t1 = time.perf_counter()
@@ -215,11 +221,13 @@ def _train(cfg: PerceptionConfig) -> dict:
             history.append({"step": step + 1, "lr": lr, **{k: float(v.detach()) for k, v in terms.items()}})
     train_s = time.perf_counter() - t1
     net.eval()
-    val = score(net, load_frames(cfg.data, "val"))
+    # The expert data's validation split when there is one (what imitation validates on).
+    val = score(net, load_frames(cfg.data or cfg.frames, "val"))
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
     record = {"steps": cfg.steps, "load_s": round(load_s, 1), "train_s": round(train_s, 1),
-              "frames": len(frames) if frames is not None else 0, "expert_frames": len(expert),
+              "frames": len(frames) if frames is not None else 0,
+              "expert_frames": len(expert) if expert is not None else 0,
               "spread": spread.tolist(), "final": history[-1], "val_expert": val}
     tmp = out / "perception.pt.tmp"
     torch.save({"model": net.state_dict(), "config": asdict(cfg), "record": record}, tmp)
@@ -305,3 +313,25 @@ def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
         else:
             wd[j, :, :size] = ws[i, :, :size]
             bd[j, :, :size] = bs[i, :, :size]
+
+
+# ---------------------------------------------------------------------------------- presets
+
+
+def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
+    """The demo's stage: 1,500 steps of 64 frames (a quarter of them the expert's) at 1e-3,
+    cosine-decayed to 0; about 3 CPU-minutes on one thread."""
+    return PerceptionConfig(policy=policy, steps=1500, batch_size=64, expert_share=0.25, **fields)
+
+
+def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
+    """The paper preset's stage: 20,000 steps of 64 frames at 200 x 320 (hours on a CPU)."""
+    return PerceptionConfig(policy=policy, steps=20_000, batch_size=64, expert_share=0.25, **fields)
+
+
+def tiny_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
+    """Two steps of four frames (smoke runs)."""
+    return PerceptionConfig(policy=policy, steps=2, batch_size=4, expert_share=0.5, **fields)
+
+
+PRESETS = {"demo": demo_preset, "paper": paper_preset, "tiny": tiny_preset}

@@ -1,0 +1,134 @@
+"""The perception stage (attclf.training.perception): loss, training, scores, initialising policies."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from attclf.data.config import perception_tiny_preset
+from attclf.data.perception import generate_perception, load_frames
+from attclf.policies.backbone import BackboneConfig
+from attclf.policies.heads import HeadConfig
+from attclf.policies.policies import PolicyConfig, build_policy
+from attclf.training.config import TrainingError
+from attclf.training.loop import start_from_perception
+from attclf.training.perception import (
+    TARGETS,
+    PerceptionConfig,
+    estimates,
+    estimator,
+    load_perception,
+    perception_loss,
+    score,
+    score_arrays,
+    train_perception,
+    window_starts,
+)
+
+POLICY = PolicyConfig(backbone=BackboneConfig(height=16, width=32, lstm_hidden=16),
+                      heads=HeadConfig(sensors_to_estimates=False, hidden=(8, 8)))
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> str:
+    cfg = dataclasses.replace(perception_tiny_preset(), output=str(tmp_path_factory.mktemp("p") / "frames"),
+                              roads=4, frames_per_road=16, split=(0.5, 0.5, 0.0), seed=500_004)
+    generate_perception(cfg)
+    return cfg.output
+
+
+def test_the_variance_term_never_pulls_on_the_mean():
+    mean = torch.tensor([[0.3, 0.1, 0.01]], requires_grad=True)
+    logvar = torch.zeros(1, 3, requires_grad=True)
+    target, spread = torch.zeros(1, 3), torch.tensor([1.0, 0.2, 0.05])
+    terms = perception_loss(mean, logvar, target, spread, variance=True)
+    terms["nll"].backward()
+    assert mean.grad is None or torch.all(mean.grad == 0)
+    assert logvar.grad is not None and torch.any(logvar.grad != 0)
+    # Before the variance phase the loss is the standardized mean L2 alone.
+    off = perception_loss(mean, logvar, target, spread, variance=False)
+    assert torch.equal(off["loss"], off["mean_l2"])
+    np.testing.assert_allclose(float(off["mean_l2"].detach()), np.mean((np.array([0.3, 0.1, 0.01]) / [1.0, 0.2, 0.05]) ** 2),
+                               rtol=1e-6)
+
+
+def _train_loss(net, fs, spread) -> float:
+    with torch.no_grad():
+        mean, logvar = estimates(net, fs.image[:, None])
+        return float(perception_loss(mean, logvar, fs.state[:, None, TARGETS], spread, False)["mean_l2"])
+
+
+def test_training_fits_the_frames_and_writes_its_record(frames, tmp_path):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=120, batch_size=16, lr=3e-3, seed=1)
+    train = load_frames(frames, "train")
+    spread = train.state[:, TARGETS].std(0)
+    before = _train_loss(estimator(cfg), train, spread)
+    record = train_perception(cfg)
+    net = estimator(cfg)
+    net.load_state_dict(torch.load(tmp_path / "pt" / "perception.pt", weights_only=True)["model"])
+    after = _train_loss(net, train, spread)
+    assert after < 0.95 * before, (before, after)
+    saved = json.loads((tmp_path / "pt" / "perception.json").read_text())
+    assert saved["steps"] == 120 and saved["history"][-1]["lr"] < 1e-4  # cosine decay to 0
+    assert record["val_expert"]["all"]["n"] > 0
+
+
+def test_a_policy_starts_with_the_estimators_backbone_and_heads(frames, tmp_path):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=2, batch_size=4)
+    train_perception(cfg)
+    path = tmp_path / "pt" / "perception.pt"
+    src = estimator(cfg)
+    src.load_state_dict(torch.load(path, weights_only=True)["model"])
+    image = load_frames(frames, "all").image[:5, None]
+    want, _ = estimates(src, image)
+    for kind in ("e2e_clf", "e2e_clf_uref", "att_clf_image"):
+        torch.manual_seed(123)
+        net = build_policy(dataclasses.replace(POLICY, kind=kind))
+        assert load_perception(net, path) == ["d", "mu", "kappa"]
+        got, _ = estimates(net, image)
+        torch.testing.assert_close(got, want)
+    v = build_policy(dataclasses.replace(POLICY, kind="v_e2e"))
+    assert load_perception(v, path) == []
+    for k, t in v.backbone.state_dict().items():
+        assert torch.equal(t, src.backbone.state_dict()[k]), k
+    other = build_policy(dataclasses.replace(POLICY, kind="e2e_clf",
+                                             backbone=dataclasses.replace(POLICY.backbone, lstm_hidden=8)))
+    with pytest.raises(ValueError, match="does not fit"):
+        load_perception(other, path)
+    train_cfg = __import__("attclf.training.config", fromlist=["TrainConfig"]).TrainConfig(
+        perception=str(tmp_path / "missing.pt"))
+    with pytest.raises(TrainingError, match="no such perception.pt"):
+        start_from_perception(v, train_cfg, None, False)
+
+
+def test_scores_by_offset_bin_and_lane_marking():
+    truth = np.array([[0.1, 0, 0], [0.3, 0, 0], [0.7, 0, 0], [1.5, 0, 0]])
+    est = truth + np.array([[0.1, 0.0, 0.0], [-0.2, 0, 0], [0.0, 0, 0], [0.4, 0.0, 0.0]])
+    lane = np.array([True, True, True, False])
+    s = score_arrays(est, truth, lane)
+    assert s["all"]["n"] == 4 and s["all"]["d"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.16) / 4))
+    assert s["d_bins"]["0-0.25"]["d"] == pytest.approx(0.1) and s["d_bins"][">1"]["d"] == pytest.approx(0.4)
+    assert s["lane_not_visible"] == {"n": 1, "d": pytest.approx(0.4), "mu": 0.0, "kappa": 0.0}
+    assert s["lane_visible"]["n"] == 3
+
+
+def test_windows_never_cross_a_road(frames):
+    fs = load_frames(frames, "all")
+    starts = window_starts(fs, 4)
+    assert len(starts) == 4 * (16 - 3)
+    assert torch.all(fs.road[starts] == fs.road[starts + 3])
+
+
+def test_bad_configs_are_errors():
+    with pytest.raises(ValueError, match="sensors"):
+        PerceptionConfig(frames="x", policy=PolicyConfig())
+    with pytest.raises(ValueError, match="expert_share"):
+        PerceptionConfig(frames="", data="d", policy=POLICY, expert_share=0.5)
+    with pytest.raises(ValueError, match="lr_final"):
+        PerceptionConfig(frames="x", policy=POLICY, lr=1e-3, lr_final=1e-2)
