@@ -233,6 +233,35 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
               label=_task_stage)
 
 
+def append_perception_notes(cfg: ReproduceConfig, nets: dict) -> None:
+    """Append to ``notes.md`` the test-split RMSE of d, mu, kappa of every estimating policy
+    (through its LSTM, windows of the training ``seq_len``) and of the seed's perception stage
+    (single frames), by road marking and by |d| bin. No section when the split is empty."""
+    from attclf.data.schema import DatasetError
+    from attclf.training.perception import estimator, format_scores, score, score_windows
+
+    try:
+        from attclf.data.perception import load_frames
+
+        test = load_frames(cfg.run_dir / "data", "test")
+    except DatasetError:
+        return
+    seq_len = train_config(cfg, "att_clf_image").seq_len
+    rows = {controller_name(k): score_windows(net, test, seq_len) for k, net in nets.items()
+            if k in ("e2e_clf", "e2e_clf_uref", "att_clf_image")}
+    path = perception_dir(cfg) / "perception.pt"
+    if cfg.perception == "pretrained" and path.exists():
+        import torch
+
+        net = estimator(perception_config(cfg))
+        net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True)["model"])
+        rows["perception stage (single frame)"] = score(net, test)
+    text = format_scores(rows, f"Perception on the test split ({len(test)} frames, "
+                               f"{len(set(test.road.tolist()))} episodes; seed 0)")
+    with (cfg.run_dir / "notes.md").open("a") as f:
+        f.write("\n" + text)
+
+
 # ------------------------------------------------------------------------------ stages
 
 
@@ -335,6 +364,7 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     perception = {controller_name(k): perception_quality(nets[k], val) for k in estimating}
     probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len), val)}
     (run / "notes.md").write_text(notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes))
+    append_perception_notes(cfg, nets)
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)
