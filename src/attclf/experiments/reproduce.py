@@ -171,11 +171,14 @@ def train_config_base(cfg: ReproduceConfig):
 
 def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
     """Training config ``t`` of image policy ``kind`` started from its seed's perception stage
-    (and trained for the preset's :data:`PRETRAINED_EPOCHS`); ``t`` itself otherwise."""
+    (and trained for the preset's :data:`PRETRAINED_EPOCHS`); ``t`` itself otherwise.
+
+    The QP reads the estimates detached (``detach_estimates``): the state losses alone go on
+    training the estimate heads the stage trained, the control loss trains attention and u_ref."""
     if cfg.perception == "none" or kind not in IMAGE_KINDS:
         return t
     return replace(t, perception=str(perception_dir(cfg, k) / "perception.pt"), warmup_steps=0,
-                   epochs=PRETRAINED_EPOCHS[cfg.preset])
+                   epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True)
 
 
 def _perception_task(task: tuple) -> dict:
