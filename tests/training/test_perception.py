@@ -132,3 +132,23 @@ def test_bad_configs_are_errors():
         PerceptionConfig(frames="", data="d", policy=POLICY, expert_share=0.5)
     with pytest.raises(ValueError, match="lr_final"):
         PerceptionConfig(frames="x", policy=POLICY, lr=1e-3, lr_final=1e-2)
+
+
+def test_imitation_starts_from_the_stage(frames, tmp_path):
+    from attclf.training import train
+    from attclf.training.config import TrainConfig
+    from attclf.training.synthetic import SyntheticConfig
+
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=2, batch_size=4)
+    train_perception(cfg)
+    path = tmp_path / "pt" / "perception.pt"
+    t = TrainConfig(policy=dataclasses.replace(POLICY, kind="e2e_clf"), data="synthetic", perception=str(path),
+                    warmup_steps=5, seq_len=4, epochs=1, batch_size=2, max_batches=1, val_max_batches=1, threads=1,
+                    progress=False, output=str(tmp_path / "run"),
+                    synthetic=SyntheticConfig(episodes=4, episode_len=8, seq_len=4, window_stride=4))
+    train(t)
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    kinds = [r["kind"] for r in records]
+    assert "perception" in kinds and "warmup" not in kinds  # the stage replaces the warm-up
+    assert next(r for r in records if r["kind"] == "perception")["heads"] == "d,mu,kappa"
