@@ -23,7 +23,6 @@ from attclf.training.perception import (
     estimator,
     load_perception,
     perception_loss,
-    score,
     score_arrays,
     train_perception,
     window_starts,
