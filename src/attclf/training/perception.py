@@ -217,7 +217,7 @@ def _train(cfg: PerceptionConfig) -> dict:
         if cfg.grad_clip:
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
-        if (step + 1) % 50 == 0 or step == 0:
+        if (step + 1) % 50 == 0 or step in (0, cfg.steps - 1):
             history.append({"step": step + 1, "lr": lr, **{k: float(v.detach()) for k, v in terms.items()}})
     train_s = time.perf_counter() - t1
     net.eval()
