@@ -354,9 +354,11 @@ def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
 
 
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
-    """The demo's stage: 1,500 steps of 64 frames (a quarter of them the expert's) at 1e-3,
-    cosine-decayed to 0; about 3 CPU-minutes on one thread."""
-    return PerceptionConfig(policy=policy, steps=1500, batch_size=64, expert_share=0.25, **fields)
+    """The demo's stage: 1,500 steps of 64 single frames (a quarter of them the expert's) and
+    two 8-frame expert windows at 1e-3, cosine-decayed to 0; about 4 CPU-minutes on one thread.
+    The windows train the LSTM's recurrence: an estimator trained on single frames alone reads
+    d at 0.12 m RMSE single-frame but 0.22 m through the LSTM over windows (docs/policies.md)."""
+    return PerceptionConfig(policy=policy, steps=1500, batch_size=64, expert_share=0.25, windows=2, **fields)
 
 
 def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
