@@ -13,10 +13,9 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from attclf.config import add_dataclass_args, dataclass_from_args
+from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.data.config import PERCEPTION_PRESETS, PRESETS, GenerateConfig, PerceptionDataConfig
 from attclf.errors import UserError
 
@@ -26,17 +25,17 @@ __all__ = ["main", "parse_config"]
 def parse_config(argv: list[str] | None) -> GenerateConfig | PerceptionDataConfig:
     """``--kind`` picks the dataset kind, ``--preset NAME`` the base config; every other flag
     overrides one field."""
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = ArgumentParser(prog="attclf generate", add_help=False)
     pre.add_argument("--preset", choices=sorted(PRESETS), default="demo")
     pre.add_argument("--kind", choices=("expert", "perception"), default="expert")
     known, _ = pre.parse_known_args(argv)
     if known.kind == "perception":
-        parser = argparse.ArgumentParser(prog="attclf generate --kind perception",
-                                         description="Render perception frames without the expert.")
+        parser = ArgumentParser(prog="attclf generate --kind perception",
+                                description="Render perception frames without the expert.")
         add_dataclass_args(parser, PerceptionDataConfig)  # its ``kind`` field gives the --kind flag
         ns = parser.parse_args(argv)
         return dataclass_from_args(ns, PerceptionDataConfig, base=PERCEPTION_PRESETS[known.preset]())
-    parser = argparse.ArgumentParser(prog="attclf generate",
+    parser = ArgumentParser(prog="attclf generate",
                                      description="Generate an NMPC-labelled guided dataset (paper Sec. 5.1). "
                                                  "Rerunning with the same settings resumes an interrupted run.")
     parser.add_argument("--kind", choices=("expert", "perception"), default="expert",

@@ -30,7 +30,6 @@ import torch
 
 from attclf.data.config import PerceptionDataConfig
 from attclf.data.schema import (
-    TMP_SUFFIX,
     DatasetError,
     chunk_name,
     episode_table,
@@ -188,7 +187,9 @@ class PerceptionSummary:
 def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
     """Render (or finish) the perception frames of ``cfg`` in ``cfg.output``; resumable: chunks
     whose file exists are kept, leftovers of a killed run are discarded."""
-    from attclf.data.generation import _check_or_write_manifest
+    from attclf.atomic import stale_temps
+    from attclf.data.generation import _check_or_write_manifest, dataset_identity
+    from attclf.data.schema import check_identity
     from attclf.evaluation.backend import run_tasks
 
     t0 = time.perf_counter()
@@ -205,12 +206,15 @@ def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
         raise DatasetError(f"{out}: another `attclf generate` is writing this folder") from exc
     try:
         _check_or_write_manifest(cfg, out)  # type: ignore[arg-type]  # reads the fields both kinds share
-        for stale in out.glob("*" + TMP_SUFFIX):
+        for stale in stale_temps(out):
             stale.unlink()
         done = []
+        identity = dataset_identity(cfg)  # type: ignore[arg-type]
         for c in range(cfg.n_chunks):
-            if (out / chunk_name(c)).exists():
-                open_chunk(out / chunk_name(c)).close()
+            path = out / chunk_name(c)
+            if path.exists():
+                with open_chunk(path) as f:  # a foreign or unreadable chunk is an error, not reused
+                    check_identity(path, f.attrs, identity, c)
                 done.append(c)
         pending = [c for c in range(cfg.n_chunks) if c not in set(done)]
         results: list[Any] = []
