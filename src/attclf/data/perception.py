@@ -190,7 +190,7 @@ def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
     from attclf.atomic import stale_temps
     from attclf.data.generation import _check_or_write_manifest, dataset_identity
     from attclf.data.schema import check_identity
-    from attclf.evaluation.backend import run_tasks
+    from attclf.workers import run_tasks
 
     t0 = time.perf_counter()
     out = Path(cfg.output)

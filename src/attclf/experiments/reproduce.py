@@ -204,7 +204,7 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
     workers with the ``train-att_clf_state[@k]`` stages (the one policy that needs no encoder)."""
     import torch
 
-    from attclf.evaluation.backend import run_tasks
+    from attclf.workers import run_tasks
 
     if cfg.perception == "none":
         return
