@@ -145,7 +145,7 @@ def test_imitation_starts_from_the_stage(frames, tmp_path):
     t = TrainConfig(policy=dataclasses.replace(POLICY, kind="e2e_clf"), data="synthetic", perception=str(path),
                     warmup_steps=5, seq_len=4, epochs=1, batch_size=2, max_batches=1, val_max_batches=1, threads=1,
                     progress=False, output=str(tmp_path / "run"),
-                    synthetic=SyntheticConfig(episodes=4, episode_len=8, seq_len=4, window_stride=4))
+                    synthetic=SyntheticConfig(episodes=4, episode_len=8, seq_len=4, window_stride=4, height=16, width=32))
     train(t)
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     kinds = [r["kind"] for r in records]
