@@ -191,7 +191,7 @@ def _perception_task(task: tuple) -> dict:
         info = {"train_s": record["train_s"], "load_s": record["load_s"], "steps": record["steps"],
                 **{f"val_rmse_{q}": record["val_expert"]["all"][q] for q in ("d", "mu", "kappa")}}
     else:
-        info = stage_train(*task[1:], progress=False)
+        info = stage_train(task[1], task[2], task[3], progress=False)
     return {"seconds": round(time.perf_counter() - t0, 1), **info}
 
 
@@ -216,7 +216,7 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
         return {"frames": s.total_frames, "frames_per_s": round(s.frames_per_s, 1) if s.frames else None}
 
     stages.run("perception-data", frames)
-    tasks = [("perception", cfg, k) for k in range(cfg.n_seeds)]
+    tasks: list[tuple] = [("perception", cfg, k) for k in range(cfg.n_seeds)]
     tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS if kind not in IMAGE_KINDS]
     todo = [t for t in tasks if not stages.done(_task_stage(t))]
     if not todo:
@@ -226,7 +226,7 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
     def record(task: tuple, info: dict) -> None:
         name = _task_stage(task)
         stages.finish(name, info.pop("seconds"), info)
-        print(f"[reproduce] {name}: {stages.record(name)['seconds']} s", flush=True)
+        print(f"[reproduce] {name}: {(stages.record(name) or {}).get('seconds')} s", flush=True)
 
     if cfg.workers <= 1:
         for t in todo:

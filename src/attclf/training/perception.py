@@ -29,6 +29,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -130,6 +131,9 @@ def estimates(net: PolicyNet, image: Tensor) -> tuple[Tensor, Tensor]:
     through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads)."""
     sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
     h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
+    if h.d_mean is None or h.mu_mean is None or h.kappa_mean is None or h.d_logvar is None \
+            or h.mu_logvar is None or h.kappa_logvar is None:
+        raise ValueError(f"policy {net.kind!r} has no Gaussian state heads")
     mean = torch.stack([h.d_mean, h.mu_mean, h.kappa_mean], -1)
     logvar = torch.stack([h.d_logvar, h.mu_logvar, h.kappa_logvar], -1)
     return mean, logvar
@@ -191,13 +195,13 @@ def _train(cfg: PerceptionConfig) -> dict:
         for g in opt.param_groups:
             g["lr"] = lr
         parts = []
-        if n_frames:
+        if n_frames and frames is not None:
             parts.append(_sample(frames, n_frames, gen))
-        if n_expert:
+        if n_expert and expert is not None:
             parts.append(_sample(expert, n_expert, gen))
         image = torch.cat([p[0] for p in parts])[:, None]
         target = torch.cat([p[1] for p in parts])[:, None]
-        if len(starts):
+        if len(starts) and expert is not None:
             rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
             w_img, w_state = expert.image[rows], expert.state[rows][..., TARGETS]
         variance = step >= cfg.variance_from * cfg.steps
@@ -323,10 +327,11 @@ def load_perception(net: PolicyNet, path: str | Path) -> list[str]:
         src.load_state_dict(saved["model"])
     except RuntimeError as exc:
         raise ValueError(f"{path}: the estimator does not fit the policy's config ({exc})") from None
-    net.backbone.load_state_dict(src.backbone.state_dict())
-    copied = [h for h in PERCEIVED_HEADS if h in net.mlp.names]
+    cast(torch.nn.Module, net.backbone).load_state_dict(cast(torch.nn.Module, src.backbone).state_dict())
+    dst_mlp, src_mlp = cast(MultiHeadMLP, net.mlp), cast(MultiHeadMLP, src.mlp)
+    copied = [h for h in PERCEIVED_HEADS if h in dst_mlp.names]
     for h in copied:
-        copy_head(src.mlp, net.mlp, h)
+        copy_head(src_mlp, dst_mlp, h)
     return copied
 
 
