@@ -60,7 +60,7 @@ class DemoConfig:
             raise ValueError(f"DemoConfig.dt must be in (0, {MAX_DT}] s, got {self.dt!r}: the CLF-QP holds its "
                              f"control for dt, and past {MAX_DT} s the car drifts off the lane between steps")
         try:
-            self.initial_state
+            _ = self.initial_state  # the property validates the start state
         except ValueError as exc:
             raise ValueError(f"DemoConfig: {exc}") from None
 

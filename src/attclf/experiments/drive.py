@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ def render_frame(image: np.ndarray, scale: int, state: np.ndarray, u: np.ndarray
     return np.asarray(canvas)
 
 
-def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = "normal", steps: int = 300,
+def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: Scenario = "normal", steps: int = 300,
           path: str | Path = "drive.gif", scale: int = 2, frame_stride: int = 2) -> Path:
     """Drive ``spec`` for ``steps`` steps in the episode ``seed`` of ``scenario``; save a video.
 
@@ -147,10 +148,12 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
     suite = SuiteConfig(episodes=1, seed=seed, steps=steps, scenario=scenario)
     path = Path(path)
     writer_kwargs = _writer(path, suite.env_config(render=True).dt * frame_stride)
+    # The folder before the episode: an unwritable output fails before any work is done.
+    path.parent.mkdir(parents=True, exist_ok=True)
     cam = suite.env_config(render=True).camera
     check_specs([spec], (cam.height, cam.width))
     frames: list[np.ndarray] = []
-    counter = {"interventions": 0}
+    counter: dict[str, Any] = {"interventions": 0}  # and "last": the step not yet drawn
 
     def on_step(k, obs, info, u, controller):
         counter["last"] = (k, obs["image"], info, u, attention_of(controller), estimate_of(controller))
@@ -176,7 +179,6 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: str = 
         _emit(intervened=rec["interventions"] > counter["interventions"])
     import imageio.v3 as iio
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     if writer_kwargs["extension"] == ".gif":  # encoded in memory: a full disk is one error of ours
         atomic.write_bytes(path, iio.imwrite("<bytes>", np.stack(frames), **writer_kwargs))
     else:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 import torch
 
 from attclf.control.base import Observation
-from attclf.evaluation.registry import IMAGE_KINDS
+from attclf.methods import IMAGE_KINDS
 from attclf.policies.backbone import LSTMState
 from attclf.policies.heads import HeadOutputs
 from attclf.policies.policies import PolicyInputs, PolicyNet
@@ -43,6 +42,12 @@ class LearnedPolicy:
         self.last_heads: HeadOutputs | None = None
         self.last_step_ms = float("nan")
 
+    @property
+    def memory(self) -> LSTMState | None:
+        """The LSTM memory the next :meth:`act` starts from (``(h, c)``, each ``(1, 1, L)``;
+        None at the start of an episode and for the state policy)."""
+        return self._hidden
+
     def reset(self) -> None:
         self._hidden = None
         self.last_heads = None
@@ -53,8 +58,10 @@ class LearnedPolicy:
         inputs = self._cpu_inputs(obs)
         if self.device.type == "cpu":
             return inputs
-        return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(self.device)
-                               for f in dataclasses.fields(inputs)})
+        image, state = inputs.image, inputs.state
+        return PolicyInputs(sensors=inputs.sensors.to(self.device),
+                            image=None if image is None else image.to(self.device),
+                            state=None if state is None else state.to(self.device))
 
     def _cpu_inputs(self, obs: Observation) -> PolicyInputs:
         """What :func:`policy_inputs` selects, built directly from the observation (CPU views of it)."""
@@ -87,8 +94,7 @@ class LearnedPolicy:
         t0 = time.perf_counter()
         with torch.inference_mode():
             heads, self._hidden = self.net.heads(self.inputs(obs), self._hidden)
-            u = self.net.control(heads)
+        out = np.array(self.net.control_one(heads))  # the QP of one frame on floats
         self.last_heads = heads
-        out = u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
         self.last_step_ms = (time.perf_counter() - t0) * 1e3
         return out

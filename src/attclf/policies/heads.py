@@ -14,10 +14,11 @@ decoders below turn raw outputs into physical units.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -122,7 +123,7 @@ class MultiHeadMLP(nn.Module):
         dims = list(hidden) + [out]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for d_in, d_out in zip(dims[:-1], dims[1:]):
+        for d_in, d_out in itertools.pairwise(dims):
             bound = 1 / math.sqrt(d_in)  # nn.Linear's default init, per head
             self.weights.append(nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
@@ -151,7 +152,9 @@ class MultiHeadMLP(nn.Module):
         h = F.linear(x.reshape(-1, x.shape[-1]), W, self.first.bias).relu_()  # (N, n*h0)
         h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
         # ParameterList's own iteration looks every entry up by name (~4 us each).
-        weights, biases = self.weights._parameters.values(), self.biases._parameters.values()
+        # (every entry is a Parameter: the lists are filled in __init__, never with None)
+        weights = cast("Iterable[Tensor]", self.weights._parameters.values())
+        biases = cast("Iterable[Tensor]", self.biases._parameters.values())
         last = len(self.weights) - 1
         for i, (W, b) in enumerate(zip(weights, biases)):
             h = torch.baddbmm(b, h, W)
@@ -211,10 +214,6 @@ def gaussian_init(logvar_range: tuple[float, float], logvar0: float = 0.0) -> li
 def affine(raw: Tensor, scale: tuple[float, float] | tuple[Tensor, Tensor]) -> Tensor:
     """Raw ``(..., 1)`` -> ``offset + scale * raw`` ``(...)`` (floats, or broadcasting tensors)."""
     return scale[0] + scale[1] * raw[..., 0]
-
-
-def standardize(q: Tensor, scale: tuple[float, float]) -> Tensor:
-    return (q - scale[0]) / scale[1]
 
 
 def band(raw: Tensor, nominal: Tensor | float, ratio: float) -> Tensor:
@@ -281,7 +280,7 @@ class HeadOutputs:
     def map(self, fn: Callable[[Tensor], Tensor]) -> HeadOutputs:
         """Apply ``fn`` to every present tensor (for ``u_ref``/``u_direct`` to the leading
         dimensions only: ``fn`` sees them with the last axis moved first)."""
-        out = {}
+        out: dict[str, Any] = {}  # field name -> value of that field's type
         for f in dataclasses.fields(self):
             t = getattr(self, f.name)
             if t is None:

@@ -25,13 +25,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple, get_args
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.policies.backbone import CNNLSTM, BackboneConfig, LSTMState
+from attclf.methods import IMAGE_KINDS
+from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, LSTMState
 from attclf.policies.heads import (
     HeadConfig,
     HeadOutputs,
@@ -47,7 +49,6 @@ from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
 
 PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state"]
 POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
-from attclf.evaluation.registry import IMAGE_KINDS  # noqa: E402 - the one table of kinds
 
 # What each policy reads of a dataset state row and of an observed state (attclf.state).
 _DATASET_SENSORS = DATASET.take(SENSORS)
@@ -140,6 +141,16 @@ class PolicyNet(nn.Module):
     """
 
     head_sizes: dict[str, int] = {}
+    # buffers (registered in __init__ and _init_decoder)
+    u_max: Tensor
+    _u_bound: Tensor
+    _aux_offset: Tensor
+    _aux_scale: Tensor
+    _mean_offset: Tensor
+    _mean_scale: Tensor
+    _sensor_offset: Tensor
+    _sensor_scale: Tensor
+    _attention_nominal: Tensor
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
@@ -159,6 +170,15 @@ class PolicyNet(nn.Module):
     def control(self, heads: HeadOutputs) -> Tensor:
         """``u (..., 2)`` from the head outputs (through the QP for the CLF policies)."""
         return qp_control(self.qp, heads)[0]
+
+    def control_one(self, heads: HeadOutputs) -> tuple[float, float]:
+        """:meth:`control` of one frame (heads of one element), on floats, without gradients:
+        ``(u_a, u_omega)`` through the QP layer's float path (:meth:`AttCLFQP.solve_one`),
+        rounded to the heads' dtype as :meth:`control` returns it."""
+        u_a, u_omega, _ = qp_control_one(self.qp, heads)
+        if heads.v.dtype == torch.float32:
+            return float(np.float32(u_a)), float(np.float32(u_omega))
+        return u_a, u_omega
 
     def forward(self, inputs: PolicyInputs, hidden: LSTMState | None = None) -> PolicyOutput:
         heads, hidden = self.heads(inputs, hidden)
@@ -205,12 +225,12 @@ class PolicyNet(nn.Module):
         c = self.config.clf
         self.register_buffer("_attention_nominal", col([c.k1, c.k2, c.c1]), persistent=False)
 
-    def _decode(self, raw: Tensor, sensors: Tensor) -> HeadOutputs:
-        """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) ->
-        :class:`HeadOutputs` in physical units, each group through its map of
-        :mod:`attclf.policies.heads` with the group's scales stacked along the head axis."""
+    def _decode(self, raw: Tensor, v: Tensor, delta: Tensor) -> HeadOutputs:
+        """Packed raw head outputs ``(n_heads, B, T, size)`` (:meth:`MultiHeadMLP.packed`) and
+        the sensors ``v, delta (B, T)`` -> :class:`HeadOutputs` in physical units, each group
+        through its map of :mod:`attclf.policies.heads` with the group's scales stacked along
+        the head axis."""
         cfg = self.config.heads
-        v, delta = sensors.unbind(-1)
         out = HeadOutputs(v=v, delta=delta)
         sl = self._slices
         if "control" in sl:
@@ -264,7 +284,7 @@ class _ImagePolicy(PolicyNet):
             raise ValueError(f"policy {self.kind!r} needs inputs.image")
         feats, hidden = self.backbone(inputs.image, hidden)
         x = torch.cat((feats, self._standardized_sensors(inputs.sensors)), dim=-1)
-        return self._decode(self.mlp.packed(x), inputs.sensors), hidden
+        return self._decode(self.mlp.packed(x), *inputs.sensors.unbind(-1)), hidden
 
 
 class VE2E(_ImagePolicy):
@@ -273,7 +293,15 @@ class VE2E(_ImagePolicy):
     head_sizes = {"u_a": 1, "u_omega": 1}
 
     def control(self, heads: HeadOutputs) -> Tensor:
+        if heads.u_direct is None:
+            raise ValueError("V-E2E's control needs head output u_direct, which is None")
         return heads.u_direct
+
+    def control_one(self, heads: HeadOutputs) -> tuple[float, float]:
+        if heads.u_direct is None:
+            raise ValueError("V-E2E's control needs the head output u_direct, which is None")
+        u_a, u_omega = heads.u_direct.reshape(2).tolist()
+        return u_a, u_omega
 
 
 class E2ECLF(_ImagePolicy):
@@ -305,7 +333,10 @@ class E2ECLFURef(_ImagePolicy):
 
 def _fix_gains(out: HeadOutputs, clf: CLFQPConfig) -> None:
     """Set ``out``'s attention to the fixed CLF gains ``clf.k1, clf.k2, clf.c1`` (shape of ``d_mean``)."""
-    out.k1, out.k2, out.c1 = (torch.full_like(out.d_mean, value) for value in (clf.k1, clf.k2, clf.c1))
+    if out.d_mean is None:
+        raise ValueError("fixed CLF gains take the shape of head output d_mean, which is None")
+    d_mean = out.d_mean
+    out.k1, out.k2, out.c1 = (torch.full_like(d_mean, value) for value in (clf.k1, clf.k2, clf.c1))
 
 
 class AttCLFImage(_ImagePolicy):
@@ -321,6 +352,8 @@ class AttCLFState(PolicyNet):
     (no LSTM: the state is Markov), then the att-CLF QP on the same true state."""
 
     head_sizes = {"u_a": 1, "u_omega": 1, "k1": 1, "k2": 1, "c1": 1}
+    _state_offset: Tensor
+    _state_scale: Tensor
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
@@ -335,21 +368,48 @@ class AttCLFState(PolicyNet):
             raise ValueError("policy 'att_clf_state' needs inputs.state = (d, mu, v, delta, kappa)")
         s = inputs.state
         z = (s - self._state_offset) / self._state_scale
-        out = self._decode(self.mlp.packed(z), s[..., _OBSERVED_SENSORS])
-        out.d_mean, out.mu_mean, out.kappa_mean = s[..., _OBSERVED_ESTIMATE].unbind(-1)
+        cols = s.unbind(-1)  # one view per column: cheaper than gathering columns by index lists
+        out = self._decode(self.mlp.packed(z), *(cols[i] for i in _OBSERVED_SENSORS))
+        out.d_mean, out.mu_mean, out.kappa_mean = (cols[i] for i in _OBSERVED_ESTIMATE)
         return out, None
+
+
+def image_encoder(net: PolicyNet) -> ConvEncoder:
+    """The CNN of an image policy; ``ValueError`` for a policy without a camera."""
+    backbone = getattr(net, "backbone", None)
+    if not isinstance(backbone, CNNLSTM):
+        raise ValueError(f"policy {net.kind!r} has no image encoder")
+    return backbone.encoder
 
 
 def qp_control(layer: AttCLFQP, heads: HeadOutputs) -> tuple[Tensor, Tensor]:
     """``layer`` on the estimates ``(d, mu, kappa)``, the sensors ``(v, delta)``, the attention
     and ``u_ref`` of ``heads``: ``u (..., 2)`` and ``slack (...)`` over the heads' leading shape."""
-    missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
-    if missing:
+    d, mu, kappa = heads.d_mean, heads.mu_mean, heads.kappa_mean
+    k1, k2, c1, u_ref = heads.k1, heads.k2, heads.c1, heads.u_ref
+    if d is None or mu is None or kappa is None or k1 is None or k2 is None or c1 is None or u_ref is None:
+        missing = [n for n in ("d_mean", "mu_mean", "kappa_mean", "k1", "k2", "c1", "u_ref") if getattr(heads, n) is None]
         raise ValueError(f"the att-CLF QP needs head outputs {missing}, which are None")
     # s does not enter the CLF.
-    x = torch.stack((torch.zeros_like(heads.d_mean), heads.d_mean, heads.mu_mean, heads.v, heads.delta), dim=-1)
-    attention = torch.stack((heads.k1, heads.k2, heads.c1), dim=-1)
-    return layer(x, heads.kappa_mean, attention, heads.u_ref)
+    x = torch.stack((torch.zeros_like(d), d, mu, heads.v, heads.delta), dim=-1)
+    attention = torch.stack((k1, k2, c1), dim=-1)
+    return layer(x, kappa, attention, u_ref)
+
+
+def qp_control_one(layer: AttCLFQP, heads: HeadOutputs) -> tuple[float, float, float]:
+    """:func:`qp_control` of heads holding one frame, through :meth:`AttCLFQP.solve_one`:
+    ``(u_a, u_omega, slack)``."""
+    names = ("d_mean", "mu_mean", "v", "delta", "kappa_mean", "k1", "k2", "c1")
+    values = [getattr(heads, n) for n in names]
+    u_ref = heads.u_ref
+    if any(t is None for t in values) or u_ref is None:
+        qp_control(layer, heads)  # raises, naming the missing heads
+        raise AssertionError("qp_control accepted heads with missing outputs")
+    if heads.v.numel() != 1:
+        raise ValueError(f"qp_control_one needs heads of one frame, got leading shape {tuple(heads.v.shape)}")
+    # one stack and one host copy for the eight scalars (s does not enter the CLF)
+    d, mu, v, delta, kappa, k1, k2, c1 = torch.stack(values).view(-1).tolist()
+    return layer.solve_one((0.0, d, mu, v, delta), kappa, (k1, k2, c1), u_ref.view(2).tolist())
 
 
 _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_clf_uref": E2ECLFURef,

@@ -25,7 +25,10 @@ from attclf.qp._checks import kkt_residual
 from attclf.qp._inputs import broadcast, check_candidate_count
 from attclf.qp._tolerances import DEFAULT_TOLERANCES, QPTolerances
 
-__all__ = ["backward", "solve", "tensor_solve"]
+__all__ = ["CHUNK", "backward", "solve", "tensor_solve"]
+
+# problems per chunk of an eager call (the bound on the path's working memory)
+CHUNK = 1 << 16
 
 # status codes, shared with the kernel
 SOLVED, NOT_FINITE, NOT_PD, NO_CANDIDATE, NOT_ACCURATE = (_kernel.SOLVED, _kernel.NOT_FINITE, _kernel.NOT_PD,
@@ -61,9 +64,22 @@ def solve(Q: Tensor, p: Tensor, G: Tensor, h: Tensor,
     ``status (B,)`` int8 (``SOLVED``, ``NOT_FINITE``, ``NOT_PD``, ``NO_CANDIDATE``,
     ``NOT_ACCURATE``: the absolute KKT check failed) and ``residual (B,)`` float64 (the relative
     KKT residual). Entries of unsolved problems are meaningless. Differentiable through z and lam."""
+    B, m, n = G.shape
+    if B == 0:  # no problems: empty outputs (still in the graph, so a backward pass runs)
+        zero = (Q.sum() + p.sum() + G.sum() + h.sum()) * 0
+        f64 = torch.float64
+        return (zero.expand(0, n), zero.expand(0, m), torch.zeros(0, m, dtype=torch.bool, device=G.device),
+                torch.zeros(0, dtype=torch.int8, device=G.device), torch.zeros(0, dtype=f64, device=G.device))
     # The TorchScript tracer records an autograd.Function as one opaque node, which the ONNX
     # exporter does not map back reliably: a traced graph gets the forward's ops themselves.
-    run = _TensorQP.forward if torch.jit.is_tracing() else _TensorQP.apply
+    traced = torch.jit.is_tracing()
+    run = _TensorQP.forward if traced else _TensorQP.apply
+    if B > CHUNK and not (traced or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()):
+        # chunks bound the memory: the candidate tableaus take ~7 KB per problem at n = 3,
+        # m = 5, so a whole batch of 1e6 would need ~7 GB at once (a traced graph stays one
+        # piece: its batch size is symbolic)
+        parts = [run(Q[i:i + CHUNK], p[i:i + CHUNK], G[i:i + CHUNK], h[i:i + CHUNK], tol)[:5] for i in range(0, B, CHUNK)]
+        return tuple(torch.cat(part) for part in zip(*parts))  # type: ignore[return-value]
     return run(Q, p, G, h, tol)[:5]
 
 
@@ -213,7 +229,7 @@ class _TensorQP(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):  # type: ignore[override]
+    def forward(Q: Tensor, p: Tensor, G: Tensor, h: Tensor, tol: QPTolerances):
         B, m, n = G.shape
         tree = _tree(m, min(m, n), G.device)
         Qinv, V, W, finite, q_ok = _factor(Q, p, G, tol.q_pivot)
@@ -241,7 +257,7 @@ class _TensorQP(torch.autograd.Function):
                 Qinv, V[:, :m], Mn, s, z_t, lam_t, best)
 
     @staticmethod
-    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+    def setup_context(ctx, inputs, output) -> None:
         G = inputs[2]
         m, n = G.shape[-2:]
         ctx.save_for_backward(*output[5:])
@@ -250,18 +266,19 @@ class _TensorQP(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):  # type: ignore[override]
+    def backward(ctx, gz: Tensor, glam: Tensor, *_unused: Tensor):
         # Implicit differentiation of the KKT system of the active set S (rows of S as
         # equalities): K [vz; vlam] = [gz; glam_S] with K = [[Q, G_S'], [G_S, 0]], then
         # dp = -vz, dQ = -sym(vz z'), dh_S = vlam, dG_S = -(lam vz' + vlam z'). K is solved
         # through its Schur complement M_SS vlam = G_S Q^{-1} gz - glam_S.
-        return (*backward(*ctx.saved_tensors, ctx.tree, gz, glam), None)
+        Qinv, Y, Mn, s, z, lam, best = ctx.saved_tensors
+        return (*backward(Qinv, Y, Mn, s, z, lam, best, ctx.tree, gz, glam), None)
 
 
 def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Tensor, best: Tensor, tree: _Tree,
              gz: Tensor, glam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(dQ, dp, dG, dh)`` from the saved factors (batch last) and ``dz (B, n)``, ``dlam (B, m)``."""
-    n, m, B = Y.shape
+    _n, m, B = Y.shape
     f64 = torch.float64
     gz_t = _relayout(gz.T, f64)
     r = ((Y * gz_t[:, None]).sum(0) - glam.T) * s  # normalised rows, (m, B)
@@ -274,7 +291,8 @@ def backward(Qinv: Tensor, Y: Tensor, Mn: Tensor, s: Tensor, z: Tensor, lam: Ten
     subset = tree.subset.index_select(0, best).T  # (k, B)
     rhs = torch.cat([r, zero]).gather(0, subset)
     aug, _ = _gauss_jordan(torch.cat([Mss, rhs[:, None]], 1))
-    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add_(0, subset, aug[:, k])
+    # out of place: under torch.func (vmap of grad, jacrev) the cotangents are batched, the zeros not
+    v = torch.zeros(m + 1, B, dtype=f64, device=Y.device).scatter_add(0, subset, aug[:, k])
     v = v[:m] * s
 
     vz = (Qinv * gz_t[None]).sum(1) - (Y * v[None]).sum(1)
@@ -294,7 +312,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     ``q_pivot |Q_jj|``). Batched LAPACK calls cost ~1 us per matrix on CPU, so the
     elimination is elementwise over the whole batch instead.
     """
-    B, m, n = G.shape
+    B, _m, n = G.shape
     f64 = torch.float64
     Q = Q.to(f64)
     # [sym(Q) | I | G' | p], batch last
@@ -303,6 +321,7 @@ def _factor(Q: Tensor, p: Tensor, G: Tensor, q_pivot: float) -> tuple[Tensor, Te
     finite = aug.sum((0, 1)).isfinite()
     U = aug[:, 2 * n :]  # [G' | p]
     aug, q_ok = _gauss_jordan(aug, q_pivot * _diag(aug[:, :n]).abs())
+    assert q_ok is not None  # (given min_pivot, the elimination reports the pivots)
     V = aug[:, 2 * n :]
     W = U[0, :, None] * V[0, None]
     for l in range(1, n):
