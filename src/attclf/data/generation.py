@@ -237,7 +237,8 @@ def _jsonable(v: Any) -> Any:
 
 def dataset_identity(cfg: GenerateConfig) -> dict[str, Any]:
     """The identity every chunk of ``cfg``'s dataset carries (:func:`attclf.data.schema.run_identity`)."""
-    return run_identity(KIND, _comparable(_stored_config(cfg)), cfg.seed)
+    # Other dataset kinds written by this machinery (perception frames) name their own kind.
+    return run_identity(getattr(cfg, "kind", KIND), _comparable(_stored_config(cfg)), cfg.seed)
 
 
 def _stored_config(cfg: GenerateConfig) -> dict[str, Any]:
