@@ -235,6 +235,11 @@ class UncertaintyController:
     def last_heads(self):
         return self.policy.last_heads
 
+    @property
+    def reads(self) -> str:
+        """The gate's access (:mod:`attclf.sim.observation`): the policy's own, ``"image"``."""
+        return self.policy.reads
+
     def reset(self) -> None:
         self.policy.reset()
         self.prop.reset()
@@ -257,6 +262,9 @@ class OracleController:
     network, which still sees the camera), with the true ``d, mu, kappa`` in place of its
     estimates in the QP. It asks whether the learned CLF stabilises when perception is perfect.
     """
+
+    #: The gate's access (:mod:`attclf.sim.observation`): the camera, the sensors and the true d, mu, kappa.
+    reads = "oracle"
 
     def __init__(self, policy) -> None:
         self.policy = policy

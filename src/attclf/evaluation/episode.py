@@ -41,7 +41,8 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
 
     Args:
         controller: any :class:`attclf.control.Controller`; ``reset()`` is called here (and
-            ``reseed(seed)`` if it has one, so sampling controllers replay per episode).
+            ``reseed(seed)`` if it has one, so sampling controllers replay per episode). It
+            sees each step through :func:`attclf.sim.observation.gate` with its ``reads``.
         env: a :class:`attclf.sim.LaneKeepingEnv`, normally in intervention mode.
         record: also return the trajectory (what the controller saw, its controls, attention).
         on_step: ``on_step(k, obs, info, u, controller)`` after the k-th control is computed,
@@ -57,34 +58,29 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
         ``t, d, mu, v, delta, kappa, u_a, u_omega, intervened`` (T each, the state the k-th
         control was computed from), ``k1, k2, c1`` and ``d_hat, mu_hat`` or ``None``.
     """
-    from attclf.sim import to_observation
+    from attclf.sim.observation import access_of, gate, to_observation
 
     cfg = env.config
     measured = any(cfg.sensor_noise)  # with sensor noise, controllers see the noisy v, delta
+    access = access_of(controller)
     obs, info = env.reset(seed=int(seed), options=episode_options(seed))
     if warmup:
         controller.reset()
-        controller.act(to_observation(obs, info, measured))
+        controller.act(gate(to_observation(obs, info, measured), access))
     controller.reset()
     if hasattr(controller, "reseed"):
         controller.reseed(int(seed))
     T = cfg.max_steps
     u_all, ms = np.zeros((T, 2)), np.zeros(T)
     d_after, intervened = np.zeros(T), np.zeros(T, dtype=bool)
-    traj: dict[str, list] = {k: [] for k in ("t", *_RECORDED.names, "kappa", *ATTENTION.names, "d_hat", "mu_hat")}
+    traj = new_trajectory() if record else None
     count = int(info["interventions"])
     for k in range(T):
         o = to_observation(obs, info, measured)
-        u, ms[k] = timed_act(controller, o)
+        u, ms[k] = timed_act(controller, gate(o, access))
         u_all[k] = u
-        if record:
-            for name, value in zip(("t", *_RECORDED.names, "kappa"), (o.t, *o.state[PLANT.take(_RECORDED)], o.kappa)):
-                traj[name].append(float(value))
-            att, est = attention_of(controller), estimate_of(controller)
-            for name, value in zip(ATTENTION.names, att or (None,) * 3):
-                traj[name].append(value)
-            for name, value in zip(("d_hat", "mu_hat"), est or (None,) * 2):
-                traj[name].append(value)
+        if traj is not None:
+            record_step(traj, o.t, o.state, o.kappa, attention_of(controller), estimate_of(controller))
         if on_step is not None:
             on_step(k, obs, info, u, controller)
         try:
@@ -97,26 +93,60 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
         if terminated:  # only without intervention mode
             u_all, ms, d_after, intervened = u_all[:k + 1], ms[:k + 1], d_after[:k + 1], intervened[:k + 1]
             break
+    return episode_record(seed, cfg, u_all, ms, d_after, intervened, count, _env_scene(env, info), traj)
+
+
+def new_trajectory() -> dict[str, list]:
+    """Empty per-step lists of a recorded trajectory (filled by :func:`record_step`)."""
+    return {k: [] for k in ("t", *_RECORDED.names, "kappa", *ATTENTION.names, "d_hat", "mu_hat")}
+
+
+def record_step(traj: dict[str, list], t: float, state: np.ndarray, kappa: float,
+                attention: tuple[float, float, float] | None, estimate: tuple[float, float] | None) -> None:
+    """Append one step: the full (ungated) observation ``t, state (5,), kappa`` the control was
+    computed from, and the controller's attention ``(k1, k2, c1)`` and estimate ``(d_hat,
+    mu_hat)`` (``None``: it has none)."""
+    for name, value in zip(("t", *_RECORDED.names, "kappa"), (t, *np.asarray(state)[PLANT.take(_RECORDED)], kappa)):
+        traj[name].append(float(value))
+    for name, value in zip(ATTENTION.names, attention or (None,) * 3):
+        traj[name].append(value)
+    for name, value in zip(("d_hat", "mu_hat"), estimate or (None,) * 2):
+        traj[name].append(value)
+
+
+def episode_record(seed: int, cfg, u: np.ndarray, ms: np.ndarray, d_after: np.ndarray, intervened: np.ndarray,
+                   interventions: int, scene: dict, traj: dict[str, list] | None = None) -> dict:
+    """The record of one finished episode (the layout :func:`run_episode` documents), from its
+    ``T`` steps: controls ``u (T, 2)``, ``act`` times ``ms (T,)``, ``d`` after each step
+    ``d_after (T,)`` [m], the intervention flags ``(T,)`` and count, the scene factors and
+    the trajectory lists of :func:`record_step` (or ``None``). Both runners build their
+    records here, so their metrics are computed alike."""
     out = {
         "seed": int(seed),
         "abs_d": step_deviation(d_after, intervened, cfg.road.width).tolist(),
-        "step_ms": ms.tolist(),
-        "interventions": count,
+        "step_ms": np.asarray(ms, dtype=np.float64).tolist(),
+        "interventions": int(interventions),
         "first_exit": int(np.argmax(intervened)) if intervened.any() else None,
-        "smoothness": control_smoothness(u_all, dt=cfg.dt).as_dict(),
-        "scene": _scene_factors(env, info),
+        "smoothness": control_smoothness(u, dt=cfg.dt).as_dict(),
+        "scene": scene,
     }
-    if record:
-        n = len(u_all)
-        traj = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}
-        traj.update(u_a=u_all[:, U_A].tolist(), u_omega=u_all[:, U_OMEGA].tolist(), intervened=intervened.tolist())
-        out["trajectory"] = traj
+    if traj is not None:
+        n = len(u)
+        lists: dict = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}
+        lists.update(u_a=u[:, U_A].tolist(), u_omega=u[:, U_OMEGA].tolist(), intervened=intervened.tolist())
+        out["trajectory"] = lists
     return out
 
 
-def _scene_factors(env, info: dict) -> dict:
-    # info["scene"] merges factors and parameter values, and the float parameter "glare"
-    # shadows the boolean factor of the same name; the Scene object keeps both apart.
+def _env_scene(env, info: dict) -> dict:
     scene = getattr(getattr(env, "core", None), "scenes", [None])[0]
-    factors = scene.factors if scene is not None else info.get("scene", {})
-    return {k: (bool(v) if k == "glare" else v) for k, v in factors.items() if k in SCENE_FACTORS}
+    if scene is None:  # an env without a LaneKeepingCore: what its info says
+        return {k: (bool(v) if k == "glare" else v) for k, v in info.get("scene", {}).items() if k in SCENE_FACTORS}
+    return scene_factors(scene)
+
+
+def scene_factors(scene) -> dict:
+    """The factors of a :class:`attclf.sim.scene.Scene` recorded per episode (``glare`` as a bool)."""
+    # Scene.describe() merges factors and parameter values, and the float parameter "glare"
+    # shadows the boolean factor of the same name; the factors keep both apart.
+    return {k: (bool(v) if k == "glare" else v) for k, v in scene.factors.items() if k in SCENE_FACTORS}

@@ -12,20 +12,54 @@ from attclf.control.base import Observation
 from attclf.evaluation.registry import IMAGE_KINDS
 from attclf.policies.backbone import LSTMState
 from attclf.policies.heads import HeadOutputs
-from attclf.policies.policies import PolicyInputs, PolicyNet
-from attclf.state import DATASET, OBSERVED, PLANT, SENSORS
+from attclf.policies.policies import PolicyInputs, PolicyNet, policy_inputs
+from attclf.state import DATASET, PLANT
 
-_DATASET_OBSERVED = DATASET.take(OBSERVED)
-_OBSERVED_SENSORS = OBSERVED.take(SENSORS)
-_PLANT_SENSORS = PLANT.take(SENSORS)
+_PLANT_DATASET = DATASET.take(PLANT)
+
+
+def observation_inputs(net: PolicyNet, obs: Observation, device: torch.device | None = None) -> PolicyInputs:
+    """The :class:`PolicyInputs` ``(n, 1, ...)`` of one observation (``state (5,)``, ``image
+    (H, W, 3)``: ``n = 1``) or of a batch (``state (n, 5)``, ``kappa (n,)``, ``image (n, H, W,
+    3)``), on ``device`` (default the CPU).
+
+    What the network sees is :func:`~attclf.policies.policies.policy_inputs`'s choice, the
+    one training makes from dataset rows: the rows ``(s, d, mu, v, delta, kappa)`` are built
+    from ``obs.state`` (the PLANT layout) and ``obs.kappa``, the frames turned HWC -> CHW as a
+    view (the channels-last layout the CNN runs in).
+    """
+    st = np.asarray(obs.state, dtype=np.float64)
+    if st.shape[-1:] != (len(PLANT),) or st.ndim > 2:
+        raise ValueError(f"obs.state must have shape (5,) or (n, 5), got {st.shape}")
+    rows = st.reshape(-1, len(PLANT))
+    n = rows.shape[0]
+    state6 = np.empty((n, len(DATASET)))
+    state6[:, _PLANT_DATASET] = rows
+    state6[:, DATASET.index("kappa")] = np.asarray(obs.kappa, dtype=np.float64).reshape(-1)
+    image = None
+    if net.kind in IMAGE_KINDS:
+        if obs.image is None:
+            raise ValueError(f"policy {net.kind!r} needs obs.image, got None")
+        bc = net.config.backbone
+        frames = np.asarray(obs.image)
+        want = (bc.height, bc.width, 3)
+        if frames.dtype != np.uint8 or frames.shape[-3:] != want or frames.size != n * bc.height * bc.width * 3:
+            raise ValueError(f"obs.image must be uint8 {want} per frame for this policy, got "
+                             f"{frames.dtype} {frames.shape}")
+        image = torch.from_numpy(frames.reshape(n, *want)).permute(0, 3, 1, 2).unsqueeze(1)
+    inputs = policy_inputs(net.kind, torch.from_numpy(state6).view(n, 1, len(DATASET)), image)
+    if device is None or device.type == "cpu":
+        return inputs
+    return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(device)
+                           for f in dataclasses.fields(inputs)})
 
 
 class LearnedPolicy:
     """A trained :class:`PolicyNet` behind the :class:`attclf.control.Controller` interface.
 
-    ``act(obs)`` feeds one frame: image policies read ``obs.image (H, W, 3) uint8`` and the
-    sensors ``obs.state[3:5] = (v, delta)`` only; the state policy reads ``obs.state`` and
-    ``obs.kappa``. The LSTM memory persists until :meth:`reset`. Runs the float32 network under
+    ``act(obs)`` feeds one frame through :func:`observation_inputs`: image policies read
+    ``obs.image (H, W, 3) uint8`` and the sensors ``(v, delta)`` of ``obs.state`` only; the
+    state policy reads ``obs.state`` and ``obs.kappa``. The LSTM memory persists until :meth:`reset`. Runs the float32 network under
     ``torch.inference_mode`` on ``device`` (the net is moved there, each frame's inputs are
     sent there); :meth:`act` returns a CPU float64 array whatever the device. Set
     ``torch.set_num_threads(1)`` for batch-1 speed on the CPU.
@@ -48,33 +82,15 @@ class LearnedPolicy:
         self.last_heads = None
         self.last_step_ms = float("nan")
 
+    @property
+    def reads(self) -> str:
+        """What the evaluation's gate (:func:`attclf.sim.observation.gate`) lets this policy
+        read: ``"image"`` for the image kinds, ``"state"`` for the state policy."""
+        return "image" if self.kind in IMAGE_KINDS else "state"
+
     def inputs(self, obs: Observation) -> PolicyInputs:
         """The one-frame :class:`PolicyInputs` ``(1, 1, ...)`` for ``obs`` on the policy's device."""
-        inputs = self._cpu_inputs(obs)
-        if self.device.type == "cpu":
-            return inputs
-        return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(self.device)
-                               for f in dataclasses.fields(inputs)})
-
-    def _cpu_inputs(self, obs: Observation) -> PolicyInputs:
-        """What :func:`policy_inputs` selects, built directly from the observation (CPU views of it)."""
-        st = np.array(obs.state, dtype=np.float32)  # a copy: the tensors below are views of it
-        if st.shape != (5,):
-            raise ValueError(f"obs.state must have shape (5,), got {st.shape}")
-        if self.kind not in IMAGE_KINDS:
-            row = np.append(st, np.float32(obs.kappa))  # the DATASET layout
-            state = torch.from_numpy(row[_DATASET_OBSERVED]).view(1, 1, len(OBSERVED))
-            return PolicyInputs(sensors=state[..., _OBSERVED_SENSORS], state=state)
-        sensors = torch.from_numpy(st[_PLANT_SENSORS]).view(1, 1, len(SENSORS))  # obs.state is the PLANT layout
-        if obs.image is None:
-            raise ValueError(f"policy {self.kind!r} needs obs.image, got None")
-        bc = self.net.config.backbone
-        if obs.image.dtype != np.uint8 or obs.image.shape != (bc.height, bc.width, 3):
-            raise ValueError(f"obs.image must be uint8 ({bc.height}, {bc.width}, 3) for this policy, got "
-                             f"{obs.image.dtype} {obs.image.shape}")
-        # HWC -> CHW as a view: exactly the channels-last layout the CNN runs in.
-        image = torch.from_numpy(obs.image).permute(2, 0, 1).view(1, 1, 3, bc.height, bc.width)
-        return PolicyInputs(sensors=sensors, image=image)
+        return observation_inputs(self.net, obs, self.device)
 
     def observe(self, obs: Observation) -> HeadOutputs:
         """Feed one frame, advance the LSTM memory and return the head outputs ``(1, 1)``."""

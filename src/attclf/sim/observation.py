@@ -1,15 +1,81 @@
-"""Turn the environment's ``(obs, info)`` into an :class:`attclf.control.Observation`."""
+"""Turn the environment's ``(obs, info)`` into an :class:`attclf.control.Observation`, and the
+one gate that decides which of its fields a controller may read.
+
+The gate (:func:`gate`, table :data:`READS`) is applied by both evaluation runners
+(:mod:`attclf.evaluation.episode`, :mod:`attclf.evaluation.lockstep`) between the observation
+and the controller; a controller declares what it reads with a ``reads`` attribute
+(:func:`access_of`):
+
+============  =====================================================================
+``reads``     what reaches the controller (every other field is NaN or ``None``)
+============  =====================================================================
+``"image"``   the camera frame and the car's own sensors ``(v, delta)``; the image policies
+``"oracle"``  ``"image"`` plus the true ``d, mu, kappa``; the ``+oracle`` probe of a CLF policy
+``"state"``   the true state ``(s, d, mu, v, delta)`` and ``kappa``; the state policy
+``"full"``    everything, the road too; controllers that declare nothing (the NMPC expert's
+              preview needs the road; the classical CLF-QP reads the true state)
+============  =====================================================================
+
+``t`` (time since the episode start) is always readable. Privileged ground truth that no
+:class:`Observation` carries (the scene, the world pose) never reaches a controller.
+"""
 
 from __future__ import annotations
+
+from typing import Literal, get_args
 
 import numpy as np
 
 from attclf.control.base import Observation
 from attclf.state import OBSERVED, PLANT, SENSORS
 
+Access = Literal["image", "oracle", "state", "full"]
+ACCESS: tuple[str, ...] = get_args(Access)
+
+#: The fields of an :class:`Observation` (state fields by their PLANT names) each access may read.
+READS: dict[str, frozenset[str]] = {
+    "image": frozenset({"image", *SENSORS.names}),
+    "oracle": frozenset({"image", *SENSORS.names, "d", "mu", "kappa"}),
+    "state": frozenset({*PLANT.names, "kappa"}),
+    "full": frozenset({"image", *PLANT.names, "kappa", "road"}),
+}
+
+
+def access_of(controller: object) -> str:
+    """What ``controller`` may read: its ``reads`` attribute, ``"full"`` when it declares none."""
+    reads = getattr(controller, "reads", None)
+    if reads is None:
+        return "full"
+    if reads not in READS:
+        raise ValueError(f"{type(controller).__name__}.reads must be one of {ACCESS}, got {reads!r}")
+    return str(reads)
+
+
+def gate(obs: Observation, access: str) -> Observation:
+    """``obs`` with every field ``access`` may not read hidden: state entries and ``kappa`` set
+    to NaN, ``image`` and ``road`` to ``None``.
+
+    Works on one observation (``state (5,)``, ``kappa`` a float) and on a batch of them
+    (``state (n, 5)``, ``kappa (n,)``, ``image (n, H, W, 3)``, ``road`` a list); the arrays
+    of the result are copies wherever a field was hidden.
+    """
+    if access not in READS:
+        raise ValueError(f"access must be one of {ACCESS}, got {access!r}")
+    reads = READS[access]
+    if access == "full":
+        return obs
+    hidden = [i for i, name in enumerate(PLANT.names) if name not in reads]
+    state = np.array(obs.state, dtype=np.float64)
+    state[..., hidden] = np.nan
+    kappa = obs.kappa if "kappa" in reads else np.full_like(np.asarray(obs.kappa, dtype=np.float64), np.nan)
+    if np.ndim(kappa) == 0:
+        kappa = float(kappa)
+    return Observation(state=state, kappa=kappa, image=obs.image if "image" in reads else None,
+                       road=obs.road if "road" in reads else None, t=obs.t)
+
 
 def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation:
-    """The controller's view of one step of :class:`~attclf.sim.env.LaneKeepingEnv`.
+    """The full view (before the :func:`gate`) of one step of :class:`~attclf.sim.env.LaneKeepingEnv`.
 
     Args:
         obs: the env observation (``image``, ``state``).
