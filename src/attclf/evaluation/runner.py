@@ -26,7 +26,7 @@ import pickle
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import torch
 
@@ -41,12 +41,25 @@ from attclf.evaluation.controllers import (
     check_specs,
 )
 from attclf.evaluation.episode import make_env, run_episode
-from attclf.evaluation.metrics import lambda_grid, summarize
+from attclf.evaluation.lockstep import batched, run_lockstep
 from attclf.evaluation.registry import POLICY_KINDS, controller_name, method
-from attclf.evaluation.suite import SuiteConfig, versions
+from attclf.evaluation.results import (
+    assemble_results,
+    check_output,
+    format_table,
+    read_results,
+    write_results,
+)
+from attclf.evaluation.suite import SuiteConfig
+
+__all__ = ["RECORD_VERSION", "RUNNERS", "EvaluateConfig", "WorkerError", "assemble_results", "check_output", "evaluate",
+           "format_table", "partial_path_for", "read_partial", "read_results", "run_key", "write_results"]
 
 #: Part of every resume key: sidecar rows of another episode-record layout are not reused.
 RECORD_VERSION = 2
+
+Runner = Literal["lockstep", "episode"]
+RUNNERS: tuple[str, ...] = get_args(Runner)
 
 ControllerFactory = Callable[[], Controller]
 Controllers = Mapping[str, "Controller | ControllerFactory"] | Sequence[ControllerSpec]
@@ -68,6 +81,11 @@ class EvaluateConfig:
         device: where learned controllers given as specs run their networks: ``cpu``, ``cuda``
             or ``auto`` (CUDA when torch sees a GPU); resolved once, recorded in results.json's
             ``suite.device``. Controllers given as objects run where they were built.
+        runner: ``lockstep`` (chunks of up to ``batch`` episodes side by side,
+            :mod:`attclf.evaluation.lockstep`) or ``episode`` (one episode at a time, the
+            reference). Controllers without a batched form run per episode either way.
+        batch: episodes per lockstep chunk (a worker task); more workers than chunks get
+            smaller chunks.
     """
 
     output: str = "results.json"
@@ -79,6 +97,8 @@ class EvaluateConfig:
     backend: Backend = "local"
     address: str = ""
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    runner: Runner = "lockstep"
+    batch: int = 32
 
     def __post_init__(self) -> None:
         if not isinstance(self.output, str):
@@ -92,6 +112,10 @@ class EvaluateConfig:
         check_backend(self.backend, self.address or None)
         if self.device not in ("auto", "cpu", "cuda"):
             raise EvaluationError(f"EvaluateConfig.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.runner not in RUNNERS:
+            raise EvaluationError(f"EvaluateConfig.runner must be one of {RUNNERS}, got {self.runner!r}")
+        if not (isinstance(self.batch, int) and not isinstance(self.batch, bool) and self.batch >= 1):
+            raise EvaluationError(f"EvaluateConfig.batch must be an int >= 1, got {self.batch!r}")
 
 
 @dataclass(frozen=True)
@@ -173,56 +197,70 @@ def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") 
     return out
 
 
-def check_output(output: str) -> None:
-    """``EvaluationError`` unless ``output`` can be written as a file (checked before any episode)."""
-    path = Path(output)
-    if path.is_dir():
-        raise EvaluationError(f"--output {output!r} is a directory; give the path of the results file, "
-                              f"e.g. {path / 'results.json'}")
-    parent = path.parent if str(path.parent) else Path(".")
-    existing = next((p for p in (parent, *parent.parents) if p.exists()), Path("."))
-    if not existing.is_dir():
-        raise EvaluationError(f"--output {output!r}: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise EvaluationError(f"--output {output!r}: {existing} is not writable")
-
-
 # --------------------------------------------------------------------------- workers
 
 _W: dict = {}
 
+#: A task: controller ``si`` on the suite's episodes ``eis`` (one, or a lockstep chunk).
+Task = tuple[int, tuple[int, ...]]
 
-def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int) -> None:
+
+def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int, lockstep: bool = False) -> None:
     # Batch-1 control steps: torch's intra-op threads only add overhead.
     torch.set_num_threads(1)
     _W.clear()
-    _W.update(entries=entries, suite=suite, record=record_episodes, controllers={}, envs={}, parent=os.getppid())
+    _W.update(entries=entries, suite=suite, record=record_episodes, lockstep=lockstep, controllers={}, batched={},
+              envs={}, renderer=None, parent=os.getppid())
 
 
-def _run_task(task: tuple[int, int]) -> tuple[int, int, dict]:
-    if os.getppid() != _W["parent"]:
-        os._exit(1)  # the run that started this worker was killed: no orphaned work
-    si, ei = task
-    entry, suite = _W["entries"][si], _W["suite"]
-    seed = suite.seeds[ei]
+def _controller(si: int) -> tuple[Controller, bool]:
+    """Controller ``si`` of this worker (built on first use) and whether this is its first use."""
+    entry = _W["entries"][si]
     first = si not in _W["controllers"]
     if first:
         ctrl = entry.source if _is_instance(entry.source) else entry.source()
         if not isinstance(ctrl, Controller):
             raise EvaluationError(f"controller {entry.name!r}: its factory returned {type(ctrl).__name__}, "
                                   f"not a Controller")
-        _check_period(entry.name, _period(ctrl), suite)
+        _check_period(entry.name, _period(ctrl), _W["suite"])
         _W["controllers"][si] = ctrl
+        _W["batched"][si] = batched(ctrl) if _W["lockstep"] else None
+    return _W["controllers"][si], first
+
+
+def _run_task(task: Task) -> list[tuple[int, int, dict]]:
+    if os.getppid() != _W["parent"]:
+        os._exit(1)  # the run that started this worker was killed: no orphaned work
+    si, eis = task
+    entry, suite = _W["entries"][si], _W["suite"]
+    seeds = [suite.seeds[ei] for ei in eis]
+    ctrl, first = _controller(si)
     render = entry.observation == "image"
-    if render not in _W["envs"]:
-        _W["envs"][render] = make_env(suite, render)
     try:
-        rec = run_episode(_W["controllers"][si], _W["envs"][render], seed, record=ei < _W["record"], warmup=first)
+        if _W["batched"][si] is not None:
+            if render and _W["renderer"] is None:
+                from attclf.sim.render import Renderer
+                _W["renderer"] = Renderer(suite.env_config(render=True).camera)
+            recs = run_lockstep(_W["batched"][si], suite, seeds, render, [ei < _W["record"] for ei in eis],
+                                warmup=first, renderer=_W["renderer"] if render else None)
+        else:
+            if render not in _W["envs"]:
+                _W["envs"][render] = make_env(suite, render)
+            recs = [run_episode(ctrl, _W["envs"][render], seed, record=ei < _W["record"], warmup=first and j == 0)
+                    for j, (ei, seed) in enumerate(zip(eis, seeds))]
     except Exception as exc:
         if isinstance(exc, UserError):
             raise
-        raise RuntimeError(f"controller {entry.name!r}, episode seed {seed}: {type(exc).__name__}: {exc}") from exc
-    return si, ei, rec
+        where = f"episode seed {seeds[0]}" if len(seeds) == 1 else f"episode seeds {seeds[0]}..{seeds[-1]}"
+        raise RuntimeError(f"controller {entry.name!r}, {where}: {type(exc).__name__}: {exc}") from exc
+    return [(si, ei, rec) for ei, rec in zip(eis, recs)]
+
+
+def _lockstep_capable(entry: _Entry) -> bool:
+    """Whether ``entry`` has a batched form (decided before any worker builds it)."""
+    if isinstance(entry.source, ControllerSpec):
+        return entry.source.base != "nmpc"
+    return _is_instance(entry.source) and batched(entry.source) is not None
 
 
 # --------------------------------------------------------------------------- resume
@@ -267,6 +305,22 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
     """
     cfg = EvaluateConfig(output="") if config is None else config
     device = resolve_device(cfg.device, EvaluationError)
+    entries = _checked_entries(controllers, suite, cfg, device)
+    partial = _prepare_output(cfg)
+    results = _finished(entries, suite, cfg, partial)
+    tasks, workers = _plan(entries, suite, cfg, results)
+    _run(tasks, workers, entries, suite, cfg, results, partial)
+    out = assemble_results(entries, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
+                                            for si in range(len(entries))], device)
+    if cfg.output:
+        write_results(cfg.output, out)
+        partial.unlink(missing_ok=True)
+    return out
+
+
+def _checked_entries(controllers: Controllers, suite: SuiteConfig, cfg: EvaluateConfig, device: str) -> list[_Entry]:
+    """The controllers as entries, every check that needs no episode done (names, periods,
+    checkpoints and their image sizes, record_episodes)."""
     entries = _entries(controllers, suite, device)
     if cfg.record_episodes > suite.episodes:
         raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {cfg.record_episodes!r}")
@@ -274,11 +328,23 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
         _check_period(e.name, e.period, suite)
     cam = suite.env_config(render=True).camera
     check_specs([e.source for e in entries if isinstance(e.source, ControllerSpec)], (cam.height, cam.width))
+    return entries
+
+
+def _prepare_output(cfg: EvaluateConfig) -> Path | None:
+    """The sidecar path (None: nothing is written), after checking the output path; without
+    ``resume`` an old sidecar is removed."""
     partial = partial_path_for(cfg.output) if cfg.output else None
-    if cfg.output:
+    if partial is not None:
         check_output(cfg.output)
         if not cfg.resume and partial.exists():
             partial.unlink()
+    return partial
+
+
+def _finished(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+              partial: Path | None) -> dict[tuple[int, int], dict]:
+    """The episode records ``{(controller, episode): record}`` the sidecar already holds."""
     results: dict[tuple[int, int], dict] = {}
     if partial is not None:
         done = read_partial(partial)
@@ -287,11 +353,42 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
                 rec = done.get((e.key, ei)) if e.key is not None else None
                 if rec is not None and (ei >= cfg.record_episodes or "trajectory" in rec):
                     results[(si, ei)] = rec
-    # Episode-major order: an interrupted run has some of every controller.
-    tasks = [(si, ei) for ei in range(suite.episodes) for si in range(len(entries)) if (si, ei) not in results]
-    workers = cfg.workers or min(os.cpu_count() or 1, max(len(tasks), 1))
+    return results
+
+
+def _plan(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+          results: dict[tuple[int, int], dict]) -> tuple[list[Task], int]:
+    """The tasks still to run and the workers to run them on.
+
+    Per controller, its missing episodes in lockstep chunks (at most ``cfg.batch``, and at
+    least as many chunks as workers), or one task per episode for the per-episode runner and
+    controllers without a batched form. Chunk-major order: an interrupted run has some of
+    every controller.
+    """
+    todo = [[ei for ei in range(suite.episodes) if (si, ei) not in results] for si in range(len(entries))]
+    missing = sum(len(t) for t in todo)
+    workers = cfg.workers or min(os.cpu_count() or 1, max(missing, 1))
+    if cfg.backend == "local" and workers == 1:
+        workers = 1
+    per_controller: list[list[tuple[int, ...]]] = []
+    for e, eis in zip(entries, todo):
+        if not eis or cfg.runner != "lockstep" or not _lockstep_capable(e):
+            per_controller.append([(ei,) for ei in eis])
+            continue
+        chunks = max(math.ceil(len(eis) / cfg.batch), min(workers, len(eis)))
+        size = math.ceil(len(eis) / chunks)
+        per_controller.append([tuple(eis[i:i + size]) for i in range(0, len(eis), size)])
+    tasks = [(si, chunk[j]) for j in range(max((len(c) for c in per_controller), default=0))
+             for si, chunk in enumerate(per_controller) if j < len(chunk)]
+    return tasks, workers
+
+
+def _run(tasks: list[Task], workers: int, entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+         results: dict[tuple[int, int], dict], partial: Path | None) -> None:
+    """Run ``tasks`` here or on the workers; each finished episode goes into ``results`` and
+    the sidecar as it arrives."""
     in_process = cfg.backend == "local" and (workers == 1 or len(tasks) <= 1)
-    if not in_process:
+    if tasks and not in_process:
         for e in entries:
             try:
                 pickle.dumps(e.source)
@@ -301,94 +398,39 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
     total = len(entries) * suite.episodes
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=total - len(tasks), desc=f"evaluate {suite.name}/{suite.scenario}", unit="ep",
+    bar = tqdm(total=total, initial=len(results), desc=f"evaluate {suite.name}/{suite.scenario}", unit="ep",
                disable=not cfg.progress, dynamic_ncols=True)
     sink = None
     if partial is not None and tasks:
         partial.parent.mkdir(parents=True, exist_ok=True)
         sink = partial.open("a")
 
-    def collect(task: tuple[int, int], out: tuple[int, int, dict]) -> None:
-        si, ei, rec = out
-        results[(si, ei)] = rec
-        if sink is not None and entries[si].key is not None:
-            sink.write(json.dumps({"key": entries[si].key, "episode": ei, "name": entries[si].name,
-                                   "record": rec}) + "\n")
-            sink.flush()
-        bar.update(1)
+    def collect(task: Task, out: list[tuple[int, int, dict]]) -> None:
+        for si, ei, rec in out:
+            results[(si, ei)] = rec
+            if sink is not None and entries[si].key is not None:
+                sink.write(json.dumps({"key": entries[si].key, "episode": ei, "name": entries[si].name,
+                                       "record": rec}) + "\n")
+                sink.flush()
+            bar.update(1)
 
+    init_args = (entries, suite, cfg.record_episodes, cfg.runner == "lockstep")
     try:
         if tasks and in_process:
             threads = torch.get_num_threads()
             try:
-                _init_worker(entries, suite, cfg.record_episodes)
+                _init_worker(*init_args)
                 for task in tasks:
                     collect(task, _run_task(task))
             finally:
                 _W.clear()
                 torch.set_num_threads(threads)
         elif tasks:
-            run_tasks(_run_task, tasks, init=_init_worker, init_args=(entries, suite, cfg.record_episodes),
-                      workers=workers, on_result=collect, backend=cfg.backend, address=cfg.address or None,
-                      what="episode",
-                      label=lambda t: f"controller {entries[t[0]].name!r}, episode seed {suite.seeds[t[1]]}")
+            run_tasks(_run_task, tasks, init=_init_worker, init_args=init_args, workers=min(workers, len(tasks)),
+                      on_result=collect, backend=cfg.backend, address=cfg.address or None, what="episode chunk",
+                      label=lambda t: f"controller {entries[t[0]].name!r}, episode seeds "
+                                      f"{[suite.seeds[ei] for ei in t[1]]}")
     finally:
         bar.close()
         if sink is not None:
             sink.close()
-    out = assemble_results(entries, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
-                                            for si in range(len(entries))], device)
-    if cfg.output:
-        write_results(cfg.output, out)
-        partial.unlink(missing_ok=True)
-    return out
-
-
-def assemble_results(entries: list[_Entry], suite: SuiteConfig, records: list[list[dict]],
-                     device: str = "cpu") -> dict:
-    """The results.json dict from per-controller episode records (suite order); ``device``:
-    where the learned controllers ran."""
-    lambdas = lambda_grid()
-    out = {"suite": {**suite.describe(), "versions": versions(), "device": device}, "controllers": {}}
-    for entry, recs in zip(entries, records):
-        seeds = [int(r["seed"]) for r in recs]
-        if seeds != suite.seeds:  # the comparison is paired: same episodes for every controller
-            raise WorkerError(f"controller {entry.name!r}: episode seeds {seeds} are not the suite's {suite.seeds}")
-        item = {"observation": entry.observation, "spec": entry.spec, **summarize(recs, lambdas)}
-        trajs = [{"seed": r["seed"], **r["trajectory"]} for r in recs if "trajectory" in r]
-        if trajs:
-            item["trajectories"] = trajs
-        out["controllers"][entry.name] = item
-    return out
-
-
-def write_results(path: str | Path, results: dict) -> Path:
-    """Write results.json atomically (a crash mid-write keeps the previous file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    os.replace(tmp, path)
-    return path
-
-
-def read_results(path: str | Path) -> dict:
-    """Read a results.json written by :func:`write_results`."""
-    return json.loads(Path(path).read_text())
-
-
-def format_table(results: dict) -> str:
-    """A plain-text table: one row per controller (Table 1 plus Table 2's columns)."""
-    head = (f"{'controller':<22} {'obs':<5} {'mean|d| m':>9} {'to exit':>7} {'AUC':>6} {'interv/ep':>9} "
-            f"{'off-lane':>8} {'|du_w| rad/s':>12} {'infer ms med':>12} {'p95':>7}")
-    lines = [head, "-" * len(head)]
-    for name, c in results["controllers"].items():
-        lines.append(f"{name:<22} {c['observation']:<5} {c['mean_deviation_m']:>9.3f} "
-                     f"{c['mean_deviation_until_exit_m']:>7.3f} {c['deviation_auc']:>6.3f} "
-                     f"{c['interventions_per_episode']:>9.2f} {c['off_lane_rate']:>8.2f} "
-                     f"{c['smoothness']['mean_abs_du_omega']:>12.4f} {c['inference_ms_median']:>12.2f} "
-                     f"{c['inference_ms_p95']:>7.2f}")
-    s = results["suite"]
-    lines.append(f"suite {s['name']}: {s['episodes']} episodes x {s['steps']} steps (dt {s['dt']} s), seeds "
-                 f"{s['seed']}..{s['seed'] + s['episodes'] - 1}, scenario {s['scenario']}")
-    return "\n".join(lines)
