@@ -57,7 +57,7 @@ def test_ray_gives_the_same_dataset_as_local_workers(ray_session, tmp_path):
 
 
 def test_ray_gives_the_same_results_as_local_workers(ray_session):
-    suite = SuiteConfig(episodes=2, steps=6)
+    suite = SuiteConfig(episodes=4, steps=6)  # the CLF-QP in two lockstep chunks, the NMPC per episode
     specs = parse_controllers(["clf", "nmpc"])
     runs = [evaluate(specs, suite, EvaluateConfig(output="", workers=workers, progress=False, record_episodes=1,
                                                   backend=backend)) for backend, workers in (("local", 1), ("ray", 2))]

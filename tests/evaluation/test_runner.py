@@ -156,7 +156,7 @@ def test_suite_seeds_are_disjoint_from_training_seeds():
 
 
 def test_process_pool_gives_the_same_metrics_as_one_process():
-    suite = SuiteConfig(episodes=2, steps=8)
+    suite = SuiteConfig(episodes=4, steps=8)  # two lockstep chunks of two episodes
     one = evaluate_controllers(parse_controllers(["clf"]), suite, workers=1, progress=False)
     two = evaluate_controllers(parse_controllers(["clf"]), suite, workers=2, progress=False)
     for r in (one, two):
