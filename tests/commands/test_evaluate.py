@@ -38,3 +38,19 @@ def test_backend_flags_are_checked(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(runner, "run_episode", no_work)
     assert cli.main(["--controller", "clf", "--address", "auto", "--output", str(tmp_path / "r.json")]) == 2
     assert "needs --backend ray" in capsys.readouterr().err
+
+
+def test_a_seed_in_the_training_range_is_an_error_unless_allowed(tmp_path, capsys, monkeypatch):
+    from attclf.evaluation import HELDOUT_SEED
+
+    for name in ("run_episode", "run_lockstep"):
+        monkeypatch.setattr(runner, name, no_work)
+    out = tmp_path / "r.json"
+    argv = ["--controller", "clf", "--episodes", "1", "--steps", "3", "--progress", "false", "--output", str(out)]
+    assert cli.main(argv + ["--seed", str(HELDOUT_SEED - 1)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "inside the training seed range" in err and "--allow-training-seeds" in err
+    assert not out.exists()
+    monkeypatch.undo()
+    assert cli.main(argv + ["--seed", "5", "--allow-training-seeds"]) == 0
+    assert read_results(out)["suite"]["seed"] == 5

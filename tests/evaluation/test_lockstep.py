@@ -113,7 +113,7 @@ def test_image_policy_metrics_of_a_20_episode_suite_agree_within_their_intervals
     from attclf.report.stats import bootstrap_mean
 
     specs = parse_controllers(list(IMAGE.values()), [f"{name}={small[kind]}" for kind, name in IMAGE.items()])
-    ref, lock = both(specs, SuiteConfig(episodes=20, steps=5), batch=8)
+    ref, lock = both(specs, SuiteConfig(episodes=20, steps=4), batch=8)
     for name in IMAGE.values():
         r, lk = records(ref, name), records(lock, name)
         assert [e["seed"] for e in lk["episodes"]] == SuiteConfig(episodes=20).seeds

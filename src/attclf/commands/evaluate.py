@@ -17,7 +17,7 @@ import time
 
 from attclf.config import add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
-from attclf.evaluation.controllers import parse_controllers
+from attclf.evaluation.controllers import EvaluationError, parse_controllers
 from attclf.evaluation.registry import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
 from attclf.evaluation.runner import (
     EvaluateConfig,
@@ -26,7 +26,7 @@ from attclf.evaluation.runner import (
     partial_path_for,
     read_partial,
 )
-from attclf.evaluation.suite import SuiteConfig
+from attclf.evaluation.suite import HELDOUT_SEED, SuiteConfig
 
 __all__ = ["build_parser", "main"]
 
@@ -37,11 +37,14 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
                f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "
                f"NAME+oracle (true d, mu, kappa into the policy's QP). Episode i uses env seed --seed + i. "
+               f"Episodes run in lockstep chunks of --batch (--runner episode: one at a time). "
                f"See docs/evaluation.md.")
     p.add_argument("--controller", action="append", default=[], metavar="NAME",
                    help="controller to evaluate (repeat to compare several)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
                    help="policy checkpoint of a learned controller; bare PATH if only one learned controller")
+    p.add_argument("--allow-training-seeds", action="store_true",
+                   help=f"allow a --seed below {HELDOUT_SEED} (the suite then drives training roads and scenes)")
     add_dataclass_args(p, SuiteConfig)
     add_dataclass_args(p, EvaluateConfig)
     return p
@@ -51,16 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     partial = None
     try:
-        suite = dataclass_from_args(ns, SuiteConfig)
-        cfg = dataclass_from_args(ns, EvaluateConfig)
-        specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
-        if suite.overlaps_training:
-            print(f"attclf evaluate: warning: --seed {suite.seed} < 1000000: the suite may share episode seeds "
-                  f"with training data (seeds from 0 upward)", file=sys.stderr)
-        partial = partial_path_for(cfg.output) if cfg.output else None
-        kept = len(read_partial(partial)) if partial is not None and cfg.resume else 0
-        if kept:
-            print(f"attclf evaluate: resuming from {partial} ({kept} episode records)", file=sys.stderr)
+        suite, cfg, specs = _inputs(ns)
+        partial = _announce_resume(cfg)
         t0 = time.perf_counter()
         results = evaluate({s.name: s for s in specs}, suite, cfg)
     except (UserError, ValueError) as exc:
@@ -74,6 +69,28 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.output:
         print(f"wrote {cfg.output} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _inputs(ns: argparse.Namespace) -> tuple[SuiteConfig, EvaluateConfig, list]:
+    """The suite, the run config and the controller specs of the flags; a suite inside the
+    training seed range is an error unless ``--allow-training-seeds``."""
+    suite = dataclass_from_args(ns, SuiteConfig)
+    cfg = dataclass_from_args(ns, EvaluateConfig)
+    specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
+    if suite.overlaps_training and not ns.allow_training_seeds:
+        raise EvaluationError(f"--seed {suite.seed} is inside the training seed range [0, {HELDOUT_SEED}): the "
+                              f"suite would drive training roads and scenes; use --seed >= {HELDOUT_SEED}, or "
+                              f"--allow-training-seeds if that is meant")
+    return suite, cfg, specs
+
+
+def _announce_resume(cfg: EvaluateConfig):
+    """The sidecar path (None without an output), saying on stderr how much it already holds."""
+    partial = partial_path_for(cfg.output) if cfg.output else None
+    kept = len(read_partial(partial)) if partial is not None and cfg.resume else 0
+    if kept:
+        print(f"attclf evaluate: resuming from {partial} ({kept} episode records)", file=sys.stderr)
+    return partial
 
 
 if __name__ == "__main__":

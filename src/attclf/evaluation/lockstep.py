@@ -256,8 +256,10 @@ def run_lockstep(controller: BatchController, suite: SuiteConfig, seeds: Sequenc
         x = core.x.copy()
         if measured:
             x[:, _PLANT_SENSORS] = core.states(kappa)[:, _OBSERVED_SENSORS].astype(np.float64)
-        return Observation(state=x[rows], kappa=kappa[rows], image=core.images()[rows],  # type: ignore[arg-type]
-                           road=[core.roads[i] for i in rows], t=core.steps[rows] * cfg.dt)  # type: ignore[arg-type]
+        images = core.images()
+        pick = slice(None) if rows.size == n else rows  # (no copy of the frames while every episode runs)
+        return Observation(state=x[pick], kappa=kappa[pick], image=images[pick],  # type: ignore[arg-type]
+                           road=[core.roads[i] for i in rows], t=core.steps[pick] * cfg.dt)  # type: ignore[arg-type]
 
     if warmup:
         controller.start(seeds)
@@ -282,14 +284,19 @@ def run_lockstep(controller: BatchController, suite: SuiteConfig, seeds: Sequenc
         if u.shape != (rows.size, CONTROL_DIM):
             raise ValueError(f"a batched controller returned controls of shape {u.shape} for {rows.size} episodes")
         step = np.zeros((n, CONTROL_DIM))
+        try:
+            step[rows] = check_actions(u, rows.size, cfg.action_high)
+        except ValueError:  # name the episode, as the per-episode runner does
+            for j, i in enumerate(rows):
+                try:
+                    check_actions(u[j][None], 1, cfg.action_high)
+                except ValueError as exc:
+                    raise ValueError(f"episode seed {seeds[i]}, step {k}: {exc}") from exc
+            raise
         for j, i in enumerate(rows):
             if trajs[i] is not None:
                 record_step(trajs[i], float(o.t[j]), o.state[j], float(o.kappa[j]),  # type: ignore[index]
                             controller.attention(j), controller.estimate(j))
-            try:
-                step[i] = check_actions(u[j][None], 1, cfg.action_high)[0]
-            except ValueError as exc:
-                raise ValueError(f"episode seed {seeds[i]}, step {k}: {exc}") from exc
         u_all[rows, k] = u  # as the per-episode runner records them: before the box check's rounding
         _, terminated, jumped = core.step(step, active=active)
         d_after[rows, k] = core.x[rows, D]

@@ -4,8 +4,8 @@ Episode ``i`` of a suite has seed ``e = suite.seed + i``: ``LaneKeepingEnv.reset
 road seed and scene seed ``e`` (the convention of data generation, ``attclf.data``), so that one
 seed fixes the road ``Road.random(e)``, the scene and the initial pose ``(s0, d0, mu0, v0)``, and
 every controller drives exactly the same episodes whether or not the camera is rendered.
-Training data uses seeds in ``[0, 1_000_000)``; the default suite starts at
-``HELDOUT_SEED = 1_000_000``, so no suite road or scene is a training one.
+Training data uses seeds in ``[0, EVAL_SEED_START)`` (:mod:`attclf.data.schema`); the default
+suite starts at ``HELDOUT_SEED = EVAL_SEED_START``, so no suite road or scene is a training one.
 """
 
 from __future__ import annotations
@@ -16,10 +16,12 @@ import sys
 from dataclasses import dataclass
 from typing import Literal, get_args
 
+from attclf.data.schema import EVAL_SEED_START
 from attclf.sim.core import EnvConfig
 from attclf.state import InitialStateConfig
 
-HELDOUT_SEED = 1_000_000
+#: The first held-out episode seed: the dataset schema's boundary of the training seeds.
+HELDOUT_SEED = EVAL_SEED_START
 
 Scenario = Literal["normal", "sun-glare", "imperfect"]
 SCENARIOS: tuple[str, ...] = get_args(Scenario)
