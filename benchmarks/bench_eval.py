@@ -10,7 +10,7 @@ once before the timings (both runners share the road cache; a fresh process buil
 first frame of a road, the same cost for either runner): the columns ``field s/road`` and
 ``ratio cold`` add that cost back, once per episode.
 
-    .venv/bin/python benchmarks/bench_eval.py [--episodes 32] [--steps 60] [--batch 32]
+    .venv/bin/python benchmarks/bench_eval.py [--episodes 64] [--steps 60] [--batch 64]
 """
 
 from __future__ import annotations
@@ -19,15 +19,19 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-METHODS = {"att-clf-image": "att_clf_image", "v-e2e": "v_e2e"}
+if TYPE_CHECKING:
+    from attclf.policies.policies import PolicyKind
+
+METHODS: dict[str, PolicyKind] = {"att-clf-image": "att_clf_image", "v-e2e": "v_e2e"}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=32, help="episodes of the suite (default 32)")
+    ap.add_argument("--episodes", type=int, default=64, help="episodes of the suite (default 64)")
     ap.add_argument("--steps", type=int, default=60, help="steps per episode (default 60)")
-    ap.add_argument("--batch", type=int, default=32, help="episodes per lockstep chunk (default 32)")
+    ap.add_argument("--batch", type=int, default=64, help="episodes per lockstep chunk (default 64)")
     args = ap.parse_args()
 
     import torch

@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from attclf.control.base import Observation
-from attclf.evaluation import EvaluateConfig, EvaluationError, SuiteConfig, evaluate, parse_controllers, runner
+from attclf.evaluation import (
+    EvaluateConfig,
+    EvaluationError,
+    SuiteConfig,
+    evaluate,
+    parse_controllers,
+    runner,
+)
 from attclf.evaluation.lockstep import batched, run_lockstep
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
@@ -81,7 +88,7 @@ def replay(controller, suite, end=None):
     for seed in suite.seeds:
         steps: list = []
         rec = run_episode(controller, env, seed, record=True,
-                          on_step=lambda k, obs, info, u, c: steps.append(to_observation(obs, info)))
+                          on_step=lambda k, obs, info, u, c, steps=steps: steps.append(to_observation(obs, info)))
         seen.append(steps)
         ref.append(np.stack([rec["trajectory"]["u_a"], rec["trajectory"]["u_omega"]], axis=-1))
     batch = batched(controller)
@@ -241,3 +248,35 @@ def test_runner_and_batch_are_validated():
     with pytest.raises(EvaluationError, match="batch must be an int >= 1"):
         EvaluateConfig(batch=0)
     assert EvaluateConfig().runner == "lockstep"
+
+
+def test_both_runners_hand_controllers_only_what_they_may_read():
+    from attclf.evaluation.episode import make_env, run_episode
+
+    suite = SuiteConfig(episodes=2, steps=3)
+    seen: list = []
+
+    class Looker(_Veer):  # a batched controller that reads as an image policy
+        reads = "image"
+
+        def act(self, obs, rows):
+            seen.append(obs)
+            return np.zeros((len(rows), 2))
+
+    class One:
+        reads = "image"
+
+        def reset(self):
+            pass
+
+        def act(self, obs):
+            seen.append(obs)
+            return np.zeros(2)
+
+    run_lockstep(Looker(), suite, suite.seeds, render=True)
+    run_episode(One(), make_env(suite, render=True), suite.seed)
+    assert len(seen) == 3 + 3
+    for obs in seen:
+        state = np.asarray(obs.state).reshape(-1, 5)
+        assert np.isnan(state[:, :3]).all() and np.isfinite(state[:, 3:]).all()  # s, d, mu hidden; v, delta seen
+        assert np.isnan(obs.kappa).all() and obs.road is None and obs.image is not None

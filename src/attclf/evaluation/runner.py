@@ -84,8 +84,8 @@ class EvaluateConfig:
         runner: ``lockstep`` (chunks of up to ``batch`` episodes side by side,
             :mod:`attclf.evaluation.lockstep`) or ``episode`` (one episode at a time, the
             reference). Controllers without a batched form run per episode either way.
-        batch: episodes per lockstep chunk (a worker task); more workers than chunks get
-            smaller chunks.
+        batch: episodes per lockstep chunk (a worker task, rendered in one pass); more
+            workers than chunks get smaller chunks.
     """
 
     output: str = "results.json"
@@ -98,7 +98,7 @@ class EvaluateConfig:
     address: str = ""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     runner: Runner = "lockstep"
-    batch: int = 32
+    batch: int = 64
 
     def __post_init__(self) -> None:
         if not isinstance(self.output, str):
@@ -205,12 +205,13 @@ _W: dict = {}
 Task = tuple[int, tuple[int, ...]]
 
 
-def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int, lockstep: bool = False) -> None:
+def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int, batch: int = 0) -> None:
+    """``batch``: episodes per lockstep chunk (0: the per-episode runner)."""
     # Batch-1 control steps: torch's intra-op threads only add overhead.
     torch.set_num_threads(1)
     _W.clear()
-    _W.update(entries=entries, suite=suite, record=record_episodes, lockstep=lockstep, controllers={}, batched={},
-              envs={}, renderer=None, parent=os.getppid())
+    _W.update(entries=entries, suite=suite, record=record_episodes, lockstep=batch > 0, batch=batch, controllers={},
+              batched={}, envs={}, renderer=None, parent=os.getppid())
 
 
 def _controller(si: int) -> tuple[Controller, bool]:
@@ -240,7 +241,9 @@ def _run_task(task: Task) -> list[tuple[int, int, dict]]:
         if _W["batched"][si] is not None:
             if render and _W["renderer"] is None:
                 from attclf.sim.render import Renderer
-                _W["renderer"] = Renderer(suite.env_config(render=True).camera)
+
+                # A whole chunk in one render pass: per frame, cheaper than the default 16.
+                _W["renderer"] = Renderer(suite.env_config(render=True).camera, chunk=max(16, _W["batch"]))
             recs = run_lockstep(_W["batched"][si], suite, seeds, render, [ei < _W["record"] for ei in eis],
                                 warmup=first, renderer=_W["renderer"] if render else None)
         else:
@@ -312,7 +315,7 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
     _run(tasks, workers, entries, suite, cfg, results, partial)
     out = assemble_results(entries, suite, [[results[(si, ei)] for ei in range(suite.episodes)]
                                             for si in range(len(entries))], device)
-    if cfg.output:
+    if partial is not None:
         write_results(cfg.output, out)
         partial.unlink(missing_ok=True)
     return out
@@ -414,7 +417,7 @@ def _run(tasks: list[Task], workers: int, entries: list[_Entry], suite: SuiteCon
                 sink.flush()
             bar.update(1)
 
-    init_args = (entries, suite, cfg.record_episodes, cfg.runner == "lockstep")
+    init_args = (entries, suite, cfg.record_episodes, cfg.batch if cfg.runner == "lockstep" else 0)
     try:
         if tasks and in_process:
             threads = torch.get_num_threads()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -50,8 +49,8 @@ def observation_inputs(net: PolicyNet, obs: Observation, device: torch.device | 
     inputs = policy_inputs(net.kind, torch.from_numpy(state6).view(n, 1, len(DATASET)), image)
     if device is None or device.type == "cpu":
         return inputs
-    return PolicyInputs(**{f.name: None if (t := getattr(inputs, f.name)) is None else t.to(device)
-                           for f in dataclasses.fields(inputs)})
+    return PolicyInputs(sensors=inputs.sensors.to(device), image=None if inputs.image is None else inputs.image.to(device),
+                        state=None if inputs.state is None else inputs.state.to(device))
 
 
 class LearnedPolicy:

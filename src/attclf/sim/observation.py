@@ -22,7 +22,7 @@ and the controller; a controller declares what it reads with a ``reads`` attribu
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -67,7 +67,7 @@ def gate(obs: Observation, access: str) -> Observation:
     hidden = [i for i, name in enumerate(PLANT.names) if name not in reads]
     state = np.array(obs.state, dtype=np.float64)
     state[..., hidden] = np.nan
-    kappa = obs.kappa if "kappa" in reads else np.full_like(np.asarray(obs.kappa, dtype=np.float64), np.nan)
+    kappa: Any = obs.kappa if "kappa" in reads else np.full_like(np.asarray(obs.kappa, dtype=np.float64), np.nan)
     if np.ndim(kappa) == 0:
         kappa = float(kappa)
     return Observation(state=state, kappa=kappa, image=obs.image if "image" in reads else None,
