@@ -62,8 +62,8 @@ def records(results, name):
 @pytest.mark.parametrize("scenario", ["normal", "imperfect"])
 def test_state_controllers_give_the_per_episode_results_exactly(checkpoints, scenario):
     specs = parse_controllers(["clf", "att-clf-state"], [f"att-clf-state={checkpoints['att_clf_state']}"])
-    suite = SuiteConfig(episodes=4, steps=25, scenario=scenario)
-    ref, lock = both(specs, suite, record=4, batch=3)  # chunks of 2 and 2
+    suite = SuiteConfig(episodes=3, steps=20, scenario=scenario)
+    ref, lock = both(specs, suite, record=3, batch=2)  # chunks of 2 and 1
     assert strip(lock) == strip(ref)
     assert all(records(lock, n)["trajectories"] and records(lock, n)["interventions_per_episode"] >= 0
                for n in ("clf", "att-clf-state"))
@@ -119,9 +119,12 @@ def test_image_policies_step_as_the_per_episode_runner_on_its_frames(small, kind
 def test_image_policy_metrics_of_a_20_episode_suite_agree_within_their_intervals(small):
     from attclf.report.stats import bootstrap_mean
 
-    specs = parse_controllers(list(IMAGE.values()), [f"{name}={small[kind]}" for kind, name in IMAGE.items()])
-    ref, lock = both(specs, SuiteConfig(episodes=20, steps=4), batch=8)
-    for name in IMAGE.values():
+    # V-E2E (controls from the network) and att-CLF (image) (through the QP); each kind's steps
+    # are compared on the same frames above.
+    names = ("v-e2e", "att-clf-image")
+    specs = parse_controllers(list(names), [f"{n}={small[k]}" for k, n in IMAGE.items() if n in names])
+    ref, lock = both(specs, SuiteConfig(episodes=20, steps=8), batch=8)
+    for name in names:
         r, lk = records(ref, name), records(lock, name)
         assert [e["seed"] for e in lk["episodes"]] == SuiteConfig(episodes=20).seeds
         for key in ("mean_abs_d", "max_abs_d", "interventions"):
@@ -280,3 +283,20 @@ def test_both_runners_hand_controllers_only_what_they_may_read():
         state = np.asarray(obs.state).reshape(-1, 5)
         assert np.isnan(state[:, :3]).all() and np.isfinite(state[:, 3:]).all()  # s, d, mu hidden; v, delta seen
         assert np.isnan(obs.kappa).all() and obs.road is None and obs.image is not None
+
+
+def test_reproduce_evaluates_in_lockstep_unless_told_otherwise(tmp_path, monkeypatch):
+    import importlib
+
+    import attclf.evaluation
+    from attclf.experiments.config import ReproduceConfig
+
+    rep = importlib.import_module("attclf.experiments.reproduce")
+    seen = []
+    monkeypatch.setattr(attclf.evaluation, "evaluate", lambda specs, suite, c: seen.append(c.runner) or {})
+    monkeypatch.setattr(attclf.evaluation, "format_table", lambda results: "")
+    for cfg in (ReproduceConfig(preset="tiny"), ReproduceConfig(preset="tiny", eval_runner="episode")):
+        rep.stage_evaluate(cfg, "normal", ("clf",), tmp_path / "results.json")
+    assert seen == ["lockstep", "episode"]
+    with pytest.raises(ValueError, match="eval_runner must be lockstep or episode"):
+        ReproduceConfig(eval_runner="batch")

@@ -43,6 +43,8 @@ class ReproduceConfig:
         address: an existing Ray cluster (``backend="ray"``); empty: a local one.
         device: where training and the learned controllers' evaluation run: ``cpu``, ``cuda``
             or ``auto`` (CUDA when torch sees a GPU).
+        eval_runner: ``lockstep`` (episodes side by side) or ``episode`` (one at a time, the
+            reference); see :class:`attclf.evaluation.EvaluateConfig`.
         uncertainty_samples: state samples of uncertainty propagation (the ``+up`` method).
         train_epochs: training epochs per policy (0: the preset's).
         drive_steps: steps of each saved drive video (0: no videos).
@@ -58,6 +60,7 @@ class ReproduceConfig:
     backend: Backend = "local"
     address: str = ""
     device: Literal["auto", "cpu", "cuda"] = "auto"
+    eval_runner: Literal["lockstep", "episode"] = "lockstep"
     uncertainty_samples: int = 50
     train_epochs: int = 0
     drive_steps: int = 150
@@ -82,6 +85,8 @@ class ReproduceConfig:
             raise ValueError(f"ReproduceConfig: --address {self.address!r} needs --backend ray")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ValueError(f"ReproduceConfig.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.eval_runner not in ("lockstep", "episode"):
+            raise ValueError(f"ReproduceConfig.eval_runner must be lockstep or episode, got {self.eval_runner!r}")
         if self.seeds > 100:
             raise ValueError(f"ReproduceConfig.seeds must be at most 100, got {self.seeds!r}")
 

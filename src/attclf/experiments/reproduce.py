@@ -176,7 +176,8 @@ def stage_evaluate(cfg: ReproduceConfig, scenario: str, methods: tuple[str, ...]
     suite = suite_config(cfg, scenario)
     results = evaluate(specs, suite, EvaluateConfig(output=str(output), workers=cfg.workers, record_episodes=2,
                                                      uncertainty=cfg.uncertainty_samples, backend=cfg.backend,
-                                                     address=cfg.address, device=cfg.device))
+                                                     address=cfg.address, device=cfg.device,
+                                                     runner=cfg.eval_runner))
     print(format_table(results))
     return {"methods": len(specs), "episodes": suite.episodes}
 
