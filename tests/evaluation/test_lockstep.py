@@ -300,3 +300,17 @@ def test_reproduce_evaluates_in_lockstep_unless_told_otherwise(tmp_path, monkeyp
     assert seen == ["lockstep", "episode"]
     with pytest.raises(ValueError, match="eval_runner must be lockstep or episode"):
         ReproduceConfig(eval_runner="batch")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_lockstep_on_cuda_matches_the_cpu(checkpoints):
+    specs = parse_controllers(["att-clf-image", "att-clf-image+oracle", "att-clf-image+up4", "att-clf-state"],
+                              [f"att-clf-image={checkpoints['att_clf_image']}",
+                               f"att-clf-state={checkpoints['att_clf_state']}"])
+    suite = SuiteConfig(episodes=3, steps=6)
+    cpu, gpu = (evaluate(specs, suite, EvaluateConfig(output="", workers=1, progress=False, record_episodes=3,
+                                                      device=d, batch=2)) for d in ("cpu", "cuda"))
+    assert gpu["suite"]["device"] == "cuda"
+    for name in cpu["controllers"]:
+        for tc, tg in zip(cpu["controllers"][name]["trajectories"], gpu["controllers"][name]["trajectories"]):
+            np.testing.assert_allclose(tg["u_omega"], tc["u_omega"], atol=1e-4, err_msg=name)

@@ -4,10 +4,12 @@
 * :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
 * :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
   the uncertainty-propagation and oracle-probe wrappers;
-* :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator;
+* :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator (the reference);
+* :mod:`~attclf.evaluation.lockstep`: many episodes side by side (batched render, network, QP);
 * :mod:`~attclf.evaluation.rollout`: closed-loop rollouts on the car model alone (no camera);
 * :mod:`~attclf.evaluation.metrics`, :mod:`~attclf.evaluation.smoothness`: what is measured;
-* :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
+* :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), tasks, resume;
+* :mod:`~attclf.evaluation.results`: results.json assembled, written, read, printed;
 * :mod:`~attclf.evaluation.backend`: supervised local process pool or Ray.
 
 Names are imported on first use, so ``attclf.evaluation.registry`` stays cheap to import.
@@ -22,6 +24,7 @@ _EXPORTS = {
     "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "OracleController",
                     "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
     "episode": ("make_env", "run_episode"),
+    "lockstep": ("batched", "run_lockstep"),
     "metrics": ("deviation_auc", "deviation_curve", "lambda_grid", "step_deviation", "summarize"),
     "registry": ("CONTROLLER_NAMES",),
     "runner": ("EvaluateConfig", "evaluate", "format_table", "partial_path_for", "read_results", "write_results"),
