@@ -117,7 +117,7 @@ def test_image_policies_step_as_the_per_episode_runner_on_its_frames(small, kind
 
 
 def test_image_policy_metrics_of_a_20_episode_suite_agree_within_their_intervals(small):
-    from attclf.report.stats import bootstrap_mean
+    from attclf.report.stats import Arm, mean_interval
 
     # V-E2E (controls from the network) and att-CLF (image) (through the QP); each kind's steps
     # are compared on the same frames above.
@@ -129,7 +129,7 @@ def test_image_policy_metrics_of_a_20_episode_suite_agree_within_their_intervals
         assert [e["seed"] for e in lk["episodes"]] == SuiteConfig(episodes=20).seeds
         for key in ("mean_abs_d", "max_abs_d", "interventions"):
             a, b = (np.asarray([[e[key] for e in x["episodes"]]], dtype=float) for x in (r, lk))
-            ia, ib = bootstrap_mean(a), bootstrap_mean(b)
+            ia, ib = mean_interval(Arm(a, trained=False)), mean_interval(Arm(b, trained=False))
             assert ia.lo <= ib.mean <= ia.hi and ib.lo <= ia.mean <= ib.hi, (name, key)
         assert lk["mean_deviation_m"] == pytest.approx(r["mean_deviation_m"], abs=1e-4), name
 
