@@ -2,11 +2,11 @@
 
     attclf evaluate --controller nmpc --controller clf --episodes 10
     attclf evaluate --controller att-clf-image --controller att-clf-image+up \\
-        --checkpoint att-clf-image=runs/demo/train/att_clf_image/best.pt --scenario sun-glare
+        --checkpoint att-clf-image=runs/demo/att_clf_image.pt --scenario sun-glare
 
 Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
 logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
-from their names through :mod:`attclf.methods`.
+from their names through the registry.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.errors import UserError
-from attclf.evaluation.controllers import parse_controllers
+from attclf.evaluation.controllers import EvaluationError, parse_controllers
 from attclf.evaluation.runner import (
     EvaluateConfig,
     evaluate,
@@ -36,11 +36,14 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
                f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "
                f"NAME+oracle (true d, mu, kappa into the policy's QP). Episode i uses env seed --seed + i. "
+               f"Episodes run in lockstep chunks of --batch (--runner episode: one at a time). "
                f"See docs/evaluation.md.")
     p.add_argument("--controller", action="append", default=[], metavar="NAME",
                    help="controller to evaluate (repeat to compare several)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
                    help="policy checkpoint of a learned controller; bare PATH if only one learned controller")
+    p.add_argument("--allow-training-seeds", action="store_true",
+                   help=f"allow a --seed below {HELDOUT_SEED} (the suite then drives training roads and scenes)")
     add_dataclass_args(p, SuiteConfig)
     add_dataclass_args(p, EvaluateConfig)
     return p
@@ -50,12 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     partial = None
     try:
-        suite = dataclass_from_args(ns, SuiteConfig)
-        cfg = dataclass_from_args(ns, EvaluateConfig)
-        specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
-        if suite.overlaps_training:
-            print(f"attclf evaluate: warning: --seed {suite.seed} < {HELDOUT_SEED}: the suite may share episode seeds "
-                  f"with training data (seeds from 0 upward)", file=sys.stderr)
+        suite, cfg, specs = _inputs(ns)
         partial = partial_path_for(cfg.output) if cfg.output else None
         t0 = time.perf_counter()
         results = evaluate({s.name: s for s in specs}, suite, cfg)
@@ -63,13 +61,26 @@ def main(argv: list[str] | None = None) -> int:
         print(f"attclf evaluate: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        where = f"finished episodes are kept in {partial}; " if partial is not None else ""
-        print(f"\nattclf evaluate: interrupted; {where}rerun the same command to resume", file=sys.stderr)
+        kept = f"finished episodes are kept in {partial}; " if partial is not None else ""
+        print(f"\nattclf evaluate: interrupted; {kept}rerun the same command to resume", file=sys.stderr)
         return 130
     print(format_table(results))
     if cfg.output:
         print(f"wrote {cfg.output} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _inputs(ns: argparse.Namespace) -> tuple[SuiteConfig, EvaluateConfig, list]:
+    """The suite, the run config and the controller specs of the flags; a suite inside the
+    training seed range is an error unless ``--allow-training-seeds``."""
+    suite = dataclass_from_args(ns, SuiteConfig)
+    cfg = dataclass_from_args(ns, EvaluateConfig)
+    specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
+    if suite.overlaps_training and not ns.allow_training_seeds:
+        raise EvaluationError(f"--seed {suite.seed} is inside the training seed range [0, {HELDOUT_SEED}): the "
+                              f"suite would drive training roads and scenes; use --seed >= {HELDOUT_SEED}, or "
+                              f"--allow-training-seeds if that is meant")
+    return suite, cfg, specs
 
 
 if __name__ == "__main__":

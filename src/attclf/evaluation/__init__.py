@@ -3,10 +3,13 @@
 * :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
 * :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
   the uncertainty-propagation and oracle-probe wrappers;
-* :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator;
+* :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator (the reference);
+* :mod:`~attclf.evaluation.lockstep`: many episodes side by side (batched render, network, QP);
 * :mod:`~attclf.evaluation.rollout`: closed-loop rollouts on the car model alone (no camera);
 * :mod:`~attclf.evaluation.metrics`, :mod:`~attclf.evaluation.smoothness`: what is measured;
-* :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), resume, results.json;
+* :mod:`~attclf.evaluation.runner`: :func:`evaluate` (controllers as objects), tasks, resume;
+* :mod:`~attclf.evaluation.results`: results.json assembled, written, read, printed;
+* :mod:`~attclf.evaluation.sidecar`: the resume sidecar's rows, checked on read;
 * :mod:`attclf.workers` (below this package, shared with data generation): the supervised
   local process pool or Ray; ``BACKENDS`` and ``WorkerError`` are re-exported here.
 
@@ -23,6 +26,7 @@ _EXPORTS = {
     "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "OracleController",
                     "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
     "episode": ("make_env", "run_episode"),
+    "lockstep": ("batched", "run_lockstep"),
     "metrics": ("deviation_auc", "deviation_curve", "lambda_grid", "step_deviation", "summarize"),
     "runner": ("EvaluateConfig", "evaluate", "format_table", "partial_path_for", "read_results", "write_results"),
     "smoothness": ("SmoothnessMetrics", "control_smoothness"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 from attclf.atomic import atomic_path
@@ -23,7 +24,8 @@ class RunLogger:
         except ImportError:
             pass
 
-    def log(self, kind: str, step: int, values: dict[str, float]) -> None:
+    def log(self, kind: str, step: int, values: Mapping[str, float | str]) -> None:
+        """Append one JSON line; numbers also go to TensorBoard when it is installed."""
         with self.path.open("a") as f:
             f.write(json.dumps({"kind": kind, "step": step, **values}) + "\n")
         if self.writer is not None:
