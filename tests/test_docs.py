@@ -164,10 +164,16 @@ def checkpoint_paths(text: str) -> list[str]:
 
 
 def check_checkpoint_path(path: str, where: str) -> None:
-    """``best.pt`` / ``last.pt`` (what ``attclf train`` writes); under ``runs/<run>/`` the layout
-    ``attclf reproduce`` writes: ``runs/<run>/train/<kind>/``."""
-    assert Path(path).name in ("best.pt", "last.pt"), f"{where}: {path} is not a checkpoint attclf train writes"
+    """``best.pt`` / ``last.pt`` (what ``attclf train`` writes) or ``perception.pt`` (a perception
+    stage); under ``runs/<run>/`` the layout ``attclf reproduce`` writes:
+    ``runs/<run>/train/<kind>/`` and ``runs/<run>/train/perception[@k]/``."""
+    name = Path(path).name
+    assert name in ("best.pt", "last.pt", "perception.pt"), f"{where}: {path} is not a checkpoint attclf writes"
     parts = Path(path).parts
+    if name == "perception.pt":
+        assert parts[0] != "runs" or (len(parts) == 5 and parts[2] == "train" and parts[3].startswith("perception")), (
+            f"{where}: {path} is not runs/<run>/train/perception[@k]/perception.pt")
+        return
     if parts[0] == "runs":
         kinds = re.findall(r"[a-z_]+", parts[3]) if len(parts) == 5 else []
         assert len(parts) == 5 and parts[2] == "train" and kinds and set(kinds) <= set(POLICY_KINDS), (

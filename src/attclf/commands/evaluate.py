@@ -2,11 +2,11 @@
 
     attclf evaluate --controller nmpc --controller clf --episodes 10
     attclf evaluate --controller att-clf-image --controller att-clf-image+up \\
-        --checkpoint att-clf-image=runs/demo/att_clf_image.pt --scenario sun-glare
+        --checkpoint att-clf-image=runs/demo/train/att_clf_image/best.pt --scenario sun-glare
 
 Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
 logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
-from their names through the registry.
+from their names through :mod:`attclf.methods`.
 """
 
 from __future__ import annotations
