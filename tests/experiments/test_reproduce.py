@@ -94,18 +94,18 @@ def test_notes_flag_blind_and_shortcut_policies():
     assert "| v-e2e (linear probe of its features) | 0.90 | 0.100 | 0.90 | 0.100 | 0.90 | 0.1000 | — | — |" in probed
 
 
-def test_study_preset_plans_every_learned_policy_with_three_seeds(tmp_path):
+def test_study_preset_plans_every_learned_policy_with_five_seeds(tmp_path):
     from attclf.experiments.reproduce import make_plan
 
     cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
     plan = make_plan(cfg)
-    assert cfg.n_seeds == 3 and cfg.suite_episodes == 100
-    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2] and len(plan.train) == 15
+    assert cfg.n_seeds == 5 and cfg.suite_episodes == 100
+    assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2, 3, 4] and len(plan.train) == 25
     names = [s.name for s in plan.specs["normal"]]
     assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
     per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf")]
     assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@2" in names
-    assert len(names) == len(NORMAL_METHODS) + 2 * len(per_seed)  # the oracle probes drive every seed
+    assert len(names) == len(NORMAL_METHODS) + 4 * len(per_seed)  # the oracle probes drive every seed
     oracle = next(s for s in plan.specs["normal"] if s.name == "e2e-clf+oracle@1")
     assert oracle.checkpoint.endswith("train/e2e_clf@1/best.pt")  # its base's network at that seed
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")

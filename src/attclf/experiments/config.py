@@ -21,7 +21,7 @@ PRESETS = ("demo", "paper", "tiny", "study")
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
 # Per preset: steps per held-out episode when --steps is not given.
 PRESET_STEPS = {"demo": 300, "paper": 300, "tiny": 20, "study": 300}
-PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 3}
+PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 5}
 # How the image policies start: from a perception stage of their seed, or from scratch (the paper).
 PERCEPTION_MODES = ("pretrained", "none")
 # Imitation epochs of the image policies that start from a perception stage (the preset's
@@ -39,7 +39,7 @@ class ReproduceConfig:
 
     Attributes:
         preset: ``demo`` (one seed, 10 held-out episodes), ``study`` (the demo's data and
-            training, 3 seeds of every learned policy, 100 held-out episodes; docs/report.md),
+            training, 5 seeds of every learned policy, 100 held-out episodes; docs/report.md),
             ``paper`` (the paper's scale) or ``tiny`` (a smoke run of every stage; tests).
         output: run folder (default ``runs/<preset>``).
         episodes: held-out evaluation episodes per method and scenario (0: the preset's).
