@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from attclf import atomic
 from attclf.errors import UserError
@@ -118,17 +119,30 @@ def export_policy(net: PolicyNet, output: str | Path, config: ExportConfig = Exp
     pt2 = write_program(program, output / "policy.pt2")
     onnx_path = write_onnx(step, program, output / "policy.onnx")
 
+    # Stage-level progress on a terminal (the check drive and the replays take seconds to minutes
+    # with --frames in the thousands); silent when stderr is not a terminal.
+    bar = tqdm(total=4 + len(config.batches) * 3, desc="export check", unit="stage", disable=None)
+    bar.set_postfix_str(f"check drive ({config.frames} frames)")
     frames = drive(net, config.frames, config.seed, config.episode_steps)
+    bar.update()
     runners = {"onnxruntime": onnx_runner(onnx_path, step),
                "torch.export (.pt2)": module_runner(torch.export.load(pt2).module(), step),
                "step module (eager)": module_runner(step, step)}
     checks = [compare("pytorch policy", frames.u, time_pytorch(step, frames), frames)]
     for name, run in runners.items():
+        bar.set_postfix_str(f"replay {name}")
         u, ms = replay(run, step, frames)
         checks.append(compare(name, u, ms, frames))
+        bar.update()
     batched_runners = {"pytorch policy": policy_runner(step), "onnxruntime": runners["onnxruntime"],
                        "torch.export (.pt2)": runners["torch.export (.pt2)"]}
-    batched = [compare_batched(name, run, frames, b) for b in config.batches for name, run in batched_runners.items()]
+    batched = []
+    for b in config.batches:
+        for name, run in batched_runners.items():
+            bar.set_postfix_str(f"{name} at batch {b}")
+            batched.append(compare_batched(name, run, frames, b))
+            bar.update()
+    bar.close()
 
     report = output / "export.json"
     atomic.write_json(report, {

@@ -9,11 +9,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from attclf.road import Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.render import Renderer
 from attclf.sim.scene import SceneConfig, draw_scene
+
+# Frames rendered per call: one chunk is one step of the progress bar.
+_CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,13 @@ def make_sheet(cfg: ContactSheetConfig) -> tuple[np.ndarray, list[dict]]:
         roads.append(road)
         poses.append(pose)
     p = torch.tensor(poses, dtype=torch.float64)
-    frames = Renderer(cfg.camera).render(roads, scenes, p[:, 0], p[:, 1], p[:, 2]).numpy()
+    renderer = Renderer(cfg.camera)
+    # In chunks with a progress bar on a terminal: a 20 x 20 sheet takes tens of seconds.
+    chunks = [range(i, min(i + _CHUNK, n)) for i in range(0, n, _CHUNK)]
+    frames = np.concatenate([
+        renderer.render([roads[k] for k in ks], [scenes[k] for k in ks], p[ks.start:ks.stop, 0],
+                        p[ks.start:ks.stop, 1], p[ks.start:ks.stop, 2]).numpy()
+        for ks in tqdm(chunks, desc="contact sheet", unit="chunk", disable=None)])
     frames = frames.repeat(cfg.scale, axis=1).repeat(cfg.scale, axis=2)
     H, W = frames.shape[1:3]
     gap = 2
