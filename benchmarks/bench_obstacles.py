@@ -9,7 +9,7 @@ Two tables, one torch thread:
    dt = 0.1 s from the lane centre at 8 m/s): step time, collisions, non-converged steps, the
    largest |d| and whether the car got past the last obstacle.
 
-    .venv/bin/python benchmarks/bench_obstacles.py [--roads 6] [--steps 250]
+    .venv/bin/python benchmarks/bench_obstacles.py [--roads 6] [--steps 250] [--only qp|nmpc]
 """
 
 from __future__ import annotations
@@ -90,10 +90,13 @@ def main() -> None:
     ap.add_argument("--roads", type=int, default=6)
     ap.add_argument("--steps", type=int, default=250)
     ap.add_argument("--states", type=int, default=300)
+    ap.add_argument("--only", choices=("qp", "nmpc"), help="run one table (default both)")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    qp_table(args.states)
-    nmpc_table(args.roads, args.steps)
+    if args.only != "nmpc":
+        qp_table(args.states)
+    if args.only != "qp":
+        nmpc_table(args.roads, args.steps)
 
 
 if __name__ == "__main__":

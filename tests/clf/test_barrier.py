@@ -3,13 +3,18 @@ the QP rows, and forward invariance of the safe set under the CBF-CLF-QP on samp
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
 from attclf.clf.barrier import (
+    Footprint,
+    barrier_terms_one,
     hocbf_constraint,
+    hocbf_rows_one,
     inflate,
+    inflate_one,
     obstacle_barrier,
     obstacle_barrier_terms,
     psi1,
@@ -60,6 +65,29 @@ def test_second_derivative_matches_finite_differences_along_the_plant():
     fd = (obstacle_barrier(end, obstacles) - 2 * obstacle_barrier(mid, obstacles) + obstacle_barrier(x, obstacles)) / h**2
     b_dd = terms.Lf2b + (terms.LgLfb * u.unsqueeze(1)).sum(-1)
     torch.testing.assert_close(fd, b_dd, rtol=1e-4, atol=1e-4)
+
+
+def test_float_terms_and_rows_of_one_frame_equal_the_tensor_ones():
+    """barrier_terms_one, hocbf_rows_one and inflate_one (the control step's floats) against the
+    batched torch terms: the same closed form, equal to the round-off of the two libms."""
+    x, kappa, obstacles = _states(64, seed=5)
+    obstacles = obstacles.clone()
+    obstacles[:8, 0, :2] = x[:8, None, :2].squeeze(1)  # the car at an obstacle's centre: the floored norm
+    terms = obstacle_barrier_terms(x, kappa, obstacles, P)
+    G, h = hocbf_constraint(terms, 0.7, 1.9)
+    for i in range(64):
+        ours = barrier_terms_one(x[i].tolist(), float(kappa[i]), obstacles[i].tolist(), P)
+        assert len(ours) == 2
+        for k, (b, Lfb, Lf2b, g_a, g_w) in enumerate(ours):
+            ref = (terms.b[i, k], terms.Lfb[i, k], terms.Lf2b[i, k], *terms.LgLfb[i, k])
+            np.testing.assert_allclose((b, Lfb, Lf2b, g_a, g_w), [float(r) for r in ref], rtol=1e-12, atol=1e-12)
+        rows = hocbf_rows_one(ours, 0.7, 1.9)
+        np.testing.assert_allclose([r[:2] for r in rows], G[i].numpy(), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose([r[2] for r in rows], h[i].numpy(), rtol=1e-12, atol=1e-12)
+    assert barrier_terms_one(x[0].tolist(), 0.0, [], P) == []
+    truths = np.array([[12.0, -1.4, 2.2, 0.9], [30.5, 0.8, 0.3, 0.3]])
+    np.testing.assert_array_equal(inflate_one(truths.tolist(), Footprint(2.0, 1.0, 0.4)),
+                                  inflate(truths, Footprint(2.0, 1.0, 0.4)))
 
 
 def test_terms_are_differentiable_in_gains_and_obstacles():

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from attclf.clf import CLFTerms, clf_qp_problem
-from attclf.clf.builder import clf_qp_arrays
+from attclf.clf.builder import cbf_clf_qp_problem, clf_qp_arrays, relaxed_cbf_clf_qp_arrays
 from attclf.dynamics import VehicleParams
 
 
@@ -59,3 +59,28 @@ def test_arrays_of_one_frame_equal_the_tensor_matrices():
     for a, b in zip(ours, ref):
         assert a.dtype == np.float64 and a.flags.c_contiguous
         np.testing.assert_array_equal(a, b.numpy())
+
+
+@pytest.mark.parametrize("K", [0, 1, 3])
+def test_arrays_with_barrier_rows_equal_the_tensor_matrices(K):
+    """The hard barrier rows appended to the one-frame arrays, and their relaxation by the shared
+    slack, entry for entry against cbf_clf_qp_problem."""
+    g = torch.Generator().manual_seed(K)
+    f64 = torch.float64
+    P, H, w, eps = VehicleParams(u_a_max=5.0, u_omega_max=0.8), (2.0, 3.0), 50.0, 1.5
+    V, LfV = float(torch.rand(1, generator=g, dtype=f64)), float(torch.randn(1, generator=g, dtype=f64))
+    LgV, u_ref = torch.randn(2, generator=g, dtype=f64).tolist(), torch.randn(2, generator=g, dtype=f64).tolist()
+    G_cbf, h_cbf = torch.randn(1, K, 2, generator=g, dtype=f64), torch.randn(1, K, generator=g, dtype=f64)
+    rows = [(*G_cbf[0, k].tolist(), float(h_cbf[0, k])) for k in range(K)]
+    t = lambda *a: torch.tensor([a], dtype=f64)  # noqa: E731
+    clf = clf_qp_problem(CLFTerms(t(V)[0], t(LfV)[0], t(*LgV)), t(*u_ref), eps, P, H, w)
+    hard = clf_qp_arrays(V, LfV, tuple(LgV), tuple(u_ref), eps, P, H, w, rows)
+    relaxed = relaxed_cbf_clf_qp_arrays(hard)
+    for ours, ref in ((hard, cbf_clf_qp_problem(clf, G_cbf, h_cbf)),
+                      (relaxed, cbf_clf_qp_problem(clf, G_cbf, h_cbf, cbf_slack=True))):
+        for a, b in zip(ours, ref):
+            assert a.dtype == np.float64 and a.flags.c_contiguous
+            np.testing.assert_array_equal(a, b.numpy())
+    assert relaxed[2].shape == (1, 5 + K + 1, 4)
+    with pytest.raises(ValueError, match=r"G \(1, 5\+K, 3\)"):
+        relaxed_cbf_clf_qp_arrays(relaxed)

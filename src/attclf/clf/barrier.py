@@ -49,7 +49,7 @@ attention ``k1, k2, c1`` does for the CLF: every term here is differentiable in 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -57,13 +57,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.dynamics import TORCH_OPS, VehicleParams, slip_angle
+from attclf.dynamics import MATH_OPS, TORCH_OPS, VehicleParams, slip_angle
 from attclf.state import DELTA, MU, STATE_DIM, D, S, V
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 
-__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "hocbf_constraint", "inflate", "obstacle_barrier",
-           "obstacle_barrier_terms", "psi1"]
+__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "barrier_terms_one", "hocbf_constraint",
+           "hocbf_rows_one", "inflate", "inflate_one", "obstacle_barrier", "obstacle_barrier_terms", "psi1"]
 
 # An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
 OBSTACLE_DIM = 4
@@ -103,6 +103,15 @@ def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
         g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
         return (truths + g) * k
     return (truths + grow) * gain
+
+
+def inflate_one(truths: Sequence[Sequence[float]], footprint: Footprint) -> list[tuple[float, float, float, float]]:
+    """:func:`inflate` of one frame's ``K`` truths ``(s_o, d_o, half_length, half_width)`` [m] on
+    Python floats, the same arithmetic: one ``(s_o, d_o, a_s, a_d)`` per obstacle."""
+    scale = 2.0 ** (1.0 / POWER)
+    grow_s, grow_d = footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
+    return [(s_o, d_o, (half_length + grow_s) * scale, (half_width + grow_d) * scale)
+            for s_o, d_o, half_length, half_width in truths]
 
 
 @dataclass
@@ -217,6 +226,55 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
     return BarrierTerms(b, Lfb, Lf2b, LgLfb)
 
 
+def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequence[float]],
+                      params: VehicleParams = VehicleParams()) -> list[tuple[float, float, float, float, float]]:
+    """:func:`obstacle_barrier_terms` of one frame on Python floats (a control step, where each
+    torch call would cost more than its arithmetic): the same closed form, term for term.
+
+    No checks: the caller validates what :func:`obstacle_barrier_terms` checks (finite inputs,
+    positive half-extents, ``1 - d kappa`` above the singularity margin).
+
+    Args:
+        x: ``(s, d, mu, v, delta)`` [m, m, rad, m/s, rad], five floats.
+        kappa: curvature at ``s`` [1/m].
+        obstacles: ``K`` rows ``(s_o, d_o, a_s, a_d)`` [m] (inflated, :func:`inflate`).
+        params: vehicle geometry.
+
+    Returns:
+        One ``(b, L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` per obstacle.
+    """
+    s, d, mu, v, delta = x
+    a = params.l_r / params.wheelbase
+    beta = slip_angle(delta, params, MATH_OPS)
+    tan_d = math.tan(delta)
+    dbeta = a / math.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
+    sin_t, cos_t = math.sin(mu + beta), math.cos(mu + beta)
+    inv_D = 1 / (1 - d * kappa)
+    s_dot = v * cos_t * inv_D
+    d_dot = v * sin_t
+    mu_dot = v * math.sin(beta) / params.l_r - kappa * s_dot
+    d_dd0 = v * cos_t * mu_dot
+    s_dd0 = (-v * sin_t * mu_dot + v * cos_t * kappa * d_dot * inv_D) * inv_D
+    ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
+    dd_ua, dd_uw = sin_t, v * cos_t * dbeta
+    n, out = POWER, []
+    for s_o, d_o, a_s, a_d in obstacles:
+        rs, rd = (s - s_o) / a_s, (d - d_o) / a_d
+        # the norm scaled by the larger offset: a Python float power raises on overflow, where
+        # torch's would give inf
+        big = max(abs(rs), abs(rd))
+        N = max(big * ((rs / big) ** n + (rd / big) ** n) ** (1 / n) if big > 0 else 0.0, 1e-9)
+        ts, td = rs / N, rd / N
+        b_s, b_d = ts ** (n - 1) / a_s, td ** (n - 1) / a_d
+        b_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / (N * a_s**2)
+        b_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / (N * a_d**2)
+        b_sd = -(n - 1) * (ts * td) ** (n - 1) / (N * a_s * a_d)
+        Lfb = b_s * s_dot + b_d * d_dot
+        Lf2b = b_ss * s_dot**2 + 2 * b_sd * s_dot * d_dot + b_dd * d_dot**2 + b_s * s_dd0 + b_d * d_dd0
+        out.append((N - 1, Lfb, Lf2b, b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw))
+    return out
+
+
 def hocbf_constraint(terms: BarrierTerms, p1: Tensor | float, p2: Tensor | float) -> tuple[Tensor, Tensor]:
     """The HOCBF condition ``psi_2 >= 0`` of every obstacle as QP rows ``G u <= h``.
 
@@ -233,6 +291,14 @@ def hocbf_constraint(terms: BarrierTerms, p1: Tensor | float, p2: Tensor | float
     if not (torch.isfinite(p1).all() and torch.isfinite(p2).all()) or (p1 <= 0).any() or (p2 <= 0).any():
         raise ValueError("HOCBF gains p1, p2 must be positive and finite")
     return -LgLfb, Lf2b + (p1 + p2) * Lfb + p1 * p2 * b
+
+
+def hocbf_rows_one(terms: Sequence[tuple[float, float, float, float, float]], p1: float,
+                   p2: float) -> list[tuple[float, float, float]]:
+    """:func:`hocbf_constraint` on the floats of :func:`barrier_terms_one`, the same arithmetic:
+    one row ``(G_a, G_omega, h)`` of ``G u <= h`` per obstacle. The gains are not checked
+    (:class:`attclf.control.cbf_clf_qp.CBFConfig` has)."""
+    return [(-g_a, -g_w, Lf2b + (p1 + p2) * Lfb + p1 * p2 * b) for b, Lfb, Lf2b, g_a, g_w in terms]
 
 
 def psi1(terms: BarrierTerms, p1: Tensor | float) -> Tensor:

@@ -13,6 +13,8 @@ relaxes the CLF constraint"). The constant ``0.5 u_ref' H u_ref`` is dropped fro
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -20,12 +22,16 @@ from torch import Tensor
 from attclf.clf.lyapunov import CLFTerms
 from attclf.dynamics import VehicleParams
 
-__all__ = ["CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "cbf_clf_qp_problem", "clf_qp_arrays", "clf_qp_problem"]
+__all__ = ["CBF_SLACK_WEIGHT", "CLF_ROW", "NUM_ROWS", "NUM_VARIABLES", "cbf_clf_qp_problem", "clf_qp_arrays",
+           "clf_qp_problem", "relaxed_cbf_clf_qp_arrays"]
 
 NUM_VARIABLES = 3
 NUM_ROWS = 5
 # Row of G holding the CLF constraint; rows 1-4 are the actuator box.
 CLF_ROW = 0
+# Penalty on the shared barrier slack of the relaxed CBF-CLF-QP: large against the control
+# weights, so the least-violating control gives up as little barrier as it can.
+CBF_SLACK_WEIGHT = 1e4
 
 
 def clf_qp_problem(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float, params: VehicleParams = VehicleParams(),
@@ -67,8 +73,10 @@ def clf_qp_problem(terms: CLFTerms, u_ref: Tensor, eps: Tensor | float, params: 
 
 def clf_qp_arrays(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[float, float], eps: float,
                   params: VehicleParams = VehicleParams(), H: tuple[float, float] = (1.0, 1.0),
-                  slack_weight: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`clf_qp_problem` of one frame given as Python floats, as NumPy arrays (no gradients).
+                  slack_weight: float = 100.0, barrier_rows: Sequence[tuple[float, float, float]] = (),
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`clf_qp_problem` of one frame given as Python floats, as NumPy arrays (no gradients);
+    with ``barrier_rows``, :func:`cbf_clf_qp_problem` of it (hard rows).
 
     The same entries with the same float64 arithmetic (``p = -H u_ref``, ``h_0 = -LfV - eps V``),
     laid out as the compiled QP kernel reads them.
@@ -77,17 +85,23 @@ def clf_qp_arrays(V: float, LfV: float, LgV: tuple[float, float], u_ref: tuple[f
         V, LfV: the CLF value and drift term; LgV: ``(LgV_a, LgV_omega)``; u_ref
             ``(u_a, u_omega)`` [m/s^2, rad/s]; eps [1/s]; params, H, slack_weight as
             :func:`clf_qp_problem` (floats).
+        barrier_rows: ``K`` rows ``(G_a, G_omega, h)`` of ``G_cbf u <= h_cbf``
+            (:func:`attclf.clf.barrier.hocbf_rows_one`), appended as rows ``5 .. 5+K-1`` with a
+            zero slack column.
 
     Returns:
-        ``Q (1, 3, 3)``, ``p (1, 3)``, ``G (1, 5, 3)``, ``h (1, 5)``, float64, C-contiguous.
+        ``Q (1, 3, 3)``, ``p (1, 3)``, ``G (1, 5+K, 3)``, ``h (1, 5+K)``, float64, C-contiguous.
     """
     # flat tuples reshaped: NumPy converts those faster than nested lists
     Q = np.array((H[0], 0.0, 0.0, 0.0, H[1], 0.0, 0.0, 0.0, slack_weight)).reshape(1, NUM_VARIABLES, NUM_VARIABLES)
     p = np.array(((-H[0] * u_ref[0], -H[1] * u_ref[1], 0.0),))
-    G = np.array((LgV[0], LgV[1], -1.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0)).reshape(
-        1, NUM_ROWS, NUM_VARIABLES)
-    h = np.array(((-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max),))
-    return Q, p, G, h
+    G_rows: tuple[float, ...] = (LgV[0], LgV[1], -1.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0)
+    h_rows: tuple[float, ...] = (-LfV - eps * V, params.u_a_max, params.u_a_max, params.u_omega_max, params.u_omega_max)
+    for g_a, g_omega, h_cbf in barrier_rows:
+        G_rows += (g_a, g_omega, 0.0)
+        h_rows += (h_cbf,)
+    G = np.array(G_rows).reshape(1, len(h_rows), NUM_VARIABLES)
+    return Q, p, G, np.array((h_rows,))
 
 
 def cbf_clf_qp_problem(clf_qp: tuple[Tensor, Tensor, Tensor, Tensor], G_cbf: Tensor, h_cbf: Tensor,
@@ -96,7 +110,7 @@ def cbf_clf_qp_problem(clf_qp: tuple[Tensor, Tensor, Tensor, Tensor], G_cbf: Ten
 
     The barrier rows are hard: their slack column is zero, so the CLF gives way (its slack
     grows) and the barrier does not. With ``cbf_slack`` a fourth variable ``sigma >= 0``,
-    shared by the barrier rows and penalised ``0.5 * 1e4 * sigma^2``, relaxes them: the
+    shared by the barrier rows and penalised ``0.5 * CBF_SLACK_WEIGHT * sigma^2``, relaxes them: the
     least-violating control when the hard problem is infeasible (callers count those frames).
 
     Args:
@@ -120,7 +134,7 @@ def cbf_clf_qp_problem(clf_qp: tuple[Tensor, Tensor, Tensor, Tensor], G_cbf: Ten
         return Q, p, torch.cat((G, rows), dim=1), torch.cat((h, h_cbf), dim=1)
     Q4 = torch.zeros(B, 4, 4, dtype=Q.dtype, device=Q.device)
     Q4[:, :3, :3] = Q
-    Q4[:, 3, 3] = 1e4
+    Q4[:, 3, 3] = CBF_SLACK_WEIGHT
     p4 = torch.cat((p, torch.zeros(B, 1, dtype=p.dtype, device=p.device)), dim=-1)
     G4 = torch.cat((G, torch.zeros(B, G.shape[1], 1, dtype=G.dtype, device=G.device)), dim=-1)
     rows4 = torch.cat((rows, -torch.ones(B, K, 1, dtype=G.dtype, device=G.device)), dim=-1)
@@ -129,3 +143,28 @@ def cbf_clf_qp_problem(clf_qp: tuple[Tensor, Tensor, Tensor, Tensor], G_cbf: Ten
     G_all = torch.cat((G4, rows4, sigma_row), dim=1)
     h_all = torch.cat((h, h_cbf, torch.zeros(B, 1, dtype=h.dtype, device=h.device)), dim=1)
     return Q4, p4, G_all, h_all
+
+
+def relaxed_cbf_clf_qp_arrays(qp: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The one-frame arrays of :func:`clf_qp_arrays` with ``K`` barrier rows, relaxed as
+    :func:`cbf_clf_qp_problem` relaxes them with ``cbf_slack``: the same entries.
+
+    Args:
+        qp: ``Q (1, 3, 3)``, ``p (1, 3)``, ``G (1, 5+K, 3)``, ``h (1, 5+K)``.
+
+    Returns:
+        ``Q (1, 4, 4)``, ``p (1, 4)``, ``G (1, 5+K+1, 4)``, ``h (1, 5+K+1)``, float64, C-contiguous.
+    """
+    Q, p, G, h = qp
+    m = G.shape[1]
+    if Q.shape != (1, NUM_VARIABLES, NUM_VARIABLES) or G.shape[::2] != (1, NUM_VARIABLES) or m < NUM_ROWS:
+        raise ValueError(f"expected Q (1, 3, 3) and G (1, 5+K, 3) of clf_qp_arrays, got {Q.shape}, {G.shape}")
+    n = NUM_VARIABLES + 1
+    Q4 = np.zeros((1, n, n))
+    Q4[0, :NUM_VARIABLES, :NUM_VARIABLES] = Q[0]
+    Q4[0, -1, -1] = CBF_SLACK_WEIGHT
+    G4 = np.zeros((1, m + 1, n))
+    G4[0, :m, :NUM_VARIABLES] = G[0]
+    G4[0, NUM_ROWS:, -1] = -1.0  # the barrier rows and the last one, -sigma <= 0
+    return (Q4, np.concatenate((p, np.zeros((1, 1))), axis=1), G4, np.concatenate((h, np.zeros((1, 1))), axis=1))

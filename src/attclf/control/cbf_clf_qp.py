@@ -11,6 +11,16 @@ control, the frame is *barrier-infeasible*: the controller then solves the same 
 barrier rows relaxed by one heavily penalised slack (the least-violating control), counts the
 frame in ``infeasible_frames`` and sets ``last_infeasible``. It never returns such a control
 without saying so.
+
+Two paths, one QP: :meth:`CBFCLFQPController.control` builds it as torch tensors for a batch
+(differentiable terms, :func:`attclf.qp.solve_qp`); :meth:`CBFCLFQPController.act`, one frame,
+builds it on Python floats (:func:`attclf.clf.lane_keeping_terms` over ``math``,
+:func:`attclf.clf.barrier.barrier_terms_one`, :func:`attclf.clf.builder.clf_qp_arrays`) and
+solves it on the compiled kernel that ``solve_qp`` picks for it, as the CLF-QP controller does;
+its controls equal :meth:`control`'s to round-off. A frame the kernel does not solve (an
+infeasible or badly conditioned one) goes through :func:`attclf.qp.solve_qp_arrays`, which
+retries, diagnoses and raises as ``solve_qp``; a frame with bad inputs, or too many rows for
+the enumeration, runs :meth:`control`, so its errors are that path's.
 """
 
 from __future__ import annotations
@@ -23,20 +33,31 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf
+from attclf.clf import CLFQPConfig, clf_qp_problem, lane_keeping_clf, lane_keeping_terms
 from attclf.clf.barrier import (
     OBSTACLE_DIM,
     Footprint,
+    barrier_terms_one,
     hocbf_constraint,
+    hocbf_rows_one,
     inflate,
+    inflate_one,
     obstacle_barrier_terms,
 )
-from attclf.clf.builder import cbf_clf_qp_problem
+from attclf.clf.builder import (
+    NUM_ROWS,
+    NUM_VARIABLES,
+    cbf_clf_qp_problem,
+    clf_qp_arrays,
+    relaxed_cbf_clf_qp_arrays,
+)
 from attclf.control.base import Observation
-from attclf.control.clf_qp import speed_reference
-from attclf.dynamics import VehicleParams
-from attclf.qp import InfeasibleQPError, solve_qp
-from attclf.state import CONTROL_DIM, STATE_DIM, V
+from attclf.control.clf_qp import speed_reference, speed_reference_one
+from attclf.dynamics import MATH_OPS, VehicleParams
+from attclf.qp import InfeasibleQPError, _kernel, solve_qp, solve_qp_arrays
+from attclf.qp._inputs import candidate_count
+from attclf.qp._tolerances import DEFAULT_TOLERANCES, MAX_CANDIDATES
+from attclf.state import CONTROL_DIM, STATE_DIM, D, V
 
 __all__ = ["CBFCLFQPController", "CBFConfig"]
 
@@ -71,6 +92,8 @@ class CBFCLFQPController:
 
     Implements :class:`attclf.control.Controller`; reads ``obs.state``, ``obs.kappa`` and
     ``obs.obstacles`` (``(K, 4)`` truths; ``None`` or ``K = 0``: the plain CLF-QP).
+    :meth:`act` runs the one-frame float path (module docstring), :meth:`control` the batched
+    torch one.
 
     Attributes:
         infeasible_frames: frames since :meth:`reset` whose hard barrier rows had no solution.
@@ -84,6 +107,14 @@ class CBFCLFQPController:
                  params: VehicleParams = VehicleParams()) -> None:
         self.clf, self.cbf, self.params = clf, cbf, params
         self._attention = (clf.k1, clf.k2, clf.c1)
+        self._H = (clf.H_a, clf.H_omega)
+        # act's float path needs the compiled kernel, and solve_qp gives the kernel a frame
+        # only while its candidate active sets stay within the enumeration's limit
+        self._float_path = _kernel.AVAILABLE
+        self._max_kernel_obstacles = 0
+        while candidate_count(NUM_ROWS + self._max_kernel_obstacles + 1, NUM_VARIABLES) <= MAX_CANDIDATES:
+            self._max_kernel_obstacles += 1
+        self._kernel_tol = DEFAULT_TOLERANCES.kernel_args()  # what solve_qp passes the kernel
         self.reset()
 
     def reset(self) -> None:
@@ -135,9 +166,42 @@ class CBFCLFQPController:
         if obstacles.ndim != 2 or obstacles.shape[1] != OBSTACLE_DIM:
             raise ValueError(f"obs.obstacles must have shape (K, 4) = (s_o, d_o, half_length, half_width), "
                              f"got {obstacles.shape}")
-        u, infeasible = self.control(torch.from_numpy(state).unsqueeze(0), torch.tensor([obs.kappa], dtype=torch.float64),
-                                     torch.from_numpy(obstacles).unsqueeze(0))
-        self.last_infeasible = bool(infeasible[0])
+        found = self._control_one(state, obs.kappa, obstacles) if self._float_path else None
+        if found is None:
+            u_t, infeasible = self.control(torch.from_numpy(state).unsqueeze(0),
+                                           torch.tensor([obs.kappa], dtype=torch.float64),
+                                           torch.from_numpy(obstacles).unsqueeze(0))
+            u, self.last_infeasible = u_t.reshape(CONTROL_DIM).numpy(), bool(infeasible[0])
+        else:
+            u, self.last_infeasible = found
         self.infeasible_frames += int(self.last_infeasible)
         self.last_solve_ms = (time.perf_counter() - t0) * 1e3
-        return u.reshape(CONTROL_DIM).numpy()
+        return u
+
+    def _control_one(self, state: np.ndarray, kappa: float, obstacles: np.ndarray) -> tuple[np.ndarray, bool] | None:
+        """:meth:`control` of one frame on floats: ``(u (2,), infeasible)``, or None where the
+        frame must run :meth:`control` (inputs it would refuse, or past the kernel's limit)."""
+        x = state.tolist()
+        kappa = float(kappa)
+        inflated = inflate_one(obstacles.tolist(), self.cbf.footprint)
+        P = self.params
+        if not (1 - x[D] * kappa >= P.singularity_margin and math.isfinite(kappa) and all(map(math.isfinite, x))
+                and len(inflated) <= self._max_kernel_obstacles
+                and all(all(map(math.isfinite, row)) and row[2] > 0 and row[3] > 0 for row in inflated)):
+            return None
+        c = self.clf
+        _, d, mu, v, delta = x
+        V_, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, *self._attention, P, MATH_OPS)
+        u_ref = speed_reference_one(v, c.v_target, c.k_v, P)
+        rows = hocbf_rows_one(barrier_terms_one(x, kappa, inflated, P), self.cbf.p1, self.cbf.p2)
+        qp = clf_qp_arrays(V_, LfV, (LgV_v, LgV_delta), u_ref, c.eps, P, self._H, c.slack_weight, rows)
+        found = _kernel.forward(*qp, self._kernel_tol)
+        if found[7][0] == _kernel.SOLVED:
+            return found[4][0, :CONTROL_DIM].copy(), False
+        # Not solved on the kernel: solve_qp's retry, diagnosis and errors, as control() meets them.
+        try:
+            return solve_qp_arrays(*qp)[0, :CONTROL_DIM], False
+        except InfeasibleQPError:
+            if not rows:
+                raise
+        return solve_qp_arrays(*relaxed_cbf_clf_qp_arrays(qp))[0, :CONTROL_DIM], True
