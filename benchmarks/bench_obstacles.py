@@ -2,8 +2,9 @@
 
 Two tables, one torch thread:
 
-1. QP step (the control computation of one frame, batch 1): the classical CLF-QP against the
-   CBF-CLF-QP with two obstacle rows, on the same states; ratio column.
+1. QP step (the control computation of one frame, ``act``, batch 1): the classical CLF-QP
+   against the CBF-CLF-QP with two obstacle rows, on the same states, and once more with the
+   first obstacle near (active barrier rows, some infeasible frames); ratio column.
 2. NMPC expert: the lane-keeping problem against the one with two obstacle slots and road
    edges, closed loop on ``--roads`` random roads with ``draw_obstacles`` (2 each, 250 steps at
    dt = 0.1 s from the lane centre at 8 m/s): step time, collisions, non-converged steps, the
@@ -36,20 +37,28 @@ def qp_table(n: int) -> None:
     rng = np.random.default_rng(0)
     states = [np.array([0.0, rng.uniform(-1, 1), rng.uniform(-0.2, 0.2), rng.uniform(5, 10), 0.0]) for _ in range(n)]
     obstacles = np.array([[25.0, -1.4, 2.2, 0.9], [60.0, 1.5, 2.5, 1.0]])
+    # the first obstacle 8-20 m ahead: barrier rows active, some frames infeasible (the cold path)
+    near = [obstacles - [[25.0 - rng.uniform(8, 20), 0, 0, 0]] for _ in range(n)]
     rows = []
-    for name, ctrl, obs in (("CLF-QP", CLFQPController(), None),
-                            ("CBF-CLF-QP, 2 obstacles", CBFCLFQPController(), obstacles)):
-        times = []
-        for x in states:
-            o = Observation(state=x, kappa=0.01, obstacles=obs)
+    for name, ctrl, obs in (("CLF-QP", CLFQPController(), [None] * n),
+                            ("CBF-CLF-QP, 2 obstacles", CBFCLFQPController(), [obstacles] * n),
+                            ("  first one 8-20 m ahead", CBFCLFQPController(), near)):
+        times, flags = [], []
+        for x, o in zip(states, obs):
+            frame = Observation(state=x, kappa=0.01, obstacles=o)
             t0 = time.perf_counter()
-            ctrl.act(o)
-            times.append((time.perf_counter() - t0) * 1e3)
-        rows.append((name, float(np.median(times)), float(np.percentile(times, 95))))
-    print(f"\nQP step, batch 1 ({n} states, median / p95 [ms])")
-    print(f"{'controller':<26} {'median':>8} {'p95':>8} {'ratio':>6}")
-    for name, med, p95 in rows:
-        print(f"{name:<26} {med:>8.3f} {p95:>8.3f} {med / rows[0][1]:>6.2f}")
+            ctrl.act(frame)
+            times.append((time.perf_counter() - t0) * 1e6)
+            flags.append(getattr(ctrl, "last_infeasible", False))
+        times_a, flags_a = np.array(times), np.array(flags)
+        # infeasible frames take the cold path (solve_qp's diagnosis, then the relaxed QP): apart
+        splits = ((name, times_a),) if not flags_a.any() else (
+            (name, times_a), ("    feasible frames", times_a[~flags_a]), ("    infeasible frames", times_a[flags_a]))
+        rows += [(label, float(np.median(ts)), float(np.percentile(ts, 95)), len(ts)) for label, ts in splits]
+    print(f"\nQP step, batch 1 ({n} states, median / p95 [us])")
+    print(f"{'controller':<26} {'frames':>6} {'median':>8} {'p95':>8} {'ratio':>6}")
+    for name, med, p95, frames in rows:
+        print(f"{name:<26} {frames:>6d} {med:>8.1f} {p95:>8.1f} {med / rows[0][1]:>6.2f}")
 
 
 def nmpc_run(cfg: NMPCConfig, seed: int, steps: int, with_obstacles: bool) -> dict:
