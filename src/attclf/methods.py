@@ -7,6 +7,9 @@ A controller name (the CLI's ``--controller``, the keys of ``results.json``) is 
   only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``);
 * ``NAME+oracle``: the policy's own attention and ``u_ref`` with the true ``d, mu, kappa`` fed to
   its QP instead of its estimates; only CLF policies that estimate the state (the same three);
+* ``NAME+perception``: the modular pipeline, a perception stage's camera estimates of ``d, mu,
+  kappa`` fed to the state policy and its QP in place of the true state; only ``att-clf-state``
+  (it reads the camera, so it is an image controller);
 * ``...@k`` (``k >= 1``): the method trained with its k-th seed, in ``results.json`` only (seed 0
   keeps the plain name, as ``attclf evaluate`` writes it).
 
@@ -34,6 +37,7 @@ __all__ = [
     "PAPER_HARDWARE",
     "PAPER_INTERVENTIONS",
     "PAPER_REAL_CAR_DEVIATION",
+    "PERCEPTION_NAMES",
     "POLICY_KINDS",
     "ROBUSTNESS_NAMES",
     "SEED_SEP",
@@ -43,6 +47,7 @@ __all__ = [
     "find",
     "label",
     "method",
+    "observation",
     "policy_kind",
     "seeded",
     "split_name",
@@ -61,6 +66,8 @@ class Method:
         label: how the paper (and the report's tables) call it.
         uncertainty: has Gaussian state heads and a QP, so ``+up`` applies.
         oracle: a CLF policy that estimates ``d, mu, kappa``, so ``+oracle`` applies.
+        perception: a state policy that can run on a perception stage's estimates of ``d, mu,
+            kappa``, so ``+perception`` applies (the variant then observes the camera).
         attention: learns the attention ``k1, k2, c1``.
         paper_mean_deviation_m: Table 1, mean lane deviation [m]; None where the paper has none.
         paper_inference_ms: Table 1, inference time [ms] (the paper prints seconds).
@@ -72,6 +79,7 @@ class Method:
     label: str
     uncertainty: bool = False
     oracle: bool = False
+    perception: bool = False
     attention: bool = False
     paper_mean_deviation_m: float | None = None
     paper_inference_ms: float | None = None
@@ -82,7 +90,7 @@ class Method:
 METHODS: tuple[Method, ...] = (
     Method("nmpc", None, "state", "NMPC", paper_mean_deviation_m=0.011, paper_inference_ms=818.0),
     Method("clf", None, "state", "CLF", paper_mean_deviation_m=0.150, paper_inference_ms=5.0),
-    Method("att-clf-state", "att_clf_state", "state", "att-CLF (state)", attention=True,
+    Method("att-clf-state", "att_clf_state", "state", "att-CLF (state)", attention=True, perception=True,
            paper_mean_deviation_m=0.085, paper_inference_ms=28.0),
     Method("v-e2e", "v_e2e", "image", "V-E2E", paper_mean_deviation_m=0.573, paper_inference_ms=2.0),
     Method("e2e-clf", "e2e_clf", "image", "E2E-CLF", uncertainty=True, oracle=True,
@@ -98,6 +106,7 @@ CONTROLLER_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS)
 LEARNED_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.kind is not None)
 UP_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.uncertainty)
 ORACLE_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.oracle)
+PERCEPTION_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.perception)
 #: Policy kinds in the paper's order (the order runs train them in).
 POLICY_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None)
 IMAGE_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.observation == "image")
@@ -116,9 +125,11 @@ PAPER_GLARE_DEVIATION: dict[str, str] = {"att-clf-image": "1.29", "att-clf-image
 PAPER_HARDWARE = "NVIDIA 2080Ti GPU + AMD Ryzen 7 3800X"
 
 SEED_SEP = "@"
-# base, then at most one variant (+up, +upN, +oracle), then at most one seed suffix (@k, k >= 1)
-_NAME = re.compile(r"^(?P<base>[a-z0-9-]+)(?:\+(?:(?P<up>up)(?P<n>\d+)?|(?P<oracle>oracle)))?"
+# base, then at most one variant (+up, +upN, +oracle, +perception), then at most one seed suffix (@k, k >= 1)
+_NAME = re.compile(r"^(?P<base>[a-z0-9-]+)"
+                   r"(?:\+(?:(?P<up>up)(?P<n>\d+)?|(?P<oracle>oracle)|(?P<perception>perception)))?"
                    r"(?:@(?P<k>[1-9]\d*))?$")
+Variant = Literal["", "up", "oracle", "perception"]
 
 
 def method(name: str) -> Method:
@@ -149,17 +160,29 @@ def policy_kind(name: str) -> str | None:
     return method(split_name(name)[0]).kind
 
 
-def split_name(name: str) -> tuple[str, Literal["", "up", "oracle"], int | None]:
+def split_name(name: str) -> tuple[str, Variant, int | None]:
     """``(base, variant, samples)`` of a controller name: ``att-clf-image+up8`` ->
     ``("att-clf-image", "up", 8)``, ``e2e-clf+oracle`` -> ``("e2e-clf", "oracle", None)``,
-    ``clf`` -> ``("clf", "", None)``. The base is not checked here; ``ValueError`` if the
-    name does not have this shape (a seed suffix is a results.json name, not a controller's)."""
+    ``att-clf-state+perception`` -> ``("att-clf-state", "perception", None)``, ``clf`` ->
+    ``("clf", "", None)``. The base is not checked here; ``ValueError`` if the name does not
+    have this shape (a seed suffix is a results.json name, not a controller's)."""
     m = _NAME.match(name)
     if m is None or m["k"]:
-        raise ValueError(f"controller name {name!r} is not NAME, NAME+up, NAME+upN or NAME+oracle")
+        raise ValueError(f"controller name {name!r} is not NAME, NAME+up, NAME+upN, NAME+oracle or NAME+perception")
     if m["up"]:
         return m["base"], "up", int(m["n"]) if m["n"] else None
-    return m["base"], "oracle" if m["oracle"] else "", None
+    return m["base"], "oracle" if m["oracle"] else "perception" if m["perception"] else "", None
+
+
+def observation(name: str) -> Literal["image", "state"] | None:
+    """What controller ``name`` (variant and seed suffixes included) looks at: its method's
+    observation, ``"image"`` for ``+perception`` (the state policy then runs on camera
+    estimates); None for a name that is not of a known method."""
+    m = _NAME.match(name)
+    base = _BY_NAME.get(m["base"]) if m else None
+    if base is None or m is None:
+        return None
+    return "image" if m["perception"] else base.observation
 
 
 def seeded(name: str, k: int) -> str:
@@ -178,7 +201,8 @@ def split_seed(name: str) -> tuple[str, int]:
 def label(name: str) -> str:
     """The display label of controller ``name``: the paper's name; ``<base>+upN`` (uncertainty
     propagation with N samples, docs/evaluation.md) becomes ``<base label> + UP (N)``;
-    ``<base>+oracle`` is ``<base label> + oracle state``; ``<name>@k`` is ``<label> (seed k)``;
+    ``<base>+oracle`` is ``<base label> + oracle state``, ``<base>+perception`` ``<base label> +
+    perception``; ``<name>@k`` is ``<label> (seed k)``;
     the name itself for controllers not in :data:`METHODS`."""
     base, k = split_seed(name)
     if k:
@@ -189,4 +213,6 @@ def label(name: str) -> str:
     text = _BY_NAME[m["base"]].label
     if m["up"]:
         return f"{text} + UP" + (f" ({m['n']})" if m["n"] else "")
+    if m["perception"]:
+        return f"{text} + perception"
     return f"{text} + oracle state" if m["oracle"] else text

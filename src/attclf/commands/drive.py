@@ -20,12 +20,14 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--controller", required=True, metavar="NAME",
                    help=f"{', '.join(CONTROLLER_NAMES)} (NAME+up: uncertainty propagation; NAME+oracle: true state "
-                        "into the QP)")
+                        "into the QP; NAME+perception: a perception stage's estimates into the state policy)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="PATH", help="checkpoint of a learned controller")
+    p.add_argument("--perception", default=None, metavar="PATH",
+                   help="perception.pt of a perception stage (NAME+perception: its estimates into the state policy)")
     add_dataclass_args(p, DriveConfig)
     ns = p.parse_args(argv)
     cfg = dataclass_from_args(ns, DriveConfig)
-    spec = parse_controllers([ns.controller], ns.checkpoint, cfg.uncertainty)[0]
+    spec = parse_controllers([ns.controller], ns.checkpoint, cfg.uncertainty, perception=ns.perception)[0]
     writable_file(cfg.output)
     out = drive(spec, cfg.seed, cfg.scenario, cfg.steps, cfg.output, cfg.scale, cfg.frame_stride)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")

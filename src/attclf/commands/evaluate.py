@@ -3,6 +3,9 @@
     attclf evaluate --controller nmpc --controller clf --episodes 10
     attclf evaluate --controller att-clf-image --controller att-clf-image+up \\
         --checkpoint att-clf-image=runs/demo/train/att_clf_image/best.pt --scenario sun-glare
+    attclf evaluate --controller att-clf-state+perception \
+        --checkpoint att-clf-state=runs/demo/train/att_clf_state/best.pt \
+        --perception runs/demo/train/perception/perception.pt
 
 Writes results.json (layout in docs/evaluation.md) and prints a Table-1-style summary. The
 logic lives in :mod:`attclf.evaluation`; this module parses flags and builds the controllers
@@ -25,7 +28,7 @@ from attclf.evaluation.runner import (
     partial_path_for,
 )
 from attclf.evaluation.suite import HELDOUT_SEED, SuiteConfig
-from attclf.methods import CONTROLLER_NAMES, ORACLE_NAMES, UP_NAMES
+from attclf.methods import CONTROLLER_NAMES, ORACLE_NAMES, PERCEPTION_NAMES, UP_NAMES
 
 __all__ = ["build_parser", "main"]
 
@@ -35,13 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
         prog="attclf evaluate", description=__doc__.split("\n\n")[0],
         epilog=f"controllers: {', '.join(CONTROLLER_NAMES)}; {', '.join(UP_NAMES)} also as NAME+up "
                f"(uncertainty propagation, --uncertainty samples) or NAME+upN; {', '.join(ORACLE_NAMES)} also as "
-               f"NAME+oracle (true d, mu, kappa into the policy's QP). Episode i uses env seed --seed + i. "
+               f"NAME+oracle (true d, mu, kappa into the policy's QP); {', '.join(PERCEPTION_NAMES)} also as "
+               f"NAME+perception (a perception stage's camera estimates into the state policy, --perception). "
+               f"Episode i uses env seed --seed + i. "
                f"Episodes run in lockstep chunks of --batch (--runner episode: one at a time). "
                f"See docs/evaluation.md.")
     p.add_argument("--controller", action="append", default=[], metavar="NAME",
                    help="controller to evaluate (repeat to compare several)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
                    help="policy checkpoint of a learned controller; bare PATH if only one learned controller")
+    p.add_argument("--perception", default=None, metavar="PATH",
+                   help="the perception stage's perception.pt that NAME+perception runs its state policy on "
+                        "(<run>/train/perception[@k]/perception.pt)")
     p.add_argument("--allow-training-seeds", action="store_true",
                    help=f"allow a --seed below {HELDOUT_SEED} (the suite then drives training roads and scenes)")
     add_dataclass_args(p, SuiteConfig)
@@ -75,7 +83,7 @@ def _inputs(ns: argparse.Namespace) -> tuple[SuiteConfig, EvaluateConfig, list]:
     training seed range is an error unless ``--allow-training-seeds``."""
     suite = dataclass_from_args(ns, SuiteConfig)
     cfg = dataclass_from_args(ns, EvaluateConfig)
-    specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt)
+    specs = parse_controllers(ns.controller, ns.checkpoint, cfg.uncertainty, dt=suite.dt, perception=ns.perception)
     if suite.overlaps_training and not ns.allow_training_seeds:
         raise EvaluationError(f"--seed {suite.seed} is inside the training seed range [0, {HELDOUT_SEED}): the "
                               f"suite would drive training roads and scenes; use --seed >= {HELDOUT_SEED}, or "

@@ -24,6 +24,7 @@ from attclf.methods import (
     CONTROLLER_NAMES,
     LEARNED_NAMES,
     ORACLE_NAMES,
+    PERCEPTION_NAMES,
     UP_NAMES,
     method,
     split_name,
@@ -49,6 +50,9 @@ class ControllerSpec:
         checkpoint: policy checkpoint path (learned controllers only).
         uncertainty_samples: uncertainty propagation with this many samples, or None (off).
         oracle: feed the true ``d, mu, kappa`` to the policy's QP (:class:`OracleController`).
+        perception: the perception stage's ``perception.pt``: the state policy runs on its
+            camera estimates of ``d, mu, kappa`` (``+perception``,
+            :class:`~attclf.policies.modular.PerceptionStatePolicy`); None: off.
         dt: control period [s] an NMPC is built for (None: ``NMPCConfig``'s default); it must
             equal the suite's.
         device: ``cpu`` or ``cuda``: where a learned controller's network runs (uncertainty
@@ -60,6 +64,7 @@ class ControllerSpec:
     checkpoint: str | None = None
     uncertainty_samples: int | None = None
     oracle: bool = False
+    perception: str | None = None
     dt: float | None = None
     device: str = "cpu"
 
@@ -86,6 +91,14 @@ class ControllerSpec:
                                       f"{', '.join(ORACLE_NAMES)} have them, not {self.base!r}")
             if self.uncertainty_samples is not None:
                 raise EvaluationError(f"controller {self.name!r}: +oracle and +up do not combine")
+        if self.perception is not None:
+            if self.base not in PERCEPTION_NAMES:
+                raise EvaluationError(f"a perception stage feeds a state policy: only {', '.join(PERCEPTION_NAMES)} "
+                                      f"runs on one, not {self.base!r}")
+            if not self.perception:
+                raise EvaluationError(f"controller {self.name!r}: the perception checkpoint path is empty")
+            if self.oracle or self.uncertainty_samples is not None:
+                raise EvaluationError(f"controller {self.name!r}: +perception combines with neither +oracle nor +up")
         if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise EvaluationError(f"controller {self.name!r}: dt must be positive and finite, got {self.dt!r}")
 
@@ -96,8 +109,9 @@ class ControllerSpec:
 
     @property
     def observation(self) -> str:
-        """``"image"`` or ``"state"``: what the controller looks at (Table 1's Obs. column)."""
-        return method(self.base).observation
+        """``"image"`` or ``"state"``: what the controller looks at (Table 1's Obs. column;
+        ``"image"`` for a state policy on a perception stage)."""
+        return "image" if self.perception is not None else method(self.base).observation
 
     @property
     def control_period(self) -> float | None:
@@ -113,6 +127,10 @@ class ControllerSpec:
             del out["device"]
         if not self.oracle:
             del out["oracle"]
+        if self.perception is None:  # absent without: the resume keys of other runs stay as they are
+            del out["perception"]
+        else:
+            out["perception_sha256"] = _sha256(self.perception)
         if self.dt is None or self.control_period == _default_period():  # absent at the default
             del out["dt"]
         out["kind"] = self.kind
@@ -142,7 +160,8 @@ def _sha256(path: str) -> str | None:
 
 
 def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
-                      uncertainty_samples: int = DEFAULT_UP_SAMPLES, dt: float | None = None) -> list[ControllerSpec]:
+                      uncertainty_samples: int = DEFAULT_UP_SAMPLES, dt: float | None = None,
+                      perception: str | None = None) -> list[ControllerSpec]:
     """Specs from ``--controller`` names and ``--checkpoint`` values.
 
     Args:
@@ -151,10 +170,12 @@ def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
             variants), or one bare ``PATH`` when exactly one learned base name is asked for.
         uncertainty_samples: N for a bare ``+up`` suffix.
         dt: control period [s] to build the NMPC for (the suite's; None: its default).
+        perception: the perception stage's ``perception.pt`` for the ``+perception`` variant
+            (``att-clf-state+perception``: the state policy on its camera estimates).
     """
     if not names:
         raise EvaluationError(f"no controller given; use --controller NAME (known: {', '.join(CONTROLLER_NAMES)})")
-    parsed: list[tuple[str, str, int | None, bool]] = []
+    parsed: list[tuple[str, str, int | None, str]] = []
     for name in names:
         try:
             base, variant, n = split_name(name)
@@ -162,9 +183,16 @@ def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
             raise EvaluationError(str(exc)) from None
         if base not in CONTROLLER_NAMES:
             raise EvaluationError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)} "
-                                  f"({', '.join(UP_NAMES)} also as NAME+up, NAME+upN or NAME+oracle)")
+                                  f"({', '.join(UP_NAMES)} also as NAME+up, NAME+upN or NAME+oracle; "
+                                  f"{', '.join(PERCEPTION_NAMES)} as NAME+perception)")
         up = (n if n is not None else uncertainty_samples) if variant == "up" else None
-        parsed.append((name, base, up, variant == "oracle"))
+        parsed.append((name, base, up, variant))
+    wants = [name for name, _, _, variant in parsed if variant == "perception"]
+    if wants and not perception:
+        raise EvaluationError(f"controller {wants[0]!r} needs the perception stage's checkpoint "
+                              f"(--perception PATH: <run>/train/perception/perception.pt)")
+    if perception and not wants:
+        raise EvaluationError(f"--perception {perception!r} is given, but no NAME+perception controller is asked for")
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise EvaluationError(f"controller(s) {dup} given more than once")
@@ -187,9 +215,10 @@ def parse_controllers(names: list[str], checkpoints: list[str] | None = None,
     unused = sorted(set(paths) - set(learned))
     if unused:
         raise EvaluationError(f"--checkpoint given for {unused}, which is not among the controllers asked for")
-    return [ControllerSpec(name=name, base=base, checkpoint=paths.get(base), uncertainty_samples=n, oracle=oracle,
+    return [ControllerSpec(name=name, base=base, checkpoint=paths.get(base), uncertainty_samples=n,
+                           oracle=variant == "oracle", perception=perception if variant == "perception" else None,
                            dt=dt if base == "nmpc" else None)
-            for name, base, n, oracle in parsed]
+            for name, base, n, variant in parsed]
 
 
 def check_specs(specs: list[ControllerSpec], image_shape: tuple[int, int] | None = None) -> None:
@@ -199,6 +228,7 @@ def check_specs(specs: list[ControllerSpec], image_shape: tuple[int, int] | None
         image_shape: camera ``(H, W)`` of the suite; image policies must have been built for it.
     """
     from attclf.policies.checkpoint import CheckpointError, load_net
+    from attclf.policies.modular import load_perception_net
 
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
@@ -210,9 +240,15 @@ def check_specs(specs: list[ControllerSpec], image_shape: tuple[int, int] | None
             net = load_net(spec.checkpoint, spec.kind)
         except CheckpointError as exc:
             raise EvaluationError(f"controller {spec.name!r}: {exc}") from exc
-        bc = net.config.backbone
+        seeing = (spec.checkpoint, net)
+        if spec.perception is not None:
+            try:
+                seeing = (spec.perception, load_perception_net(spec.perception))
+            except CheckpointError as exc:
+                raise EvaluationError(f"controller {spec.name!r}: {exc}") from exc
+        path, bc = seeing[0], seeing[1].config.backbone
         if spec.observation == "image" and image_shape is not None and (bc.height, bc.width) != tuple(image_shape):
-            raise EvaluationError(f"controller {spec.name!r}: {spec.checkpoint} expects {bc.height}x{bc.width} images, "
+            raise EvaluationError(f"controller {spec.name!r}: {path} expects {bc.height}x{bc.width} images, "
                                   f"the suite's camera gives {image_shape[0]}x{image_shape[1]}")
 
 
@@ -295,9 +331,14 @@ def build_controller(spec: ControllerSpec):
     if spec.base == "clf":
         from attclf.control.clf_qp import CLFQPConfig, CLFQPController
         return CLFQPController(CLFQPConfig())
-    from attclf.policies.checkpoint import load_controller
+    from attclf.policies.checkpoint import load_controller, load_net
     if spec.checkpoint is None:
         raise EvaluationError(f"controller {spec.base!r} needs a checkpoint")
+    if spec.perception is not None:
+        from attclf.policies.modular import PerceptionStatePolicy, load_perception_net
+
+        return PerceptionStatePolicy(load_perception_net(spec.perception, spec.device),
+                                     load_net(spec.checkpoint, spec.kind, spec.device), spec.device)
     policy = load_controller(spec.checkpoint, spec.kind, spec.device)
     if spec.uncertainty_samples is not None:
         return UncertaintyController(policy, spec.uncertainty_samples)

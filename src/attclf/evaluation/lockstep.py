@@ -18,7 +18,10 @@ Batched controllers (:func:`batched`):
   suite are meant to be exact; its QP is batched;
 * ``+oracle``: the batched policy with the true ``d, mu, kappa`` in its QP;
 * ``+up``: the batched network, then uncertainty propagation per episode (each with the
-  generator its episode seed gives, as in the per-episode runner).
+  generator its episode seed gives, as in the per-episode runner);
+* ``att-clf-state+perception``: the perception network batched (each episode its own LSTM
+  memory), then the state policy on the estimates as ``att-clf-state`` runs (its MLP per
+  episode, its QP batched).
 
 Anything else (the NMPC expert, controllers given as plain objects) has no batched form; the
 runner runs it per episode (:func:`~attclf.evaluation.episode.run_episode`).
@@ -198,12 +201,42 @@ class _BatchedPolicy(BatchController):
         return float(h.d_mean[j].reshape(-1)[0]), float(h.mu_mean[j].reshape(-1)[0])
 
 
+class _BatchedPerceptionState(BatchController):
+    """A :class:`~attclf.policies.modular.PerceptionStatePolicy` on a batch: its perception
+    network as a batched image policy's, then the state policy's batched form on the estimates."""
+
+    reads = "image"
+
+    def __init__(self, controller) -> None:
+        self.perception = _BatchedPolicy(controller.perception, "image")
+        self.policy = _BatchedPolicy(controller.policy, "state")
+
+    def start(self, seeds: Sequence[int]) -> None:
+        self.perception.start(seeds)
+        self.policy.start(seeds)
+
+    def act(self, obs: Observation, rows: np.ndarray) -> np.ndarray:
+        from attclf.policies.modular import estimated_observation, perception_inputs
+
+        p = self.perception
+        with torch.inference_mode():
+            p.heads = p._heads(perception_inputs(p.net, obs, p.device), rows)
+        return self.policy.act(estimated_observation(obs, p.heads), rows)
+
+    def attention(self, j: int) -> tuple[float, float, float] | None:
+        return self.policy.attention(j)
+
+    def estimate(self, j: int) -> tuple[float, float] | None:
+        return self.perception.estimate(j)
+
+
 def batched(controller) -> BatchController | None:
     """The batched form of ``controller`` (see the module docstring), or ``None``: run it per
     episode."""
     from attclf.control.clf_qp import CLFQPController
     from attclf.evaluation.controllers import OracleController, UncertaintyController
     from attclf.policies.controller import LearnedPolicy
+    from attclf.policies.modular import PerceptionStatePolicy
     from attclf.sim.observation import access_of
 
     reads = access_of(controller)
@@ -216,6 +249,8 @@ def batched(controller) -> BatchController | None:
         return _BatchedPolicy(controller.policy, reads, oracle=True)
     if kind is UncertaintyController and type(controller.policy) is LearnedPolicy:
         return _BatchedPolicy(controller.policy, reads, prop=controller.prop)
+    if kind is PerceptionStatePolicy:
+        return _BatchedPerceptionState(controller)
     return None
 
 

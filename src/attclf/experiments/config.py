@@ -15,6 +15,9 @@ KINDS = POLICY_KINDS
 # The oracle rows cost only evaluation: they drive the checkpoints of their base policies.
 NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image",
                   "att-clf-image+up", "e2e-clf+oracle", "e2e-clf-uref+oracle", "att-clf-image+oracle")
+# The modular row, on the normal suite of runs with a perception stage: each seed's perception
+# stage's camera estimates into that seed's att-CLF (state); it costs only evaluation as well.
+PERCEPTION_METHODS = ("att-clf-state+perception",)
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 PRESETS = ("demo", "paper", "tiny", "study")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
@@ -125,6 +128,12 @@ class ReproduceConfig:
     @property
     def suite_episodes(self) -> int:
         return self.episodes or SUITE_EPISODES[self.preset]
+
+    @property
+    def normal_methods(self) -> tuple[str, ...]:
+        """The methods of the normal suite: :data:`NORMAL_METHODS`, then :data:`PERCEPTION_METHODS`
+        when the run has perception stages (``perception="pretrained"``)."""
+        return NORMAL_METHODS + (PERCEPTION_METHODS if self.perception == "pretrained" else ())
 
     @property
     def n_seeds(self) -> int:

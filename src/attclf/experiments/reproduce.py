@@ -10,7 +10,9 @@ training epochs, evaluation episodes):
    that seed (run side by side with the ``att_clf_state`` trainings, which need no images)
 2. ``train-<kind>`` the learned policies (``attclf train``), ``train-<kind>@k`` for the k-th
    further training seed; one torch thread each, ``workers`` of them side by side
-3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``)
+3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``), with the
+   modular row ``att-clf-state+perception`` (each seed's perception stage into its state policy)
+   when the run has perception stages
 4. ``eval-glare``   the robustness study under sun glare (``results_sun-glare.json``)
 5. ``figures``      attention profile, uncertainty density, sample frames, drive GIFs
 6. ``report``       tables, figures and ``report.html``
@@ -32,7 +34,6 @@ from attclf import atomic
 from attclf.experiments.config import (
     GLARE_METHODS,
     KINDS,
-    NORMAL_METHODS,
     PRETRAINED_EPOCHS,
     ReproduceConfig,
 )
@@ -94,13 +95,17 @@ def suite_config(cfg: ReproduceConfig, scenario: str):
 def controller_specs(cfg: ReproduceConfig, methods: tuple[str, ...]) -> list:
     """The specs of ``methods`` for every training seed: a learned method ``m`` is evaluated as
     ``m`` (seed 0) and ``m@k`` (seed k), each with its own checkpoint; variants (``+up``) share
-    their base's (``+up``, ``+oracle``: on every seed, so each pairs with its base seed by seed)."""
+    their base's (``+up``, ``+oracle``: on every seed, so each pairs with its base seed by seed);
+    ``+perception`` runs on the perception stage of the same seed."""
     from attclf.evaluation import parse_controllers
 
     learned = sorted({split_name(m)[0] for m in methods} & set(LEARNED_NAMES))
+    modular = any(split_name(m)[1] == "perception" for m in methods)
     first = parse_controllers(list(methods), [f"{b}={train_dir(cfg, policy_kind(b)) / 'best.pt'}" for b in learned],
-                              uncertainty_samples=cfg.uncertainty_samples)
-    return first + [replace(s, name=seeded(s.name, k), checkpoint=str(train_dir(cfg, s.kind, k) / "best.pt"))
+                              uncertainty_samples=cfg.uncertainty_samples,
+                              perception=str(perception_checkpoint(cfg)) if modular else None)
+    return first + [replace(s, name=seeded(s.name, k), checkpoint=str(train_dir(cfg, s.kind, k) / "best.pt"),
+                            perception=None if s.perception is None else str(perception_checkpoint(cfg, k)))
                     for k in range(1, cfg.n_seeds) for s in first if s.checkpoint]
 
 
@@ -122,7 +127,8 @@ def make_plan(cfg: ReproduceConfig) -> Plan:
     return Plan(data=data_config(cfg),
                 train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS},
                 suites={s: suite_config(cfg, s) for s in ("normal", "sun-glare")},
-                specs={"normal": controller_specs(cfg, NORMAL_METHODS), "sun-glare": controller_specs(cfg, GLARE_METHODS)},
+                specs={"normal": controller_specs(cfg, cfg.normal_methods),
+                       "sun-glare": controller_specs(cfg, GLARE_METHODS)},
                 perception=perception_plan(cfg))
 
 
@@ -132,6 +138,11 @@ def make_plan(cfg: ReproduceConfig) -> Plan:
 def perception_dir(cfg: ReproduceConfig, k: int = 0) -> Path:
     """The folder of the perception stage of the k-th training seed."""
     return cfg.run_dir / "train" / seeded("perception", k)
+
+
+def perception_checkpoint(cfg: ReproduceConfig, k: int = 0) -> Path:
+    """The ``perception.pt`` of the k-th seed's perception stage."""
+    return perception_dir(cfg, k) / "perception.pt"
 
 
 def perception_data_config(cfg: ReproduceConfig):
@@ -182,7 +193,7 @@ def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
     training the estimate heads the stage trained, the control loss trains attention and u_ref."""
     if cfg.perception == "none" or kind not in IMAGE_KINDS:
         return t
-    return replace(t, perception=str(perception_dir(cfg, k) / "perception.pt"), warmup_steps=0,
+    return replace(t, perception=str(perception_checkpoint(cfg, k)), warmup_steps=0,
                    epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True)
 
 
@@ -256,7 +267,7 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
     seq_len = train_config(cfg, "att_clf_image").seq_len
     rows = {controller_name(k): score_windows(net, test, seq_len) for k, net in nets.items()
             if k in ("e2e_clf", "e2e_clf_uref", "att_clf_image")}
-    path = perception_dir(cfg) / "perception.pt"
+    path = perception_checkpoint(cfg)
     if cfg.perception == "pretrained" and path.exists():
         import torch
 
@@ -420,7 +431,7 @@ def reproduce(cfg: ReproduceConfig) -> Path:
         stages.run("data", lambda: stage_data(cfg))
         stage_perception_all(cfg, stages)
         stage_train_all(cfg, stages)
-        stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", NORMAL_METHODS, run_dir / "results.json"))
+        stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", cfg.normal_methods, run_dir / "results.json"))
         stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,
                                                         run_dir / "results_sun-glare.json"))
         stages.run("figures", lambda: stage_figures(cfg, stages))

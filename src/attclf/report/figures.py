@@ -13,7 +13,7 @@ import numpy as np
 
 from attclf import atomic
 from attclf.evaluation import metrics
-from attclf.methods import COMPARISON_NAMES, ROBUSTNESS_NAMES, find, label
+from attclf.methods import COMPARISON_NAMES, ROBUSTNESS_NAMES, label, observation
 
 DPI = 120
 
@@ -31,7 +31,7 @@ def _style(name: str) -> dict[str, Any]:
     """Same colour per method in every figure; dashed for state-based, solid for image-based."""
     names = COMPARISON_NAMES
     i = names.index(name) if name in names else len(names) + zlib.crc32(name.encode()) % 3
-    obs = m.observation if (m := find(name)) else "image"
+    obs = observation(name) or "image"
     return {"color": f"C{i % 10}", "linestyle": "--" if obs == "state" else "-"}
 
 

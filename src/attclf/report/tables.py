@@ -23,6 +23,7 @@ from attclf.methods import (
     ROBUSTNESS_NAMES,
     find,
     label,
+    observation,
     split_seed,
 )
 from attclf.report.stats import LEVEL, arms, mean_interval, seed_variants
@@ -193,7 +194,7 @@ def deviation_interval(controllers: Controllers, name: str) -> tuple[str, str, s
 
 
 def _observation(name: str, ctrl: dict[str, Any] | None) -> str:
-    obs = (ctrl or {}).get("observation") or (m.observation if (m := find(name)) else "")
+    obs = (ctrl or {}).get("observation") or observation(name) or ""
     return str(obs).capitalize() if obs else MISSING
 
 

@@ -233,11 +233,19 @@ def _train(cfg: PerceptionConfig) -> dict:
               "frames": len(frames) if frames is not None else 0,
               "expert_frames": len(expert) if expert is not None else 0,
               "spread": spread.tolist(), "final": history[-1], "val_expert": val}
-    tmp = out / "perception.pt.tmp"
-    torch.save({"model": net.state_dict(), "config": asdict(cfg), "record": record}, tmp)
-    tmp.replace(out / "perception.pt")
+    save_perception(out / "perception.pt", net, cfg, record)
     (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
     return record
+
+
+def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, record: dict | None = None) -> None:
+    """Write ``perception.pt`` (through a temporary file, so a crash leaves no half file):
+    ``{"model": net's state dict, "config": asdict(cfg), "record": record}``; it loads with
+    :func:`load_perception` (into a policy) or :func:`attclf.policies.modular.load_perception_net`."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"model": net.state_dict(), "config": asdict(cfg), "record": record or {}}, tmp)
+    tmp.replace(path)
 
 
 def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
