@@ -22,6 +22,13 @@ def test_registry_is_the_one_table_of_names_and_kinds():
     assert methods.controller_name("att_clf_image") == "att-clf-image"
     assert methods.split_name("att-clf-image+up8") == ("att-clf-image", "up", 8)
     assert methods.split_name("e2e-clf+oracle") == ("e2e-clf", "oracle", None)
+    # the modular row: the state policy on a perception stage's estimates, an image controller
+    assert methods.PERCEPTION_NAMES == ("att-clf-state",)
+    assert methods.split_name("att-clf-state+perception") == ("att-clf-state", "perception", None)
+    assert methods.policy_kind("att-clf-state+perception") == "att_clf_state"
+    assert methods.observation("att-clf-state+perception@2") == "image"
+    assert methods.observation("att-clf-state") == "state" and methods.observation("e2e-clf+up") == "image"
+    assert methods.observation("pid") is None
     with pytest.raises(ValueError, match="NAME\\+oracle"):
         methods.split_name("clf+what")
     with pytest.raises(KeyError, match="unknown policy kind"):
@@ -33,6 +40,7 @@ def test_names_labels_and_seeds_share_one_grammar():
     assert methods.label("att-clf-image") == "att-CLF (image)"
     assert methods.label("e2e-clf-uref+oracle") == "E2E-CLF + learned u_ref + oracle state"
     assert methods.label("att-clf-image+up@2") == "att-CLF (image) + UP (seed 2)"
+    assert methods.label("att-clf-state+perception@1") == "att-CLF (state) + perception (seed 1)"
     assert methods.label("pid@3") == "pid (seed 3)"
     assert methods.seeded("v-e2e", 0) == "v-e2e" and methods.seeded("v-e2e", 2) == "v-e2e@2"
     assert methods.split_seed("e2e-clf+up8@4") == ("e2e-clf+up8", 4)

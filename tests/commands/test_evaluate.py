@@ -54,3 +54,32 @@ def test_a_seed_in_the_training_range_is_an_error_unless_allowed(tmp_path, capsy
     monkeypatch.undo()
     assert cli.main(argv + ["--seed", "5", "--allow-training-seeds"]) == 0
     assert read_results(out)["suite"]["seed"] == 5
+
+
+def test_the_modular_row_from_a_run_folders_layout(tmp_path, capsys):
+    import torch
+
+    from attclf.policies import BackboneConfig, HeadConfig, PolicyConfig, build_policy
+    from attclf.policies.checkpoint import save_checkpoint
+    from attclf.training.perception import PerceptionConfig, estimator, save_perception
+
+    # the layout attclf reproduce writes: train/att_clf_state/best.pt, train/perception/perception.pt
+    state, seen = tmp_path / "train" / "att_clf_state" / "best.pt", tmp_path / "train" / "perception" / "perception.pt"
+    state.parent.mkdir(parents=True)
+    seen.parent.mkdir(parents=True)
+    torch.manual_seed(0)
+    save_checkpoint(state, build_policy(PolicyConfig(kind="att_clf_state")))
+    small = BackboneConfig(channels=(8, 8, 8, 8, 8), groups=4, lstm_hidden=16)
+    cfg = PerceptionConfig(policy=PolicyConfig(backbone=small, heads=HeadConfig(sensors_to_estimates=False)),
+                           frames="f", data="d")
+    save_perception(seen, estimator(cfg), cfg)
+    out = tmp_path / "results_modular.json"
+    argv = ["--controller", "att-clf-state+perception", "--checkpoint", f"att-clf-state={state}",
+            "--episodes", "1", "--steps", "4", "--workers", "1", "--progress", "false", "--output", str(out)]
+    assert cli.main(argv + ["--perception", str(seen)]) == 0
+    row = read_results(out)["controllers"]["att-clf-state+perception"]
+    assert row["observation"] == "image" and row["spec"]["perception"] == str(seen)
+    capsys.readouterr()
+    assert cli.main(argv) == 2  # the row without its perception stage: one line, before any episode
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--perception PATH" in err

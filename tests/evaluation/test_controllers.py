@@ -114,3 +114,35 @@ def test_oracle_probe_feeds_the_true_state_to_the_policys_qp(checkpoints):
         parse_controllers(["clf+oracle"])
     with pytest.raises(EvaluationError, match="oracle probe"):
         parse_controllers(["v-e2e+oracle"], ["/x.pt"])
+
+
+def test_the_modular_row_is_parsed_checked_and_built(checkpoints, perception, tmp_path, monkeypatch):
+    from attclf.evaluation.controllers import check_specs
+    from attclf.policies.controller import LearnedPolicy
+    from attclf.policies.modular import PerceptionStatePolicy
+
+    state = f"att-clf-state={checkpoints['att_clf_state']}"
+    base, modular = parse_controllers(["att-clf-state", "att-clf-state+perception"], [state],
+                                      perception=str(perception))
+    assert base.perception is None and modular.perception == str(perception)
+    assert modular.checkpoint == base.checkpoint and modular.kind == "att_clf_state"  # the base's network
+    assert (base.observation, modular.observation) == ("state", "image")
+    assert "perception" not in base.describe()  # the resume keys of the other rows stay as they were
+    assert modular.describe()["perception_sha256"] and modular.describe()["checkpoint_sha256"]
+    built = modular()
+    assert isinstance(built, PerceptionStatePolicy) and isinstance(base(), LearnedPolicy)
+    check_specs([base, modular], (64, 160))
+    with pytest.raises(EvaluationError, match="expects .* images, the suite's camera gives 32x80"):
+        check_specs([modular], (32, 80))
+
+    with pytest.raises(EvaluationError, match=r"needs the perception stage's checkpoint \(--perception PATH"):
+        parse_controllers(["att-clf-state+perception"], [state])
+    with pytest.raises(EvaluationError, match="no NAME\\+perception controller is asked for"):
+        parse_controllers(["att-clf-state"], [state], perception=str(perception))
+    with pytest.raises(EvaluationError, match="only att-clf-state runs on one, not 'e2e-clf'"):
+        parse_controllers(["e2e-clf+perception"], [f"e2e-clf={checkpoints['e2e_clf']}"], perception=str(perception))
+    (tmp_path / "perception.pt").write_bytes(b"junk")
+    (bad,) = parse_controllers(["att-clf-state+perception"], [state], perception=str(tmp_path / "perception.pt"))
+    monkeypatch.setattr(runner, "run_episode", no_work)
+    with pytest.raises(EvaluationError, match="'att-clf-state\\+perception': .* is not a readable perception"):
+        evaluate([bad], SuiteConfig(episodes=1, steps=3), QUIET)

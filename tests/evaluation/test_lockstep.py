@@ -141,6 +141,26 @@ def test_oracle_and_uncertainty_variants_step_as_the_per_episode_runner(checkpoi
     np.testing.assert_allclose(lock, ref, rtol=0, atol=1e-5, err_msg=variant)
 
 
+def test_the_modular_row_steps_as_the_per_episode_runner(checkpoints, perception):
+    # The perception network batched (an episode leaving the batch at step 6), the state policy
+    # per episode on the estimates: on the same frames, the per-episode controls.
+    (spec,) = parse_controllers(["att-clf-state+perception"], [f"att-clf-state={checkpoints['att_clf_state']}"],
+                                perception=str(perception))
+    ref, lock = replay(spec(), SuiteConfig(episodes=2, steps=10), end=[10, 6])
+    np.testing.assert_allclose(lock[0], ref[0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(lock[1, :6], ref[1, :6], rtol=0, atol=1e-5)
+    assert np.isnan(lock[1, 6:]).all()
+    # a short suite through both runners: image episodes, estimates and attention recorded
+    ref, lock = both([spec], SuiteConfig(episodes=2, steps=6), record=2)
+    for res in (ref, lock):
+        row = records(res, "att-clf-state+perception")
+        assert row["observation"] == "image" and row["spec"]["perception_sha256"]
+        tr = row["trajectories"][0]
+        assert None not in tr["d_hat"] and None not in tr["k1"] and tr["d_hat"][0] != tr["d"][0]
+    for tr, tl in zip(*(records(r, "att-clf-state+perception")["trajectories"] for r in (ref, lock))):
+        np.testing.assert_allclose(tl["u_omega"][:3], tr["u_omega"][:3], atol=1e-5)
+
+
 def test_image_policies_in_closed_loop_through_the_runner(small):
     specs = parse_controllers(["v-e2e", "att-clf-image+oracle"], [f"v-e2e={small['v_e2e']}",
                                                                  f"att-clf-image={small['att_clf_image']}"])

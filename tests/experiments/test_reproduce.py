@@ -42,13 +42,14 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
         a, b = (load_checkpoint(p / "best.pt")["model"] for p in (out / "train" / kind, tmp_path / kind))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), kind
     results = json.loads((out / "results.json").read_text())
-    assert set(results["controllers"]) == set(NORMAL_METHODS)
+    assert set(results["controllers"]) == {*NORMAL_METHODS, "att-clf-state+perception"}  # with perception stages
     assert (out / "train" / "e2e_clf_uref" / "best.pt").exists()
     notes_md = (out / "notes.md").read_text()
     assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
     assert "test split" in notes_md and "validation" not in notes_md
     table = (out / "table1.md").read_text()
-    for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state"):
+    for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state",
+                "att-CLF (state) + perception"):
         assert f"| {row} | Image | " in table and f"| {row} | Image | — |" not in table, row
     glare = json.loads((out / "results_sun-glare.json").read_text())
     assert glare["suite"]["scenario"] == "sun-glare"
@@ -102,12 +103,25 @@ def test_study_preset_plans_every_learned_policy_with_five_seeds(tmp_path):
     assert cfg.n_seeds == 5 and cfg.suite_episodes == 100
     assert sorted({t.seed for t in plan.train.values()}) == [0, 1, 2, 3, 4] and len(plan.train) == 25
     names = [s.name for s in plan.specs["normal"]]
-    assert names[:len(NORMAL_METHODS)] == list(NORMAL_METHODS)  # seed 0 keeps the names attclf evaluate writes
-    per_seed = [m for m in NORMAL_METHODS if m not in ("nmpc", "clf")]
+    methods = (*NORMAL_METHODS, "att-clf-state+perception")  # the modular row: the run has perception stages
+    assert cfg.normal_methods == methods
+    assert names[:len(methods)] == list(methods)  # seed 0 keeps the names attclf evaluate writes
+    per_seed = [m for m in methods if m not in ("nmpc", "clf")]
     assert "att-clf-image+up@2" in names and "nmpc@1" not in names and "e2e-clf+oracle@2" in names
-    assert len(names) == len(NORMAL_METHODS) + 4 * len(per_seed)  # the oracle probes drive every seed
+    assert len(names) == len(methods) + 4 * len(per_seed)  # the oracle probes drive every seed
     oracle = next(s for s in plan.specs["normal"] if s.name == "e2e-clf+oracle@1")
     assert oracle.checkpoint.endswith("train/e2e_clf@1/best.pt")  # its base's network at that seed
+    # the modular row of seed k: that seed's state policy on that seed's perception stage
+    modular = {s.name: s for s in plan.specs["normal"] if s.perception is not None}
+    assert sorted(modular) == ["att-clf-state+perception", *(f"att-clf-state+perception@{k}" for k in range(1, 5))]
+    assert modular["att-clf-state+perception"].perception.endswith("train/perception/perception.pt")
+    assert modular["att-clf-state+perception@3"].perception.endswith("train/perception@3/perception.pt")
+    assert modular["att-clf-state+perception@3"].checkpoint.endswith("train/att_clf_state@3/best.pt")
+    assert all(s.perception is None for s in plan.specs["normal"] + plan.specs["sun-glare"] if s.name not in modular)
+    # without perception stages there is no modular row
+    bare = make_plan(dataclasses.replace(cfg, perception="none"))
+    assert [s.name for s in bare.specs["normal"]][:len(NORMAL_METHODS)] == list(NORMAL_METHODS)
+    assert all(s.perception is None for s in bare.specs["normal"]) and len(bare.specs["normal"]) == len(names) - 5
     spec = next(s for s in plan.specs["sun-glare"] if s.name == "att-clf-image+up@1")
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(

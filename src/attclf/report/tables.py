@@ -253,6 +253,9 @@ def table1(results: dict[str, Any] | None) -> Table:
              "paper's protocol, each episode ends at its first lane exit",
              f"{MISSING} = not measured (ours) or not in the paper; UP = uncertainty propagation; oracle state = "
              "the policy's own attention and u_ref with the true d, mu, kappa in its QP"]
+    if any("+perception" in n for n in ctrls):
+        notes.append("+ perception = the modular pipeline: att-CLF (state) and its QP on a perception stage's "
+                     "camera estimates of d, mu, kappa (the same seed's), instead of the true state")
     notes += [line] if (line := episode_count_line(results)) else []
     return Table("Table 1: mean lane deviation and inference time",
                  ["Method", "Obs.", "Mean dev. [m]", f"{100 * LEVEL:.0f} % CI [m]", "Seeds × ep.", "To 1st exit [m]",
