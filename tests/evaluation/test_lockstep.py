@@ -323,10 +323,11 @@ def test_reproduce_evaluates_in_lockstep_unless_told_otherwise(tmp_path, monkeyp
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
-def test_lockstep_on_cuda_matches_the_cpu(checkpoints):
-    specs = parse_controllers(["att-clf-image", "att-clf-image+oracle", "att-clf-image+up4", "att-clf-state"],
+def test_lockstep_on_cuda_matches_the_cpu(checkpoints, perception):
+    specs = parse_controllers(["att-clf-image", "att-clf-image+oracle", "att-clf-image+up4", "att-clf-state",
+                               "att-clf-state+perception"],
                               [f"att-clf-image={checkpoints['att_clf_image']}",
-                               f"att-clf-state={checkpoints['att_clf_state']}"])
+                               f"att-clf-state={checkpoints['att_clf_state']}"], perception=str(perception))
     suite = SuiteConfig(episodes=3, steps=6)
     cpu, gpu = (evaluate(specs, suite, EvaluateConfig(output="", workers=1, progress=False, record_episodes=3,
                                                       device=d, batch=2)) for d in ("cpu", "cuda"))

@@ -220,8 +220,9 @@ class _BatchedPerceptionState(BatchController):
 
         p = self.perception
         with torch.inference_mode():
-            p.heads = p._heads(perception_inputs(p.net, obs, p.device), rows)
-        return self.policy.act(estimated_observation(obs, p.heads), rows)
+            heads = p._heads(perception_inputs(p.net, obs, p.device), rows)
+        p.heads = heads  # what estimate(j) reads
+        return self.policy.act(estimated_observation(obs, heads), rows)
 
     def attention(self, j: int) -> tuple[float, float, float] | None:
         return self.policy.attention(j)
