@@ -111,6 +111,22 @@ def test_resume_refuses_another_dataset_naming_it(tmp_path, data):
     assert len(fit(cfg(tmp_path, epochs=2, resume=True), train, val).history) == 2
 
 
+def test_resume_of_a_checkpoint_from_before_a_new_field(tmp_path):
+    """A checkpoint whose config lacks a field added since resumes while the field keeps its
+    default, and is refused, naming it, when it does not."""
+    from attclf.training.runfolder import check_resumable
+
+    c = cfg(tmp_path, kind="att_clf_image")
+    stored = dataclasses.asdict(c)
+    for key in ("teacher", "teacher_weight"):
+        del stored[key]
+    check_resumable({"train_config": stored}, c, {})
+    with pytest.raises(CheckpointError, match="teacher: None != 'best.pt'"):
+        check_resumable({"train_config": stored}, dataclasses.replace(c, teacher="best.pt"), {})
+    with pytest.raises(CheckpointError, match="seed: 0 != 1"):
+        check_resumable({"train_config": stored}, dataclasses.replace(c, seed=1), {})
+
+
 def test_resume_refuses_another_generated_dataset(tmp_path):
     from attclf.training.runfolder import dataset_identity
 

@@ -80,7 +80,7 @@ def test_best_checkpoint_is_the_epoch_of_the_lowest_validation_control_loss(tmp_
     import attclf.training.loop as loop
 
     val = iter([{"loss": 0.9, "control": 0.5}, {"loss": 1.0, "control": 0.3}, {"loss": 0.2, "control": 0.4}])
-    monkeypatch.setattr(loop, "evaluate_loss", lambda net, dataset, cfg: next(val))
+    monkeypatch.setattr(loop, "evaluate_loss", lambda net, dataset, cfg, teacher=None: next(val))
     c = TrainConfig(policy=PolicyConfig(kind="att_clf_image", backbone=BackboneConfig(height=H, width=W)),
                     seq_len=4, epochs=3, batch_size=4, max_batches=1, threads=1, progress=False,
                     output=str(tmp_path / "run"))

@@ -72,6 +72,12 @@ class TrainConfig:
             the image policy starts from: its backbone and, where the policy has them, its
             estimate heads (empty: from scratch, the paper's protocol). The warm-up is skipped
             then. Image policies only; ignored on resume (the weights are in ``last.pt``).
+        teacher: an att-CLF (state) ``best.pt`` whose attention and u_ref at the true state
+            supervise the student's (:mod:`attclf.training.teacher`, the privileged teacher of
+            Learning by Cheating); empty: none. att-CLF (image) only; the file must exist when
+            training starts and share the student's CLF and vehicle.
+        teacher_weight: weight ``w`` of the teacher's terms, ``w * (L_att + L_uref)`` (0 logs
+            them without training on them).
         synthetic: the synthetic dataset, when ``data`` is ``synthetic`` (its seq_len, height
             and width are taken from seq_len and the backbone).
     """
@@ -101,6 +107,8 @@ class TrainConfig:
     detach_estimates: bool = False
     privileged_epochs: int = 0
     perception: str = ""
+    teacher: str = ""
+    teacher_weight: float = 1.0
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
 
     def __post_init__(self) -> None:
@@ -122,6 +130,11 @@ class TrainConfig:
             raise TrainConfigError("TrainConfig.data must name a dataset folder or 'synthetic'")
         if self.device not in ("auto", "cpu", "cuda"):
             raise TrainConfigError(f"TrainConfig.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.teacher and self.policy.kind != "att_clf_image":
+            raise TrainConfigError(f"--teacher supervises the attention and u_ref of the image att-CLF: it needs "
+                                   f"--policy.kind att_clf_image, got {self.policy.kind!r}")
+        if not (math.isfinite(self.teacher_weight) and self.teacher_weight >= 0):
+            raise TrainConfigError(f"TrainConfig.teacher_weight must be finite and >= 0, got {self.teacher_weight!r}")
 
 
 def demo_preset() -> TrainConfig:

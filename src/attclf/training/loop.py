@@ -37,6 +37,7 @@ from attclf.training.runfolder import (
     write_config,
 )
 from attclf.training.runlog import RunLogger, write_history
+from attclf.training.teacher import Teacher, load_teacher, teacher_loss
 from attclf.training.trainee import Trainee, privilege
 from attclf.training.warmup import warm_up
 
@@ -60,11 +61,19 @@ class FitResult:
     rank: int = 0
 
 
-def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """The loss terms of ``model`` (a :class:`Trainee` or its DDP copy) on ``batch``."""
+def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig,
+             teacher: Teacher | None = None) -> dict[str, torch.Tensor]:
+    """The loss terms of ``model`` (a :class:`Trainee` or its DDP copy) on ``batch``: the
+    imitation loss, plus ``cfg.teacher_weight`` times the teacher's terms with a teacher
+    (:mod:`attclf.training.teacher`)."""
     inputs = policy_inputs(cfg.policy.kind, batch["state"], batch.get("image"))
-    return imitation_loss(model(inputs, batch["state"]), batch, cfg.loss, cfg.policy.heads.scaling,
-                          cfg.policy.vehicle)
+    out = model(inputs, batch["state"])
+    terms = imitation_loss(out, batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
+    if teacher is None:
+        return terms
+    extra = teacher_loss(out.heads, teacher.targets(batch["state"]), batch["valid"], cfg.policy.vehicle)
+    loss = terms.pop("loss") + cfg.teacher_weight * (extra["teacher_attention"] + extra["teacher_u_ref"])
+    return {**terms, **extra, "loss": loss}
 
 
 def resolve_device(cfg: TrainConfig) -> TrainConfig:
@@ -77,13 +86,15 @@ def resolve_device(cfg: TrainConfig) -> TrainConfig:
 
 
 def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch, cfg: TrainConfig,
-               ranks: Ranks = Ranks(), where: str = "training step") -> dict[str, torch.Tensor]:
-    """One optimizer step on ``batch``: forward, imitation loss, backward (gradients
-    all-reduced under DDP), gradient-norm clipping, Adam. ``model``: the policy or its DDP
-    copy, through a :class:`Trainee`. Returns the loss terms (detached scalars; under DDP those of the whole batch).
+               ranks: Ranks = Ranks(), where: str = "training step",
+               teacher: Teacher | None = None) -> dict[str, torch.Tensor]:
+    """One optimizer step on ``batch``: forward, imitation loss (and the ``teacher``'s terms),
+    backward (gradients all-reduced under DDP), gradient-norm clipping, Adam. ``model``: the
+    policy or its DDP copy, through a :class:`Trainee`. Returns the loss terms (detached
+    scalars; under DDP those of the whole batch).
     A non-finite loss raises :class:`TrainingError` (naming ``where``) before the backward
     pass, so the weights never see it."""
-    terms = _forward(model, batch, cfg)
+    terms = _forward(model, batch, cfg, teacher)
     check_terms(terms, where)
     weight = loss_weight(batch["valid"], ranks)
     opt.zero_grad(set_to_none=True)
@@ -99,9 +110,10 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: Batch,
     return terms
 
 
-def evaluate_loss(net: PolicyNet, dataset: Windows, cfg: TrainConfig) -> dict[str, float]:
-    """Loss terms over ``dataset``, each weighted by its batch's valid-frame count (the QP on
-    the network's own estimates, as deployed)."""
+def evaluate_loss(net: PolicyNet, dataset: Windows, cfg: TrainConfig,
+                  teacher: Teacher | None = None) -> dict[str, float]:
+    """Loss terms over ``dataset`` (with the ``teacher``'s terms when given), each weighted by
+    its batch's valid-frame count (the QP on the network's own estimates, as deployed)."""
     device = next(net.parameters()).device
     model = Trainee(net)
     loader = loader_batches(dataset, cfg.batch_size, num_workers=cfg.num_workers, device=device)
@@ -114,7 +126,7 @@ def evaluate_loss(net: PolicyNet, dataset: Windows, cfg: TrainConfig) -> dict[st
                 break
             check_batch(batch, f"validation batch {i + 1}")
             n = int(batch["valid"].sum())
-            for k, v in _forward(model, batch, cfg).items():
+            for k, v in _forward(model, batch, cfg, teacher).items():
                 sums[k] = sums.get(k, 0.0) + float(v) * n
             total += n
     return {k: v / max(total, 1) for k, v in sums.items()}
@@ -145,6 +157,7 @@ def _fit(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks) -
     check_dataset(train_set, cfg, "training")
     check_dataset(val_set, cfg, "validation")
     data_id = {"train": dataset_identity(train_set), "val": dataset_identity(val_set)}
+    teacher = load_teacher(cfg)
     out = Path(cfg.output)
     last_path = out / "last.pt"
     if last_path.exists() and not cfg.resume:
@@ -155,11 +168,11 @@ def _fit(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks) -
     with run_lock(out) if ranks.is_main else contextlib.nullcontext():
         train_set, val_set = (_on_device(in_memory(ds, cfg), cfg.device) for ds in (train_set, val_set))
         cfg = with_data_spread(cfg, train_set)
-        return _train(cfg, train_set, val_set, ranks, data_id)
+        return _train(cfg, train_set, val_set, ranks, data_id, teacher)
 
 
 def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
-           data_id: dict) -> FitResult:
+           data_id: dict, teacher: Teacher | None = None) -> FitResult:
     from tqdm import tqdm
 
     out = Path(cfg.output)
@@ -187,6 +200,9 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
     progress = cfg.progress and main
     saved: dict[str, Any] = dict(train_config=cfg, dataset=data_id)
     try:
+        if teacher is not None and logger is not None:
+            logger.log("teacher", step, {"path": teacher.path, "weights_sha256": teacher.weights_sha256,
+                                         "epoch": teacher.epoch, "weight": cfg.teacher_weight})
         if cfg.perception and cfg.policy.uses_image and start_epoch == 0:
             start_from_perception(net, cfg, logger, progress)
         elif cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
@@ -214,7 +230,7 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
                     break
                 where = f"step {step + 1} (epoch {epoch + 1}, batch {i + 1})"
                 check_batch(batch, where)
-                terms = train_step(model, opt, batch, cfg, ranks, where)
+                terms = train_step(model, opt, batch, cfg, ranks, where, teacher)
                 step += 1
                 frames += batch["valid"].numel() * ranks.world
                 values = {k: float(v) for k, v in terms.items()}
@@ -226,7 +242,7 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
                 bar.update()
             bar.close()
             train_time = time.perf_counter() - t0
-            val = evaluate_loss(net, val_set, cfg)
+            val = evaluate_loss(net, val_set, cfg, teacher=teacher)
             record = {"epoch": epoch + 1, "step": step, "train_s": train_time, "privilege": trainee.privilege,
                       "samples_per_s": frames / max(train_time, 1e-9),
                       **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},

@@ -72,12 +72,18 @@ def config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 def check_resumable(ckpt: dict, cfg: TrainConfig, data: dict[str, Any]) -> None:
     """Refuse a resume whose config (other than :data:`RESUME_MAY_CHANGE`) or data differ from
-    the checkpoint's, naming the differing fields."""
+    the checkpoint's, naming the differing fields. A field the checkpoint's config lacks (one
+    added to :class:`TrainConfig` since) counts as equal when this config keeps its default,
+    the value that leaves training as it was."""
     stored = dict(ckpt.get("train_config") or {})
     now = dataclasses.asdict(cfg)
     for key in RESUME_MAY_CHANGE:
         stored.pop(key, None)
         now.pop(key, None)
+    defaults = dataclasses.asdict(TrainConfig())
+    for key in set(now) - set(stored):
+        if now[key] == defaults[key]:
+            del now[key]
     diff = config_diff(stored, now)
     if diff:
         raise CheckpointError("cannot resume: the checkpoint was trained with a different config ("
