@@ -2,7 +2,8 @@
 
 :func:`train` opens a config's datasets and fits its policy; :func:`fit` trains on given
 datasets. Submodules: ``config`` (:class:`TrainConfig`, presets), ``data``, ``losses``,
-``loop``, ``trainee`` (what the QP is fed while training), ``warmup``, ``batches``, ``runfolder`` (lock, resume checks), ``distributed`` (DDP),
+``loop``, ``trainee`` (what the QP is fed while training), ``teacher`` (the privileged
+att-CLF (state) teacher), ``warmup``, ``batches``, ``runfolder`` (lock, resume checks), ``distributed`` (DDP),
 ``runlog``, ``curves``, ``synthetic`` (a schema-exact synthetic dataset). Names load
 lazily, so ``attclf.training.curves`` does not import torch.
 """

@@ -82,7 +82,7 @@ def load_teacher(cfg: TrainConfig) -> Teacher | None:
     except CheckpointError as exc:
         raise TrainingError(f"--teacher: {exc}") from None
     if ckpt["kind"] != TEACHER_KIND:
-        raise TrainingError(f"--teacher {cfg.teacher!r} holds a {ckpt['kind']!r} policy; the teacher must be "
+        raise TrainingError(f"--teacher {cfg.teacher!r} holds the policy {ckpt['kind']!r}; the teacher must be "
                             f"{TEACHER_KIND!r}")
     config = ckpt["config"]
     for name in ("clf", "vehicle"):
