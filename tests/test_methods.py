@@ -29,7 +29,9 @@ def test_registry_is_the_one_table_of_names_and_kinds():
 
 
 def test_names_labels_and_seeds_share_one_grammar():
-    assert methods.COMPARISON_NAMES[:len(methods.CONTROLLER_NAMES)] == methods.CONTROLLER_NAMES
+    table1 = tuple(m.name for m in methods.METHODS if m.paper_inference_ms is not None or m.name == "e2e-clf-uref")
+    assert methods.COMPARISON_NAMES[:len(table1)] == table1 and "cbf-clf" not in methods.COMPARISON_NAMES
+    assert set(methods.CONTROLLER_NAMES) - set(methods.COMPARISON_NAMES) == {"cbf-clf"}
     assert methods.label("att-clf-image") == "att-CLF (image)"
     assert methods.label("e2e-clf-uref+oracle") == "E2E-CLF + learned u_ref + oracle state"
     assert methods.label("att-clf-image+up@2") == "att-CLF (image) + UP (seed 2)"

@@ -56,7 +56,7 @@ class Method:
 
     Attributes:
         name: CLI name and results.json key, e.g. ``att-clf-image``.
-        kind: policy kind of its checkpoint (:mod:`attclf.policies`), None for nmpc and clf.
+        kind: policy kind of its checkpoint (:mod:`attclf.policies`), None for nmpc, clf and cbf-clf.
         observation: ``image`` or ``state`` (Table 1's Obs. column; state ones skip the camera).
         label: how the paper (and the report's tables) call it.
         uncertainty: has Gaussian state heads and a QP, so ``+up`` applies.
@@ -64,6 +64,8 @@ class Method:
         attention: learns the attention ``k1, k2, c1``.
         paper_mean_deviation_m: Table 1, mean lane deviation [m]; None where the paper has none.
         paper_inference_ms: Table 1, inference time [ms] (the paper prints seconds).
+        comparison: a row of the comparison (Table 1's methods); False for ours only beyond
+            the paper (the obstacle extension, docs/obstacles.md).
     """
 
     name: str
@@ -75,6 +77,7 @@ class Method:
     attention: bool = False
     paper_mean_deviation_m: float | None = None
     paper_inference_ms: float | None = None
+    comparison: bool = True
 
 
 # The paper's order (Table 1): the expert, the classical CLF-QP, then the learned policies, with
@@ -90,6 +93,8 @@ METHODS: tuple[Method, ...] = (
     Method("e2e-clf-uref", "e2e_clf_uref", "image", "E2E-CLF + learned u_ref", uncertainty=True, oracle=True),
     Method("att-clf-image", "att_clf_image", "image", "att-CLF (image)", uncertainty=True, oracle=True,
            attention=True, paper_mean_deviation_m=0.218, paper_inference_ms=32.0),
+    # Beyond the paper: the classical CLF-QP with a hard barrier row per obstacle (docs/obstacles.md).
+    Method("cbf-clf", None, "state", "CBF-CLF-QP", comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
 _BY_KIND = {m.kind: m for m in METHODS if m.kind is not None}
@@ -105,7 +110,8 @@ ATTENTION_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is no
 
 #: The rows of the comparison (Table 1's order), then ours only: UP on att-CLF (image) (the paper
 #: measures UP on the real car, not in Table 1) and the oracle probes.
-COMPARISON_NAMES: tuple[str, ...] = (*CONTROLLER_NAMES, "att-clf-image+up", *(f"{n}+oracle" for n in ORACLE_NAMES))
+COMPARISON_NAMES: tuple[str, ...] = (*(m.name for m in METHODS if m.comparison), "att-clf-image+up",
+                                     *(f"{n}+oracle" for n in ORACLE_NAMES))
 #: The robustness study (the paper's Table 2 and Fig. 6): which controllers, in which order.
 ROBUSTNESS_NAMES: tuple[str, ...] = ("v-e2e", "att-clf-image", "att-clf-image+up")
 

@@ -53,6 +53,9 @@ class ControllerSpec:
             equal the suite's.
         device: ``cpu`` or ``cuda``: where a learned controller's network runs (uncertainty
             propagation samples and solves its QPs on the CPU either way).
+        obstacle_slots: the NMPC's obstacle slots (``NMPCConfig.max_obstacles``, with
+            :func:`avoiding_nmpc`); 0: the lane-keeping expert. The runner sets it for a suite
+            with obstacles.
     """
 
     name: str
@@ -62,6 +65,7 @@ class ControllerSpec:
     oracle: bool = False
     dt: float | None = None
     device: str = "cpu"
+    obstacle_slots: int = 0
 
     def __post_init__(self) -> None:
         if self.device not in ("cpu", "cuda"):
@@ -88,10 +92,16 @@ class ControllerSpec:
                 raise EvaluationError(f"controller {self.name!r}: +oracle and +up do not combine")
         if self.dt is not None and not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise EvaluationError(f"controller {self.name!r}: dt must be positive and finite, got {self.dt!r}")
+        if isinstance(self.obstacle_slots, bool) or not (isinstance(self.obstacle_slots, int)
+                                                         and 0 <= self.obstacle_slots <= 8):
+            raise EvaluationError(f"controller {self.name!r}: obstacle_slots must be an int in [0, 8], "
+                                  f"got {self.obstacle_slots!r}")
+        if self.obstacle_slots and self.base != "nmpc":
+            raise EvaluationError(f"controller {self.name!r}: only nmpc takes obstacle slots")
 
     @property
     def kind(self) -> str | None:
-        """Policy kind the checkpoint must hold (None for nmpc, clf)."""
+        """Policy kind the checkpoint must hold (None for nmpc, clf, cbf-clf)."""
         return method(self.base).kind
 
     @property
@@ -115,6 +125,8 @@ class ControllerSpec:
             del out["oracle"]
         if self.dt is None or self.control_period == _default_period():  # absent at the default
             del out["dt"]
+        if not self.obstacle_slots:  # absent for lane keeping: the resume keys stay as they are
+            del out["obstacle_slots"]
         out["kind"] = self.kind
         out["checkpoint_sha256"] = _sha256(self.checkpoint) if self.checkpoint else None
         return out
@@ -287,14 +299,33 @@ class OracleController:
         return u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()
 
 
+def avoiding_nmpc(base, slots: int):
+    """The NMPC expert's :class:`~attclf.control.nmpc_config.NMPCConfig` ``base`` for roads with
+    obstacles: ``slots`` obstacle slots, and the weights that make it pass them (docs/obstacles.md).
+
+    With the lane-keeping weights (``w_d = 1000``, ``w_v = 1``) its optimum is to stop behind a
+    parked car; a softer pull to the centre and a firmer hold on the speed make it pass, and the
+    0.5 m margin covers the footprint's heading error. ``d_max`` keeps the planned centre 0.2 m
+    inside the 4 m lane (``|d| > 2`` m is an intervention).
+    """
+    return dataclasses.replace(base, max_obstacles=slots, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0,
+                               obstacle_margin=0.5, d_max=1.8)
+
+
 def build_controller(spec: ControllerSpec):
     """The :class:`attclf.control.Controller` for ``spec`` (NMPC builds its CasADi problem here)."""
     if spec.base == "nmpc":
         from attclf.control.nmpc import NMPCConfig, NMPCController
-        return NMPCController(NMPCConfig() if spec.dt is None else NMPCConfig(dt=float(spec.dt)))
+        cfg = NMPCConfig() if spec.dt is None else NMPCConfig(dt=float(spec.dt))
+        if spec.obstacle_slots:
+            cfg = avoiding_nmpc(cfg, spec.obstacle_slots)
+        return NMPCController(cfg)
     if spec.base == "clf":
         from attclf.control.clf_qp import CLFQPConfig, CLFQPController
         return CLFQPController(CLFQPConfig())
+    if spec.base == "cbf-clf":
+        from attclf.control.cbf_clf_qp import CBFCLFQPController
+        return CBFCLFQPController()
     from attclf.policies.checkpoint import load_controller
     if spec.checkpoint is None:
         raise EvaluationError(f"controller {spec.base!r} needs a checkpoint")

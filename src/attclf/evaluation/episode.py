@@ -7,7 +7,7 @@ from collections.abc import Callable
 import numpy as np
 
 from attclf.evaluation.controllers import attention_of, estimate_of, timed_act
-from attclf.evaluation.metrics import step_deviation
+from attclf.evaluation.metrics import obstacle_metrics, step_deviation
 from attclf.evaluation.smoothness import control_smoothness
 from attclf.evaluation.suite import SuiteConfig
 from attclf.state import ATTENTION, PLANT, U_A, U_OMEGA, Layout
@@ -54,7 +54,9 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
         ``seed``, ``abs_d (T,)`` [m] (see :mod:`attclf.evaluation.metrics`), ``step_ms (T,)``
         (``act`` alone), ``interventions``, ``first_exit`` (index of the first step that left
         the lane, or None), ``smoothness`` (``control_smoothness`` of the
-        commands with ``dt``), ``scene`` (factors), and ``trajectory`` when ``record``: lists
+        commands with ``dt``), ``scene`` (factors), with obstacles the fields of
+        :func:`attclf.evaluation.metrics.obstacle_metrics` (a collision ends the episode), and
+        ``trajectory`` when ``record``: lists
         ``t, d, mu, v, delta, kappa, u_a, u_omega, intervened`` (T each, the state the k-th
         control was computed from), ``k1, k2, c1`` and ``d_hat, mu_hat`` or ``None``.
     """
@@ -73,6 +75,7 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
     T = cfg.max_steps
     u_all, ms = np.zeros((T, 2)), np.zeros(T)
     d_after, intervened = np.zeros(T), np.zeros(T, dtype=bool)
+    track = ObstacleTrack.start(T, info.get("obstacle_truths"))
     traj = new_trajectory() if record else None
     count = int(info["interventions"])
     for k in range(T):
@@ -90,10 +93,42 @@ def run_episode(controller, env, seed: int, record: bool = False, on_step: StepH
         d_after[k] = info["x"][1]
         intervened[k] = int(info["interventions"]) > count
         count = int(info["interventions"])
-        if terminated:  # only without intervention mode
+        if track is not None:
+            track.step(k, info["s"], info["clearance"], info["collisions"])
+        if terminated:  # a lane exit without intervention mode, or a collision
             u_all, ms, d_after, intervened = u_all[:k + 1], ms[:k + 1], d_after[:k + 1], intervened[:k + 1]
             break
-    return episode_record(seed, cfg, u_all, ms, d_after, intervened, count, _env_scene(env, info), traj)
+    return episode_record(seed, cfg, u_all, ms, d_after, intervened, count, _env_scene(env, info), traj, track)
+
+
+class ObstacleTrack:
+    """An episode's obstacles and, per step, where the car went: what
+    :func:`~attclf.evaluation.metrics.obstacle_metrics` needs, filled alike by both runners.
+
+    Attributes:
+        truths: the road's obstacles ``(K, 4)`` [m].
+        s_after, clearance: after each step ``(T,)`` [m] (the env's ``info["s"]``,
+            ``info["clearance"]``).
+        collisions: the episode's count so far.
+    """
+
+    def __init__(self, T: int, truths: np.ndarray) -> None:
+        self.truths = np.asarray(truths, dtype=np.float64)
+        self.s_after, self.clearance = np.zeros(T), np.zeros(T)
+        self.collisions = 0
+
+    @classmethod
+    def start(cls, T: int, truths: np.ndarray | None) -> ObstacleTrack | None:
+        """A track for an episode whose env has obstacles (``truths`` given), else ``None``."""
+        return None if truths is None else cls(T, truths)
+
+    def step(self, k: int, s: float, clearance: float, collisions: int) -> None:
+        self.s_after[k], self.clearance[k], self.collisions = s, clearance, int(collisions)
+
+    def metrics(self, abs_d: np.ndarray) -> dict:
+        """The record's obstacle fields for the episode's ``abs_d (T',)`` (``T' <= T`` steps run)."""
+        n = len(abs_d)
+        return obstacle_metrics(abs_d, self.s_after[:n], self.truths, self.clearance[:n], self.collisions)
 
 
 def new_trajectory() -> dict[str, list]:
@@ -115,21 +150,26 @@ def record_step(traj: dict[str, list], t: float, state: np.ndarray, kappa: float
 
 
 def episode_record(seed: int, cfg, u: np.ndarray, ms: np.ndarray, d_after: np.ndarray, intervened: np.ndarray,
-                   interventions: int, scene: dict, traj: dict[str, list] | None = None) -> dict:
+                   interventions: int, scene: dict, traj: dict[str, list] | None = None,
+                   obstacles: ObstacleTrack | None = None) -> dict:
     """The record of one finished episode (the layout :func:`run_episode` documents), from its
     ``T`` steps: controls ``u (T, 2)``, ``act`` times ``ms (T,)``, ``d`` after each step
-    ``d_after (T,)`` [m], the intervention flags ``(T,)`` and count, the scene factors and
-    the trajectory lists of :func:`record_step` (or ``None``). Both runners build their
-    records here, so their metrics are computed alike."""
+    ``d_after (T,)`` [m], the intervention flags ``(T,)`` and count, the scene factors, the
+    trajectory lists of :func:`record_step` (or ``None``) and the :class:`ObstacleTrack` (or
+    ``None``: no obstacles). Both runners build their records here, so their metrics are
+    computed alike."""
+    abs_d = step_deviation(d_after, intervened, cfg.road.width)
     out = {
         "seed": int(seed),
-        "abs_d": step_deviation(d_after, intervened, cfg.road.width).tolist(),
+        "abs_d": abs_d.tolist(),
         "step_ms": np.asarray(ms, dtype=np.float64).tolist(),
         "interventions": int(interventions),
         "first_exit": int(np.argmax(intervened)) if intervened.any() else None,
         "smoothness": control_smoothness(u, dt=cfg.dt).as_dict(),
         "scene": scene,
     }
+    if obstacles is not None:
+        out.update(obstacles.metrics(abs_d))
     if traj is not None:
         n = len(u)
         lists: dict = {k: (v[:n] if any(x is not None for x in v) else None) for k, v in traj.items()}

@@ -39,6 +39,7 @@ import torch
 
 from attclf.control.base import Observation
 from attclf.evaluation.episode import (
+    ObstacleTrack,
     episode_options,
     episode_record,
     new_trajectory,
@@ -46,7 +47,7 @@ from attclf.evaluation.episode import (
     scene_factors,
 )
 from attclf.evaluation.suite import SuiteConfig
-from attclf.state import CONTROL_DIM, MU, OBSERVED, PLANT, SENSORS, D
+from attclf.state import CONTROL_DIM, MU, OBSERVED, PLANT, SENSORS, D, S
 
 _PLANT_SENSORS = PLANT.take(SENSORS)
 _OBSERVED_SENSORS = OBSERVED.take(SENSORS)
@@ -259,8 +260,10 @@ def run_lockstep(controller: BatchController, suite: SuiteConfig, seeds: Sequenc
             x[:, _PLANT_SENSORS] = core.states(kappa)[:, _OBSERVED_SENSORS].astype(np.float64)
         images = core.images()
         pick = slice(None) if rows.size == n else rows  # (no copy of the frames while every episode runs)
+        obstacles = None if cfg.obstacles is None else [core.obstacles[i].truths.copy() for i in rows]
         return Observation(state=x[pick], kappa=kappa[pick], image=images[pick],  # type: ignore[arg-type]
-                           road=[core.roads[i] for i in rows], t=core.steps[pick] * cfg.dt)  # type: ignore[arg-type]
+                           road=[core.roads[i] for i in rows], t=core.steps[pick] * cfg.dt,  # type: ignore[arg-type]
+                           obstacles=obstacles)  # type: ignore[arg-type]
 
     if warmup:
         controller.start(seeds)
@@ -272,6 +275,7 @@ def run_lockstep(controller: BatchController, suite: SuiteConfig, seeds: Sequenc
     d_after, intervened = np.zeros((n, T)), np.zeros((n, T), dtype=bool)
     length = np.full(n, T)
     trajs = [new_trajectory() if r else None for r in record]
+    tracks = [ObstacleTrack.start(T, None if cfg.obstacles is None else core.obstacles[i].truths) for i in range(n)]
     active = np.ones(n, dtype=bool)
     for k in range(T):
         rows = np.flatnonzero(active)
@@ -302,9 +306,13 @@ def run_lockstep(controller: BatchController, suite: SuiteConfig, seeds: Sequenc
         _, terminated, jumped = core.step(step, active=active)
         d_after[rows, k] = core.x[rows, D]
         intervened[rows, k] = jumped[rows]
-        for i in np.flatnonzero(terminated):  # only without intervention mode
+        for i in rows:
+            track = tracks[i]
+            if track is not None:
+                track.step(k, float(core.x[i, S]), float(core.clearance[i]), int(core.collisions[i]))
+        for i in np.flatnonzero(terminated):  # a lane exit without intervention mode, or a collision
             active[i], length[i] = False, k + 1
     return [episode_record(s, cfg, u_all[i, :length[i]], ms[i, :length[i]], d_after[i, :length[i]],
                            intervened[i, :length[i]], int(core.interventions[i]), scene_factors(core.scenes[i]),
-                           trajs[i])
+                           trajs[i], tracks[i])
             for i, s in enumerate(seeds)]

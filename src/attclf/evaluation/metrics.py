@@ -9,6 +9,16 @@ counts as ``|d| = w/2``: the car was at least that far out, and the state after 
 The paper's protocol instead ends an episode at its first lane exit: ``*_until_exit`` metrics
 use each episode's steps up to and including the first step that left the lane (charged
 ``w/2`` as above), all steps of an episode that never left it.
+
+With obstacles on the road (the ``obstacles`` scenario) a collision ends the episode, and each
+record also holds (:func:`obstacle_metrics`): ``collisions`` (0 or 1), ``min_clearance`` (the
+smallest distance [m] of the car's footprint to an obstacle box over the episode's steps,
+:func:`attclf.sim.obstacles.clearance`; ``None`` for a road without obstacles) and the
+deviation *away from obstacles*: the steps whose car centre is more than :data:`AWAY_M` along
+``s`` from every obstacle box (``|s - s_o| > half_length + AWAY_M``). 15 m is about 2 s at the
+suite's 8 m/s, the NMPC's horizon: the lane keeping there is not disturbed by an avoidance
+manoeuvre (the car has settled back), so it compares with the lane keeping of a road without
+obstacles.
 """
 
 from __future__ import annotations
@@ -19,6 +29,8 @@ import numpy as np
 
 LAMBDA_MAX = 2.0
 NUM_LAMBDA = 101
+#: Distance [m] along the road from every obstacle box beyond which a step counts as away from obstacles.
+AWAY_M = 15.0
 
 
 def lambda_grid(lambda_max: float = LAMBDA_MAX, num: int = NUM_LAMBDA) -> np.ndarray:
@@ -61,6 +73,48 @@ def until_exit(abs_d, first_exit: int | None) -> np.ndarray:
     return abs_d if first_exit is None else abs_d[:int(first_exit) + 1]
 
 
+def obstacle_metrics(abs_d, s_after, truths, clearance, collisions: int, away_m: float = AWAY_M) -> dict:
+    """The obstacle fields of one episode's record (module docstring).
+
+    Args:
+        abs_d: ``|d|`` per step ``(T,)`` [m] (:func:`step_deviation`).
+        s_after: the car's arc length after each step ``(T,)`` [m].
+        truths: the road's obstacles ``(K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m].
+        clearance: footprint-to-nearest-obstacle distance after each step ``(T,)`` [m].
+        collisions: the episode's collision count.
+
+    Returns:
+        ``collisions``, ``min_clearance`` (None without obstacles), ``steps_away`` and
+        ``mean_abs_d_away`` (None when no step is away).
+    """
+    abs_d, s_after = np.asarray(abs_d, dtype=np.float64), np.asarray(s_after, dtype=np.float64)
+    truths = np.asarray(truths, dtype=np.float64).reshape(-1, 4)
+    gap = np.abs(s_after[:, None] - truths[None, :, 0]) - truths[None, :, 2]  # (T, K)
+    away = np.all(gap > away_m, axis=1)
+    return {"collisions": int(collisions),
+            "min_clearance": float(np.min(clearance)) if len(truths) and len(abs_d) else None,
+            "steps_away": int(away.sum()),
+            "mean_abs_d_away": float(abs_d[away].mean()) if away.any() else None}
+
+
+def summarize_obstacles(episodes: list[dict]) -> dict:
+    """The obstacle metrics over episode records with :func:`obstacle_metrics` fields:
+    ``collisions_per_episode``, ``collision_rate`` (episodes with a collision),
+    ``min_clearance_m`` (the smallest over the episodes) and ``mean_min_clearance_m`` (the
+    episodes' minima averaged; both None when no road has obstacles),
+    ``mean_deviation_away_m`` (``|d|`` over every step away from obstacles; None if none is)
+    and ``away_steps``."""
+    collisions = np.array([e["collisions"] for e in episodes], dtype=np.float64)
+    clear = np.array([e["min_clearance"] for e in episodes if e["min_clearance"] is not None], dtype=np.float64)
+    steps = np.array([e["steps_away"] for e in episodes], dtype=np.float64)
+    sums = sum(e["mean_abs_d_away"] * e["steps_away"] for e in episodes if e["steps_away"])
+    return {"collisions_per_episode": float(collisions.mean()), "collision_rate": float(np.mean(collisions > 0)),
+            "min_clearance_m": float(clear.min()) if clear.size else None,
+            "mean_min_clearance_m": float(clear.mean()) if clear.size else None,
+            "mean_deviation_away_m": float(sums / steps.sum()) if steps.sum() else None,
+            "away_steps": int(steps.sum())}
+
+
 def percentile(values, q: float) -> float:
     values = np.asarray(values, dtype=np.float64)
     return float(np.percentile(values, q)) if values.size else math.nan
@@ -77,7 +131,9 @@ def summarize(episodes: list[dict], lambdas=None) -> dict:
         ``mean_deviation_m``, ``interventions_per_episode``, ``off_lane_rate``,
         ``inference_ms_median``, ``inference_ms_p95``, ``deviation_curve {lambda_m, p}``,
         ``deviation_auc``, ``mean_deviation_until_exit_m``, ``deviation_auc_until_exit``,
-        ``steps_until_exit_mean``, ``smoothness`` (per-episode means), ``episodes`` (rows).
+        ``steps_until_exit_mean``, ``smoothness`` (per-episode means), ``episodes`` (rows);
+        with obstacle records also :func:`summarize_obstacles`'s keys, and per row
+        ``collisions``, ``min_clearance`` and ``mean_abs_d_away``.
     """
     if not episodes:
         raise ValueError("summarize needs at least one episode")
@@ -98,7 +154,9 @@ def summarize(episodes: list[dict], lambdas=None) -> dict:
                      "mean_abs_d_until_exit": float(d_exit.mean()), "steps_until_exit": int(d_exit.size),
                      "smoothness": {k: float(e["smoothness"][k]) for k in smooth_keys},
                      "scene": e.get("scene", {})})
-    return {
+        if "collisions" in e:
+            rows[-1].update({k: e[k] for k in ("collisions", "min_clearance", "mean_abs_d_away")})
+    out = {
         "mean_deviation_m": float(abs_d.mean()),
         "interventions_per_episode": float(interventions.mean()),
         "off_lane_rate": float(np.mean(interventions > 0)),
@@ -112,3 +170,6 @@ def summarize(episodes: list[dict], lambdas=None) -> dict:
         "smoothness": smoothness,
         "episodes": rows,
     }
+    if all("collisions" in e for e in episodes):
+        out.update(summarize_obstacles(episodes))
+    return out

@@ -69,6 +69,15 @@ def format_table(results: dict) -> str:
                      f"{c['interventions_per_episode']:>9.2f} {c['off_lane_rate']:>8.2f} "
                      f"{c['smoothness']['mean_abs_du_omega']:>12.4f} {c['inference_ms_median']:>12.2f} "
                      f"{c['inference_ms_p95']:>7.2f}")
+    with_obstacles = {n: c for n, c in results["controllers"].items() if "collisions_per_episode" in c}
+    if with_obstacles:
+        head = (f"{'controller':<22} {'collisions/ep':>13} {'min clear m':>11} {'mean min clear m':>16} "
+                f"{'mean|d| away m':>14}")
+        lines += ["", head, "-" * len(head)]
+        opt = lambda v, w: f"{v:>{w}.3f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
+        for name, c in with_obstacles.items():
+            lines.append(f"{name:<22} {c['collisions_per_episode']:>13.2f} {opt(c['min_clearance_m'], 11)} "
+                         f"{opt(c['mean_min_clearance_m'], 16)} {opt(c['mean_deviation_away_m'], 14)}")
     s = results["suite"]
     lines.append(f"suite {s['name']}: {s['episodes']} episodes x {s['steps']} steps (dt {s['dt']} s), seeds "
                  f"{s['seed']}..{s['seed'] + s['episodes'] - 1}, scenario {s['scenario']}")

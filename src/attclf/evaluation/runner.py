@@ -177,6 +177,8 @@ def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") 
             spec = obj if obj.name == name else dataclasses.replace(obj, name=name)
             if spec.checkpoint and spec.device != device:  # a learned controller: its network on the device
                 spec = dataclasses.replace(spec, device=device)
+            if spec.base == "nmpc" and suite.obstacles is not None and not spec.obstacle_slots:
+                spec = dataclasses.replace(spec, obstacle_slots=suite.obstacles.count)  # the expert sees them
             describe = spec.describe()
             out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
         elif _is_instance(obj) or callable(obj):
@@ -263,7 +265,7 @@ def _run_task(task: Task) -> list[tuple[int, int, dict]]:
 def _lockstep_capable(entry: _Entry) -> bool:
     """Whether ``entry`` has a batched form (decided before any worker builds it)."""
     if isinstance(entry.source, ControllerSpec):
-        return entry.source.base != "nmpc"
+        return entry.source.base not in ("nmpc", "cbf-clf")
     return _is_instance(entry.source) and batched(entry.source) is not None
 
 

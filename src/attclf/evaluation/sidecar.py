@@ -77,17 +77,23 @@ def _is_num(v: Any) -> bool:
 def check_record(rec: Any, suite: SuiteConfig, seed: int) -> str | None:
     """The first problem of episode record ``rec`` for ``suite`` (episode ``seed``) as
     ``"field: problem"``, or None when it is well formed. Evaluation runs in intervention
-    mode, so every episode has ``suite.steps`` steps; ``|d|`` lies in ``[0, lane width]``."""
+    mode, so every episode has ``suite.steps`` steps, unless a collision with an obstacle ended
+    it; ``|d|`` lies in ``[0, lane width]``."""
     if not isinstance(rec, dict):
         return f"record: expected an object, got {type(rec).__name__}"
     if rec.get("seed") != seed or not _is_int(rec.get("seed")):
         return f"record.seed: {rec.get('seed')!r}, the episode's seed is {seed}"
     width = suite.env_config(render=False).road.width
+    if suite.obstacles is not None:
+        problem = _obstacle_problem(rec)
+        if problem is not None:
+            return problem
+    crashed = suite.obstacles is not None and rec["collisions"] > 0
     for name, lo, hi in (("abs_d", 0.0, width), ("step_ms", 0.0, math.inf)):
         values = rec.get(name)
         if not isinstance(values, list):
             return f"record.{name}: expected a list, got {type(values).__name__}"
-        if len(values) != suite.steps:
+        if not (1 <= len(values) <= suite.steps if crashed else len(values) == suite.steps):
             return f"record.{name}: {len(values)} steps, the suite has {suite.steps}"
         bad = next((k for k, v in enumerate(values) if not (_is_num(v) and lo <= v <= hi)), None)
         if bad is not None:
@@ -106,6 +112,19 @@ def check_record(rec: Any, suite: SuiteConfig, seed: int) -> str | None:
         return f"record.scene: expected an object, got {type(rec.get('scene')).__name__}"
     if "trajectory" in rec and not isinstance(rec["trajectory"], dict):
         return f"record.trajectory: expected an object, got {type(rec['trajectory']).__name__}"
+    return None
+
+
+def _obstacle_problem(rec: dict) -> str | None:
+    """The first problem of the obstacle fields of a record (:func:`attclf.evaluation.metrics.obstacle_metrics`)."""
+    if not (_is_int(rec.get("collisions")) and rec["collisions"] in (0, 1)):
+        return f"record.collisions: {rec.get('collisions')!r} is not 0 or 1 (a collision ends the episode)"
+    if not (_is_int(rec.get("steps_away")) and rec["steps_away"] >= 0):
+        return f"record.steps_away: {rec.get('steps_away')!r} is not an integer >= 0"
+    for name in ("min_clearance", "mean_abs_d_away"):
+        v = rec.get(name, "missing")
+        if not (v is None or (_is_num(v) and v >= 0)):
+            return f"record.{name}: {v!r} is not null or a finite number >= 0"
     return None
 
 

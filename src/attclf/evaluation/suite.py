@@ -7,6 +7,10 @@ every controller drives exactly the same episodes whether or not the camera is r
 Training data uses seeds in ``[0, HELDOUT_SEED)``; the default suite starts at ``HELDOUT_SEED``
 (the one boundary, :data:`attclf.data.schema.EVAL_SEED_START`, which data generation enforces),
 so no suite road or scene is a training one.
+
+The ``obstacles`` scenario is the normal one with static obstacles on every road
+(:data:`OBSTACLES`, drawn from the episode seed): a collision ends the episode, and the records
+gain the obstacle metrics of :mod:`attclf.evaluation.metrics`.
 """
 
 from __future__ import annotations
@@ -19,15 +23,19 @@ from typing import Literal, get_args
 
 from attclf.data.schema import EVAL_SEED_START as HELDOUT_SEED
 from attclf.sim.core import EnvConfig
+from attclf.sim.obstacles import ObstacleConfig
 from attclf.state import InitialStateConfig
 
-Scenario = Literal["normal", "sun-glare", "imperfect"]
+Scenario = Literal["normal", "sun-glare", "imperfect", "obstacles"]
 SCENARIOS: tuple[str, ...] = get_args(Scenario)
 
 # Plant imperfections of the "imperfect" scenario: a steering/throttle lag, small process
 # noise on (d, mu, v, delta) and sensor noise on (v, delta). Not from the paper (its real car
 # has no stated values); chosen as "clearly there, not dominant" and fixed so results compare.
 IMPERFECT = dict(actuator_lag=0.1, process_noise=(0.005, 0.002, 0.02, 0.002), sensor_noise=(0.05, 0.005))
+# The obstacles of the "obstacles" scenario: the default draw (two parked cars, vans or cones
+# per road, 0.8-1.6 m into the lane), fixed here so results compare.
+OBSTACLES = ObstacleConfig()
 
 
 @dataclass(frozen=True)
@@ -41,7 +49,8 @@ class SuiteConfig:
         steps: control steps per episode (intervention mode: every episode runs all of them).
         dt: control period [s]; a controller with its own period (the NMPC's ``dt``) must match.
         scenario: normal (random scenes), sun-glare (every scene with the low sun ahead, snow,
-            bloom), imperfect (random scenes plus actuator lag, process and sensor noise).
+            bloom), imperfect (random scenes plus actuator lag, process and sensor noise),
+            obstacles (random scenes plus :data:`OBSTACLES`).
         d0_max: initial lateral offset drawn in [-d0_max, d0_max] [m].
         mu0_max: initial heading error drawn in [-mu0_max, mu0_max] [rad].
         v0: mean initial speed [m/s] (drawn in v0 +- 0.5).
@@ -79,6 +88,11 @@ class SuiteConfig:
         return InitialStateConfig(d0_max=self.d0_max, mu0_max=self.mu0_max, v0=self.v0)
 
     @property
+    def obstacles(self) -> ObstacleConfig | None:
+        """The obstacles on the suite's roads (``None``: none)."""
+        return OBSTACLES if self.scenario == "obstacles" else None
+
+    @property
     def seeds(self) -> list[int]:
         """Episode seeds ``seed, seed + 1, ..., seed + episodes - 1``."""
         return [self.seed + i for i in range(self.episodes)]
@@ -96,14 +110,19 @@ class SuiteConfig:
             kwargs["scene"] = dataclasses.replace(base.scene, glare=True)
         elif self.scenario == "imperfect":
             kwargs.update(IMPERFECT)
+        elif self.scenario == "obstacles":
+            kwargs["obstacles"] = OBSTACLES
         return dataclasses.replace(base, **kwargs)
 
     def describe(self) -> dict:
         """The ``suite`` block of results.json (without versions)."""
         env = self.env_config(render=False)
-        return {"name": self.name, "episodes": self.episodes, "seed": self.seed, "seeds": f"seed + i, i < {self.episodes}",
-                "steps": self.steps, "dt": env.dt, "scenario": self.scenario, "d0_max": self.d0_max,
-                "mu0_max": self.mu0_max, "v0": self.v0, "lane_width": env.road.width}
+        out = {"name": self.name, "episodes": self.episodes, "seed": self.seed, "seeds": f"seed + i, i < {self.episodes}",
+               "steps": self.steps, "dt": env.dt, "scenario": self.scenario, "d0_max": self.d0_max,
+               "mu0_max": self.mu0_max, "v0": self.v0, "lane_width": env.road.width}
+        if env.obstacles is not None:  # absent otherwise: the other scenarios' resume keys stay as they are
+            out["obstacles"] = dataclasses.asdict(env.obstacles)
+        return out
 
 
 def versions() -> dict[str, str | None]:

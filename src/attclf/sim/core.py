@@ -12,6 +12,11 @@ action box, never clipped beyond 1e-6 (see :func:`check_actions`).
 Optional imperfections (all off by default): first-order actuator lag on ``u``, Gaussian
 process noise on ``(d, mu, v, delta)`` added to each step before the limits, Gaussian sensor
 noise on the observed ``v`` and ``delta``.
+
+Optional static obstacles (``EnvConfig.obstacles``, off by default): each reset draws them from
+the scene seed (:func:`attclf.sim.obstacles.draw_obstacles`), the renderer draws them among the
+scene's objects, and a step whose car footprint overlaps one (:func:`~attclf.sim.obstacles.collides`,
+tested before any intervention puts the car back) ends the episode and counts a collision.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from attclf.dynamics import VehicleParams, plant_step
 from attclf.road import MultiRoadCurvature, Road, RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.inputs import (
+    _OBSTACLE_OPTION,
     _OPTIONS,
     _START,
     SEED_LIMIT,
@@ -35,6 +41,14 @@ from attclf.sim.inputs import (
     _seed,
     check_options,
     check_start,
+)
+from attclf.sim.obstacles import (
+    ObstacleConfig,
+    Obstacles,
+    contact,
+    draw_obstacles,
+    relative,
+    with_obstacles,
 )
 from attclf.sim.render import Renderer
 from attclf.sim.scene import Scene, SceneConfig, draw_scene
@@ -101,6 +115,8 @@ class EnvConfig:
             on first use and kept with its render field for the environment's lifetime, so
             later resets onto it skip the road's and the field's construction.
         road_pool_seed: first road seed of the pool.
+        obstacles: static obstacles drawn per reset from the scene seed (``None``: none, and
+            ``info`` has no obstacle keys); a collision ends the episode, intervention mode or not.
     """
 
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -118,6 +134,7 @@ class EnvConfig:
     normalize_actions: bool = False
     road_pool: int = 0
     road_pool_seed: int = 0
+    obstacles: ObstacleConfig | None = None
 
     def __post_init__(self) -> None:
         if not (self.dt > 0 and math.isfinite(self.dt)):
@@ -143,6 +160,8 @@ class EnvConfig:
         if self.road_pool_seed + self.road_pool > SEED_LIMIT:
             raise ValueError(f"EnvConfig road pool seeds must stay below 2**63, got road_pool_seed "
                              f"{self.road_pool_seed} + road_pool {self.road_pool}")
+        if self.obstacles is not None and not isinstance(self.obstacles, ObstacleConfig):
+            raise ValueError(f"EnvConfig.obstacles must be an ObstacleConfig or None, got {self.obstacles!r}")
 
     @property
     def action_high(self) -> np.ndarray:
@@ -167,6 +186,10 @@ class LaneKeepingCore:
         roads, scenes: per car.
         road_seeds: per car, the seed its road was drawn from (``-1``: passed as an option).
         steps, interventions: per-car counters.
+        obstacles: per car, its road's obstacles (none without ``config.obstacles``).
+        collided, collisions: per car, whether the last step collided, and the episode's count.
+        clearance: per car, the footprint's distance to the nearest obstacle after the last
+            step (:func:`~attclf.sim.obstacles.clearance`) [m]; ``inf`` without obstacles.
     """
 
     def __init__(self, n: int, config: EnvConfig = EnvConfig(), renderer: Renderer | None = None) -> None:
@@ -188,6 +211,10 @@ class LaneKeepingCore:
         self.high = config.action_high
         # Reward terms of the last step, one column per REWARD_TERMS name.
         self.reward_terms = np.zeros((n, len(REWARD_TERMS)))
+        self.obstacles: list[Obstacles] = [Obstacles.none()] * n
+        self.collided = np.zeros(n, dtype=bool)
+        self.collisions = np.zeros(n, dtype=np.int64)
+        self.clearance = np.full(n, np.inf)
         self._pool: dict[int, Road] = {}
 
     @property
@@ -201,11 +228,14 @@ class LaneKeepingCore:
 
     def reset_car(self, i: int, rng: np.random.Generator, options: dict | None = None) -> None:
         """Start car ``i``'s episode; ``options`` may fix ``road``, ``road_seed``, ``scene``,
-        ``scene_seed``, ``state`` (full ``x``) or any of ``s, d, mu, v, delta``.
+        ``scene_seed``, ``state`` (full ``x``), any of ``s, d, mu, v, delta`` and, with
+        ``config.obstacles``, ``obstacles`` (an :class:`~attclf.sim.obstacles.Obstacles` in
+        place of the seed's draw).
 
         Raises :class:`ResetOptionError` (one line, naming the option) for an unknown option or
         a start that is not on the road (see :func:`check_start`)."""
-        c, opts = self.config, check_options(options, _OPTIONS)
+        c = self.config
+        opts = check_options(options, _OPTIONS | ({_OBSTACLE_OPTION} if c.obstacles is not None else set()))
         if "state" in opts and set(opts) & set(_START):
             raise ResetOptionError(f"reset option state fixes the whole start; drop {sorted(set(opts) & set(_START))}")
         for name in ("road_seed", "scene_seed"):
@@ -216,6 +246,9 @@ class LaneKeepingCore:
         if opts.get("scene") is not None and not isinstance(opts["scene"], Scene):
             raise ResetOptionError(f"reset option scene must be an attclf.sim.scene.Scene, got "
                                    f"{type(opts['scene']).__name__}")
+        if opts.get("obstacles") is not None and not isinstance(opts["obstacles"], Obstacles):
+            raise ResetOptionError(f"reset option obstacles must be an attclf.sim.obstacles.Obstacles, got "
+                                   f"{type(opts['obstacles']).__name__}")
         fixed = {name: _number(name, opts[name]) for name in _START if name in opts}
         if "state" in opts:
             try:
@@ -242,6 +275,10 @@ class LaneKeepingCore:
         check_start(x, road, c.vehicle)
         heading = float(road.centerline_np(x[S])[2])
         scene = opts.get("scene") or draw_scene(scene_seed, road, c.scene, heading=heading)
+        obstacles = opts.get("obstacles")
+        if obstacles is None:
+            obstacles = Obstacles.none() if c.obstacles is None else draw_obstacles(scene_seed, road, c.obstacles)
+        scene = with_obstacles(scene, obstacles, road)
         # Nothing of car i changes before its new start is known to be valid.
         self.rngs[i] = rng
         self.roads[i], self.scenes[i], self.x[i] = road, scene, x
@@ -252,6 +289,8 @@ class LaneKeepingCore:
         self.interventions[i] = 0
         self.at_stop[i] = False
         self.reward_terms[i] = 0.0
+        self.obstacles[i], self.collided[i], self.collisions[i] = obstacles, False, 0
+        self.clearance[i] = contact(x, obstacles)[1]
         self._sense(np.array([i]))
 
     def _road_of_seed(self, seed: int) -> Road:
@@ -272,7 +311,8 @@ class LaneKeepingCore:
     def step(self, u: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Apply validated controls ``u (n, 2)`` to the cars in ``active`` (default all).
 
-        Returns ``(reward, terminated, intervened)``, each ``(n,)``.
+        Returns ``(reward, terminated, intervened)``, each ``(n,)``; ``terminated``: the car
+        left the lane (without intervention mode) or collided.
         """
         c, vp = self.config, self.config.vehicle
         idx = np.arange(self.n) if active is None else np.flatnonzero(active)
@@ -301,6 +341,13 @@ class LaneKeepingCore:
         half = 0.5 * c.road.width
         off = np.zeros(self.n, dtype=bool)
         off[idx] = np.abs(self.x[idx, D]) > half
+        self.collided[:] = False
+        if c.obstacles is not None:
+            # Where the car went, before a safety driver could move it: a hit is a hit.
+            for i in idx:
+                self.collided[i], self.clearance[i] = contact(self.x[i], self.obstacles[i])
+            self.collisions += self.collided
+            off &= ~self.collided  # the episode ends there: nobody puts a crashed car back
         intervened = np.zeros(self.n, dtype=bool)
         if c.intervention and off.any():
             # The safety driver puts the car back on the lane centre, aligned, wheel straight.
@@ -314,7 +361,7 @@ class LaneKeepingCore:
         reward = np.zeros(self.n)
         reward[idx] = self.reward_terms[idx].sum(axis=1)
         self._sense(idx)
-        return reward, off, intervened
+        return reward, off | self.collided, intervened
 
     def _sense(self, idx: np.ndarray) -> None:
         sv, sd = self.config.sensor_noise
@@ -366,6 +413,10 @@ class LaneKeepingCore:
                "at_steering_stop": bool(self.at_stop[i]), "scene": dict(self.scene_info[i]),
                "road_seed": int(self.road_seeds[i]),
                "reward_terms": {name: float(r) for name, r in zip(REWARD_TERMS, self.reward_terms[i])}}
+        if self.config.obstacles is not None:
+            out.update(obstacles=relative(self.obstacles[i], x), obstacle_truths=self.obstacles[i].truths.copy(),
+                       collision=bool(self.collided[i]), collisions=int(self.collisions[i]),
+                       clearance=float(self.clearance[i]))
         if road:
             out["road"] = r
         return out

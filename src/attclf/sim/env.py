@@ -20,11 +20,17 @@ Action ``Box``: ``(u_a, u_omega)`` within ``[-u_a_max, u_a_max] x [-u_omega_max,
 ``attclf.sim.core.cached_road(road_seed, config.road)``; ``-1`` when it was passed as a reset
 option). With ``road_in_info=True`` it also holds ``road``, the :class:`attclf.road.Road`
 (geometry, about 0.8 MB pickled; the NMPC expert's preview needs it); :attr:`LaneKeepingEnv.road`
-is the current road either way.
+is the current road either way. With ``config.obstacles`` it also holds ``obstacles`` (``(K, 4)``
+``(s_o - s, d_o - d, half_length, half_width)`` [m]: each obstacle relative to the car, in the
+curvilinear frame), ``obstacle_truths`` (the same, not relative: ``(s_o, d_o, ...)``, what
+:attr:`attclf.control.Observation.obstacles` carries), ``collision`` (this step),
+``collisions`` (this episode) and ``clearance`` (the footprint's distance to the nearest
+obstacle [m], :func:`attclf.sim.obstacles.clearance`).
 
 Reward: the sum of :data:`~attclf.sim.core.REWARD_TERMS`, today the one term ``centering``,
 ``1 - (d / (w/2))^2``. Termination when ``|d| > w/2`` (the car left the lane), unless
-``intervention`` mode is on; truncation after ``max_steps``. Stepping before the first
+``intervention`` mode is on, and on a collision with an obstacle (in either mode); truncation
+after ``max_steps``. Stepping before the first
 :meth:`~LaneKeepingEnv.reset` or after the episode ended raises :class:`ResetNeeded`.
 """
 
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
@@ -72,6 +79,8 @@ def override(base: T, changes: Mapping, where: str) -> T:
         current = kwargs.get(head, getattr(base, head))
         if rest:
             value = {rest: value}
+        if current is None and isinstance(value, Mapping):
+            current = _optional_default(base, head)
         if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
             value = override(current, value, f"{where}.{head}")
         elif isinstance(value, list) and isinstance(current, tuple):
@@ -86,6 +95,16 @@ def override(base: T, changes: Mapping, where: str) -> T:
 
 
 _KINDS = {bool: "a bool", int: "an int", float: "a number", str: "a string"}
+
+
+def _optional_default(base: Any, name: str) -> Any:
+    """The default instance of the dataclass an optional field ``name`` of ``base`` holds
+    (``obstacles: ObstacleConfig | None``), so a dict of overrides can switch it on."""
+    hint = typing.get_type_hints(type(base))[name]
+    for kind in typing.get_args(hint):
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind):
+            return kind()
+    return None
 
 
 def _same_kind(current: Any, value: Any) -> bool:

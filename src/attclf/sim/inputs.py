@@ -60,6 +60,8 @@ class ResetOptionError(UserError, ValueError):
 
 _START = ("s", "d", "mu", "v", "delta")
 _OPTIONS = {"road", "road_seed", "scene", "scene_seed", "state", *_START}
+# Known only to an environment with obstacles (EnvConfig.obstacles).
+_OBSTACLE_OPTION = "obstacles"
 
 
 def check_options(options, known) -> dict:

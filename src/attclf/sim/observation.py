@@ -11,12 +11,16 @@ and the controller; a controller declares what it reads with a ``reads`` attribu
 ============  =====================================================================
 ``"image"``   the camera frame and the car's own sensors ``(v, delta)``; the image policies
 ``"oracle"``  ``"image"`` plus the true ``d, mu, kappa``; the ``+oracle`` probe of a CLF policy
-``"state"``   the true state ``(s, d, mu, v, delta)`` and ``kappa``; the state policy
+``"state"``   the true state ``(s, d, mu, v, delta)``, ``kappa`` and the obstacle truths; the
+              state policy
 ``"full"``    everything, the road too; controllers that declare nothing (the NMPC expert's
-              preview needs the road; the classical CLF-QP reads the true state)
+              preview needs the road; the classical CLF-QP and CBF-CLF-QP read the true state
+              and obstacles)
 ============  =====================================================================
 
-``t`` (time since the episode start) is always readable. Privileged ground truth that no
+``t`` (time since the episode start) is always readable. The obstacle truths
+(:attr:`Observation.obstacles`) are privileged state like ``d`` and ``mu``: an image policy
+must find obstacles in its frame. Privileged ground truth that no
 :class:`Observation` carries (the scene, the world pose) never reaches a controller.
 """
 
@@ -36,8 +40,8 @@ ACCESS: tuple[str, ...] = get_args(Access)
 READS: dict[str, frozenset[str]] = {
     "image": frozenset({"image", *SENSORS.names}),
     "oracle": frozenset({"image", *SENSORS.names, "d", "mu", "kappa"}),
-    "state": frozenset({*PLANT.names, "kappa"}),
-    "full": frozenset({"image", *PLANT.names, "kappa", "road"}),
+    "state": frozenset({*PLANT.names, "kappa", "obstacles"}),
+    "full": frozenset({"image", *PLANT.names, "kappa", "road", "obstacles"}),
 }
 
 
@@ -53,10 +57,11 @@ def access_of(controller: object) -> str:
 
 def gate(obs: Observation, access: str) -> Observation:
     """``obs`` with every field ``access`` may not read hidden: state entries and ``kappa`` set
-    to NaN, ``image`` and ``road`` to ``None``.
+    to NaN, ``image``, ``road`` and ``obstacles`` to ``None``.
 
     Works on one observation (``state (5,)``, ``kappa`` a float) and on a batch of them
-    (``state (n, 5)``, ``kappa (n,)``, ``image (n, H, W, 3)``, ``road`` a list); the arrays
+    (``state (n, 5)``, ``kappa (n,)``, ``image (n, H, W, 3)``, ``road`` and ``obstacles``
+    lists); the arrays
     of the result are copies wherever a field was hidden.
     """
     if access not in READS:
@@ -71,7 +76,8 @@ def gate(obs: Observation, access: str) -> Observation:
     if np.ndim(kappa) == 0:
         kappa = float(kappa)
     return Observation(state=state, kappa=kappa, image=obs.image if "image" in reads else None,
-                       road=obs.road if "road" in reads else None, t=obs.t)
+                       road=obs.road if "road" in reads else None, t=obs.t,
+                       obstacles=obs.obstacles if "obstacles" in reads else None)
 
 
 def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation:
@@ -86,19 +92,21 @@ def to_observation(obs: dict, info: dict, measured: bool = False) -> Observation
     Returns:
         an ``Observation`` with ``state = (s, d, mu, v, delta)`` float64, ``kappa``, the image,
         the road (``info["road"]``, present when the env was made with ``road_in_info=True``;
-        else ``None``) and ``t``.
+        else ``None``), ``t`` and the obstacle truths ``info["obstacle_truths"]`` (``None``
+        without obstacles).
     """
     state = np.asarray(info["x"], dtype=np.float64).copy()
     if measured:
         state[PLANT.take(SENSORS)] = np.asarray(obs["state"], dtype=np.float64)[OBSERVED.take(SENSORS)]
     return Observation(state=state, kappa=float(info["kappa"]), image=obs.get("image"), road=info.get("road"),
-                       t=float(info["t"]))
+                       t=float(info["t"]), obstacles=info.get("obstacle_truths"))
 
 
 def to_observations(obs: dict, infos: dict, measured: bool = False) -> list[Observation]:
     """Per-car observations from :class:`~attclf.sim.vec_env.LaneKeepingVecEnv` outputs."""
     n = obs["state"].shape[0]
     roads = infos.get("road", [None] * n)
+    obstacles = infos.get("obstacle_truths", [None] * n)
     return [to_observation({"image": obs["image"][i], "state": obs["state"][i]},
-                           {"x": infos["x"][i], "kappa": infos["kappa"][i], "road": roads[i], "t": infos["t"][i]},
-                           measured) for i in range(n)]
+                           {"x": infos["x"][i], "kappa": infos["kappa"][i], "road": roads[i], "t": infos["t"][i],
+                            "obstacle_truths": obstacles[i]}, measured) for i in range(n)]

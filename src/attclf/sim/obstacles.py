@@ -31,8 +31,8 @@ from attclf.road import Road
 from attclf.sim.scene import BUILDING, OBJ_DIM, POLE, Scene
 from attclf.state import MU, D, S
 
-__all__ = ["KINDS", "ObstacleConfig", "Obstacles", "collides", "draw_obstacles", "obstacle_quads", "relative",
-           "with_obstacles"]
+__all__ = ["KINDS", "ObstacleConfig", "Obstacles", "clearance", "collides", "contact", "draw_obstacles",
+           "obstacle_quads", "relative", "with_obstacles"]
 
 KINDS = ("car", "van", "cone")
 # Per kind: (half_length, half_width, height) ranges [m] and body colours (linear RGB).
@@ -171,6 +171,16 @@ def relative(obstacles: Obstacles, x: np.ndarray) -> np.ndarray:
     return rel
 
 
+def _gaps(x: np.ndarray, obstacles: Obstacles, footprint: Footprint) -> tuple[np.ndarray, np.ndarray]:
+    """Signed gaps ``(K,)`` [m] along ``s`` and across ``d`` between the car's road-aligned
+    bounding box and each obstacle box (negative: the extents overlap on that axis)."""
+    c, s_ = abs(math.cos(x[MU])), abs(math.sin(x[MU]))
+    hl, hw = footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
+    ext_s, ext_d = hl * c + hw * s_, hl * s_ + hw * c
+    t = obstacles.truths
+    return np.abs(t[:, 0] - x[S]) - (t[:, 2] + ext_s), np.abs(t[:, 1] - x[D]) - (t[:, 3] + ext_d)
+
+
 def collides(x: np.ndarray, obstacles: Obstacles, footprint: Footprint = Footprint(margin=0.0)) -> np.ndarray:
     """Which obstacles the car's footprint overlaps, ``(K,)`` bool.
 
@@ -178,8 +188,21 @@ def collides(x: np.ndarray, obstacles: Obstacles, footprint: Footprint = Footpri
     by its road-aligned bounding box, which overlaps an obstacle box iff both the ``s`` and the
     ``d`` extents overlap (exact for ``mu = 0``, conservative by ``O(|mu|)`` otherwise).
     """
-    c, s_ = abs(math.cos(x[MU])), abs(math.sin(x[MU]))
-    hl, hw = footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
-    ext_s, ext_d = hl * c + hw * s_, hl * s_ + hw * c
-    t = obstacles.truths
-    return (np.abs(t[:, 0] - x[S]) < t[:, 2] + ext_s) & (np.abs(t[:, 1] - x[D]) < t[:, 3] + ext_d)
+    gap_s, gap_d = _gaps(x, obstacles, footprint)
+    return (gap_s < 0) & (gap_d < 0)
+
+
+def clearance(x: np.ndarray, obstacles: Obstacles, footprint: Footprint = Footprint(margin=0.0)) -> np.ndarray:
+    """Distance ``(K,)`` [m] from the car's footprint (the bounding box of :func:`collides`) to
+    each obstacle box, in the curvilinear frame (``s`` and ``d`` taken as lengths, i.e. the road's
+    curvature ignored over the gap); 0 where they overlap."""
+    gap_s, gap_d = _gaps(x, obstacles, footprint)
+    return np.hypot(np.maximum(gap_s, 0.0), np.maximum(gap_d, 0.0))
+
+
+def contact(x: np.ndarray, obstacles: Obstacles) -> tuple[bool, float]:
+    """Whether the car at ``x (5,)`` collides with any obstacle, and its clearance to the
+    nearest [m] (``inf`` for a road without obstacles): what the environment reports per step."""
+    if len(obstacles) == 0:
+        return False, math.inf
+    return bool(collides(x, obstacles).any()), float(clearance(x, obstacles).min())

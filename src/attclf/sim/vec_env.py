@@ -10,7 +10,9 @@ Observations are batched as in :class:`~attclf.sim.env.LaneKeepingEnv`'s ``obs_m
 ``x (n, 5)``, ``kappa``, ``world_pose (n, 3)``, ``t``, ``step``, ``interventions``,
 ``u_applied``, ``at_steering_stop``, ``road_seed``), ``reward_terms`` (a dict of ``(n,)`` arrays,
 each reward term by name) plus the list ``scene`` (and the list
-``road`` with ``road_in_info=True``).
+``road`` with ``road_in_info=True``). With obstacles, the lists ``obstacles`` and
+``obstacle_truths`` (``(K_i, 4)`` per car) and the arrays ``collision``, ``collisions`` and
+``clearance``.
 
 Registered as the vector entry point of ``attclf/LaneKeeping-v0``:
 ``gymnasium.make_vec("attclf/LaneKeeping-v0", 64, vectorization_mode="vector_entry_point")``.
@@ -125,6 +127,9 @@ class LaneKeepingVecEnv(VectorEnv):
         infos = {k: np.stack([p[k] for p in per]) for k in _ARRAY_KEYS}
         infos["scene"] = [p["scene"] for p in per]
         infos["reward_terms"] = {name: np.array([p["reward_terms"][name] for p in per]) for name in REWARD_TERMS}
+        if self.config.obstacles is not None:
+            infos.update({k: [p[k] for p in per] for k in ("obstacles", "obstacle_truths")})
+            infos.update({k: np.array([p[k] for p in per]) for k in ("collision", "collisions", "clearance")})
         if self.road_in_info:
             infos["road"] = [p["road"] for p in per]
         return obs, infos
