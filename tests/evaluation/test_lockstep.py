@@ -69,6 +69,27 @@ def test_state_controllers_give_the_per_episode_results_exactly(checkpoints, sce
                for n in ("clf", "att-clf-state"))
 
 
+def test_state_controllers_on_roads_with_obstacles_give_the_per_episode_results_exactly(checkpoints):
+    import dataclasses
+
+    from attclf.sim.obstacles import ObstacleConfig
+
+    near = ObstacleConfig(first_s=(25.0, 30.0), spacing=(20.0, 25.0), intrusion=(1.3, 1.6))
+
+    class Near(SuiteConfig):  # obstacles close ahead: lane keeping alone hits some within the episode
+        obstacles = property(lambda self: near)
+
+        def env_config(self, render):
+            return dataclasses.replace(super().env_config(render), obstacles=near)
+
+    specs = parse_controllers(["clf", "cbf-clf", "att-clf-state"], [f"att-clf-state={checkpoints['att_clf_state']}"])
+    ref, lock = both(specs, Near(episodes=3, steps=40, scenario="obstacles"), record=3, batch=2)
+    assert strip(lock) == strip(ref)
+    for name in ("clf", "att-clf-state"):  # collisions ended episodes of the batched controllers
+        steps = [e["steps"] for e in records(lock, name)["episodes"]]
+        assert records(lock, name)["collisions_per_episode"] > 0 and min(steps) < 40, name
+
+
 def replay(controller, suite, end=None):
     """The per-episode runner's controls ``(E, T, 2)`` and the lockstep controls on the very
     frames and states those episodes saw, ``(E, T, 2)`` (NaN where an episode had ended).

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from attclf.evaluation.metrics import (
+    AWAY_M,
     deviation_auc,
     deviation_curve,
+    obstacle_metrics,
     step_deviation,
     summarize,
     until_exit,
@@ -52,3 +54,28 @@ def test_interventions_count_as_half_the_lane_and_summary():
     assert s["steps_until_exit_mean"] == 2.5
     assert s["deviation_auc_until_exit"] < s["deviation_auc"]
     assert len(s["deviation_curve"]["lambda_m"]) == 101 and s["deviation_curve"]["p"][-1] == pytest.approx(5 / 6)
+
+
+def test_obstacle_metrics_and_their_summary():
+    # One obstacle box at s = 50 +- 2 m: steps within AWAY_M of its ends are near it.
+    truths = np.array([[50.0, 1.5, 2.0, 0.9]])
+    s = np.array([30.0, 33.5, 40.0, 60.0, 67.5, 70.0])  # gaps to the box: 18, 14.5, 8, 8, 15.5, 18 m
+    abs_d = np.array([0.1, 0.2, 0.9, 0.8, 0.3, 0.5])
+    rec = obstacle_metrics(abs_d, s, truths, np.array([9.0, 5.0, 1.0, 0.4, 6.0, 7.0]), 0)
+    assert AWAY_M == 15.0
+    assert rec == {"collisions": 0, "min_clearance": 0.4, "steps_away": 3,
+                   "mean_abs_d_away": pytest.approx((0.1 + 0.3 + 0.5) / 3)}
+    none = obstacle_metrics(abs_d, s, np.zeros((0, 4)), np.full(6, np.inf), 0)
+    assert none["min_clearance"] is None and none["steps_away"] == 6
+    near = obstacle_metrics(abs_d[2:4], s[2:4], truths, np.zeros(2), 1)
+    assert near["mean_abs_d_away"] is None and near["collisions"] == 1
+    smooth = {"mean_abs_du_omega": 0.0, "mean_abs_du_a": 0.0, "steering_tv": 0.0}
+    eps = [{"seed": i, "abs_d": list(d), "step_ms": [1.0] * len(d), "interventions": 0, "first_exit": None,
+            "smoothness": smooth, **r} for i, (d, r) in enumerate(((abs_d, rec), (abs_d[2:4], near)))]
+    out = summarize(eps)
+    assert out["collisions_per_episode"] == 0.5 and out["collision_rate"] == 0.5
+    assert out["min_clearance_m"] == 0.0 and out["mean_min_clearance_m"] == pytest.approx(0.2)
+    assert out["mean_deviation_away_m"] == pytest.approx(0.3) and out["away_steps"] == 3
+    assert out["episodes"][1]["collisions"] == 1 and out["episodes"][0]["min_clearance"] == 0.4
+    plain = summarize([{k: v for k, v in eps[0].items() if k not in rec}])
+    assert "collisions_per_episode" not in plain and "collisions" not in plain["episodes"][0]
