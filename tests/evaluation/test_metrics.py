@@ -64,18 +64,20 @@ def test_obstacle_metrics_and_their_summary():
     rec = obstacle_metrics(abs_d, s, truths, np.array([9.0, 5.0, 1.0, 0.4, 6.0, 7.0]), 0)
     assert AWAY_M == 15.0
     assert rec == {"collisions": 0, "min_clearance": 0.4, "steps_away": 3,
-                   "mean_abs_d_away": pytest.approx((0.1 + 0.3 + 0.5) / 3)}
+                   "mean_abs_d_away": pytest.approx((0.1 + 0.3 + 0.5) / 3), "obstacles": 1,
+                   "obstacles_passed": 1}  # the car's rear ends at 70 - 2.3 m, past the box's front end
     none = obstacle_metrics(abs_d, s, np.zeros((0, 4)), np.full(6, np.inf), 0)
-    assert none["min_clearance"] is None and none["steps_away"] == 6
-    near = obstacle_metrics(abs_d[2:4], s[2:4], truths, np.zeros(2), 1)
-    assert near["mean_abs_d_away"] is None and near["collisions"] == 1
+    assert none["min_clearance"] is None and none["steps_away"] == 6 and none["obstacles_passed"] == 0
+    near = obstacle_metrics(abs_d[1:3], s[1:3], truths, np.zeros(2), 1)  # ends behind the box
+    assert near["mean_abs_d_away"] is None and near["collisions"] == 1 and near["obstacles_passed"] == 0
     smooth = {"mean_abs_du_omega": 0.0, "mean_abs_du_a": 0.0, "steering_tv": 0.0}
     eps = [{"seed": i, "abs_d": list(d), "step_ms": [1.0] * len(d), "interventions": 0, "first_exit": None,
-            "smoothness": smooth, **r} for i, (d, r) in enumerate(((abs_d, rec), (abs_d[2:4], near)))]
+            "smoothness": smooth, **r} for i, (d, r) in enumerate(((abs_d, rec), (abs_d[1:3], near)))]
     out = summarize(eps)
     assert out["collisions_per_episode"] == 0.5 and out["collision_rate"] == 0.5
     assert out["min_clearance_m"] == 0.0 and out["mean_min_clearance_m"] == pytest.approx(0.2)
     assert out["mean_deviation_away_m"] == pytest.approx(0.3) and out["away_steps"] == 3
+    assert out["passed_rate"] == 0.5
     assert out["episodes"][1]["collisions"] == 1 and out["episodes"][0]["min_clearance"] == 0.4
     plain = summarize([{k: v for k, v in eps[0].items() if k not in rec}])
     assert "collisions_per_episode" not in plain and "collisions" not in plain["episodes"][0]

@@ -55,6 +55,7 @@ def test_a_short_obstacle_suite_of_clf_and_cbf_clf():
                                                   "mean_deviation_away_m", "away_steps"} <= set(c)
         rows = c["episodes"]
         assert all(r["min_clearance"] is not None and r["collisions"] in (0, 1) for r in rows)
+        assert 0 <= c["passed_rate"] <= 1
         assert c["min_clearance_m"] == min(r["min_clearance"] for r in rows)
         assert c["collisions_per_episode"] == np.mean([r["collisions"] for r in rows])
         assert all(r["steps"] == 70 or r["collisions"] == 1 for r in rows)
@@ -96,11 +97,12 @@ def test_check_record_allows_short_episodes_only_after_a_collision():
     suite = SuiteConfig(episodes=1, steps=4, scenario="obstacles")
     rec = {"seed": suite.seed, "abs_d": [0.1, 0.2], "step_ms": [1.0, 1.0], "interventions": 0, "first_exit": None,
            "smoothness": {"mean_abs_du_omega": 0.0}, "scene": {}, "collisions": 1, "min_clearance": 0.0,
-           "steps_away": 0, "mean_abs_d_away": None}
+           "steps_away": 0, "mean_abs_d_away": None, "obstacles": 2, "obstacles_passed": 0}
     assert check_record(rec, suite, suite.seed) is None
     assert "2 steps, the suite has 4" in check_record({**rec, "collisions": 0}, suite, suite.seed)
     assert "collisions" in check_record({**rec, "collisions": 2}, suite, suite.seed)
     assert "min_clearance" in check_record({**rec, "min_clearance": -1.0}, suite, suite.seed)
+    assert "obstacles_passed: 3 of 2" in check_record({**rec, "obstacles_passed": 3}, suite, suite.seed)
     normal = SuiteConfig(episodes=1, steps=4)
     assert "2 steps" in check_record(rec, normal, normal.seed)  # elsewhere a collision is no excuse
 

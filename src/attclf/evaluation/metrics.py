@@ -15,10 +15,11 @@ record also holds (:func:`obstacle_metrics`): ``collisions`` (0 or 1), ``min_cle
 smallest distance [m] of the car's footprint to an obstacle box over the episode's steps,
 :func:`attclf.sim.obstacles.clearance`; ``None`` for a road without obstacles) and the
 deviation *away from obstacles*: the steps whose car centre is more than :data:`AWAY_M` along
-``s`` from every obstacle box (``|s - s_o| > half_length + AWAY_M``). 15 m is about 2 s at the
-suite's 8 m/s, the NMPC's horizon: the lane keeping there is not disturbed by an avoidance
-manoeuvre (the car has settled back), so it compares with the lane keeping of a road without
-obstacles.
+``s`` from every obstacle box (``|s - s_o| > half_length + AWAY_M``), and ``obstacles_passed``
+(the obstacles whose front end the car's rear has passed by the episode's end: no collision is
+easy for a car that stops behind the first obstacle). 15 m is about 2 s at the suite's 8 m/s,
+the NMPC's horizon, and what the controllers here need to start a swerve and settle back
+(docs/obstacles.md): beyond it the lane keeping is meant to be that of a road without obstacles.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from attclf.clf.barrier import Footprint
 
 LAMBDA_MAX = 2.0
 NUM_LAMBDA = 101
@@ -84,17 +87,19 @@ def obstacle_metrics(abs_d, s_after, truths, clearance, collisions: int, away_m:
         collisions: the episode's collision count.
 
     Returns:
-        ``collisions``, ``min_clearance`` (None without obstacles), ``steps_away`` and
-        ``mean_abs_d_away`` (None when no step is away).
+        ``collisions``, ``min_clearance`` (None without obstacles), ``steps_away``,
+        ``mean_abs_d_away`` (None when no step is away) and ``obstacles_passed``.
     """
     abs_d, s_after = np.asarray(abs_d, dtype=np.float64), np.asarray(s_after, dtype=np.float64)
     truths = np.asarray(truths, dtype=np.float64).reshape(-1, 4)
     gap = np.abs(s_after[:, None] - truths[None, :, 0]) - truths[None, :, 2]  # (T, K)
     away = np.all(gap > away_m, axis=1)
+    rear = s_after[-1] - Footprint().half_length if len(s_after) else -np.inf
     return {"collisions": int(collisions),
             "min_clearance": float(np.min(clearance)) if len(truths) and len(abs_d) else None,
             "steps_away": int(away.sum()),
-            "mean_abs_d_away": float(abs_d[away].mean()) if away.any() else None}
+            "mean_abs_d_away": float(abs_d[away].mean()) if away.any() else None,
+            "obstacles": len(truths), "obstacles_passed": int(np.sum(rear > truths[:, 0] + truths[:, 2]))}
 
 
 def summarize_obstacles(episodes: list[dict]) -> dict:
@@ -103,16 +108,19 @@ def summarize_obstacles(episodes: list[dict]) -> dict:
     ``min_clearance_m`` (the smallest over the episodes) and ``mean_min_clearance_m`` (the
     episodes' minima averaged; both None when no road has obstacles),
     ``mean_deviation_away_m`` (``|d|`` over every step away from obstacles; None if none is)
-    and ``away_steps``."""
+    ``away_steps`` and ``passed_rate`` (obstacles passed of all on the episodes' roads; None
+    without any)."""
     collisions = np.array([e["collisions"] for e in episodes], dtype=np.float64)
     clear = np.array([e["min_clearance"] for e in episodes if e["min_clearance"] is not None], dtype=np.float64)
     steps = np.array([e["steps_away"] for e in episodes], dtype=np.float64)
     sums = sum(e["mean_abs_d_away"] * e["steps_away"] for e in episodes if e["steps_away"])
+    total = sum(e["obstacles"] for e in episodes)
     return {"collisions_per_episode": float(collisions.mean()), "collision_rate": float(np.mean(collisions > 0)),
             "min_clearance_m": float(clear.min()) if clear.size else None,
             "mean_min_clearance_m": float(clear.mean()) if clear.size else None,
             "mean_deviation_away_m": float(sums / steps.sum()) if steps.sum() else None,
-            "away_steps": int(steps.sum())}
+            "away_steps": int(steps.sum()),
+            "passed_rate": sum(e["obstacles_passed"] for e in episodes) / total if total else None}
 
 
 def percentile(values, q: float) -> float:
@@ -133,7 +141,7 @@ def summarize(episodes: list[dict], lambdas=None) -> dict:
         ``deviation_auc``, ``mean_deviation_until_exit_m``, ``deviation_auc_until_exit``,
         ``steps_until_exit_mean``, ``smoothness`` (per-episode means), ``episodes`` (rows);
         with obstacle records also :func:`summarize_obstacles`'s keys, and per row
-        ``collisions``, ``min_clearance`` and ``mean_abs_d_away``.
+        ``collisions``, ``min_clearance``, ``mean_abs_d_away`` and ``obstacles_passed``.
     """
     if not episodes:
         raise ValueError("summarize needs at least one episode")
@@ -155,7 +163,7 @@ def summarize(episodes: list[dict], lambdas=None) -> dict:
                      "smoothness": {k: float(e["smoothness"][k]) for k in smooth_keys},
                      "scene": e.get("scene", {})})
         if "collisions" in e:
-            rows[-1].update({k: e[k] for k in ("collisions", "min_clearance", "mean_abs_d_away")})
+            rows[-1].update({k: e[k] for k in ("collisions", "min_clearance", "mean_abs_d_away", "obstacles_passed")})
     out = {
         "mean_deviation_m": float(abs_d.mean()),
         "interventions_per_episode": float(interventions.mean()),

@@ -72,12 +72,13 @@ def format_table(results: dict) -> str:
     with_obstacles = {n: c for n, c in results["controllers"].items() if "collisions_per_episode" in c}
     if with_obstacles:
         head = (f"{'controller':<22} {'collisions/ep':>13} {'min clear m':>11} {'mean min clear m':>16} "
-                f"{'mean|d| away m':>14}")
+                f"{'mean|d| away m':>14} {'passed':>6}")
         lines += ["", head, "-" * len(head)]
         opt = lambda v, w: f"{v:>{w}.3f}" if v is not None else f"{'-':>{w}}"  # noqa: E731
         for name, c in with_obstacles.items():
             lines.append(f"{name:<22} {c['collisions_per_episode']:>13.2f} {opt(c['min_clearance_m'], 11)} "
-                         f"{opt(c['mean_min_clearance_m'], 16)} {opt(c['mean_deviation_away_m'], 14)}")
+                         f"{opt(c['mean_min_clearance_m'], 16)} {opt(c['mean_deviation_away_m'], 14)} "
+                         f"{opt(c['passed_rate'], 6)}")
     s = results["suite"]
     lines.append(f"suite {s['name']}: {s['episodes']} episodes x {s['steps']} steps (dt {s['dt']} s), seeds "
                  f"{s['seed']}..{s['seed'] + s['episodes'] - 1}, scenario {s['scenario']}")

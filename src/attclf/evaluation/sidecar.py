@@ -119,8 +119,11 @@ def _obstacle_problem(rec: dict) -> str | None:
     """The first problem of the obstacle fields of a record (:func:`attclf.evaluation.metrics.obstacle_metrics`)."""
     if not (_is_int(rec.get("collisions")) and rec["collisions"] in (0, 1)):
         return f"record.collisions: {rec.get('collisions')!r} is not 0 or 1 (a collision ends the episode)"
-    if not (_is_int(rec.get("steps_away")) and rec["steps_away"] >= 0):
-        return f"record.steps_away: {rec.get('steps_away')!r} is not an integer >= 0"
+    for name in ("steps_away", "obstacles", "obstacles_passed"):
+        if not (_is_int(rec.get(name)) and rec[name] >= 0):
+            return f"record.{name}: {rec.get(name)!r} is not an integer >= 0"
+    if rec["obstacles_passed"] > rec["obstacles"]:
+        return f"record.obstacles_passed: {rec['obstacles_passed']} of {rec['obstacles']} obstacles"
     for name in ("min_clearance", "mean_abs_d_away"):
         v = rec.get(name, "missing")
         if not (v is None or (_is_num(v) and v >= 0)):
