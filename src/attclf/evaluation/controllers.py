@@ -304,12 +304,14 @@ def avoiding_nmpc(base, slots: int):
     obstacles: ``slots`` obstacle slots, and the weights that make it pass them (docs/obstacles.md).
 
     With the lane-keeping weights (``w_d = 1000``, ``w_v = 1``) its optimum is to stop behind a
-    parked car; a softer pull to the centre and a firmer hold on the speed make it pass, and the
-    0.5 m margin covers the footprint's heading error. ``d_max`` keeps the planned centre 0.2 m
-    inside the 4 m lane (``|d| > 2`` m is an intervention).
+    parked car; a softer pull to the centre and a firmer hold on the speed make it pass. The
+    margin was chosen on 20 obstacle episodes of training-range seeds (0-19, not the held-out
+    suite): 0.5 m passed 75 % of the obstacles, 0.4 m 80 %, both without a collision; 0.3 m hit
+    one. ``d_max`` keeps the planned centre 0.2 m inside the 4 m lane (``|d| > 2`` m is an
+    intervention).
     """
     return dataclasses.replace(base, max_obstacles=slots, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0,
-                               obstacle_margin=0.5, d_max=1.8)
+                               obstacle_margin=0.4, d_max=1.8)
 
 
 def build_controller(spec: ControllerSpec):
