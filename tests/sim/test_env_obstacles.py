@@ -8,10 +8,24 @@ import numpy as np
 import pytest
 
 from attclf.control import Observation
-from attclf.sim import CameraConfig, EnvConfig, LaneKeepingEnv, LaneKeepingVecEnv, ResetNeeded, ResetOptionError
+from attclf.sim import (
+    CameraConfig,
+    EnvConfig,
+    LaneKeepingEnv,
+    LaneKeepingVecEnv,
+    ResetNeeded,
+    ResetOptionError,
+)
 from attclf.sim.env import EnvConfigError
 from attclf.sim.observation import gate, to_observation, to_observations
-from attclf.sim.obstacles import ObstacleConfig, Obstacles, clearance, collides, draw_obstacles, relative
+from attclf.sim.obstacles import (
+    ObstacleConfig,
+    Obstacles,
+    clearance,
+    collides,
+    draw_obstacles,
+    relative,
+)
 
 SMALL = CameraConfig(height=24, width=60)
 OBSTACLE_KEYS = {"obstacles", "obstacle_truths", "collision", "collisions", "clearance"}
@@ -32,7 +46,7 @@ def test_each_reset_draws_the_obstacles_of_its_scene_seed_into_info():
     env = env_with()
     _, info = env.reset(seed=0, options=SEEDS)
     want = draw_obstacles(SEEDS["scene_seed"], env.road, ObstacleConfig())
-    assert OBSTACLE_KEYS <= set(info) and len(want) == 2
+    assert set(info) >= OBSTACLE_KEYS and len(want) == 2
     np.testing.assert_array_equal(info["obstacle_truths"], want.truths)
     np.testing.assert_array_equal(info["obstacles"], relative(want, info["x"]))
     assert info["clearance"] == pytest.approx(clearance(info["x"], want).min()) and info["clearance"] > 10

@@ -5,8 +5,8 @@ Each control step of a lockstep chunk is one batched render (one
 (:func:`attclf.sim.observation.gate`), one batched controller step and one batched plant step.
 Episode ``seed`` starts exactly as :func:`~attclf.evaluation.episode.run_episode` starts it
 (same road, scene, pose and random stream), each episode keeps its own LSTM memory and
-random generator, an episode that ends (a lane exit without intervention mode) leaves the
-batch, and every record is built by :func:`~attclf.evaluation.episode.episode_record`, so the
+random generator, an episode that ends (a lane exit without intervention mode, a collision
+with an obstacle) leaves the batch, and every record is built by :func:`~attclf.evaluation.episode.episode_record`, so the
 metrics are those of the per-episode runner, which stays the reference.
 
 Batched controllers (:func:`batched`):
@@ -20,8 +20,8 @@ Batched controllers (:func:`batched`):
 * ``+up``: the batched network, then uncertainty propagation per episode (each with the
   generator its episode seed gives, as in the per-episode runner).
 
-Anything else (the NMPC expert, controllers given as plain objects) has no batched form; the
-runner runs it per episode (:func:`~attclf.evaluation.episode.run_episode`).
+Anything else (the NMPC expert, the CBF-CLF-QP, controllers given as plain objects) has no
+batched form; the runner runs it per episode (:func:`~attclf.evaluation.episode.run_episode`).
 
 ``step_ms`` of a lockstep episode is the batched step's wall time divided by the episodes in
 it: the cost per episode-step at that batch size, not the batch-1 latency the per-episode

@@ -17,9 +17,9 @@ smallest distance [m] of the car's footprint to an obstacle box over the episode
 deviation *away from obstacles*: the steps whose car centre is more than :data:`AWAY_M` along
 ``s`` from every obstacle box (``|s - s_o| > half_length + AWAY_M``), and ``obstacles_passed``
 (the obstacles whose front end the car's rear has passed by the episode's end: no collision is
-easy for a car that stops behind the first obstacle). 15 m is about 2 s at the suite's 8 m/s,
-the NMPC's horizon, and what the controllers here need to start a swerve and settle back
-(docs/obstacles.md): beyond it the lane keeping is meant to be that of a road without obstacles.
+easy for a car that stops behind the first obstacle). 15 m is a choice, not a tuned value:
+about 2 s at the suite's 8 m/s, the NMPC's prediction horizon, so that ``|d|`` there is meant to
+be lane keeping rather than avoidance (docs/obstacles.md).
 """
 
 from __future__ import annotations

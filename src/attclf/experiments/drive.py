@@ -10,7 +10,7 @@ path ends in ``.mp4`` and imageio-ffmpeg is installed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +44,7 @@ class DriveConfig:
 
     Attributes:
         seed: environment seed of the episode (the suite's episode i is seed 1000000 + i).
-        scenario: normal, sun-glare or imperfect (as in attclf evaluate).
+        scenario: normal, sun-glare, imperfect or obstacles (as in attclf evaluate).
         steps: control steps.
         output: video path (.gif; .mp4 needs imageio-ffmpeg).
         scale: integer upscaling of the camera image (2-3 keeps files small).
@@ -146,6 +146,8 @@ def drive(spec: ControllerSpec | str, seed: int = HELDOUT_SEED, scenario: Scenar
     cfg = DriveConfig(seed=seed, scenario=scenario, steps=steps, output=str(path), scale=scale,
                       frame_stride=frame_stride)
     suite = SuiteConfig(episodes=1, seed=seed, steps=steps, scenario=scenario)
+    if spec.base == "nmpc" and suite.obstacles is not None and not spec.obstacle_slots:
+        spec = replace(spec, obstacle_slots=suite.obstacles.count)  # as attclf evaluate gives it
     path = Path(path)
     writer_kwargs = _writer(path, suite.env_config(render=True).dt * frame_stride)
     # The folder before the episode: an unwritable output fails before any work is done.
