@@ -44,7 +44,7 @@ class DriveConfig:
 
     Attributes:
         seed: environment seed of the episode (the suite's episode i is seed 1000000 + i).
-        scenario: normal, sun-glare, imperfect or obstacles (as in attclf evaluate).
+        scenario: as in attclf evaluate: normal, sun-glare, imperfect or obstacles.
         steps: control steps.
         output: video path (.gif; .mp4 needs imageio-ffmpeg).
         scale: integer upscaling of the camera image (2-3 keeps files small).
