@@ -7,8 +7,9 @@ import pytest
 
 from attclf.commands.reproduce import main
 from attclf.errors import UserError
-from attclf.experiments.config import KINDS, NORMAL_METHODS, ReproduceConfig
+from attclf.experiments.config import KINDS, NORMAL_METHODS, TEACHER_WEIGHT, ReproduceConfig
 from attclf.experiments.stages import Stages
+from attclf.methods import seeded
 
 
 def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
@@ -47,6 +48,9 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
     notes_md = (out / "notes.md").read_text()
     assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
     assert "test split" in notes_md and "validation" not in notes_md
+    assert "att-CLF (image) was trained with the privileged teacher" in notes_md  # the default --teacher true
+    assert json.loads((out / "train" / "att_clf_image" / "config.json").read_text())["teacher"] == str(
+        out / "train" / "att_clf_state" / "best.pt")
     table = (out / "table1.md").read_text()
     for row in ("E2E-CLF + learned u_ref", "E2E-CLF + oracle state", "att-CLF (image) + oracle state",
                 "att-CLF (state) + perception"):
@@ -74,6 +78,13 @@ def test_a_run_folder_refuses_another_config(tmp_path):
     (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "demo"}, "done": {}}))
     with pytest.raises(UserError, match="another config .*preset: 'tiny' here, 'demo' in the run folder"):
         Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    # the image att-CLF of a run recorded before --teacher existed trained without a teacher
+    (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "tiny", "steps": 20}, "done": {}}))
+    with pytest.raises(UserError, match="teacher: True here, False in the run folder"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
+    Stages(tmp_path, ReproduceConfig(preset="tiny", teacher=False))
+    with pytest.raises(UserError, match="teacher: True here, False in the run folder"):
+        Stages(tmp_path, ReproduceConfig(preset="tiny"))
     (tmp_path / "stages.json").write_text("{not json")
     with pytest.raises(UserError, match="corrupted"):
         Stages(tmp_path, ReproduceConfig(preset="tiny"))
@@ -92,6 +103,9 @@ def test_notes_flag_blind_and_shortcut_policies():
     assert "att-clf-image: replacing" not in text
     assert "| e2e-clf | 0.40 | 0.200 | 0.30 | 0.070 | 0.60 | 0.0100 |" in text  # RMSE kappa has a column
     probed = notes({"e2e-clf": q}, probes={"v-e2e": {k: {"corr": 0.9, "rmse": 0.1, "std": 0.2} for k in q}})
+    assert "privileged teacher" not in text  # not said unless the caller knows
+    assert "was trained with the privileged teacher" in notes({"e2e-clf": q}, teacher=True)
+    assert "trained without the privileged teacher (`--teacher false`)" in notes({"e2e-clf": q}, teacher=False)
     assert "| v-e2e (linear probe of its features) | 0.90 | 0.100 | 0.90 | 0.100 | 0.90 | 0.1000 | — | — |" in probed
 
 
@@ -126,7 +140,45 @@ def test_study_preset_plans_every_learned_policy_with_five_seeds(tmp_path):
     assert spec.checkpoint.endswith("train/att_clf_image@1/best.pt") and spec.uncertainty_samples == 50
     assert plan.suites["sun-glare"].episodes == 100 and plan.data.episodes == make_plan(
         ReproduceConfig(preset="demo")).data.episodes
+    # the image att-CLF of seed k is taught by the state policy of seed k; nothing else is
+    for (kind, k), t in plan.train.items():
+        taught = kind == "att_clf_image"
+        assert t.teacher == (str(tmp_path / "study" / "train" / seeded("att_clf_state", k) / "best.pt")
+                             if taught else ""), (kind, k)
+        assert t.teacher_weight == TEACHER_WEIGHT if taught else True
+    untaught = make_plan(dataclasses.replace(cfg, teacher=False)).train
+    assert all(t.teacher == "" for t in untaught.values())
+    assert {key: dataclasses.replace(t, teacher="") for key, t in plan.train.items()} == untaught
     assert not (tmp_path / "study").exists()  # planning writes nothing
+
+
+@pytest.mark.parametrize("perception", ["pretrained", "none"])
+def test_state_policies_train_before_the_image_policies_they_teach(tmp_path, monkeypatch, perception):
+    import importlib
+    from pathlib import Path
+
+    import attclf.data.perception
+    import attclf.training.perception
+
+    rep = importlib.import_module("attclf.experiments.reproduce")
+    order: list[str] = []
+    frames = dataclasses.make_dataclass("Frames", [("total_frames", int), ("frames_per_s", float), ("frames", int)])
+    monkeypatch.setattr(attclf.data.perception, "generate_perception", lambda c: frames(0, 0.0, 0))
+    scores = {"all": {q: 0.0 for q in ("d", "mu", "kappa")}}
+    monkeypatch.setattr(attclf.training.perception, "train_perception", lambda c: order.append(Path(c.output).name)
+                        or {"train_s": 0.0, "load_s": 0.0, "steps": 0, "val_expert": scores})
+    monkeypatch.setattr(rep, "stage_train", lambda c, kind, k=0, progress=True: order.append(seeded(kind, k)) or {})
+    cfg = ReproduceConfig(preset="tiny", output=str(tmp_path), seeds=2, workers=1, perception=perception)
+    stages = Stages(tmp_path, cfg)
+    rep.stage_perception_all(cfg, stages)
+    rep.stage_train_all(cfg, stages)
+    trained = [n for n in order if not n.startswith("perception")]
+    assert sorted(trained) == sorted(seeded(kind, k) for kind in KINDS for k in range(2))  # each once
+    state = [trained.index(seeded("att_clf_state", k)) for k in range(2)]
+    assert max(state) < min(i for i, n in enumerate(trained) if not n.startswith("att_clf_state"))
+    assert stages.done("perception-data") == (perception == "pretrained")
+    assert [n for n in order if n.startswith("perception")] == (["perception", "perception@1"]
+                                                                 if perception == "pretrained" else [])
 
 
 def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_resume(tmp_path, monkeypatch):

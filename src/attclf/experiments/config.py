@@ -30,10 +30,16 @@ PERCEPTION_MODES = ("pretrained", "none")
 # Imitation epochs of the image policies that start from a perception stage (the preset's
 # training epochs otherwise): their encoder already sees the lane.
 PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4}
+# Weight w of the privileged teacher's terms, w * (L_att + L_uref) (attclf.training.teacher), in
+# the image att-CLF's training of a run with ``teacher=True``.
+TEACHER_WEIGHT = 1.0
 # Fields that may differ between a run and its resumption without changing any number it reports.
 # ``device`` among them: the training and evaluation stages check the device they resolve
 # against their own records (a training folder's config; CUDA episodes carry their own resume key).
 RESUME_MAY_CHANGE = frozenset({"output", "workers", "backend", "address", "device"})
+# What a run recorded before the field existed did, where that differs from the field's default:
+# the image att-CLF of such a run trained without a teacher.
+BEFORE_FIELD = {"teacher": False}
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,10 @@ class ReproduceConfig:
             (:mod:`attclf.training.perception`, on perception frames rendered without the
             expert plus the expert frames) initialises every image policy of that seed, V-E2E
             included; ``none``: every policy from scratch, the paper's protocol.
+        teacher: train the image att-CLF of seed k with that seed's att-CLF (state) ``best.pt``
+            as its privileged teacher (:mod:`attclf.training.teacher`, weight
+            :data:`TEACHER_WEIGHT`); the state trainings run before the image ones. False: the
+            ablation without it. The other policies are the same either way.
     """
 
     preset: Literal["demo", "paper", "tiny", "study"] = "demo"
@@ -82,6 +92,7 @@ class ReproduceConfig:
     seed: int = 0
     seeds: int = 0
     perception: Literal["pretrained", "none"] = "pretrained"
+    teacher: bool = True
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -106,6 +117,8 @@ class ReproduceConfig:
         if self.perception not in PERCEPTION_MODES:
             raise ValueError(f"ReproduceConfig.perception must be one of {', '.join(PERCEPTION_MODES)}, "
                              f"got {self.perception!r}")
+        if not isinstance(self.teacher, bool):
+            raise ValueError(f"ReproduceConfig.teacher must be true or false, got {self.teacher!r}")
         if self.eval_runner not in ("lockstep", "episode"):
             raise ValueError(f"ReproduceConfig.eval_runner must be lockstep or episode, got {self.eval_runner!r}")
         if self.seeds > 100:

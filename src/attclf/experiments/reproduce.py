@@ -7,7 +7,8 @@ training epochs, evaluation episodes):
 1. ``data``         NMPC-labelled guided dataset (``attclf generate``)
    ``perception-data`` perception frames rendered without the expert (``--perception pretrained``)
    ``perception[@k]`` the perception stage of training seed k, shared by every image policy of
-   that seed (run side by side with the ``att_clf_state`` trainings, which need no images)
+   that seed, side by side with the ``att_clf_state`` trainings (which need no images; they run
+   in this step with ``--perception none`` too, so each seed's teacher exists before its student)
 2. ``train-<kind>`` the learned policies (``attclf train``), ``train-<kind>@k`` for the k-th
    further training seed; one torch thread each, ``workers`` of them side by side
 3. ``eval-normal``  all methods (every seed) on the held-out suite (``results.json``), with the
@@ -35,6 +36,7 @@ from attclf.experiments.config import (
     GLARE_METHODS,
     KINDS,
     PRETRAINED_EPOCHS,
+    TEACHER_WEIGHT,
     ReproduceConfig,
 )
 from attclf.experiments.stages import Stages
@@ -82,7 +84,7 @@ def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
     # weights), and the workers train several policies side by side instead.
     t = replace(base, policy=replace(base.policy, kind=kind), data=str(cfg.run_dir / "data"), output=str(out),
                 seed=cfg.seed + k, resume=(out / "last.pt").exists(), device=cfg.device, threads=1)
-    t = with_perception(cfg, t, kind, k)
+    t = with_teacher(cfg, with_perception(cfg, t, kind, k), kind, k)
     return replace(t, epochs=cfg.train_epochs) if cfg.train_epochs else t
 
 
@@ -197,6 +199,14 @@ def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
                    epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True)
 
 
+def with_teacher(cfg: ReproduceConfig, t, kind: str, k: int):
+    """Training config ``t`` of the image att-CLF of seed k with that seed's att-CLF (state)
+    ``best.pt`` as its privileged teacher (``cfg.teacher``); ``t`` itself otherwise."""
+    if not cfg.teacher or kind != "att_clf_image":
+        return t
+    return replace(t, teacher=str(train_dir(cfg, "att_clf_state", k) / "best.pt"), teacher_weight=TEACHER_WEIGHT)
+
+
 def _perception_task(task: tuple) -> dict:
     t0 = time.perf_counter()
     if task[0] == "perception":
@@ -216,13 +226,15 @@ def _task_stage(task: tuple) -> str:
 
 def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
     """``perception-data``, then every seed's ``perception[@k]`` stage, side by side on the
-    workers with the ``train-att_clf_state[@k]`` stages (the one policy that needs no encoder)."""
+    workers with the ``train-att_clf_state[@k]`` stages (the one policy that needs no encoder).
+
+    The state trainings run here, before any image policy, with ``--perception none`` too: the
+    image att-CLF of seed k may be taught by ``att_clf_state@k`` (``cfg.teacher``)."""
     import torch
 
     from attclf.workers import run_tasks
 
-    if cfg.perception == "none":
-        return
+    pretrained = cfg.perception == "pretrained"
 
     def frames() -> dict:
         from attclf.data.perception import generate_perception
@@ -230,13 +242,15 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
         s = generate_perception(perception_data_config(cfg))
         return {"frames": s.total_frames, "frames_per_s": round(s.frames_per_s, 1) if s.frames else None}
 
-    stages.run("perception-data", frames)
-    tasks: list[tuple] = [("perception", cfg, k) for k in range(cfg.n_seeds)]
+    if pretrained:
+        stages.run("perception-data", frames)
+    tasks: list[tuple] = [("perception", cfg, k) for k in range(cfg.n_seeds) if pretrained]
     tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS if kind not in IMAGE_KINDS]
     todo = [t for t in tasks if not stages.done(_task_stage(t))]
     if not todo:
         return
-    print(f"[reproduce] perception stages and state-policy trainings: {len(todo)} task(s) ...", flush=True)
+    print(f"[reproduce] {'perception stages and ' * pretrained}state-policy trainings: {len(todo)} task(s) ...",
+          flush=True)
 
     def record(task: tuple, info: dict) -> None:
         name = _task_stage(task)
@@ -387,8 +401,8 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
     perception = {controller_name(k): perception_quality(nets[k], test) for k in estimating}
     probes = {"v-e2e": linear_probe(nets["v_e2e"], SequenceDataset(run / "data", split="train", seq_len=seq_len),
                                     test)}
-    atomic.write_text(run / "notes.md", notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes)
-                      + perception_notes(cfg, nets))
+    atomic.write_text(run / "notes.md", notes(perception, (stages.record("eval-normal") or {}).get("machine"), probes,
+                                              teacher=cfg.teacher) + perception_notes(cfg, nets))
 
     frames = run / "frames"
     frames.mkdir(exist_ok=True)

@@ -21,7 +21,7 @@ import torch
 
 from attclf import atomic
 from attclf.errors import UserError
-from attclf.experiments.config import RESUME_MAY_CHANGE, ReproduceConfig
+from attclf.experiments.config import BEFORE_FIELD, RESUME_MAY_CHANGE, ReproduceConfig
 
 STAGES_JSON = "stages.json"
 
@@ -68,7 +68,8 @@ class Stages:
             if not isinstance(state, dict) or not isinstance(state.get("config"), dict) \
                     or not isinstance(state.get("done"), dict):
                 raise RunFolderMismatchError(f"{self.path} is not a stages record; delete it to rerun every stage")
-            defaults = {f.name: f.default for f in fields(ReproduceConfig)}  # a record from before a field existed
+            # a record from before a field existed did what BEFORE_FIELD says, else the default
+            defaults = {f.name: BEFORE_FIELD.get(f.name, f.default) for f in fields(ReproduceConfig)}
             diff = config_difference(mine, {**defaults, **state["config"]})
             if diff:
                 raise RunFolderMismatchError(f"{self.path.parent} holds a run with another config ({'; '.join(diff)}); "

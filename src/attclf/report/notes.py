@@ -25,7 +25,17 @@ def _row(name: str, q: dict[str, dict[str, float]]) -> str:
             f"| {cell(q['d'].get('corr_frozen'), '.2f')} |")
 
 
-def notes(perception: Perception, machine: dict[str, Any] | None = None, probes: Perception | None = None) -> str:
+def teacher_line(teacher: bool) -> str:
+    """Whether the run's image att-CLF was trained with the privileged teacher."""
+    if teacher:
+        return ("- att-CLF (image) was trained with the privileged teacher: the att-CLF (state) of its seed "
+                "supervised its attention and u_ref (docs/policies.md, 'The privileged teacher'); the other "
+                "image policies were not.")
+    return "- att-CLF (image) was trained without the privileged teacher (`--teacher false`), like the other policies."
+
+
+def notes(perception: Perception, machine: dict[str, Any] | None = None, probes: Perception | None = None,
+          teacher: bool | None = None) -> str:
     """``notes.md`` for the report.
 
     Args:
@@ -35,6 +45,7 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None, probes:
             threads, workers) or None.
         probes: ``{controller name: quality}`` of linear probes of image features
             (:func:`attclf.experiments.perception.linear_probe`), listed as extra rows.
+        teacher: whether the image att-CLF had the privileged teacher (None: not said).
     """
     lines = ["**Reading this run**", "",
              "Perception of the image policies on the dataset's test split (estimate vs truth; episodes that "
@@ -66,6 +77,7 @@ def notes(perception: Perception, machine: dict[str, Any] | None = None, probes:
               "oracle row itself says whether its learned CLF stabilises the car when perception is perfect.",
               "- On a curve the paper's lane-keeping CLF has no zero: steady cornering needs mu = -beta, so "
               "V >= c1 beta^2 and the QP's slack absorbs it (tests/test_clf.py).",
+              *([] if teacher is None else [teacher_line(teacher)]),
               machine_line(machine),
               "- The paper's interventions and glare numbers are from its real car; ours from the simulator."]
     return "\n".join(lines) + "\n"
