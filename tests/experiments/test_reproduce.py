@@ -209,4 +209,17 @@ def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_
         ReproduceConfig(backend="dask")
     with pytest.raises(ValueError, match="--address '10.0.0.1:6379' needs --backend ray"):
         ReproduceConfig(address="10.0.0.1:6379")
+    with pytest.raises(ValueError, match="teacher must be true or false, got 'yes'"):
+        ReproduceConfig(teacher="yes")
+
+
+def test_teacher_flag_on_the_command_line():
+    import argparse
+
+    from attclf.config import add_dataclass_args, dataclass_from_args
+
+    parser = argparse.ArgumentParser()
+    add_dataclass_args(parser, ReproduceConfig)
+    assert dataclass_from_args(parser.parse_args([]), ReproduceConfig).teacher is True
+    assert dataclass_from_args(parser.parse_args(["--teacher", "false"]), ReproduceConfig).teacher is False
 
