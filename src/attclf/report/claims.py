@@ -4,7 +4,8 @@ multiplicity over the claims table.
 Every claim is the sign of a statistic of per-episode numbers: "A < B" is ``mean(A) - mean(B) <
 0``, "A / B at most the paper's ratio r" is ``mean(A) / mean(B) <= r`` (the ratio's own
 interval). Intervals and p-values come from :mod:`attclf.report.stats` (training seeds and
-episodes resampled, a variant paired with its base on seeds as well as episodes). A claim's
+episodes resampled, a variant paired with its base on seeds as well as episodes, and so are the
+methods of one seed block, e.g. the image policies that share their seed's perception stage). A claim's
 p-value: for an order ``a < b < c`` the largest of its parts' when every part points the claimed
 way (all must hold), else the smallest of those pointing against, times their number.
 
@@ -18,7 +19,9 @@ absent is ``not measured``. Never from two point estimates.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 from itertools import pairwise
 from typing import Any
 
@@ -81,7 +84,8 @@ class ClaimRow:
 
 def _seeds_text(d: Interval) -> str:
     seeds = f"{d.seeds} seed{'' if d.seeds == 1 else 's'}"
-    how = "paired on seeds and episodes" if d.paired_seeds else "paired episodes, seeds drawn per method"
+    how = (f"paired on seeds (shared {d.block}) and episodes" if d.block else
+           "paired on seeds and episodes" if d.paired_seeds else "paired episodes, seeds drawn per method")
     return f"{seeds} × {d.episodes} episodes, {how}"
 
 
@@ -97,11 +101,15 @@ def _measured(claim: str, paper: str, ours: str, detail: str, parts: list[tuple[
     return ClaimRow(claim, paper, ours, INCONCLUSIVE, detail, p, None, seeds, direction)
 
 
+BlockOf = Callable[[str], str]
+
+
 def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], key: str = "mean_abs_d",
-          digits: int = 3, unit: str = "") -> ClaimRow:
-    """``names[0] < names[1] < ...`` in the per-episode ``key``."""
+          digits: int = 3, unit: str = "", block_of: BlockOf | None = None) -> ClaimRow:
+    """``names[0] < names[1] < ...`` in the per-episode ``key`` (``block_of``: the seed block of a
+    method, :func:`attclf.report.stats.arms`)."""
     try:
-        arm = dict(zip(names, arms(ctrls, names, key, label)))
+        arm = dict(zip(names, arms(ctrls, names, key, label, block_of)))
         parts = [(difference_interval(arm[a], arm[b]), 0.0) for a, b in pairwise(names)]
     except ValueError as exc:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
@@ -111,13 +119,13 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
     return _measured(claim, paper, ours, detail, parts, names)
 
 
-def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float) -> ClaimRow:
+def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float, block_of: BlockOf | None = None) -> ClaimRow:
     """``mean(num) / mean(den) <= paper_ratio``: an improvement at least as large as the paper's."""
     claim = f"mean deviation ratio {label(num)} / {label(den)} at most the paper's"
     pn, pd = method(num).paper_mean_deviation_m, method(den).paper_mean_deviation_m
     paper = f"{paper_ratio:.2f} ({pn:.3f} / {pd:.3f})"
     try:
-        a, b = arms(ctrls, (num, den), "mean_abs_d", label)
+        a, b = arms(ctrls, (num, den), "mean_abs_d", label, block_of)
         r = ratio_interval(a, b)
     except ValueError as exc:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
@@ -143,37 +151,41 @@ def decide(rows: list[ClaimRow]) -> list[ClaimRow]:
     return out
 
 
-def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> list[ClaimRow]:
+def check_claims(normal: dict[str, Any] | None, glare: dict[str, Any] | None,
+                 block_of: BlockOf | None = None) -> list[ClaimRow]:
     """The paper's claims evaluated on our numbers, with Holm-corrected verdicts.
 
     Args:
         normal: parsed ``results.json`` (normal scenario) or None.
         glare: parsed ``results_sun-glare.json`` or None.
+        block_of: the seed block of a method (``""`` for none), e.g.
+            :meth:`attclf.report.run_folder.RunFolder.seed_block`; None: no blocks.
 
     Returns:
         One :class:`ClaimRow` per claim, in the order of the paper's sections.
     """
     n: Controllers = dict((normal or {}).get("controllers") or {})
     g: Controllers = dict((glare or {}).get("controllers") or {})
+    less, ratio = partial(_less, block_of=block_of), partial(_ratio, block_of=block_of)
     return decide([
-        _less("mean deviation: NMPC < att-CLF (state) < CLF", "0.011 < 0.085 < 0.150", n,
-              ("nmpc", "att-clf-state", "clf")),
-        _less("mean deviation: att-CLF (image) < E2E-CLF < V-E2E", "0.218 < 0.328 < 0.573", n,
-              ("att-clf-image", "e2e-clf", "v-e2e")),
-        _less("learned attention adds to a learned reference: att-CLF (image) < E2E-CLF + learned u_ref "
-              "(fixed gains)", "not in the paper (our ablation)", n, ("att-clf-image", "e2e-clf-uref")),
-        _ratio(n, "att-clf-state", "clf", 0.57),
-        _ratio(n, "att-clf-image", "e2e-clf", 0.66),
-        _ratio(n, "att-clf-image", "v-e2e", 0.38),
-        _less("fewer interventions per episode: att-CLF (image) than V-E2E (normal scenario)",
-              "1.6 vs 4.0 (real car)", n, ("att-clf-image", "v-e2e"), "interventions", 2),
-        _less("fewer interventions per episode: att-CLF (image) than V-E2E (sun glare)",
-              "1.6 vs 4.0 (real car, all trials)", g, ("att-clf-image", "v-e2e"), "interventions", 2),
-        _less("uncertainty propagation lowers the mean deviation under sun glare (with UP vs without)",
-              "0.84 m vs 1.29 m (real car)", g, ("att-clf-image+up", "att-clf-image"), unit=" m"),
-        _less("uncertainty propagation smooths the steering under sun glare (steering TV, with UP vs without)",
-              "qualitative (Fig. 6b)", g, ("att-clf-image+up", "att-clf-image"), "smoothness.steering_tv",
-              unit=" rad"),
+        less("mean deviation: NMPC < att-CLF (state) < CLF", "0.011 < 0.085 < 0.150", n,
+             ("nmpc", "att-clf-state", "clf")),
+        less("mean deviation: att-CLF (image) < E2E-CLF < V-E2E", "0.218 < 0.328 < 0.573", n,
+             ("att-clf-image", "e2e-clf", "v-e2e")),
+        less("learned attention adds to a learned reference: att-CLF (image) < E2E-CLF + learned u_ref "
+             "(fixed gains)", "not in the paper (our ablation)", n, ("att-clf-image", "e2e-clf-uref")),
+        ratio(n, "att-clf-state", "clf", 0.57),
+        ratio(n, "att-clf-image", "e2e-clf", 0.66),
+        ratio(n, "att-clf-image", "v-e2e", 0.38),
+        less("fewer interventions per episode: att-CLF (image) than V-E2E (normal scenario)",
+             "1.6 vs 4.0 (real car)", n, ("att-clf-image", "v-e2e"), "interventions", 2),
+        less("fewer interventions per episode: att-CLF (image) than V-E2E (sun glare)",
+             "1.6 vs 4.0 (real car, all trials)", g, ("att-clf-image", "v-e2e"), "interventions", 2),
+        less("uncertainty propagation lowers the mean deviation under sun glare (with UP vs without)",
+             "0.84 m vs 1.29 m (real car)", g, ("att-clf-image+up", "att-clf-image"), unit=" m"),
+        less("uncertainty propagation smooths the steering under sun glare (steering TV, with UP vs without)",
+             "qualitative (Fig. 6b)", g, ("att-clf-image+up", "att-clf-image"), "smoothness.steering_tv",
+             unit=" rad"),
     ])
 
 

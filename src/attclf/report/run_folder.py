@@ -11,6 +11,8 @@ Layout (what ``attclf reproduce`` writes; see ``docs/report.md``)::
     frames/*.png                sample camera frames
     drives/*.gif                animated drives (MP4 also accepted)
     notes.md                    free-text notes, rendered into the report
+    stages.json                 the run's config (``config``) and finished stages; its ``perception``
+                                decides the seed blocks (:meth:`RunFolder.seed_block`)
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from attclf.errors import UserError
-from attclf.methods import COMPARISON_NAMES, POLICY_KINDS, ROBUSTNESS_NAMES
+from attclf.methods import COMPARISON_NAMES, IMAGE_KINDS, POLICY_KINDS, ROBUSTNESS_NAMES, policy_kind, split_name
 
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
@@ -31,6 +33,10 @@ ATTENTION_PROFILE = "attention_profile.png"
 ATTENTION_PROFILE_STATE = "attention_profile_state.png"
 UNCERTAINTY_DENSITY = "uncertainty_density.png"
 NOTES = "notes.md"
+STAGES = "stages.json"  # written by attclf reproduce (attclf.experiments.stages)
+#: The seed block of the image policies of a run with ``perception: pretrained``: every image
+#: policy of training seed k starts from seed k's perception stage (and ``+perception`` drives it).
+PERCEPTION_BLOCK = "perception stage"
 TRAIN_DIR = "train"
 FRAMES_DIR = "frames"
 DRIVES_DIR = "drives"
@@ -50,6 +56,8 @@ class RunFolder:
             ``val_loss``, ... as numbers).
         frames, drives: image / animation files, relative to ``root``.
         notes: the text of ``notes.md``, or None.
+        config: the run's reproduce config from ``stages.json``, or None (plain ``attclf evaluate``
+            results, or an unreadable record).
         missing: one human-readable line per expected artefact that is absent or unreadable.
     """
 
@@ -60,12 +68,28 @@ class RunFolder:
     frames: list[str] = field(default_factory=list)
     drives: list[str] = field(default_factory=list)
     notes: str | None = None
+    config: dict[str, Any] | None = None
     missing: list[str] = field(default_factory=list)
 
     def controllers(self, glare: bool = False) -> dict[str, dict[str, Any]]:
         """``controllers`` of the normal (or sun-glare) results; empty when that file is absent."""
         res = self.results_glare if glare else self.results
         return dict((res or {}).get("controllers") or {})
+
+    def seed_block(self, name: str) -> str:
+        """The seed block of controller ``name`` (:class:`attclf.report.stats.Arm`): with
+        ``perception: pretrained`` in the run's config, :data:`PERCEPTION_BLOCK` for an image
+        policy (its variants included) and for the modular ``+perception`` row; ``""`` otherwise
+        (state policies, nmpc, clf, unknown names, results without a run config)."""
+        if (self.config or {}).get("perception") != "pretrained":
+            return ""
+        try:
+            base, variant, _ = split_name(name)
+            kind = policy_kind(base)
+            shares = kind in IMAGE_KINDS or (variant == "perception" and kind is not None)
+        except (KeyError, ValueError):
+            return ""
+        return PERCEPTION_BLOCK if shares else ""
 
     def has(self, rel: str) -> bool:
         """Whether ``rel`` (relative to the run folder) is a file."""
@@ -102,6 +126,16 @@ def _read_results(path: Path, missing: list[str]) -> dict[str, Any] | None:
     except ResultsFileError as exc:
         missing.append(f"{path.name} ({str(exc).removeprefix(f'{path}: ')})")
         return None
+
+
+def _read_config(path: Path) -> dict[str, Any] | None:
+    """The ``config`` object of a ``stages.json``; None when absent or unreadable (the report then
+    pairs no methods on a shared upstream stage: the cautious side)."""
+    try:
+        config = json.loads(path.read_text()).get("config")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None
+    return config if isinstance(config, dict) else None
 
 
 def _number(value: Any) -> float | None:
@@ -195,4 +229,5 @@ def load_run(run_dir: str | Path) -> RunFolder:
         run.missing.append(f"{DRIVES_DIR}/*.gif (no drives)")
     if (p := root / NOTES).is_file():
         run.notes = p.read_text()
+    run.config = _read_config(root / STAGES)
     return run

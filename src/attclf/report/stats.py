@@ -13,8 +13,13 @@ The scheme (a two-level bootstrap; docs/report.md, "The statistics"):
   :func:`attclf.methods.split_name`, a learned kind by ``policy_kind``, and no
   contradicting ``checkpoint_sha256`` in results.json) form one *seed group*: they are resampled
   with the same draw of seed indices, on the seed indices both ran. Arms that do not share a
-  checkpoint (different networks) are separate groups, drawn independently. An arm without
-  training (``nmpc``, ``clf``) or with one seed has no seed level.
+  checkpoint (different networks) are separate groups, drawn independently, unless they are in
+  one *seed block*: arms whose rows at seed index ``k`` share that seed's upstream training by
+  design (the perception stage every image policy of seed ``k`` starts from, ``attclf reproduce
+  --perception pretrained``). A seed group is the arms linked by a shared checkpoint or a shared
+  block (transitively), resampled like a checkpoint group: one draw of seed indices, on the seed
+  indices all of them ran (a blocked design; docs/report.md). An arm without training
+  (``nmpc``, ``clf``) or with one seed has no seed level.
 * **Episode level**: the episodes are resampled with replacement, ``E`` draws, with the *same*
   episode indices for every arm and every seed (the pairing: an easy or a hard episode is easy
   or hard for everyone).
@@ -45,7 +50,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -71,12 +76,16 @@ class Arm:
             whose single row has no seed level.
         checkpoint: arms with the same non-empty ``checkpoint`` drive the same network at the
             same seed index (a variant and its base).
+        block: arms with the same non-empty ``block`` share the upstream training of each seed
+            index (its name says what they share, e.g. ``perception stage``); resampled on seeds
+            together like a checkpoint group.
     """
 
     X: np.ndarray
     seeds: tuple[int, ...] = (0,)
     trained: bool = True
     checkpoint: str = ""
+    block: str = ""
 
     def __post_init__(self) -> None:
         X = np.asarray(self.X, dtype=np.float64)
@@ -84,6 +93,11 @@ class Arm:
             raise ValueError(f"Arm needs a non-empty (seeds, episodes) matrix with one row per seed index, "
                              f"got shape {X.shape} for seeds {self.seeds}")
         object.__setattr__(self, "X", X)
+
+    @property
+    def links(self) -> set[str]:
+        """What this arm shares with others at each seed index: its checkpoint and its block."""
+        return {f"{what}:{v}" for what, v in (("checkpoint", self.checkpoint), ("block", self.block)) if v}
 
     def rows(self, seeds: tuple[int, ...]) -> np.ndarray:
         """The rows of the given seed indices, ``(len(seeds), E)``."""
@@ -102,7 +116,9 @@ class Interval:
         se: standard error of the statistic (of its log for a ratio).
         df: degrees of freedom of the t quantile.
         log: the interval was built on the log scale (a ratio).
-        paired_seeds: the two arms share checkpoints and were resampled with the same seeds.
+        paired_seeds: the arms share checkpoints or a seed block and were resampled with the same seeds.
+        block: the seed block(s) that paired arms of different checkpoints (``""`` when only a
+            shared checkpoint did, or nothing was paired).
     """
 
     mean: float
@@ -114,6 +130,7 @@ class Interval:
     df: float = math.inf
     log: bool = False
     paired_seeds: bool = False
+    block: str = ""
 
     def text(self, digits: int = 3) -> str:
         return f"{self.mean:.{digits}f} [{self.lo:.{digits}f}, {self.hi:.{digits}f}]"
@@ -189,9 +206,10 @@ def is_trained(name: str) -> bool:
 
 
 def arms(controllers: dict[str, dict[str, Any]], names: tuple[str, ...], key: str,
-         name_of: Callable[[str], str] = str) -> tuple[Arm, ...]:
+         name_of: Callable[[str], str] = str, block_of: Callable[[str], str] | None = None) -> tuple[Arm, ...]:
     """The arms of ``names`` on the episodes every seed of every one of them ran (``name_of``
-    names a method in the error messages).
+    names a method in the error messages, ``block_of`` gives its seed block, ``""`` for none;
+    without it no arm is in a block).
 
     Two arms keep a common checkpoint group only if results.json does not contradict it (their
     ``checkpoint_sha256`` differ at a seed both ran).
@@ -213,29 +231,47 @@ def arms(controllers: dict[str, dict[str, Any]], names: tuple[str, ...], key: st
                     shas[a][k] and shas[b].get(k) and shas[a][k] != shas[b][k] for k in shas[a]):
                 groups[b] = f"{groups[b]}:{b}"
     return tuple(Arm(np.array([[r[e] for e in common] for r in rows[n].values()]), tuple(rows[n]),
-                     is_trained(n), groups[n]) for n in names)
+                     is_trained(n), groups[n], block_of(n) if block_of else "") for n in names)
 
 
 # ---------------------------------------------------------------------------- the interval
 
 
+def _linked(arms: tuple[Arm, ...], i: int) -> list[int]:
+    """The arm indices linked to arm ``i`` by a shared checkpoint or block, transitively (``i`` included)."""
+    members, todo = {i}, [i]
+    while todo:
+        links = arms[todo.pop()].links
+        new = [j for j, b in enumerate(arms) if j not in members and links & b.links]
+        members.update(new)
+        todo += new
+    return sorted(members)
+
+
 def _aligned(arms: tuple[Arm, ...]) -> tuple[tuple[Arm, ...], list[list[int]]]:
-    """The arms with every checkpoint group cut to the seed indices all its members ran, and the
-    seed groups ``[arm indices]``: the members of a checkpoint group together, every other
-    trained arm alone (untrained arms have no seed level)."""
+    """The arms with every seed group cut to the seed indices all its members ran, and the seed
+    groups ``[arm indices]``: the arms linked by a shared checkpoint or seed block together,
+    every other trained arm alone (untrained arms have no seed level)."""
     out, groups, done = list(arms), [], set()
     for i, a in enumerate(arms):
         if i in done or not a.trained:
             continue
-        members = [j for j, b in enumerate(arms) if j == i or (a.checkpoint and b.checkpoint == a.checkpoint)]
+        members = _linked(arms, i)
         done.update(members)
         seeds = tuple(k for k in a.seeds if all(k in arms[j].seeds for j in members))
         if not seeds:
-            raise ValueError("arms that share a checkpoint have no training seed in common")
+            raise ValueError("arms that share a checkpoint or a seed block have no training seed in common")
         for j in members:
-            out[j] = Arm(arms[j].rows(seeds), seeds, arms[j].trained, arms[j].checkpoint)
+            out[j] = replace(arms[j], X=arms[j].rows(seeds), seeds=seeds)
         groups.append(members)
     return tuple(out), groups
+
+
+def _pairing_block(arms: tuple[Arm, ...], groups: list[list[int]]) -> str:
+    """The seed block(s) behind the seed groups whose members are not all one checkpoint."""
+    blocks = {arms[j].block for g in groups if len(g) > 1 and (len({arms[j].checkpoint for j in g}) > 1
+                                                               or not arms[g[0]].checkpoint) for j in g}
+    return ", ".join(sorted(blocks - {""}))
 
 
 def _interaction(L: np.ndarray) -> float:
@@ -283,7 +319,7 @@ def _interval(arms: tuple[Arm, ...], stat, weights, n_boot: int, level: float, s
     paired = any(len(m) > 1 for m in groups)
     if log:
         point, lo, hi = math.exp(point), math.exp(lo), math.exp(hi)
-    return Interval(point, lo, hi, n_seeds, E, math.sqrt(V), df, log, paired)
+    return Interval(point, lo, hi, n_seeds, E, math.sqrt(V), df, log, paired, _pairing_block(arms, groups))
 
 
 def mean_interval(arm: Arm, n_boot: int = N_BOOT, level: float = LEVEL, seed: int = SEED) -> Interval:

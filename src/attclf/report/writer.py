@@ -38,8 +38,13 @@ def table1_text(run_dir: str | Path) -> str:
 
 
 def claims_notes(run: RunFolder) -> list[str]:
-    """The lines the claims table adds about this run: episode counts that differ between controllers."""
-    lines = (episode_count_line(run.results, "normal"), episode_count_line(run.results_glare, "sun glare"))
+    """The lines the claims table adds about this run: episode counts that differ between
+    controllers, and the image policies' pairing on seeds when they share a perception stage."""
+    lines = [episode_count_line(run.results, "normal"), episode_count_line(run.results_glare, "sun glare")]
+    if run.seed_block("att-clf-image"):
+        lines.append("the image policies of training seed k all start from seed k's perception stage "
+                     "(perception: pretrained): compared with each other they are paired on training seeds "
+                     "(a blocked design; docs/report.md)")
     return [line for line in lines if line]
 
 
@@ -73,7 +78,7 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
     root = run.root
     t1 = table1(run.results)
     t2 = table2(run.results, run.results_glare)
-    claims = check_claims(run.results, run.results_glare)
+    claims = check_claims(run.results, run.results_glare, run.seed_block)
     metrics = [metrics_table(res, title, key) for res, title, key in (
         (run.results, "All metrics: normal scenario", "metrics-normal"),
         (run.results_glare, "All metrics: sun glare", "metrics-glare")) if res is not None]
