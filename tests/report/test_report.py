@@ -25,6 +25,7 @@ from attclf.report import (
 )
 from attclf.report.claims import ClaimRow, decide, family_line
 from attclf.report.html import markdown_to_html
+from attclf.report.writer import claims_notes
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -240,6 +241,41 @@ def test_claims_on_crafted_numbers():
     assert "paired on seeds and episodes" in up.detail
     fewer = next(r for c, r in rows.items() if "fewer interventions" in c and "normal" in c)
     assert fewer.verdict == "holds" and fewer.paper.startswith("1.6 vs 4.0")
+
+
+@pytest.mark.parametrize("perception", ["pretrained", "none", None])
+def test_a_run_with_a_perception_stage_pairs_its_image_policies_on_seeds(tmp_path: Path, perception: str | None):
+    """``perception: pretrained`` in the run's config (stages.json): every image policy of seed k
+    starts from seed k's perception stage, so the claims between image policies are paired on
+    seeds. The fake run's seed spread is shared by every method (SPREAD), so the pairing removes
+    it: the ratio claim that the spread kept inconclusive is decided."""
+    (tmp_path / "results.json").write_text(json.dumps(_results()))
+    (tmp_path / "results_sun-glare.json").write_text(json.dumps(_glare()))
+    if perception is not None:
+        (tmp_path / "stages.json").write_text(json.dumps({"config": {"preset": "study", "perception": perception},
+                                                          "done": {}}))
+    run = load_run(tmp_path)
+    blocked = perception == "pretrained"
+    for name in ("v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image", "att-clf-image+up", "e2e-clf+oracle",
+                 "att-clf-state+perception"):
+        assert (run.seed_block(name) == "perception stage") is blocked, name
+    assert not any(run.seed_block(n) for n in ("att-clf-state", "nmpc", "clf", "cbf-clf", "unknown"))
+    rows = {r.claim: r for r in check_claims(run.results, run.results_glare, run.seed_block)}
+    plain = {r.claim: r for r in check_claims(run.results, run.results_glare)}
+    image = rows["mean deviation: att-CLF (image) < E2E-CLF < V-E2E"]
+    shared = "3 seeds × 3 episodes, paired on seeds (shared perception stage) and episodes"
+    assert (shared in image.detail) is blocked
+    assert ("seeds drawn per method" in image.detail) is not blocked
+    state = rows["mean deviation: NMPC < att-CLF (state) < CLF"]  # no image policy: unchanged before Holm
+    assert (state.detail, state.p) == (plain[state.claim].detail, plain[state.claim].p)
+    assert "seeds drawn per method" in state.detail
+    up = next(r for c, r in rows.items() if c.startswith("uncertainty propagation lowers"))
+    assert "paired on seeds and episodes" in up.detail and "shared" not in up.detail  # one checkpoint
+    ratio = "mean deviation ratio att-CLF (image) / E2E-CLF at most the paper's"
+    assert plain[ratio].verdict == "inconclusive"
+    assert rows[ratio].verdict == ("does not hold" if blocked else "inconclusive")
+    note = any("perception stage" in line for line in claims_notes(run))
+    assert note is blocked
 
 
 def test_claim_with_overlapping_episodes_is_inconclusive():

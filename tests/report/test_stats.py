@@ -118,6 +118,71 @@ def test_a_variant_on_its_base_checkpoint_is_paired_on_seeds():
     assert verdict(paired) == "holds" and verdict(unpaired) == "inconclusive"
 
 
+def test_a_seed_block_pairs_different_networks_on_seeds():
+    """Two image policies of separate checkpoints that start from the same perception stage per
+    seed: the stage's quality (a seed effect both share) dominates. Blocked on seeds the shared
+    effect cancels and the interval still covers the truth at the nominal level; drawn per method
+    it carries the shared effect twice."""
+    trials, S, E = 200, 5, 50
+    rng = np.random.default_rng(11)
+    stage = rng.normal(0, 0.08, (trials, S, 1))  # the perception stage of seed k, shared
+    episodes = rng.normal(0, 0.1, (trials, 1, E))
+    A = 0.25 + stage + rng.normal(0, 0.01, (trials, S, 1)) + episodes + rng.normal(0, 0.05, (trials, S, E))
+    B = 0.30 + stage + rng.normal(0, 0.01, (trials, S, 1)) + episodes + rng.normal(0, 0.05, (trials, S, E))
+    seeds = tuple(range(S))
+    covered, widths = {"blocked": 0, "per method": 0}, {"blocked": 0.0, "per method": 0.0}
+    for t in range(trials):
+        for how, block in (("blocked", "perception stage"), ("per method", "")):
+            d = difference_interval(Arm(A[t], seeds, checkpoint="a", block=block),
+                                    Arm(B[t], seeds, checkpoint="b", block=block), n_boot=N_BOOT, seed=t)
+            assert d.paired_seeds == bool(block) and d.block == block and d.seeds == S
+            assert d.mean == pytest.approx(A[t].mean() - B[t].mean())
+            covered[how] += d.lo <= -0.05 <= d.hi
+            widths[how] += (d.hi - d.lo) / trials
+    print(f"\nblocked: coverage {covered['blocked'] / trials:.3f}, width {widths['blocked']:.4f}; seeds per method: "
+          f"coverage {covered['per method'] / trials:.3f}, width {widths['per method']:.4f} (nominal {LEVEL})")
+    assert 0.90 <= covered["blocked"] / trials <= 0.98
+    assert widths["blocked"] < 0.5 * widths["per method"]
+
+
+def test_a_block_changes_nothing_where_it_pairs_nothing_new():
+    """A block on one arm only, or on a variant and its base (already one checkpoint group),
+    gives the interval without it."""
+    rng = np.random.default_rng(12)
+    X, Y = (0.3 + rng.normal(0, 0.05, (3, 1)) + rng.normal(0, 0.05, (3, 20)) for _ in range(2))
+    for a, b, a_blocked, b_blocked in (
+            (Arm(X, (0, 1, 2), checkpoint="m"), Arm(Y, (0, 1, 2), checkpoint="n"),
+             Arm(X, (0, 1, 2), checkpoint="m", block="p"), Arm(Y, (0, 1, 2), checkpoint="n")),
+            (Arm(X, (0, 1, 2), checkpoint="m"), Arm(Y, (0, 1, 2), checkpoint="m"),
+             Arm(X, (0, 1, 2), checkpoint="m", block="p"), Arm(Y, (0, 1, 2), checkpoint="m", block="p"))):
+        assert difference_interval(a_blocked, b_blocked) == difference_interval(a, b)
+        assert ratio_interval(a_blocked, b_blocked) == ratio_interval(a, b)
+
+
+def test_results_json_blocks_come_from_block_of():
+    """``arms(..., block_of)`` puts the methods in their blocks; a block is cut to the seed
+    indices all its members ran, and links across checkpoints transitively."""
+    def ctrl(values: np.ndarray) -> dict:
+        return {"episodes": [{"seed": 1000 + i, "mean_abs_d": float(v)} for i, v in enumerate(values)]}
+
+    rng = np.random.default_rng(13)
+    ctrls = {}
+    for k, stage in enumerate((0.0, 0.2, 0.4)):
+        for name, mu in (("v-e2e", 0.5), ("att-clf-image", 0.3), ("att-clf-image+up", 0.28), ("nmpc", 0.01)):
+            if (name, k) not in (("att-clf-image", 2), ("att-clf-image+up", 2), ("nmpc", 1), ("nmpc", 2)):
+                ctrls[name if k == 0 else f"{name}@{k}"] = ctrl(mu + stage + rng.normal(0, 0.01, 10))
+    names = ("att-clf-image+up", "v-e2e", "att-clf-image", "nmpc")
+    blocks = {"v-e2e": "perception stage", "att-clf-image": "perception stage", "att-clf-image+up": "perception stage"}
+    up, v, image, nmpc = arms(ctrls, names, "mean_abs_d", block_of=lambda n: blocks.get(n, ""))
+    assert up.block == v.block == image.block == "perception stage" and nmpc.block == ""
+    assert up.checkpoint == image.checkpoint != v.checkpoint and v.seeds == (0, 1, 2)
+    d = difference_interval(up, v)  # linked through the block, on the two seeds both ran
+    assert d.paired_seeds and d.block == "perception stage" and d.seeds == 2
+    assert d.mean == pytest.approx(up.X.mean() - v.X[:2].mean())
+    assert difference_interval(up, image).block == ""  # one checkpoint: paired without the block
+    assert all(a.block == "" for a in arms(ctrls, names, "mean_abs_d"))
+
+
 def test_results_json_names_decide_the_pairing():
     """``+up`` / ``+oracle`` pair with their base (registry names); other methods do not; a
     recorded checkpoint hash that differs overrides the names."""

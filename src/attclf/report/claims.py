@@ -214,8 +214,9 @@ def claims_table(rows: list[ClaimRow], extra_notes: list[str] | None = None) -> 
                  [[r.claim, r.paper, r.ours, r.verdict, _p_text(r.p_holm), r.detail] for r in rows],
                  [f"ours: mean [{pct} interval] over training seeds and held-out episodes (a ratio: the ratio "
                   f"[{pct} interval of the ratio]); intervals are not adjusted for multiplicity, the verdicts are",
-                  "intervals: training seeds and episodes resampled (a variant with its base on the same seeds and "
-                  "episodes, other methods on the same episodes), small-sample t correction (docs/report.md)",
+                  "intervals: training seeds and episodes resampled (a variant with its base, and the methods of "
+                  "one seed block, on the same seeds and episodes, other methods on the same episodes), "
+                  "small-sample t correction (docs/report.md)",
                   family_line(rows),
                   "the paper's interventions and glare numbers come from its real car, ours from the simulator",
                   *(extra_notes or [])],

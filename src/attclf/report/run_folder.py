@@ -25,7 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from attclf.errors import UserError
-from attclf.methods import COMPARISON_NAMES, IMAGE_KINDS, POLICY_KINDS, ROBUSTNESS_NAMES, policy_kind, split_name
+from attclf.methods import (
+    COMPARISON_NAMES,
+    IMAGE_KINDS,
+    POLICY_KINDS,
+    ROBUSTNESS_NAMES,
+    policy_kind,
+    split_name,
+)
 
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
