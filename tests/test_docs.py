@@ -175,7 +175,7 @@ def check_checkpoint_path(path: str, where: str) -> None:
             f"{where}: {path} is not runs/<run>/train/perception[@k]/perception.pt")
         return
     if parts[0] == "runs":
-        kinds = re.findall(r"[a-z_]+", parts[3]) if len(parts) == 5 else []
+        kinds = re.findall(r"[a-z][a-z0-9_]*", parts[3]) if len(parts) == 5 else []
         assert len(parts) == 5 and parts[2] == "train" and kinds and set(kinds) <= set(POLICY_KINDS), (
             f"{where}: {path} is not runs/<run>/train/<kind>/{parts[-1]} (kinds {list(POLICY_KINDS)})")
 

@@ -220,7 +220,16 @@ def test_steering_rate_weight_smooths_the_labels():
     assert jumps[0] > jumps[1] > jumps[2]
 
 
-def test_ctrl_c_during_a_solve_is_delivered():
+@pytest.fixture
+def sigint_raises():
+    """SIGINT raising KeyboardInterrupt, as in an interactive Python, also where the test process
+    inherited it ignored (a shell's background job)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_during_a_solve_is_delivered(sigint_raises):
     # CasADi runs Python's signal handlers inside a solve and clears the KeyboardInterrupt they
     # raise; the controller must hand the interrupt on once the solve returns.
     nmpc = NMPCController()
@@ -239,7 +248,7 @@ def test_ctrl_c_during_a_solve_is_delivered():
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
 
 
-def test_deferred_interrupt_runs_the_previous_handler_after_the_block():
+def test_deferred_interrupt_runs_the_previous_handler_after_the_block(sigint_raises):
     from attclf.control.nmpc import _interrupts_deferred
 
     with pytest.raises(KeyboardInterrupt), _interrupts_deferred():

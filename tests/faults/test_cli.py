@@ -73,8 +73,11 @@ def test_keyboard_interrupt_in_any_subcommand(name, monkeypatch, capsys):
 
 def _spawn(args: list[str], cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(SRC), "ATTCLF_TRACEBACK": "0"}
+    # A shell's background job inherits SIGINT ignored, and Python then keeps ignoring it: the
+    # child gets the default disposition back, so Ctrl-C reaches it as it reaches a user's command.
     return subprocess.Popen([sys.executable, "-m", "attclf.cli", *args], cwd=cwd, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def test_sigint_mid_work_gives_the_resume_hint(tmp_path):
