@@ -39,7 +39,7 @@ def main() -> None:
         run_episode,
     )
     from attclf.experiments.config import GLARE_METHODS, KINDS, NORMAL_METHODS, ReproduceConfig
-    from attclf.experiments.reproduce import controller_specs
+    from attclf.experiments.plan import controller_specs
     from attclf.experiments.threads import torch_threads
     from attclf.methods import policy_kind
     from attclf.policies import PolicyConfig, build_policy

@@ -16,7 +16,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
     import torch
 
     import attclf.data
-    from attclf.experiments.reproduce import train_config
+    from attclf.experiments.plan import train_config
     from attclf.policies.checkpoint import load_checkpoint
     from attclf.training import fit, open_datasets
 
@@ -110,7 +110,7 @@ def test_notes_flag_blind_and_shortcut_policies():
 
 
 def test_study_preset_plans_every_learned_policy_with_five_seeds(tmp_path):
-    from attclf.experiments.reproduce import make_plan
+    from attclf.experiments.plan import make_plan
 
     cfg = ReproduceConfig(preset="study", output=str(tmp_path / "study"))
     plan = make_plan(cfg)

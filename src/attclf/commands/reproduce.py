@@ -13,7 +13,8 @@ import argparse
 from attclf.commands._output import writable_dir
 from attclf.config import ArgumentParser, add_dataclass_args, dataclass_from_args
 from attclf.experiments.config import ReproduceConfig
-from attclf.experiments.reproduce import make_plan, reproduce
+from attclf.experiments.plan import make_plan
+from attclf.experiments.reproduce import reproduce
 
 
 def main(argv: list[str] | None = None) -> int:
