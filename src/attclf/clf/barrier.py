@@ -193,37 +193,48 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
         if float((1 - x[..., D] * kappa).min()) < params.singularity_margin:
             raise ValueError("1 - d*kappa is below the singularity margin")
     s, d, mu, v, delta = (x[..., i].unsqueeze(-1) for i in (S, D, MU, V, DELTA))
-    kappa = kappa.unsqueeze(-1)
-    a = params.l_r / params.wheelbase
-    beta = slip_angle(delta, params, TORCH_OPS)
-    tan_d = torch.tan(delta)
-    dbeta = a / torch.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
-    sin_t, cos_t = torch.sin(mu + beta), torch.cos(mu + beta)
-    inv_D = 1 / (1 - d * kappa)
+    motion = _motion(d, mu, v, delta, kappa.unsqueeze(-1), params, TORCH_OPS)
+    a_s, a_d = obstacles[..., 2], obstacles[..., 3]
+    rs, rd = (s - obstacles[..., 0]) / a_s, (d - obstacles[..., 1]) / a_d  # scaled offsets (..., K)
+    # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
+    N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1).clamp(min=1e-9)
+    Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, a_s, a_d, motion)
+    return BarrierTerms(N - 1, Lfb, Lf2b, torch.stack((LgLfb_a, LgLfb_w), dim=-1))
 
+
+def _motion(d, mu, v, delta, kappa, params: VehicleParams, ops) -> tuple:
+    """What the barrier's Lie derivatives need of the plant (eq. 12), written once over ``ops``
+    (tensors or floats): ``s'``, ``d'``, the drift of ``s''`` and ``d''``, and their
+    derivatives by ``(u_a, u_omega)``."""
+    a = params.l_r / params.wheelbase
+    beta = slip_angle(delta, params, ops)
+    tan_d = ops.tan(delta)
+    dbeta = a / ops.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
+    sin_t, cos_t = ops.sin(mu + beta), ops.cos(mu + beta)
+    inv_D = 1 / (1 - d * kappa)
     s_dot = v * cos_t * inv_D
     d_dot = v * sin_t
-    mu_dot = v * torch.sin(beta) / params.l_r - kappa * s_dot
+    mu_dot = v * ops.sin(beta) / params.l_r - kappa * s_dot
     d_dd0 = v * cos_t * mu_dot
     s_dd0 = (-v * sin_t * mu_dot + v * cos_t * kappa * d_dot * inv_D) * inv_D
     # d(s'', d'') / d(u_a, u_omega)
     ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
     dd_ua, dd_uw = sin_t, v * cos_t * dbeta
+    return s_dot, d_dot, s_dd0, d_dd0, ds_ua, ds_uw, dd_ua, dd_uw
 
-    n, a_s, a_d = POWER, obstacles[..., 2], obstacles[..., 3]
-    rs, rd = (s - obstacles[..., 0]) / a_s, (d - obstacles[..., 1]) / a_d  # scaled offsets (..., K)
-    # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
-    N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=n, dim=-1).clamp(min=1e-9)
-    ts, td = rs / N, rd / N
-    b = N - 1
+
+def _lie(ts, td, N, a_s, a_d, motion: tuple) -> tuple:
+    """``(L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` of the superellipse norm ``N`` at
+    the normalised offsets ``ts = rs / N``, ``td = rd / N`` (tensors or floats)."""
+    s_dot, d_dot, s_dd0, d_dd0, ds_ua, ds_uw, dd_ua, dd_uw = motion
+    n = POWER
     b_s, b_d = ts ** (n - 1) / a_s, td ** (n - 1) / a_d
     b_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / (N * a_s**2)
     b_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / (N * a_d**2)
     b_sd = -(n - 1) * (ts * td) ** (n - 1) / (N * a_s * a_d)
     Lfb = b_s * s_dot + b_d * d_dot
     Lf2b = b_ss * s_dot**2 + 2 * b_sd * s_dot * d_dot + b_dd * d_dot**2 + b_s * s_dd0 + b_d * d_dd0
-    LgLfb = torch.stack((b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw), dim=-1)
-    return BarrierTerms(b, Lfb, Lf2b, LgLfb)
+    return Lfb, Lf2b, b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw
 
 
 def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequence[float]],
@@ -244,19 +255,7 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
         One ``(b, L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` per obstacle.
     """
     s, d, mu, v, delta = x
-    a = params.l_r / params.wheelbase
-    beta = slip_angle(delta, params, MATH_OPS)
-    tan_d = math.tan(delta)
-    dbeta = a / math.cos(delta) ** 2 / (1 + (a * tan_d) ** 2)
-    sin_t, cos_t = math.sin(mu + beta), math.cos(mu + beta)
-    inv_D = 1 / (1 - d * kappa)
-    s_dot = v * cos_t * inv_D
-    d_dot = v * sin_t
-    mu_dot = v * math.sin(beta) / params.l_r - kappa * s_dot
-    d_dd0 = v * cos_t * mu_dot
-    s_dd0 = (-v * sin_t * mu_dot + v * cos_t * kappa * d_dot * inv_D) * inv_D
-    ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
-    dd_ua, dd_uw = sin_t, v * cos_t * dbeta
+    motion = _motion(d, mu, v, delta, kappa, params, MATH_OPS)
     n, out = POWER, []
     for s_o, d_o, a_s, a_d in obstacles:
         rs, rd = (s - s_o) / a_s, (d - d_o) / a_d
@@ -264,14 +263,8 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
         # torch's would give inf
         big = max(abs(rs), abs(rd))
         N = max(big * ((rs / big) ** n + (rd / big) ** n) ** (1 / n) if big > 0 else 0.0, 1e-9)
-        ts, td = rs / N, rd / N
-        b_s, b_d = ts ** (n - 1) / a_s, td ** (n - 1) / a_d
-        b_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / (N * a_s**2)
-        b_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / (N * a_d**2)
-        b_sd = -(n - 1) * (ts * td) ** (n - 1) / (N * a_s * a_d)
-        Lfb = b_s * s_dot + b_d * d_dot
-        Lf2b = b_ss * s_dot**2 + 2 * b_sd * s_dot * d_dot + b_dd * d_dot**2 + b_s * s_dd0 + b_d * d_dd0
-        out.append((N - 1, Lfb, Lf2b, b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw))
+        Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, a_s, a_d, motion)
+        out.append((N - 1, Lfb, Lf2b, LgLfb_a, LgLfb_w))
     return out
 
 
