@@ -16,6 +16,24 @@ from attclf.sim.scene import SceneConfig
 from attclf.state import InitialStateConfig
 
 
+def _check_storage(cfg) -> None:
+    """The checks a dataset config of either kind shares: split shares, compression, output
+    folder, backend (``ValueError`` naming the config's class and the field)."""
+    name = type(cfg).__name__
+    if len(cfg.split) != 3 or min(cfg.split) < 0 or not math.isclose(sum(cfg.split), 1.0, abs_tol=1e-9):
+        raise ValueError(f"{name}.split must be three shares >= 0 summing to 1, got {cfg.split!r}")
+    if cfg.compression not in ("gzip", "lzf"):
+        raise ValueError(f"{name}.compression must be 'gzip' or 'lzf', got {cfg.compression!r}")
+    if not 1 <= cfg.compression_level <= 9:
+        raise ValueError(f"{name}.compression_level must be in 1..9, got {cfg.compression_level!r}")
+    if not cfg.output:
+        raise ValueError(f"{name}.output must name a folder")
+    if cfg.backend not in ("local", "ray"):
+        raise ValueError(f"{name}.backend must be 'local' or 'ray', got {cfg.backend!r}")
+    if cfg.address and cfg.backend != "ray":
+        raise ValueError(f"{name}: --address {cfg.address!r} needs --backend ray")
+
+
 @dataclass(frozen=True)
 class DisturbanceConfig:
     """Disturbances injected into the executed action, so the data show recoveries.
@@ -129,20 +147,9 @@ class GenerateConfig:
         if not (isinstance(self.seed, int) and self.seed >= 0 and self.seed + self.episodes <= EVAL_SEED_START):
             raise ValueError(f"GenerateConfig: episode seeds [{self.seed}, {self.seed + self.episodes}) must lie in "
                              f"[0, {EVAL_SEED_START}); seeds from {EVAL_SEED_START} up are evaluation's")
-        if len(self.split) != 3 or min(self.split) < 0 or not math.isclose(sum(self.split), 1.0, abs_tol=1e-9):
-            raise ValueError(f"GenerateConfig.split must be three shares >= 0 summing to 1, got {self.split!r}")
-        if self.compression not in ("gzip", "lzf"):
-            raise ValueError(f"GenerateConfig.compression must be 'gzip' or 'lzf', got {self.compression!r}")
-        if not 1 <= self.compression_level <= 9:
-            raise ValueError(f"GenerateConfig.compression_level must be in 1..9, got {self.compression_level!r}")
-        if not self.output:
-            raise ValueError("GenerateConfig.output must name a folder")
         if not math.isclose(self.nmpc.v_target, self.v0):
             raise ValueError(f"GenerateConfig: the expert's v_target {self.nmpc.v_target!r} differs from v0 {self.v0!r}")
-        if self.backend not in ("local", "ray"):
-            raise ValueError(f"GenerateConfig.backend must be 'local' or 'ray', got {self.backend!r}")
-        if self.address and self.backend != "ray":
-            raise ValueError(f"GenerateConfig: --address {self.address!r} needs --backend ray")
+        _check_storage(self)
         try:  # the pose ranges, speeds and camera, checked here rather than in a worker
             self.env_config()
         except ValueError as exc:
@@ -294,18 +301,7 @@ class PerceptionDataConfig:
                              f"got {self.s_margin!r}")
         if not 0.0 <= self.p_glare <= 1.0:
             raise ValueError(f"PerceptionDataConfig.p_glare must be in [0, 1], got {self.p_glare!r}")
-        if len(self.split) != 3 or min(self.split) < 0 or not math.isclose(sum(self.split), 1.0, abs_tol=1e-9):
-            raise ValueError(f"PerceptionDataConfig.split must be three shares >= 0 summing to 1, got {self.split!r}")
-        if self.compression not in ("gzip", "lzf"):
-            raise ValueError(f"PerceptionDataConfig.compression must be 'gzip' or 'lzf', got {self.compression!r}")
-        if not 1 <= self.compression_level <= 9:
-            raise ValueError(f"PerceptionDataConfig.compression_level must be in 1..9, got {self.compression_level!r}")
-        if not self.output:
-            raise ValueError("PerceptionDataConfig.output must name a folder")
-        if self.backend not in ("local", "ray"):
-            raise ValueError(f"PerceptionDataConfig.backend must be 'local' or 'ray', got {self.backend!r}")
-        if self.address and self.backend != "ray":
-            raise ValueError(f"PerceptionDataConfig: --address {self.address!r} needs --backend ray")
+        _check_storage(self)
 
     def env_config(self) -> EnvConfig:
         """The simulator configuration whose camera, road and scene distributions the frames use."""

@@ -14,13 +14,10 @@ so an interrupted and resumed run gives the same frames as an uninterrupted one.
 from __future__ import annotations
 
 import copy
-import dataclasses
-import fcntl
 import io
 import json
 import math
 import multiprocessing as mp
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,24 +26,17 @@ from typing import Any
 import h5py
 import numpy as np
 
-from attclf.atomic import stale_temps, write_bytes
+from attclf.atomic import write_bytes
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
-from attclf.data.config import RESUME_MAY_CHANGE, RUN_ONLY, GenerateConfig
+from attclf.data.config import GenerateConfig
+from attclf.data.folder import dataset_folder, dataset_identity, stored_config
 from attclf.data.schema import (
-    CHUNK_GLOB,
     FALLBACKS,
     FORMAT_VERSION,
-    MANIFEST,
-    DatasetError,
-    check_identity,
-    check_manifest_identity,
     chunk_name,
     open_chunk,
-    read_manifest,
-    run_identity,
     stamp_identity,
-    write_json_atomic,
 )
 from attclf.dynamics import STATE_DIM, VehicleParams
 from attclf.sim.core import LaneKeepingCore
@@ -54,7 +44,6 @@ from attclf.sim.render import Renderer
 from attclf.workers import in_process, run_tasks
 
 #: The dataset kind in a guided dataset's identity.
-KIND = "guided"
 
 
 def _clones(base: NMPCController, n: int) -> list[NMPCController]:
@@ -235,17 +224,6 @@ def _jsonable(v: Any) -> Any:
     raise TypeError(f"cannot store {type(v).__name__} in the scene record")
 
 
-def dataset_identity(cfg: GenerateConfig) -> dict[str, Any]:
-    """The identity every chunk of ``cfg``'s dataset carries (:func:`attclf.data.schema.run_identity`)."""
-    # Other dataset kinds written by this machinery (perception frames) name their own kind.
-    return run_identity(getattr(cfg, "kind", KIND), _comparable(_stored_config(cfg)), cfg.seed)
-
-
-def _stored_config(cfg: GenerateConfig) -> dict[str, Any]:
-    # tuples -> lists, as stored; how the run is executed is not part of the dataset
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
-
-
 def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: int, elapsed_s: float) -> ChunkResult:
     """Write one chunk atomically (:func:`attclf.atomic.atomic_path`: a per-process temporary
     file, flushed, fsynced, renamed), stamped with the dataset's identity."""
@@ -275,7 +253,7 @@ def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: 
                         "n_episodes": len(arrays["episodes/id"]), "failures": failures, "terminated": terminated,
                         "state_fields": json.dumps(["s", "d", "mu", "v", "delta", "kappa"]),
                         "fallbacks": json.dumps(list(FALLBACKS)), "elapsed_s": elapsed_s,
-                        "config": json.dumps(_stored_config(cfg), sort_keys=True)})
+                        "config": json.dumps(stored_config(cfg), sort_keys=True)})
         stamp_identity(f.attrs, dataset_identity(cfg), chunk)
         # Written last: a reader that finds it knows every dataset above is whole.
         f.attrs["complete"] = True
@@ -365,55 +343,10 @@ class GenerateSummary:
         return self.frames / self.elapsed_s if self.elapsed_s > 0 else math.nan
 
 
-def _comparable(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in RESUME_MAY_CHANGE}
-
-
-def _check_or_write_manifest(cfg: GenerateConfig, out: Path) -> None:
-    mine = _stored_config(cfg)
-    if (out / MANIFEST).exists():
-        manifest = read_manifest(out)
-        check_manifest_identity(out / MANIFEST, manifest)
-        theirs = manifest["config"]
-        diff = sorted(k for k in set(_comparable(mine)) | set(_comparable(theirs)) if mine.get(k) != theirs.get(k))
-        if diff:
-            raise DatasetError(f"{out / MANIFEST}: the folder holds a dataset made with another config (fields "
-                               f"{diff} differ); choose another --output or the same settings to resume")
-        return
-    write_json_atomic(out / MANIFEST, {"format_version": FORMAT_VERSION, "config": mine, "n_chunks": cfg.n_chunks,
-                                       "episodes": cfg.episodes, "chunk_glob": CHUNK_GLOB,
-                                       "identity": dataset_identity(cfg)})
-
-
 def generate(cfg: GenerateConfig) -> GenerateSummary:
     """Generate (or finish) the dataset of ``cfg`` in ``cfg.output``; see the module docstring."""
     t0 = time.perf_counter()
-    out = Path(cfg.output)
-    existing = next((p for p in (out, *out.parents) if p.exists()), Path("."))
-    if not existing.is_dir():
-        raise DatasetError(f"--output {cfg.output!r}: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise DatasetError(f"--output {cfg.output!r}: {existing} is not writable")
-    out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")  # noqa: SIM115 - the flock lives as long as this handle, closed in `finally`
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError as exc:
-        lock.close()
-        raise DatasetError(f"{out}: another `attclf generate` is writing this folder") from exc
-    try:
-        _check_or_write_manifest(cfg, out)
-        for stale in stale_temps(out):
-            stale.unlink()  # a chunk of a killed run: redone from scratch below
-        done = []
-        identity = dataset_identity(cfg)
-        for c in range(cfg.n_chunks):
-            path = out / chunk_name(c)
-            if path.exists():
-                # A complete-named but unreadable or foreign file is an error, not redone or reused silently.
-                with open_chunk(path) as f:
-                    check_identity(path, f.attrs, identity, c)
-                done.append(c)
+    with dataset_folder(cfg) as (out, done):
         pending = [c for c in range(cfg.n_chunks) if c not in set(done)]
         expected = sum(len(cfg.chunk_episodes(c)) for c in pending) * cfg.steps
         new = _run(cfg, pending, expected)
@@ -422,9 +355,6 @@ def generate(cfg: GenerateConfig) -> GenerateSummary:
             with open_chunk(out / chunk_name(c)) as f:
                 total_frames += int(f.attrs["n_frames"])
                 total_failures += int(f.attrs["failures"])
-    finally:
-        fcntl.flock(lock, fcntl.LOCK_UN)
-        lock.close()
     return GenerateSummary(out, len(done), new, sum(r.frames for r in new), sum(r.failures for r in new),
                            time.perf_counter() - t0, total_frames, total_failures)
 

@@ -16,7 +16,6 @@ and its scores.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
 import os
@@ -187,35 +186,11 @@ class PerceptionSummary:
 def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
     """Render (or finish) the perception frames of ``cfg`` in ``cfg.output``; resumable: chunks
     whose file exists are kept, leftovers of a killed run are discarded."""
-    from attclf.atomic import stale_temps
-    from attclf.data.generation import _check_or_write_manifest, dataset_identity
-    from attclf.data.schema import check_identity
+    from attclf.data.folder import dataset_folder
     from attclf.workers import run_tasks
 
     t0 = time.perf_counter()
-    out = Path(cfg.output)
-    existing = next((p for p in (out, *out.parents) if p.exists()), Path("."))
-    if not existing.is_dir():
-        raise DatasetError(f"--output {cfg.output!r}: {existing} is a file, not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "w")  # noqa: SIM115  (held across the whole call, released in finally)
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError as exc:
-        lock.close()
-        raise DatasetError(f"{out}: another `attclf generate` is writing this folder") from exc
-    try:
-        _check_or_write_manifest(cfg, out)  # type: ignore[arg-type]  # reads the fields both kinds share
-        for stale in stale_temps(out):
-            stale.unlink()
-        done = []
-        identity = dataset_identity(cfg)  # type: ignore[arg-type]
-        for c in range(cfg.n_chunks):
-            path = out / chunk_name(c)
-            if path.exists():
-                with open_chunk(path) as f:  # a foreign or unreadable chunk is an error, not reused
-                    check_identity(path, f.attrs, identity, c)
-                done.append(c)
+    with dataset_folder(cfg) as (out, done):
         pending = [c for c in range(cfg.n_chunks) if c not in set(done)]
         results: list[Any] = []
         workers = min(cfg.workers, len(pending))
@@ -230,9 +205,6 @@ def generate_perception(cfg: PerceptionDataConfig) -> PerceptionSummary:
         for c in range(cfg.n_chunks):
             with open_chunk(out / chunk_name(c)) as f:
                 total += int(f.attrs["n_frames"])
-    finally:
-        fcntl.flock(lock, fcntl.LOCK_UN)
-        lock.close()
     return PerceptionSummary(out, len(done), len(results), sum(r.frames for r in results),
                              time.perf_counter() - t0, total)
 
