@@ -119,7 +119,7 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
     stage (single frames), by road marking and by |d| bin ("" when the split is empty)."""
     from attclf.data.perception import load_frames
     from attclf.data.schema import DatasetError
-    from attclf.training.perception import estimator, format_scores, score, score_windows
+    from attclf.training.perception import format_scores, score, score_windows
 
     try:
         test = load_frames(cfg.run_dir / "data", "test")
@@ -130,11 +130,9 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
             if k in ("e2e_clf", "e2e_clf_uref", "att_clf_image")}
     path = perception_checkpoint(cfg)
     if cfg.perception == "pretrained" and path.exists():
-        import torch
+        from attclf.policies.modular import load_perception_net
 
-        net = estimator(perception_config(cfg))
-        net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True)["model"])
-        rows["perception stage (single frame)"] = score(net, test)
+        rows["perception stage (single frame)"] = score(load_perception_net(path), test)
     return "\n" + format_scores(rows, f"Perception on the test split ({len(test)} frames, "
                                        f"{len(set(test.road.tolist()))} episodes; seed 0)")
 

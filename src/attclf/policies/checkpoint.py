@@ -171,25 +171,30 @@ def save_checkpoint(path: str | Path, net: PolicyNet, optimizer: torch.optim.Opt
         torch.save(payload, tmp)
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read and validate a checkpoint; adds ``"config"`` (the rebuilt :class:`PolicyConfig`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
+def read_torch_file(path: Path, what: str) -> Any:
+    """``torch.load(path, weights_only=True)`` of an existing file on the CPU, with a one-line
+    :class:`CheckpointError` naming ``what`` the file should have been when it is unreadable
+    (torch's own message is several lines of advice)."""
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         if isinstance(exc, pickle.UnpicklingError) and "Unsupported global" in str(exc):
-            # torch's message is several lines of advice on weights_only; the cause fits in one.
-            raise CheckpointError(f"{path} is not an attclf policy checkpoint: it holds objects other than tensors "
+            raise CheckpointError(f"{path} is not an {what}: it holds objects other than tensors "
                                   f"and plain types, which torch.load(weights_only=True) refuses to run") from exc
         # torch's weights_only advice around the cause: keep the cause alone
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
         causes = [ln for ln in lines if "Weights only load failed" not in ln and "torch.load" not in ln
                   and "weights_only" not in ln]
         first = (causes or lines or [type(exc).__name__])[0][:200]
-        raise CheckpointError(f"{path} is not a readable attclf policy checkpoint ({type(exc).__name__}: "
-                              f"{first})") from exc
+        raise CheckpointError(f"{path} is not a readable {what} ({type(exc).__name__}: {first})") from exc
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read and validate a checkpoint; adds ``"config"`` (the rebuilt :class:`PolicyConfig`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    ckpt = read_torch_file(path, "attclf policy checkpoint")
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an attclf policy checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("format_version") not in READABLE_VERSIONS:

@@ -27,7 +27,12 @@ import numpy as np
 import torch
 
 from attclf.control.base import Observation
-from attclf.policies.checkpoint import CheckpointError, config_from_dict, load_state
+from attclf.policies.checkpoint import (
+    CheckpointError,
+    config_from_dict,
+    load_state,
+    read_torch_file,
+)
 from attclf.policies.controller import LearnedPolicy, observation_inputs
 from attclf.policies.heads import HeadOutputs
 from attclf.policies.policies import PolicyConfig, PolicyInputs, PolicyNet, build_policy
@@ -44,12 +49,7 @@ def load_perception_net(path: str | Path, device: str | torch.device = "cpu") ->
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no perception checkpoint at {path}")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
-        raise CheckpointError(f"{path} is not a readable perception checkpoint ({type(exc).__name__}: "
-                              f"{first})") from exc
+    saved = read_torch_file(path, "perception checkpoint")
     if not (isinstance(saved, dict) and isinstance(saved.get("model"), dict)
             and isinstance(saved.get("config"), dict) and "policy" in saved["config"]):
         raise CheckpointError(f"{path} is not a perception checkpoint (perception.pt of attclf's perception "

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from attclf.data.perception import FrameSet, load_frames
+from attclf.policies.checkpoint import read_torch_file
 from attclf.policies.heads import MultiHeadMLP
 from attclf.policies.policies import PolicyConfig, PolicyInputs, PolicyNet, build_policy
 from attclf.state import DATASET, ESTIMATE
@@ -329,7 +330,7 @@ def load_perception(net: PolicyNet, path: str | Path) -> list[str]:
     the policy's (another backbone or head config)."""
     from dataclasses import replace
 
-    saved = torch.load(path, map_location="cpu", weights_only=True)
+    saved = read_torch_file(Path(path), "perception checkpoint")
     src = build_policy(replace(net.config, kind="att_clf_image"))
     try:
         src.load_state_dict(saved["model"])
