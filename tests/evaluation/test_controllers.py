@@ -17,8 +17,8 @@ from attclf.evaluation import (
     parse_controllers,
     runner,
 )
-from attclf.evaluation.controllers import OracleController
 from attclf.evaluation.episode import episode_options
+from attclf.evaluation.wrappers import OracleController
 
 TIMING = ("inference_ms_median", "inference_ms_p95")
 QUIET = EvaluateConfig(output="", workers=1, progress=False, record_episodes=1)

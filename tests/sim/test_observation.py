@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from attclf.control.base import Observation
-from attclf.evaluation.controllers import OracleController, UncertaintyController
 from attclf.evaluation.episode import make_env
 from attclf.evaluation.suite import SuiteConfig
+from attclf.evaluation.wrappers import OracleController, UncertaintyController
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy
 from attclf.policies.controller import LearnedPolicy
 from attclf.road import Road

@@ -2,7 +2,8 @@
 
 * :mod:`~attclf.evaluation.suite`: :class:`SuiteConfig` (episodes, seeds, dt, scenarios);
 * :mod:`~attclf.evaluation.controllers`: :class:`ControllerSpec` (a named factory), parsing,
-  the uncertainty-propagation and oracle-probe wrappers;
+  checking, building;
+* :mod:`~attclf.evaluation.wrappers`: the uncertainty-propagation and oracle-probe wrappers;
 * :mod:`~attclf.evaluation.episode`: one closed-loop episode in the simulator (the reference);
 * :mod:`~attclf.evaluation.lockstep`: many episodes side by side (batched render, network, QP);
 * :mod:`~attclf.evaluation.rollout`: closed-loop rollouts on the car model alone (no camera);
@@ -23,14 +24,15 @@ import importlib
 
 _EXPORTS = {
     "attclf.workers": ("BACKENDS", "WorkerError"),
-    "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "OracleController",
-                    "UncertaintyController", "build_controller", "check_specs", "parse_controllers"),
+    "controllers": ("DEFAULT_UP_SAMPLES", "ControllerSpec", "EvaluationError", "build_controller", "check_specs",
+                    "parse_controllers"),
     "episode": ("make_env", "run_episode"),
     "lockstep": ("batched", "run_lockstep"),
     "metrics": ("deviation_auc", "deviation_curve", "lambda_grid", "step_deviation", "summarize"),
     "runner": ("EvaluateConfig", "evaluate", "format_table", "partial_path_for", "read_results", "write_results"),
     "smoothness": ("SmoothnessMetrics", "control_smoothness"),
     "suite": ("HELDOUT_SEED", "SCENARIOS", "SuiteConfig"),
+    "wrappers": ("OracleController", "UncertaintyController"),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 

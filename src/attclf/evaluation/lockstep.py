@@ -236,7 +236,7 @@ def batched(controller) -> BatchController | None:
     """The batched form of ``controller`` (see the module docstring), or ``None``: run it per
     episode."""
     from attclf.control.clf_qp import CLFQPController
-    from attclf.evaluation.controllers import OracleController, UncertaintyController
+    from attclf.evaluation.wrappers import OracleController, UncertaintyController
     from attclf.policies.controller import LearnedPolicy
     from attclf.policies.modular import PerceptionStatePolicy
     from attclf.sim.observation import access_of
