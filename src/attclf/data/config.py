@@ -11,7 +11,7 @@ from attclf.data.schema import EVAL_SEED_START
 from attclf.dynamics import VehicleParams
 from attclf.road import RoadConfig
 from attclf.sim.camera import CameraConfig
-from attclf.sim.core import EnvConfig
+from attclf.sim.config import EnvConfig
 from attclf.sim.scene import SceneConfig
 from attclf.state import InitialStateConfig
 

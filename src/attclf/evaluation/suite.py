@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Literal, get_args
 
 from attclf.data.schema import EVAL_SEED_START as HELDOUT_SEED
-from attclf.sim.core import EnvConfig
+from attclf.sim.config import EnvConfig
 from attclf.sim.obstacles import ObstacleConfig
 from attclf.state import InitialStateConfig
 

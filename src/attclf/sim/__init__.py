@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from attclf import ENV_ID
 from attclf.sim.camera import Camera, CameraConfig
-from attclf.sim.core import EnvConfig
+from attclf.sim.config import EnvConfig
 from attclf.sim.env import EnvConfigError, LaneKeepingEnv, ResetNeeded
 from attclf.sim.inputs import ActionError, ResetOptionError
 from attclf.sim.observation import to_observation, to_observations

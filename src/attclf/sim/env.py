@@ -49,7 +49,8 @@ from gymnasium.error import ResetNeeded as _GymResetNeeded
 
 from attclf.errors import UserError
 from attclf.road import Road
-from attclf.sim.core import EnvConfig, LaneKeepingCore
+from attclf.sim.config import EnvConfig
+from attclf.sim.core import LaneKeepingCore
 from attclf.sim.inputs import ActionError, check_actions
 
 OBS_MODES = ("dict", "image", "state")

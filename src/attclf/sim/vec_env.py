@@ -32,7 +32,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from attclf.sim.core import REWARD_TERMS, EnvConfig, LaneKeepingCore
+from attclf.sim.config import EnvConfig
+from attclf.sim.core import REWARD_TERMS, LaneKeepingCore
 from attclf.sim.env import (
     ResetNeeded,
     action_space,
