@@ -82,14 +82,14 @@ class ClaimRow:
         return self.p is not None and (self.seeds is None or self.seeds >= MIN_SEEDS)
 
 
-def _seeds_text(d: Interval) -> str:
+def seeds_text(d: Interval) -> str:
     seeds = f"{d.seeds} seed{'' if d.seeds == 1 else 's'}"
     how = (f"paired on seeds (shared {d.block}) and episodes" if d.block else
            "paired on seeds and episodes" if d.paired_seeds else "paired episodes, seeds drawn per method")
     return f"{seeds} × {d.episodes} episodes, {how}"
 
 
-def _measured(claim: str, paper: str, ours: str, detail: str, parts: list[tuple[Interval, float]],
+def measured(claim: str, paper: str, ours: str, detail: str, parts: list[tuple[Interval, float]],
               names: tuple[str, ...]) -> ClaimRow:
     """A measured claim from its parts ``(interval, null)`` (the claim: each statistic < its null)."""
     against = [d.p_value(null) for d, null in parts if d.mean >= null]
@@ -114,9 +114,9 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
     except ValueError as exc:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
     ours = "; ".join(f"{label(n)} {mean_interval(arm[n]).text(digits)}{unit}" for n in names)
-    detail = "; ".join(f"{label(a)} − {label(b)}: {d.text(digits)} ({_seeds_text(d)})"
+    detail = "; ".join(f"{label(a)} − {label(b)}: {d.text(digits)} ({seeds_text(d)})"
                        for (a, b), (d, _) in zip(pairwise(names), parts))
-    return _measured(claim, paper, ours, detail, parts, names)
+    return measured(claim, paper, ours, detail, parts, names)
 
 
 def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float, block_of: BlockOf | None = None) -> ClaimRow:
@@ -130,8 +130,8 @@ def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float, block_of:
     except ValueError as exc:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
     ours = f"{r.text(2)} ({a.X.mean():.3f} / {b.X.mean():.3f})"
-    detail = f"{label(num)} / {label(den)}: {r.text(3)} against the paper's {paper_ratio:g} ({_seeds_text(r)})"
-    return _measured(claim, paper, ours, detail, [(r, paper_ratio)], (num, den))
+    detail = f"{label(num)} / {label(den)}: {r.text(3)} against the paper's {paper_ratio:g} ({seeds_text(r)})"
+    return measured(claim, paper, ours, detail, [(r, paper_ratio)], (num, den))
 
 
 def decide(rows: list[ClaimRow]) -> list[ClaimRow]:

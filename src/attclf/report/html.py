@@ -18,6 +18,7 @@ from typing import Any
 from urllib.parse import quote
 
 from attclf.report.claims import ClaimRow, claims_table, family_line
+from attclf.report.obstacles import obstacle_claims_table
 from attclf.report.run_folder import RunFolder
 from attclf.report.stats import MIN_SEEDS
 from attclf.report.tables import Table
@@ -78,6 +79,8 @@ class Page:
         figures: ``{figure key: relative path or None}`` for the generated and found figures.
         embed: inline images as data URIs instead of relative paths.
         claims_notes: extra lines under the claims table (e.g. episode counts that differ).
+        obstacles: the obstacle table (None: the run has no obstacle-suite results, no section).
+        obstacle_claims: the obstacle claims rows.
     """
 
     run: RunFolder
@@ -88,6 +91,8 @@ class Page:
     figures: dict[str, str | None] = field(default_factory=dict)
     embed: bool = False
     claims_notes: list[str] = field(default_factory=list)
+    obstacles: Table | None = None
+    obstacle_claims: list[ClaimRow] = field(default_factory=list)
 
 
 def _src(run: RunFolder, rel: str, embed: bool) -> str:
@@ -195,17 +200,22 @@ def _suite_rows(results: dict[str, Any] | None) -> dict[str, str]:
     return rows
 
 
-def _suites(normal: dict[str, Any] | None, glare: dict[str, Any] | None) -> str:
-    """Both suite definitions side by side (rows: the union of their fields)."""
-    a, b = _suite_rows(normal), _suite_rows(glare)
-    keys = list(a) + [k for k in b if k not in a]
+NORMAL_COLUMN = "normal (<code>results.json</code>)"
+GLARE_COLUMN = "sun glare (<code>results_sun-glare.json</code>)"
+OBSTACLES_COLUMN = "obstacles (<code>results_obstacles.json</code>)"
+
+
+def _suites(columns: list[tuple[str, dict[str, Any] | None]]) -> str:
+    """The suite definitions side by side, one column ``(heading HTML, results)`` each (rows:
+    the union of their fields)."""
+    rows = [_suite_rows(res) for _, res in columns]
+    keys = list(dict.fromkeys(k for r in rows for k in r))
     if not keys:
         return '<div class="placeholder">No suite definition (no results file).</div>'
     dash = "—"
-    body = "".join(f"<tr><td>{e(k)}</td><td>{e(a.get(k, dash))}</td><td>{e(b.get(k, dash))}</td></tr>"
+    body = "".join(f"<tr><td>{e(k)}</td>" + "".join(f"<td>{e(r.get(k, dash))}</td>" for r in rows) + "</tr>"
                    for k in keys)
-    head = ("<th></th><th>normal (<code>results.json</code>)</th>"
-            "<th>sun glare (<code>results_sun-glare.json</code>)</th>")
+    head = "<th></th>" + "".join(f"<th>{h}</th>" for h, _ in columns)
     return f'<table class="kv"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
 
 
@@ -225,6 +235,21 @@ SECTIONS = [("suite", "Suite"), ("table1", "Table 1"), ("deviation", "Deviation 
             ("drives", "Drives"), ("claims", "Claims"), ("notes", "Notes"), ("missing", "Missing")]
 
 
+def _obstacles(page: Page) -> list[str]:
+    """The obstacle section: its table, the top-view figure and its claims (empty without results)."""
+    if page.obstacles is None:
+        return []
+    rows = page.obstacle_claims
+    held = sum(r.verdict == "holds" for r in rows)
+    return ['<h2 id="obstacles">Obstacles (beyond the paper)</h2>', page.obstacles.to_html(),
+            _figure(page.run, page.figures.get("obstacle_tracks"), "Top view in the road's curvilinear frame "
+                    "(s along, d across, stretched): obstacle boxes, the grown boxes and the barrier's boundary "
+                    "b = 0, and each controller's path; a cross marks a collision, open circles frames whose "
+                    "barrier was infeasible.", page.embed, "obstacle trajectories (obstacle_tracks.json)"),
+            f"<p><strong>{held}</strong> of {len(rows)} obstacle claims hold; {e(family_line(rows))}.</p>",
+            _claims_html(obstacle_claims_table(rows))]
+
+
 def render(page: Page) -> str:
     """The whole HTML document as a string."""
 
@@ -232,7 +257,14 @@ def render(page: Page) -> str:
     parts: list[str] = []
     add = parts.append
     add('<h2 id="suite">Evaluation suite</h2>')
-    add(_suites(run.results, run.results_glare))
+    if not run.lane_keeping:  # a run of the obstacle suite alone
+        add(_suites([(OBSTACLES_COLUMN, run.results_obstacles)]))
+        parts += _obstacles(page)
+        add('<h2 id="training">Training curves</h2>')
+        add(_figure(run, fig.get("training_curves"), "Training and validation loss per epoch for each policy.",
+                    emb, "training curves (no training history)"))
+        return _document(page, parts, [("suite", "Suite"), ("obstacles", "Obstacles"), ("training", "Training"),
+                                       ("notes", "Notes"), ("missing", "Missing")])
 
     add('<h2 id="table1">Comparison with the paper</h2>')
     add(page.table1.to_html())
@@ -281,6 +313,15 @@ def render(page: Page) -> str:
         f"{few} without a verdict (fewer than {MIN_SEEDS} training seeds), {unmeasured} not measured.</p>")
     add(f"<p>{e(family_line(page.claims))}.</p>")
     add(_claims_html(claims_table(page.claims, page.claims_notes)))
+    parts += _obstacles(page)
+    sections = SECTIONS if page.obstacles is None else [*SECTIONS[:-2], ("obstacles", "Obstacles"), *SECTIONS[-2:]]
+    return _document(page, parts, sections)
+
+
+def _document(page: Page, parts: list[str], sections: list[tuple[str, str]]) -> str:
+    """The page around ``parts``: the notes, the missing list, the header and its navigation."""
+    run = page.run
+    add = parts.append
     add('<h2 id="notes">Notes</h2>')
     if run.notes and run.notes.strip():
         add('<div class="notes-md">' + markdown_to_html(run.notes) + "</div>")
@@ -292,7 +333,7 @@ def render(page: Page) -> str:
     else:
         add('<p class="ok">Nothing is missing.</p>')
 
-    nav = "".join(f'<a href="#{k}">{e(v)}</a>' for k, v in SECTIONS)
+    nav = "".join(f'<a href="#{k}">{e(v)}</a>' for k, v in sections)
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'

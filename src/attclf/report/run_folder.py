@@ -4,6 +4,9 @@ Layout (what ``attclf reproduce`` writes; see ``docs/report.md``)::
 
     results.json                normal scenario, all methods (``attclf evaluate`` format)
     results_sun-glare.json      the robustness suite (V-E2E, att-CLF (image) with/without UP)
+    results_obstacles.json      the obstacle suite (``attclf evaluate --scenario obstacles``), if run
+    obstacle_reference.json     its lane-keeping reference: the same episodes without obstacles
+    obstacle_tracks.json        paths of a few obstacle episodes for the top-view figure
     train/<kind>/history.csv    per-epoch training history (or history.json, or metrics.jsonl)
     attention_profile.png       Fig. 4a  (attclf.policies.attention.plot_attention_profile), att-CLF (image)
     attention_profile_state.png the same for att-CLF (state)
@@ -36,6 +39,9 @@ from attclf.methods import (
 
 RESULTS = "results.json"
 RESULTS_GLARE = "results_sun-glare.json"
+RESULTS_OBSTACLES = "results_obstacles.json"
+OBSTACLE_REFERENCE = "obstacle_reference.json"  # attclf.experiments.obstacle_tracks.reference_results
+OBSTACLE_TRACKS = "obstacle_tracks.json"  # attclf.experiments.obstacle_tracks.episode_tracks
 ATTENTION_PROFILE = "attention_profile.png"
 ATTENTION_PROFILE_STATE = "attention_profile_state.png"
 UNCERTAINTY_DENSITY = "uncertainty_density.png"
@@ -59,6 +65,10 @@ class RunFolder:
         root: the run folder.
         results: ``results.json`` parsed, or None.
         results_glare: ``results_sun-glare.json`` parsed, or None.
+        results_obstacles: ``results_obstacles.json`` parsed, or None (a run without the obstacle
+            suite: then nothing about obstacles is expected, or listed as missing).
+        obstacle_reference, obstacle_tracks: ``obstacle_reference.json`` and
+            ``obstacle_tracks.json`` parsed, or None.
         histories: ``{policy kind: per-epoch records}`` (each record: ``epoch``, ``train_loss``,
             ``val_loss``, ... as numbers).
         frames, drives: image / animation files, relative to ``root``.
@@ -66,17 +76,24 @@ class RunFolder:
         config: the run's reproduce config from ``stages.json``, or None (plain ``attclf evaluate``
             results, or an unreadable record).
         missing: one human-readable line per expected artefact that is absent or unreadable.
+        lane_keeping: the folder is a lane-keeping run (a ``results.json``, or no obstacle
+            results either); False for a run of the obstacle suite alone, which expects none
+            of the lane-keeping artefacts.
     """
 
     root: Path
     results: dict[str, Any] | None = None
     results_glare: dict[str, Any] | None = None
+    results_obstacles: dict[str, Any] | None = None
+    obstacle_reference: dict[str, Any] | None = None
+    obstacle_tracks: dict[str, Any] | None = None
     histories: dict[str, History] = field(default_factory=dict)
     frames: list[str] = field(default_factory=list)
     drives: list[str] = field(default_factory=list)
     notes: str | None = None
     config: dict[str, Any] | None = None
     missing: list[str] = field(default_factory=list)
+    lane_keeping: bool = True
 
     def controllers(self, glare: bool = False) -> dict[str, dict[str, Any]]:
         """``controllers`` of the normal (or sun-glare) results; empty when that file is absent."""
@@ -192,14 +209,44 @@ def _files(root: Path, sub: str, suffixes: tuple[str, ...]) -> list[str]:
                   if p.is_file() and p.suffix.lower() in suffixes)
 
 
+def _read_json(path: Path, missing: list[str]) -> dict[str, Any] | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        missing.append(f"{path.name} (unreadable: {exc})")
+        return None
+    if not isinstance(data, dict):
+        missing.append(f"{path.name} (not a JSON object)")
+        return None
+    return data
+
+
+def _load_obstacles(run: RunFolder) -> None:
+    """The obstacle suite's files: expected only once ``results_obstacles.json`` is there."""
+    if not (run.root / RESULTS_OBSTACLES).exists():
+        return
+    run.results_obstacles = _read_results(run.root / RESULTS_OBSTACLES, run.missing)
+    for name, attr in ((OBSTACLE_REFERENCE, "obstacle_reference"), (OBSTACLE_TRACKS, "obstacle_tracks")):
+        if run.has(name):
+            setattr(run, attr, _read_json(run.root / name, run.missing))
+        else:
+            run.missing.append(f"{name} (not found)")
+
+
 def load_run(run_dir: str | Path) -> RunFolder:
     """Read what there is in ``run_dir``; raises only when ``run_dir`` itself is not a folder."""
     root = Path(run_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"run folder {str(root)!r} does not exist or is not a folder")
     run = RunFolder(root=root)
-    run.results = _read_results(root / RESULTS, run.missing)
-    run.results_glare = _read_results(root / RESULTS_GLARE, run.missing)
+    # A run of the obstacle suite alone (attclf reproduce --preset obstacles) expects none of
+    # the lane-keeping artefacts: only what is there of them is read.
+    lane_keeping = (root / RESULTS).exists() or not (root / RESULTS_OBSTACLES).exists()
+    run.lane_keeping = lane_keeping
+    if lane_keeping:
+        run.results = _read_results(root / RESULTS, run.missing)
+        run.results_glare = _read_results(root / RESULTS_GLARE, run.missing)
+    _load_obstacles(run)
     for res, fname, names in ((run.results, RESULTS, list(COMPARISON_NAMES)),
                               (run.results_glare, RESULTS_GLARE, list(ROBUSTNESS_NAMES))):
         if res is not None:
@@ -207,9 +254,9 @@ def load_run(run_dir: str | Path) -> RunFolder:
                             if n not in res["controllers"]]
 
     train = root / TRAIN_DIR
-    kinds = list(POLICY_KINDS)
+    kinds = list(POLICY_KINDS) if lane_keeping else []
     if train.is_dir():
-        kinds += sorted(p.name for p in train.iterdir() if p.is_dir() and p.name not in POLICY_KINDS)
+        kinds += sorted(p.name for p in train.iterdir() if p.is_dir() and p.name not in kinds)
     for kind in kinds:
         try:
             hist = read_history(train / kind)
@@ -224,15 +271,15 @@ def load_run(run_dir: str | Path) -> RunFolder:
             run.histories[kind] = hist
 
     for rel in (ATTENTION_PROFILE, ATTENTION_PROFILE_STATE, UNCERTAINTY_DENSITY):
-        if not run.has(rel):
+        if not run.has(rel) and lane_keeping:
             run.missing.append(f"{rel} (not found)")
     run.frames = _files(root, FRAMES_DIR, (".png", ".jpg", ".jpeg"))
-    if not run.frames:
+    if not run.frames and lane_keeping:
         run.missing.append(f"{FRAMES_DIR}/*.png (no sample frames)")
     # attclf drive's default name is drive_<controller>.gif; accept those at the top level too.
     run.drives = _files(root, DRIVES_DIR, (".gif", ".mp4", ".webm")) + sorted(
         p.name for p in root.glob("drive*") if p.is_file() and p.suffix.lower() in (".gif", ".mp4", ".webm"))
-    if not run.drives:
+    if not run.drives and lane_keeping:
         run.missing.append(f"{DRIVES_DIR}/*.gif (no drives)")
     if (p := root / NOTES).is_file():
         run.notes = p.read_text()

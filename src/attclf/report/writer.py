@@ -1,7 +1,8 @@
 """Writing a run folder's report: tables, figures and a self-contained ``report.html``.
 
 Written into the run folder: ``table1.md``, ``table2.md``, ``claims.md``, ``deviation_curve.png``,
-``robustness.png``, ``training_curves.png``, ``report.html``. Read from it (all optional; what is
+``robustness.png``, ``training_curves.png``, ``report.html``; with obstacle-suite results also
+``table_obstacles.md``, ``claims_obstacles.md`` and ``obstacle_tracks.png``. Read from it (all optional; what is
 absent is listed in the report): see :mod:`attclf.report.run_folder`.
 """
 
@@ -13,6 +14,8 @@ from attclf import atomic
 from attclf.report import figures
 from attclf.report.claims import check_claims, claims_table
 from attclf.report.html import Page, render
+from attclf.report.obstacle_figure import plot_obstacle_tracks
+from attclf.report.obstacles import obstacle_claims, obstacle_claims_table, obstacle_table
 from attclf.report.run_folder import (
     ATTENTION_PROFILE,
     ATTENTION_PROFILE_STATE,
@@ -30,11 +33,21 @@ DEVIATION_CURVE = "deviation_curve.png"
 ROBUSTNESS = "robustness.png"
 TRAINING_CURVES = "training_curves.png"
 REPORT_HTML = "report.html"
+TABLE_OBSTACLES_MD = "table_obstacles.md"
+CLAIMS_OBSTACLES_MD = "claims_obstacles.md"
+OBSTACLE_FIGURE = "obstacle_tracks.png"
 
 
 def table1_text(run_dir: str | Path) -> str:
     """Table 1 of ``run_dir/results.json`` as fixed-width text (paper column beside ours)."""
     return table1(load_run(run_dir).results).to_text()
+
+
+def obstacles_text(run_dir: str | Path) -> str:
+    """The obstacle table of ``run_dir/results_obstacles.json`` as fixed-width text ("" without it)."""
+    run = load_run(run_dir)
+    table = obstacle_table(run.results_obstacles, run.obstacle_reference, run.seed_block)
+    return "" if table is None else table.to_text()
 
 
 def claims_notes(run: RunFolder) -> list[str]:
@@ -81,24 +94,37 @@ def write_report(run_dir: str | Path, embed: bool = False) -> Path:
     claims = check_claims(run.results, run.results_glare, run.seed_block)
     metrics = [metrics_table(res, title, key) for res, title, key in (
         (run.results, "All metrics: normal scenario", "metrics-normal"),
-        (run.results_glare, "All metrics: sun glare", "metrics-glare")) if res is not None]
+        (run.results_glare, "All metrics: sun glare", "metrics-glare"),
+        (run.results_obstacles, "All metrics: obstacles", "metrics-obstacles")) if res is not None]
+    obstacles = obstacle_table(run.results_obstacles, run.obstacle_reference, run.seed_block)
+    o_claims = obstacle_claims(run.results_obstacles, run.obstacle_reference, run.seed_block) if obstacles else []
 
-    atomic.write_text(root / TABLE1_MD, t1.to_markdown())
-    atomic.write_text(root / TABLE2_MD, t2[0].to_markdown() + "\n" + t2[1].to_markdown())
-    atomic.write_text(root / CLAIMS_MD, claims_table(claims, claims_notes(run)).to_markdown())
+    lk = run.lane_keeping  # a run of the obstacle suite alone writes none of the lane-keeping files
+    if lk:
+        atomic.write_text(root / TABLE1_MD, t1.to_markdown())
+        atomic.write_text(root / TABLE2_MD, t2[0].to_markdown() + "\n" + t2[1].to_markdown())
+        atomic.write_text(root / CLAIMS_MD, claims_table(claims, claims_notes(run)).to_markdown())
+    if obstacles is not None:
+        atomic.write_text(root / TABLE_OBSTACLES_MD, obstacles.to_markdown())
+        atomic.write_text(root / CLAIMS_OBSTACLES_MD, obstacle_claims_table(o_claims).to_markdown())
 
     figs: dict[str, str | None] = {
-        "deviation_curve": _generated(run, DEVIATION_CURVE, figures.plot_deviation_curves(
-            run.controllers(), root / DEVIATION_CURVE), "no deviation_curve in results.json"),
-        "robustness": _generated(run, ROBUSTNESS, figures.plot_robustness(
-            run.controllers(), run.controllers(glare=True), root / ROBUSTNESS), "no robustness controllers"),
         "training_curves": _generated(run, TRAINING_CURVES, plot_training_curves(
             run.histories, root / TRAINING_CURVES), "no training history"),
         "attention_profile": ATTENTION_PROFILE if run.has(ATTENTION_PROFILE) else None,
         "attention_profile_state": ATTENTION_PROFILE_STATE if run.has(ATTENTION_PROFILE_STATE) else None,
         "uncertainty_density": UNCERTAINTY_DENSITY if run.has(UNCERTAINTY_DENSITY) else None,
     }
+    if lk:
+        figs["deviation_curve"] = _generated(run, DEVIATION_CURVE, figures.plot_deviation_curves(
+            run.controllers(), root / DEVIATION_CURVE), "no deviation_curve in results.json")
+        figs["robustness"] = _generated(run, ROBUSTNESS, figures.plot_robustness(
+            run.controllers(), run.controllers(glare=True), root / ROBUSTNESS), "no robustness controllers")
+    if obstacles is not None:
+        figs["obstacle_tracks"] = _generated(run, OBSTACLE_FIGURE, plot_obstacle_tracks(
+            run.obstacle_tracks, root / OBSTACLE_FIGURE), "no obstacle_tracks.json")
     out = root / REPORT_HTML
     atomic.write_text(out, render(Page(run=run, table1=t1, metrics=metrics, table2=t2, claims=claims,
-                                       figures=figs, embed=embed, claims_notes=claims_notes(run))))
+                                       figures=figs, embed=embed, claims_notes=claims_notes(run),
+                                       obstacles=obstacles, obstacle_claims=o_claims)))
     return out
