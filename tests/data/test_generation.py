@@ -232,3 +232,35 @@ def test_items_without_images_are_the_same_items_minus_the_frames(reference: Pat
     assert "image" not in b and set(a) - set(b) == {"image"}
     for key in b:
         assert torch.equal(a[key].nan_to_num(), b[key].nan_to_num())
+
+
+def test_obstacle_option_stores_slots_and_changes_only_its_own_identity(tmp_path: Path) -> None:
+    from attclf.data.folder import dataset_identity, stored_config
+    from attclf.data.schema import OBSTACLE_SLOTS
+
+    plain = _cfg(tmp_path / "plain", episodes=2, steps=40)
+    # Off, the field is not stored: the identity is that of the config's other fields alone.
+    assert "obstacles" not in stored_config(plain) and plain.env_config().obstacles is None
+    cfg = dataclasses.replace(plain, output=str(tmp_path / "obst"), obstacles=True)
+    assert stored_config(cfg) == {**stored_config(plain), "output": cfg.output, "obstacles": True}
+    assert dataset_identity(cfg)["config_hash"] != dataset_identity(plain)["config_hash"]
+    assert cfg.expert.max_obstacles == OBSTACLE_SLOTS and plain.expert == plain.nmpc
+    assert parse_config(FLAGS + ["--obstacles", "true"]).obstacles and not parse_config(FLAGS).obstacles
+    generate(cfg)
+    with h5py.File(tmp_path / "obst" / chunk_name(0), "r") as f:
+        n = int(f.attrs["n_frames"])
+        obst, present, state = f["obstacles"][()], f["obstacle_present"][()], f["state"][()]
+    assert obst.shape == (n, OBSTACLE_SLOTS, 4) and present.shape == (n, OBSTACLE_SLOTS) and present[0].all()
+    # Relative to the car: s_o - s shrinks as the car drives on, d_o = (d_o - d) + d stays put.
+    np.testing.assert_allclose(obst[:, 0, 0] + state[:, S], obst[0, 0, 0] + state[0, S], atol=1e-3)
+    np.testing.assert_allclose(obst[:, 0, 1] + state[:, D], obst[0, 0, 1] + state[0, D], atol=1e-4)
+    assert np.all(obst[:, :, 2:] > 0) and np.all(obst[:, 0, 0] < obst[:, 1, 0])  # sizes; nearest first
+    item = SequenceDataset(tmp_path / "obst", split="all", seq_len=4)[0]
+    assert item["obstacles"].shape == (4, OBSTACLE_SLOTS, 4) and item["obstacle_present"].dtype == torch.bool
+    assert "obstacles" not in SequenceDataset(_reference_like(tmp_path), split="all", seq_len=4)[0]
+
+
+def _reference_like(tmp_path: Path) -> Path:
+    out = tmp_path / "lane"
+    generate(_cfg(out, episodes=1, steps=6))
+    return out

@@ -6,7 +6,7 @@ The problem these configure is written out in :mod:`attclf.control.nmpc`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 SolverName = Literal["sqp-qrqp", "sqp-hpipm", "ipopt"]
@@ -163,3 +163,17 @@ class NMPCCounters:
         self.failures += int(not status.success)
         self.shifted_plan += int(status.fallback == "shifted_plan")
         self.safe_default += int(status.fallback == "safe_default")
+
+
+def avoiding_nmpc(base: NMPCConfig, slots: int) -> NMPCConfig:
+    """The NMPC expert's :class:`~attclf.control.nmpc_config.NMPCConfig` ``base`` for roads with
+    obstacles: ``slots`` obstacle slots, and the weights that make it pass them (docs/obstacles.md).
+
+    With the lane-keeping weights (``w_d = 1000``, ``w_v = 1``) its optimum is to stop behind a
+    parked car; a softer pull to the centre and a firmer hold on the speed make it pass. The
+    margin was chosen on 20 obstacle episodes of training-range seeds (0-19, not the held-out
+    suite): 0.5 m passed 75 % of the obstacles, 0.4 m 80 %, both without a collision; 0.3 m hit
+    one. ``d_max`` keeps the planned centre 0.2 m inside the 4 m lane (``|d| > 2`` m is an
+    intervention).
+    """
+    return replace(base, max_obstacles=slots, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0, obstacle_margin=0.4, d_max=1.8)

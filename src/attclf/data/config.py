@@ -6,12 +6,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from attclf.control.nmpc_config import NMPCConfig
-from attclf.data.schema import EVAL_SEED_START
+from attclf.control.nmpc_config import NMPCConfig, avoiding_nmpc
+from attclf.data.schema import EVAL_SEED_START, OBSTACLE_SLOTS
 from attclf.dynamics import VehicleParams
 from attclf.road import RoadConfig
 from attclf.sim.camera import CameraConfig
 from attclf.sim.config import EnvConfig
+from attclf.sim.obstacles import ObstacleConfig
 from attclf.sim.scene import SceneConfig
 from attclf.state import InitialStateConfig
 
@@ -113,6 +114,12 @@ class GenerateConfig:
         address: an existing Ray cluster (``--backend ray``); empty: a local one of ``workers`` CPUs.
         disturbance: injected action disturbances.
         nmpc: the expert (its ``dt`` is the control period of the simulation).
+        obstacles: roads with obstacles (the evaluation suite's distribution,
+            ``ObstacleConfig()``, on the training seeds), driven by the avoiding expert
+            (:func:`~attclf.control.nmpc_config.avoiding_nmpc` of ``nmpc`` with
+            :data:`~attclf.data.schema.OBSTACLE_SLOTS` slots); every frame also stores the
+            obstacle slots relative to the car (``docs/dataset_schema.md``). Off, the field is
+            left out of the stored config, so datasets without obstacles keep their identity.
     """
 
     preset: Literal["demo", "paper", "tiny"] = "demo"
@@ -138,8 +145,11 @@ class GenerateConfig:
     address: str = ""
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     nmpc: NMPCConfig = field(default_factory=NMPCConfig)
+    obstacles: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.obstacles, bool):
+            raise ValueError(f"GenerateConfig.obstacles must be a bool, got {self.obstacles!r}")
         for name in ("episodes", "steps", "episodes_per_chunk", "workers", "image_chunk"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -162,7 +172,12 @@ class GenerateConfig:
         return EnvConfig(camera=CameraConfig(height=self.height, width=self.width),
                          scene=SceneConfig(randomize=self.randomize_scene), road=RoadConfig(),
                          vehicle=VehicleParams(), dt=self.nmpc.dt, max_steps=self.steps, intervention=False,
-                         initial=self.initial_state)
+                         initial=self.initial_state, obstacles=ObstacleConfig() if self.obstacles else None)
+
+    @property
+    def expert(self) -> NMPCConfig:
+        """The expert that labels the frames: ``nmpc``, or its avoiding form on obstacle roads."""
+        return avoiding_nmpc(self.nmpc, OBSTACLE_SLOTS) if self.obstacles else self.nmpc
 
     @property
     def initial_state(self) -> InitialStateConfig:

@@ -137,11 +137,19 @@ class SequenceDataset(Dataset):
         self.episodes: dict[int, str] = {}
         seen: dict[int, Path] = {}
         self.image_shape: tuple[int, ...] | None = None
+        #: obstacle slots per frame (``K``), or None for a dataset without obstacles
+        self.obstacle_slots: int | None = None
         for fi, path in enumerate(self.files):
             with open_chunk(path) as f:
                 table = episode_table(f)
                 _check_chunk_identity(path, f, table, identities.get(path))
                 shape = tuple(f["image"].shape[1:])
+                slots = int(f["obstacles"].shape[1]) if "obstacles" in f else None
+            if fi == 0:
+                self.obstacle_slots = slots
+            elif slots != self.obstacle_slots:
+                raise DatasetError(f"{path}: {slots or 'no'} obstacle slots per frame, the other files' "
+                                   f"{self.obstacle_slots or 'none'}: a dataset is all of obstacle data or none")
             if self.image_shape is None:
                 self.image_shape = shape
             elif shape != self.image_shape:
@@ -195,6 +203,8 @@ class SequenceDataset(Dataset):
             valid = f["valid"][sl]
             step = f["step"][sl]
             episode = f["episode"][sl]
+            obstacles = f["obstacles"][sl] if self.obstacle_slots else None
+            present = f["obstacle_present"][sl] if self.obstacle_slots else None
         except (OSError, ValueError) as exc:
             raise DatasetError(f"{self.files[fi]}: corrupted data in rows {row}..{row + self.seq_len - 1} "
                                f"({exc})") from exc
@@ -207,6 +217,10 @@ class SequenceDataset(Dataset):
                 "step": torch.from_numpy(step.astype(np.int64))}
         if image is not None:
             item["image"] = torch.from_numpy(np.ascontiguousarray(image))
+        if obstacles is not None and present is not None:
+            _check_finite(self.files[fi], row, obstacles=obstacles)
+            item["obstacles"] = torch.from_numpy(obstacles.astype(np.float32))
+            item["obstacle_present"] = torch.from_numpy(present.astype(bool))
         return item
 
     def __getstate__(self) -> dict:

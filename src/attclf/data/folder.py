@@ -45,8 +45,13 @@ def dataset_identity(cfg: Any) -> dict[str, Any]:
 
 
 def stored_config(cfg: Any) -> dict[str, Any]:
-    """``cfg`` as the manifest stores it: tuples as lists, without how the run is executed."""
-    return json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}))
+    """``cfg`` as the manifest stores it: tuples as lists, without how the run is executed (and
+    without ``obstacles`` when off: datasets without them keep the identity they had before the
+    option existed)."""
+    config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}
+    if config.get("obstacles") is False:
+        del config["obstacles"]
+    return json.loads(json.dumps(config))
 
 
 def _comparable(config: dict) -> dict:

@@ -14,7 +14,6 @@ so an interrupted and resumed run gives the same frames as an uninterrupted one.
 from __future__ import annotations
 
 import copy
-import io
 import json
 import math
 import multiprocessing as mp
@@ -23,28 +22,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
-from attclf.atomic import write_bytes
 from attclf.control.base import Observation
 from attclf.control.nmpc import NMPCController, NMPCCounters
+from attclf.data.chunkfile import ChunkResult, jsonable, write_chunk
 from attclf.data.config import GenerateConfig
-from attclf.data.folder import dataset_folder, dataset_identity, stored_config
-from attclf.data.schema import (
-    FALLBACKS,
-    FORMAT_VERSION,
-    chunk_name,
-    open_chunk,
-    stamp_identity,
-)
+from attclf.data.folder import dataset_folder
+from attclf.data.schema import FALLBACKS, OBSTACLE_SLOTS, chunk_name, open_chunk
 from attclf.dynamics import STATE_DIM, VehicleParams
 from attclf.sim.core import LaneKeepingCore
+from attclf.sim.obstacles import obstacle_slots, relative
 from attclf.sim.render import Renderer
 from attclf.workers import in_process, run_tasks
 
-#: The dataset kind in a guided dataset's identity.
-
+__all__ = ["ChunkResult", "GenerateSummary", "generate", "rollout_chunk", "write_chunk"]
 
 def _clones(base: NMPCController, n: int) -> list[NMPCController]:
     """``n`` independent expert instances sharing ``base``'s built CasADi solver.
@@ -60,27 +52,6 @@ def _clones(base: NMPCController, n: int) -> list[NMPCController]:
         c.reset()
         out.append(c)
     return out
-
-
-@dataclass
-class ChunkResult:
-    """What one chunk produced (also stored in its file's attributes).
-
-    Attributes:
-        chunk: chunk index.
-        episodes: episodes in it.
-        frames: frames in it.
-        failures: frames whose label did not converge (``valid = False``).
-        terminated: episodes that ended early because the car left the road.
-        elapsed_s: wall time of the rollout and the write [s].
-    """
-
-    chunk: int
-    episodes: int
-    frames: int
-    failures: int
-    terminated: int
-    elapsed_s: float
 
 
 _RECORDED = ("image", "state", "control", "action", "valid", "disturbed", "step", "success", "return_status",
@@ -166,7 +137,12 @@ def _assemble(eps: _Episodes, rec: list[dict[str, list]], terminated: np.ndarray
         "episodes/start": np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64),
         "episodes/length": lengths, "episodes/terminated": terminated,
         "episodes/failures": np.array([len(r["valid"]) - sum(r["valid"]) for r in rec], dtype=np.int64),
-        "episodes/scene": [json.dumps(s, sort_keys=True, default=_jsonable) for s in eps.core.scene_info],
+        "episodes/scene": [json.dumps(s, sort_keys=True, default=jsonable) for s in eps.core.scene_info],
+        **({} if "obstacles" not in rec[0] else {
+            "obstacles": np.concatenate([np.asarray(r["obstacles"]) for r in rec]).astype(np.float32).reshape(
+                -1, OBSTACLE_SLOTS, 4),
+            "obstacle_present": np.concatenate([np.asarray(r["obstacle_present"]) for r in rec]).astype(bool).reshape(
+                -1, OBSTACLE_SLOTS)}),
     }
 
 
@@ -195,15 +171,22 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
     noise = _Disturbances(cfg, n)
     alive = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
-    rec: list[dict[str, list]] = [{k: [] for k in _RECORDED} for _ in range(n)]
+    keys = (*_RECORDED, "obstacles", "obstacle_present") if cfg.obstacles else _RECORDED
+    rec: list[dict[str, list]] = [{k: [] for k in keys} for _ in range(n)]
     for t in range(cfg.steps):
         kappa, images = core.kappa(), core.images()
         actions = np.zeros((n, 2))
         for i in np.flatnonzero(alive):
             x = core.x[i].copy()
-            u = eps.experts[i].act(Observation(state=x, kappa=float(kappa[i]), image=None, road=core.roads[i], t=t * dt))
+            truths = core.obstacles[i].truths if cfg.obstacles else None
+            u = eps.experts[i].act(Observation(state=x, kappa=float(kappa[i]), image=None, road=core.roads[i], t=t * dt,
+                                               obstacles=truths))
             actions[i], disturbed = noise.apply(i, t, u, eps.rngs[i])
             _record(rec[i], t, images[i], np.r_[x, kappa[i]], u, actions[i], disturbed, eps.experts[i].last_status)
+            if cfg.obstacles:  # the slots the frame shows, relative to the car (docs/dataset_schema.md)
+                slots, present = obstacle_slots(relative(core.obstacles[i], x), OBSTACLE_SLOTS)
+                rec[i]["obstacles"].append(slots)
+                rec[i]["obstacle_present"].append(present)
         if progress is not None:
             progress.add(int(alive.sum()))
         if t == cfg.steps - 1:
@@ -214,51 +197,6 @@ def rollout_chunk(cfg: GenerateConfig, chunk: int, expert: NMPCController, rende
         if not alive.any():
             break
     return _assemble(eps, rec, terminated)
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(f"cannot store {type(v).__name__} in the scene record")
-
-
-def write_chunk(path: Path, arrays: dict[str, Any], cfg: GenerateConfig, chunk: int, elapsed_s: float) -> ChunkResult:
-    """Write one chunk atomically (:func:`attclf.atomic.atomic_path`: a per-process temporary
-    file, flushed, fsynced, renamed), stamped with the dataset's identity."""
-    n = int(arrays["state"].shape[0])
-    comp: dict[str, Any] = {"compression": cfg.compression}
-    if cfg.compression == "gzip":
-        comp["compression_opts"] = cfg.compression_level
-    str_dt = h5py.string_dtype()
-    failures = int(n - arrays["valid"].sum())
-    terminated = int(arrays["episodes/terminated"].sum())
-    # Built in memory and written by Python: HDF5's own writer can crash
-    # the process on a full disk; this way a full disk is one error and nothing is left behind.
-    # The temporary name is per process, so an orphaned worker of a killed run never writes
-    # into the file the resumed run is writing.
-    buffer = io.BytesIO()
-    with h5py.File(buffer, "w") as f:
-        for key, value in arrays.items():
-            if key in ("status/return_status", "episodes/scene"):
-                f.create_dataset(key, data=np.array(value, dtype=object), dtype=str_dt)
-            elif key == "image":
-                # fletcher32 checksums every chunk: a flipped byte is an error, not a wrong pixel.
-                f.create_dataset(key, data=value, chunks=(min(cfg.image_chunk, n), *value.shape[1:]),
-                                 fletcher32=True, **comp)
-            else:
-                f.create_dataset(key, data=value, fletcher32=True, compression="gzip", compression_opts=4)
-        f.attrs.update({"format_version": FORMAT_VERSION, "chunk": chunk, "n_frames": n,
-                        "n_episodes": len(arrays["episodes/id"]), "failures": failures, "terminated": terminated,
-                        "state_fields": json.dumps(["s", "d", "mu", "v", "delta", "kappa"]),
-                        "fallbacks": json.dumps(list(FALLBACKS)), "elapsed_s": elapsed_s,
-                        "config": json.dumps(stored_config(cfg), sort_keys=True)})
-        stamp_identity(f.attrs, dataset_identity(cfg), chunk)
-        # Written last: a reader that finds it knows every dataset above is whole.
-        f.attrs["complete"] = True
-    write_bytes(path, buffer.getvalue())
-    return ChunkResult(chunk, len(arrays["episodes/id"]), n, failures, terminated, elapsed_s)
 
 
 # ------------------------------------------------------------------------------ workers
@@ -296,7 +234,7 @@ def _init_worker(cfg: GenerateConfig, counter: Any) -> None:
 
     # One thread per process: small per-frame work, and the processes already fill the cores.
     torch.set_num_threads(1)
-    _WORKER.update(cfg=cfg, progress=_Counter(counter), expert=NMPCController(cfg.nmpc, VehicleParams()),
+    _WORKER.update(cfg=cfg, progress=_Counter(counter), expert=NMPCController(cfg.expert, VehicleParams()),
                    renderer=Renderer(cfg.env_config().camera))
 
 

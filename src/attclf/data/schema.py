@@ -52,6 +52,13 @@ FRAME_DATASETS: dict[str, str] = {
     "status/success": "bool", "status/return_status": "str", "status/fallback": "uint8",
     "status/iterations": "int32", "status/solve_ms": "float32",
 }
+#: Per-frame datasets of a chunk of an obstacle dataset (``GenerateConfig.obstacles``): the
+#: obstacle slots relative to the car, ``(N, OBSTACLE_SLOTS, 4)`` = ``(s_o - s, d_o - d,
+#: half_length, half_width)`` [m] (zeros in an empty slot), and which slots hold one ``(N, K)``.
+OBSTACLE_DATASETS: dict[str, str] = {"obstacles": "float32", "obstacle_present": "bool"}
+#: Obstacle slots per frame: the nearest obstacles not yet passed (:func:`attclf.sim.obstacles.obstacle_slots`),
+#: as many as the suite's roads have (``ObstacleConfig().count``).
+OBSTACLE_SLOTS = 2
 #: Per-episode datasets of a chunk file (row ``j`` describes the chunk's ``j``-th episode).
 EPISODE_DATASETS: tuple[str, ...] = ("episodes/id", "episodes/seed", "episodes/start", "episodes/length",
                                      "episodes/terminated", "episodes/failures", "episodes/scene")
@@ -180,7 +187,10 @@ def open_chunk(path: Path, rdcc_nbytes: int = 8 << 20) -> h5py.File:
         if missing:
             raise DatasetError(f"{path}: missing datasets {missing}")
         n = int(f.attrs["n_frames"])
-        bad = [k for k in FRAME_DATASETS if f[k].shape[0] != n]
+        extra = [k for k in OBSTACLE_DATASETS if k in f]
+        if extra and len(extra) != len(OBSTACLE_DATASETS):
+            raise DatasetError(f"{path}: obstacle datasets {extra} without {sorted(set(OBSTACLE_DATASETS) - set(extra))}")
+        bad = [k for k in (*FRAME_DATASETS, *extra) if f[k].shape[0] != n]
         if bad:
             raise DatasetError(f"{path}: datasets {bad} do not have n_frames = {n} rows")
     except DatasetError:

@@ -7,7 +7,6 @@ process, so an NMPC's CasADi problem or a network is built where it runs).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import math
 import time
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from attclf.control.base import Observation
+from attclf.control.nmpc_config import avoiding_nmpc
 from attclf.errors import UserError
 from attclf.evaluation.wrappers import OracleController, UncertaintyController
 from attclf.methods import (
@@ -261,21 +261,6 @@ def check_specs(specs: list[ControllerSpec], image_shape: tuple[int, int] | None
         if spec.observation == "image" and image_shape is not None and (bc.height, bc.width) != tuple(image_shape):
             raise EvaluationError(f"controller {spec.name!r}: {path} expects {bc.height}x{bc.width} images, "
                                   f"the suite's camera gives {image_shape[0]}x{image_shape[1]}")
-
-
-def avoiding_nmpc(base, slots: int):
-    """The NMPC expert's :class:`~attclf.control.nmpc_config.NMPCConfig` ``base`` for roads with
-    obstacles: ``slots`` obstacle slots, and the weights that make it pass them (docs/obstacles.md).
-
-    With the lane-keeping weights (``w_d = 1000``, ``w_v = 1``) its optimum is to stop behind a
-    parked car; a softer pull to the centre and a firmer hold on the speed make it pass. The
-    margin was chosen on 20 obstacle episodes of training-range seeds (0-19, not the held-out
-    suite): 0.5 m passed 75 % of the obstacles, 0.4 m 80 %, both without a collision; 0.3 m hit
-    one. ``d_max`` keeps the planned centre 0.2 m inside the 4 m lane (``|d| > 2`` m is an
-    intervention).
-    """
-    return dataclasses.replace(base, max_obstacles=slots, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0,
-                               obstacle_margin=0.4, d_max=1.8)
 
 
 def build_controller(spec: ControllerSpec):

@@ -26,13 +26,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from attclf.clf.barrier import OBSTACLE_DIM, Footprint
+from attclf.clf.barrier import OBSTACLE_DIM, Footprint, inflate
 from attclf.road import Road
 from attclf.sim.scene import BUILDING, OBJ_DIM, POLE, Scene
 from attclf.state import MU, D, S
 
 __all__ = ["KINDS", "ObstacleConfig", "Obstacles", "clearance", "collides", "contact", "draw_obstacles",
-           "obstacle_quads", "relative", "with_obstacles"]
+           "obstacle_quads", "obstacle_slots", "relative", "with_obstacles"]
 
 KINDS = ("car", "van", "cone")
 # Per kind: (half_length, half_width, height) ranges [m] and body colours (linear RGB).
@@ -169,6 +169,28 @@ def relative(obstacles: Obstacles, x: np.ndarray) -> np.ndarray:
     rel[:, 0] -= x[S]
     rel[:, 1] -= x[D]
     return rel
+
+
+def obstacle_slots(rel: np.ndarray, n: int, footprint: Footprint = Footprint()) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n`` obstacle slots a policy sees: the nearest obstacles not yet passed, nearest first.
+
+    Args:
+        rel: ``(K, 4)`` = ``(s_o - s, d_o - d, half_length, half_width)`` [m] (:func:`relative`).
+        n: slots.
+        footprint: an obstacle counts as not passed while its barrier box (grown by this
+            footprint, :func:`attclf.clf.barrier.inflate`) reaches the car's centre or lies ahead,
+            the NMPC expert's rule for its own slots.
+
+    Returns:
+        ``slots (n, 4)`` float64 (``rel``'s columns; zeros in empty slots) and ``present (n,)`` bool.
+    """
+    rel = np.asarray(rel, dtype=np.float64).reshape(-1, OBSTACLE_DIM)
+    grown = inflate(rel, footprint)
+    ahead = rel[grown[:, 0] + grown[:, 2] >= 0.0]
+    ahead = ahead[np.argsort(ahead[:, 0], kind="stable")][:n]
+    slots, present = np.zeros((n, OBSTACLE_DIM)), np.zeros(n, dtype=bool)
+    slots[:len(ahead)], present[:len(ahead)] = ahead, True
+    return slots, present
 
 
 def _gaps(x: np.ndarray, obstacles: Obstacles, footprint: Footprint) -> tuple[np.ndarray, np.ndarray]:
