@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
-from attclf.methods import POLICY_KINDS
+from attclf.methods import POLICY_KINDS, controller_name
 from attclf.workers import BACKENDS, Backend
 
 # The policies a run trains, in the paper's order (attclf.methods).
@@ -19,17 +19,22 @@ NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-u
 # stage's camera estimates into that seed's att-CLF (state); it costs only evaluation as well.
 PERCEPTION_METHODS = ("att-clf-state+perception",)
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
-PRESETS = ("demo", "paper", "tiny", "study")
+# The obstacle preset's policies, trained on the obstacle dataset (those the registry has; V-E2E
+# is the same network as the lane-keeping one, imitating the avoiding expert).
+OBSTACLE_KINDS = tuple(k for k in ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image") if k in POLICY_KINDS)
+# The obstacle suite's rows: the avoiding expert, lane keeping alone, the classical barrier, the learned ones.
+OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_KINDS))
+PRESETS = ("demo", "paper", "tiny", "study", "obstacles")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
-SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100}
+SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100, "obstacles": 50}
 # Per preset: steps per held-out episode when --steps is not given.
-PRESET_STEPS = {"demo": 300, "paper": 300, "tiny": 20, "study": 300}
-PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 5}
+PRESET_STEPS = {"demo": 300, "paper": 300, "tiny": 20, "study": 300, "obstacles": 300}
+PRESET_SEEDS = {"demo": 1, "paper": 1, "tiny": 1, "study": 5, "obstacles": 3}
 # How the image policies start: from a perception stage of their seed, or from scratch (the paper).
 PERCEPTION_MODES = ("pretrained", "none")
 # Imitation epochs of the image policies that start from a perception stage (the preset's
 # training epochs otherwise): their encoder already sees the lane.
-PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4}
+PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4, "obstacles": 4}
 # Weight w of the privileged teacher's terms, w * (L_att + L_uref) (attclf.training.teacher), in
 # the image att-CLF's training of a run with ``teacher=True``.
 TEACHER_WEIGHT = 1.0
@@ -49,7 +54,10 @@ class ReproduceConfig:
     Attributes:
         preset: ``demo`` (one seed, 10 held-out episodes), ``study`` (the demo's data and
             training, 5 seeds of every learned policy, 100 held-out episodes; docs/report.md),
-            ``paper`` (the paper's scale) or ``tiny`` (a smoke run of every stage; tests).
+            ``paper`` (the paper's scale), ``obstacles`` (beyond the paper: the demo's data
+            generation on obstacle roads, :data:`OBSTACLE_KINDS` trained on it with 3 seeds,
+            the obstacle suite with 50 episodes; docs/presets.md) or ``tiny`` (a smoke run of
+            every stage; tests).
         output: run folder (default ``runs/<preset>``).
         episodes: held-out evaluation episodes per method and scenario (0: the preset's).
         steps: steps per evaluation episode (None: the preset's, 20 for ``tiny``, else 300);
@@ -77,7 +85,7 @@ class ReproduceConfig:
             ablation without it. The other policies are the same either way.
     """
 
-    preset: Literal["demo", "paper", "tiny", "study"] = "demo"
+    preset: Literal["demo", "paper", "tiny", "study", "obstacles"] = "demo"
     output: str = ""
     episodes: int = 0
     steps: int | None = None
@@ -130,8 +138,20 @@ class ReproduceConfig:
 
     @property
     def base_preset(self) -> str:
-        """The data and training presets the run uses (``study`` is the demo's at more seeds)."""
-        return "demo" if self.preset == "study" else self.preset
+        """The data and training presets the run uses (``study`` is the demo's at more seeds,
+        ``obstacles`` the demo's on obstacle roads)."""
+        return "demo" if self.preset in ("study", "obstacles") else self.preset
+
+    @property
+    def obstacles(self) -> bool:
+        """A run of the obstacle suite (``preset="obstacles"``): obstacle data, :data:`OBSTACLE_KINDS`,
+        the obstacle suite instead of the normal and sun-glare ones."""
+        return self.preset == "obstacles"
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The policy kinds the run trains: :data:`OBSTACLE_KINDS` for the obstacle preset, else :data:`KINDS`."""
+        return OBSTACLE_KINDS if self.obstacles else KINDS
 
     @property
     def suite_steps(self) -> int:

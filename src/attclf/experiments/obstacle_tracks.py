@@ -28,13 +28,18 @@ from attclf.evaluation.episode import episode_options, make_env
 from attclf.evaluation.metrics import obstacle_metrics, step_deviation
 from attclf.evaluation.suite import OBSTACLES
 
-__all__ = ["drive_track", "episode_tracks", "reference_results", "suite_specs"]
+__all__ = ["drive_track", "episode_tracks", "reference_results", "suite_specs", "with_slots"]
 
 
 def suite_specs(names: Sequence[str], suite: SuiteConfig, checkpoints: Sequence[str] = ()) -> list[ControllerSpec]:
     """The specs of ``names`` as the evaluation runs them on ``suite``: the NMPC with one
     obstacle slot per obstacle on a suite with obstacles (the expert sees them)."""
-    specs = parse_controllers(list(names), list(checkpoints), dt=suite.dt)
+    return with_slots(parse_controllers(list(names), list(checkpoints), dt=suite.dt), suite)
+
+
+def with_slots(specs: Sequence[ControllerSpec], suite: SuiteConfig) -> list[ControllerSpec]:
+    """``specs`` with an NMPC given one obstacle slot per obstacle of ``suite`` (as the
+    evaluation's runner does); unchanged on a suite without obstacles."""
     slots = suite.obstacles.count if suite.obstacles is not None else 0
     return [dataclasses.replace(s, obstacle_slots=slots) if s.base == "nmpc" and slots else s for s in specs]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from attclf.experiments.config import (
     GLARE_METHODS,
-    KINDS,
+    OBSTACLE_METHODS,
     PRETRAINED_EPOCHS,
     TEACHER_WEIGHT,
     ReproduceConfig,
@@ -42,7 +42,7 @@ def data_config(cfg: ReproduceConfig):
     if cfg.preset == "tiny":  # the evaluation's camera: policies see the same frames in both
         gen_cfg = replace(gen_cfg, height=64, width=160, episodes=8, split=(0.5, 0.25, 0.25),
                           progress=False)
-    return gen_cfg
+    return replace(gen_cfg, obstacles=True) if cfg.obstacles else gen_cfg
 
 
 def train_config(cfg: ReproduceConfig, kind: str, k: int = 0):
@@ -94,11 +94,12 @@ def make_plan(cfg: ReproduceConfig) -> Plan:
     from attclf.evaluation.runner import resolve_device
 
     resolve_device(cfg.device)  # --device cuda without a GPU fails here, before any stage
+    scenarios = {"obstacles": OBSTACLE_METHODS} if cfg.obstacles else {"normal": cfg.normal_methods,
+                                                                       "sun-glare": GLARE_METHODS}
     return Plan(data=data_config(cfg),
-                train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS},
-                suites={s: suite_config(cfg, s) for s in ("normal", "sun-glare")},
-                specs={"normal": controller_specs(cfg, cfg.normal_methods),
-                       "sun-glare": controller_specs(cfg, GLARE_METHODS)},
+                train={(kind, k): train_config(cfg, kind, k) for k in range(cfg.n_seeds) for kind in cfg.kinds},
+                suites={s: suite_config(cfg, s) for s in scenarios},
+                specs={s: controller_specs(cfg, methods) for s, methods in scenarios.items()},
                 perception=perception_plan(cfg))
 
 

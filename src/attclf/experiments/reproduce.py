@@ -18,6 +18,9 @@ training epochs, evaluation episodes):
 5. ``figures``      attention profile, uncertainty density, sample frames, drive GIFs
 6. ``report``       tables, figures and ``report.html``
 
+The ``obstacles`` preset trains its own policies on obstacle data and runs
+:mod:`attclf.experiments.obstacles`'s stages in place of 3-5.
+
 Every sub-config (data, training, suites, controllers) is built and validated before the run
 folder is touched; the folder is locked for the run.
 """
@@ -32,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from attclf import atomic
-from attclf.experiments.config import GLARE_METHODS, KINDS, ReproduceConfig
+from attclf.experiments.config import GLARE_METHODS, OBSTACLE_METHODS, ReproduceConfig
 from attclf.experiments.plan import (
     controller_specs,
     data_config,
@@ -92,7 +95,7 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
     if pretrained:
         stages.run("perception-data", frames)
     tasks: list[tuple] = [("perception", cfg, k) for k in range(cfg.n_seeds) if pretrained]
-    tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in KINDS if kind not in IMAGE_KINDS]
+    tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in cfg.kinds if kind not in IMAGE_KINDS]
     todo = [t for t in tasks if not stages.done(_task_stage(t))]
     if not todo:
         return
@@ -176,7 +179,7 @@ def stage_train_all(cfg: ReproduceConfig, stages: Stages) -> None:
 
     from attclf.workers import run_tasks
 
-    tasks = [(kind, k) for k in range(cfg.n_seeds) for kind in KINDS]
+    tasks = [(kind, k) for k in range(cfg.n_seeds) for kind in cfg.kinds]
     todo = [t for t in tasks if not stages.done(f"train-{seeded(*t)}")]
     if cfg.workers <= 1 or len(todo) <= 1:
         for kind, k in tasks:
@@ -269,9 +272,10 @@ def stage_figures(cfg: ReproduceConfig, stages: Stages) -> dict:
 
 def stage_report(cfg: ReproduceConfig) -> dict:
     from attclf.report import table1_text, write_report
+    from attclf.report.writer import obstacles_text
 
     path = write_report(cfg.run_dir)
-    print(table1_text(cfg.run_dir))
+    print(obstacles_text(cfg.run_dir) if cfg.obstacles else table1_text(cfg.run_dir))
     print(f"report: {path}")
     return {"report": str(path)}
 
@@ -290,10 +294,20 @@ def reproduce(cfg: ReproduceConfig) -> Path:
         stages.run("data", lambda: stage_data(cfg))
         stage_perception_all(cfg, stages)
         stage_train_all(cfg, stages)
-        stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", cfg.normal_methods, run_dir / "results.json"))
-        stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,
-                                                        run_dir / "results_sun-glare.json"))
-        stages.run("figures", lambda: stage_figures(cfg, stages))
+        if cfg.obstacles:
+            from attclf.experiments.obstacles import stage_obstacle_reference, stage_obstacle_tracks
+            from attclf.report.run_folder import RESULTS_OBSTACLES
+
+            stages.run("eval-obstacles", lambda: stage_evaluate(cfg, "obstacles", OBSTACLE_METHODS,
+                                                                run_dir / RESULTS_OBSTACLES))
+            stages.run("obstacle-reference", lambda: stage_obstacle_reference(cfg))
+            stages.run("obstacle-tracks", lambda: stage_obstacle_tracks(cfg))
+        else:
+            stages.run("eval-normal", lambda: stage_evaluate(cfg, "normal", cfg.normal_methods,
+                                                             run_dir / "results.json"))
+            stages.run("eval-glare", lambda: stage_evaluate(cfg, "sun-glare", GLARE_METHODS,
+                                                            run_dir / "results_sun-glare.json"))
+            stages.run("figures", lambda: stage_figures(cfg, stages))
         stages.run("report", lambda: stage_report(cfg))
     print(f"[reproduce] finished in {time.perf_counter() - t0:.0f} s (this invocation); report: "
           f"{run_dir / 'report.html'}")
