@@ -39,7 +39,7 @@ def test_tracks_match_the_evaluation_runner():
     assert np.all(np.diff(clf["s"]) > 0)
     cbf = ep["tracks"]["cbf-clf"]
     assert cbf["collision"] is None and all(isinstance(i, int) for i in cbf["infeasible"])
-    assert "d_after" not in cbf and "intervened" not in cbf
+    assert "d_after" not in cbf and "intervened" not in cbf and cbf["interventions"] == []
 
 
 def test_reference_drives_the_roads_without_obstacles():

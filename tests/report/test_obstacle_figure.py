@@ -19,7 +19,8 @@ TRUTH = np.array([[50.0, 1.4, 2.2, 0.9], [120.0, -1.3, 0.25, 0.25]])
 
 def _data(collide: bool = True) -> dict:
     s = np.linspace(0, 150, 151)
-    tracks = {"clf": {"s": s[:48].tolist(), "d": [0.0] * 48, "collision": 47 if collide else None, "infeasible": []},
+    tracks = {"clf": {"s": s[:48].tolist(), "d": [0.0] * 48, "collision": 47 if collide else None, "infeasible": [],
+                      "interventions": [10]},
               "cbf-clf": {"s": s.tolist(), "d": (-0.5 * np.exp(-((s - 50) / 10) ** 2)).tolist(), "collision": None,
                           "infeasible": [44, 45, 46]}}
     return {"suite": {"lane_width": 4.0}, "footprint": {"half_length": 2.3, "half_width": 0.9, "margin": 0.3},
@@ -52,6 +53,10 @@ def test_figure_has_the_expected_artists():
         marks = {c.get_label(): c for c in ax.collections}
         assert "CLF: collision" in marks and len(marks["CLF: collision"].get_offsets()) == 1
         assert len(marks["CBF-CLF-QP: barrier infeasible"].get_offsets()) == 3
+        assert len(marks["CLF: intervention (put back)"].get_offsets()) == 1
+        clf = next(line for line in ax.get_lines() if line.get_label() == "CLF")
+        assert np.isnan(clf.get_xdata()).sum() == 1  # the path is cut where the car was put back
+        assert "CBF-CLF-QP: intervention (put back)" not in marks
         assert ax.get_xlim()[0] <= TRUTH[0, 0] - TRUTH[0, 2] and ax.get_xlim()[1] >= TRUTH[1, 0]
     finally:
         _plt().close(fig)

@@ -53,6 +53,7 @@ def drive_track(controller, env, seed: int) -> dict[str, Any]:
         (``T``); ``collision``: the index into ``s`` of the first state that overlaps an obstacle,
         or None; ``infeasible``: the indices into ``s`` of the states whose control came from a
         barrier that admitted none (empty when the controller reports no such thing);
+        ``interventions``: the indices into ``s`` of the states an intervention put back in the lane;
         ``obstacles``: the road's truths ``(K, 4)`` as lists (empty without obstacles).
     """
     from attclf.sim.observation import access_of, gate, to_observation
@@ -85,7 +86,8 @@ def drive_track(controller, env, seed: int) -> dict[str, Any]:
         if terminated:
             break
     return {"seed": int(seed), "s": s, "d": d, "d_after": d_after, "intervened": intervened,
-            "collision": collision, "infeasible": infeasible, "obstacles": truths.tolist()}
+            "collision": collision, "infeasible": infeasible, "obstacles": truths.tolist(),
+            "interventions": [k + 1 for k, jumped in enumerate(intervened) if jumped]}
 
 
 def _drive(spec: ControllerSpec, suite: SuiteConfig, seeds: Sequence[int]) -> list[dict[str, Any]]:

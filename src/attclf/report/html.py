@@ -245,7 +245,7 @@ def _obstacles(page: Page) -> list[str]:
             _figure(page.run, page.figures.get("obstacle_tracks"), "Top view in the road's curvilinear frame "
                     "(s along, d across, stretched): obstacle boxes, the grown boxes and the barrier's boundary "
                     "b = 0, and each controller's path; a cross marks a collision, open circles frames whose "
-                    "barrier was infeasible.", page.embed, "obstacle trajectories (obstacle_tracks.json)"),
+                    "barrier was infeasible, diamonds interventions (the path is cut there).", page.embed, "obstacle trajectories (obstacle_tracks.json)"),
             f"<p><strong>{held}</strong> of {len(rows)} obstacle claims hold; {e(family_line(rows))}.</p>",
             _claims_html(obstacle_claims_table(rows))]
 

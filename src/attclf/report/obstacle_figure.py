@@ -8,7 +8,8 @@ must stay out of (the box grown by the car's half-size and the margin, :class:`a
 and the barrier's boundary ``b = 0`` (eq. of docs/obstacles.md, the superellipse of power
 :data:`~attclf.clf.barrier.POWER` through the grown box's corners,
 :func:`attclf.clf.barrier.inflate`). Per controller its path of the car's centre; a cross where a
-collision ended it, open circles where its barrier was infeasible (the least-violating control).
+collision ended it, open circles where its barrier was infeasible (the least-violating control),
+small diamonds where an intervention put the car back in the lane (the path is cut there).
 The data is :func:`attclf.experiments.obstacle_tracks.episode_tracks`'s (``obstacle_tracks.json``).
 """
 
@@ -66,12 +67,19 @@ def obstacle_figure(data: dict[str, Any]):
                                        zorder=3, label="obstacle" if i == 0 else None))
             ax.add_patch(plt.Rectangle((g[0] - g[2], g[1] - g[3]), 2 * g[2], 2 * g[3], fill=False, ls="--",
                                        color="0.45", lw=0.8, zorder=2, label="grown box" if i == 0 else None))
-            ax.plot(*boundary(b), color="crimson", lw=1.2, zorder=2, label="barrier b = 0" if i == 0 else None)
+            ax.plot(*boundary(b), color="black", ls="-.", lw=1.1, zorder=2, label="barrier b = 0" if i == 0 else None)
         for name, tr in ep["tracks"].items():
             s, d = np.asarray(tr.get("s") or [], dtype=float), np.asarray(tr.get("d") or [], dtype=float)
             if s.size == 0 or s.shape != d.shape:
                 continue
-            ax.plot(s, d, lw=1.6, zorder=4, label=label(name), **_style(name))
+            style = _style(name)
+            jumps = [i for i in tr.get("interventions") or [] if isinstance(i, int) and 0 < i < s.size]
+            # an intervention puts the car back in the lane: the path is cut there, not joined
+            ax.plot(np.insert(s, jumps, np.nan), np.insert(d, jumps, np.nan), lw=1.6, zorder=4, label=label(name),
+                    **style)
+            if jumps:
+                ax.scatter(s[jumps], d[jumps], marker="D", s=14, color=style["color"], zorder=5,
+                           label=f"{label(name)}: intervention (put back)")
             bad = [i for i in tr.get("infeasible") or [] if isinstance(i, int) and 0 <= i < s.size]
             if bad:
                 ax.scatter(s[bad], d[bad], s=22, facecolors="none", edgecolors=_style(name)["color"], zorder=5,
