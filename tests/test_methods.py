@@ -13,9 +13,12 @@ def test_registry_is_the_one_table_of_names_and_kinds():
     from attclf.report import run_folder as run
 
     assert set(methods.POLICY_KINDS) == set(policies.POLICY_KINDS)
+    assert (*methods.POLICY_KINDS, *methods.OBSTACLE_KINDS) == methods.LEARNED_KINDS
+    assert set(methods.LEARNED_KINDS) == set(policies.LEARNED_KINDS)
+    assert methods.OBSTACLE_KINDS == ("att_clf_cbf_state", "att_clf_cbf_image")
     assert policies.IMAGE_KINDS is methods.IMAGE_KINDS and run.POLICY_KINDS is methods.POLICY_KINDS
     assert reproduce.KINDS is methods.POLICY_KINDS
-    for kind in methods.POLICY_KINDS:
+    for kind in methods.LEARNED_KINDS:
         name = methods.controller_name(kind)
         assert methods.policy_kind(name) == kind and methods.policy_kind(name + "+oracle") == kind
         assert (methods.method(name).observation == "image") == (kind in policies.IMAGE_KINDS)
@@ -38,7 +41,9 @@ def test_registry_is_the_one_table_of_names_and_kinds():
 def test_names_labels_and_seeds_share_one_grammar():
     table1 = tuple(m.name for m in methods.METHODS if m.paper_inference_ms is not None or m.name == "e2e-clf-uref")
     assert methods.COMPARISON_NAMES[:len(table1)] == table1 and "cbf-clf" not in methods.COMPARISON_NAMES
-    assert set(methods.CONTROLLER_NAMES) - set(methods.COMPARISON_NAMES) == {"cbf-clf"}
+    assert set(methods.CONTROLLER_NAMES) - set(methods.COMPARISON_NAMES) == {"cbf-clf", "att-clf-cbf-state",
+                                                                             "att-clf-cbf-image"}
+    assert methods.label("att-clf-cbf-image") == "att-CLF + CBF (image)"
     assert methods.label("att-clf-image") == "att-CLF (image)"
     assert methods.label("e2e-clf-uref+oracle") == "E2E-CLF + learned u_ref + oracle state"
     assert methods.label("att-clf-image+up@2") == "att-CLF (image) + UP (seed 2)"

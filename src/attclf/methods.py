@@ -30,8 +30,10 @@ __all__ = [
     "COMPARISON_NAMES",
     "CONTROLLER_NAMES",
     "IMAGE_KINDS",
+    "LEARNED_KINDS",
     "LEARNED_NAMES",
     "METHODS",
+    "OBSTACLE_KINDS",
     "ORACLE_NAMES",
     "PAPER_GLARE_DEVIATION",
     "PAPER_HARDWARE",
@@ -101,8 +103,13 @@ METHODS: tuple[Method, ...] = (
     Method("e2e-clf-uref", "e2e_clf_uref", "image", "E2E-CLF + learned u_ref", uncertainty=True, oracle=True),
     Method("att-clf-image", "att_clf_image", "image", "att-CLF (image)", uncertainty=True, oracle=True,
            attention=True, paper_mean_deviation_m=0.218, paper_inference_ms=32.0),
-    # Beyond the paper: the classical CLF-QP with a hard barrier row per obstacle (docs/obstacles.md).
+    # Beyond the paper (docs/obstacles.md): the classical CLF-QP with a hard barrier row per
+    # obstacle, and the att-CLF with learned barrier gains, from the true state and from images.
     Method("cbf-clf", None, "state", "CBF-CLF-QP", comparison=False),
+    Method("att-clf-cbf-state", "att_clf_cbf_state", "state", "att-CLF + CBF (state)", attention=True,
+           comparison=False),
+    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", attention=True,
+           comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
 _BY_KIND = {m.kind: m for m in METHODS if m.kind is not None}
@@ -112,8 +119,12 @@ LEARNED_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.kind is not 
 UP_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.uncertainty)
 ORACLE_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.oracle)
 PERCEPTION_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.perception)
-#: Policy kinds in the paper's order (the order runs train them in).
-POLICY_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None)
+#: Policy kinds of the comparison in the paper's order (the kinds ``reproduce`` trains, in that order).
+POLICY_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.comparison)
+#: Policy kinds beyond the comparison: the obstacle extension's, trained on obstacle data.
+OBSTACLE_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and not m.comparison)
+#: Every policy kind (a checkpoint holds one of these).
+LEARNED_KINDS: tuple[str, ...] = POLICY_KINDS + OBSTACLE_KINDS
 IMAGE_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.observation == "image")
 ATTENTION_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.attention)
 

@@ -44,13 +44,8 @@ from attclf.clf.barrier import (
     inflate_one,
     obstacle_barrier_terms,
 )
-from attclf.clf.builder import (
-    NUM_ROWS,
-    NUM_VARIABLES,
-    cbf_clf_qp_problem,
-    clf_qp_arrays,
-    relaxed_cbf_clf_qp_arrays,
-)
+from attclf.clf.barrier_layer import solve_barrier_qp
+from attclf.clf.builder import NUM_ROWS, NUM_VARIABLES, clf_qp_arrays, relaxed_cbf_clf_qp_arrays
 from attclf.control.base import Observation
 from attclf.control.clf_qp import speed_reference, speed_reference_one
 from attclf.dynamics import MATH_OPS, VehicleParams
@@ -143,19 +138,8 @@ class CBFCLFQPController:
             return solve_qp(*qp)[:, :CONTROL_DIM], infeasible
         barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf.footprint), self.params)
         G_cbf, h_cbf = hocbf_constraint(barrier, self.cbf.p1, self.cbf.p2)
-        try:
-            return solve_qp(*cbf_clf_qp_problem(qp, G_cbf, h_cbf))[:, :CONTROL_DIM], infeasible
-        except InfeasibleQPError as exc:
-            infeasible[list(exc.indices)] = True
-        u = torch.empty(B, CONTROL_DIM, dtype=x.dtype)
-        ok = ~infeasible
-        if ok.any():
-            sub = tuple(t[ok] for t in qp)
-            u[ok] = solve_qp(*cbf_clf_qp_problem(sub, G_cbf[ok], h_cbf[ok]))[:, :CONTROL_DIM]  # type: ignore[arg-type]
-        sub = tuple(t[infeasible] for t in qp)
-        relaxed = cbf_clf_qp_problem(sub, G_cbf[infeasible], h_cbf[infeasible], cbf_slack=True)  # type: ignore[arg-type]
-        u[infeasible] = solve_qp(*relaxed)[:, :CONTROL_DIM]
-        return u, infeasible
+        z, infeasible = solve_barrier_qp(qp, G_cbf, h_cbf)
+        return z[:, :CONTROL_DIM], infeasible
 
     def act(self, obs: Observation) -> np.ndarray:
         t0 = time.perf_counter()

@@ -13,9 +13,10 @@ Batched controllers (:func:`batched`):
 
 * the classical CLF-QP: one batched QP (bit for bit the per-episode controls);
 * a :class:`~attclf.policies.controller.LearnedPolicy`: one batched network step and one
-  batched QP; the state policy runs its (LSTM-free) network per episode, because a batched
-  float32 matmul rounds differently from a batch-1 one and the state comparisons of the
-  suite are meant to be exact; its QP is batched;
+  batched QP; the state policies (``att-clf-state``, ``att-clf-cbf-state``) run their
+  (LSTM-free) networks per episode, because a batched float32 matmul rounds differently from a
+  batch-1 one and the state comparisons of the suite are meant to be exact; their QP is batched
+  (the barrier policies' with one row per obstacle slot);
 * ``+oracle``: the batched policy with the true ``d, mu, kappa`` in its QP;
 * ``+up``: the batched network, then uncertainty propagation per episode (each with the
   generator its episode seed gives, as in the per-episode runner);
@@ -126,7 +127,10 @@ class _BatchedPolicy(BatchController):
     ``+oracle`` probe or with uncertainty propagation (``prop``, one generator per episode)."""
 
     def __init__(self, policy, reads: str, oracle: bool = False, prop=None) -> None:
+        from attclf.policies.inputs import STATE_KINDS
+
         self.policy, self.net, self.device = policy, policy.net, policy.device
+        self.per_row = self.net.kind in STATE_KINDS
         self.reads, self.oracle, self.prop = reads, oracle, prop
         self.hidden: tuple[torch.Tensor, torch.Tensor] | None = None
         self.generators: list[torch.Generator] = []
@@ -159,7 +163,7 @@ class _BatchedPolicy(BatchController):
 
     def _heads(self, inputs, rows: np.ndarray):
         n = len(rows)
-        if self.net.kind == "att_clf_state":  # no memory; batch-1 matmuls (see the module docstring)
+        if self.per_row:  # no memory; batch-1 matmuls (see the module docstring)
             one = lambda t, j: None if t is None else t[j:j + 1]  # noqa: E731
             return _cat([self.net.heads(dataclasses.replace(inputs, **{f.name: one(getattr(inputs, f.name), j)
                                                                        for f in dataclasses.fields(inputs)}))[0]

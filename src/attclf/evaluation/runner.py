@@ -51,7 +51,7 @@ from attclf.evaluation.results import (
 )
 from attclf.evaluation.sidecar import RECORD_VERSION, read_sidecar, sidecar_row, write_row
 from attclf.evaluation.suite import SuiteConfig
-from attclf.methods import POLICY_KINDS, controller_name, method
+from attclf.methods import LEARNED_KINDS, controller_name, method
 from attclf.workers import Backend, WorkerError, check_backend, run_tasks
 
 __all__ = ["RECORD_VERSION", "RUNNERS", "EvaluateConfig", "WorkerError", "assemble_results", "check_output", "evaluate",
@@ -139,7 +139,7 @@ def _observation(obj: Any) -> str:
     if obs in ("image", "state"):
         return obs
     kind = getattr(obj, "kind", None)
-    if kind in POLICY_KINDS:
+    if kind in LEARNED_KINDS:
         return method(controller_name(kind)).observation
     return "image"  # unknown: render; the episode is the same either way
 

@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from attclf import atomic
+from attclf.methods import ATTENTION_KINDS
 from attclf.policies.policies import PolicyNet, policy_inputs
 from attclf.state import ATTENTION, DATASET
 
@@ -51,7 +52,7 @@ class AttentionProfile:
 def attention_profile(net: PolicyNet, dataset: Dataset, bins: int = 8, batch_size: int = 16,
                       max_batches: int = 0) -> AttentionProfile:
     """Evaluate ``net``'s attention heads over ``dataset`` (schema of docs/dataset_schema.md)."""
-    if net.kind not in ("att_clf_image", "att_clf_state"):
+    if net.kind not in ATTENTION_KINDS:
         raise ValueError(f"policy {net.kind!r} has no attention heads")
     ds: list[np.ndarray] = []
     vals: dict[str, list[np.ndarray]] = {k: [] for k in ATTENTION.names}
@@ -60,7 +61,8 @@ def attention_profile(net: PolicyNet, dataset: Dataset, bins: int = 8, batch_siz
         for i, batch in enumerate(DataLoader(dataset, batch_size=batch_size, shuffle=False)):
             if max_batches and i >= max_batches:
                 break
-            heads, _ = net.heads(policy_inputs(net.kind, batch["state"], batch.get("image")))
+            heads, _ = net.heads(policy_inputs(net.kind, batch["state"], batch.get("image"), batch.get("obstacles"),
+                                               batch.get("obstacle_present")))
             valid = batch["valid"].to(torch.bool)
             ds.append(batch["state"][..., DATASET.index("d")][valid].numpy())
             for k in ATTENTION.names:

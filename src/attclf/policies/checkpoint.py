@@ -41,7 +41,7 @@ import attclf
 from attclf.atomic import atomic_path
 from attclf.errors import UserError
 from attclf.policies.controller import LearnedPolicy
-from attclf.policies.policies import POLICY_KINDS, PolicyConfig, PolicyNet, build_policy
+from attclf.policies.policies import LEARNED_KINDS, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 2
@@ -213,8 +213,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     bad = _non_finite(ckpt["model"])
     if bad:
         raise CheckpointError(f"{path}: non-finite weights in {bad[:5]}")
-    if ckpt["kind"] not in POLICY_KINDS:
-        raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {POLICY_KINDS}")
+    if ckpt["kind"] not in LEARNED_KINDS:
+        raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {LEARNED_KINDS}")
     config = config_from_dict(PolicyConfig, ckpt["policy_config"], "policy_config")
     if config.kind != ckpt["kind"]:
         raise CheckpointError(f"{path}: kind {ckpt['kind']!r} disagrees with its config's kind {config.kind!r}")

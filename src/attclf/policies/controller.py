@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,7 +27,8 @@ def observation_inputs(net: PolicyNet, obs: Observation, device: torch.device | 
     What the network sees is :func:`~attclf.policies.policies.policy_inputs`'s choice, the
     one training makes from dataset rows: the rows ``(s, d, mu, v, delta, kappa)`` are built
     from ``obs.state`` (the PLANT layout) and ``obs.kappa``, the frames turned HWC -> CHW as a
-    view (the channels-last layout the CNN runs in).
+    view (the channels-last layout the CNN runs in), and for the barrier state policy the
+    obstacle slots from ``obs.obstacles`` (:func:`attclf.policies.barrier.observation_slots`).
     """
     st = np.asarray(obs.state, dtype=np.float64)
     if st.shape[-1:] != (len(PLANT),) or st.ndim > 2:
@@ -46,11 +49,18 @@ def observation_inputs(net: PolicyNet, obs: Observation, device: torch.device | 
             raise ValueError(f"obs.image must be uint8 {want} per frame for this policy, got "
                              f"{frames.dtype} {frames.shape}")
         image = torch.from_numpy(frames.reshape(n, *want)).permute(0, 3, 1, 2).unsqueeze(1)
-    inputs = policy_inputs(net.kind, torch.from_numpy(state6).view(n, 1, len(DATASET)), image)
+    obstacles = present = None
+    if net.kind == "att_clf_cbf_state":  # the obstacle truths, as the datasets store them
+        from attclf.policies.barrier import observation_slots
+
+        slots, seen = observation_slots(obs, n)
+        obstacles, present = torch.from_numpy(slots).unsqueeze(1), torch.from_numpy(seen).unsqueeze(1)
+    inputs = policy_inputs(net.kind, torch.from_numpy(state6).view(n, 1, len(DATASET)), image, obstacles, present)
     if device is None or device.type == "cpu":
         return inputs
-    return PolicyInputs(sensors=inputs.sensors.to(device), image=None if inputs.image is None else inputs.image.to(device),
-                        state=None if inputs.state is None else inputs.state.to(device))
+    moved: dict[str, Any] = {f.name: None if (t := getattr(inputs, f.name)) is None else t.to(device)
+                             for f in dataclasses.fields(inputs)}
+    return PolicyInputs(**moved)
 
 
 class LearnedPolicy:

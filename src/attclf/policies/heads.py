@@ -18,7 +18,7 @@ import itertools
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, cast
+from typing import Any, ClassVar, Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -259,6 +259,15 @@ class HeadOutputs:
         c1: attention weight on the heading term, positive.
         u_ref: reference control ``(..., 2)`` [m/s^2, rad/s] of the QP cost.
         u_direct: the control of a policy without QP (V-E2E) ``(..., 2)``.
+        obstacles: the barrier policies' obstacle slots ``(..., K, 4)`` = ``(s_o - s, d_o - d,
+            half_length, half_width)`` [m] the barrier rows use: the truths (state policy) or
+            the Gaussian means with a nominal size (image policy).
+        obstacle_present: ``(..., K)`` bool, which slots hold an obstacle (absent ones get no row).
+        obstacle_s_logvar: ``(..., K)``, log-variance of the estimate of ``s_o - s`` [log m^2].
+        obstacle_d_logvar: ``(..., K)``, log-variance of the estimate of ``d_o - d`` [log m^2].
+        obstacle_logit: ``(..., K)``, the logit of the estimated presence.
+        p1: ``(..., K)`` class-K gain of each obstacle's HOCBF [1/s], positive.
+        p2: ``(..., K)`` the second class-K gain [1/s], positive.
     """
 
     v: Tensor
@@ -276,17 +285,32 @@ class HeadOutputs:
     c1: Tensor | None = None
     u_ref: Tensor | None = None
     u_direct: Tensor | None = None
+    obstacles: Tensor | None = None
+    obstacle_present: Tensor | None = None
+    obstacle_s_logvar: Tensor | None = None
+    obstacle_d_logvar: Tensor | None = None
+    obstacle_logit: Tensor | None = None
+    p1: Tensor | None = None
+    p2: Tensor | None = None
+
+    # Trailing (per-frame) axes of the fields that have them; the others are ``(...)``.
+    _TRAILING: ClassVar[dict[str, int]] = {"u_ref": 1, "u_direct": 1, "obstacles": 2, "obstacle_present": 1, "obstacle_s_logvar": 1,
+                 "obstacle_d_logvar": 1, "obstacle_logit": 1, "p1": 1, "p2": 1}
 
     def map(self, fn: Callable[[Tensor], Tensor]) -> HeadOutputs:
-        """Apply ``fn`` to every present tensor (for ``u_ref``/``u_direct`` to the leading
-        dimensions only: ``fn`` sees them with the last axis moved first)."""
+        """Apply ``fn`` to every present tensor, to the leading dimensions only (a field with
+        per-frame axes, e.g. ``u_ref (..., 2)``, is seen one component at a time)."""
         out: dict[str, Any] = {}  # field name -> value of that field's type
         for f in dataclasses.fields(self):
             t = getattr(self, f.name)
+            k = self._TRAILING.get(f.name, 0)
             if t is None:
                 out[f.name] = None
-            elif f.name in ("u_ref", "u_direct"):
-                out[f.name] = torch.stack([fn(t[..., i]) for i in range(t.shape[-1])], dim=-1)
+            elif k:
+                tail = t.shape[t.ndim - k:]
+                cols = t.reshape(*t.shape[:t.ndim - k], -1)
+                mapped = torch.stack([fn(cols[..., i]) for i in range(cols.shape[-1])], dim=-1)
+                out[f.name] = mapped.reshape(*mapped.shape[:-1], *tail)
             else:
                 out[f.name] = fn(t)
         return HeadOutputs(**out)

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from attclf.clf import AttCLFQP, AttCLFQPConfig, CLFQPConfig
 from attclf.control.clf_qp import speed_reference
 from attclf.dynamics import VehicleParams
-from attclf.methods import IMAGE_KINDS
+from attclf.methods import IMAGE_KINDS, OBSTACLE_KINDS
 from attclf.policies.backbone import CNNLSTM, BackboneConfig, ConvEncoder, LSTMState
 from attclf.policies.heads import (
     HeadConfig,
@@ -45,14 +45,19 @@ from attclf.policies.heads import (
     gaussian,
     gaussian_init,
 )
-from attclf.state import ATTENTION, DATASET, ESTIMATE, OBSERVED, SENSORS
+from attclf.policies.inputs import PolicyInputs as PolicyInputs
+from attclf.policies.inputs import policy_inputs as policy_inputs
+from attclf.state import ATTENTION, ESTIMATE, OBSERVED, SENSORS
 
-PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state"]
-POLICY_KINDS: tuple[str, ...] = get_args(PolicyKind)
+PolicyKind = Literal["v_e2e", "e2e_clf", "e2e_clf_uref", "att_clf_image", "att_clf_state", "att_clf_cbf_state",
+                     "att_clf_cbf_image"]
+#: Every kind a PolicyConfig (and a checkpoint) may hold.
+LEARNED_KINDS: tuple[str, ...] = get_args(PolicyKind)
+#: The lane-keeping kinds of the paper's comparison (the obstacle extension's are
+#: :data:`attclf.methods.OBSTACLE_KINDS`, built in :mod:`attclf.policies.barrier`).
+POLICY_KINDS: tuple[str, ...] = tuple(k for k in LEARNED_KINDS if k not in OBSTACLE_KINDS)
 
-# What each policy reads of a dataset state row and of an observed state (attclf.state).
-_DATASET_SENSORS = DATASET.take(SENSORS)
-_DATASET_OBSERVED = DATASET.take(OBSERVED)
+# What the state policy reads of an observed state (attclf.state).
 _OBSERVED_SENSORS = OBSERVED.take(SENSORS)
 _OBSERVED_ESTIMATE = OBSERVED.take(ESTIMATE)
 
@@ -62,7 +67,8 @@ class PolicyConfig:
     """One learned policy.
 
     Attributes:
-        kind: which policy: v_e2e, e2e_clf, e2e_clf_uref, att_clf_image or att_clf_state.
+        kind: which policy: v_e2e, e2e_clf, e2e_clf_uref, att_clf_image, att_clf_state, or one
+            of the obstacle extension's att_clf_cbf_state, att_clf_cbf_image (:mod:`attclf.policies.barrier`).
         backbone: the CNN+LSTM (image policies).
         heads: the MLP heads and output maps.
         clf: QP settings: eps, H_a, H_omega and slack_weight for every QP policy; k1, k2, c1,
@@ -84,44 +90,14 @@ class PolicyConfig:
     check: bool = True
 
     def __post_init__(self) -> None:
-        if self.kind not in POLICY_KINDS:
-            raise ValueError(f"PolicyConfig.kind must be one of {POLICY_KINDS}, got {self.kind!r}")
+        if self.kind not in LEARNED_KINDS:
+            raise ValueError(f"PolicyConfig.kind must be one of {LEARNED_KINDS}, got {self.kind!r}")
         if self.qp_dtype not in ("float32", "float64"):
             raise ValueError(f"PolicyConfig.qp_dtype must be float32 or float64, got {self.qp_dtype!r}")
 
     @property
     def uses_image(self) -> bool:
         return self.kind in IMAGE_KINDS
-
-
-@dataclass
-class PolicyInputs:
-    """What a policy network is fed, leading dimensions ``(B, T)``.
-
-    Attributes:
-        image: ``(B, T, 3, H, W)`` uint8, image policies only.
-        sensors: ``(B, T, 2)`` = ``(v, delta)`` [m/s, rad], the car's own sensors.
-        state: ``(B, T, 5)`` = ``(d, mu, v, delta, kappa)``, the state policy only.
-    """
-
-    sensors: Tensor
-    image: Tensor | None = None
-    state: Tensor | None = None
-
-
-def policy_inputs(kind: str, state6: Tensor, image: Tensor | None) -> PolicyInputs:
-    """Select what policy ``kind`` may see from the full state and the camera.
-
-    Args:
-        state6: ``(B, T, 6)`` = ``(s, d, mu, v, delta, kappa)`` (dataset order).
-        image: ``(B, T, 3, H, W)`` uint8 or ``None``.
-    """
-    sensors = state6[..., _DATASET_SENSORS].to(torch.float32)
-    if kind == "att_clf_state":
-        return PolicyInputs(sensors=sensors, state=state6[..., _DATASET_OBSERVED].to(torch.float32))
-    if image is None:
-        raise ValueError(f"policy {kind!r} needs camera images, got none")
-    return PolicyInputs(sensors=sensors, image=image)
 
 
 class PolicyOutput(NamedTuple):
@@ -267,7 +243,7 @@ class _ImagePolicy(PolicyNet):
     """
 
     # Heads that estimate the state from the camera (not the control or attention heads).
-    ESTIMATE_HEADS = ("v", "delta", "d", "mu", "kappa")
+    ESTIMATE_HEADS: tuple[str, ...] = ("v", "delta", "d", "mu", "kappa")
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__(config)
@@ -418,4 +394,8 @@ _CLASSES: dict[str, type[PolicyNet]] = {"v_e2e": VE2E, "e2e_clf": E2ECLF, "e2e_c
 
 def build_policy(config: PolicyConfig) -> PolicyNet:
     """The network for ``config.kind`` (parameters drawn from torch's global RNG)."""
+    if config.kind not in _CLASSES:  # the barrier policies build on the classes here
+        from attclf.policies.barrier import BARRIER_CLASSES
+
+        return BARRIER_CLASSES[config.kind](config)
     return _CLASSES[config.kind](config)

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import torch
 
+from attclf.methods import OBSTACLE_KINDS
 from attclf.state import DATASET, ESTIMATE
 from attclf.training.batches import WindowCache, Windows, item_nbytes
 from attclf.training.config import TrainConfig, TrainingError
@@ -42,6 +43,9 @@ def check_dataset(ds: Windows, cfg: TrainConfig, name: str) -> None:
     missing = {"state", "control", "valid"} - set(item)
     if missing:
         raise TrainingError(f"{name} items lack {sorted(missing)} (docs/dataset_schema.md)")
+    if cfg.policy.kind in OBSTACLE_KINDS and "obstacles" not in item:
+        raise TrainingError(f"{name} items have no obstacle slots, which policy {cfg.policy.kind!r} needs: train it "
+                            f"on an obstacle dataset (attclf generate --obstacles true)")
     if cfg.policy.uses_image:
         bc = cfg.policy.backbone
         shape = tuple(item["image"].shape)

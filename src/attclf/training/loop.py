@@ -66,7 +66,8 @@ def _forward(model: torch.nn.Module, batch: Batch, cfg: TrainConfig,
     """The loss terms of ``model`` (a :class:`Trainee` or its DDP copy) on ``batch``: the
     imitation loss, plus ``cfg.teacher_weight`` times the teacher's terms with a teacher
     (:mod:`attclf.training.teacher`)."""
-    inputs = policy_inputs(cfg.policy.kind, batch["state"], batch.get("image"))
+    inputs = policy_inputs(cfg.policy.kind, batch["state"], batch.get("image"), batch.get("obstacles"),
+                           batch.get("obstacle_present"))
     out = model(inputs, batch["state"])
     terms = imitation_loss(out, batch, cfg.loss, cfg.policy.heads.scaling, cfg.policy.vehicle)
     if teacher is None:

@@ -7,7 +7,11 @@
   ``0.5 (exp(-s) (y - m)^2 + s)`` with ``s`` the log-variance, in standardized units
   (``state_mean="nll"``); or (``state_mean="l2"``) an L2 on the means in units of the data's
   spread plus that NLL around the *detached* mean, which then fits only the variance;
-* auxiliary: L2 on the v, delta estimates, standardized.
+* auxiliary: L2 on the v, delta estimates, standardized;
+* obstacles (the image barrier policy): the Gaussian NLL (or ``state_mean="l2"``'s split) of
+  each present slot's ``s_o - s``, ``d_o - d`` estimate against the dataset's truths, in the
+  units of :data:`attclf.policies.barrier.OBSTACLE_SCALING`, plus the binary cross-entropy of
+  the presence logits over every slot; weighted by ``nll``.
 
 Every term is a mean over valid frames (and over its components). Frames with ``valid =
 False`` contribute nothing and their (possibly NaN) labels never enter an arithmetic op.
@@ -20,9 +24,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from attclf.dynamics import VehicleParams
+from attclf.policies.barrier import OBSTACLE_SCALING
 from attclf.policies.heads import HeadOutputs, StateScaling
 from attclf.policies.policies import PolicyOutput
 
@@ -115,6 +121,10 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
         if split:
             terms["mean_l2"] = _masked_mean(l2 / 3, valid)
             loss = loss + cfg.nll * terms["mean_l2"]
+    if h.obstacle_s_logvar is not None:
+        obstacle_terms = _obstacle_loss(h, batch, valid, cfg.state_mean == "l2")
+        terms.update(obstacle_terms)
+        loss = loss + cfg.nll * sum(obstacle_terms.values())
     if h.v_hat is not None:
         aux: Tensor | float = 0.0
         for name, col, est in (("v", _V, h.v_hat), ("delta", _DELTA, h.delta_hat)):
@@ -126,3 +136,33 @@ def imitation_loss(out: PolicyOutput, batch: dict[str, Tensor], cfg: LossConfig 
         loss = loss + cfg.aux * terms["aux"]
     terms["loss"] = loss
     return terms
+
+
+def _obstacle_loss(h: HeadOutputs, batch: dict[str, Tensor], valid: Tensor, split: bool) -> dict[str, Tensor]:
+    """``obstacle_nll`` (and ``obstacle_l2`` with ``split``) over the present slots of the valid
+    frames and ``presence`` (cross-entropy) over every slot of them (module docstring)."""
+    if "obstacles" not in batch or "obstacle_present" not in batch:
+        raise ValueError("the obstacle heads' loss needs the batch's obstacles and obstacle_present "
+                         "(an obstacle dataset: attclf generate --obstacles true)")
+    assert h.obstacles is not None and h.obstacle_d_logvar is not None and h.obstacle_logit is not None
+    truth, present = batch["obstacles"], batch["obstacle_present"].to(torch.bool)
+    seen = valid.unsqueeze(-1) & present  # (B, T, K)
+    nll: Tensor | float = 0.0
+    l2: Tensor | float = 0.0
+    for col, name, logvar in ((0, "s", h.obstacle_s_logvar), (1, "d", h.obstacle_d_logvar)):
+        assert logvar is not None
+        scale = OBSTACLE_SCALING[name][1]
+        mean = h.obstacles[..., col]
+        y = torch.where(seen, truth[..., col].to(mean.dtype), 0.0)
+        r = (y - (mean.detach() if split else mean)) / scale
+        z = logvar - 2 * math.log(scale)
+        nll = nll + 0.5 * (torch.exp(-z) * r**2 + z)
+        if split:
+            l2 = l2 + ((y - mean) / scale) ** 2
+    out = {"obstacle_nll": _masked_mean(nll / 2, seen)}
+    if split:
+        out["obstacle_l2"] = _masked_mean(l2 / 2, seen)
+    every = valid.unsqueeze(-1).expand_as(present)
+    bce = F.binary_cross_entropy_with_logits(h.obstacle_logit, present.to(h.obstacle_logit.dtype), reduction="none")
+    out["presence"] = _masked_mean(bce, every)
+    return out
