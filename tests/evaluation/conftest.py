@@ -15,7 +15,7 @@ def checkpoints(tmp_path_factory):
     ``{kind: path}``."""
     root = tmp_path_factory.mktemp("ckpt")
     paths = {}
-    for kind in ("att_clf_state", "att_clf_image", "e2e_clf"):
+    for kind in ("att_clf_state", "att_clf_image", "e2e_clf", "att_clf_cbf_state"):
         torch.manual_seed(0)
         paths[kind] = root / f"{kind}.pt"
         save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind)))

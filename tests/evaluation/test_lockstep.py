@@ -24,7 +24,8 @@ from attclf.policies.checkpoint import save_checkpoint
 TIMING = ("inference_ms_median", "inference_ms_p95")
 # A small CNN+LSTM at the camera's size: the runners' arithmetic is what is compared, not the net.
 SMALL = BackboneConfig(channels=(8, 8, 8, 8, 8), groups=4, lstm_hidden=16)
-IMAGE = {"v_e2e": "v-e2e", "e2e_clf": "e2e-clf", "e2e_clf_uref": "e2e-clf-uref", "att_clf_image": "att-clf-image"}
+IMAGE = {"v_e2e": "v-e2e", "e2e_clf": "e2e-clf", "e2e_clf_uref": "e2e-clf-uref", "att_clf_image": "att-clf-image",
+         "att_clf_cbf_image": "att-clf-cbf-image"}
 
 
 @pytest.fixture(scope="module")
@@ -82,9 +83,13 @@ def test_state_controllers_on_roads_with_obstacles_give_the_per_episode_results_
         def env_config(self, render):
             return dataclasses.replace(super().env_config(render), obstacles=near)
 
-    specs = parse_controllers(["clf", "cbf-clf", "att-clf-state"], [f"att-clf-state={checkpoints['att_clf_state']}"])
+    specs = parse_controllers(["clf", "cbf-clf", "att-clf-state", "att-clf-cbf-state"],
+                              [f"att-clf-state={checkpoints['att_clf_state']}",
+                               f"att-clf-cbf-state={checkpoints['att_clf_cbf_state']}"])
     ref, lock = both(specs, Near(episodes=3, steps=40, scenario="obstacles"), record=3, batch=2)
     assert strip(lock) == strip(ref)
+    # the barrier state policy read the obstacle truths: it hit fewer than lane keeping alone
+    assert records(lock, "att-clf-cbf-state")["collisions_per_episode"] < records(lock, "clf")["collisions_per_episode"]
     for name in ("clf", "att-clf-state"):  # collisions ended episodes of the batched controllers
         steps = [e["steps"] for e in records(lock, name)["episodes"]]
         assert records(lock, name)["collisions_per_episode"] > 0 and min(steps) < 40, name

@@ -120,6 +120,11 @@ def test_checkpoint_round_trip_and_controller_path(kind, tmp_path):
                     obstacles=truths if kind == STATE else None)
     u = policy.act(o)
     assert u.shape == (2,) and np.all(np.isfinite(u))
+    # the evaluation's gate: the state kind reads the obstacle truths, the image kind never does
+    from attclf.sim.observation import gate
+
+    seen = gate(dataclasses.replace(o, obstacles=truths), policy.reads).obstacles
+    assert (seen is None) == (kind == IMAGE)
     # the batched path gives the same control for the same frame
     with torch.no_grad():
         heads, _ = loaded.heads(policy.inputs(o))
