@@ -61,3 +61,22 @@ def test_a_suite_without_obstacles_is_refused():
         episode_tracks(suite_specs(["clf"], plain), plain, [plain.seed])
     with pytest.raises(ValueError, match="obstacle suite"):
         reference_results(suite_specs(["clf"], plain), plain)
+
+
+def test_last_infeasible_reads_the_controller_or_its_network():
+    import torch
+
+    from attclf.experiments.obstacle_tracks import last_infeasible
+
+    class Net:
+        last_infeasible = torch.tensor([False, True])
+
+    class Wrapper:
+        net = Net()
+
+    class Plain:
+        last_infeasible = False
+
+    assert last_infeasible(Wrapper()) and not last_infeasible(Plain()) and not last_infeasible(object())
+    Net.last_infeasible = torch.tensor([False])
+    assert not last_infeasible(Wrapper())

@@ -13,7 +13,7 @@ def test_obstacle_preset_plans_its_own_data_policies_and_suite(tmp_path):
     cfg = ReproduceConfig(preset="obstacles", output=str(tmp_path / "obstacles"))
     plan = make_plan(cfg)
     assert plan.data.obstacles and cfg.base_preset == "demo" and cfg.n_seeds == 3
-    assert "v_e2e" in OBSTACLE_KINDS and set(OBSTACLE_KINDS) <= set(POLICY_KINDS)
+    assert OBSTACLE_KINDS == ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image")
     assert set(plan.train) == {(kind, k) for kind in OBSTACLE_KINDS for k in range(3)}
     assert set(plan.suites) == {"obstacles"} and plan.suites["obstacles"].obstacles is not None
     names = {s.name for s in plan.specs["obstacles"]}

@@ -155,3 +155,14 @@ def test_cli_report_on_an_obstacle_run(tmp_path: Path, capsys):
     assert main([str(root)]) == 0
     out = capsys.readouterr().out
     assert "Obstacles: collisions" in out and "report:" in out
+
+
+def test_a_lane_keeping_run_with_obstacle_results_has_both(tmp_path: Path):
+    root = _obstacle_run(tmp_path / "run")
+    (root / "results.json").write_text(json.dumps({"suite": {"scenario": "normal"},
+                                                   "controllers": {"clf": _controller(0, 0.1)}}))
+    html = write_report(root).read_text()
+    assert 'id="table1"' in html and 'id="obstacles"' in html and 'href="#obstacles"' in html
+    assert "results_obstacles.json</code>)</th>" in html and "results.json</code>)</th>" in html  # both suites
+    assert (root / "table1.md").is_file() and (root / "table_obstacles.md").is_file()
+    assert load_run(root).lane_keeping

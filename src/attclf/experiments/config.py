@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
-from attclf.methods import POLICY_KINDS, controller_name
+from attclf.methods import LEARNED_KINDS, POLICY_KINDS, controller_name
 from attclf.workers import BACKENDS, Backend
 
 # The policies a run trains, in the paper's order (attclf.methods).
@@ -21,7 +21,7 @@ PERCEPTION_METHODS = ("att-clf-state+perception",)
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 # The obstacle preset's policies, trained on the obstacle dataset (those the registry has; V-E2E
 # is the same network as the lane-keeping one, imitating the avoiding expert).
-OBSTACLE_KINDS = tuple(k for k in ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image") if k in POLICY_KINDS)
+OBSTACLE_KINDS = tuple(k for k in ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image") if k in LEARNED_KINDS)
 # The obstacle suite's rows: the avoiding expert, lane keeping alone, the classical barrier, the learned ones.
 OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_KINDS))
 PRESETS = ("demo", "paper", "tiny", "study", "obstacles")

@@ -28,7 +28,7 @@ from attclf.evaluation.episode import episode_options, make_env
 from attclf.evaluation.metrics import obstacle_metrics, step_deviation
 from attclf.evaluation.suite import OBSTACLES
 
-__all__ = ["drive_track", "episode_tracks", "reference_results", "suite_specs", "with_slots"]
+__all__ = ["drive_track", "episode_tracks", "last_infeasible", "reference_results", "suite_specs", "with_slots"]
 
 
 def suite_specs(names: Sequence[str], suite: SuiteConfig, checkpoints: Sequence[str] = ()) -> list[ControllerSpec]:
@@ -73,7 +73,7 @@ def drive_track(controller, env, seed: int) -> dict[str, Any]:
     count = int(info["interventions"])
     for k in range(env.config.max_steps):
         u = controller.act(gate(to_observation(obs, info, measured), access))
-        if getattr(controller, "last_infeasible", False):
+        if last_infeasible(controller):
             infeasible.append(k)
         obs, _, terminated, _, info = env.step(u)
         s.append(float(info["s"]))
@@ -88,6 +88,19 @@ def drive_track(controller, env, seed: int) -> dict[str, Any]:
     return {"seed": int(seed), "s": s, "d": d, "d_after": d_after, "intervened": intervened,
             "collision": collision, "infeasible": infeasible, "obstacles": truths.tolist(),
             "interventions": [k + 1 for k, jumped in enumerate(intervened) if jumped]}
+
+
+def last_infeasible(controller) -> bool:
+    """Whether the controller's last control came from a barrier that admitted none: its
+    ``last_infeasible`` (the CBF-CLF-QP), or its network's (the learned barrier policies behind
+    :class:`~attclf.policies.controller.LearnedPolicy`; a bool tensor); False for controllers
+    without a barrier."""
+    flag = getattr(controller, "last_infeasible", None)
+    if flag is None:
+        flag = getattr(getattr(controller, "net", None), "last_infeasible", None)
+    if flag is None:
+        return False
+    return bool(flag.any()) if hasattr(flag, "any") else bool(flag)
 
 
 def _drive(spec: ControllerSpec, suite: SuiteConfig, seeds: Sequence[int]) -> list[dict[str, Any]]:

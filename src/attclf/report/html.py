@@ -265,6 +265,8 @@ def render(page: Page) -> str:
                     emb, "training curves (no training history)"))
         return _document(page, parts, [("suite", "Suite"), ("obstacles", "Obstacles"), ("training", "Training"),
                                        ("notes", "Notes"), ("missing", "Missing")])
+    add(_suites([(NORMAL_COLUMN, run.results), (GLARE_COLUMN, run.results_glare)]
+                 + ([(OBSTACLES_COLUMN, run.results_obstacles)] if run.results_obstacles is not None else [])))
 
     add('<h2 id="table1">Comparison with the paper</h2>')
     add(page.table1.to_html())

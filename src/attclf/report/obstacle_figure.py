@@ -58,8 +58,8 @@ def obstacle_figure(data: dict[str, Any]):
                              squeeze=False)
     for ax, ep in zip(axes[:, 0], episodes):
         truths = np.asarray(ep.get("obstacles") or np.zeros((0, 4)), dtype=np.float64).reshape(-1, 4)
-        for y, style in ((0.0, ":"), (width / 2, "-"), (-width / 2, "-")):
-            ax.axhline(y, color="0.35", lw=1.0 if style == "-" else 0.8, ls=style, zorder=1,
+        for y, ls in ((0.0, ":"), (width / 2, "-"), (-width / 2, "-")):
+            ax.axhline(y, color="0.35", lw=1.0 if ls == "-" else 0.8, ls=ls, zorder=1,
                        label="lane centre" if y == 0 else ("lane edges" if y > 0 else None))
         grown = truths + np.array([0.0, 0.0, fp.half_length + fp.margin, fp.half_width + fp.margin])
         for i, (row, g, b) in enumerate(zip(truths, grown, inflate(truths, fp))):
@@ -82,11 +82,11 @@ def obstacle_figure(data: dict[str, Any]):
                            label=f"{label(name)}: intervention (put back)")
             bad = [i for i in tr.get("infeasible") or [] if isinstance(i, int) and 0 <= i < s.size]
             if bad:
-                ax.scatter(s[bad], d[bad], s=22, facecolors="none", edgecolors=_style(name)["color"], zorder=5,
+                ax.scatter(s[bad], d[bad], s=22, facecolors="none", edgecolors=style["color"], zorder=5,
                            label=f"{label(name)}: barrier infeasible")
             hit = tr.get("collision")
             if isinstance(hit, int) and 0 <= hit < s.size:
-                ax.scatter([s[hit]], [d[hit]], marker="X", s=90, color=_style(name)["color"], edgecolors="black",
+                ax.scatter([s[hit]], [d[hit]], marker="X", s=90, color=style["color"], edgecolors="black",
                            zorder=6, label=f"{label(name)}: collision")
         if truths.size:
             ax.set_xlim(max(0.0, truths[:, 0].min() - truths[:, 2].max() - PAD_M),
