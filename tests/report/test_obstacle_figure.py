@@ -72,3 +72,11 @@ def test_plot_writes_a_png_and_nothing_without_episodes(tmp_path: Path):
     assert path is not None and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert plot_obstacle_tracks({"episodes": []}, tmp_path / "none.png") is None
     assert plot_obstacle_tracks(None, tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
+
+
+def test_every_obstacle_row_has_its_own_colour():
+    from attclf.report.obstacle_figure import _look
+    from attclf.report.obstacles import OBSTACLE_NAMES
+
+    assert len({_look(n)["color"] for n in OBSTACLE_NAMES}) == len(OBSTACLE_NAMES)
+    assert _look("nmpc")["linestyle"] == "--" and _look("att-clf-cbf-image")["linestyle"] == "-"

@@ -29,6 +29,15 @@ from attclf.report.figures import DPI, _plt, _style
 PAD_M = 25.0
 #: Points of each drawn barrier boundary.
 BOUNDARY_POINTS = 200
+# One colour per row of the obstacle suite, those of the other figures where a method is in both.
+_COLOURS = {"nmpc": "C0", "clf": "C1", "cbf-clf": "C2", "v-e2e": "C3", "att-clf-cbf-state": "C4",
+            "att-clf-cbf-image": "C6"}
+
+
+def _look(name: str) -> dict[str, Any]:
+    """The line style of a controller: the report's, with a colour of its own per obstacle row."""
+    look = _style(name)
+    return {**look, "color": _COLOURS[name]} if name in _COLOURS else look
 
 
 def boundary(row: np.ndarray, n: int = BOUNDARY_POINTS) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +81,7 @@ def obstacle_figure(data: dict[str, Any]):
             s, d = np.asarray(tr.get("s") or [], dtype=float), np.asarray(tr.get("d") or [], dtype=float)
             if s.size == 0 or s.shape != d.shape:
                 continue
-            style = _style(name)
+            style = _look(name)
             jumps = [i for i in tr.get("interventions") or [] if isinstance(i, int) and 0 < i < s.size]
             # an intervention puts the car back in the lane: the path is cut there, not joined
             ax.plot(np.insert(s, jumps, np.nan), np.insert(d, jumps, np.nan), lw=1.6, zorder=4, label=label(name),
