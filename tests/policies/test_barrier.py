@@ -60,9 +60,15 @@ def test_untrained_policies_start_at_the_classical_gains_and_stay_above_the_floo
     assert heads.p1.shape == heads.p2.shape == (2, 3, SLOTS)
     torch.testing.assert_close(heads.p1, torch.full_like(heads.p1, 1.0))
     torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, 2.0))
-    from attclf.policies.barrier import _gains
+    from attclf.policies.barrier import GAIN_RATIO, _gains
 
-    assert float(_gains(torch.tensor([-1e3]), 1.0)) >= GAIN_FLOOR and float(_gains(torch.tensor([50.0]), 1.0)) > 50
+    raw = torch.tensor([-1e3, -1.0, 0.0, 1.0, 50.0])
+    band, floor = _gains(raw, 1.0, "band"), _gains(raw, 1.0, "floor")
+    assert torch.all((band >= 1.0 / GAIN_RATIO) & (band <= GAIN_RATIO)) and float(band[2]) == 1.0
+    assert torch.all(torch.diff(band) >= 0) and torch.all(torch.diff(floor) > 0)
+    assert float(floor.min()) >= GAIN_FLOOR and float(floor[2]) == pytest.approx(1.0) and float(floor[-1]) > 50
+    heads, _ = _net(STATE, attention="floor").heads(_inputs(STATE, _batch()))
+    torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, 2.0))
 
 
 def test_state_policy_rows_bind_only_for_present_slots():

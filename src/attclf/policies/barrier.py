@@ -14,10 +14,17 @@ kind                  input                    control
 The QP is :class:`attclf.clf.barrier_layer.AttCLFCBFQP`: the relaxed CLF row with the network's
 attention ``(k1, k2, c1)`` (as ``att_clf_state``/``att_clf_image``) and a hard HOCBF row
 (:mod:`attclf.clf.barrier`, Xiao & Belta 2019) per present obstacle slot with the network's
-class-K gains, ``p = GAIN_FLOOR + softplus(raw + shift)``: positive by construction, the
-classical :class:`~attclf.control.cbf_clf_qp.CBFConfig` gains at ``raw = 0``, so an untrained
-policy is the CBF-CLF-QP with the network's ``u_ref`` (BarrierNet's learned gains, Xiao et al.
-2021, next to the paper's stability attention). A slot without an obstacle gets a row that can
+class-K gains (BarrierNet's learned gains, Xiao et al. 2021, next to the paper's stability
+attention), positive by construction and the classical
+:class:`~attclf.control.cbf_clf_qp.CBFConfig` gains ``(1, 2)`` at ``raw = 0``, so an untrained
+policy is the CBF-CLF-QP with the network's ``u_ref``. They follow ``HeadConfig.attention``:
+``"band"`` (the default), ``p_nom * GAIN_RATIO^tanh(raw)``, within a factor 2 of the classical
+gains; ``"floor"``, ``GAIN_FLOOR + softplus(raw + shift)``, unbounded above. Imitation pushes
+the gains up (larger gains let the car come closer, as the expert swerves late), and unbounded
+they grow until the barrier acts too late to stay feasible: one training seed of 400 steps on
+40 obstacle episodes, 20 held-out obstacle episodes, 0.85 collisions per episode with
+``"floor"`` (slot 0's ``p1`` at about 4 before the collisions, frames infeasible) against 0.10
+with the band (docs/obstacles.md). A slot without an obstacle gets a row that can
 never bind (an obstacle far behind the car). The image policy's Gaussian obstacle heads are
 trained like the ``d, mu, kappa`` heads (NLL, or L2 on the means with ``state_mean="l2"``, on
 the dataset's obstacle truths) plus a cross-entropy on presence; their means, with the nominal
@@ -47,13 +54,16 @@ from attclf.policies.policies import PolicyConfig, PolicyNet, _ImagePolicy
 from attclf.sim.obstacles import obstacle_slots
 from attclf.state import OBSERVED, SENSORS, D, S
 
-__all__ = ["BARRIER_CLASSES", "GAIN_FLOOR", "NOMINAL_SIZE", "OBSTACLE_SCALING", "SLOTS", "AttCLFCBFImage",
+__all__ = ["BARRIER_CLASSES", "GAIN_FLOOR", "GAIN_RATIO", "NOMINAL_SIZE", "OBSTACLE_SCALING", "SLOTS", "AttCLFCBFImage",
            "AttCLFCBFState", "barrier_qp_control", "observation_slots"]
 
 #: Obstacle slots per frame (those of the obstacle datasets).
 SLOTS = OBSTACLE_SLOTS
-#: Lower bound of the learned class-K gains [1/s]: the barrier never switches off.
+#: Lower bound of the learned class-K gains of the ``"floor"`` parametrisation [1/s].
 GAIN_FLOOR = 0.1
+#: The band of the ``"band"`` parametrisation: each gain within this factor of the classical one
+#: (the classical (2, 4) already lost feasibility on sampled approaches, docs/obstacles.md).
+GAIN_RATIO = 2.0
 _NOMINAL_GAINS = (CBFConfig().p1, CBFConfig().p2)
 #: ``(half_length, half_width)`` [m] the image policy assumes for every obstacle it sees (the
 #: camera's heads estimate where, not how big): a parked car's, about the middle of the drawn sizes.
@@ -70,8 +80,11 @@ _OBSERVED_SENSORS = OBSERVED.take(SENSORS)
 _OBSERVED_ESTIMATE = OBSERVED.take(("d", "mu", "kappa"))
 
 
-def _gains(raw: Tensor, nominal: float) -> Tensor:
-    """Raw ``(..., K)`` -> ``GAIN_FLOOR + softplus(raw + shift)``, ``nominal`` at ``raw = 0``."""
+def _gains(raw: Tensor, nominal: float, how: str = "band") -> Tensor:
+    """Raw ``(..., K)`` -> positive gains, ``nominal`` at ``raw = 0``: ``"band"``,
+    ``nominal * GAIN_RATIO^tanh(raw)``; ``"floor"``, ``GAIN_FLOOR + softplus(raw + shift)``."""
+    if how == "band":
+        return nominal * torch.exp(math.log(GAIN_RATIO) * torch.tanh(raw))
     return GAIN_FLOOR + F.softplus(raw + math.log(math.expm1(nominal - GAIN_FLOOR)))
 
 
@@ -137,9 +150,9 @@ class _Barrier(PolicyNet):
             mlp.zero_output(name)  # the classical gains at the start
 
     def _decode_gains(self, raw: Tensor, out: HeadOutputs) -> None:
-        names = self.mlp.names
-        out.p1 = _gains(raw[names.index("p1"), ..., :SLOTS], _NOMINAL_GAINS[0])
-        out.p2 = _gains(raw[names.index("p2"), ..., :SLOTS], _NOMINAL_GAINS[1])
+        names, how = self.mlp.names, self.config.heads.attention
+        out.p1 = _gains(raw[names.index("p1"), ..., :SLOTS], _NOMINAL_GAINS[0], how)
+        out.p2 = _gains(raw[names.index("p2"), ..., :SLOTS], _NOMINAL_GAINS[1], how)
 
     def control(self, heads: HeadOutputs) -> Tensor:
         u, _, infeasible = barrier_qp_control(self.qp, heads)  # type: ignore[arg-type]

@@ -62,6 +62,8 @@ class HeadConfig:
             the policy's CLF (:func:`band`), so the att-CLF of Sec. 4.1 stays a CLF whose QP
             stabilises for any network output; ``"floor"``, ``attention_floor + softplus(raw)``
             (:func:`floored`), the parametrisation of format-1 checkpoints, kept to load them.
+            The barrier policies' class-K gains follow the same choice
+            (:mod:`attclf.policies.barrier`).
         attention_ratio: ratio ``r > 1`` of the band.
         attention_floor: lower bound of the ``"floor"`` parametrisation.
         logvar_range: bounds of the standardized log-variance of the Gaussian heads; keeps
