@@ -4,15 +4,17 @@
 # few hundred steps each, then all three with the classical CBF-CLF-QP on the held-out obstacle
 # suite (one training seed: a smoke run, not a result).
 #
-#     scripts/obstacle_policies.sh [OUT] [EPISODES] [STEPS] [BATCHES] [EVAL_EPISODES]
+#     scripts/obstacle_policies.sh [OUT] [EPISODES] [STEPS] [EPOCHS] [EVAL_EPISODES]
 #
-# Defaults: OUT=runs/obstacle-policies, 40 episodes x 150 steps of data, 100 batches x 3 epochs
-# per policy, 20 held-out episodes. Reruns resume the dataset and skip finished trainings.
+# Defaults: OUT=runs/obstacle-policies, 40 episodes x 150 steps of data (about 3,900 frames:
+# collisions and lane exits end some episodes early), 8 epochs per policy (about 400 steps of
+# 8 windows of 8 frames), 20 held-out episodes. Reruns resume the dataset and skip finished
+# trainings. PYTHON names the interpreter (default .venv/bin/python).
 set -euo pipefail
 OUT=${1:-runs/obstacle-policies}
 EPISODES=${2:-40}
 STEPS=${3:-150}
-BATCHES=${4:-100}
+EPOCHS=${4:-8}
 EVAL=${5:-20}
 PY=${PYTHON:-.venv/bin/python}
 attclf() { PYTHONPATH=src nice -n 19 "$PY" -m attclf.cli "$@"; }
@@ -22,7 +24,7 @@ attclf generate --preset demo --obstacles true --episodes "$EPISODES" --steps "$
 for kind in att_clf_cbf_state att_clf_cbf_image v_e2e; do
     if [ ! -f "$OUT/train/$kind/best.pt" ]; then
         attclf train --preset demo --policy.kind "$kind" --data "$OUT/data" --output "$OUT/train/$kind" \
-            --epochs 3 --max-batches "$BATCHES" --warmup-steps 100 --threads 1 --device cpu --progress false
+            --epochs "$EPOCHS" --max-batches 100 --warmup-steps 100 --threads 1 --device cpu --progress false
     fi
 done
 attclf evaluate --scenario obstacles --episodes "$EVAL" --workers 1 --output "$OUT/results.json" --progress false \
