@@ -6,7 +6,8 @@ A controller name (the CLI's ``--controller``, the keys of ``results.json``) is 
 * ``NAME+up`` / ``NAME+upN``: uncertainty propagation (Sec. 4.2) with the default or N samples;
   only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``);
 * ``NAME+oracle``: the policy's own attention and ``u_ref`` with the true ``d, mu, kappa`` fed to
-  its QP instead of its estimates; only CLF policies that estimate the state (the same three);
+  its QP instead of its estimates; only CLF policies that estimate the state (the same three,
+  and ``att-clf-cbf-image``, whose probe also gets the true obstacle slots);
 * ``NAME+perception``: the modular pipeline, a perception stage's camera estimates of ``d, mu,
   kappa`` fed to the state policy and its QP in place of the true state; only ``att-clf-state``
   (it reads the camera, so it is an image controller);
@@ -108,7 +109,7 @@ METHODS: tuple[Method, ...] = (
     Method("cbf-clf", None, "state", "CBF-CLF-QP", comparison=False),
     Method("att-clf-cbf-state", "att_clf_cbf_state", "state", "att-CLF + CBF (state)", attention=True,
            comparison=False),
-    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", attention=True,
+    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", oracle=True, attention=True,
            comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
@@ -131,7 +132,7 @@ ATTENTION_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is no
 #: The rows of the comparison (Table 1's order), then ours only: UP on att-CLF (image) (the paper
 #: measures UP on the real car, not in Table 1) and the oracle probes.
 COMPARISON_NAMES: tuple[str, ...] = (*(m.name for m in METHODS if m.comparison), "att-clf-image+up",
-                                     *(f"{n}+oracle" for n in ORACLE_NAMES))
+                                     *(f"{n}+oracle" for n in ORACLE_NAMES if _BY_NAME[n].comparison))
 #: The robustness study (the paper's Table 2 and Fig. 6): which controllers, in which order.
 ROBUSTNESS_NAMES: tuple[str, ...] = ("v-e2e", "att-clf-image", "att-clf-image+up")
 

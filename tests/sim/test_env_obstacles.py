@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -115,10 +113,12 @@ def test_an_environment_without_obstacles_is_unchanged():
     with pytest.raises(ResetOptionError, match="unknown reset options \\['obstacles'\\]"):
         plain.reset(seed=0, options={"obstacles": Obstacles.none()})
     from attclf.data.config import GenerateConfig, PerceptionDataConfig
+    from attclf.data.folder import stored_config
 
-    # Datasets are identified by their own configs, which build the environment without obstacles.
+    # Datasets are identified by their stored configs, which build the environment without
+    # obstacles unless GenerateConfig.obstacles is on (and only then store the field).
     for cfg in (GenerateConfig(), PerceptionDataConfig()):
-        assert "obstacles" not in dataclasses.asdict(cfg) and cfg.env_config().obstacles is None
+        assert "obstacles" not in stored_config(cfg) and cfg.env_config().obstacles is None
 
 
 def test_the_option_is_validated_and_takes_a_dict():
@@ -153,6 +153,9 @@ def test_obstacle_truths_reach_state_controllers_only():
     one = Observation(state=np.arange(5.0), kappa=0.0, obstacles=truths)
     assert gate(one, "image").obstacles is None and gate(one, "oracle").obstacles is None
     assert gate(one, "state").obstacles is truths and gate(one, "full").obstacles is truths
+    # the image barrier policy's +oracle probe: the true s, d, mu, kappa and obstacles, its own sensors
+    probe = gate(one, "oracle-obstacles")
+    assert probe.obstacles is truths and np.isfinite(probe.state).all() and probe.road is None
     batch = Observation(state=np.ones((2, 5)), kappa=np.zeros(2), road=[None] * 2, t=np.zeros(2),
                         obstacles=[truths, truths[:0]])  # type: ignore[arg-type]
     assert gate(batch, "image").obstacles is None and len(gate(batch, "state").obstacles) == 2

@@ -51,7 +51,7 @@ from attclf.evaluation.episode import (
     scene_factors,
 )
 from attclf.evaluation.suite import SuiteConfig
-from attclf.state import CONTROL_DIM, MU, OBSERVED, PLANT, SENSORS, D, S
+from attclf.state import CONTROL_DIM, OBSERVED, PLANT, SENSORS, D, S
 
 _PLANT_SENSORS = PLANT.take(SENSORS)
 _OBSERVED_SENSORS = OBSERVED.take(SENSORS)
@@ -154,10 +154,9 @@ class _BatchedPolicy(BatchController):
                 u = self._propagate(heads, rows)
             else:
                 if self.oracle:
-                    truth = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64)).to(  # noqa: E731
-                        heads.d_mean).reshape(heads.d_mean.shape)
-                    heads = dataclasses.replace(heads, d_mean=truth(obs.state[:, D]), mu_mean=truth(obs.state[:, MU]),
-                                                kappa_mean=truth(obs.kappa))
+                    from attclf.evaluation.wrappers import oracle_heads
+
+                    heads = oracle_heads(heads, obs, len(rows))
                 u = self.net.control(heads)
         return u.reshape(len(rows), CONTROL_DIM).to(device="cpu", dtype=torch.float64).numpy()
 

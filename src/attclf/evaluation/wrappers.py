@@ -13,7 +13,7 @@ import torch
 from attclf.control.base import Observation
 from attclf.dynamics import MU, D
 
-__all__ = ["OracleController", "UncertaintyController"]
+__all__ = ["OracleController", "UncertaintyController", "oracle_heads"]
 
 
 class UncertaintyController:
@@ -57,17 +57,41 @@ class UncertaintyController:
         return u.reshape(2).to(torch.float64).numpy()
 
 
+def oracle_heads(heads, obs: Observation, n: int):
+    """``heads`` (leading ``(n, 1)``) with the true ``d, mu, kappa`` of ``obs`` (one car or ``n``)
+    in place of the estimates, and for the image barrier policy the true obstacle slots
+    (:func:`attclf.policies.barrier.observation_slots`, the truths' sizes) in place of its
+    obstacle estimates."""
+    state = np.asarray(obs.state, dtype=np.float64).reshape(n, -1)
+    truth = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64)).to(heads.d_mean).reshape(  # noqa: E731
+        heads.d_mean.shape)
+    out = dataclasses.replace(heads, d_mean=truth(state[:, D]), mu_mean=truth(state[:, MU]), kappa_mean=truth(obs.kappa))
+    if heads.obstacle_logit is not None:  # the image barrier policy
+        from attclf.policies.barrier import observation_slots
+
+        slots, present = observation_slots(obs, n)
+        out = dataclasses.replace(out, obstacles=torch.as_tensor(slots).to(heads.obstacles).reshape(heads.obstacles.shape),
+                                  obstacle_present=torch.as_tensor(present, device=heads.obstacles.device).reshape(
+                                      heads.obstacle_present.shape))
+    return out
+
+
 class OracleController:
     """The oracle probe of a CLF policy: its own attention ``k1, k2, c1`` and ``u_ref`` (from its
     network, which still sees the camera), with the true ``d, mu, kappa`` in place of its
     estimates in the QP. It asks whether the learned CLF stabilises when perception is perfect.
+    For the image barrier policy the true obstacle slots replace its obstacle estimates too (its
+    own gains stay): whether the barrier keeps the car clear when it sees the obstacles right.
     """
-
-    #: The gate's access (:mod:`attclf.sim.observation`): the camera, the sensors and the true d, mu, kappa.
-    reads = "oracle"
 
     def __init__(self, policy) -> None:
         self.policy = policy
+
+    @property
+    def reads(self) -> str:
+        """The gate's access (:mod:`attclf.sim.observation`): the camera, the sensors and the true
+        d, mu, kappa (``"oracle"``), with the true s and obstacles for the image barrier policy."""
+        return "oracle-obstacles" if self.policy.kind == "att_clf_cbf_image" else "oracle"
 
     @property
     def last_heads(self):
@@ -78,10 +102,6 @@ class OracleController:
 
     def act(self, obs: Observation) -> np.ndarray:
         heads = self.policy.observe(obs)
-        truth = heads.d_mean.new_tensor
-        true = dataclasses.replace(heads, d_mean=truth(float(obs.state[D])).reshape(heads.d_mean.shape),
-                                   mu_mean=truth(float(obs.state[MU])).reshape(heads.mu_mean.shape),
-                                   kappa_mean=truth(float(obs.kappa)).reshape(heads.kappa_mean.shape))
         with torch.inference_mode():
-            u = self.policy.net.control(true)
+            u = self.policy.net.control(oracle_heads(heads, obs, 1))
         return u.reshape(2).to(device="cpu", dtype=torch.float64).numpy()

@@ -11,6 +11,8 @@ and the controller; a controller declares what it reads with a ``reads`` attribu
 ============  =====================================================================
 ``"image"``   the camera frame and the car's own sensors ``(v, delta)``; the image policies
 ``"oracle"``  ``"image"`` plus the true ``d, mu, kappa``; the ``+oracle`` probe of a CLF policy
+``"oracle-    ``"oracle"`` plus the true ``s`` and the obstacle truths; the ``+oracle`` probe of
+obstacles"``  the image barrier policy (``att-clf-cbf-image``: its obstacle estimates replaced too)
 ``"state"``   the true state ``(s, d, mu, v, delta)``, ``kappa`` and the obstacle truths; the
               state policy
 ``"full"``    everything, the road too; controllers that declare nothing (the NMPC expert's
@@ -33,13 +35,14 @@ import numpy as np
 from attclf.control.base import Observation
 from attclf.state import OBSERVED, PLANT, SENSORS
 
-Access = Literal["image", "oracle", "state", "full"]
+Access = Literal["image", "oracle", "oracle-obstacles", "state", "full"]
 ACCESS: tuple[str, ...] = get_args(Access)
 
 #: The fields of an :class:`Observation` (state fields by their PLANT names) each access may read.
 READS: dict[str, frozenset[str]] = {
     "image": frozenset({"image", *SENSORS.names}),
     "oracle": frozenset({"image", *SENSORS.names, "d", "mu", "kappa"}),
+    "oracle-obstacles": frozenset({"image", *SENSORS.names, "s", "d", "mu", "kappa", "obstacles"}),
     "state": frozenset({*PLANT.names, "kappa", "obstacles"}),
     "full": frozenset({"image", *PLANT.names, "kappa", "road", "obstacles"}),
 }
