@@ -3,7 +3,8 @@
 Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
 
     format, format_version   what this file is
-    kind                     policy kind (v_e2e, e2e_clf, e2e_clf_uref, att_clf_image, att_clf_state)
+    kind                     policy kind (v_e2e, e2e_clf, e2e_clf_uref, att_clf_image, att_clf_state,
+                             att_clf_cbf_state, att_clf_cbf_image)
     policy_config            dataclasses.asdict(PolicyConfig)
     train_config             dataclasses.asdict(TrainConfig), or None
     code_version             {"attclf": __version__, "git_commit": str | None}
