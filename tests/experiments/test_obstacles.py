@@ -43,3 +43,26 @@ def test_figure_seeds_first_episode_and_first_collision_of_an_avoiding_controlle
     assert figure_seeds(_results({"clf": [11], "cbf-clf": [14], "v-e2e@2": [13]}), seeds) == [10, 13]
     assert figure_seeds(_results({"cbf-clf": [10]}), seeds) == [10]
     assert len(figure_seeds(_results({"cbf-clf": [11, 12, 13]}), seeds)) == FIGURE_EPISODES
+
+
+def test_reference_and_tracks_stages_write_what_the_report_reads(tmp_path, monkeypatch):
+    import json
+
+    from attclf.experiments import obstacles
+    from attclf.report import load_run, write_report
+
+    cfg = ReproduceConfig(preset="obstacles", output=str(tmp_path), episodes=2, steps=60, seeds=1)
+    monkeypatch.setattr(obstacles, "OBSTACLE_METHODS", ("clf", "cbf-clf"))  # no checkpoints needed
+    rows = [{"seed": 1_000_000 + i, "collisions": 0, "min_clearance": 0.3, "interventions": 0,
+             "mean_abs_d_away": 0.05, "obstacles_passed": 1} for i in range(2)]
+    (tmp_path / "results_obstacles.json").write_text(json.dumps(
+        {"suite": {"scenario": "obstacles", "obstacles": {"count": 2}},
+         "controllers": {"clf": {"episodes": rows}, "cbf-clf": {"episodes": rows}}}))
+    assert set(obstacles.stage_obstacle_reference(cfg)) == {"clf"}
+    assert obstacles.stage_obstacle_tracks(cfg) == {"seeds": [1_000_000], "controllers": 2}
+    run = load_run(tmp_path)
+    assert run.obstacle_reference is not None and run.obstacle_tracks is not None and run.missing == []
+    assert set(run.obstacle_tracks["episodes"][0]["tracks"]) == {"clf", "cbf-clf"}
+    write_report(tmp_path)
+    assert (tmp_path / "obstacle_tracks.png").is_file()
+    assert "CLF without obstacles (reference)" in (tmp_path / "table_obstacles.md").read_text()
