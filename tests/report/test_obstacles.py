@@ -166,3 +166,16 @@ def test_a_lane_keeping_run_with_obstacle_results_has_both(tmp_path: Path):
     assert "results_obstacles.json</code>)</th>" in html and "results.json</code>)</th>" in html  # both suites
     assert (root / "table1.md").is_file() and (root / "table_obstacles.md").is_file()
     assert load_run(root).lane_keeping
+
+
+def test_cli_refuses_a_corrupt_obstacle_results_file(tmp_path: Path):
+    from attclf.errors import UserError
+
+    root = _obstacle_run(tmp_path / "run")
+    (root / "results_obstacles.json").write_text("{not json")
+    with pytest.raises(UserError, match="results_obstacles.json"):
+        main([str(root)])
+    assert not (root / "report.html").exists()
+    # the library call lists it instead
+    write_report(root)
+    assert any(m.startswith("results_obstacles.json") for m in load_run(root).missing)

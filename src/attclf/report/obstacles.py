@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from attclf.evaluation.metrics import AWAY_M
 from attclf.methods import label, observation, split_seed
 from attclf.report.claims import ClaimRow, claims_table, decide, measured, seeds_text
 from attclf.report.stats import (
@@ -54,7 +55,7 @@ _COLUMNS = (("collisions", 2, "Collisions / ep."), ("min_clearance", 3, "Mean mi
 def obstacle_controllers(results: dict[str, Any] | None) -> Controllers:
     """The controllers of an obstacle-suite results file, each episode row given ``passed``:
     its ``obstacles_passed`` over the suite's obstacles per road (``suite.obstacles.count``)."""
-    count = number(((results or {}).get("suite") or {}).get("obstacles", {}).get("count"))
+    count = number((((results or {}).get("suite") or {}).get("obstacles") or {}).get("count"))
     out: Controllers = {}
     for name, c in ((results or {}).get("controllers") or {}).items():
         if not isinstance(c, dict):
@@ -123,7 +124,7 @@ def obstacle_table(results: dict[str, Any] | None, reference: dict[str, Any] | N
              "min. clearance = footprint to the nearest obstacle box [m]: smallest over the episodes, then the "
              "episodes' minima averaged; passed = obstacles whose front end the car's rear passed by the end "
              "(a car that stops behind an obstacle never collides)",
-             "|d| away = mean |d| over the steps more than 15 m along the road from every obstacle, averaged over "
+             f"|d| away = mean |d| over the steps more than {AWAY_M:g} m along the road from every obstacle, averaged over "
              "the episodes with such steps; an episode that ends at a collision has few, mostly its start",
              "reference rows: the same controller and episodes without obstacles, |d| over the steps the "
              "obstacle suite counts as away from where its obstacles would stand",
