@@ -6,7 +6,8 @@ A controller name (the CLI's ``--controller``, the keys of ``results.json``) is 
 * ``NAME+up`` / ``NAME+upN``: uncertainty propagation (Sec. 4.2) with the default or N samples;
   only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``);
 * ``NAME+oracle``: the policy's own attention and ``u_ref`` with the true ``d, mu, kappa`` fed to
-  its QP instead of its estimates; only CLF policies that estimate the state (the same three);
+  its QP instead of its estimates; only CLF policies that estimate the state (the same three,
+  and ``att-clf-cbf-image``, whose probe also gets the true obstacle slots);
 * ``NAME+perception``: the modular pipeline, a perception stage's camera estimates of ``d, mu,
   kappa`` fed to the state policy and its QP in place of the true state; only ``att-clf-state``
   (it reads the camera, so it is an image controller);
@@ -30,8 +31,10 @@ __all__ = [
     "COMPARISON_NAMES",
     "CONTROLLER_NAMES",
     "IMAGE_KINDS",
+    "LEARNED_KINDS",
     "LEARNED_NAMES",
     "METHODS",
+    "OBSTACLE_KINDS",
     "ORACLE_NAMES",
     "PAPER_GLARE_DEVIATION",
     "PAPER_HARDWARE",
@@ -101,8 +104,13 @@ METHODS: tuple[Method, ...] = (
     Method("e2e-clf-uref", "e2e_clf_uref", "image", "E2E-CLF + learned u_ref", uncertainty=True, oracle=True),
     Method("att-clf-image", "att_clf_image", "image", "att-CLF (image)", uncertainty=True, oracle=True,
            attention=True, paper_mean_deviation_m=0.218, paper_inference_ms=32.0),
-    # Beyond the paper: the classical CLF-QP with a hard barrier row per obstacle (docs/obstacles.md).
+    # Beyond the paper (docs/obstacles.md): the classical CLF-QP with a hard barrier row per
+    # obstacle, and the att-CLF with learned barrier gains, from the true state and from images.
     Method("cbf-clf", None, "state", "CBF-CLF-QP", comparison=False),
+    Method("att-clf-cbf-state", "att_clf_cbf_state", "state", "att-CLF + CBF (state)", attention=True,
+           comparison=False),
+    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", oracle=True, attention=True,
+           comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
 _BY_KIND = {m.kind: m for m in METHODS if m.kind is not None}
@@ -112,15 +120,19 @@ LEARNED_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.kind is not 
 UP_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.uncertainty)
 ORACLE_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.oracle)
 PERCEPTION_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS if m.perception)
-#: Policy kinds in the paper's order (the order runs train them in).
-POLICY_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None)
+#: Policy kinds of the comparison in the paper's order (the kinds ``reproduce`` trains, in that order).
+POLICY_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.comparison)
+#: Policy kinds beyond the comparison: the obstacle extension's, trained on obstacle data.
+OBSTACLE_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and not m.comparison)
+#: Every policy kind (a checkpoint holds one of these).
+LEARNED_KINDS: tuple[str, ...] = POLICY_KINDS + OBSTACLE_KINDS
 IMAGE_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.observation == "image")
 ATTENTION_KINDS: tuple[str, ...] = tuple(m.kind for m in METHODS if m.kind is not None and m.attention)
 
 #: The rows of the comparison (Table 1's order), then ours only: UP on att-CLF (image) (the paper
 #: measures UP on the real car, not in Table 1) and the oracle probes.
 COMPARISON_NAMES: tuple[str, ...] = (*(m.name for m in METHODS if m.comparison), "att-clf-image+up",
-                                     *(f"{n}+oracle" for n in ORACLE_NAMES))
+                                     *(f"{n}+oracle" for n in ORACLE_NAMES if _BY_NAME[n].comparison))
 #: The robustness study (the paper's Table 2 and Fig. 6): which controllers, in which order.
 ROBUSTNESS_NAMES: tuple[str, ...] = ("v-e2e", "att-clf-image", "att-clf-image+up")
 

@@ -3,7 +3,8 @@
 Format (``FORMAT = "attclf-policy"``, ``FORMAT_VERSION = 2``)::
 
     format, format_version   what this file is
-    kind                     policy kind (v_e2e, e2e_clf, e2e_clf_uref, att_clf_image, att_clf_state)
+    kind                     policy kind (v_e2e, e2e_clf, e2e_clf_uref, att_clf_image, att_clf_state,
+                             att_clf_cbf_state, att_clf_cbf_image)
     policy_config            dataclasses.asdict(PolicyConfig)
     train_config             dataclasses.asdict(TrainConfig), or None
     code_version             {"attclf": __version__, "git_commit": str | None}
@@ -41,7 +42,7 @@ import attclf
 from attclf.atomic import atomic_path
 from attclf.errors import UserError
 from attclf.policies.controller import LearnedPolicy
-from attclf.policies.policies import POLICY_KINDS, PolicyConfig, PolicyNet, build_policy
+from attclf.policies.policies import LEARNED_KINDS, PolicyConfig, PolicyNet, build_policy
 
 FORMAT = "attclf-policy"
 FORMAT_VERSION = 2
@@ -213,8 +214,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     bad = _non_finite(ckpt["model"])
     if bad:
         raise CheckpointError(f"{path}: non-finite weights in {bad[:5]}")
-    if ckpt["kind"] not in POLICY_KINDS:
-        raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {POLICY_KINDS}")
+    if ckpt["kind"] not in LEARNED_KINDS:
+        raise CheckpointError(f"{path} holds an unknown policy kind {ckpt['kind']!r}; known: {LEARNED_KINDS}")
     config = config_from_dict(PolicyConfig, ckpt["policy_config"], "policy_config")
     if config.kind != ckpt["kind"]:
         raise CheckpointError(f"{path}: kind {ckpt['kind']!r} disagrees with its config's kind {config.kind!r}")
