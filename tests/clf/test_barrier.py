@@ -26,6 +26,9 @@ from attclf.dynamics import VehicleParams, control_affine, plant_step
 from attclf.qp import solve_qp
 
 P = VehicleParams()
+# Both footprints: road-aligned (constant half-extents) and heading-aware (a(mu), TurnedCar).
+CARS = [None, Footprint(heading_eps=0.05).turned_car]
+CAR_IDS = ["road-aligned", "heading-aware"]
 
 
 def _states(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -37,12 +40,15 @@ def _states(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     return x, kappa, obstacles.expand(n, 2, 4) + torch.tensor([[0.0, 0, 0, 0], [7.0, 0.5, 0, 0]], dtype=torch.float64)
 
 
-def test_lie_derivatives_match_autograd():
+@pytest.mark.parametrize("car", CARS, ids=CAR_IDS)
+def test_lie_derivatives_match_autograd(car):
+    """L_g b = 0 (relative degree 2, the heading-aware a(mu) included: mu has no control in
+    mu'), and the closed-form L_f b, L_f^2 b, L_g L_f b equal autograd's."""
     x, kappa, obstacles = _states(64)
-    terms = obstacle_barrier_terms(x, kappa, obstacles, P)
+    terms = obstacle_barrier_terms(x, kappa, obstacles, P, car=car)
     x_ = x.clone().requires_grad_(True)
     f, g = control_affine(x_, kappa, P)
-    b = obstacle_barrier(x_, obstacles)
+    b = obstacle_barrier(x_, obstacles, car)
     for k in range(obstacles.shape[1]):
         (db,) = torch.autograd.grad(b[:, k].sum(), x_, create_graph=True)
         assert torch.allclose((db.unsqueeze(-1) * g).sum(-2), torch.zeros(64, 2, dtype=torch.float64))  # L_g b = 0
@@ -54,29 +60,32 @@ def test_lie_derivatives_match_autograd():
         torch.testing.assert_close(terms.LgLfb[:, k], (dLfb.unsqueeze(-1) * g).sum(-2).detach(), rtol=1e-10, atol=1e-10)
 
 
-def test_second_derivative_matches_finite_differences_along_the_plant():
+@pytest.mark.parametrize("car", CARS, ids=CAR_IDS)
+def test_second_derivative_matches_finite_differences_along_the_plant(car):
     """b'' = L_f^2 b + L_g L_f b u against a central difference of b over a short RK4 step."""
     x, kappa, obstacles = _states(32, seed=1)
     u = torch.stack((torch.linspace(-3, 3, 32), torch.linspace(0.5, -0.5, 32)), dim=-1).double()
     h = 2e-4
     mid = plant_step(x, u, h, lambda s: kappa, P)
     end = plant_step(mid, u, h, lambda s: kappa, P)
-    terms = obstacle_barrier_terms(mid, kappa, obstacles, P)
-    fd = (obstacle_barrier(end, obstacles) - 2 * obstacle_barrier(mid, obstacles) + obstacle_barrier(x, obstacles)) / h**2
+    terms = obstacle_barrier_terms(mid, kappa, obstacles, P, car=car)
+    fd = (obstacle_barrier(end, obstacles, car) - 2 * obstacle_barrier(mid, obstacles, car)
+          + obstacle_barrier(x, obstacles, car)) / h**2
     b_dd = terms.Lf2b + (terms.LgLfb * u.unsqueeze(1)).sum(-1)
     torch.testing.assert_close(fd, b_dd, rtol=1e-4, atol=1e-4)
 
 
-def test_float_terms_and_rows_of_one_frame_equal_the_tensor_ones():
+@pytest.mark.parametrize("car", CARS, ids=CAR_IDS)
+def test_float_terms_and_rows_of_one_frame_equal_the_tensor_ones(car):
     """barrier_terms_one, hocbf_rows_one and inflate_one (the control step's floats) against the
     batched torch terms: the same closed form, equal to the round-off of the two libms."""
     x, kappa, obstacles = _states(64, seed=5)
     obstacles = obstacles.clone()
     obstacles[:8, 0, :2] = x[:8, None, :2].squeeze(1)  # the car at an obstacle's centre: the floored norm
-    terms = obstacle_barrier_terms(x, kappa, obstacles, P)
+    terms = obstacle_barrier_terms(x, kappa, obstacles, P, car=car)
     G, h = hocbf_constraint(terms, 0.7, 1.9)
     for i in range(64):
-        ours = barrier_terms_one(x[i].tolist(), float(kappa[i]), obstacles[i].tolist(), P)
+        ours = barrier_terms_one(x[i].tolist(), float(kappa[i]), obstacles[i].tolist(), P, car)
         assert len(ours) == 2
         for k, (b, Lfb, Lf2b, g_a, g_w) in enumerate(ours):
             ref = (terms.b[i, k], terms.Lfb[i, k], terms.Lf2b[i, k], *terms.LgLfb[i, k])
@@ -86,18 +95,61 @@ def test_float_terms_and_rows_of_one_frame_equal_the_tensor_ones():
         np.testing.assert_allclose([r[2] for r in rows], h[i].numpy(), rtol=1e-12, atol=1e-12)
     assert barrier_terms_one(x[0].tolist(), 0.0, [], P) == []
     truths = np.array([[12.0, -1.4, 2.2, 0.9], [30.5, 0.8, 0.3, 0.3]])
-    np.testing.assert_array_equal(inflate_one(truths.tolist(), Footprint(2.0, 1.0, 0.4)),
-                                  inflate(truths, Footprint(2.0, 1.0, 0.4)))
+    for footprint in (Footprint(2.0, 1.0, 0.4), Footprint(2.0, 1.0, 0.4, heading_eps=0.1)):
+        np.testing.assert_array_equal(inflate_one(truths.tolist(), footprint), inflate(truths, footprint))
 
 
-def test_terms_are_differentiable_in_gains_and_obstacles():
+@pytest.mark.parametrize("car", CARS, ids=CAR_IDS)
+def test_terms_are_differentiable_in_gains_and_obstacles(car):
     x, kappa, obstacles = _states(8, seed=2)
     obstacles = obstacles.clone().requires_grad_(True)
     p1 = torch.full((8, 2), 1.0, dtype=torch.float64, requires_grad=True)
-    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, obstacles, P), p1, 2.0)
+    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, obstacles, P, car=car), p1, 2.0)
     (h.sum() + G.sum()).backward()
     assert obstacles.grad is not None and torch.isfinite(obstacles.grad).all() and obstacles.grad.abs().sum() > 0
     assert p1.grad is not None and p1.grad.abs().sum() > 0
+
+
+def test_heading_aware_barrier_keeps_the_turned_car_clear_where_the_road_aligned_one_does_not():
+    """b >= 0 of the heading-aware barrier puts the turned car's bounding box (the box the
+    simulator's collision test uses) at least the margin away from the obstacle, on states all
+    around it with |mu| up to 0.6 rad; the road-aligned barrier with the same margin lets turned
+    cars touch it."""
+    from attclf.sim.obstacles import Obstacles, clearance
+
+    g = torch.Generator().manual_seed(7)
+    n = 4000
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(n, generator=g, dtype=torch.float64)  # noqa: E731
+    x = torch.stack((r(-12, 12), r(-5, 5), r(-0.6, 0.6), r(2, 10), r(-0.3, 0.3)), dim=-1)
+    truths = np.array([[0.0, 0.0, 2.2, 0.9]])
+    obstacles = Obstacles(truths, ("car",), np.ones(1), np.ones((1, 3)))
+    gap = torch.tensor([float(clearance(xi, obstacles)[0]) for xi in x.numpy()], dtype=torch.float64)
+    for footprint, keeps in ((Footprint(margin=0.3, heading_eps=0.05), True), (Footprint(margin=0.3), False)):
+        inflated = inflate(torch.from_numpy(truths), footprint)
+        safe = obstacle_barrier(x, inflated, footprint.turned_car)[:, 0] >= 0
+        assert safe.sum() > n // 2
+        if keeps:
+            assert float(gap[safe].min()) >= footprint.margin - 1e-9
+        else:
+            assert int((gap[safe] < footprint.margin).sum()) >= 20 and float(gap[safe].min()) == 0.0
+    # at mu = 0 the heading-aware box is the road-aligned one widened by the smoothing alone:
+    # its side passes half_length * eps (scaled) further out
+    aligned = inflate(torch.from_numpy(truths), Footprint(margin=0.3))[0]
+    turned = Footprint(margin=0.3, heading_eps=0.05)
+    car = turned.turned_car
+    assert car is not None
+    side = torch.tensor([[0.0, float(aligned[3]) + car.half_length * car.eps, 0.0, 8.0, 0.0],
+                         [float(aligned[2]) + car.half_width * car.eps, 0.0, 0.0, 8.0, 0.0]], dtype=torch.float64)
+    b = obstacle_barrier(side, inflate(torch.from_numpy(truths), turned), car)
+    torch.testing.assert_close(b, torch.zeros(2, 1, dtype=torch.float64), rtol=0, atol=1e-12)
+
+
+def test_footprint_heading_eps_is_checked():
+    with pytest.raises(ValueError, match="heading_eps"):
+        Footprint(heading_eps=0.0)
+    assert Footprint().turned_car is None
+    car = Footprint(2.0, 1.0, 0.1, heading_eps=0.2).turned_car
+    assert car is not None and car.half_length == pytest.approx(2.0 * 2 ** (1 / 8)) and car.eps == 0.2
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])

@@ -36,8 +36,16 @@ there) under these assumptions, which every user of the row should know:
   counts it per frame);
 * the steering stop ``|delta| <= delta_max`` and ``v >= v_min`` of the plant are not in the QP: a
   control that drives the wheel into its stop is not applied as commanded;
-* the car is a rectangle aligned with the road; turned by ``mu`` it reaches further by about
-  ``half_length * |sin(mu)|``, which the margin must cover (0.3 m: ``|mu| <~ 0.13 rad``);
+* the car is a rectangle turned by its heading error ``mu`` against the road. With a road-aligned
+  :class:`Footprint` (``heading_eps=None``) the margin alone must cover what turning adds
+  (about ``half_length |sin mu|``; 0.3 m: ``|mu| <~ 0.13 rad``). A heading-aware one grows the
+  half-extents by the turned car's bounding box instead (:class:`TurnedCar`):
+  ``a_s(mu) = a_s + L cos mu + W sigma(mu)``, ``a_d(mu) = a_d + W cos mu + L sigma(mu)`` with
+  ``sigma = sqrt(sin^2 mu + eps^2) >= |sin mu|``, a smooth (C^inf) upper bound of the box for
+  ``|mu| <= pi/2`` (beyond, ``cos mu < 0`` and the car is turned across the road). ``mu`` moves
+  with ``v`` and ``delta`` (eq. 12) and has no control in ``mu'``, so ``b(s, d, mu)`` still has
+  relative degree 2 for both controls; turning back towards the road direction now also raises
+  ``b``;
 * the barrier is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line
   has ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
   pulls the car back to it, so the barrier's gradient picks a side.
@@ -62,13 +70,33 @@ from attclf.state import DELTA, MU, STATE_DIM, D, S, V
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 
-__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "barrier_terms_one", "hocbf_constraint",
-           "hocbf_rows_one", "inflate", "inflate_one", "obstacle_barrier", "obstacle_barrier_terms", "psi1"]
+__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "TurnedCar", "barrier_terms_one",
+           "hocbf_constraint", "hocbf_rows_one", "inflate", "inflate_one", "obstacle_barrier",
+           "obstacle_barrier_terms", "psi1"]
 
 # An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
 OBSTACLE_DIM = 4
 # The superellipse's power (module docstring): even, so b is smooth and symmetric.
 POWER = 8
+# 2^(1/p): the half-extents' scale that puts the superellipse through the rectangle's corners.
+_SCALE = 2.0 ** (1.0 / POWER)
+
+
+@dataclass(frozen=True)
+class TurnedCar:
+    """The car's share of a heading-aware barrier's half-extents, already scaled by ``2^(1/p)``:
+    ``a_s(mu) = a_s + half_length cos mu + half_width sigma(mu)`` and
+    ``a_d(mu) = a_d + half_width cos mu + half_length sigma(mu)``, ``sigma = sqrt(sin^2 mu + eps^2)``
+    (module docstring), where ``a_s, a_d`` are the obstacle's grown by the margin alone.
+
+    Attributes:
+        half_length, half_width: the car's scaled half-size [m].
+        eps: smoothing of ``|sin mu|`` [rad]: at ``mu = 0`` the box is ``half_length eps`` wider.
+    """
+
+    half_length: float
+    half_width: float
+    eps: float
 
 
 @dataclass(frozen=True)
@@ -84,21 +112,41 @@ class Footprint:
     half_length: float = 2.3
     half_width: float = 0.9
     margin: float = 0.3
+    heading_eps: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("half_length", "half_width", "margin"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"Footprint.{name} must be finite and >= 0, got {value!r}")
+        if self.heading_eps is not None and not (math.isfinite(self.heading_eps) and self.heading_eps > 0):
+            raise ValueError(f"Footprint.heading_eps must be None or positive and finite, got {self.heading_eps!r}")
+
+    @property
+    def turned_car(self) -> TurnedCar | None:
+        """The car's share of the barrier when it is heading-aware; None when road-aligned
+        (:func:`inflate` then adds the car's half-size to every obstacle)."""
+        if self.heading_eps is None:
+            return None
+        return TurnedCar(self.half_length * _SCALE, self.half_width * _SCALE, self.heading_eps)
+
+
+def _growth(footprint: Footprint) -> tuple[float, float]:
+    """What :func:`inflate` adds to an obstacle's half-length and half-width [m]: the margin, and
+    the road-aligned car's half-size unless the barrier turns the car itself."""
+    if footprint.heading_eps is not None:
+        return footprint.margin, footprint.margin
+    return footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
 
 
 def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
     """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] (NumPy or
-    torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the car's half-size
-    and the margin, then scaled by ``2^(1/POWER)`` so the superellipse contains that rectangle."""
-    scale = 2.0 ** (1.0 / POWER)
-    grow = np.array([0.0, 0.0, footprint.half_length + footprint.margin, footprint.half_width + footprint.margin])
-    gain = np.array([1.0, 1.0, scale, scale])
+    torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the margin and, for
+    a road-aligned footprint, the car's half-size (a heading-aware one passes the car to the
+    barrier as :attr:`Footprint.turned_car`), then scaled by ``2^(1/POWER)`` so the superellipse
+    contains that rectangle."""
+    grow = np.array([0.0, 0.0, *_growth(footprint)])
+    gain = np.array([1.0, 1.0, _SCALE, _SCALE])
     if isinstance(truths, Tensor):
         g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
         return (truths + g) * k
@@ -108,9 +156,8 @@ def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
 def inflate_one(truths: Sequence[Sequence[float]], footprint: Footprint) -> list[tuple[float, float, float, float]]:
     """:func:`inflate` of one frame's ``K`` truths ``(s_o, d_o, half_length, half_width)`` [m] on
     Python floats, the same arithmetic: one ``(s_o, d_o, a_s, a_d)`` per obstacle."""
-    scale = 2.0 ** (1.0 / POWER)
-    grow_s, grow_d = footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
-    return [(s_o, d_o, (half_length + grow_s) * scale, (half_width + grow_d) * scale)
+    grow_s, grow_d = _growth(footprint)
+    return [(s_o, d_o, (half_length + grow_s) * _SCALE, (half_width + grow_d) * _SCALE)
             for s_o, d_o, half_length, half_width in truths]
 
 
@@ -146,36 +193,44 @@ def _check_obstacles(x: Tensor, obstacles: Tensor) -> None:
         raise ValueError(f"obstacle half-extents a_s, a_d must be positive, got min {float(obstacles[..., 2:].min()):.4g}")
 
 
-def obstacle_barrier(x: Tensor, obstacles: Tensor) -> Tensor:
+def obstacle_barrier(x: Tensor, obstacles: Tensor, car: TurnedCar | None = None) -> Tensor:
     """``b(x)`` of the module docstring, ``(..., K)``.
 
     Args:
         x: state ``(..., 5)`` = ``(s, d, mu, v, delta)``.
         obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m], broadcast against ``x``.
+        car: the turned car's share of the half-extents (heading-aware), or None (road-aligned:
+            already in ``a_s, a_d``).
     """
     _check_obstacles(x, obstacles)
-    rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
-    rd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) / obstacles[..., 3]
+    g_s, _, _, g_d, _, _ = _axes(x[..., MU].unsqueeze(-1), obstacles[..., 2], obstacles[..., 3], car, TORCH_OPS)
+    rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) * g_s
+    rd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) * g_d
     return torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1) - 1
 
 
 def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
-                           params: VehicleParams = VehicleParams(), check: bool = True) -> BarrierTerms:
+                           params: VehicleParams = VehicleParams(), check: bool = True,
+                           car: TurnedCar | None = None) -> BarrierTerms:
     """``b``, ``L_f b``, ``L_f^2 b`` and ``L_g L_f b`` of every obstacle, in closed form.
 
     With ``theta = mu + beta``, ``D = 1 - d kappa`` and eq. 12 (``kappa`` constant):
-    ``s' = v cos(theta) / D``, ``d' = v sin(theta)``, ``mu'_f = v sin(beta) / l_r - kappa s'``,
+    ``s' = v cos(theta) / D``, ``d' = v sin(theta)``, ``mu' = v sin(beta) / l_r - kappa s'``,
     ``theta' = mu' + beta'(delta) u_omega``, ``v' = u_a``, so
 
-        d'' = v cos(theta) mu' + sin(theta) u_a + v cos(theta) beta' u_omega
-        s'' = (-v sin(theta) mu' + v cos(theta) kappa d' / D) / D
-              + cos(theta) / D u_a - v sin(theta) beta' / D u_omega
+        d''  = v cos(theta) mu' + sin(theta) u_a + v cos(theta) beta' u_omega
+        s''  = (-v sin(theta) mu' + v cos(theta) kappa d' / D) / D
+               + cos(theta) / D u_a - v sin(theta) beta' / D u_omega
+        mu'' = sin(beta) / l_r u_a + v cos(beta) beta' / l_r u_omega - kappa s''
 
-    With ``r_s = (s - s_o) / a_s``, ``r_d`` likewise, ``N = |(r_s, r_d)|_p = b + 1`` and
-    ``t = r / N`` (``|t| <= 1``, so no power overflows):
-    ``b_s = t_s^(p-1) / a_s``, ``b_ss = (p-1) t_s^(p-2) (1 - t_s^p) / (N a_s^2)``,
-    ``b_sd = -(p-1) t_s^(p-1) t_d^(p-1) / (N a_s a_d)`` (and ``b_d``, ``b_dd`` likewise), then
-    ``b' = b_s s' + b_d d'`` and ``b'' = b_ss s'^2 + 2 b_sd s' d' + b_dd d'^2 + b_s s'' + b_d d''``.
+    With ``g_s = 1 / a_s(mu)`` (constant for a road-aligned footprint), ``r_s = (s - s_o) g_s``
+    (``r_d`` likewise), ``r_s' = s' g_s + (s - s_o) g_s' mu'`` and
+    ``r_s'' = s'' g_s + 2 s' g_s' mu' + (s - s_o) (g_s'' mu'^2 + g_s' mu'')`` (``'`` on ``g``:
+    by ``mu``); the norm ``N = |(r_s, r_d)|_p = b + 1`` at ``t = r / N`` (``|t| <= 1``, so no
+    power overflows) has ``N_s = t_s^(p-1)``, ``N_ss = (p-1) t_s^(p-2) (1 - t_s^p) / N``,
+    ``N_sd = -(p-1) (t_s t_d)^(p-1) / N`` (``N_d``, ``N_dd`` likewise), and then
+    ``b' = N_s r_s' + N_d r_d'`` and
+    ``b'' = N_ss r_s'^2 + 2 N_sd r_s' r_d' + N_dd r_d'^2 + N_s r_s'' + N_d r_d''``.
 
     Args:
         x: state ``(..., 5)``.
@@ -183,6 +238,7 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
         obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m].
         params: vehicle geometry.
         check: validate the inputs and the curvilinear singularity.
+        car: heading-aware share of the half-extents (:attr:`Footprint.turned_car`) or None.
 
     Returns:
         :class:`BarrierTerms`; differentiable w.r.t. ``x``, ``kappa`` and ``obstacles``.
@@ -194,18 +250,37 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
             raise ValueError("1 - d*kappa is below the singularity margin")
     s, d, mu, v, delta = (x[..., i].unsqueeze(-1) for i in (S, D, MU, V, DELTA))
     motion = _motion(d, mu, v, delta, kappa.unsqueeze(-1), params, TORCH_OPS)
-    a_s, a_d = obstacles[..., 2], obstacles[..., 3]
-    rs, rd = (s - obstacles[..., 0]) / a_s, (d - obstacles[..., 1]) / a_d  # scaled offsets (..., K)
+    axes = _axes(mu, obstacles[..., 2], obstacles[..., 3], car, TORCH_OPS)
+    e_s, e_d = s - obstacles[..., 0], d - obstacles[..., 1]  # offsets (..., K)
+    rs, rd = e_s * axes[0], e_d * axes[3]
     # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
     N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1).clamp(min=1e-9)
-    Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, a_s, a_d, motion)
+    Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion)
     return BarrierTerms(N - 1, Lfb, Lf2b, torch.stack((LgLfb_a, LgLfb_w), dim=-1))
+
+
+def _axes(mu, a_s, a_d, car: TurnedCar | None, ops) -> tuple:
+    """``(g_s, g_s', g_s'', g_d, g_d', g_d'')``: ``g = 1 / a(mu)`` of both half-extents and its
+    derivatives by ``mu`` (zero for a road-aligned footprint), over ``ops`` (tensors or floats)."""
+    if car is None:
+        return 1 / a_s, 0.0, 0.0, 1 / a_d, 0.0, 0.0
+    L, W = car.half_length, car.half_width
+    sin_m, cos_m = ops.sin(mu), ops.cos(mu)
+    sigma = (sin_m**2 + car.eps**2) ** 0.5  # smooth |sin mu|
+    sigma1 = sin_m * cos_m / sigma
+    sigma2 = (cos_m**2 - sin_m**2 - sigma1**2) / sigma
+    out: tuple = ()
+    for base, c, w in ((a_s, L, W), (a_d, W, L)):  # a = base + c cos mu + w sigma
+        g = 1 / (base + c * cos_m + w * sigma)
+        a1, a2 = -c * sin_m + w * sigma1, -c * cos_m + w * sigma2
+        out += (g, -a1 * g**2, (2 * a1**2 * g - a2) * g**2)
+    return out
 
 
 def _motion(d, mu, v, delta, kappa, params: VehicleParams, ops) -> tuple:
     """What the barrier's Lie derivatives need of the plant (eq. 12), written once over ``ops``
-    (tensors or floats): ``s'``, ``d'``, the drift of ``s''`` and ``d''``, and their
-    derivatives by ``(u_a, u_omega)``."""
+    (tensors or floats): ``s'``, ``d'``, ``mu'``, the drift of ``s''``, ``d''``, ``mu''``, and
+    their derivatives by ``(u_a, u_omega)``."""
     a = params.l_r / params.wheelbase
     beta = slip_angle(delta, params, ops)
     tan_d = ops.tan(delta)
@@ -217,28 +292,41 @@ def _motion(d, mu, v, delta, kappa, params: VehicleParams, ops) -> tuple:
     mu_dot = v * ops.sin(beta) / params.l_r - kappa * s_dot
     d_dd0 = v * cos_t * mu_dot
     s_dd0 = (-v * sin_t * mu_dot + v * cos_t * kappa * d_dot * inv_D) * inv_D
-    # d(s'', d'') / d(u_a, u_omega)
+    # d(s'', d'', mu'') / d(u_a, u_omega)
     ds_ua, ds_uw = cos_t * inv_D, -v * sin_t * dbeta * inv_D
     dd_ua, dd_uw = sin_t, v * cos_t * dbeta
-    return s_dot, d_dot, s_dd0, d_dd0, ds_ua, ds_uw, dd_ua, dd_uw
+    dmu_ua = ops.sin(beta) / params.l_r - kappa * ds_ua
+    dmu_uw = v * ops.cos(beta) * dbeta / params.l_r - kappa * ds_uw
+    return (s_dot, d_dot, mu_dot, s_dd0, d_dd0, -kappa * s_dd0,
+            (ds_ua, ds_uw), (dd_ua, dd_uw), (dmu_ua, dmu_uw))
 
 
-def _lie(ts, td, N, a_s, a_d, motion: tuple) -> tuple:
+def _lie(ts, td, N, e_s, e_d, axes: tuple, motion: tuple) -> tuple:
     """``(L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` of the superellipse norm ``N`` at
-    the normalised offsets ``ts = rs / N``, ``td = rd / N`` (tensors or floats)."""
-    s_dot, d_dot, s_dd0, d_dd0, ds_ua, ds_uw, dd_ua, dd_uw = motion
+    the normalised offsets ``ts = rs / N``, ``td = rd / N``, the offsets ``e_s = s - s_o``,
+    ``e_d = d - d_o`` and :func:`_axes` (tensors or floats)."""
+    s_dot, d_dot, mu_dot, s_dd0, d_dd0, mu_dd0, ds_u, dd_u, dmu_u = motion
+    g_s, g_s1, g_s2, g_d, g_d1, g_d2 = axes
     n = POWER
-    b_s, b_d = ts ** (n - 1) / a_s, td ** (n - 1) / a_d
-    b_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / (N * a_s**2)
-    b_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / (N * a_d**2)
-    b_sd = -(n - 1) * (ts * td) ** (n - 1) / (N * a_s * a_d)
-    Lfb = b_s * s_dot + b_d * d_dot
-    Lf2b = b_ss * s_dot**2 + 2 * b_sd * s_dot * d_dot + b_dd * d_dot**2 + b_s * s_dd0 + b_d * d_dd0
-    return Lfb, Lf2b, b_s * ds_ua + b_d * dd_ua, b_s * ds_uw + b_d * dd_uw
+    N_s, N_d = ts ** (n - 1), td ** (n - 1)
+    N_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / N
+    N_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / N
+    N_sd = -(n - 1) * (ts * td) ** (n - 1) / N
+    # r' and the drift of r'' of both scaled offsets; the heading enters through g(mu)
+    rs1 = s_dot * g_s + e_s * g_s1 * mu_dot
+    rd1 = d_dot * g_d + e_d * g_d1 * mu_dot
+    rs2 = s_dd0 * g_s + 2 * s_dot * g_s1 * mu_dot + e_s * (g_s2 * mu_dot**2 + g_s1 * mu_dd0)
+    rd2 = d_dd0 * g_d + 2 * d_dot * g_d1 * mu_dot + e_d * (g_d2 * mu_dot**2 + g_d1 * mu_dd0)
+    Lfb = N_s * rs1 + N_d * rd1
+    Lf2b = N_ss * rs1**2 + 2 * N_sd * rs1 * rd1 + N_dd * rd1**2 + N_s * rs2 + N_d * rd2
+    Lg = [N_s * (ds_u[j] * g_s + e_s * g_s1 * dmu_u[j]) + N_d * (dd_u[j] * g_d + e_d * g_d1 * dmu_u[j])
+          for j in (0, 1)]
+    return Lfb, Lf2b, Lg[0], Lg[1]
 
 
 def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequence[float]],
-                      params: VehicleParams = VehicleParams()) -> list[tuple[float, float, float, float, float]]:
+                      params: VehicleParams = VehicleParams(),
+                      car: TurnedCar | None = None) -> list[tuple[float, float, float, float, float]]:
     """:func:`obstacle_barrier_terms` of one frame on Python floats (a control step, where each
     torch call would cost more than its arithmetic): the same closed form, term for term.
 
@@ -250,6 +338,7 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
         kappa: curvature at ``s`` [1/m].
         obstacles: ``K`` rows ``(s_o, d_o, a_s, a_d)`` [m] (inflated, :func:`inflate`).
         params: vehicle geometry.
+        car: heading-aware share of the half-extents (:attr:`Footprint.turned_car`) or None.
 
     Returns:
         One ``(b, L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` per obstacle.
@@ -258,12 +347,14 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
     motion = _motion(d, mu, v, delta, kappa, params, MATH_OPS)
     n, out = POWER, []
     for s_o, d_o, a_s, a_d in obstacles:
-        rs, rd = (s - s_o) / a_s, (d - d_o) / a_d
+        axes = _axes(mu, a_s, a_d, car, MATH_OPS)
+        e_s, e_d = s - s_o, d - d_o
+        rs, rd = e_s * axes[0], e_d * axes[3]
         # the norm scaled by the larger offset: a Python float power raises on overflow, where
         # torch's would give inf
         big = max(abs(rs), abs(rd))
         N = max(big * ((rs / big) ** n + (rd / big) ** n) ** (1 / n) if big > 0 else 0.0, 1e-9)
-        Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, a_s, a_d, motion)
+        Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion)
         out.append((N - 1, Lfb, Lf2b, LgLfb_a, LgLfb_w))
     return out
 
