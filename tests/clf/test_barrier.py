@@ -26,9 +26,10 @@ from attclf.dynamics import VehicleParams, control_affine, plant_step
 from attclf.qp import solve_qp
 
 P = VehicleParams()
-# Both footprints: road-aligned (constant half-extents) and heading-aware (a(mu), TurnedCar).
-CARS = [None, Footprint(heading_eps=0.05).turned_car]
-CAR_IDS = ["road-aligned", "heading-aware"]
+# Road-aligned (constant half-extents) and heading-aware (a_d(mu)) footprints,
+# and the shapes: p = 8 (default), an ellipse stretched along the road
+CARS = [Footprint().shape, Footprint(heading_eps=0.05).shape, Footprint(heading_eps=0.2, power=2, stretch=2.0).shape]
+CAR_IDS = ["road-aligned", "heading-aware", "heading-aware-ellipse"]
 
 
 def _states(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -45,7 +46,7 @@ def test_lie_derivatives_match_autograd(car):
     """L_g b = 0 (relative degree 2, the heading-aware a(mu) included: mu has no control in
     mu'), and the closed-form L_f b, L_f^2 b, L_g L_f b equal autograd's."""
     x, kappa, obstacles = _states(64)
-    terms = obstacle_barrier_terms(x, kappa, obstacles, P, car=car)
+    terms = obstacle_barrier_terms(x, kappa, obstacles, P, shape=car)
     x_ = x.clone().requires_grad_(True)
     f, g = control_affine(x_, kappa, P)
     b = obstacle_barrier(x_, obstacles, car)
@@ -68,7 +69,7 @@ def test_second_derivative_matches_finite_differences_along_the_plant(car):
     h = 2e-4
     mid = plant_step(x, u, h, lambda s: kappa, P)
     end = plant_step(mid, u, h, lambda s: kappa, P)
-    terms = obstacle_barrier_terms(mid, kappa, obstacles, P, car=car)
+    terms = obstacle_barrier_terms(mid, kappa, obstacles, P, shape=car)
     fd = (obstacle_barrier(end, obstacles, car) - 2 * obstacle_barrier(mid, obstacles, car)
           + obstacle_barrier(x, obstacles, car)) / h**2
     b_dd = terms.Lf2b + (terms.LgLfb * u.unsqueeze(1)).sum(-1)
@@ -82,7 +83,7 @@ def test_float_terms_and_rows_of_one_frame_equal_the_tensor_ones(car):
     x, kappa, obstacles = _states(64, seed=5)
     obstacles = obstacles.clone()
     obstacles[:8, 0, :2] = x[:8, None, :2].squeeze(1)  # the car at an obstacle's centre: the floored norm
-    terms = obstacle_barrier_terms(x, kappa, obstacles, P, car=car)
+    terms = obstacle_barrier_terms(x, kappa, obstacles, P, shape=car)
     G, h = hocbf_constraint(terms, 0.7, 1.9)
     for i in range(64):
         ours = barrier_terms_one(x[i].tolist(), float(kappa[i]), obstacles[i].tolist(), P, car)
@@ -104,52 +105,58 @@ def test_terms_are_differentiable_in_gains_and_obstacles(car):
     x, kappa, obstacles = _states(8, seed=2)
     obstacles = obstacles.clone().requires_grad_(True)
     p1 = torch.full((8, 2), 1.0, dtype=torch.float64, requires_grad=True)
-    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, obstacles, P, car=car), p1, 2.0)
+    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, obstacles, P, shape=car), p1, 2.0)
     (h.sum() + G.sum()).backward()
     assert obstacles.grad is not None and torch.isfinite(obstacles.grad).all() and obstacles.grad.abs().sum() > 0
     assert p1.grad is not None and p1.grad.abs().sum() > 0
 
 
-def test_heading_aware_barrier_keeps_the_turned_car_clear_where_the_road_aligned_one_does_not():
-    """b >= 0 of the heading-aware barrier puts the turned car's bounding box (the box the
-    simulator's collision test uses) at least the margin away from the obstacle, on states all
-    around it with |mu| up to 0.6 rad; the road-aligned barrier with the same margin lets turned
-    cars touch it."""
+@pytest.mark.parametrize("shape", [{}, {"power": 2, "stretch": 2.0}], ids=["p8", "ellipse"])
+def test_heading_aware_barrier_keeps_the_turned_car_clear_where_the_road_aligned_one_does_not(shape):
+    """b >= 0 of the heading-aware barrier keeps the turned car's bounding box (the box the
+    simulator's collision test uses) at least the margin clear of the obstacle, on states all
+    around it with |mu| up to 0.6 rad; the road-aligned barrier with the same margin lets
+    turned cars touch it."""
     from attclf.sim.obstacles import Obstacles, clearance
 
     g = torch.Generator().manual_seed(7)
     n = 4000
     r = lambda lo, hi: lo + (hi - lo) * torch.rand(n, generator=g, dtype=torch.float64)  # noqa: E731
-    x = torch.stack((r(-12, 12), r(-5, 5), r(-0.6, 0.6), r(2, 10), r(-0.3, 0.3)), dim=-1)
+    x = torch.stack((r(-14, 14), r(-5, 5), r(-0.6, 0.6), r(2, 10), r(-0.3, 0.3)), dim=-1)
     truths = np.array([[0.0, 0.0, 2.2, 0.9]])
     obstacles = Obstacles(truths, ("car",), np.ones(1), np.ones((1, 3)))
     gap = torch.tensor([float(clearance(xi, obstacles)[0]) for xi in x.numpy()], dtype=torch.float64)
-    for footprint, keeps in ((Footprint(margin=0.3, heading_eps=0.05), True), (Footprint(margin=0.3), False)):
+    for footprint, keeps in ((Footprint(margin=0.3, heading_eps=0.05, **shape), True),
+                             (Footprint(margin=0.3, **shape), False)):
         inflated = inflate(torch.from_numpy(truths), footprint)
-        safe = obstacle_barrier(x, inflated, footprint.turned_car)[:, 0] >= 0
-        assert safe.sum() > n // 2
+        safe = obstacle_barrier(x, inflated, footprint.shape)[:, 0] >= 0
+        assert safe.sum() > n // 3
         if keeps:
             assert float(gap[safe].min()) >= footprint.margin - 1e-9
         else:
-            assert int((gap[safe] < footprint.margin).sum()) >= 20 and float(gap[safe].min()) == 0.0
+            assert int((gap[safe] == 0).sum()) >= 10
     # at mu = 0 the heading-aware box is the road-aligned one widened by the smoothing alone:
-    # its side passes half_length * eps (scaled) further out
-    aligned = inflate(torch.from_numpy(truths), Footprint(margin=0.3))[0]
-    turned = Footprint(margin=0.3, heading_eps=0.05)
-    car = turned.turned_car
-    assert car is not None
+    # its side passes half_length * eps (scaled) further out, its ends by what turning can add
+    turned = Footprint(margin=0.3, heading_eps=0.05, **shape)
+    aligned = inflate(torch.from_numpy(truths), Footprint(margin=0.3, **shape))[0]
+    car = turned.shape
+    longer = (float(np.hypot(turned.half_length, turned.half_width)) - turned.half_length) * turned.scales[0]
+    assert car.eps == 0.05
     side = torch.tensor([[0.0, float(aligned[3]) + car.half_length * car.eps, 0.0, 8.0, 0.0],
-                         [float(aligned[2]) + car.half_width * car.eps, 0.0, 0.0, 8.0, 0.0]], dtype=torch.float64)
+                         [float(aligned[2]) + longer, 0.0, 0.0, 8.0, 0.0]], dtype=torch.float64)
     b = obstacle_barrier(side, inflate(torch.from_numpy(truths), turned), car)
     torch.testing.assert_close(b, torch.zeros(2, 1, dtype=torch.float64), rtol=0, atol=1e-12)
 
 
-def test_footprint_heading_eps_is_checked():
-    with pytest.raises(ValueError, match="heading_eps"):
-        Footprint(heading_eps=0.0)
-    assert Footprint().turned_car is None
-    car = Footprint(2.0, 1.0, 0.1, heading_eps=0.2).turned_car
-    assert car is not None and car.half_length == pytest.approx(2.0 * 2 ** (1 / 8)) and car.eps == 0.2
+def test_footprint_checks_and_shape():
+    for bad in ({"heading_eps": 0.0}, {"power": 3}, {"power": 0}, {"stretch": 1.0}, {"stretch": float("inf")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            Footprint(**bad)  # type: ignore[arg-type]
+    assert Footprint().shape.eps is None and Footprint().scales == (2 ** (1 / 8), 2 ** (1 / 8))
+    fp = Footprint(2.0, 1.0, 0.1, heading_eps=0.2, power=2, stretch=2.0)
+    k_s, k_d = fp.scales
+    assert k_s == 2.0 and k_s**-2 + k_d**-2 == pytest.approx(1.0)  # through the rectangle's corners
+    assert fp.shape.half_length == pytest.approx(2.0 * k_d) and fp.shape.power == 2
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])

@@ -2,19 +2,25 @@
 
 An obstacle sits at ``(s_o, d_o)`` in the road's curvilinear frame with half-extents
 ``(a_s, a_d)`` that already include the car's own half-size and a margin (:func:`inflate`). Its
-barrier is the superellipse norm of even power ``p = POWER`` minus one
+barrier is the superellipse norm of even power ``p`` (:class:`Footprint`, ``POWER = 8`` by
+default) minus one
 
-    b(x) = ( ((s - s_o) / a_s)^p + ((d - d_o) / a_d)^p )^(1/p) - 1     (b >= 0: outside the obstacle)
+    b(x) = ( ((s - s_o) / a_s)^p + ((d - d_o) / a_d(mu))^p )^(1/p) - 1     (b >= 0: outside)
 
 The norm (not its ``p``-th power) grows like a distance, so ``b' / b`` stays of the order of
 ``v / distance`` far away and the class-K gains keep one meaning at every range; its ``p``-th
-power would decay like ``distance^8`` and need gains of ``8 v / distance``.
+power would decay like ``distance^p`` and need gains of ``p v / distance``.
 
-An ellipse (``p = 2``) through the half-extents misses the corners of the rectangle the car's
-centre must avoid (the obstacle grown by the car's footprint): a car passing diagonally would
-touch it with ``b > 0``. :func:`inflate` therefore scales the half-extents by ``2^(1/p)``, so
-the superellipse passes through the rectangle's corners and contains it; ``p = 8`` keeps that
-scale at 1.09 (an ellipse would need 1.41, wider than the free part of a lane).
+The car's centre must avoid a rectangle (the obstacle grown by the car's footprint and the
+margin, half-extents ``(A_s, A_d)``). :func:`inflate` scales them by ``(k_s, k_d)`` with
+``k_s^-p + k_d^-p = 1``, so the superellipse passes through the rectangle's corners and, being
+convex, contains it: ``k_s = k_d = 2^(1/p)`` by default (1.09 for ``p = 8``, a boxy shape; an
+ellipse would need 1.41, wider than the free part of a lane), or a ``stretch`` ``k_s > 1`` that
+trades length for width (``p = 2``, ``k_s = 2``: ``k_d = 1.15``). The shape decides how the QP
+avoids: on the flat rear face of the boxy one the gradient points back along the road and only
+braking raises ``b`` (the car slows nearly to a stop, then turns hard round the corner), while
+the long ellipse's gradient has a lateral part from far behind, so steering raises ``b`` and
+the car moves aside at speed.
 
 ``s`` and ``d`` are moved by the controls only through ``v`` and ``delta`` (eq. 12), so ``b`` has
 relative degree 2 for both ``u_a`` and ``u_omega``: ``L_g b = 0`` and the control first shows in
@@ -38,14 +44,17 @@ there) under these assumptions, which every user of the row should know:
   control that drives the wheel into its stop is not applied as commanded;
 * the car is a rectangle turned by its heading error ``mu`` against the road. With a road-aligned
   :class:`Footprint` (``heading_eps=None``) the margin alone must cover what turning adds
-  (about ``half_length |sin mu|``; 0.3 m: ``|mu| <~ 0.13 rad``). A heading-aware one grows the
-  half-extents by the turned car's bounding box instead (:class:`TurnedCar`):
-  ``a_s(mu) = a_s + L cos mu + W sigma(mu)``, ``a_d(mu) = a_d + W cos mu + L sigma(mu)`` with
-  ``sigma = sqrt(sin^2 mu + eps^2) >= |sin mu|``, a smooth (C^inf) upper bound of the box for
-  ``|mu| <= pi/2`` (beyond, ``cos mu < 0`` and the car is turned across the road). ``mu`` moves
-  with ``v`` and ``delta`` (eq. 12) and has no control in ``mu'``, so ``b(s, d, mu)`` still has
-  relative degree 2 for both controls; turning back towards the road direction now also raises
-  ``b``;
+  (about ``half_length |sin mu|`` across the road; 0.3 m: ``|mu| <~ 0.13 rad``). A
+  heading-aware one grows the lateral half-extent by the turned car's bounding box instead
+  (:class:`BarrierShape`): ``a_d(mu) = k_d (half_width_o + margin + W cos mu + L sigma(mu))``
+  with ``sigma = sqrt(sin^2 mu + eps^2) >= |sin mu|``, a smooth (C^inf, so the
+  relative-degree-2 HOCBF has its second derivatives) upper bound of the box for
+  ``|mu| <= pi/2`` (beyond, the car is turned across the road). Along the road the turned box
+  reaches at most ``hypot(L, W)`` (0.17 m more than ``L`` for the default car), the constant
+  ``a_s`` grows by: a ``mu``-dependent ``a_s`` would rescale ``b`` by the heading far behind the
+  obstacle. So ``b >= 0`` keeps the turned car's box the margin clear. ``mu' = v sin(beta) / l_r - kappa s'`` has no control in it, so ``b(s, d, mu)``
+  keeps relative degree 2 for both controls (``L_g b = 0``), and turning back towards the road
+  direction now raises ``b`` too;
 * the barrier is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line
   has ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
   pulls the car back to it, so the barrier's gradient picks a side.
@@ -70,7 +79,7 @@ from attclf.state import DELTA, MU, STATE_DIM, D, S, V
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 
-__all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "TurnedCar", "barrier_terms_one",
+__all__ = ["OBSTACLE_DIM", "POWER", "BarrierShape", "BarrierTerms", "Footprint", "barrier_terms_one",
            "hocbf_constraint", "hocbf_rows_one", "inflate", "inflate_one", "obstacle_barrier",
            "obstacle_barrier_terms", "psi1"]
 
@@ -78,41 +87,51 @@ __all__ = ["OBSTACLE_DIM", "POWER", "BarrierTerms", "Footprint", "TurnedCar", "b
 OBSTACLE_DIM = 4
 # The superellipse's power (module docstring): even, so b is smooth and symmetric.
 POWER = 8
-# 2^(1/p): the half-extents' scale that puts the superellipse through the rectangle's corners.
-_SCALE = 2.0 ** (1.0 / POWER)
 
 
 @dataclass(frozen=True)
-class TurnedCar:
-    """The car's share of a heading-aware barrier's half-extents, already scaled by ``2^(1/p)``:
-    ``a_s(mu) = a_s + half_length cos mu + half_width sigma(mu)`` and
-    ``a_d(mu) = a_d + half_width cos mu + half_length sigma(mu)``, ``sigma = sqrt(sin^2 mu + eps^2)``
-    (module docstring), where ``a_s, a_d`` are the obstacle's grown by the margin alone.
+class BarrierShape:
+    """What the barrier needs beyond the inflated obstacles ``(s_o, d_o, a_s, a_d)``: the
+    superellipse's power and, heading-aware, the turned car's share of ``a_d`` (already scaled
+    like ``a_d``): ``a_d(mu) = a_d + half_width cos mu + half_length sigma(mu)``,
+    ``sigma = sqrt(sin^2 mu + eps^2)`` (module docstring).
 
     Attributes:
-        half_length, half_width: the car's scaled half-size [m].
-        eps: smoothing of ``|sin mu|`` [rad]: at ``mu = 0`` the box is ``half_length eps`` wider.
+        power: the superellipse's power ``p``, even.
+        half_length, half_width: the car's scaled half-size in ``a_d(mu)`` [m]; unused when
+            road-aligned.
+        eps: smoothing of ``|sin mu|`` [rad] (at ``mu = 0`` the box is ``half_length eps``
+            wider); None: road-aligned, ``a_d`` constant.
     """
 
-    half_length: float
-    half_width: float
-    eps: float
+    power: int = POWER
+    half_length: float = 0.0
+    half_width: float = 0.0
+    eps: float | None = None
 
 
 @dataclass(frozen=True)
 class Footprint:
-    """The car's footprint and the clearance every obstacle constraint keeps.
+    """The car's footprint, the clearance every obstacle constraint keeps, and the barrier's shape.
 
     Attributes:
         half_length: half the car's length [m].
         half_width: half the car's width [m].
         margin: clearance kept beyond touching [m].
+        heading_eps: None: the footprint is road-aligned (the car's half-size added to the
+            obstacle's); a smoothing [rad] > 0: heading-aware, the lateral half-extent grows with
+            the turned car's bounding box, ``a_d(mu)`` (module docstring).
+        power: the superellipse's even power ``p``.
+        stretch: ``k_s`` > 1, the scale of the half-length (``k_d`` follows from
+            ``k_s^-p + k_d^-p = 1``); None: ``k_s = k_d = 2^(1/p)``.
     """
 
     half_length: float = 2.3
     half_width: float = 0.9
     margin: float = 0.3
     heading_eps: float | None = None
+    power: int = POWER
+    stretch: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("half_length", "half_width", "margin"):
@@ -121,21 +140,36 @@ class Footprint:
                 raise ValueError(f"Footprint.{name} must be finite and >= 0, got {value!r}")
         if self.heading_eps is not None and not (math.isfinite(self.heading_eps) and self.heading_eps > 0):
             raise ValueError(f"Footprint.heading_eps must be None or positive and finite, got {self.heading_eps!r}")
+        if not (isinstance(self.power, int) and self.power >= 2 and self.power % 2 == 0):
+            raise ValueError(f"Footprint.power must be an even int >= 2, got {self.power!r}")
+        if self.stretch is not None and not (math.isfinite(self.stretch) and self.stretch > 1):
+            raise ValueError(f"Footprint.stretch must be None or finite and > 1, got {self.stretch!r}")
 
     @property
-    def turned_car(self) -> TurnedCar | None:
-        """The car's share of the barrier when it is heading-aware; None when road-aligned
-        (:func:`inflate` then adds the car's half-size to every obstacle)."""
+    def scales(self) -> tuple[float, float]:
+        """``(k_s, k_d)``: the grown half-extents' scales that put the superellipse through the
+        rectangle's corners, ``k_s^-p + k_d^-p = 1`` (module docstring)."""
+        p = self.power
+        if self.stretch is None:
+            return 2.0 ** (1.0 / p), 2.0 ** (1.0 / p)
+        return self.stretch, (1 - self.stretch ** -p) ** (-1.0 / p)
+
+    @property
+    def shape(self) -> BarrierShape:
+        """The barrier's power and, heading-aware, the turned car's share of ``a_d``
+        (road-aligned, :func:`inflate` adds the car's half-size to every obstacle instead)."""
         if self.heading_eps is None:
-            return None
-        return TurnedCar(self.half_length * _SCALE, self.half_width * _SCALE, self.heading_eps)
+            return BarrierShape(self.power)
+        k_d = self.scales[1]
+        return BarrierShape(self.power, self.half_length * k_d, self.half_width * k_d, self.heading_eps)
 
 
 def _growth(footprint: Footprint) -> tuple[float, float]:
-    """What :func:`inflate` adds to an obstacle's half-length and half-width [m]: the margin, and
-    the road-aligned car's half-size unless the barrier turns the car itself."""
+    """What :func:`inflate` adds to an obstacle's half-length and half-width [m]: the car's
+    half-size and the margin; heading-aware, the turned car's longest reach along the road,
+    ``hypot(half_length, half_width)``, and no half-width (the barrier turns the car itself)."""
     if footprint.heading_eps is not None:
-        return footprint.margin, footprint.margin
+        return math.hypot(footprint.half_length, footprint.half_width) + footprint.margin, footprint.margin
     return footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
 
 
@@ -143,10 +177,10 @@ def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
     """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] (NumPy or
     torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the margin and, for
     a road-aligned footprint, the car's half-size (a heading-aware one passes the car to the
-    barrier as :attr:`Footprint.turned_car`), then scaled by ``2^(1/POWER)`` so the superellipse
-    contains that rectangle."""
+    barrier in :attr:`Footprint.shape`), then scaled by :attr:`Footprint.scales` so the
+    superellipse contains that rectangle."""
     grow = np.array([0.0, 0.0, *_growth(footprint)])
-    gain = np.array([1.0, 1.0, _SCALE, _SCALE])
+    gain = np.array([1.0, 1.0, *footprint.scales])
     if isinstance(truths, Tensor):
         g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
         return (truths + g) * k
@@ -157,7 +191,8 @@ def inflate_one(truths: Sequence[Sequence[float]], footprint: Footprint) -> list
     """:func:`inflate` of one frame's ``K`` truths ``(s_o, d_o, half_length, half_width)`` [m] on
     Python floats, the same arithmetic: one ``(s_o, d_o, a_s, a_d)`` per obstacle."""
     grow_s, grow_d = _growth(footprint)
-    return [(s_o, d_o, (half_length + grow_s) * _SCALE, (half_width + grow_d) * _SCALE)
+    k_s, k_d = footprint.scales
+    return [(s_o, d_o, (half_length + grow_s) * k_s, (half_width + grow_d) * k_d)
             for s_o, d_o, half_length, half_width in truths]
 
 
@@ -193,25 +228,24 @@ def _check_obstacles(x: Tensor, obstacles: Tensor) -> None:
         raise ValueError(f"obstacle half-extents a_s, a_d must be positive, got min {float(obstacles[..., 2:].min()):.4g}")
 
 
-def obstacle_barrier(x: Tensor, obstacles: Tensor, car: TurnedCar | None = None) -> Tensor:
+def obstacle_barrier(x: Tensor, obstacles: Tensor, shape: BarrierShape = BarrierShape()) -> Tensor:
     """``b(x)`` of the module docstring, ``(..., K)``.
 
     Args:
         x: state ``(..., 5)`` = ``(s, d, mu, v, delta)``.
         obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m], broadcast against ``x``.
-        car: the turned car's share of the half-extents (heading-aware), or None (road-aligned:
-            already in ``a_s, a_d``).
+        shape: the power and, heading-aware, the turned car (:attr:`Footprint.shape`).
     """
     _check_obstacles(x, obstacles)
-    g_s, _, _, g_d, _, _ = _axes(x[..., MU].unsqueeze(-1), obstacles[..., 2], obstacles[..., 3], car, TORCH_OPS)
-    rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) * g_s
+    g_d = _axes(x[..., MU].unsqueeze(-1), obstacles[..., 3], shape, TORCH_OPS)[0]
+    rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
     rd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) * g_d
-    return torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1) - 1
+    return torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=shape.power, dim=-1) - 1
 
 
 def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
                            params: VehicleParams = VehicleParams(), check: bool = True,
-                           car: TurnedCar | None = None) -> BarrierTerms:
+                           shape: BarrierShape = BarrierShape()) -> BarrierTerms:
     """``b``, ``L_f b``, ``L_f^2 b`` and ``L_g L_f b`` of every obstacle, in closed form.
 
     With ``theta = mu + beta``, ``D = 1 - d kappa`` and eq. 12 (``kappa`` constant):
@@ -238,7 +272,7 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
         obstacles: ``(..., K, 4)`` = ``(s_o, d_o, a_s, a_d)`` [m].
         params: vehicle geometry.
         check: validate the inputs and the curvilinear singularity.
-        car: heading-aware share of the half-extents (:attr:`Footprint.turned_car`) or None.
+        shape: the power and, heading-aware, the turned car (:attr:`Footprint.shape`).
 
     Returns:
         :class:`BarrierTerms`; differentiable w.r.t. ``x``, ``kappa`` and ``obstacles``.
@@ -250,31 +284,28 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
             raise ValueError("1 - d*kappa is below the singularity margin")
     s, d, mu, v, delta = (x[..., i].unsqueeze(-1) for i in (S, D, MU, V, DELTA))
     motion = _motion(d, mu, v, delta, kappa.unsqueeze(-1), params, TORCH_OPS)
-    axes = _axes(mu, obstacles[..., 2], obstacles[..., 3], car, TORCH_OPS)
+    axes = (1 / obstacles[..., 2], *_axes(mu, obstacles[..., 3], shape, TORCH_OPS))
     e_s, e_d = s - obstacles[..., 0], d - obstacles[..., 1]  # offsets (..., K)
-    rs, rd = e_s * axes[0], e_d * axes[3]
+    rs, rd = e_s * axes[0], e_d * axes[1]
     # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
-    N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=POWER, dim=-1).clamp(min=1e-9)
-    Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion)
+    N = torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=shape.power, dim=-1).clamp(min=1e-9)
+    Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion, shape.power)
     return BarrierTerms(N - 1, Lfb, Lf2b, torch.stack((LgLfb_a, LgLfb_w), dim=-1))
 
 
-def _axes(mu, a_s, a_d, car: TurnedCar | None, ops) -> tuple:
-    """``(g_s, g_s', g_s'', g_d, g_d', g_d'')``: ``g = 1 / a(mu)`` of both half-extents and its
-    derivatives by ``mu`` (zero for a road-aligned footprint), over ``ops`` (tensors or floats)."""
-    if car is None:
-        return 1 / a_s, 0.0, 0.0, 1 / a_d, 0.0, 0.0
-    L, W = car.half_length, car.half_width
+def _axes(mu, a_d, shape: BarrierShape, ops) -> tuple:
+    """``(g_d, g_d', g_d'')``: ``g_d = 1 / a_d(mu)`` and its derivatives by ``mu`` (zero when
+    road-aligned), over ``ops`` (tensors or floats)."""
+    if shape.eps is None:
+        return 1 / a_d, 0.0, 0.0
+    L, W = shape.half_length, shape.half_width
     sin_m, cos_m = ops.sin(mu), ops.cos(mu)
-    sigma = (sin_m**2 + car.eps**2) ** 0.5  # smooth |sin mu|
+    sigma = (sin_m**2 + shape.eps**2) ** 0.5  # smooth |sin mu|
     sigma1 = sin_m * cos_m / sigma
     sigma2 = (cos_m**2 - sin_m**2 - sigma1**2) / sigma
-    out: tuple = ()
-    for base, c, w in ((a_s, L, W), (a_d, W, L)):  # a = base + c cos mu + w sigma
-        g = 1 / (base + c * cos_m + w * sigma)
-        a1, a2 = -c * sin_m + w * sigma1, -c * cos_m + w * sigma2
-        out += (g, -a1 * g**2, (2 * a1**2 * g - a2) * g**2)
-    return out
+    g = 1 / (a_d + W * cos_m + L * sigma)
+    a1, a2 = -W * sin_m + L * sigma1, -W * cos_m + L * sigma2  # a_d', a_d''
+    return g, -a1 * g**2, (2 * a1**2 * g - a2) * g**2
 
 
 def _motion(d, mu, v, delta, kappa, params: VehicleParams, ops) -> tuple:
@@ -301,32 +332,29 @@ def _motion(d, mu, v, delta, kappa, params: VehicleParams, ops) -> tuple:
             (ds_ua, ds_uw), (dd_ua, dd_uw), (dmu_ua, dmu_uw))
 
 
-def _lie(ts, td, N, e_s, e_d, axes: tuple, motion: tuple) -> tuple:
-    """``(L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` of the superellipse norm ``N`` at
-    the normalised offsets ``ts = rs / N``, ``td = rd / N``, the offsets ``e_s = s - s_o``,
-    ``e_d = d - d_o`` and :func:`_axes` (tensors or floats)."""
+def _lie(ts, td, N, e_s, e_d, axes: tuple, motion: tuple, n: int) -> tuple:
+    """``(L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` of the superellipse norm ``N`` of
+    power ``n`` at the normalised offsets ``ts = rs / N``, ``td = rd / N``, the offsets
+    ``e_s = s - s_o``, ``e_d = d - d_o`` and ``axes = (1 / a_s, *_axes(...))`` (tensors or floats)."""
     s_dot, d_dot, mu_dot, s_dd0, d_dd0, mu_dd0, ds_u, dd_u, dmu_u = motion
-    g_s, g_s1, g_s2, g_d, g_d1, g_d2 = axes
-    n = POWER
+    g_s, g_d, g_d1, g_d2 = axes
     N_s, N_d = ts ** (n - 1), td ** (n - 1)
     N_ss = (n - 1) * ts ** (n - 2) * (1 - ts**n) / N
     N_dd = (n - 1) * td ** (n - 2) * (1 - td**n) / N
     N_sd = -(n - 1) * (ts * td) ** (n - 1) / N
-    # r' and the drift of r'' of both scaled offsets; the heading enters through g(mu)
-    rs1 = s_dot * g_s + e_s * g_s1 * mu_dot
+    # r' and the drift of r'' of both scaled offsets; the heading enters through g_d(mu)
+    rs1, rs2 = s_dot * g_s, s_dd0 * g_s
     rd1 = d_dot * g_d + e_d * g_d1 * mu_dot
-    rs2 = s_dd0 * g_s + 2 * s_dot * g_s1 * mu_dot + e_s * (g_s2 * mu_dot**2 + g_s1 * mu_dd0)
     rd2 = d_dd0 * g_d + 2 * d_dot * g_d1 * mu_dot + e_d * (g_d2 * mu_dot**2 + g_d1 * mu_dd0)
     Lfb = N_s * rs1 + N_d * rd1
     Lf2b = N_ss * rs1**2 + 2 * N_sd * rs1 * rd1 + N_dd * rd1**2 + N_s * rs2 + N_d * rd2
-    Lg = [N_s * (ds_u[j] * g_s + e_s * g_s1 * dmu_u[j]) + N_d * (dd_u[j] * g_d + e_d * g_d1 * dmu_u[j])
-          for j in (0, 1)]
+    Lg = [N_s * ds_u[j] * g_s + N_d * (dd_u[j] * g_d + e_d * g_d1 * dmu_u[j]) for j in (0, 1)]
     return Lfb, Lf2b, Lg[0], Lg[1]
 
 
 def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequence[float]],
                       params: VehicleParams = VehicleParams(),
-                      car: TurnedCar | None = None) -> list[tuple[float, float, float, float, float]]:
+                      shape: BarrierShape = BarrierShape()) -> list[tuple[float, float, float, float, float]]:
     """:func:`obstacle_barrier_terms` of one frame on Python floats (a control step, where each
     torch call would cost more than its arithmetic): the same closed form, term for term.
 
@@ -338,23 +366,23 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
         kappa: curvature at ``s`` [1/m].
         obstacles: ``K`` rows ``(s_o, d_o, a_s, a_d)`` [m] (inflated, :func:`inflate`).
         params: vehicle geometry.
-        car: heading-aware share of the half-extents (:attr:`Footprint.turned_car`) or None.
+        shape: the power and, heading-aware, the turned car (:attr:`Footprint.shape`).
 
     Returns:
         One ``(b, L_f b, L_f^2 b, (L_g L_f b)_a, (L_g L_f b)_omega)`` per obstacle.
     """
     s, d, mu, v, delta = x
     motion = _motion(d, mu, v, delta, kappa, params, MATH_OPS)
-    n, out = POWER, []
+    n, out = shape.power, []
     for s_o, d_o, a_s, a_d in obstacles:
-        axes = _axes(mu, a_s, a_d, car, MATH_OPS)
+        axes = (1 / a_s, *_axes(mu, a_d, shape, MATH_OPS))
         e_s, e_d = s - s_o, d - d_o
-        rs, rd = e_s * axes[0], e_d * axes[3]
+        rs, rd = e_s * axes[0], e_d * axes[1]
         # the norm scaled by the larger offset: a Python float power raises on overflow, where
         # torch's would give inf
         big = max(abs(rs), abs(rd))
         N = max(big * ((rs / big) ** n + (rd / big) ** n) ** (1 / n) if big > 0 else 0.0, 1e-9)
-        Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion)
+        Lfb, Lf2b, LgLfb_a, LgLfb_w = _lie(rs / N, rd / N, N, e_s, e_d, axes, motion, n)
         out.append((N - 1, Lfb, Lf2b, LgLfb_a, LgLfb_w))
     return out
 

@@ -106,7 +106,7 @@ class CBFCLFQPController:
     def __init__(self, clf: CLFQPConfig = CLFQPConfig(), cbf: CBFConfig = CBFConfig(),
                  params: VehicleParams = VehicleParams()) -> None:
         self.clf, self.cbf, self.params = clf, cbf, params
-        self._car = cbf.footprint.turned_car
+        self._shape = cbf.footprint.shape
         self._attention = (clf.k1, clf.k2, clf.c1)
         self._H = (clf.H_a, clf.H_omega)
         # act's float path needs the compiled kernel, and solve_qp gives the kernel a frame
@@ -143,7 +143,7 @@ class CBFCLFQPController:
         if obstacles.shape[1] == 0:
             return solve_qp(*qp)[:, :CONTROL_DIM], infeasible
         barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf.footprint), self.params,
-                                         car=self.cbf.footprint.turned_car)
+                                         shape=self.cbf.footprint.shape)
         G_cbf, h_cbf = hocbf_constraint(barrier, self.cbf.p1, self.cbf.p2)
         try:
             return solve_qp(*cbf_clf_qp_problem(qp, G_cbf, h_cbf))[:, :CONTROL_DIM], infeasible
@@ -195,7 +195,7 @@ class CBFCLFQPController:
         _, d, mu, v, delta = x
         V_, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, *self._attention, P, MATH_OPS)
         u_ref = speed_reference_one(v, c.v_target, c.k_v, P)
-        rows = hocbf_rows_one(barrier_terms_one(x, kappa, inflated, P, self._car), self.cbf.p1, self.cbf.p2)
+        rows = hocbf_rows_one(barrier_terms_one(x, kappa, inflated, P, self._shape), self.cbf.p1, self.cbf.p2)
         qp = clf_qp_arrays(V_, LfV, (LgV_v, LgV_delta), u_ref, c.eps, P, self._H, c.slack_weight, rows)
         found = _kernel.forward(*qp, self._kernel_tol)
         if found[7][0] == _kernel.SOLVED:
