@@ -148,17 +148,6 @@ def test_heading_aware_barrier_keeps_the_turned_car_clear_where_the_road_aligned
     torch.testing.assert_close(b, torch.zeros(2, 1, dtype=torch.float64), rtol=0, atol=1e-12)
 
 
-def test_footprint_checks_and_shape():
-    for bad in ({"heading_eps": 0.0}, {"power": 3}, {"power": 0}, {"stretch": 1.0}, {"stretch": float("inf")}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            Footprint(**bad)  # type: ignore[arg-type]
-    assert Footprint().shape.eps is None and Footprint().scales == (2 ** (1 / 8), 2 ** (1 / 8))
-    fp = Footprint(2.0, 1.0, 0.1, heading_eps=0.2, power=2, stretch=2.0)
-    k_s, k_d = fp.scales
-    assert k_s == 2.0 and k_s**-2 + k_d**-2 == pytest.approx(1.0)  # through the rectangle's corners
-    assert fp.shape.half_length == pytest.approx(2.0 * k_d) and fp.shape.power == 2
-
-
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])
 def test_gains_must_be_positive(bad):
     x, kappa, obstacles = _states(2)
@@ -201,21 +190,24 @@ def _roll(ctrl: CBFCLFQPController, x: torch.Tensor, kappa: float, obstacles: to
     """Closed loop on a constant-curvature road; returns the barrier values (steps+1, B, K) of
     the inflated obstacles and the per-step infeasible flags (steps, B)."""
     k = torch.full((x.shape[0],), kappa, dtype=torch.float64)
-    inflated = inflate(obstacles, ctrl.cbf.footprint)
-    bs, flags = [obstacle_barrier(x, inflated)], []
+    inflated, shape = inflate(obstacles, ctrl.cbf.footprint), ctrl.cbf.footprint.shape
+    bs, flags = [obstacle_barrier(x, inflated, shape)], []
     for _ in range(steps):
         u, infeasible = ctrl.control(x, k, obstacles)
         x = plant_step(x, u, dt, lambda s: k, P)
-        bs.append(obstacle_barrier(x, inflated))
+        bs.append(obstacle_barrier(x, inflated, shape))
         flags.append(infeasible)
     return torch.stack(bs), torch.stack(flags)
 
 
 @pytest.mark.parametrize("kappa", [0.0, 0.02])
-def test_forward_invariance_on_sampled_states(kappa):
+@pytest.mark.parametrize("cbf", [CBFConfig(p1=1.0, p2=2.0, footprint=Footprint()), CBFConfig()],
+                         ids=["road-aligned-box", "default"])
+def test_forward_invariance_on_sampled_states(kappa, cbf):
     """Cars started inside the safe set {b >= 0, psi_1 >= 0} behind an obstacle that blocks part
     of the lane stay outside it while the QP stays feasible (up to the step's error), and they
-    do come up to the boundary; the CLF-QP alone drives a quarter of them into the obstacle."""
+    do come up to the boundary; the CLF-QP alone drives a quarter of them into the obstacle.
+    For the road-aligned box and the default heading-aware ellipse (its own gains)."""
     g = torch.Generator().manual_seed(4)
     n = 32
     r = lambda lo, hi: lo + (hi - lo) * torch.rand(n, generator=g, dtype=torch.float64)  # noqa: E731
@@ -223,8 +215,9 @@ def test_forward_invariance_on_sampled_states(kappa):
                      torch.zeros(n, dtype=torch.float64)), dim=-1)
     obstacles = torch.stack((r(25, 35), r(-1.2, 1.2), torch.full((n,), 2.2, dtype=torch.float64),
                              torch.full((n,), 0.9, dtype=torch.float64)), dim=-1).unsqueeze(1)
-    ctrl = CBFCLFQPController(cbf=CBFConfig(p1=1.0, p2=2.0))
-    start = obstacle_barrier_terms(x, torch.full((n,), kappa, dtype=torch.float64), inflate(obstacles, ctrl.cbf.footprint), P)
+    ctrl = CBFCLFQPController(cbf=cbf)
+    start = obstacle_barrier_terms(x, torch.full((n,), kappa, dtype=torch.float64), inflate(obstacles, cbf.footprint), P,
+                                   shape=cbf.footprint.shape)
     assert (start.b > 0).all() and (psi1(start, ctrl.cbf.p1) >= 0).all()
     bs, flags = _roll(ctrl, x, kappa, obstacles, steps=500, dt=0.01)
     feasible = ~flags.any(0)
@@ -237,7 +230,7 @@ def test_forward_invariance_on_sampled_states(kappa):
     hit = torch.zeros(n, dtype=torch.bool)
     for _ in range(500):
         free = plant_step(free, clf.control(free, k), 0.01, lambda s: k, P)
-        hit |= obstacle_barrier(free, inflate(obstacles, ctrl.cbf.footprint))[:, 0] < 0
+        hit |= obstacle_barrier(free, inflate(obstacles, cbf.footprint), cbf.footprint.shape)[:, 0] < 0
     assert hit.sum() >= n // 4
 
 

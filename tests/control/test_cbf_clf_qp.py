@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.clf.barrier import hocbf_constraint, inflate, obstacle_barrier_terms
+from attclf.clf.barrier import Footprint, hocbf_constraint, inflate, obstacle_barrier_terms
 from attclf.control.base import Observation
 from attclf.control.cbf_clf_qp import CBFCLFQPController, CBFConfig
 from attclf.dynamics import VehicleParams
@@ -29,17 +29,22 @@ def _frames(n: int, K: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torc
     return x, kappa, obstacles
 
 
-@pytest.mark.parametrize("K", [0, 1, 2])
-def test_act_equals_the_batched_control(K):
+ROAD_ALIGNED = Footprint()  # the boxy superellipse, p = 8, the car's half-size in both half-extents
+
+
+@pytest.mark.parametrize(("K", "footprint"), [(0, ROAD_ALIGNED), (1, ROAD_ALIGNED), (2, ROAD_ALIGNED),
+                                              (2, CBFConfig().footprint)], ids=["0", "1", "2", "2-default"])
+def test_act_equals_the_batched_control(K, footprint):
     """act (floats, the compiled kernel) against control (torch terms, solve_qp) frame by frame:
     the same controls and the same infeasible flags, with the barrier rows active and frames
-    infeasible among the samples."""
+    infeasible among the samples; for the road-aligned box and the default heading-aware one."""
     n = 400
-    cbf = CBFConfig(p1=1.5, p2=2.5)
+    cbf = CBFConfig(p1=1.5, p2=2.5, footprint=footprint)
     ctrl = CBFCLFQPController(cbf=cbf)
     x, kappa, obstacles = _frames(n, K, seed=K)
     u_ref, infeasible_ref = ctrl.control(x, kappa, obstacles)
-    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, inflate(obstacles, cbf.footprint), P), cbf.p1, cbf.p2)
+    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, inflate(obstacles, cbf.footprint), P,
+                                                   shape=footprint.shape), cbf.p1, cbf.p2)
     active = 0
     for i in range(n):
         u = ctrl.act(Observation(state=x[i].numpy(), kappa=float(kappa[i]), obstacles=obstacles[i].numpy()))

@@ -62,6 +62,13 @@ from attclf.state import CONTROL_DIM, STATE_DIM, D, V
 __all__ = ["CBFCLFQPController", "CBFConfig"]
 
 
+def _heading_aware_ellipse() -> Footprint:
+    """The default barrier footprint: heading-aware (a_d grows with the turned car, smoothed by
+    0.2 rad), an ellipse stretched 2.5 times along the road (the lateral scale is then 1.09) and
+    a 0.1 m margin (docs/obstacles.md has the choice)."""
+    return Footprint(margin=0.1, heading_eps=0.2, power=2, stretch=2.5)
+
+
 @dataclass(frozen=True)
 class CBFConfig:
     """The barrier's constants.
@@ -69,16 +76,17 @@ class CBFConfig:
     Attributes:
         p1, p2: linear class-K gains of the HOCBF [1/s] (module docstring): larger lets the car
             come closer before the barrier acts.
-        footprint: the car's half-size and the clearance, added to each obstacle's half-extents.
+        footprint: the car's half-size, the clearance and the barrier's shape, added to each
+            obstacle's half-extents (:mod:`attclf.clf.footprint`).
     """
 
-    # On 32 sampled approaches at 5-10 m/s (tests/clf/test_barrier.py's set): (0.5, 1) kept
-    # the cars at b >= 0.2 (far back); (1, 2) brought them to b ~ 0.04 with every frame
-    # feasible; (2, 4) and (3, 6) lost feasibility in every approach (too late to brake or
-    # swerve within the actuator box).
-    p1: float = 1.0
-    p2: float = 2.0
-    footprint: Footprint = field(default_factory=Footprint)
+    # Chosen on the obstacle episodes of training-range seeds 0-99 (docs/obstacles.md): the
+    # long ellipse moves the car aside at speed where the boxy p = 8 shape made it brake to a
+    # near stop and turn hard round the corner; (2, 4) starts avoiding later than (1, 2), so
+    # less of the swerve falls more than 15 m from an obstacle.
+    p1: float = 2.0
+    p2: float = 4.0
+    footprint: Footprint = field(default_factory=_heading_aware_ellipse)
 
     def __post_init__(self) -> None:
         for name in ("p1", "p2"):
