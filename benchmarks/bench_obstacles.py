@@ -3,8 +3,9 @@
 Two tables, one torch thread:
 
 1. QP step (the control computation of one frame, ``act``, batch 1): the classical CLF-QP
-   against the CBF-CLF-QP with two obstacle rows, on the same states, and once more with the
-   first obstacle near (active barrier rows, some infeasible frames); ratio column.
+   against the CBF-CLF-QP with two obstacle rows (its default barrier, and the road-aligned
+   p = 8 box), on the same states, and once more with the first obstacle near (active barrier
+   rows, some infeasible frames); ratio column.
 2. NMPC expert: the lane-keeping problem against the one with two obstacle slots and road
    edges, closed loop on ``--roads`` random roads with ``draw_obstacles`` (2 each, 250 steps at
    dt = 0.1 s from the lane centre at 8 m/s): step time, collisions, non-converged steps, the
@@ -21,8 +22,9 @@ import time
 import numpy as np
 import torch
 
+from attclf.clf.footprint import Footprint
 from attclf.control.base import Observation
-from attclf.control.cbf_clf_qp import CBFCLFQPController
+from attclf.control.cbf_clf_qp import CBFCLFQPController, CBFConfig
 from attclf.control.clf_qp import CLFQPController
 from attclf.control.nmpc import NMPCController
 from attclf.control.nmpc_config import NMPCConfig
@@ -30,6 +32,8 @@ from attclf.dynamics import plant_step
 from attclf.road import Road, RoadConfig
 from attclf.sim.obstacles import collides, draw_obstacles
 
+# the barrier before the heading-aware ellipse (docs/obstacles.md), for comparison
+BOX = CBFConfig(p1=1.0, p2=2.0, footprint=Footprint())
 AVOIDING = NMPCConfig(max_obstacles=2, d_max=3.0, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0, obstacle_margin=0.5)
 
 
@@ -42,6 +46,7 @@ def qp_table(n: int) -> None:
     rows = []
     for name, ctrl, obs in (("CLF-QP", CLFQPController(), [None] * n),
                             ("CBF-CLF-QP, 2 obstacles", CBFCLFQPController(), [obstacles] * n),
+                            ("  road-aligned p=8 box", CBFCLFQPController(cbf=BOX), [obstacles] * n),
                             ("  first one 8-20 m ahead", CBFCLFQPController(), near)):
         times, flags = [], []
         for x, o in zip(states, obs):

@@ -120,7 +120,7 @@ def obstacle_barrier(x: Tensor, obstacles: Tensor, shape: BarrierShape = Barrier
         shape: the power and, heading-aware, the turned car (:attr:`Footprint.shape`).
     """
     _check_obstacles(x, obstacles)
-    g_d = _axes(x[..., MU].unsqueeze(-1), obstacles[..., 3], shape, TORCH_OPS)[0]
+    g_d = _axes(obstacles[..., 3], shape, _heading(x[..., MU].unsqueeze(-1), shape, TORCH_OPS))[0]
     rs = (x[..., S].unsqueeze(-1) - obstacles[..., 0]) / obstacles[..., 2]
     rd = (x[..., D].unsqueeze(-1) - obstacles[..., 1]) * g_d
     return torch.linalg.vector_norm(torch.stack((rs, rd), dim=-1), ord=shape.power, dim=-1) - 1
@@ -167,7 +167,7 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
             raise ValueError("1 - d*kappa is below the singularity margin")
     s, d, mu, v, delta = (x[..., i].unsqueeze(-1) for i in (S, D, MU, V, DELTA))
     motion = _motion(d, mu, v, delta, kappa.unsqueeze(-1), params, TORCH_OPS)
-    axes = (1 / obstacles[..., 2], *_axes(mu, obstacles[..., 3], shape, TORCH_OPS))
+    axes = (1 / obstacles[..., 2], *_axes(obstacles[..., 3], shape, _heading(mu, shape, TORCH_OPS)))
     e_s, e_d = s - obstacles[..., 0], d - obstacles[..., 1]  # offsets (..., K)
     rs, rd = e_s * axes[0], e_d * axes[1]
     # The car's centre at an obstacle's centre has no barrier gradient; the floor keeps it finite.
@@ -176,16 +176,24 @@ def obstacle_barrier_terms(x: Tensor, kappa: Tensor | float, obstacles: Tensor,
     return BarrierTerms(N - 1, Lfb, Lf2b, torch.stack((LgLfb_a, LgLfb_w), dim=-1))
 
 
-def _axes(mu, a_d, shape: BarrierShape, ops) -> tuple:
-    """``(g_d, g_d', g_d'')``: ``g_d = 1 / a_d(mu)`` and its derivatives by ``mu`` (zero when
-    road-aligned), over ``ops`` (tensors or floats)."""
+def _heading(mu, shape: BarrierShape, ops) -> tuple | None:
+    """What ``a_d(mu)`` needs of the heading, once per state: ``(sin mu, cos mu, sigma, sigma',
+    sigma'')`` with ``sigma = sqrt(sin^2 mu + eps^2)`` (None when road-aligned)."""
     if shape.eps is None:
-        return 1 / a_d, 0.0, 0.0
-    L, W = shape.half_length, shape.half_width
+        return None
     sin_m, cos_m = ops.sin(mu), ops.cos(mu)
     sigma = (sin_m**2 + shape.eps**2) ** 0.5  # smooth |sin mu|
     sigma1 = sin_m * cos_m / sigma
-    sigma2 = (cos_m**2 - sin_m**2 - sigma1**2) / sigma
+    return sin_m, cos_m, sigma, sigma1, (cos_m**2 - sin_m**2 - sigma1**2) / sigma
+
+
+def _axes(a_d, shape: BarrierShape, heading: tuple | None) -> tuple:
+    """``(g_d, g_d', g_d'')``: ``g_d = 1 / a_d(mu)`` and its derivatives by ``mu`` (zero when
+    road-aligned) from :func:`_heading` (tensors or floats)."""
+    if heading is None:
+        return 1 / a_d, 0.0, 0.0
+    L, W = shape.half_length, shape.half_width
+    sin_m, cos_m, sigma, sigma1, sigma2 = heading
     g = 1 / (a_d + W * cos_m + L * sigma)
     a1, a2 = -W * sin_m + L * sigma1, -W * cos_m + L * sigma2  # a_d', a_d''
     return g, -a1 * g**2, (2 * a1**2 * g - a2) * g**2
@@ -256,9 +264,9 @@ def barrier_terms_one(x: Sequence[float], kappa: float, obstacles: Sequence[Sequ
     """
     s, d, mu, v, delta = x
     motion = _motion(d, mu, v, delta, kappa, params, MATH_OPS)
-    n, out = shape.power, []
+    n, out, heading = shape.power, [], _heading(mu, shape, MATH_OPS)
     for s_o, d_o, a_s, a_d in obstacles:
-        axes = (1 / a_s, *_axes(mu, a_d, shape, MATH_OPS))
+        axes = (1 / a_s, *_axes(a_d, shape, heading))
         e_s, e_d = s - s_o, d - d_o
         rs, rd = e_s * axes[0], e_d * axes[1]
         # the norm scaled by the larger offset: a Python float power raises on overflow, where

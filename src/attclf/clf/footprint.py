@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TypeVar
 
 import numpy as np
@@ -85,7 +86,16 @@ class Footprint:
         if self.stretch is not None and not (math.isfinite(self.stretch) and self.stretch > 1):
             raise ValueError(f"Footprint.stretch must be None or finite and > 1, got {self.stretch!r}")
 
-    @property
+    @cached_property
+    def growth(self) -> tuple[float, float]:
+        """What :func:`inflate` adds to an obstacle's half-length and half-width [m]: the car's
+        half-size and the margin; heading-aware, the turned car's longest reach along the road,
+        ``hypot(half_length, half_width)``, and no half-width (the barrier turns the car itself)."""
+        if self.heading_eps is not None:
+            return math.hypot(self.half_length, self.half_width) + self.margin, self.margin
+        return self.half_length + self.margin, self.half_width + self.margin
+
+    @cached_property
     def scales(self) -> tuple[float, float]:
         """``(k_s, k_d)``: the grown half-extents' scales that put the superellipse through the
         rectangle's corners, ``k_s^-p + k_d^-p = 1`` (module docstring)."""
@@ -94,7 +104,7 @@ class Footprint:
             return 2.0 ** (1.0 / p), 2.0 ** (1.0 / p)
         return self.stretch, (1 - self.stretch ** -p) ** (-1.0 / p)
 
-    @property
+    @cached_property
     def shape(self) -> BarrierShape:
         """The barrier's power and, heading-aware, the turned car's share of ``a_d``
         (road-aligned, :func:`inflate` adds the car's half-size to every obstacle instead)."""
@@ -104,22 +114,13 @@ class Footprint:
         return BarrierShape(self.power, self.half_length * k_d, self.half_width * k_d, self.heading_eps)
 
 
-def _growth(footprint: Footprint) -> tuple[float, float]:
-    """What :func:`inflate` adds to an obstacle's half-length and half-width [m]: the car's
-    half-size and the margin; heading-aware, the turned car's longest reach along the road,
-    ``hypot(half_length, half_width)``, and no half-width (the barrier turns the car itself)."""
-    if footprint.heading_eps is not None:
-        return math.hypot(footprint.half_length, footprint.half_width) + footprint.margin, footprint.margin
-    return footprint.half_length + footprint.margin, footprint.half_width + footprint.margin
-
-
 def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
     """Obstacle truths ``(..., K, 4)`` = ``(s_o, d_o, half_length, half_width)`` [m] (NumPy or
     torch) -> the barrier's ``(s_o, d_o, a_s, a_d)``: half-extents grown by the margin and, for
     a road-aligned footprint, the car's half-size (a heading-aware one passes the car to the
     barrier in :attr:`Footprint.shape`), then scaled by :attr:`Footprint.scales` so the
     superellipse contains that rectangle."""
-    grow = np.array([0.0, 0.0, *_growth(footprint)])
+    grow = np.array([0.0, 0.0, *footprint.growth])
     gain = np.array([1.0, 1.0, *footprint.scales])
     if isinstance(truths, Tensor):
         g, k = (torch.as_tensor(a, dtype=truths.dtype, device=truths.device) for a in (grow, gain))
@@ -130,7 +131,7 @@ def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:
 def inflate_one(truths: Sequence[Sequence[float]], footprint: Footprint) -> list[tuple[float, float, float, float]]:
     """:func:`inflate` of one frame's ``K`` truths ``(s_o, d_o, half_length, half_width)`` [m] on
     Python floats, the same arithmetic: one ``(s_o, d_o, a_s, a_d)`` per obstacle."""
-    grow_s, grow_d = _growth(footprint)
+    grow_s, grow_d = footprint.growth
     k_s, k_d = footprint.scales
     return [(s_o, d_o, (half_length + grow_s) * k_s, (half_width + grow_d) * k_d)
             for s_o, d_o, half_length, half_width in truths]
