@@ -16,7 +16,7 @@ margin, half-extents ``(A_s, A_d)``). :func:`inflate` scales them by ``(k_s, k_d
 ``k_s^-p + k_d^-p = 1``, so the superellipse passes through the rectangle's corners and, being
 convex, contains it: ``k_s = k_d = 2^(1/p)`` by default (1.09 for ``p = 8``, a boxy shape; an
 ellipse would need 1.41, wider than the free part of a lane), or a ``stretch`` ``k_s > 1`` that
-trades length for width (``p = 2``, ``k_s = 2``: ``k_d = 1.15``). The shape decides how the QP
+trades length for width (``p = 2``, ``k_s = 2.5``: ``k_d = 1.09``, the CBF-CLF-QP's default). The shape decides how the QP
 avoids: on the flat rear face of the boxy one the gradient points back along the road and only
 braking raises ``b`` (the car slows nearly to a stop, then turns hard round the corner), while
 the long ellipse's gradient has a lateral part from far behind, so steering raises ``b`` and
@@ -50,10 +50,11 @@ there) under these assumptions, which every user of the row should know:
   with ``sigma = sqrt(sin^2 mu + eps^2) >= |sin mu|``, a smooth (C^inf, so the
   relative-degree-2 HOCBF has its second derivatives) upper bound of the box for
   ``|mu| <= pi/2`` (beyond, the car is turned across the road). Along the road the turned box
-  reaches at most ``hypot(L, W)`` (0.17 m more than ``L`` for the default car), the constant
-  ``a_s`` grows by: a ``mu``-dependent ``a_s`` would rescale ``b`` by the heading far behind the
-  obstacle. So ``b >= 0`` keeps the turned car's box the margin clear. ``mu' = v sin(beta) / l_r - kappa s'`` has no control in it, so ``b(s, d, mu)``
-  keeps relative degree 2 for both controls (``L_g b = 0``), and turning back towards the road
+  reaches at most ``hypot(L, W)`` (0.17 m more than ``L`` for the default car), and the
+  constant ``a_s`` grows by that: a ``mu``-dependent ``a_s`` would rescale ``b`` by the heading
+  far behind the obstacle. So ``b >= 0`` keeps the turned car's box the margin clear.
+  ``mu' = v sin(beta) / l_r - kappa s'`` has no control in it, so ``b(s, d, mu)`` keeps
+  relative degree 2 for both controls (``L_g b = 0``), and turning back towards the road
   direction now raises ``b`` too;
 * the barrier is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line
   has ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
