@@ -57,6 +57,13 @@ from attclf.state import CONTROL_DIM, STATE_DIM, D, V
 __all__ = ["CBFCLFQPController", "CBFConfig"]
 
 
+def _heading_aware_ellipse() -> Footprint:
+    """The default barrier footprint: heading-aware (a_d grows with the turned car, smoothed by
+    0.2 rad), an ellipse stretched 2.5 times along the road (the lateral scale is then 1.09) and
+    a 0.1 m margin (docs/obstacles.md has the choice)."""
+    return Footprint(margin=0.1, heading_eps=0.2, power=2, stretch=2.5)
+
+
 @dataclass(frozen=True)
 class CBFConfig:
     """The barrier's constants.
@@ -64,16 +71,17 @@ class CBFConfig:
     Attributes:
         p1, p2: linear class-K gains of the HOCBF [1/s] (module docstring): larger lets the car
             come closer before the barrier acts.
-        footprint: the car's half-size and the clearance, added to each obstacle's half-extents.
+        footprint: the car's half-size, the clearance and the barrier's shape, added to each
+            obstacle's half-extents (:mod:`attclf.clf.footprint`).
     """
 
-    # On 32 sampled approaches at 5-10 m/s (tests/clf/test_barrier.py's set): (0.5, 1) kept
-    # the cars at b >= 0.2 (far back); (1, 2) brought them to b ~ 0.04 with every frame
-    # feasible; (2, 4) and (3, 6) lost feasibility in every approach (too late to brake or
-    # swerve within the actuator box).
-    p1: float = 1.0
-    p2: float = 2.0
-    footprint: Footprint = field(default_factory=Footprint)
+    # Chosen on the obstacle episodes of training-range seeds 0-99 (docs/obstacles.md): the
+    # long ellipse moves the car aside at speed where the boxy p = 8 shape made it brake to a
+    # near stop and turn hard round the corner; (2, 4) starts avoiding later than (1, 2), so
+    # less of the swerve falls more than 15 m from an obstacle.
+    p1: float = 2.0
+    p2: float = 4.0
+    footprint: Footprint = field(default_factory=_heading_aware_ellipse)
 
     def __post_init__(self) -> None:
         for name in ("p1", "p2"):
@@ -101,6 +109,7 @@ class CBFCLFQPController:
     def __init__(self, clf: CLFQPConfig = CLFQPConfig(), cbf: CBFConfig = CBFConfig(),
                  params: VehicleParams = VehicleParams()) -> None:
         self.clf, self.cbf, self.params = clf, cbf, params
+        self._shape = cbf.footprint.shape
         self._attention = (clf.k1, clf.k2, clf.c1)
         self._H = (clf.H_a, clf.H_omega)
         # act's float path needs the compiled kernel, and solve_qp gives the kernel a frame
@@ -136,7 +145,8 @@ class CBFCLFQPController:
         infeasible = torch.zeros(B, dtype=torch.bool)
         if obstacles.shape[1] == 0:
             return solve_qp(*qp)[:, :CONTROL_DIM], infeasible
-        barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf.footprint), self.params)
+        barrier = obstacle_barrier_terms(x, kappa, inflate(obstacles, self.cbf.footprint), self.params,
+                                         shape=self.cbf.footprint.shape)
         G_cbf, h_cbf = hocbf_constraint(barrier, self.cbf.p1, self.cbf.p2)
         z, infeasible = solve_barrier_qp(qp, G_cbf, h_cbf)
         return z[:, :CONTROL_DIM], infeasible
@@ -177,7 +187,7 @@ class CBFCLFQPController:
         _, d, mu, v, delta = x
         V_, LfV, LgV_v, LgV_delta = lane_keeping_terms(d, mu, v, delta, kappa, *self._attention, P, MATH_OPS)
         u_ref = speed_reference_one(v, c.v_target, c.k_v, P)
-        rows = hocbf_rows_one(barrier_terms_one(x, kappa, inflated, P), self.cbf.p1, self.cbf.p2)
+        rows = hocbf_rows_one(barrier_terms_one(x, kappa, inflated, P, self._shape), self.cbf.p1, self.cbf.p2)
         qp = clf_qp_arrays(V_, LfV, (LgV_v, LgV_delta), u_ref, c.eps, P, self._H, c.slack_weight, rows)
         found = _kernel.forward(*qp, self._kernel_tol)
         if found[7][0] == _kernel.SOLVED:
