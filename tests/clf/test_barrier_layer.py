@@ -41,7 +41,8 @@ def test_fixed_gains_and_attention_are_the_classical_cbf_clf_qp():
                                                  obstacles, gains)
     torch.testing.assert_close(u, u_ref, rtol=1e-9, atol=1e-9)
     assert torch.equal(infeasible, infeasible_ref) and 0 < int(infeasible.sum()) < n // 2
-    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, inflate(obstacles, cbf.footprint), P), cbf.p1, cbf.p2)
+    G, h = hocbf_constraint(obstacle_barrier_terms(x, kappa, inflate(obstacles, cbf.footprint), P,
+                                                        shape=cbf.footprint.shape), cbf.p1, cbf.p2)
     rows = h - (G @ u.unsqueeze(-1)).squeeze(-1)
     assert bool((rows[~infeasible] >= -1e-7).all()) and slack.shape == (n,)
 
@@ -58,7 +59,7 @@ def test_far_obstacles_leave_the_att_clf_qp_and_the_gains_get_gradients():
     gains = torch.tensor([[[1.0, 2.0]]], dtype=F64, requires_grad=True)
     u_far, _, _ = layer.forward_barrier(x, kappa, attention, u_ref, far, gains)
     torch.testing.assert_close(u_far, AttCLFQP()(x, kappa, attention, u_ref)[0])
-    near = torch.tensor([[[16.0, 0.9, 2.0, 1.0]]], dtype=F64)
+    near = torch.tensor([[[24.0, 0.9, 2.0, 1.0]]], dtype=F64)  # (the stretched ellipse reaches ~14 m behind it)
     u, _, infeasible = layer.forward_barrier(x, kappa, attention, u_ref, near, gains)
     assert not bool(infeasible[0]) and (u - u_far).abs().max() > 0.1
     u.square().sum().backward()

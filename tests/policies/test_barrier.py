@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from attclf.control.base import Observation
+from attclf.control.cbf_clf_qp import CBFConfig
 from attclf.policies import (
     BackboneConfig,
     HeadConfig,
@@ -58,8 +59,9 @@ def test_untrained_policies_start_at_the_classical_gains_and_stay_above_the_floo
     net = _net(STATE)
     heads, _ = net.heads(_inputs(STATE, _batch()))
     assert heads.p1.shape == heads.p2.shape == (2, 3, SLOTS)
-    torch.testing.assert_close(heads.p1, torch.full_like(heads.p1, 1.0))
-    torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, 2.0))
+    cbf = CBFConfig()
+    torch.testing.assert_close(heads.p1, torch.full_like(heads.p1, cbf.p1))
+    torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, cbf.p2))
     from attclf.policies.barrier import GAIN_RATIO, _gains
 
     raw = torch.tensor([-1e3, -1.0, 0.0, 1.0, 50.0])
@@ -68,7 +70,7 @@ def test_untrained_policies_start_at_the_classical_gains_and_stay_above_the_floo
     assert torch.all(torch.diff(band) >= 0) and torch.all(torch.diff(floor) > 0)
     assert float(floor.min()) >= GAIN_FLOOR and float(floor[2]) == pytest.approx(1.0) and float(floor[-1]) > 50
     heads, _ = _net(STATE, attention="floor").heads(_inputs(STATE, _batch()))
-    torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, 2.0))
+    torch.testing.assert_close(heads.p2, torch.full_like(heads.p2, cbf.p2))
 
 
 def test_state_policy_rows_bind_only_for_present_slots():

@@ -26,6 +26,7 @@ from attclf.clf.barrier import (
     obstacle_barrier_terms,
 )
 from attclf.clf.builder import NUM_VARIABLES, cbf_clf_qp_problem, clf_qp_problem
+from attclf.clf.footprint import barrier_footprint
 from attclf.clf.layer import AttCLFQP, AttCLFQPConfig, QPPath
 from attclf.clf.lyapunov import lane_keeping_clf
 from attclf.qp import InfeasibleQPError, solve_qp
@@ -67,13 +68,14 @@ class AttCLFCBFQP(AttCLFQP):
 
     Args:
         config: the CLF-QP's constants, bounds, path and checks (:class:`AttCLFQPConfig`).
-        footprint: the car's half-size and the clearance each obstacle is grown by
-            (:func:`attclf.clf.barrier.inflate`).
+        footprint: the car's half-size, the clearance each obstacle is grown by
+            (:func:`attclf.clf.barrier.inflate`) and the barrier's shape; default the classical
+            CBF-CLF-QP's (:func:`attclf.clf.footprint.barrier_footprint`).
     """
 
-    def __init__(self, config: AttCLFQPConfig = AttCLFQPConfig(), footprint: Footprint = Footprint()) -> None:
+    def __init__(self, config: AttCLFQPConfig = AttCLFQPConfig(), footprint: Footprint | None = None) -> None:
         super().__init__(config)
-        self.footprint = footprint
+        self.footprint = barrier_footprint() if footprint is None else footprint
 
     def forward_barrier(self, x: Tensor, kappa: Tensor, attention: Tensor, u_ref: Tensor, obstacles: Tensor,
                         gains: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -108,7 +110,7 @@ class AttCLFCBFQP(AttCLFQP):
             with torch.no_grad():
                 if not bool(torch.isfinite(grown).all() & (grown[..., 2:] > 0).all()):
                     raise ValueError("att-CLF + CBF QP: obstacles must be finite with positive half-extents")
-        barrier = obstacle_barrier_terms(x_, kappa_, grown, cfg.vehicle, check=False)
+        barrier = obstacle_barrier_terms(x_, kappa_, grown, cfg.vehicle, check=False, shape=self.footprint.shape)
         g = gains.reshape(n, K, 2).to(dt)
         G_cbf, h_cbf = hocbf_constraint(barrier, g[..., 0], g[..., 1])
         z, infeasible = solve_barrier_qp(qp, G_cbf, h_cbf, path=cfg.qp_path)

@@ -22,7 +22,7 @@ from torch import Tensor
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 
-__all__ = ["OBSTACLE_DIM", "POWER", "BarrierShape", "Footprint", "inflate", "inflate_one"]
+__all__ = ["OBSTACLE_DIM", "POWER", "BarrierShape", "Footprint", "barrier_footprint", "inflate", "inflate_one"]
 
 # An obstacle row: (s_o [m], d_o [m], a_s [m], a_d [m]): centre and half-extents, margins included.
 OBSTACLE_DIM = 4
@@ -112,6 +112,14 @@ class Footprint:
             return BarrierShape(self.power)
         k_d = self.scales[1]
         return BarrierShape(self.power, self.half_length * k_d, self.half_width * k_d, self.heading_eps)
+
+
+def barrier_footprint() -> Footprint:
+    """The barrier's default footprint, shared by the classical CBF-CLF-QP and the learned barrier
+    layer: heading-aware (``a_d`` grows with the turned car, smoothed by 0.2 rad), an ellipse
+    stretched 2.5 times along the road (the lateral scale is then 1.09) and a 0.1 m margin
+    (docs/obstacles.md has the choice)."""
+    return Footprint(margin=0.1, heading_eps=0.2, power=2, stretch=2.5)
 
 
 def inflate(truths: ArrayT, footprint: Footprint) -> ArrayT:

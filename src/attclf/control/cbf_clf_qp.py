@@ -46,6 +46,7 @@ from attclf.clf.barrier import (
 )
 from attclf.clf.barrier_layer import solve_barrier_qp
 from attclf.clf.builder import NUM_ROWS, NUM_VARIABLES, clf_qp_arrays, relaxed_cbf_clf_qp_arrays
+from attclf.clf.footprint import barrier_footprint
 from attclf.control.base import Observation
 from attclf.control.clf_qp import speed_reference, speed_reference_one
 from attclf.dynamics import MATH_OPS, VehicleParams
@@ -55,13 +56,6 @@ from attclf.qp._tolerances import DEFAULT_TOLERANCES, MAX_CANDIDATES
 from attclf.state import CONTROL_DIM, STATE_DIM, D, V
 
 __all__ = ["CBFCLFQPController", "CBFConfig"]
-
-
-def _heading_aware_ellipse() -> Footprint:
-    """The default barrier footprint: heading-aware (a_d grows with the turned car, smoothed by
-    0.2 rad), an ellipse stretched 2.5 times along the road (the lateral scale is then 1.09) and
-    a 0.1 m margin (docs/obstacles.md has the choice)."""
-    return Footprint(margin=0.1, heading_eps=0.2, power=2, stretch=2.5)
 
 
 @dataclass(frozen=True)
@@ -81,7 +75,7 @@ class CBFConfig:
     # less of the swerve falls more than 15 m from an obstacle.
     p1: float = 2.0
     p2: float = 4.0
-    footprint: Footprint = field(default_factory=_heading_aware_ellipse)
+    footprint: Footprint = field(default_factory=barrier_footprint)
 
     def __post_init__(self) -> None:
         for name in ("p1", "p2"):

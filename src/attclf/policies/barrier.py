@@ -16,7 +16,7 @@ attention ``(k1, k2, c1)`` (as ``att_clf_state``/``att_clf_image``) and a hard H
 (:mod:`attclf.clf.barrier`, Xiao & Belta 2019) per present obstacle slot with the network's
 class-K gains (BarrierNet's learned gains, Xiao et al. 2021, next to the paper's stability
 attention), positive by construction and the classical
-:class:`~attclf.control.cbf_clf_qp.CBFConfig` gains ``(1, 2)`` at ``raw = 0``, so an untrained
+:class:`~attclf.control.cbf_clf_qp.CBFConfig` gains at ``raw = 0``, so an untrained
 policy is the CBF-CLF-QP with the network's ``u_ref``. They follow ``HeadConfig.attention``:
 ``"band"`` (the default), ``p_nom * GAIN_RATIO^tanh(raw)``, within a factor 2 of the classical
 gains; ``"floor"``, ``GAIN_FLOOR + softplus(raw + shift)``, unbounded above. Imitation pushes
@@ -62,7 +62,7 @@ SLOTS = OBSTACLE_SLOTS
 #: Lower bound of the learned class-K gains of the ``"floor"`` parametrisation [1/s].
 GAIN_FLOOR = 0.1
 #: The band of the ``"band"`` parametrisation: each gain within this factor of the classical one
-#: (the classical (2, 4) already lost feasibility on sampled approaches, docs/obstacles.md).
+#: (unbounded, the learned gains grew until the barrier acted too late, docs/obstacles.md).
 GAIN_RATIO = 2.0
 _NOMINAL_GAINS = (CBFConfig().p1, CBFConfig().p2)
 #: ``(half_length, half_width)`` [m] the image policy assumes for every obstacle it sees (the
