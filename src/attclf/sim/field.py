@@ -87,7 +87,9 @@ class RoadField:
         lat[near] = (-(px - xc) * torch.sin(ph) + (py - yc) * torch.cos(ph)).numpy()
         dist[near] = torch.sqrt((px - xc) ** 2 + (py - yc) ** 2).numpy()
         s_t, lat, dist = (torch.as_tensor(a) for a in (s_out, lat, dist))
-        self.tex = torch.stack([s_t, lat, dist]).float().unsqueeze(0).contiguous()
+        # Channels last: a bilinear read gathers the three channels of a cell from one place
+        # (the fields are far larger than the caches; per read, 2 cache lines instead of 6).
+        self.tex = torch.stack([s_t, lat, dist]).float().unsqueeze(0).contiguous(memory_format=torch.channels_last)
         # Map world (X, Y) to grid_sample's [-1, 1] (align_corners=True: -1 = first centre).
         self.scale_x = 2.0 / (cell * (self.nx - 1))
         self.scale_y = 2.0 / (cell * (self.ny - 1))
@@ -108,9 +110,13 @@ class RoadField:
 
     def sample_raw(self, grid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Raw channels ``s, l, |l|`` ``(n, P)`` at ``grid (n, P, 2)``, without the far-field fix."""
-        out = torch.nn.functional.grid_sample(self.tex, grid.unsqueeze(0), mode="bilinear",
-                                              padding_mode="border", align_corners=True)[0]
+        out = self.sample_channels(grid)
         return out[0], out[1], out[2]
+
+    def sample_channels(self, grid: Tensor) -> Tensor:
+        """Raw channels ``(3, n, P)`` (``s, l, |l|``) at ``grid (n, P, 2)``."""
+        return torch.nn.functional.grid_sample(self.tex, grid.unsqueeze(0), mode="bilinear",
+                                               padding_mode="border", align_corners=True)[0]
 
     def world_to_grid(self) -> tuple[float, float, float, float]:
         """``(ax, bx, ay, by)`` with normalised coordinates ``ax*X + bx``, ``ay*Y + by``."""

@@ -52,6 +52,7 @@ class Ground:
         self._one = torch.tensor(1.0)
         gp = cam.ground_points()
         self.g_xy1 = torch.stack([gp["x"], gp["y"], torch.ones_like(gp["x"])], dim=-1).reshape(-1, 3).float()
+        self.g_x, self.g_y = self.g_xy1[:, 0].contiguous(), self.g_xy1[:, 1].contiguous()
         dist = gp["dist"].reshape(-1)
         self.g_dist = dist.float()
         fp = gp["footprint"].reshape(-1).clamp(min=1e-3)
@@ -195,29 +196,35 @@ class Ground:
 
     def _sample_field(self, roads, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``s, l, |l|`` ``(B, Pg)`` [m] of every ground pixel's ground point."""
-        B, Pg = len(roads), self.g_xy1.shape[0]
+        B = len(roads)
         groups = group_roads(roads)
         fields = [road_field(road, self.field_cell) for road, _ in groups]
-        # Per pose, car frame -> the field's normalised grid coordinates: (B, 3, 2) affine maps.
-        coef = torch.empty(B, 4, dtype=torch.float64)
+        # Per pose, car frame -> the field's normalised grid coordinates: a (3, 2) affine map.
+        coef = np.empty((B, 4))
         for fld, (_, idx) in zip(fields, groups):
-            coef[idx] = torch.tensor(fld.world_to_grid(), dtype=torch.float64)
-        ax, bx, ay, by = coef.unbind(1)
+            coef[idx.numpy()] = fld.world_to_grid()
+        ax, bx, ay, by = torch.from_numpy(coef).unbind(1)
         X, Y, psi = pose[:, 0], pose[:, 1], pose[:, 2]
         c, sn = torch.cos(psi), torch.sin(psi)
         A = torch.stack([ax * c, ay * sn, -ax * sn, ay * c, ax * X + bx, ay * Y + by], dim=1).view(B, 3, 2).float()
-        grid = torch.matmul(self.g_xy1, A)  # (B, Pg, 2)
+        # grid = [x y 1] @ A per pixel, as the two planes (B, Pg) of its columns: a K = 3 matmul
+        # is several times slower on CPU than these passes and rounds the same way (products
+        # rounded, then summed in order, no fused multiply-add).
+        planes = torch.empty(B, 2, self.g_xy1.shape[0])
+        for k in range(2):
+            torch.mul(self.g_x, A[:, 0, k, None], out=planes[:, k]).add_(torch.mul(self.g_y, A[:, 1, k, None]))
+            planes[:, k].add_(A[:, 2, k, None])
+        grid = planes.transpose(1, 2)  # (B, Pg, 2), a view
         if len(groups) == 1:
-            return fields[0].sample_raw(grid)
-        out = torch.empty(3, B, Pg)
-        for fld, (_, idx) in zip(fields, groups):
-            lo, hi = int(idx[0]), int(idx[-1]) + 1
-            if hi - lo == idx.numel():  # contiguous (render() sorts poses by road)
-                for ch, x in zip(out, fld.sample_raw(grid[lo:hi])):
-                    ch[lo:hi] = x
-            else:
-                for ch, x in zip(out, fld.sample_raw(grid[idx])):
-                    ch.index_copy_(0, idx, x)
+            out = fields[0].sample_channels(grid)
+        elif all(int(idx[-1]) - int(idx[0]) + 1 == idx.numel() for _, idx in groups):
+            # contiguous (render() sorts poses by road): one concatenation of the reads
+            out = torch.cat([fld.sample_channels(grid[int(idx[0]):int(idx[-1]) + 1])
+                             for fld, (_, idx) in zip(fields, groups)], dim=1)
+        else:
+            out = torch.empty(3, B, grid.shape[1])
+            for fld, (_, idx) in zip(fields, groups):
+                out.index_copy_(1, idx, fld.sample_channels(grid[idx]))
         return out[0], out[1], out[2]
 
     def _patches(self, p: Params, roads, s: Tensor, lat: Tensor, asp: Tensor) -> Tensor:

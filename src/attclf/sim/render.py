@@ -29,11 +29,10 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.road import Road
+from attclf.road import Road, to_world_many
 from attclf.sim.batch import Params, group_roads
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.ground import Ground
@@ -94,14 +93,10 @@ class Renderer:
             raise ValueError(f"render got non-finite poses: s={s.tolist()}, d={d.tolist()}, mu={mu.tolist()}")
         frame = torch.zeros(B) if frame is None else torch.as_tensor(frame, dtype=torch.float32).reshape(B)
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
-        # Whole-batch work once (not per chunk): world poses per road, object windows.
-        Xn, Yn, psin = (np.empty(B) for _ in range(3))
+        # Whole-batch work once (not per chunk): world poses (NumPy, one table look-up per road:
+        # torch's per-op overhead would be most of the cost), object windows.
         groups = group_roads(roads)
-        s_np, d_np, mu_np = s.numpy(), d.numpy(), mu.numpy()
-        for road, idx in groups:
-            i = idx.numpy()
-            Xn[i], Yn[i], psin[i] = road.to_world_np(s_np[i], d_np[i], mu_np[i])  # NumPy: ~10x less overhead
-        X, Y, psi = torch.from_numpy(Xn), torch.from_numpy(Yn), torch.from_numpy(psin)
+        X, Y, psi = (torch.from_numpy(a) for a in to_world_many(roads, s.numpy(), d.numpy(), mu.numpy()))
         fo = self.camera.config.forward_offset
         pose = torch.stack([X, Y, psi, X + fo * torch.cos(psi), Y + fo * torch.sin(psi)], dim=1)
         P = torch.stack([sc.params for sc in scenes])
