@@ -44,3 +44,16 @@ def group_roads(roads: list[Road]) -> list[tuple[Road, Tensor]]:
     for i, r in enumerate(roads):
         seen.setdefault(id(r), (r, []))[1].append(i)
     return [(r, torch.tensor(ix)) for r, ix in seen.values()]
+
+
+def road_runs(roads: list[Road]) -> list[tuple[Road, int, int]] | None:
+    """``(road, lo, hi)`` per distinct road when each road's poses are one slice ``lo:hi``
+    (as :meth:`attclf.sim.render.Renderer.render` sorts them), else ``None`` (plain Python:
+    no small tensor ops)."""
+    runs: list[tuple[Road, int, int]] = []
+    for i, r in enumerate(roads):
+        if runs and runs[-1][0] is r:
+            runs[-1] = (r, runs[-1][1], i + 1)
+        else:
+            runs.append((r, i, i + 1))
+    return runs if len({id(r) for r, _, _ in runs}) == len(runs) else None

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.sim.batch import Params, group_roads, hash01
+from attclf.sim.batch import Params, group_roads, hash01, road_runs
 from attclf.sim.camera import Camera
 from attclf.sim.field import road_field
 from attclf.sim.scene import PARAM_SLICES
@@ -197,7 +197,8 @@ class Ground:
     def _sample_field(self, roads, pose: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``s, l, |l|`` ``(B, Pg)`` [m] of every ground pixel's ground point."""
         B = len(roads)
-        groups = group_roads(roads)
+        runs = road_runs(roads)
+        groups = [(road, torch.arange(lo, hi)) for road, lo, hi in runs] if runs is not None else group_roads(roads)
         fields = [road_field(road, self.field_cell) for road, _ in groups]
         # Per pose, car frame -> the field's normalised grid coordinates: a (3, 2) affine map.
         coef = np.empty((B, 4))
@@ -215,12 +216,10 @@ class Ground:
             torch.mul(self.g_x, A[:, 0, k, None], out=planes[:, k]).add_(torch.mul(self.g_y, A[:, 1, k, None]))
             planes[:, k].add_(A[:, 2, k, None])
         grid = planes.transpose(1, 2)  # (B, Pg, 2), a view
-        if len(groups) == 1:
+        if len(fields) == 1:
             out = fields[0].sample_channels(grid)
-        elif all(int(idx[-1]) - int(idx[0]) + 1 == idx.numel() for _, idx in groups):
-            # contiguous (render() sorts poses by road): one concatenation of the reads
-            out = torch.cat([fld.sample_channels(grid[int(idx[0]):int(idx[-1]) + 1])
-                             for fld, (_, idx) in zip(fields, groups)], dim=1)
+        elif runs is not None:  # each road's poses one slice: one concatenation of the reads
+            out = torch.cat([fld.sample_channels(grid[lo:hi]) for fld, (_, lo, hi) in zip(fields, runs)], dim=1)
         else:
             out = torch.empty(3, B, grid.shape[1])
             for fld, (_, idx) in zip(fields, groups):

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from attclf.road import Road, to_world_many
-from attclf.sim.batch import Params, group_roads
+from attclf.sim.batch import Params, group_roads, road_runs
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.ground import Ground
 from attclf.sim.objects import Objects, object_windows
@@ -95,16 +95,15 @@ class Renderer:
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
         # Whole-batch work once (not per chunk): world poses (NumPy, one table look-up per road:
         # torch's per-op overhead would be most of the cost), object windows.
-        groups = group_roads(roads)
         X, Y, psi = (torch.from_numpy(a) for a in to_world_many(roads, s.numpy(), d.numpy(), mu.numpy()))
         fo = self.camera.config.forward_offset
         pose = torch.stack([X, Y, psi, X + fo * torch.cos(psi), Y + fo * torch.sin(psi)], dim=1)
         P = torch.stack([sc.params for sc in scenes])
         obj, valid = object_windows(scenes, s)
         # Poses sorted by road, so that each road's poses in a chunk are one slice.
-        perm = torch.cat([idx for _, idx in groups])
-        permuted = bool((perm != torch.arange(B)).any())
+        permuted = road_runs(roads) is None
         if permuted:
+            perm = torch.cat([idx for _, idx in group_roads(roads)])
             order = perm.tolist()
             roads, scenes = [roads[i] for i in order], [scenes[i] for i in order]
             pose, P, obj, valid, frame = pose[perm], P[perm], obj[perm], valid[perm], frame[perm]
