@@ -73,8 +73,9 @@ class Ground:
         self.g_spec_range = (dist / 40.0).clamp(0, 1).float()
         self.g_az = ang.float()
 
-    def __call__(self, p: Params, roads, pose: Tensor, sun_az: Tensor) -> Tensor:
-        """Ground pixels ``(B, 3, Pg)``; ``sun_az (B, 1)`` sun azimuth in the car frame."""
+    def __call__(self, p: Params, roads, pose: Tensor, sun_az: Tensor, out: Tensor | None = None) -> Tensor:
+        """Ground pixels ``(B, 3, Pg)``, written to ``out`` when given (the frame's ground rows
+        as ``(B, 3, Pg)``: no copy); ``sun_az (B, 1)`` sun azimuth in the car frame."""
         s, lat, absl = self._sample_field(roads, pose)
         w, asp, nl = self._surface_weights(p, roads, s, lat, absl)
         names = ("verge_rgb", "shoulder_rgb", "asphalt_rgb", "edge_rgb", "center_rgb", "patch_rgb")[: w.shape[1]]
@@ -83,7 +84,7 @@ class Ground:
         # Fog: share of the surface left (keep), the rest is fog colour.
         keep = torch.mul(self.g_dist, -(p["fog_density"] + 0.002)).exp_()
         torch.minimum(keep, self.g_near, out=keep)
-        col = albedo.mul_(self._light(p, s, lat, shade, keep))
+        col = torch.mul(albedo, self._light(p, s, lat, shade, keep), out=albedo if out is None else out)
         E, G = self._emission(p, s, lat, w, asp, keep, sun_az)
         return col.baddbmm_(torch.stack(E, dim=2), torch.stack(G, dim=1))
 

@@ -140,8 +140,8 @@ class Renderer:
         n_cos = H * W if glare.size else hr * W
         cos_sun = sun @ self.rays[:n_cos].T  # (B, n_cos)
         if hr > 0:
-            img[:, :, :hr] = self.sky(p, psi, cos_sun[:, : hr * W])
+            self.sky(p, psi, cos_sun[:, : hr * W], out=img[:, :, :hr])
         if hr < H:
-            img[:, :, hr:] = self.ground(p, roads, pose, az).view(B, 3, H - hr, W)
+            self.ground(p, roads, pose, az, out=img[:, :, hr:].view(B, 3, (H - hr) * W))
         self.objects.draw(img, p, quads)
         self.sensor(img, p, cos_sun, glare, frame, dst)

@@ -36,8 +36,9 @@ class Sky:
         self.cloud_rows = torch.cat([torch.cos(9 * el), torch.sin(9 * el), torch.cos(17 * el), -torch.sin(17 * el)],
                                     dim=1) * fade  # (hr, 4)
 
-    def __call__(self, p: Params, psi: Tensor, cos_sun: Tensor) -> Tensor:
-        """Sky rows ``(B, 3, hr, W)``; ``cos_sun (B, hr*W)``."""
+    def __call__(self, p: Params, psi: Tensor, cos_sun: Tensor, out: Tensor | None = None) -> Tensor:
+        """Sky rows ``(B, 3, hr, W)``, written to ``out`` when given (the frame's sky rows: no
+        copy); ``cos_sun (B, hr*W)``."""
         hr, W = self.hr, self.W
         t = self.sky_t[None, None, :, None]
         hor = p["sky_horizon"][:, :, None, None]
@@ -47,7 +48,7 @@ class Sky:
         a3, a7 = 3 * az_w + ph[:, 0:1], 7 * az_w + ph[:, 1:2]
         cols = torch.stack([torch.sin(a3), torch.cos(a3), torch.sin(a7), torch.cos(a7)], dim=1)  # (B, 4, W)
         clouds = torch.matmul(self.cloud_rows, cols.mul_(p["cloud_amp"][:, :, None])).clamp_(min=0)  # (B, hr, W)
-        out = sky + clouds[:, None]
+        out = torch.add(sky, clouds[:, None], out=out)
         glow = np.flatnonzero((p.np[:, PARAM_SLICES["sun_disc"].start] > 0) & (cos_sun.amax(dim=1) > 0.95).numpy())
         if glow.size:
             g = torch.from_numpy(glow)
