@@ -14,7 +14,11 @@ Speed (CPU, memory-bound): every full-image elementwise pass costs about the sam
 code counts passes. Colour terms are small matmuls over single-channel maps (a 3-channel
 broadcast pass costs three); terms that only some scenes have (shadows, wet road, snow
 sparkle, glare, blur, single-lane edges) run on the frames that have them; hashes of
-integer cells are table lookups; sensor noise is a window into a fixed noise bank.
+integer cells are table lookups; sensor noise is a window into a fixed noise bank. A batched
+matmul with a tiny inner size (the ground's grid coordinates, K = 3) costs several passes, so
+that one is two elementwise planes that round the same way. Road fields are far larger than
+the caches: with many distinct roads in a batch (lockstep evaluation) their reads are the
+largest single cost (see :mod:`attclf.sim.field`, stored channels-last).
 Noise is a function of (pixel, frame, scene), so frames are reproducible without RNG state.
 
 Poses are rendered in chunks of ``chunk`` poses (the working set stays in cache). With
