@@ -103,10 +103,12 @@ def to_world_many(roads: list[Road], s, d, mu) -> tuple[np.ndarray, np.ndarray, 
     """:meth:`Road.to_world_np` of pose ``j`` ``(s, d, mu)[j]`` ``(B,)`` on ``roads[j]``, the
     same numbers; one table look-up per distinct road, the arithmetic once for the batch."""
     s, d, mu = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (s, d, mu))
-    cells = np.empty((5, s.size))
     seen: dict[int, tuple[Road, list[int]]] = {}
     for j, r in enumerate(roads):
         seen.setdefault(id(r), (r, []))[1].append(j)
+    if len(seen) == 1:  # one road (a single env's frame): its own call, no gathering
+        return roads[0].to_world_np(s, d, mu)
+    cells = np.empty((5, s.size))
     for road, idx in seen.values():
         cells[:, idx] = road._cells_np(s[idx])
     xc, yc, phi = _arc_np(s, *cells)
