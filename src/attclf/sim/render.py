@@ -14,7 +14,11 @@ Speed (CPU, memory-bound): every full-image elementwise pass costs about the sam
 code counts passes. Colour terms are small matmuls over single-channel maps (a 3-channel
 broadcast pass costs three); terms that only some scenes have (shadows, wet road, snow
 sparkle, glare, blur, single-lane edges) run on the frames that have them; hashes of
-integer cells are table lookups; sensor noise is a window into a fixed noise bank.
+integer cells are table lookups; sensor noise is a window into a fixed noise bank. A batched
+matmul with a tiny inner size (the ground's grid coordinates, K = 3) costs several passes, so
+that one is two elementwise planes that round the same way. Road fields are far larger than
+the caches: with many distinct roads in a batch (lockstep evaluation) their reads are the
+largest single cost (see :mod:`attclf.sim.field`, stored channels-last).
 Noise is a function of (pixel, frame, scene), so frames are reproducible without RNG state.
 
 Poses are rendered in chunks of ``chunk`` poses (the working set stays in cache). With
@@ -29,12 +33,11 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.road import Road
-from attclf.sim.batch import Params, group_roads
+from attclf.road import Road, to_world_many
+from attclf.sim.batch import Params, group_roads, road_runs
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.ground import Ground
 from attclf.sim.objects import Objects, object_windows
@@ -94,22 +97,17 @@ class Renderer:
             raise ValueError(f"render got non-finite poses: s={s.tolist()}, d={d.tolist()}, mu={mu.tolist()}")
         frame = torch.zeros(B) if frame is None else torch.as_tensor(frame, dtype=torch.float32).reshape(B)
         out = torch.empty(B, self.H, self.W, 3, dtype=torch.uint8)
-        # Whole-batch work once (not per chunk): world poses per road, object windows.
-        Xn, Yn, psin = (np.empty(B) for _ in range(3))
-        groups = group_roads(roads)
-        s_np, d_np, mu_np = s.numpy(), d.numpy(), mu.numpy()
-        for road, idx in groups:
-            i = idx.numpy()
-            Xn[i], Yn[i], psin[i] = road.to_world_np(s_np[i], d_np[i], mu_np[i])  # NumPy: ~10x less overhead
-        X, Y, psi = torch.from_numpy(Xn), torch.from_numpy(Yn), torch.from_numpy(psin)
+        # Whole-batch work once (not per chunk): world poses (NumPy, one table look-up per road:
+        # torch's per-op overhead would be most of the cost), object windows.
+        X, Y, psi = (torch.from_numpy(a) for a in to_world_many(roads, s.numpy(), d.numpy(), mu.numpy()))
         fo = self.camera.config.forward_offset
         pose = torch.stack([X, Y, psi, X + fo * torch.cos(psi), Y + fo * torch.sin(psi)], dim=1)
         P = torch.stack([sc.params for sc in scenes])
         obj, valid = object_windows(scenes, s)
         # Poses sorted by road, so that each road's poses in a chunk are one slice.
-        perm = torch.cat([idx for _, idx in groups])
-        permuted = bool((perm != torch.arange(B)).any())
+        permuted = road_runs(roads) is None
         if permuted:
+            perm = torch.cat([idx for _, idx in group_roads(roads)])
             order = perm.tolist()
             roads, scenes = [roads[i] for i in order], [scenes[i] for i in order]
             pose, P, obj, valid, frame = pose[perm], P[perm], obj[perm], valid[perm], frame[perm]
@@ -146,8 +144,8 @@ class Renderer:
         n_cos = H * W if glare.size else hr * W
         cos_sun = sun @ self.rays[:n_cos].T  # (B, n_cos)
         if hr > 0:
-            img[:, :, :hr] = self.sky(p, psi, cos_sun[:, : hr * W])
+            self.sky(p, psi, cos_sun[:, : hr * W], out=img[:, :, :hr])
         if hr < H:
-            img[:, :, hr:] = self.ground(p, roads, pose, az).view(B, 3, H - hr, W)
+            self.ground(p, roads, pose, az, out=img[:, :, hr:].view(B, 3, (H - hr) * W))
         self.objects.draw(img, p, quads)
         self.sensor(img, p, cos_sun, glare, frame, dst)
