@@ -22,8 +22,11 @@ GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
 # The obstacle preset's policies, trained on the obstacle dataset (those the registry has; V-E2E
 # is the same network as the lane-keeping one, imitating the avoiding expert).
 OBSTACLE_KINDS = tuple(k for k in ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image") if k in LEARNED_KINDS)
-# The obstacle suite's rows: the avoiding expert, lane keeping alone, the classical barrier, the learned ones.
-OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_KINDS))
+# The obstacle suite's rows: the avoiding expert, lane keeping alone, the classical barrier, the
+# learned ones, and the image barrier policy with the true state and obstacles in its QP (its
+# oracle probe, on every seed: what its perception costs; it costs only evaluation).
+OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_KINDS),
+                    *(f"{controller_name(k)}+oracle" for k in OBSTACLE_KINDS if k == "att_clf_cbf_image"))
 PRESETS = ("demo", "paper", "tiny", "study", "obstacles")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100, "obstacles": 50}

@@ -31,7 +31,7 @@ PAD_M = 25.0
 BOUNDARY_POINTS = 200
 # One colour per row of the obstacle suite, those of the other figures where a method is in both.
 _COLOURS = {"nmpc": "C0", "clf": "C1", "cbf-clf": "C2", "v-e2e": "C3", "att-clf-cbf-state": "C4",
-            "att-clf-cbf-image": "C6"}
+            "att-clf-cbf-image": "C6", "att-clf-cbf-image+oracle": "C9"}
 
 
 def _look(name: str) -> dict[str, Any]:

@@ -38,8 +38,10 @@ from attclf.report.stats import (
 from attclf.report.tables import MISSING, NOT_MEASURED, Controllers, Table, fmt, fmt_ms, number
 
 #: The obstacle suite's rows in the order of the table: the expert, lane keeping alone, the
-#: classical barrier, then the learned ones (names of methods not yet registered get their own label).
-OBSTACLE_NAMES = ("nmpc", "clf", "cbf-clf", "att-clf-cbf-state", "v-e2e", "att-clf-cbf-image")
+#: classical barrier, then the learned ones and the image barrier policy's oracle probe (the same
+#: network with the true state and obstacles in its QP: what its perception costs).
+OBSTACLE_NAMES = ("nmpc", "clf", "cbf-clf", "att-clf-cbf-state", "v-e2e", "att-clf-cbf-image",
+                  "att-clf-cbf-image+oracle")
 #: Claims about lane keeping away from obstacles allow this much over the lane-keeping reference.
 LANE_KEEPING_TOLERANCE = 1.10
 #: The lane-keeping reference of the claims: lane keeping alone on the roads without obstacles.
