@@ -46,6 +46,7 @@ def test_names_labels_and_seeds_share_one_grammar():
     assert methods.label("att-clf-cbf-image") == "att-CLF + CBF (image)"
     assert methods.label("att-clf-image") == "att-CLF (image)"
     assert methods.label("e2e-clf-uref+oracle") == "E2E-CLF + learned u_ref + oracle state"
+    assert methods.label("att-clf-cbf-image+oracle") == "att-CLF + CBF (image) + oracle state and obstacles"
     assert methods.label("att-clf-image+up@2") == "att-CLF (image) + UP (seed 2)"
     assert methods.label("att-clf-state+perception@1") == "att-CLF (state) + perception (seed 1)"
     assert methods.label("pid@3") == "pid (seed 3)"

@@ -113,6 +113,8 @@ METHODS: tuple[Method, ...] = (
            comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
+# The learned barrier policies: their oracle probe replaces the obstacle estimates too.
+_BARRIER_NAMES = ("att-clf-cbf-state", "att-clf-cbf-image")
 _BY_KIND = {m.kind: m for m in METHODS if m.kind is not None}
 
 CONTROLLER_NAMES: tuple[str, ...] = tuple(m.name for m in METHODS)
@@ -219,7 +221,8 @@ def split_seed(name: str) -> tuple[str, int]:
 def label(name: str) -> str:
     """The display label of controller ``name``: the paper's name; ``<base>+upN`` (uncertainty
     propagation with N samples, docs/evaluation.md) becomes ``<base label> + UP (N)``;
-    ``<base>+oracle`` is ``<base label> + oracle state``, ``<base>+perception`` ``<base label> +
+    ``<base>+oracle`` is ``<base label> + oracle state`` (``+ oracle state and obstacles`` for a
+    barrier policy, whose probe also gets the true obstacles), ``<base>+perception`` ``<base label> +
     perception``; ``<name>@k`` is ``<label> (seed k)``;
     the name itself for controllers not in :data:`METHODS`."""
     base, k = split_seed(name)
@@ -233,4 +236,6 @@ def label(name: str) -> str:
         return f"{text} + UP" + (f" ({m['n']})" if m["n"] else "")
     if m["perception"]:
         return f"{text} + perception"
-    return f"{text} + oracle state" if m["oracle"] else text
+    if m["oracle"]:
+        return f"{text} + oracle state" + (" and obstacles" if m["base"] in _BARRIER_NAMES else "")
+    return text
