@@ -109,8 +109,8 @@ METHODS: tuple[Method, ...] = (
     Method("cbf-clf", None, "state", "CBF-CLF-QP", comparison=False),
     Method("att-clf-cbf-state", "att_clf_cbf_state", "state", "att-CLF + CBF (state)", attention=True,
            comparison=False),
-    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", oracle=True, attention=True,
-           comparison=False),
+    Method("att-clf-cbf-image", "att_clf_cbf_image", "image", "att-CLF + CBF (image)", uncertainty=True,
+           oracle=True, attention=True, comparison=False),
 )
 _BY_NAME = {m.name: m for m in METHODS}
 _BY_KIND = {m.kind: m for m in METHODS if m.kind is not None}

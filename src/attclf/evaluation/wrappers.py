@@ -21,7 +21,9 @@ class UncertaintyController:
 
     Runs the policy's network for the head outputs (``LearnedPolicy.observe``, which advances
     the LSTM), then :class:`attclf.uncertainty.UncertaintyPropagation` instead of the single
-    QP at the mean. :meth:`reseed` makes each episode's samples depend on its seed only.
+    QP at the mean; for the image barrier policy :class:`attclf.evaluation.barrier_propagation.BarrierPropagation`,
+    which samples its obstacle positions too and solves its barrier QP. :meth:`reseed` makes each
+    episode's samples depend on its seed only.
     """
 
     def __init__(self, policy, num_samples: int) -> None:
@@ -29,7 +31,14 @@ class UncertaintyController:
 
         cfg = policy.net.config
         self.policy = policy
-        self.prop = UncertaintyPropagation(UncertaintyConfig(num_samples=num_samples), clf=cfg.clf, params=cfg.vehicle)
+        up = UncertaintyConfig(num_samples=num_samples)
+        if policy.kind == "att_clf_cbf_image":
+            from attclf.evaluation.barrier_propagation import BarrierPropagation
+
+            self.prop: UncertaintyPropagation | BarrierPropagation = BarrierPropagation(policy.net.qp, up,
+                                                                                       params=cfg.vehicle)
+        else:
+            self.prop = UncertaintyPropagation(up, clf=cfg.clf, params=cfg.vehicle)
 
     @property
     def last_heads(self):

@@ -9,6 +9,7 @@ policies' stateful wrapper: a seeded generator, the QP constants, and head outpu
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -56,7 +57,8 @@ def propagate(mean: Array, log_var: Array, v: Array | float, delta: Array | floa
               prior: Prior | None = None, eps: Tensor | float = _DEFAULT_QP.eps,
               H: tuple[float, float] | Tensor = (_DEFAULT_QP.H_a, _DEFAULT_QP.H_omega),
               slack_weight: float | Tensor = _DEFAULT_QP.slack_weight,
-              params: VehicleParams = VehicleParams()) -> PropagationResult:
+              params: VehicleParams = VehicleParams(),
+              solver: Callable[[Tensor], Tensor] | None = None) -> PropagationResult:
     """Propagate a Gaussian state estimate through the att-CLF QP to the most likely control.
 
     Args:
@@ -74,6 +76,10 @@ def propagate(mean: Array, log_var: Array, v: Array | float, delta: Array | floa
         eps, H, slack_weight: the CLF-QP's decay rate, control cost weights and slack penalty
             (as in :func:`attclf.clf.clf_qp_problem`; eps may be ``(B,)``).
         params: vehicle geometry, bounds and singularity margin.
+        solver: the control samples of the state samples, ``(B, N, 3) -> (B, N, 2)``, in place
+            of the att-CLF QP (a QP with more rows, e.g. the barrier policy's, which draws the
+            samples of its other inputs itself, from ``generator`` after the state draws);
+            ``eps, H, slack_weight`` and attention are then the solver's business.
 
     Returns:
         :class:`PropagationResult` (on ``mean``'s device); unbatched fields for ``(3,)``
@@ -98,7 +104,13 @@ def propagate(mean: Array, log_var: Array, v: Array | float, delta: Array | floa
         states, per, u_ref_t = _samples_with_grad(mean, log_var, (v, delta, k1, k2, c1), u_ref, noise, x)
     else:
         states, per, u_ref_t = _samples(x, std, noise)
-    controls = _solve(states, per, u_ref_t, N, eps, H, slack_weight, params, x.torch_dtype)  # (B, N, 2)
+    if solver is None:
+        controls = _solve(states, per, u_ref_t, N, eps, H, slack_weight, params, x.torch_dtype)  # (B, N, 2)
+    else:
+        controls = solver(states)
+        if controls.shape != (x.B, N, CONTROL_DIM):
+            raise ValueError(f"solver must return controls (B, N, 2) = {(x.B, N, CONTROL_DIM)}, "
+                             f"got {tuple(controls.shape)}")
     return _result(controls, states, x, cfg, prior, params, needs_grad, redrawn)
 
 
