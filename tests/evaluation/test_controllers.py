@@ -116,6 +116,39 @@ def test_oracle_probe_feeds_the_true_state_to_the_policys_qp(checkpoints):
         parse_controllers(["v-e2e+oracle"], ["/x.pt"])
 
 
+def test_the_image_barrier_policys_uncertainty_variant_is_built_and_is_the_policy_at_one_sample(tmp_path):
+    # One sample is the QP at the means: the plain policy's control, frame by frame, on a road with
+    # obstacles; more samples go through the barrier propagation (obstacle slots sampled too).
+    import torch
+
+    from attclf.evaluation.barrier_propagation import BarrierPropagation
+    from attclf.evaluation.wrappers import UncertaintyController
+    from attclf.policies import BackboneConfig, PolicyConfig, build_policy
+    from attclf.policies.checkpoint import save_checkpoint
+    from attclf.sim import to_observation
+
+    torch.manual_seed(0)
+    path = tmp_path / "cbf_image.pt"
+    save_checkpoint(path, build_policy(PolicyConfig(kind="att_clf_cbf_image", backbone=BackboneConfig(
+        channels=(8, 8, 8, 8, 8), groups=4, lstm_hidden=16))))
+    plain, one, four = (s() for s in parse_controllers(
+        ["att-clf-cbf-image", "att-clf-cbf-image+up1", "att-clf-cbf-image+up4"], [f"att-clf-cbf-image={path}"]))
+    assert isinstance(four, UncertaintyController) and isinstance(four.prop, BarrierPropagation)
+    suite = SuiteConfig(episodes=1, steps=4, scenario="obstacles")
+    env = make_env(suite, render=True)
+    obs, info = env.reset(seed=suite.seeds[0], options=episode_options(suite.seeds[0]))
+    for c in (plain, one, four):
+        c.reset()
+    for _ in range(4):
+        o = to_observation(obs, info, False)
+        u_plain, u_one, u_four = plain.act(o), one.act(o), four.act(o)
+        np.testing.assert_allclose(u_one, u_plain, rtol=0, atol=1e-6)
+        assert np.isfinite(u_four).all() and four.prop.last.control_samples.shape == (1, 4, 2)
+        obs, _, _, _, info = env.step(u_plain)
+    with pytest.raises(EvaluationError, match="uncertainty propagation needs"):
+        parse_controllers(["att-clf-cbf-state+up"], ["/x.pt"])
+
+
 def test_the_modular_row_is_parsed_checked_and_built(checkpoints, perception, tmp_path, monkeypatch):
     from attclf.evaluation.controllers import check_specs
     from attclf.policies.controller import LearnedPolicy

@@ -188,6 +188,14 @@ def test_oracle_and_uncertainty_variants_step_as_the_per_episode_runner(checkpoi
     np.testing.assert_allclose(lock, ref, rtol=0, atol=1e-5, err_msg=variant)
 
 
+def test_the_image_barrier_policys_uncertainty_variant_steps_as_the_per_episode_runner(small):
+    # Its propagation samples the obstacle slots too; each episode its own generator, as per episode.
+    (spec,) = parse_controllers(["att-clf-cbf-image+up4"], [f"att-clf-cbf-image={small['att_clf_cbf_image']}"])
+    ref, lock = replay(spec(), SuiteConfig(episodes=2, steps=10), end=[10, 6])
+    np.testing.assert_allclose(lock[0], ref[0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(lock[1, :6], ref[1, :6], rtol=0, atol=1e-5)
+
+
 def test_the_modular_row_steps_as_the_per_episode_runner(checkpoints, perception):
     # The perception network batched (an episode leaving the batch at step 6), the state policy
     # per episode on the estimates: on the same frames, the per-episode controls.

@@ -196,3 +196,20 @@ def test_float32_inputs_and_numpy_inputs():
     rnp = propagate(MEAN.numpy(), LOG_VAR.numpy(), 8.0, 0.02, 0.8, 0.5, 1.0, ARGS["u_ref"].numpy(),
                     UncertaintyConfig(num_samples=20), torch.Generator().manual_seed(0))
     assert torch.equal(rnp.u, r64.u)
+
+
+def test_a_solver_replaces_the_qp_and_its_shape_is_checked():
+    # The solver sees the very state samples the default QP would; its controls go to the KDE.
+    cfg = UncertaintyConfig(num_samples=6)
+    ref = run(cfg)
+    seen = []
+
+    def with_solver(solver):
+        return propagate(MEAN, LOG_VAR, ARGS["v"], ARGS["delta"], ARGS["k1"], ARGS["k2"], ARGS["c1"], ARGS["u_ref"],
+                         cfg, torch.Generator().manual_seed(0), solver=solver)
+
+    shifted = with_solver(lambda states: seen.append(states) or ref.control_samples[None] + 0.01)
+    assert torch.equal(seen[0][0], ref.state_samples)
+    torch.testing.assert_close(shifted.control_samples, ref.control_samples + 0.01)
+    with pytest.raises(ValueError, match=r"solver must return controls \(B, N, 2\)"):
+        with_solver(lambda states: states)
