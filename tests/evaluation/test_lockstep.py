@@ -188,10 +188,20 @@ def test_oracle_and_uncertainty_variants_step_as_the_per_episode_runner(checkpoi
     np.testing.assert_allclose(lock, ref, rtol=0, atol=1e-5, err_msg=variant)
 
 
-def test_the_image_barrier_policys_uncertainty_variant_steps_as_the_per_episode_runner(small):
-    # Its propagation samples the obstacle slots too; each episode its own generator, as per episode.
-    (spec,) = parse_controllers(["att-clf-cbf-image+up4"], [f"att-clf-cbf-image={small['att_clf_cbf_image']}"])
-    ref, lock = replay(spec(), SuiteConfig(episodes=2, steps=10), end=[10, 6])
+def test_the_image_barrier_policys_uncertainty_variant_steps_as_the_per_episode_runner(tmp_path):
+    # Its propagation samples the obstacle slots too (every slot present: the presence head starts
+    # at logit 3), each episode from its own generator, as per episode.
+    from attclf.policies.barrier import SLOTS
+
+    torch.manual_seed(1)
+    net = build_policy(PolicyConfig(kind="att_clf_cbf_image", backbone=SMALL))
+    with torch.no_grad():
+        net.mlp.set_output_bias("obstacle_p", [3.0] * SLOTS)
+    save_checkpoint(tmp_path / "seeing.pt", net)
+    (spec,) = parse_controllers(["att-clf-cbf-image+up4"], [f"att-clf-cbf-image={tmp_path / 'seeing.pt'}"])
+    controller = spec()
+    ref, lock = replay(controller, SuiteConfig(episodes=2, steps=10), end=[10, 6])
+    assert controller.last_heads.obstacle_present.all() and controller.prop.last_obstacle_samples.std(1).min() > 0
     np.testing.assert_allclose(lock[0], ref[0], rtol=0, atol=1e-5)
     np.testing.assert_allclose(lock[1, :6], ref[1, :6], rtol=0, atol=1e-5)
 
