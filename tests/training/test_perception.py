@@ -21,6 +21,7 @@ from attclf.training.perception import (
     PerceptionConfig,
     estimates,
     estimator,
+    fit,
     load_perception,
     perception_loss,
     score_arrays,
@@ -53,6 +54,37 @@ def test_the_variance_term_never_pulls_on_the_mean():
     assert torch.equal(off["loss"], off["mean_l2"])
     np.testing.assert_allclose(float(off["mean_l2"].detach()), np.mean((np.array([0.3, 0.1, 0.01]) / [1.0, 0.2, 0.05]) ** 2),
                                rtol=1e-6)
+
+
+def test_an_output_variance_fit_moves_the_log_variance_weights_alone(frames):
+    net = estimator(PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY))
+    fs = load_frames(frames, "train")
+    image, target = fs.image[:6, None], fs.state[:6, None, TARGETS]
+    spread = torch.tensor([1.0, 0.2, 0.05])
+    shared, detached = estimates(net, image), estimates(net, image, detach_variance=True)
+    for a, b in zip(shared, detached):
+        torch.testing.assert_close(a, b)
+    perception_loss(*detached, target, spread, variance=True)["nll"].backward()
+    moved = {k for k, p in net.named_parameters() if p.grad is not None and torch.any(p.grad != 0)}
+    assert moved == {"mlp.weights.1", "mlp.biases.1"}, moved
+    # ... and in those, only the log-variance column (1) of the Gaussian heads.
+    grad = net.mlp.weights[-1].grad
+    assert torch.all(grad[..., 0] == 0) and torch.any(grad[..., 1] != 0)
+    net.zero_grad()
+    perception_loss(*shared, target, spread, variance=True)["nll"].backward()
+    assert any(k.startswith("backbone") and p.grad is not None and torch.any(p.grad != 0)
+               for k, p in net.named_parameters())  # the shared fit does reach the backbone
+
+
+def test_fit_takes_the_frame_sets_its_config_names(frames):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY, steps=3, batch_size=4,
+                           windows_from=0.5)
+    fs = load_frames(frames, "train")
+    net, record, history = fit(cfg, fs, None)
+    assert record["steps"] == 3 and record["expert_frames"] == 0 and history[-1]["step"] == 3
+    assert not net.training
+    with pytest.raises(ValueError, match="frame sets"):
+        fit(cfg, fs, fs)
 
 
 def _train_loss(net, fs, spread) -> float:
@@ -131,6 +163,12 @@ def test_bad_configs_are_errors():
         PerceptionConfig(frames="", data="d", policy=POLICY, expert_share=0.5)
     with pytest.raises(ValueError, match="lr_final"):
         PerceptionConfig(frames="x", policy=POLICY, lr=1e-3, lr_final=1e-2)
+    with pytest.raises(ValueError, match="window_weight"):
+        PerceptionConfig(frames="x", policy=POLICY, window_weight=-1.0)
+    with pytest.raises(ValueError, match="windows_from"):
+        PerceptionConfig(frames="x", policy=POLICY, windows_from=1.0)
+    with pytest.raises(ValueError, match="variance_grad"):
+        PerceptionConfig(frames="x", policy=POLICY, variance_grad="none")  # type: ignore[arg-type]
 
 
 def test_imitation_starts_from_the_stage(frames, tmp_path):

@@ -29,7 +29,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -67,9 +67,15 @@ class PerceptionConfig:
         windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
             through the LSTM from the zero state like imitation's.
         seq_len: frames per window.
+        window_weight: weight of the windows' loss against the single frames' (1: equal).
+        windows_from: share of the steps after which the windows join the batches.
         lr: Adam's initial learning rate.
         lr_final: learning rate at the last step (cosine decay from ``lr``).
         variance_from: share of the steps after which the variance NLL joins the loss.
+        variance_grad: where the NLL's gradient goes: ``"shared"``, through the log-variance
+            into everything before it (the head's hidden layers, which the mean shares, and the
+            backbone); ``"output"``, into the log-variance's output weights alone (the head's
+            last hidden layer detached), so fitting the variance leaves the mean untouched.
         weight_decay: Adam weight decay.
         grad_clip: largest gradient norm (0: none).
         seed: initialisation and sampling seed.
@@ -85,9 +91,12 @@ class PerceptionConfig:
     expert_share: float = 0.25
     windows: int = 0
     seq_len: int = 8
+    window_weight: float = 1.0
+    windows_from: float = 0.0
     lr: float = 1e-3
     lr_final: float = 0.0
     variance_from: float = 0.5
+    variance_grad: Literal["shared", "output"] = "shared"
     weight_decay: float = 0.0
     grad_clip: float = 10.0
     seed: int = 0
@@ -107,6 +116,12 @@ class PerceptionConfig:
             raise ValueError("PerceptionConfig: without expert data, expert_share and windows must be 0")
         if not (self.frames or self.data):
             raise ValueError("PerceptionConfig needs perception frames, expert data, or both")
+        if not (math.isfinite(self.window_weight) and self.window_weight >= 0):
+            raise ValueError(f"PerceptionConfig.window_weight must be >= 0, got {self.window_weight!r}")
+        if not (0.0 <= self.windows_from < 1.0):
+            raise ValueError(f"PerceptionConfig.windows_from must be in [0, 1), got {self.windows_from!r}")
+        if self.variance_grad not in ("shared", "output"):
+            raise ValueError(f"PerceptionConfig.variance_grad must be 'shared' or 'output', got {self.variance_grad!r}")
         if not (0.0 <= self.variance_from <= 1.0):
             raise ValueError(f"PerceptionConfig.variance_from must be in [0, 1], got {self.variance_from!r}")
         if not (math.isfinite(self.lr) and self.lr > 0 and 0 <= self.lr_final <= self.lr):
@@ -127,11 +142,22 @@ def estimator(cfg: PerceptionConfig) -> PolicyNet:
     return build_policy(replace(cfg.policy, kind="att_clf_image"))
 
 
-def estimates(net: PolicyNet, image: Tensor) -> tuple[Tensor, Tensor]:
+def estimates(net: PolicyNet, image: Tensor, detach_variance: bool = False) -> tuple[Tensor, Tensor]:
     """``(mean, logvar)`` ``(B, T, 3)`` of ``d, mu, kappa`` [m, rad, 1/m] from ``image (B, T, 3, H, W)``
-    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads)."""
+    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads).
+    ``detach_variance``: the log-variance's gradient reaches its output weights alone (the
+    heads' last hidden layer enters it detached); the values are the same."""
     sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
-    h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
+    if detach_variance:
+        feats, _ = net.backbone(image)
+        mlp = cast(MultiHeadMLP, net.mlp)
+        hidden = mlp.last_hidden(torch.cat((feats, net._standardized_sensors(sensors)), dim=-1))
+        raw_mean, raw_var = mlp.output(hidden), mlp.output(hidden.detach())
+        # Column 1 of a Gaussian head is its log-variance (heads.gaussian).
+        raw = torch.cat((raw_mean[..., :1], raw_var[..., 1:2], raw_mean[..., 2:]), -1)
+        h = net._decode(raw, *sensors.unbind(-1))
+    else:
+        h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
     if h.d_mean is None or h.mu_mean is None or h.kappa_mean is None or h.d_logvar is None \
             or h.mu_logvar is None or h.kappa_logvar is None:
         raise ValueError(f"policy {net.kind!r} has no Gaussian state heads")
@@ -178,8 +204,25 @@ def _train(cfg: PerceptionConfig) -> dict:
     t0 = time.perf_counter()
     expert = load_frames(cfg.data, "train") if cfg.data else None
     frames = load_frames(cfg.frames, "train") if cfg.frames else None
-    starts = window_starts(expert, cfg.seq_len) if cfg.windows and expert is not None else torch.zeros(0, dtype=torch.int64)
     load_s = time.perf_counter() - t0
+    net, record, history = fit(cfg, frames, expert)
+    # The expert data's validation split when there is one (what imitation validates on).
+    record = {**record, "load_s": round(load_s, 1), "val_expert": score(net, load_frames(cfg.data or cfg.frames, "val"))}
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    save_perception(out / "perception.pt", net, cfg, record)
+    (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
+    return record
+
+
+def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
+        ) -> tuple[PolicyNet, dict, list[dict]]:
+    """Train the estimator on frames in memory: ``frames`` (perception frames) and ``expert``
+    (the expert data's training frames), as ``cfg`` says; returns the network (in eval mode),
+    its record (steps, frame counts, spread, last losses, wall time) and the loss history."""
+    if (frames is None) != (not cfg.frames) or (expert is None) != (not cfg.data):
+        raise ValueError("fit: pass the frame sets the config names (frames, data), and only those")
+    starts = window_starts(expert, cfg.seq_len) if cfg.windows and expert is not None else torch.zeros(0, dtype=torch.int64)
     pool = FrameSet.concat([x for x in (frames, expert) if x is not None])
     spread = pool.state[:, TARGETS].to(torch.float64).std(0).clamp(min=1e-6).to(torch.float32)
     net = estimator(cfg)
@@ -202,17 +245,15 @@ def _train(cfg: PerceptionConfig) -> dict:
             parts.append(_sample(expert, n_expert, gen))
         image = torch.cat([p[0] for p in parts])[:, None]
         target = torch.cat([p[1] for p in parts])[:, None]
-        if len(starts) and expert is not None:
-            rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
-            w_img, w_state = expert.image[rows], expert.state[rows][..., TARGETS]
         variance = step >= cfg.variance_from * cfg.steps
-        mean, logvar = estimates(net, image)
+        mean, logvar = estimates(net, image, cfg.variance_grad == "output")
         terms = perception_loss(mean, logvar, target, spread, variance)
         loss = terms["loss"]
-        if len(starts):
-            wm, wl = estimates(net, w_img)
-            w_terms = perception_loss(wm, wl, w_state, spread, variance)
-            loss = loss + w_terms["loss"]
+        if len(starts) and expert is not None and step >= cfg.windows_from * cfg.steps:
+            rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
+            wm, wl = estimates(net, expert.image[rows], cfg.variance_grad == "output")
+            w_terms = perception_loss(wm, wl, expert.state[rows][..., TARGETS], spread, variance)
+            loss = loss + cfg.window_weight * w_terms["loss"]
         if not torch.isfinite(loss):
             from attclf.training.config import TrainingError
 
@@ -224,19 +265,12 @@ def _train(cfg: PerceptionConfig) -> dict:
         opt.step()
         if (step + 1) % 50 == 0 or step in (0, cfg.steps - 1):
             history.append({"step": step + 1, "lr": lr, **{k: float(v.detach()) for k, v in terms.items()}})
-    train_s = time.perf_counter() - t1
     net.eval()
-    # The expert data's validation split when there is one (what imitation validates on).
-    val = score(net, load_frames(cfg.data or cfg.frames, "val"))
-    out = Path(cfg.output)
-    out.mkdir(parents=True, exist_ok=True)
-    record = {"steps": cfg.steps, "load_s": round(load_s, 1), "train_s": round(train_s, 1),
+    record = {"steps": cfg.steps, "train_s": round(time.perf_counter() - t1, 1),
               "frames": len(frames) if frames is not None else 0,
               "expert_frames": len(expert) if expert is not None else 0,
-              "spread": spread.tolist(), "final": history[-1], "val_expert": val}
-    save_perception(out / "perception.pt", net, cfg, record)
-    (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
-    return record
+              "spread": spread.tolist(), "final": history[-1]}
+    return net, record, history
 
 
 def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, record: dict | None = None) -> None:
