@@ -22,7 +22,8 @@ import torch
 from attclf.data.perception import load_frames
 from attclf.experiments.config import ReproduceConfig
 from attclf.experiments.plan import perception_config
-from attclf.training.perception import fit, save_perception, score, score_windows
+from attclf.training.perception import fit, save_perception
+from attclf.training.perception_scores import score, score_windows
 
 
 def parse(spec: str) -> tuple[str, dict]:

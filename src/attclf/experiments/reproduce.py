@@ -119,7 +119,7 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
     stage (single frames), by road marking and by |d| bin ("" when the split is empty)."""
     from attclf.data.perception import load_frames
     from attclf.data.schema import DatasetError
-    from attclf.training.perception import format_scores, score, score_windows
+    from attclf.training.perception_scores import format_scores, score, score_windows
 
     try:
         test = load_frames(cfg.run_dir / "data", "test")

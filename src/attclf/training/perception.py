@@ -14,7 +14,10 @@ Loss, in standardized units (the spread of the training frames):
 * the means: L2, ``mean_j ((y_j - m_j) / sigma_j)^2`` over ``d, mu, kappa``;
 * the variances, after ``variance_from`` of the steps: the Gaussian NLL around the *detached*
   mean (Kendall & Gal 2017 with the mean's gradient removed, the ``beta = 1`` end of Seitzer et
-  al. 2022's beta-NLL), so fitting the variance never pulls on the mean.
+  al. 2022's beta-NLL). A Gaussian head computes mean and log-variance from the same hidden
+  layers, so detaching the mean alone still lets the NLL move the mean through those layers
+  and the backbone (``variance_grad="shared"``); by default (``"output"``) the NLL reaches
+  only the log-variance's output weights, and fitting the variance never pulls on the mean.
 
 Adam with cosine learning-rate decay to ``lr_final`` (a constant rate leaves a checkpoint drift
 of several cm in d). The result, ``perception.pt``, initialises every image policy of a seed
@@ -24,14 +27,12 @@ estimate heads of those that have them.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, cast
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -45,8 +46,6 @@ from attclf.state import DATASET, ESTIMATE
 TARGETS = DATASET.take(ESTIMATE)
 #: Heads :func:`load_perception` copies into a policy (where the policy has them).
 PERCEIVED_HEADS = ESTIMATE.names
-#: Edges of the |d| bins of :func:`score` [m].
-D_BINS = (0.0, 0.25, 0.5, 1.0, math.inf)
 
 
 @dataclass(frozen=True)
@@ -96,7 +95,7 @@ class PerceptionConfig:
     lr: float = 1e-3
     lr_final: float = 0.0
     variance_from: float = 0.5
-    variance_grad: Literal["shared", "output"] = "shared"
+    variance_grad: Literal["shared", "output"] = "output"
     weight_decay: float = 0.0
     grad_clip: float = 10.0
     seed: int = 0
@@ -206,6 +205,8 @@ def _train(cfg: PerceptionConfig) -> dict:
     frames = load_frames(cfg.frames, "train") if cfg.frames else None
     load_s = time.perf_counter() - t0
     net, record, history = fit(cfg, frames, expert)
+    from attclf.training.perception_scores import score
+
     # The expert data's validation split when there is one (what imitation validates on).
     record = {**record, "load_s": round(load_s, 1), "val_expert": score(net, load_frames(cfg.data or cfg.frames, "val"))}
     out = Path(cfg.output)
@@ -288,72 +289,6 @@ def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]
     return fs.image[idx], fs.state[idx][:, TARGETS]
 
 
-# ------------------------------------------------------------------------------ scoring
-
-
-def _rmse(err: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
-
-
-def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -> dict:
-    """RMSE of ``d, mu, kappa`` estimates ``(N, 3)`` against the truth ``(N, 3)``: over all
-    frames, per |d| bin (:data:`D_BINS`) and for roads with and without a visible lane.
-    Every group records its frame count ``n``."""
-    err = est - truth
-
-    def group(mask: np.ndarray) -> dict:
-        return {"n": int(mask.sum()), **{k: _rmse(err[mask, j]) for j, k in enumerate(ESTIMATE.names)}}
-
-    absd = np.abs(truth[:, 0])
-    bins = {f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}": group((absd >= lo) & (absd < hi))
-            for lo, hi in itertools.pairwise(D_BINS)}
-    return {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
-            "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
-
-
-@torch.inference_mode()
-def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
-    """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
-    net.eval()
-    est = torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
-    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
-
-
-@torch.inference_mode()
-def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> dict:
-    """:func:`score_arrays` of an image policy's estimates as it runs them: through the LSTM
-    over non-overlapping windows of ``seq_len`` consecutive frames of one episode (from the
-    zero state, as in training and validation), every frame of every window scored."""
-    net.eval()
-    starts = window_starts(fs, seq_len)
-    keep, last = [], -seq_len
-    for s in starts.tolist():  # non-overlapping
-        if s >= last + seq_len:
-            keep.append(s)
-            last = s
-    rows = torch.tensor(keep, dtype=torch.int64)[:, None] + torch.arange(seq_len)
-    est = torch.cat([estimates(net, fs.image[rows[i:i + batch]])[0] for i in range(0, len(rows), batch)])
-    flat = rows.reshape(-1)
-    return score_arrays(est.reshape(-1, 3).double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
-                        fs.lane_visible[flat].numpy())
-
-
-def format_scores(rows: dict[str, dict], title: str) -> str:
-    """A markdown section: RMSE of d, mu, kappa per row (name -> :func:`score_arrays` result)
-    over all frames, by road marking and by |d| bin."""
-    lines = [f"## {title}", "",
-             "| estimator | frames | RMSE d [m] | mu [rad] | kappa [1/m] | d, lane visible | d, no line | "
-             + " | ".join(f"d, abs(d) {b} m" for b in next(iter(rows.values()))["d_bins"]) + " |",
-             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(next(iter(rows.values()))["d_bins"])]
-    fmt = lambda x: "—" if not math.isfinite(x) else f"{x:.3f}"  # noqa: E731
-    for name, sc in rows.items():
-        a, vis, nov = sc["all"], sc["lane_visible"], sc["lane_not_visible"]
-        bins = " | ".join(f"{fmt(b['d'])} ({b['n']})" for b in sc["d_bins"].values())
-        lines.append(f"| {name} | {a['n']} | {fmt(a['d'])} | {fmt(a['mu'])} | {fmt(a['kappa'])} | "
-                     f"{fmt(vis['d'])} ({vis['n']}) | {fmt(nov['d'])} ({nov['n']}) | {bins} |")
-    return "\n".join(lines) + "\n"
-
-
 # ---------------------------------------------------------------------- initialising policies
 
 
@@ -402,11 +337,14 @@ def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
 
 
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
-    """The demo's stage: 1,500 steps of 64 single frames (a quarter of them the expert's) and
-    two 8-frame expert windows at 1e-3, cosine-decayed to 0; about 4 CPU-minutes on one thread.
-    The windows train the LSTM's recurrence: an estimator trained on single frames alone reads
-    d at 0.12 m RMSE single-frame but 0.22 m through the LSTM over windows (docs/policies.md)."""
-    return PerceptionConfig(policy=policy, steps=1500, batch_size=64, expert_share=0.25, windows=2, **fields)
+    """The demo's stage: 3,000 steps of 64 single frames (a quarter of them the expert's) and
+    two 8-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
+    weights after half the steps; about 6 CPU-minutes on one thread. The windows train the
+    LSTM's recurrence: an estimator trained on single frames alone reads d at 0.12 m RMSE
+    single-frame but 0.22 m through the LSTM over windows; twice the earlier 1,500 steps
+    reads d at 0.075 m instead of 0.125 m through the LSTM (docs/policies.md).
+    ``steps=1500, variance_grad="shared"`` is the earlier stage."""
+    return PerceptionConfig(policy=policy, steps=3000, batch_size=64, expert_share=0.25, windows=2, **fields)
 
 
 def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:

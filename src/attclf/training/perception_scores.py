@@ -1,0 +1,82 @@
+"""Scores of a perception estimator: RMSE of d, mu, kappa on held-out frames, single-frame
+and through the LSTM, over all frames, per |d| bin and by road marking
+(:mod:`attclf.training.perception` trains the estimator)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import torch
+
+from attclf.data.perception import FrameSet
+from attclf.policies.policies import PolicyNet
+from attclf.state import ESTIMATE
+from attclf.training.perception import TARGETS, estimates, window_starts
+
+#: Edges of the |d| bins of :func:`score` [m].
+D_BINS = (0.0, 0.25, 0.5, 1.0, math.inf)
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
+
+
+def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -> dict:
+    """RMSE of ``d, mu, kappa`` estimates ``(N, 3)`` against the truth ``(N, 3)``: over all
+    frames, per |d| bin (:data:`D_BINS`) and for roads with and without a visible lane.
+    Every group records its frame count ``n``."""
+    err = est - truth
+
+    def group(mask: np.ndarray) -> dict:
+        return {"n": int(mask.sum()), **{k: _rmse(err[mask, j]) for j, k in enumerate(ESTIMATE.names)}}
+
+    absd = np.abs(truth[:, 0])
+    bins = {f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}": group((absd >= lo) & (absd < hi))
+            for lo, hi in itertools.pairwise(D_BINS)}
+    return {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
+            "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
+
+
+@torch.inference_mode()
+def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
+    """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
+    net.eval()
+    est = torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
+    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
+
+
+@torch.inference_mode()
+def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> dict:
+    """:func:`score_arrays` of an image policy's estimates as it runs them: through the LSTM
+    over non-overlapping windows of ``seq_len`` consecutive frames of one episode (from the
+    zero state, as in training and validation), every frame of every window scored."""
+    net.eval()
+    starts = window_starts(fs, seq_len)
+    keep, last = [], -seq_len
+    for s in starts.tolist():  # non-overlapping
+        if s >= last + seq_len:
+            keep.append(s)
+            last = s
+    rows = torch.tensor(keep, dtype=torch.int64)[:, None] + torch.arange(seq_len)
+    est = torch.cat([estimates(net, fs.image[rows[i:i + batch]])[0] for i in range(0, len(rows), batch)])
+    flat = rows.reshape(-1)
+    return score_arrays(est.reshape(-1, 3).double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
+                        fs.lane_visible[flat].numpy())
+
+
+def format_scores(rows: dict[str, dict], title: str) -> str:
+    """A markdown section: RMSE of d, mu, kappa per row (name -> :func:`score_arrays` result)
+    over all frames, by road marking and by |d| bin."""
+    lines = [f"## {title}", "",
+             "| estimator | frames | RMSE d [m] | mu [rad] | kappa [1/m] | d, lane visible | d, no line | "
+             + " | ".join(f"d, abs(d) {b} m" for b in next(iter(rows.values()))["d_bins"]) + " |",
+             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(next(iter(rows.values()))["d_bins"])]
+    fmt = lambda x: "—" if not math.isfinite(x) else f"{x:.3f}"  # noqa: E731
+    for name, sc in rows.items():
+        a, vis, nov = sc["all"], sc["lane_visible"], sc["lane_not_visible"]
+        bins = " | ".join(f"{fmt(b['d'])} ({b['n']})" for b in sc["d_bins"].values())
+        lines.append(f"| {name} | {a['n']} | {fmt(a['d'])} | {fmt(a['mu'])} | {fmt(a['kappa'])} | "
+                     f"{fmt(vis['d'])} ({vis['n']}) | {fmt(nov['d'])} ({nov['n']}) | {bins} |")
+    return "\n".join(lines) + "\n"
