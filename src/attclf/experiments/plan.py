@@ -159,12 +159,14 @@ def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
     """Training config ``t`` of image policy ``kind`` started from its seed's perception stage
     (and trained for the preset's :data:`PRETRAINED_EPOCHS`); ``t`` itself otherwise.
 
-    The QP reads the estimates detached (``detach_estimates``): the state losses alone go on
-    training the estimate heads the stage trained, the control loss trains attention and u_ref."""
+    The stage's backbone and estimate heads stay fixed (``freeze_perception``: imitation on the
+    expert windows alone made a stage's test RMSE d coarser, 0.075 -> 0.092 m; docs/policies.md)
+    and the QP reads the estimates detached (``detach_estimates``), so the control loss trains
+    the attention and u_ref."""
     if cfg.perception == "none" or kind not in IMAGE_KINDS:
         return t
     return replace(t, perception=str(perception_checkpoint(cfg, k)), warmup_steps=0,
-                   epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True)
+                   epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True, freeze_perception=True)
 
 
 def with_teacher(cfg: ReproduceConfig, t, kind: str, k: int):

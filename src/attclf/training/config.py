@@ -72,6 +72,11 @@ class TrainConfig:
             the image policy starts from: its backbone and, where the policy has them, its
             estimate heads (empty: from scratch, the paper's protocol). The warm-up is skipped
             then. Image policies only; ignored on resume (the weights are in ``last.pt``).
+        freeze_perception: with ``perception``, what the stage trained stays fixed in the
+            policies that estimate the state: the backbone (CNN + LSTM) and the d, mu, kappa
+            heads (:func:`attclf.training.perception.freeze_perceived`); imitation trains the
+            other heads on the stage's features. V-E2E (no estimate heads) trains its backbone
+            either way.
         teacher: an att-CLF (state) ``best.pt`` whose attention and u_ref at the true state
             supervise the student's (:mod:`attclf.training.teacher`, the privileged teacher of
             Learning by Cheating); empty: none. att-CLF (image) only; the file must exist when
@@ -107,6 +112,7 @@ class TrainConfig:
     detach_estimates: bool = False
     privileged_epochs: int = 0
     perception: str = ""
+    freeze_perception: bool = False
     teacher: str = ""
     teacher_weight: float = 1.0
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
@@ -130,6 +136,10 @@ class TrainConfig:
             raise TrainConfigError("TrainConfig.data must name a dataset folder or 'synthetic'")
         if self.device not in ("auto", "cpu", "cuda"):
             raise TrainConfigError(f"TrainConfig.device must be auto, cpu or cuda, got {self.device!r}")
+        if self.freeze_perception and not self.perception:
+            raise TrainConfigError("--freeze-perception true needs --perception (the stage whose weights stay fixed)")
+        if self.freeze_perception and self.weight_decay:
+            raise TrainConfigError("--freeze-perception true needs --weight-decay 0 (decay would move the frozen weights)")
         if self.teacher and self.policy.kind != "att_clf_image":
             raise TrainConfigError(f"--teacher supervises the attention and u_ref of the image att-CLF: it needs "
                                    f"--policy.kind att_clf_image, got {self.policy.kind!r}")

@@ -205,6 +205,10 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
                                          "epoch": teacher.epoch, "weight": cfg.teacher_weight})
         if cfg.perception and cfg.policy.uses_image and start_epoch == 0:
             start_from_perception(net, cfg, logger, progress)
+        if cfg.freeze_perception and cfg.policy.uses_image:
+            from attclf.training.perception import freeze_perceived
+
+            freeze_perceived(net)
         elif cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
             warm = warm_up(net, train_set, cfg, ranks)
             if logger is not None:

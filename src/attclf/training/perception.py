@@ -313,6 +313,28 @@ def load_perception(net: PolicyNet, path: str | Path) -> list[str]:
     return copied
 
 
+def freeze_perceived(net: PolicyNet) -> list[str]:
+    """Keep what a perception stage gives image policy ``net`` fixed under any optimizer
+    without weight decay: where ``net`` has estimate heads (:data:`PERCEIVED_HEADS`), its
+    backbone stops taking gradients and those heads' slices of the packed head weights get
+    zero gradients (Adam then never moves them). Returns the heads frozen (none for V-E2E,
+    whose backbone stays trainable)."""
+    mlp = cast(MultiHeadMLP, net.mlp)
+    frozen = [h for h in PERCEIVED_HEADS if h in mlp.names]
+    if not frozen:
+        return []
+    cast(torch.nn.Module, net.backbone).requires_grad_(False)
+    keep = torch.ones(len(mlp.names))
+    keep[[mlp.names.index(h) for h in frozen]] = 0.0
+    h0 = mlp.hidden[0]
+    first = keep.repeat_interleave(h0)
+    mlp.first.weight.register_hook(lambda g: g * first.to(g)[:, None])
+    mlp.first.bias.register_hook(lambda g: g * first.to(g))
+    for p in (*mlp.weights, *mlp.biases):
+        p.register_hook(lambda g: g * keep.to(g).view(-1, 1, 1))
+    return frozen
+
+
 @torch.no_grad()
 def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
     """Copy head ``name``'s weights from ``src`` into ``dst`` (same input and hidden sizes)."""
