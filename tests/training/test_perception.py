@@ -215,3 +215,9 @@ def test_imitation_starts_from_the_stage(frames, tmp_path):
     kinds = [r["kind"] for r in records]
     assert "perception" in kinds and "warmup" not in kinds  # the stage replaces the warm-up
     assert next(r for r in records if r["kind"] == "perception")["heads"] == "d,mu,kappa"
+    # Frozen, imitation leaves the stage's backbone and estimate heads as the stage wrote them.
+    frozen = train(dataclasses.replace(t, freeze_perception=True, warmup_steps=0, output=str(tmp_path / "frozen")))
+    stage = estimator(cfg)
+    stage.load_state_dict(torch.load(path, weights_only=True)["model"])
+    image = load_frames(frames, "all").image[:3, None]
+    torch.testing.assert_close(estimates(frozen.net.cpu(), image), estimates(stage, image), rtol=0, atol=0)

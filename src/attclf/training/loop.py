@@ -205,10 +205,6 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
                                          "epoch": teacher.epoch, "weight": cfg.teacher_weight})
         if cfg.perception and cfg.policy.uses_image and start_epoch == 0:
             start_from_perception(net, cfg, logger, progress)
-        if cfg.freeze_perception and cfg.policy.uses_image:
-            from attclf.training.perception import freeze_perceived
-
-            freeze_perceived(net)
         elif cfg.warmup_steps and cfg.policy.uses_image and start_epoch == 0:
             warm = warm_up(net, train_set, cfg, ranks)
             if logger is not None:
@@ -216,6 +212,10 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
             if progress:
                 print(f"[{cfg.policy.kind}] warm-up: {warm['steps']} steps, L2 {warm['loss']:.4f} "
                       f"({warm['seconds']:.0f} s)")
+        if cfg.freeze_perception and cfg.policy.uses_image:
+            from attclf.training.perception import freeze_perceived
+
+            freeze_perceived(net)
         for epoch in range(start_epoch, cfg.epochs):
             # The order of epoch e depends on (seed, e) only, so a resumed run replays it.
             gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)

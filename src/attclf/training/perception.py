@@ -148,7 +148,7 @@ def estimates(net: PolicyNet, image: Tensor, detach_variance: bool = False) -> t
     heads' last hidden layer enters it detached); the values are the same."""
     sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
     if detach_variance:
-        feats, _ = net.backbone(image)
+        feats, _ = cast(torch.nn.Module, net.backbone)(image)
         mlp = cast(MultiHeadMLP, net.mlp)
         hidden = mlp.last_hidden(torch.cat((feats, net._standardized_sensors(sensors)), dim=-1))
         raw_mean, raw_var = mlp.output(hidden), mlp.output(hidden.detach())
