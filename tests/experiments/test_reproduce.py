@@ -9,7 +9,7 @@ from attclf.commands.reproduce import main
 from attclf.errors import UserError
 from attclf.experiments.config import KINDS, NORMAL_METHODS, TEACHER_WEIGHT, ReproduceConfig
 from attclf.experiments.stages import Stages
-from attclf.methods import seeded
+from attclf.methods import IMAGE_KINDS, seeded
 
 
 def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
@@ -146,6 +146,10 @@ def test_study_preset_plans_every_learned_policy_with_five_seeds(tmp_path):
         assert t.teacher == (str(tmp_path / "study" / "train" / seeded("att_clf_state", k) / "best.pt")
                              if taught else ""), (kind, k)
         assert t.teacher_weight == TEACHER_WEIGHT if taught else True
+    # image policies start from their seed's stage and keep it fixed; from scratch nothing is frozen
+    assert all(t.freeze_perception == (kind in IMAGE_KINDS) and bool(t.perception) == (kind in IMAGE_KINDS)
+               for (kind, _), t in plan.train.items())
+    assert not any(t.freeze_perception or t.perception for t in bare.train.values())
     untaught = make_plan(dataclasses.replace(cfg, teacher=False)).train
     assert all(t.teacher == "" for t in untaught.values())
     assert {key: dataclasses.replace(t, teacher="") for key, t in plan.train.items()} == untaught
