@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, cast
 
@@ -147,27 +147,37 @@ class MultiHeadMLP(nn.Module):
         """All heads' raw outputs as one tensor ``(n_heads, ..., max size)``: head ``k`` is
         ``[k, ..., :size_k]`` (the columns past its size are unused). Slicing this instead of
         building the dict saves ~2 tensor ops per head at a control step."""
-        return self.output(self.last_hidden(x))
+        h, W, b = self._hidden(x)
+        return torch.baddbmm(b, h, W).view(len(self.names), *x.shape[:-1], W.shape[-1])
 
     def last_hidden(self, x: Tensor) -> Tensor:
         """Every head's last hidden layer ``(n_heads, ..., hidden[-1])`` from ``x (..., in_dim)``."""
-        lead, n = x.shape[:-1], len(self.names)
-        W = self.first.weight if self.input_mask is None else self.first.weight * self.input_mask
-        h = F.linear(x.reshape(-1, x.shape[-1]), W, self.first.bias).relu_()  # (N, n*h0)
-        h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
-        # ParameterList's own iteration looks every entry up by name (~4 us each).
-        # (every entry is a Parameter: the lists are filled in __init__, never with None)
-        weights = cast("list[Tensor]", list(self.weights._parameters.values()))
-        biases = cast("list[Tensor]", list(self.biases._parameters.values()))
-        for W, b in zip(weights[:-1], biases[:-1]):
-            h = torch.baddbmm(b, h, W).relu_()
-        return h.view(n, *lead, h.shape[-1])
+        h, _, _ = self._hidden(x)
+        return h.view(len(self.names), *x.shape[:-1], h.shape[-1])
 
     def output(self, hidden: Tensor) -> Tensor:
         """The raw outputs ``(n_heads, ..., max size)`` from :meth:`last_hidden`'s ``hidden``."""
         n, lead = hidden.shape[0], hidden.shape[1:-1]
         W, b = cast(Tensor, self.weights[-1]), cast(Tensor, self.biases[-1])
         return torch.baddbmm(b, hidden.reshape(n, -1, hidden.shape[-1]), W).view(n, *lead, W.shape[-1])
+
+    def _hidden(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(h (n_heads, N, hidden[-1]), W, b)``: the last hidden layer of the flattened ``x``
+        and the last layer's weights and biases."""
+        n = len(self.names)
+        W = self.first.weight if self.input_mask is None else self.first.weight * self.input_mask
+        h = F.linear(x.reshape(-1, x.shape[-1]), W, self.first.bias).relu_()  # (N, n*h0)
+        h = h.view(-1, n, self.hidden[0]).transpose(0, 1)                                     # (n, N, h0)
+        # ParameterList's own iteration looks every entry up by name (~4 us each).
+        # (every entry is a Parameter: the lists are filled in __init__, never with None)
+        weights = cast("Iterable[Tensor]", self.weights._parameters.values())
+        biases = cast("Iterable[Tensor]", self.biases._parameters.values())
+        layers = zip(weights, biases)
+        W, b = next(layers)
+        for W_next, b_next in layers:  # every layer but the last, then (W, b) is the last
+            h = torch.baddbmm(b, h, W).relu_()
+            W, b = W_next, b_next
+        return h, W, b
 
     @torch.no_grad()
     def zero_output(self, name: str) -> None:
