@@ -333,15 +333,14 @@ class PerceptionDataConfig:
 
 
 def perception_demo_preset() -> PerceptionDataConfig:
-    """30,000 frames (600 roads x 50 poses, 64 x 160) with poses within 1 m and 0.2 rad of the
-    lane centre. Building a road's field costs about as much as 200 renders, so 50 poses per road
-    cost ~2.5x the renders of 200 per road, for four times the roads and scenes; with the
-    narrower poses (where almost all of the driving data's frames lie) the perception stage
-    reads d finer on the test split, coarser beyond 1 m (both changes measured together:
-    docs/policies.md, "The perception stage"). ``roads=150, frames_per_road=200, d_max=2.0,
-    mu_max=0.35`` is the earlier preset."""
+    """30,000 frames (600 roads x 50 poses, 64 x 160) with poses within 1.75 m and 0.3 rad of
+    the lane centre (the held-out suites start up to 1.5 m and 0.3 rad off). Building a road's
+    field costs about as much as 200 renders, yet four times the roads and scenes cost no more
+    wall time here than 200 poses per road, and the perception stage reads d finer on held-out
+    roads (docs/policies.md, "The perception stage"). ``roads=150, frames_per_road=200,
+    d_max=2.0, mu_max=0.35`` is the earlier preset."""
     return PerceptionDataConfig(preset="demo", output="data/demo-perception", roads=600, frames_per_road=50,
-                                d_max=1.0, mu_max=0.2)
+                                d_max=1.75, mu_max=0.3)
 
 
 def perception_paper_preset() -> PerceptionDataConfig:
