@@ -21,9 +21,10 @@ from attclf.training.perception import (
     PerceptionConfig,
     estimates,
     estimator,
+    fit,
+    freeze_perceived,
     load_perception,
     perception_loss,
-    score_arrays,
     train_perception,
     window_starts,
 )
@@ -53,6 +54,37 @@ def test_the_variance_term_never_pulls_on_the_mean():
     assert torch.equal(off["loss"], off["mean_l2"])
     np.testing.assert_allclose(float(off["mean_l2"].detach()), np.mean((np.array([0.3, 0.1, 0.01]) / [1.0, 0.2, 0.05]) ** 2),
                                rtol=1e-6)
+
+
+def test_an_output_variance_fit_moves_the_log_variance_weights_alone(frames):
+    net = estimator(PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY))
+    fs = load_frames(frames, "train")
+    image, target = fs.image[:6, None], fs.state[:6, None, TARGETS]
+    spread = torch.tensor([1.0, 0.2, 0.05])
+    shared, detached = estimates(net, image), estimates(net, image, detach_variance=True)
+    for a, b in zip(shared, detached):
+        torch.testing.assert_close(a, b)
+    perception_loss(*detached, target, spread, variance=True)["nll"].backward()
+    moved = {k for k, p in net.named_parameters() if p.grad is not None and torch.any(p.grad != 0)}
+    assert moved == {"mlp.weights.1", "mlp.biases.1"}, moved
+    # ... and in those, only the log-variance column (1) of the Gaussian heads.
+    grad = net.mlp.weights[-1].grad
+    assert torch.all(grad[..., 0] == 0) and torch.any(grad[..., 1] != 0)
+    net.zero_grad()
+    perception_loss(*shared, target, spread, variance=True)["nll"].backward()
+    assert any(k.startswith("backbone") and p.grad is not None and torch.any(p.grad != 0)
+               for k, p in net.named_parameters())  # the shared fit does reach the backbone
+
+
+def test_fit_takes_the_frame_sets_its_config_names(frames):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY, steps=3, batch_size=4,
+                           windows_from=0.5)
+    fs = load_frames(frames, "train")
+    net, record, history = fit(cfg, fs, None)
+    assert record["steps"] == 3 and record["expert_frames"] == 0 and history[-1]["step"] == 3
+    assert not net.training
+    with pytest.raises(ValueError, match="frame sets"):
+        fit(cfg, fs, fs)
 
 
 def _train_loss(net, fs, spread) -> float:
@@ -106,15 +138,41 @@ def test_a_policy_starts_with_the_estimators_backbone_and_heads(frames, tmp_path
         start_from_perception(v, train_cfg, None, False)
 
 
-def test_scores_by_offset_bin_and_lane_marking():
-    truth = np.array([[0.1, 0, 0], [0.3, 0, 0], [0.7, 0, 0], [1.5, 0, 0]])
-    est = truth + np.array([[0.1, 0.0, 0.0], [-0.2, 0, 0], [0.0, 0, 0], [0.4, 0.0, 0.0]])
-    lane = np.array([True, True, True, False])
-    s = score_arrays(est, truth, lane)
-    assert s["all"]["n"] == 4 and s["all"]["d"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.16) / 4))
-    assert s["d_bins"]["0-0.25"]["d"] == pytest.approx(0.1) and s["d_bins"][">1"]["d"] == pytest.approx(0.4)
-    assert s["lane_not_visible"] == {"n": 1, "d": pytest.approx(0.4), "mu": 0.0, "kappa": 0.0}
-    assert s["lane_visible"]["n"] == 3
+def test_a_frozen_stage_stays_fixed_while_the_other_heads_learn(frames):
+    torch.manual_seed(0)
+    net = build_policy(dataclasses.replace(POLICY, kind="att_clf_image"))
+    assert freeze_perceived(net) == ["d", "mu", "kappa"]
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    image = load_frames(frames, "all").image[:4, None]
+    from attclf.policies.policies import PolicyInputs
+
+    out = net(PolicyInputs(sensors=torch.ones(4, 1, 2), image=image))
+    (out.u.square().sum() + sum(getattr(out.heads, f).square().sum() for f in ("d_mean", "mu_mean", "kappa_mean"))
+     ).backward()
+    opt.step()
+    after = net.state_dict()
+    for k in before:
+        if k.startswith("backbone"):
+            assert torch.equal(before[k], after[k]), k
+    names, h0 = net.mlp.names, net.mlp.hidden[0]
+    moved = {name for i, name in enumerate(names)
+             if not torch.equal(before["mlp.first.weight"][i * h0:(i + 1) * h0],
+                                after["mlp.first.weight"][i * h0:(i + 1) * h0])}
+    assert moved and not moved & {"d", "mu", "kappa"}, moved
+    for k in ("mlp.weights.1", "mlp.biases.1"):
+        for name in ("d", "mu", "kappa"):
+            assert torch.equal(before[k][names.index(name)], after[k][names.index(name)]), (k, name)
+    assert freeze_perceived(build_policy(dataclasses.replace(POLICY, kind="v_e2e"))) == []
+
+
+def test_freezing_needs_a_stage_and_no_weight_decay():
+    from attclf.training.config import TrainConfig, TrainConfigError
+
+    with pytest.raises(TrainConfigError, match="needs --perception"):
+        TrainConfig(freeze_perception=True)
+    with pytest.raises(TrainConfigError, match="weight-decay"):
+        TrainConfig(freeze_perception=True, perception="p.pt", weight_decay=1e-4)
 
 
 def test_windows_never_cross_a_road(frames):
@@ -131,6 +189,12 @@ def test_bad_configs_are_errors():
         PerceptionConfig(frames="", data="d", policy=POLICY, expert_share=0.5)
     with pytest.raises(ValueError, match="lr_final"):
         PerceptionConfig(frames="x", policy=POLICY, lr=1e-3, lr_final=1e-2)
+    with pytest.raises(ValueError, match="window_weight"):
+        PerceptionConfig(frames="x", policy=POLICY, window_weight=-1.0)
+    with pytest.raises(ValueError, match="windows_from"):
+        PerceptionConfig(frames="x", policy=POLICY, windows_from=1.0)
+    with pytest.raises(ValueError, match="variance_grad"):
+        PerceptionConfig(frames="x", policy=POLICY, variance_grad="none")  # type: ignore[arg-type]
 
 
 def test_imitation_starts_from_the_stage(frames, tmp_path):
@@ -151,3 +215,9 @@ def test_imitation_starts_from_the_stage(frames, tmp_path):
     kinds = [r["kind"] for r in records]
     assert "perception" in kinds and "warmup" not in kinds  # the stage replaces the warm-up
     assert next(r for r in records if r["kind"] == "perception")["heads"] == "d,mu,kappa"
+    # Frozen, imitation leaves the stage's backbone and estimate heads as the stage wrote them.
+    frozen = train(dataclasses.replace(t, freeze_perception=True, warmup_steps=0, output=str(tmp_path / "frozen")))
+    stage = estimator(cfg)
+    stage.load_state_dict(torch.load(path, weights_only=True)["model"])
+    image = load_frames(frames, "all").image[:3, None]
+    torch.testing.assert_close(estimates(frozen.net.cpu(), image), estimates(stage, image), rtol=0, atol=0)

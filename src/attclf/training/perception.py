@@ -14,7 +14,10 @@ Loss, in standardized units (the spread of the training frames):
 * the means: L2, ``mean_j ((y_j - m_j) / sigma_j)^2`` over ``d, mu, kappa``;
 * the variances, after ``variance_from`` of the steps: the Gaussian NLL around the *detached*
   mean (Kendall & Gal 2017 with the mean's gradient removed, the ``beta = 1`` end of Seitzer et
-  al. 2022's beta-NLL), so fitting the variance never pulls on the mean.
+  al. 2022's beta-NLL). A Gaussian head computes mean and log-variance from the same hidden
+  layers, so detaching the mean alone still lets the NLL move the mean through those layers
+  and the backbone (``variance_grad="shared"``); by default (``"output"``) the NLL reaches
+  only the log-variance's output weights, and fitting the variance never pulls on the mean.
 
 Adam with cosine learning-rate decay to ``lr_final`` (a constant rate leaves a checkpoint drift
 of several cm in d). The result, ``perception.pt``, initialises every image policy of a seed
@@ -24,14 +27,12 @@ estimate heads of those that have them.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Literal, cast
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -45,8 +46,6 @@ from attclf.state import DATASET, ESTIMATE
 TARGETS = DATASET.take(ESTIMATE)
 #: Heads :func:`load_perception` copies into a policy (where the policy has them).
 PERCEIVED_HEADS = ESTIMATE.names
-#: Edges of the |d| bins of :func:`score` [m].
-D_BINS = (0.0, 0.25, 0.5, 1.0, math.inf)
 
 
 @dataclass(frozen=True)
@@ -67,9 +66,15 @@ class PerceptionConfig:
         windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
             through the LSTM from the zero state like imitation's.
         seq_len: frames per window.
+        window_weight: weight of the windows' loss against the single frames' (1: equal).
+        windows_from: share of the steps after which the windows join the batches.
         lr: Adam's initial learning rate.
         lr_final: learning rate at the last step (cosine decay from ``lr``).
         variance_from: share of the steps after which the variance NLL joins the loss.
+        variance_grad: where the NLL's gradient goes: ``"shared"``, through the log-variance
+            into everything before it (the head's hidden layers, which the mean shares, and the
+            backbone); ``"output"``, into the log-variance's output weights alone (the head's
+            last hidden layer detached), so fitting the variance leaves the mean untouched.
         weight_decay: Adam weight decay.
         grad_clip: largest gradient norm (0: none).
         seed: initialisation and sampling seed.
@@ -85,9 +90,12 @@ class PerceptionConfig:
     expert_share: float = 0.25
     windows: int = 0
     seq_len: int = 8
+    window_weight: float = 1.0
+    windows_from: float = 0.0
     lr: float = 1e-3
     lr_final: float = 0.0
     variance_from: float = 0.5
+    variance_grad: Literal["shared", "output"] = "output"
     weight_decay: float = 0.0
     grad_clip: float = 10.0
     seed: int = 0
@@ -107,6 +115,12 @@ class PerceptionConfig:
             raise ValueError("PerceptionConfig: without expert data, expert_share and windows must be 0")
         if not (self.frames or self.data):
             raise ValueError("PerceptionConfig needs perception frames, expert data, or both")
+        if not (math.isfinite(self.window_weight) and self.window_weight >= 0):
+            raise ValueError(f"PerceptionConfig.window_weight must be >= 0, got {self.window_weight!r}")
+        if not (0.0 <= self.windows_from < 1.0):
+            raise ValueError(f"PerceptionConfig.windows_from must be in [0, 1), got {self.windows_from!r}")
+        if self.variance_grad not in ("shared", "output"):
+            raise ValueError(f"PerceptionConfig.variance_grad must be 'shared' or 'output', got {self.variance_grad!r}")
         if not (0.0 <= self.variance_from <= 1.0):
             raise ValueError(f"PerceptionConfig.variance_from must be in [0, 1], got {self.variance_from!r}")
         if not (math.isfinite(self.lr) and self.lr > 0 and 0 <= self.lr_final <= self.lr):
@@ -127,11 +141,22 @@ def estimator(cfg: PerceptionConfig) -> PolicyNet:
     return build_policy(replace(cfg.policy, kind="att_clf_image"))
 
 
-def estimates(net: PolicyNet, image: Tensor) -> tuple[Tensor, Tensor]:
+def estimates(net: PolicyNet, image: Tensor, detach_variance: bool = False) -> tuple[Tensor, Tensor]:
     """``(mean, logvar)`` ``(B, T, 3)`` of ``d, mu, kappa`` [m, rad, 1/m] from ``image (B, T, 3, H, W)``
-    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads)."""
+    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads).
+    ``detach_variance``: the log-variance's gradient reaches its output weights alone (the
+    heads' last hidden layer enters it detached); the values are the same."""
     sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
-    h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
+    if detach_variance:
+        feats, _ = cast(torch.nn.Module, net.backbone)(image)
+        mlp = cast(MultiHeadMLP, net.mlp)
+        hidden = mlp.last_hidden(torch.cat((feats, net._standardized_sensors(sensors)), dim=-1))
+        raw_mean, raw_var = mlp.output(hidden), mlp.output(hidden.detach())
+        # Column 1 of a Gaussian head is its log-variance (heads.gaussian).
+        raw = torch.cat((raw_mean[..., :1], raw_var[..., 1:2], raw_mean[..., 2:]), -1)
+        h = net._decode(raw, *sensors.unbind(-1))
+    else:
+        h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
     if h.d_mean is None or h.mu_mean is None or h.kappa_mean is None or h.d_logvar is None \
             or h.mu_logvar is None or h.kappa_logvar is None:
         raise ValueError(f"policy {net.kind!r} has no Gaussian state heads")
@@ -178,8 +203,27 @@ def _train(cfg: PerceptionConfig) -> dict:
     t0 = time.perf_counter()
     expert = load_frames(cfg.data, "train") if cfg.data else None
     frames = load_frames(cfg.frames, "train") if cfg.frames else None
-    starts = window_starts(expert, cfg.seq_len) if cfg.windows and expert is not None else torch.zeros(0, dtype=torch.int64)
     load_s = time.perf_counter() - t0
+    net, record, history = fit(cfg, frames, expert)
+    from attclf.training.perception_scores import score
+
+    # The expert data's validation split when there is one (what imitation validates on).
+    record = {**record, "load_s": round(load_s, 1), "val_expert": score(net, load_frames(cfg.data or cfg.frames, "val"))}
+    out = Path(cfg.output)
+    out.mkdir(parents=True, exist_ok=True)
+    save_perception(out / "perception.pt", net, cfg, record)
+    (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
+    return record
+
+
+def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
+        ) -> tuple[PolicyNet, dict, list[dict]]:
+    """Train the estimator on frames in memory: ``frames`` (perception frames) and ``expert``
+    (the expert data's training frames), as ``cfg`` says; returns the network (in eval mode),
+    its record (steps, frame counts, spread, last losses, wall time) and the loss history."""
+    if (frames is None) != (not cfg.frames) or (expert is None) != (not cfg.data):
+        raise ValueError("fit: pass the frame sets the config names (frames, data), and only those")
+    starts = window_starts(expert, cfg.seq_len) if cfg.windows and expert is not None else torch.zeros(0, dtype=torch.int64)
     pool = FrameSet.concat([x for x in (frames, expert) if x is not None])
     spread = pool.state[:, TARGETS].to(torch.float64).std(0).clamp(min=1e-6).to(torch.float32)
     net = estimator(cfg)
@@ -202,17 +246,15 @@ def _train(cfg: PerceptionConfig) -> dict:
             parts.append(_sample(expert, n_expert, gen))
         image = torch.cat([p[0] for p in parts])[:, None]
         target = torch.cat([p[1] for p in parts])[:, None]
-        if len(starts) and expert is not None:
-            rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
-            w_img, w_state = expert.image[rows], expert.state[rows][..., TARGETS]
         variance = step >= cfg.variance_from * cfg.steps
-        mean, logvar = estimates(net, image)
+        mean, logvar = estimates(net, image, cfg.variance_grad == "output")
         terms = perception_loss(mean, logvar, target, spread, variance)
         loss = terms["loss"]
-        if len(starts):
-            wm, wl = estimates(net, w_img)
-            w_terms = perception_loss(wm, wl, w_state, spread, variance)
-            loss = loss + w_terms["loss"]
+        if len(starts) and expert is not None and step >= cfg.windows_from * cfg.steps:
+            rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
+            wm, wl = estimates(net, expert.image[rows], cfg.variance_grad == "output")
+            w_terms = perception_loss(wm, wl, expert.state[rows][..., TARGETS], spread, variance)
+            loss = loss + cfg.window_weight * w_terms["loss"]
         if not torch.isfinite(loss):
             from attclf.training.config import TrainingError
 
@@ -224,19 +266,12 @@ def _train(cfg: PerceptionConfig) -> dict:
         opt.step()
         if (step + 1) % 50 == 0 or step in (0, cfg.steps - 1):
             history.append({"step": step + 1, "lr": lr, **{k: float(v.detach()) for k, v in terms.items()}})
-    train_s = time.perf_counter() - t1
     net.eval()
-    # The expert data's validation split when there is one (what imitation validates on).
-    val = score(net, load_frames(cfg.data or cfg.frames, "val"))
-    out = Path(cfg.output)
-    out.mkdir(parents=True, exist_ok=True)
-    record = {"steps": cfg.steps, "load_s": round(load_s, 1), "train_s": round(train_s, 1),
+    record = {"steps": cfg.steps, "train_s": round(time.perf_counter() - t1, 1),
               "frames": len(frames) if frames is not None else 0,
               "expert_frames": len(expert) if expert is not None else 0,
-              "spread": spread.tolist(), "final": history[-1], "val_expert": val}
-    save_perception(out / "perception.pt", net, cfg, record)
-    (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
-    return record
+              "spread": spread.tolist(), "final": history[-1]}
+    return net, record, history
 
 
 def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, record: dict | None = None) -> None:
@@ -252,72 +287,6 @@ def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, rec
 def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
     idx = torch.randint(len(fs), (n,), generator=gen)
     return fs.image[idx], fs.state[idx][:, TARGETS]
-
-
-# ------------------------------------------------------------------------------ scoring
-
-
-def _rmse(err: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
-
-
-def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -> dict:
-    """RMSE of ``d, mu, kappa`` estimates ``(N, 3)`` against the truth ``(N, 3)``: over all
-    frames, per |d| bin (:data:`D_BINS`) and for roads with and without a visible lane.
-    Every group records its frame count ``n``."""
-    err = est - truth
-
-    def group(mask: np.ndarray) -> dict:
-        return {"n": int(mask.sum()), **{k: _rmse(err[mask, j]) for j, k in enumerate(ESTIMATE.names)}}
-
-    absd = np.abs(truth[:, 0])
-    bins = {f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}": group((absd >= lo) & (absd < hi))
-            for lo, hi in itertools.pairwise(D_BINS)}
-    return {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
-            "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
-
-
-@torch.inference_mode()
-def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
-    """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
-    net.eval()
-    est = torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
-    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
-
-
-@torch.inference_mode()
-def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> dict:
-    """:func:`score_arrays` of an image policy's estimates as it runs them: through the LSTM
-    over non-overlapping windows of ``seq_len`` consecutive frames of one episode (from the
-    zero state, as in training and validation), every frame of every window scored."""
-    net.eval()
-    starts = window_starts(fs, seq_len)
-    keep, last = [], -seq_len
-    for s in starts.tolist():  # non-overlapping
-        if s >= last + seq_len:
-            keep.append(s)
-            last = s
-    rows = torch.tensor(keep, dtype=torch.int64)[:, None] + torch.arange(seq_len)
-    est = torch.cat([estimates(net, fs.image[rows[i:i + batch]])[0] for i in range(0, len(rows), batch)])
-    flat = rows.reshape(-1)
-    return score_arrays(est.reshape(-1, 3).double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
-                        fs.lane_visible[flat].numpy())
-
-
-def format_scores(rows: dict[str, dict], title: str) -> str:
-    """A markdown section: RMSE of d, mu, kappa per row (name -> :func:`score_arrays` result)
-    over all frames, by road marking and by |d| bin."""
-    lines = [f"## {title}", "",
-             "| estimator | frames | RMSE d [m] | mu [rad] | kappa [1/m] | d, lane visible | d, no line | "
-             + " | ".join(f"d, abs(d) {b} m" for b in next(iter(rows.values()))["d_bins"]) + " |",
-             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(next(iter(rows.values()))["d_bins"])]
-    fmt = lambda x: "—" if not math.isfinite(x) else f"{x:.3f}"  # noqa: E731
-    for name, sc in rows.items():
-        a, vis, nov = sc["all"], sc["lane_visible"], sc["lane_not_visible"]
-        bins = " | ".join(f"{fmt(b['d'])} ({b['n']})" for b in sc["d_bins"].values())
-        lines.append(f"| {name} | {a['n']} | {fmt(a['d'])} | {fmt(a['mu'])} | {fmt(a['kappa'])} | "
-                     f"{fmt(vis['d'])} ({vis['n']}) | {fmt(nov['d'])} ({nov['n']}) | {bins} |")
-    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------- initialising policies
@@ -344,6 +313,28 @@ def load_perception(net: PolicyNet, path: str | Path) -> list[str]:
     return copied
 
 
+def freeze_perceived(net: PolicyNet) -> list[str]:
+    """Keep what a perception stage gives image policy ``net`` fixed under any optimizer
+    without weight decay: where ``net`` has estimate heads (:data:`PERCEIVED_HEADS`), its
+    backbone stops taking gradients and those heads' slices of the packed head weights get
+    zero gradients (Adam then never moves them). Returns the heads frozen (none for V-E2E,
+    whose backbone stays trainable)."""
+    mlp = cast(MultiHeadMLP, net.mlp)
+    frozen = [h for h in PERCEIVED_HEADS if h in mlp.names]
+    if not frozen:
+        return []
+    cast(torch.nn.Module, net.backbone).requires_grad_(False)
+    keep = torch.ones(len(mlp.names))
+    keep[[mlp.names.index(h) for h in frozen]] = 0.0
+    h0 = mlp.hidden[0]
+    first = keep.repeat_interleave(h0)
+    mlp.first.weight.register_hook(lambda g: g * first.to(g)[:, None])
+    mlp.first.bias.register_hook(lambda g: g * first.to(g))
+    for p in (*mlp.weights, *mlp.biases):
+        p.register_hook(lambda g: g * keep.to(g).view(-1, 1, 1))
+    return frozen
+
+
 @torch.no_grad()
 def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
     """Copy head ``name``'s weights from ``src`` into ``dst`` (same input and hidden sizes)."""
@@ -368,11 +359,15 @@ def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
 
 
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
-    """The demo's stage: 1,500 steps of 64 single frames (a quarter of them the expert's) and
-    two 8-frame expert windows at 1e-3, cosine-decayed to 0; about 4 CPU-minutes on one thread.
-    The windows train the LSTM's recurrence: an estimator trained on single frames alone reads
-    d at 0.12 m RMSE single-frame but 0.22 m through the LSTM over windows (docs/policies.md)."""
-    return PerceptionConfig(policy=policy, steps=1500, batch_size=64, expert_share=0.25, windows=2, **fields)
+    """The demo's stage: 12,000 steps of 16 single frames (a quarter of them the expert's) and
+    two 8-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
+    weights after half the steps; about 5 CPU-minutes on one thread. At this scale the step
+    count is the lever: on the same frames, 1,500 / 3,000 steps of 64 read d at 0.125 / 0.075 m
+    RMSE through the LSTM, 6,000 of 32 and 12,000 of 16 at 0.056 / 0.059 m for about the CPU
+    time of 3,000 of 64 (docs/policies.md). The windows train the LSTM's recurrence: an estimator trained on
+    single frames alone reads d at 0.12 m single-frame but 0.22 m through the LSTM.
+    ``steps=1500, batch_size=64, variance_grad="shared"`` is the earlier stage."""
+    return PerceptionConfig(policy=policy, steps=12_000, batch_size=16, expert_share=0.25, windows=2, **fields)
 
 
 def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
