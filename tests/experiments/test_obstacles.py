@@ -21,6 +21,9 @@ def test_obstacle_preset_plans_its_own_data_policies_and_suite(tmp_path):
     for kind in OBSTACLE_KINDS:
         assert {controller_name(kind), f"{controller_name(kind)}@1", f"{controller_name(kind)}@2"} <= names
     assert set(OBSTACLE_METHODS) <= names
+    # The barrier policy's backbone keeps learning (its obstacle heads need it); its stage is its seed's.
+    image = plan.train[("att_clf_cbf_image", 1)]
+    assert image.perception and image.perception.endswith("perception@1/perception.pt") and not image.freeze_perception
 
 
 def test_the_demo_plan_has_no_obstacles(tmp_path):

@@ -19,7 +19,14 @@ from attclf.experiments.config import (
     TEACHER_WEIGHT,
     ReproduceConfig,
 )
-from attclf.methods import IMAGE_KINDS, LEARNED_NAMES, policy_kind, seeded, split_name
+from attclf.methods import (
+    IMAGE_KINDS,
+    LEARNED_NAMES,
+    OBSTACLE_KINDS,
+    policy_kind,
+    seeded,
+    split_name,
+)
 
 __all__ = ["Plan", "controller_specs", "data_config", "make_plan", "perception_checkpoint", "perception_config",
            "perception_data_config", "perception_dir", "perception_plan", "suite_config", "train_config",
@@ -163,11 +170,13 @@ def with_perception(cfg: ReproduceConfig, t, kind: str, k: int):
     The stage's backbone and estimate heads stay fixed (``freeze_perception``: imitation on the
     expert windows alone made a stage's test RMSE d coarser, 0.075 -> 0.092 m; docs/policies.md)
     and the QP reads the estimates detached (``detach_estimates``), so the control loss trains
-    the attention and u_ref."""
+    the attention and u_ref. A barrier policy's backbone keeps training: its obstacle heads
+    must learn to see what the stage's frames never show."""
     if cfg.perception == "none" or kind not in IMAGE_KINDS:
         return t
     return replace(t, perception=str(perception_checkpoint(cfg, k)), warmup_steps=0,
-                   epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True, freeze_perception=True)
+                   epochs=PRETRAINED_EPOCHS[cfg.preset], detach_estimates=True,
+                   freeze_perception=kind not in OBSTACLE_KINDS)
 
 
 def with_teacher(cfg: ReproduceConfig, t, kind: str, k: int):
