@@ -12,7 +12,8 @@ import torch
 
 from attclf.clf.barrier import POWER, Footprint, inflate, obstacle_barrier
 from attclf.report.figures import _plt
-from attclf.report.obstacle_figure import boundary, obstacle_figure, plot_obstacle_tracks
+from attclf.clf.footprint import barrier_footprint
+from attclf.report.obstacle_figure import barrier_rows, boundary, obstacle_figure, plot_obstacle_tracks
 
 TRUTH = np.array([[50.0, 1.4, 2.2, 0.9], [120.0, -1.3, 0.25, 0.25]])
 
@@ -39,6 +40,23 @@ def test_boundary_is_the_barriers_zero_level_set():
     row = rows[0]
     corner = (TRUTH[0, 2] + 2.3 + 0.3, TRUTH[0, 3] + 0.9 + 0.3)
     assert (corner[0] / row[2]) ** POWER + (corner[1] / row[3]) ** POWER == pytest.approx(1.0)
+
+
+def test_boundary_of_the_default_heading_aware_ellipse_at_zero_heading():
+    """The default barrier (power 2, stretched, heading-aware): the drawn boundary is b = 0 of
+    the barrier itself at mu = 0 and passes through the drawn grown box's corners."""
+    fp = barrier_footprint()
+    grown, rows = barrier_rows(TRUTH, fp)
+    raw = torch.from_numpy(np.array(inflate(TRUTH, fp), dtype=np.float64))
+    for g, row, r, t in zip(grown, rows, raw, TRUTH):
+        s, d = boundary(row, 64, power=fp.power)
+        x = torch.zeros(64, 5, dtype=torch.float64)
+        x[:, 0], x[:, 1] = torch.from_numpy(s), torch.from_numpy(d)
+        b = obstacle_barrier(x, r.reshape(1, 1, 4).expand(64, 1, 4).clone(), fp.shape)
+        assert torch.allclose(b, torch.zeros_like(b), atol=1e-9)
+        corner = (g[2], g[3])
+        assert (corner[0] / row[2]) ** fp.power + (corner[1] / row[3]) ** fp.power == pytest.approx(1.0)
+        assert g[2] > t[2] and g[3] > t[3]  # the grown box contains the obstacle
 
 
 def test_figure_has_the_expected_artists():

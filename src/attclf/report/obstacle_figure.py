@@ -5,9 +5,9 @@ picture is the road straightened out, and ``d`` is stretched to be readable).
 
 Per obstacle: its box ``(s_o ± half_length, d_o ± half_width)``; the grown box the car's centre
 must stay out of (the box grown by the car's half-size and the margin, :class:`attclf.clf.barrier.Footprint`);
-and the barrier's boundary ``b = 0`` (eq. of docs/obstacles.md, the superellipse of power
-:data:`~attclf.clf.barrier.POWER` through the grown box's corners,
-:func:`attclf.clf.barrier.inflate`). Per controller its path of the car's centre; a cross where a
+and the barrier's boundary ``b = 0`` (docs/obstacles.md: the superellipse of the footprint's power
+through the grown box's corners, :func:`attclf.clf.barrier.inflate`). A heading-aware barrier's
+lateral half-extent grows with the heading error ``mu``; the figure draws it at ``mu = 0``. Per controller its path of the car's centre; a cross where a
 collision ended it, open circles where its barrier was infeasible (the least-violating control),
 small diamonds where an intervention put the car back in the lane (the path is cut there).
 The data is :func:`attclf.experiments.obstacle_tracks.episode_tracks`'s (``obstacle_tracks.json``).
@@ -40,13 +40,27 @@ def _look(name: str) -> dict[str, Any]:
     return {**look, "color": _COLOURS[name]} if name in _COLOURS else look
 
 
-def boundary(row: np.ndarray, n: int = BOUNDARY_POINTS) -> tuple[np.ndarray, np.ndarray]:
+def boundary(row: np.ndarray, n: int = BOUNDARY_POINTS, power: int = POWER) -> tuple[np.ndarray, np.ndarray]:
     """``(s, d)`` on the level set ``b = 0`` of one barrier row ``(s_o, d_o, a_s, a_d)``:
-    ``|(s - s_o)/a_s|^P + |(d - d_o)/a_d|^P = 1`` with ``P =`` :data:`POWER`, ``n`` points."""
+    ``|(s - s_o)/a_s|^p + |(d - d_o)/a_d|^p = 1`` with ``p = power``, ``n`` points."""
     t = np.linspace(0.0, 2 * np.pi, n)
     c, s = np.cos(t), np.sin(t)
-    e = 2.0 / POWER
+    e = 2.0 / power
     return row[0] + row[2] * np.sign(c) * np.abs(c) ** e, row[1] + row[3] * np.sign(s) * np.abs(s) ** e
+
+
+def barrier_rows(truths: np.ndarray, fp: Footprint) -> tuple[np.ndarray, np.ndarray]:
+    """The grown boxes ``(K, 4)`` and the barrier rows ``(K, 4)`` (both ``(s_o, d_o, a_s, a_d)``
+    [m]) of obstacle truths ``(K, 4)`` at heading error ``mu = 0``: a heading-aware barrier adds
+    the turned car's share ``half_width cos 0 + half_length sqrt(0 + eps^2)`` to ``a_d``
+    (:class:`attclf.clf.footprint.BarrierShape`); the grown box is the row without the scales
+    that put the superellipse through its corners."""
+    rows = np.array(inflate(truths, fp), dtype=np.float64).reshape(-1, 4)
+    shape = fp.shape
+    if shape.eps is not None:
+        rows[:, 3] += shape.half_width + shape.half_length * shape.eps
+    k_s, k_d = fp.scales
+    return rows / np.array([1.0, 1.0, k_s, k_d]), rows
 
 
 def _episode_ok(ep: Any) -> bool:
@@ -70,13 +84,13 @@ def obstacle_figure(data: dict[str, Any]):
         for y, ls in ((0.0, ":"), (width / 2, "-"), (-width / 2, "-")):
             ax.axhline(y, color="0.35", lw=1.0 if ls == "-" else 0.8, ls=ls, zorder=1,
                        label="lane centre" if y == 0 else ("lane edges" if y > 0 else None))
-        grown = truths + np.array([0.0, 0.0, fp.half_length + fp.margin, fp.half_width + fp.margin])
-        for i, (row, g, b) in enumerate(zip(truths, grown, inflate(truths, fp))):
+        grown, rows = barrier_rows(truths, fp)
+        for i, (row, g, b) in enumerate(zip(truths, grown, rows)):
             ax.add_patch(plt.Rectangle((row[0] - row[2], row[1] - row[3]), 2 * row[2], 2 * row[3], color="0.25",
                                        zorder=3, label="obstacle" if i == 0 else None))
             ax.add_patch(plt.Rectangle((g[0] - g[2], g[1] - g[3]), 2 * g[2], 2 * g[3], fill=False, ls="--",
                                        color="0.45", lw=0.8, zorder=2, label="grown box" if i == 0 else None))
-            ax.plot(*boundary(b), color="black", ls="-.", lw=1.1, zorder=2, label="barrier b = 0" if i == 0 else None)
+            ax.plot(*boundary(b, power=fp.power), color="black", ls="-.", lw=1.1, zorder=2, label="barrier b = 0" if i == 0 else None)
         for name, tr in ep["tracks"].items():
             s, d = np.asarray(tr.get("s") or [], dtype=float), np.asarray(tr.get("d") or [], dtype=float)
             if s.size == 0 or s.shape != d.shape:
