@@ -31,7 +31,10 @@ def parse(spec: str) -> tuple[str, dict]:
     fields: dict = {}
     for item in filter(None, rest.split(",")):
         key, value = item.split("=", 1)
-        fields[key] = json.loads(value) if value and value[0] in "0123456789-.[{tf" else value
+        try:  # numbers, true/false, lists; anything else (a name, a path) stays a string
+            fields[key] = json.loads(value)
+        except json.JSONDecodeError:
+            fields[key] = value
     return name, fields
 
 

@@ -4,7 +4,8 @@ A controller name (the CLI's ``--controller``, the keys of ``results.json``) is 
 :data:`METHODS`, optionally a variant suffix, optionally a seed suffix -- one grammar, one regex:
 
 * ``NAME+up`` / ``NAME+upN``: uncertainty propagation (Sec. 4.2) with the default or N samples;
-  only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``);
+  only policies with Gaussian state heads and a QP (``e2e-clf``, ``e2e-clf-uref``, ``att-clf-image``,
+  ``att-clf-cbf-image``, which also samples its obstacle positions);
 * ``NAME+oracle``: the policy's own attention and ``u_ref`` with the true ``d, mu, kappa`` fed to
   its QP instead of its estimates; only CLF policies that estimate the state (the same three,
   and ``att-clf-cbf-image``, whose probe also gets the true obstacle slots);

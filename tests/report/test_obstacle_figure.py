@@ -11,9 +11,14 @@ import pytest
 import torch
 
 from attclf.clf.barrier import POWER, Footprint, inflate, obstacle_barrier
-from attclf.report.figures import _plt
 from attclf.clf.footprint import barrier_footprint
-from attclf.report.obstacle_figure import barrier_rows, boundary, obstacle_figure, plot_obstacle_tracks
+from attclf.report.figures import _plt
+from attclf.report.obstacle_figure import (
+    barrier_rows,
+    boundary,
+    obstacle_figure,
+    plot_obstacle_tracks,
+)
 
 TRUTH = np.array([[50.0, 1.4, 2.2, 0.9], [120.0, -1.3, 0.25, 0.25]])
 

@@ -21,10 +21,9 @@ policy is the CBF-CLF-QP with the network's ``u_ref``. They follow ``HeadConfig.
 ``"band"`` (the default), ``p_nom * GAIN_RATIO^tanh(raw)``, within a factor 2 of the classical
 gains; ``"floor"``, ``GAIN_FLOOR + softplus(raw + shift)``, unbounded above. Imitation pushes
 the gains up (larger gains let the car come closer, as the expert swerves late), and unbounded
-they grow until the barrier acts too late to stay feasible: one training seed of 400 steps on
-40 obstacle episodes, 20 held-out obstacle episodes, 0.85 collisions per episode with
-``"floor"`` (slot 0's ``p1`` at about 4 before the collisions, frames infeasible) against 0.10
-with the band (docs/obstacles.md). A slot without an obstacle gets a row that can
+they can grow until the barrier acts too late to stay feasible (one small training run with
+the earlier road-aligned barrier showed it, docs/obstacles.md; the band's width is a choice,
+not tuned on today's barrier). A slot without an obstacle gets a row that can
 never bind (an obstacle far behind the car). The image policy's Gaussian obstacle heads are
 trained like the ``d, mu, kappa`` heads (NLL, or L2 on the means with ``state_mean="l2"``, on
 the dataset's obstacle truths) plus a cross-entropy on presence; their means, with the nominal

@@ -159,7 +159,7 @@ def _costs_little(ctrls: Controllers, reference: Controllers, name: str, block_o
     tol = LANE_KEEPING_TOLERANCE
     claim = (f"the barrier costs little lane keeping: mean |d| away from obstacles, {label(name)} / "
              f"{label(REFERENCE)} without obstacles at most {tol:.2f}")
-    paper = f"not in the paper (the issue's target: within {100 * (tol - 1):.0f} %)"
+    paper = f"not in the paper (target: within {100 * (tol - 1):.0f} % of CLF without obstacles)"
     if REFERENCE not in reference:
         return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED,
                         f"no lane-keeping reference ({label(REFERENCE)} without obstacles)")
