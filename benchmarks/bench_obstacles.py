@@ -32,7 +32,7 @@ from attclf.dynamics import plant_step
 from attclf.road import Road, RoadConfig
 from attclf.sim.obstacles import collides, draw_obstacles
 
-# the barrier before the heading-aware ellipse (docs/obstacles.md), for comparison
+# the road-aligned p = 8 box with gains (1, 2) (docs/obstacles.md), for comparison
 BOX = CBFConfig(p1=1.0, p2=2.0, footprint=Footprint())
 AVOIDING = NMPCConfig(max_obstacles=2, d_max=3.0, w_d=20.0, wN_d=20.0, w_v=5.0, wN_v=5.0, obstacle_margin=0.5)
 

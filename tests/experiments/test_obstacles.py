@@ -3,7 +3,7 @@ the choice of the figure's episodes."""
 
 from __future__ import annotations
 
-from attclf.experiments.config import OBSTACLE_KINDS, OBSTACLE_METHODS, ReproduceConfig
+from attclf.experiments.config import OBSTACLE_METHODS, OBSTACLE_PRESET_KINDS, ReproduceConfig
 from attclf.experiments.obstacles import FIGURE_EPISODES, figure_seeds
 from attclf.experiments.plan import make_plan
 from attclf.methods import POLICY_KINDS, controller_name
@@ -13,12 +13,12 @@ def test_obstacle_preset_plans_its_own_data_policies_and_suite(tmp_path):
     cfg = ReproduceConfig(preset="obstacles", output=str(tmp_path / "obstacles"))
     plan = make_plan(cfg)
     assert plan.data.obstacles and cfg.base_preset == "demo" and cfg.n_seeds == 3
-    assert OBSTACLE_KINDS == ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image")
-    assert set(plan.train) == {(kind, k) for kind in OBSTACLE_KINDS for k in range(3)}
+    assert OBSTACLE_PRESET_KINDS == ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image")
+    assert set(plan.train) == {(kind, k) for kind in OBSTACLE_PRESET_KINDS for k in range(3)}
     assert set(plan.suites) == {"obstacles"} and plan.suites["obstacles"].obstacles is not None
     names = {s.name for s in plan.specs["obstacles"]}
     assert {"nmpc", "clf", "cbf-clf"} <= names
-    for kind in OBSTACLE_KINDS:
+    for kind in OBSTACLE_PRESET_KINDS:
         assert {controller_name(kind), f"{controller_name(kind)}@1", f"{controller_name(kind)}@2"} <= names
     assert set(OBSTACLE_METHODS) <= names
     # The barrier policy's backbone keeps learning (its obstacle heads need it); its stage is its seed's.

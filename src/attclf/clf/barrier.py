@@ -55,7 +55,7 @@ there) under these assumptions, which every user of the row should know:
   far behind the obstacle. So ``b >= 0`` keeps the turned car's box the margin clear.
   ``mu' = v sin(beta) / l_r - kappa s'`` has no control in it, so ``b(s, d, mu)`` keeps
   relative degree 2 for both controls (``L_g b = 0``), and turning back towards the road
-  direction now raises ``b`` too;
+  direction raises ``b`` too;
 * the barrier is symmetric about ``d = d_o``: a car aimed exactly at an obstacle's centre line
   has ``db/dd = 0`` there and can only brake. Real obstacles sit off the lane centre, and the CLF
   pulls the car back to it, so the barrier's gradient picks a side.

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from attclf.evaluation.controllers import MAX_UP_SAMPLES as MAX_UNCERTAINTY_SAMPLES
-from attclf.methods import LEARNED_KINDS, POLICY_KINDS, controller_name
+from attclf.methods import POLICY_KINDS, controller_name
 from attclf.workers import BACKENDS, Backend
 
 # The policies a run trains, in the paper's order (attclf.methods).
@@ -19,14 +19,14 @@ NORMAL_METHODS = ("nmpc", "clf", "att-clf-state", "v-e2e", "e2e-clf", "e2e-clf-u
 # stage's camera estimates into that seed's att-CLF (state); it costs only evaluation as well.
 PERCEPTION_METHODS = ("att-clf-state+perception",)
 GLARE_METHODS = ("v-e2e", "att-clf-image", "att-clf-image+up")
-# The obstacle preset's policies, trained on the obstacle dataset (those the registry has; V-E2E
-# is the same network as the lane-keeping one, imitating the avoiding expert).
-OBSTACLE_KINDS = tuple(k for k in ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image") if k in LEARNED_KINDS)
+# The obstacle preset's policies, trained on the obstacle dataset (V-E2E is the same network as
+# the lane-keeping one, imitating the avoiding expert).
+OBSTACLE_PRESET_KINDS = ("att_clf_cbf_state", "v_e2e", "att_clf_cbf_image")
 # The obstacle suite's rows: the avoiding expert, lane keeping alone, the classical barrier, the
 # learned ones, and the image barrier policy with the true state and obstacles in its QP (its
 # oracle probe, on every seed: what its perception costs; it costs only evaluation).
-OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_KINDS),
-                    *(f"{controller_name(k)}+oracle" for k in OBSTACLE_KINDS if k == "att_clf_cbf_image"))
+OBSTACLE_METHODS = ("nmpc", "clf", "cbf-clf", *(controller_name(k) for k in OBSTACLE_PRESET_KINDS),
+                    "att-clf-cbf-image+oracle")
 PRESETS = ("demo", "paper", "tiny", "study", "obstacles")
 # Per preset: held-out episodes per method and scenario, training seeds per learned policy.
 SUITE_EPISODES = {"demo": 10, "paper": 100, "tiny": 2, "study": 100, "obstacles": 50}
@@ -58,7 +58,7 @@ class ReproduceConfig:
         preset: ``demo`` (one seed, 10 held-out episodes), ``study`` (the demo's data and
             training, 5 seeds of every learned policy, 100 held-out episodes; docs/report.md),
             ``paper`` (the paper's scale), ``obstacles`` (beyond the paper: the demo's data
-            generation on obstacle roads, :data:`OBSTACLE_KINDS` trained on it with 3 seeds,
+            generation on obstacle roads, :data:`OBSTACLE_PRESET_KINDS` trained on it with 3 seeds,
             the obstacle suite with 50 episodes; docs/presets.md) or ``tiny`` (a smoke run of
             every stage; tests).
         output: run folder (default ``runs/<preset>``).
@@ -147,14 +147,14 @@ class ReproduceConfig:
 
     @property
     def obstacles(self) -> bool:
-        """A run of the obstacle suite (``preset="obstacles"``): obstacle data, :data:`OBSTACLE_KINDS`,
+        """A run of the obstacle suite (``preset="obstacles"``): obstacle data, :data:`OBSTACLE_PRESET_KINDS`,
         the obstacle suite instead of the normal and sun-glare ones."""
         return self.preset == "obstacles"
 
     @property
     def kinds(self) -> tuple[str, ...]:
-        """The policy kinds the run trains: :data:`OBSTACLE_KINDS` for the obstacle preset, else :data:`KINDS`."""
-        return OBSTACLE_KINDS if self.obstacles else KINDS
+        """The policy kinds the run trains: :data:`OBSTACLE_PRESET_KINDS` for the obstacle preset, else :data:`KINDS`."""
+        return OBSTACLE_PRESET_KINDS if self.obstacles else KINDS
 
     @property
     def suite_steps(self) -> int:

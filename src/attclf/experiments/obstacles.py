@@ -2,7 +2,7 @@
 
 The preset is the demo's pipeline on obstacle roads: obstacle expert data (``GenerateConfig(obstacles=True)``:
 the avoiding NMPC labels the frames), the obstacle policies
-(:data:`~attclf.experiments.config.OBSTACLE_KINDS`, every seed) trained on it, then
+(:data:`~attclf.experiments.config.OBSTACLE_PRESET_KINDS`, every seed) trained on it, then
 
 1. ``eval-obstacles``: nmpc, clf, cbf-clf and the learned rows on the obstacle suite
    (``results_obstacles.json``; :func:`attclf.experiments.reproduce.stage_evaluate`);

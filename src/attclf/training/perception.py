@@ -361,13 +361,12 @@ def copy_head(src: MultiHeadMLP, dst: MultiHeadMLP, name: str) -> None:
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """The demo's stage: 8,000 steps of 16 single frames (a quarter of them the expert's) and
     two 8-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
-    weights after half the steps; about 5 minutes on one idle core (38 ms a step), so that
-    ``make demo`` stays within 12 minutes (12,000 steps took it to 12 min 27 s). At this scale
-    the step count is the lever: on the same frames, 1,500 / 3,000 steps of 64 read d at
-    0.125 / 0.075 m RMSE through the LSTM, 6,000 of 32 and 12,000 of 16 at 0.056 / 0.059 m
-    (docs/policies.md). The windows train the LSTM's recurrence: an estimator trained on single
-    frames alone reads d at 0.12 m single-frame but 0.22 m through the LSTM.
-    ``steps=1500, batch_size=64, variance_grad="shared"`` is the earlier stage."""
+    weights after half the steps; about 5 minutes on one core (38 ms a step), which keeps
+    ``make demo`` within 12 minutes. The step count is what the estimate's accuracy follows most
+    at this scale, and the windows train the LSTM's recurrence that imitation uses
+    (docs/policies.md, "The perception stage", has the measured variants).
+    ``steps=1500, batch_size=64, variance_grad="shared"`` is the stage of the from-scratch-like
+    recipe those variants start from."""
     return PerceptionConfig(policy=policy, steps=8_000, batch_size=16, expert_share=0.25, windows=2, **fields)
 
 
