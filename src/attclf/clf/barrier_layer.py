@@ -25,12 +25,11 @@ from attclf.clf.barrier import (
     inflate,
     obstacle_barrier_terms,
 )
-from attclf.clf.builder import NUM_VARIABLES, cbf_clf_qp_problem, clf_qp_problem
+from attclf.clf.builder import NUM_VARIABLES, cbf_clf_qp_problem
 from attclf.clf.footprint import barrier_footprint
 from attclf.clf.layer import AttCLFQP, AttCLFQPConfig, QPPath
-from attclf.clf.lyapunov import lane_keeping_clf
 from attclf.qp import InfeasibleQPError, solve_qp
-from attclf.state import ATTENTION, CONTROL_DIM, STATE_DIM
+from attclf.state import CONTROL_DIM, STATE_DIM
 
 __all__ = ["AttCLFCBFQP", "solve_barrier_qp"]
 
@@ -97,14 +96,8 @@ class AttCLFCBFQP(AttCLFQP):
                 or gains.shape != lead + (K, 2)):
             raise ValueError(f"AttCLFCBFQP expects x (..., 5), obstacles (..., K, 4), gains (..., K, 2) of one "
                              f"leading shape; got {tuple(x.shape)}, {tuple(obstacles.shape)}, {tuple(gains.shape)}")
+        qp, x_, kappa_ = self._clf_problem(x, kappa, attention, u_ref)
         n, dt, cfg = lead.numel(), self.dtype, self.config
-        x_, kappa_ = x.reshape(n, STATE_DIM).to(dt), kappa.reshape(n).to(dt)
-        att, u_ref_ = attention.reshape(n, len(ATTENTION)).to(dt), u_ref.reshape(n, CONTROL_DIM).to(dt)
-        if cfg.check:
-            self._check(x_, kappa_, att, u_ref_)
-        k1, k2, c1 = att.unbind(-1)
-        terms = lane_keeping_clf(x_, kappa_, k1, k2, c1, cfg.vehicle, check=False)
-        qp = clf_qp_problem(terms, u_ref_, cfg.clf.eps, cfg.vehicle, self._H, cfg.clf.slack_weight)
         grown = inflate(obstacles.reshape(n, K, OBSTACLE_DIM).to(dt), self.footprint)
         if cfg.check:  # (the state and the singularity are checked above)
             with torch.no_grad():

@@ -184,11 +184,20 @@ class AttCLFQP(nn.Module):
 
     def forward(self, x: Tensor, kappa: Tensor, attention: Tensor, u_ref: Tensor) -> tuple[Tensor, Tensor]:
         lead = x.shape[:-1]
+        Q, p, G, h = self._clf_problem(x, kappa, attention, u_ref)[0]
+        z = solve_qp(Q, p, G, h, path=self.config.qp_path)
+        return z[:, :CONTROL_DIM].to(x.dtype).reshape(*lead, CONTROL_DIM), z[:, CONTROL_DIM].to(x.dtype).reshape(lead)
+
+    def _clf_problem(self, x: Tensor, kappa: Tensor, attention: Tensor,
+                     u_ref: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor, Tensor], Tensor, Tensor]:
+        """The inputs' shapes and values checked, flattened to ``n`` frames in the layer's dtype:
+        the att-CLF QP ``(Q, p, G, h)`` of every frame, ``x (n, 5)`` and ``kappa (n,)``."""
+        lead = x.shape[:-1]
         if (x.shape[-1:] != (STATE_DIM,) or kappa.shape != lead or attention.shape != lead + (len(ATTENTION),)
                 or u_ref.shape != lead + (CONTROL_DIM,)):
-            raise ValueError(f"AttCLFQP expects x (..., 5), kappa (...), attention (..., 3), u_ref (..., 2) of one "
-                             f"leading shape; got {tuple(x.shape)}, {tuple(kappa.shape)}, {tuple(attention.shape)}, "
-                             f"{tuple(u_ref.shape)}")
+            raise ValueError(f"{type(self).__name__} expects x (..., 5), kappa (...), attention (..., 3), u_ref (..., 2) "
+                             f"of one leading shape; got {tuple(x.shape)}, {tuple(kappa.shape)}, "
+                             f"{tuple(attention.shape)}, {tuple(u_ref.shape)}")
         n, dt, cfg = lead.numel(), self.dtype, self.config
         x_, kappa_ = x.reshape(n, STATE_DIM).to(dt), kappa.reshape(n).to(dt)
         att, u_ref_ = attention.reshape(n, len(ATTENTION)).to(dt), u_ref.reshape(n, CONTROL_DIM).to(dt)
@@ -196,9 +205,7 @@ class AttCLFQP(nn.Module):
             self._check(x_, kappa_, att, u_ref_)
         k1, k2, c1 = att.unbind(-1)
         terms = lane_keeping_clf(x_, kappa_, k1, k2, c1, cfg.vehicle, check=False)
-        Q, p, G, h = clf_qp_problem(terms, u_ref_, cfg.clf.eps, cfg.vehicle, self._H, cfg.clf.slack_weight)
-        z = solve_qp(Q, p, G, h, path=cfg.qp_path)
-        return z[:, :CONTROL_DIM].to(x.dtype).reshape(*lead, CONTROL_DIM), z[:, CONTROL_DIM].to(x.dtype).reshape(lead)
+        return clf_qp_problem(terms, u_ref_, cfg.clf.eps, cfg.vehicle, self._H, cfg.clf.slack_weight), x_, kappa_
 
     def _check(self, x: Tensor, kappa: Tensor, attention: Tensor, u_ref: Tensor) -> None:
         """Raise a clear error for the singularity ``1 - d*kappa < margin``, non-positive

@@ -119,19 +119,29 @@ def _less(claim: str, paper: str, ctrls: Controllers, names: tuple[str, ...], ke
     return measured(claim, paper, ours, detail, parts, names)
 
 
+def ratio_claim(claim: str, paper: str, ctrls: Controllers, names: tuple[str, str], key: str, bound: float,
+                against: str, name_of: Callable[[str], str] = label, block_of: BlockOf | None = None,
+                unit: str = "") -> ClaimRow:
+    """The claim ``mean(key of names[0]) / mean(key of names[1]) <= bound`` with the interval of
+    the ratio; ``against`` names the bound in the detail, ``unit`` follows the two means."""
+    num, den = names
+    try:
+        a, b = arms(ctrls, names, key, name_of, block_of)
+        r = ratio_interval(a, b)
+    except ValueError as exc:
+        return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
+    ours = f"{r.text(2)} ({a.X.mean():.3f} / {b.X.mean():.3f}{unit})"
+    detail = f"{name_of(num)} / {name_of(den)}: {r.text(3)} against {against} ({seeds_text(r)})"
+    return measured(claim, paper, ours, detail, [(r, bound)], names)
+
+
 def _ratio(ctrls: Controllers, num: str, den: str, paper_ratio: float, block_of: BlockOf | None = None) -> ClaimRow:
     """``mean(num) / mean(den) <= paper_ratio``: an improvement at least as large as the paper's."""
     claim = f"mean deviation ratio {label(num)} / {label(den)} at most the paper's"
     pn, pd = method(num).paper_mean_deviation_m, method(den).paper_mean_deviation_m
     paper = f"{paper_ratio:.2f} ({pn:.3f} / {pd:.3f})"
-    try:
-        a, b = arms(ctrls, (num, den), "mean_abs_d", label, block_of)
-        r = ratio_interval(a, b)
-    except ValueError as exc:
-        return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
-    ours = f"{r.text(2)} ({a.X.mean():.3f} / {b.X.mean():.3f})"
-    detail = f"{label(num)} / {label(den)}: {r.text(3)} against the paper's {paper_ratio:g} ({seeds_text(r)})"
-    return measured(claim, paper, ours, detail, [(r, paper_ratio)], (num, den))
+    return ratio_claim(claim, paper, ctrls, (num, den), "mean_abs_d", paper_ratio, f"the paper's {paper_ratio:g}",
+                       block_of=block_of)
 
 
 def decide(rows: list[ClaimRow]) -> list[ClaimRow]:

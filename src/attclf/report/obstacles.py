@@ -26,13 +26,12 @@ from typing import Any
 
 from attclf.evaluation.metrics import AWAY_M
 from attclf.methods import label, observation, split_seed
-from attclf.report.claims import ClaimRow, claims_table, decide, measured, seeds_text
+from attclf.report.claims import ClaimRow, claims_table, decide, measured, ratio_claim, seeds_text
 from attclf.report.stats import (
     LEVEL,
     arms,
     difference_interval,
     mean_interval,
-    ratio_interval,
     seed_variants,
 )
 from attclf.report.tables import MISSING, NOT_MEASURED, Controllers, Table, fmt, fmt_ms, number
@@ -170,14 +169,8 @@ def _costs_little(ctrls: Controllers, reference: Controllers, name: str, block_o
     def name_of(n: str) -> str:
         return f"{label(n)} without obstacles" if n == REFERENCE else label(n)
 
-    try:
-        a, b = arms(merged, (name, REFERENCE), "mean_abs_d_away", name_of, block_of)
-        r = ratio_interval(a, b)
-    except ValueError as exc:
-        return ClaimRow(claim, paper, NOT_MEASURED, NOT_MEASURED, str(exc))
-    ours = f"{r.text(2)} ({a.X.mean():.3f} / {b.X.mean():.3f} m)"
-    detail = f"{label(name)} / {name_of(REFERENCE)}: {r.text(3)} against {tol:g} ({seeds_text(r)})"
-    return measured(claim, paper, ours, detail, [(r, tol)], (name, REFERENCE))
+    return ratio_claim(claim, paper, merged, (name, REFERENCE), "mean_abs_d_away", tol, f"{tol:g}", name_of, block_of,
+                       unit=" m")
 
 
 def obstacle_claims(results: dict[str, Any] | None, reference: dict[str, Any] | None = None,
