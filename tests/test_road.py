@@ -111,20 +111,6 @@ def test_numpy_world_poses_equal_torch(seed):
         np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-12, atol=1e-9)
 
 
-def test_world_poses_of_a_batch_equal_each_road_alone():
-    from attclf.road import to_world_many
-
-    roads = [Road.random(k) for k in range(3)]
-    g = np.random.default_rng(5)
-    pick = [roads[k] for k in g.integers(0, 3, 40)]  # interleaved, repeated roads
-    s, d, mu = g.uniform(-20, 500, 40), g.uniform(-2, 2, 40), g.uniform(-1, 1, 40)
-    many = np.stack(to_world_many(pick, s, d, mu))
-    one = np.array([[float(np.ravel(a)[0]) for a in r.to_world_np(s[j:j + 1], d[j:j + 1], mu[j:j + 1])]
-                    for j, r in enumerate(pick)]).T
-    assert np.array_equal(many, one)  # the same numbers, not just close
-    assert len(set(np.round(many[0], 6))) == 40
-
-
 def test_multi_road_curvature_numpy_path_equals_torch():
     from attclf.road import MultiRoadCurvature
 

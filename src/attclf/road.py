@@ -88,7 +88,7 @@ def wrap_angle(a):
     return np.remainder(np.asarray(a) + math.pi, 2 * math.pi) - math.pi
 
 
-def _arc_np(s: np.ndarray, s0: np.ndarray, k0: np.ndarray, phi0: np.ndarray, x0: np.ndarray,
+def arc_np(s: np.ndarray, s0: np.ndarray, k0: np.ndarray, phi0: np.ndarray, x0: np.ndarray,
             y0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centerline ``(x, y, phi)`` at ``s`` on the circular arcs of curvature ``k0`` that leave the
     table points ``(x0, y0)`` at ``s0`` with heading ``phi0`` (NumPy, elementwise)."""
@@ -97,22 +97,6 @@ def _arc_np(s: np.ndarray, s0: np.ndarray, k0: np.ndarray, phi0: np.ndarray, x0:
     with np.errstate(invalid="ignore", divide="ignore"):
         chord = t * np.where(np.abs(half) > 1e-6, np.sin(half) / np.where(half == 0, 1.0, half), 1.0 - half**2 / 6)
     return x0 + chord * np.cos(phi0 + half), y0 + chord * np.sin(phi0 + half), phi0 + k0 * t
-
-
-def to_world_many(roads: list[Road], s, d, mu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:meth:`Road.to_world_np` of pose ``j`` ``(s, d, mu)[j]`` ``(B,)`` on ``roads[j]``, the
-    same numbers; one table look-up per distinct road, the arithmetic once for the batch."""
-    s, d, mu = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (s, d, mu))
-    seen: dict[int, tuple[Road, list[int]]] = {}
-    for j, r in enumerate(roads):
-        seen.setdefault(id(r), (r, []))[1].append(j)
-    if len(seen) == 1:  # one road (a single env's frame): its own call, no gathering
-        return roads[0].to_world_np(s, d, mu)
-    cells = np.empty((5, s.size))
-    for road, idx in seen.values():
-        cells[:, idx] = road._cells_np(s[idx])
-    xc, yc, phi = _arc_np(s, *cells)
-    return xc - d * np.sin(phi), yc + d * np.cos(phi), wrap_angle(phi + mu)
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,9 +321,9 @@ class Road:
         """:meth:`centerline` on NumPy arrays (float64, any shape), no gradients: the
         renderer's per-batch poses, where torch's per-op overhead is most of the cost."""
         s = np.asarray(s, dtype=np.float64)
-        return _arc_np(s, *self._cells_np(s))
+        return arc_np(s, *self.cells_np(s))
 
-    def _cells_np(self, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    def cells_np(self, s: np.ndarray) -> tuple[np.ndarray, ...]:
         """Table rows ``(s_i, kappa_i, phi_i, x_i, y_i)`` of the grid cells holding ``s``."""
         g = self._grid
         gs = g["s"]

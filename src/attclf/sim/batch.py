@@ -1,4 +1,5 @@
-"""What the render stages share: a batch's scene parameters, poses grouped by road, hashes."""
+"""What the render stages share: a batch's scene parameters, poses grouped by road and their
+world poses, hashes."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from attclf.road import Road
+from attclf.road import Road, arc_np, wrap_angle
 from attclf.sim.scene import PARAM_LAYOUT, PARAM_SLICES
 
 
@@ -38,12 +39,31 @@ class Params:
         return np.flatnonzero(pred(self.np[:, PARAM_SLICES[name].start]))
 
 
-def group_roads(roads: list[Road]) -> list[tuple[Road, Tensor]]:
+def _groups(roads: list[Road]) -> list[tuple[Road, list[int]]]:
     """Batch indices per distinct road object, in first-seen order."""
     seen: dict[int, tuple[Road, list[int]]] = {}
     for i, r in enumerate(roads):
         seen.setdefault(id(r), (r, []))[1].append(i)
-    return [(r, torch.tensor(ix)) for r, ix in seen.values()]
+    return list(seen.values())
+
+
+def group_roads(roads: list[Road]) -> list[tuple[Road, Tensor]]:
+    """Batch indices per distinct road object, in first-seen order."""
+    return [(r, torch.tensor(ix)) for r, ix in _groups(roads)]
+
+
+def to_world_many(roads: list[Road], s, d, mu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`Road.to_world_np` of pose ``j`` ``(s, d, mu)[j]`` ``(B,)`` on ``roads[j]``, the
+    same numbers; one table look-up per distinct road, the arithmetic once for the batch."""
+    s, d, mu = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (s, d, mu))
+    groups = _groups(roads)
+    if len(groups) == 1:  # one road (a single env's frame): its own call, no gathering
+        return roads[0].to_world_np(s, d, mu)
+    cells = np.empty((5, s.size))
+    for road, idx in groups:
+        cells[:, idx] = road.cells_np(s[idx])
+    xc, yc, phi = arc_np(s, *cells)
+    return xc - d * np.sin(phi), yc + d * np.cos(phi), wrap_angle(phi + mu)
 
 
 def road_runs(roads: list[Road]) -> list[tuple[Road, int, int]] | None:

@@ -36,8 +36,8 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 from torch import Tensor
 
-from attclf.road import Road, to_world_many
-from attclf.sim.batch import Params, group_roads, road_runs
+from attclf.road import Road
+from attclf.sim.batch import Params, group_roads, road_runs, to_world_many
 from attclf.sim.camera import Camera, CameraConfig
 from attclf.sim.ground import Ground
 from attclf.sim.objects import Objects, object_windows
