@@ -17,6 +17,7 @@ from attclf.evaluation import (
     parse_controllers,
     runner,
 )
+from attclf.evaluation.entries import controller_entries
 from attclf.evaluation.lockstep import batched, run_lockstep
 from attclf.policies import BackboneConfig, PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
@@ -294,7 +295,7 @@ def test_episodes_end_independently_without_padding():
 def test_lockstep_chunks_cover_the_missing_episodes(checkpoints):
     specs = parse_controllers(["clf", "att-clf-state"], [f"att-clf-state={checkpoints['att_clf_state']}"])
     suite = SuiteConfig(episodes=5, steps=6)
-    plan = lambda **kw: runner._plan(runner._entries(specs, suite), suite, EvaluateConfig(**kw), done)[0]  # noqa: E731
+    plan = lambda **kw: runner._plan(controller_entries(specs, suite), suite, EvaluateConfig(**kw), done)[0]  # noqa: E731
     done: dict = {}
     # At least one chunk per worker, chunk-major (an interrupted run has some of every controller).
     assert plan(workers=2, batch=32) == [(0, (0, 1, 2)), (1, (0, 1, 2)), (0, (3, 4)), (1, (3, 4))]
@@ -319,7 +320,7 @@ def test_controllers_without_a_batched_form_run_per_episode(monkeypatch):
 
     assert batched(Plain()) is None and batched(CLFQPController()) is not None
     suite = SuiteConfig(episodes=3, steps=5)
-    tasks, _ = runner._plan(runner._entries({"p": Plain()}, suite), suite, EvaluateConfig(workers=1), {})
+    tasks, _ = runner._plan(controller_entries({"p": Plain()}, suite), suite, EvaluateConfig(workers=1), {})
     assert tasks == [(0, (0,)), (0, (1,)), (0, (2,))]
     ran = []
     episode = runner.run_episode

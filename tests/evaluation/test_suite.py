@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from attclf.evaluation import EvaluateConfig, SuiteConfig, evaluate, parse_controllers, runner
+from attclf.evaluation.entries import controller_entries
 from attclf.evaluation.sidecar import check_record
 from attclf.evaluation.suite import OBSTACLES, SCENARIOS
 from attclf.sim.obstacles import ObstacleConfig
@@ -111,7 +112,7 @@ def test_the_nmpc_gets_obstacle_slots_on_an_obstacle_suite():
     from attclf.evaluation.controllers import build_controller
 
     specs = parse_controllers(["nmpc", "clf"], dt=0.1)
-    (plain, _), (slots, other) = (runner._entries(specs, SuiteConfig(episodes=1, scenario=s)) for s in
+    (plain, _), (slots, other) = (controller_entries(specs, SuiteConfig(episodes=1, scenario=s)) for s in
                                   ("normal", "obstacles"))
     assert plain.source.obstacle_slots == 0 and "obstacle_slots" not in plain.spec
     assert slots.source.obstacle_slots == OBSTACLES.count == slots.spec["obstacle_slots"]

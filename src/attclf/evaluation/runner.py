@@ -17,17 +17,13 @@ same episodes (seeds ``suite.seeds``): the comparison is paired.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
 import math
 import os
 import pickle
 import sys
-from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Literal, get_args
 
 import torch
 
@@ -40,6 +36,15 @@ from attclf.evaluation.controllers import (
     EvaluationError,
     check_specs,
 )
+from attclf.evaluation.entries import (
+    Controllers,
+    Entry,
+    check_period,
+    controller_entries,
+    is_instance,
+    period_of,
+    run_key,
+)
 from attclf.evaluation.episode import make_env, run_episode
 from attclf.evaluation.lockstep import batched, run_lockstep
 from attclf.evaluation.results import (
@@ -51,7 +56,6 @@ from attclf.evaluation.results import (
 )
 from attclf.evaluation.sidecar import RECORD_VERSION, read_sidecar, sidecar_row, write_row
 from attclf.evaluation.suite import SuiteConfig
-from attclf.methods import LEARNED_KINDS, controller_name, method
 from attclf.workers import Backend, WorkerError, check_backend, run_tasks
 
 __all__ = ["RECORD_VERSION", "RUNNERS", "EvaluateConfig", "WorkerError", "assemble_results", "check_output", "evaluate",
@@ -60,8 +64,6 @@ __all__ = ["RECORD_VERSION", "RUNNERS", "EvaluateConfig", "WorkerError", "assemb
 Runner = Literal["lockstep", "episode"]
 RUNNERS: tuple[str, ...] = get_args(Runner)
 
-ControllerFactory = Callable[[], Controller]
-Controllers = Mapping[str, "Controller | ControllerFactory"] | Sequence[ControllerSpec]
 
 
 @dataclass(frozen=True)
@@ -117,89 +119,6 @@ class EvaluateConfig:
             raise EvaluationError(f"EvaluateConfig.batch must be an int >= 1, got {self.batch!r}")
 
 
-@dataclass(frozen=True)
-class _Entry:
-    """One controller as the runner sees it: ``source`` is an instance or a factory."""
-
-    name: str
-    source: Any
-    observation: str
-    spec: dict
-    key: str | None  # resume key; None: not resumable (nothing says what the controller is)
-    period: float | None
-
-
-def _is_instance(obj: Any) -> bool:
-    return isinstance(obj, Controller) and not isinstance(obj, ControllerSpec)
-
-
-def _observation(obj: Any) -> str:
-    # A controller (or a class, or a functools.partial of one) may say what it looks at.
-    obs = getattr(obj, "observation", None) or getattr(getattr(obj, "func", None), "observation", None)
-    if obs in ("image", "state"):
-        return obs
-    kind = getattr(obj, "kind", None)
-    if kind in LEARNED_KINDS:
-        return method(controller_name(kind)).observation
-    return "image"  # unknown: render; the episode is the same either way
-
-
-def _period(obj: Any) -> float | None:
-    period = getattr(obj, "control_period", None)
-    return None if period is None else float(period)
-
-
-def _check_period(name: str, period: float | None, suite: SuiteConfig) -> None:
-    if period is not None and not math.isclose(period, suite.dt, rel_tol=1e-9, abs_tol=1e-12):
-        raise EvaluationError(f"controller {name!r} runs at dt {period} s, the suite steps at dt {suite.dt} s; "
-                              f"build it for the suite's dt (or change --dt)")
-
-
-def run_key(describe: dict, suite: SuiteConfig) -> str:
-    """Identifies an episode result: same controller (checkpoint bytes included), same suite."""
-    blob = json.dumps({"spec": describe, "suite": suite.describe(), "record": RECORD_VERSION}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _entries(controllers: Controllers, suite: SuiteConfig, device: str = "cpu") -> list[_Entry]:
-    items: list[tuple[object, object]]
-    if isinstance(controllers, Mapping):
-        items = list(controllers.items())
-    else:
-        items = [(getattr(c, "name", None), c) for c in controllers]
-    if not items:
-        raise EvaluationError("no controllers to evaluate")
-    out = []
-    for name, obj in items:
-        if not (isinstance(name, str) and name):
-            raise EvaluationError(f"controllers need names (a mapping name -> controller), got {name!r}")
-        if isinstance(obj, ControllerSpec):
-            spec = obj if obj.name == name else dataclasses.replace(obj, name=name)
-            if spec.checkpoint and spec.device != device:  # a learned controller: its network on the device
-                spec = dataclasses.replace(spec, device=device)
-            if spec.base == "nmpc" and suite.obstacles is not None and not spec.obstacle_slots:
-                spec = dataclasses.replace(spec, obstacle_slots=suite.obstacles.count)  # the expert sees them
-            describe = spec.describe()
-            out.append(_Entry(name, spec, spec.observation, describe, run_key(describe, suite), spec.control_period))
-        elif _is_instance(obj) or callable(obj):
-            describe_fn = getattr(obj, "describe", None)
-            described = describe_fn() if callable(describe_fn) else None
-            # What it is: the class of an instance, the class or function a factory calls.
-            kind = getattr(obj, "func", obj) if not _is_instance(obj) else type(obj)
-            desc = {"name": name, "type": f"{kind.__module__}.{getattr(kind, '__qualname__', repr(kind))}",
-                    **(described or {})}
-            out.append(_Entry(name, obj, _observation(obj), desc,
-                              run_key(desc, suite) if described is not None else None,
-                              _period(obj) if _is_instance(obj) else None))
-        else:
-            raise EvaluationError(f"controller {name!r}: expected a Controller (reset, act) or a factory "
-                                  f"returning one, got {type(obj).__name__}")
-    names = [e.name for e in out]
-    if len(set(names)) != len(names):
-        raise EvaluationError(f"controller names must be unique, got {names}")
-    return out
-
-
 # --------------------------------------------------------------------------- workers
 
 _W: dict = {}
@@ -208,7 +127,7 @@ _W: dict = {}
 Task = tuple[int, tuple[int, ...]]
 
 
-def _init_worker(entries: list[_Entry], suite: SuiteConfig, record_episodes: int, batch: int = 0) -> None:
+def _init_worker(entries: list[Entry], suite: SuiteConfig, record_episodes: int, batch: int = 0) -> None:
     """``batch``: episodes per lockstep chunk (0: the per-episode runner)."""
     # Batch-1 control steps: torch's intra-op threads only add overhead.
     torch.set_num_threads(1)
@@ -222,11 +141,11 @@ def _controller(si: int) -> tuple[Controller, bool]:
     entry = _W["entries"][si]
     first = si not in _W["controllers"]
     if first:
-        ctrl = entry.source if _is_instance(entry.source) else entry.source()
+        ctrl = entry.source if is_instance(entry.source) else entry.source()
         if not isinstance(ctrl, Controller):
             raise EvaluationError(f"controller {entry.name!r}: its factory returned {type(ctrl).__name__}, "
                                   f"not a Controller")
-        _check_period(entry.name, _period(ctrl), _W["suite"])
+        check_period(entry.name, period_of(ctrl), _W["suite"])
         _W["controllers"][si] = ctrl
         _W["batched"][si] = batched(ctrl) if _W["lockstep"] else None
     return _W["controllers"][si], first
@@ -262,11 +181,11 @@ def _run_task(task: Task) -> list[tuple[int, int, dict]]:
     return [(si, ei, rec) for ei, rec in zip(eis, recs)]
 
 
-def _lockstep_capable(entry: _Entry) -> bool:
+def _lockstep_capable(entry: Entry) -> bool:
     """Whether ``entry`` has a batched form (decided before any worker builds it)."""
     if isinstance(entry.source, ControllerSpec):
         return entry.source.base not in ("nmpc", "cbf-clf")
-    return _is_instance(entry.source) and batched(entry.source) is not None
+    return is_instance(entry.source) and batched(entry.source) is not None
 
 
 # --------------------------------------------------------------------------- resume
@@ -311,14 +230,14 @@ def evaluate(controllers: Controllers, suite: SuiteConfig, config: EvaluateConfi
     return out
 
 
-def _checked_entries(controllers: Controllers, suite: SuiteConfig, cfg: EvaluateConfig, device: str) -> list[_Entry]:
+def _checked_entries(controllers: Controllers, suite: SuiteConfig, cfg: EvaluateConfig, device: str) -> list[Entry]:
     """The controllers as entries, every check that needs no episode done (names, periods,
     checkpoints and their image sizes, record_episodes)."""
-    entries = _entries(controllers, suite, device)
+    entries = controller_entries(controllers, suite, device)
     if cfg.record_episodes > suite.episodes:
         raise EvaluationError(f"record_episodes must be an int in [0, {suite.episodes}], got {cfg.record_episodes!r}")
     for e in entries:
-        _check_period(e.name, e.period, suite)
+        check_period(e.name, e.period, suite)
     cam = suite.env_config(render=True).camera
     check_specs([e.source for e in entries if isinstance(e.source, ControllerSpec)], (cam.height, cam.width))
     return entries
@@ -335,7 +254,7 @@ def _prepare_output(cfg: EvaluateConfig) -> Path | None:
     return partial
 
 
-def _finished(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+def _finished(entries: list[Entry], suite: SuiteConfig, cfg: EvaluateConfig,
               partial: Path | None) -> dict[tuple[int, int], dict]:
     """The episode records ``{(controller, episode): record}`` the sidecar already holds."""
     results: dict[tuple[int, int], dict] = {}
@@ -352,7 +271,7 @@ def _finished(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
     return results
 
 
-def _plan(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+def _plan(entries: list[Entry], suite: SuiteConfig, cfg: EvaluateConfig,
           results: dict[tuple[int, int], dict]) -> tuple[list[Task], int]:
     """The tasks still to run and the workers to run them on.
 
@@ -379,7 +298,7 @@ def _plan(entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
     return tasks, workers
 
 
-def _run(tasks: list[Task], workers: int, entries: list[_Entry], suite: SuiteConfig, cfg: EvaluateConfig,
+def _run(tasks: list[Task], workers: int, entries: list[Entry], suite: SuiteConfig, cfg: EvaluateConfig,
          results: dict[tuple[int, int], dict], partial: Path | None) -> None:
     """Run ``tasks`` here or on the workers; each finished episode goes into ``results`` and
     the sidecar as it arrives."""
