@@ -5,6 +5,8 @@ policy config) with fields overridden per variant, then scores RMSE d, mu, kappa
 data's test (and validation) split, and the perception frames' validation split, single-frame and through the LSTM (8-frame windows), by |d|
 bin and road marking. One JSON line per variant is appended to ``--out``.
 
+A dotted field sets a nested config field (``policy.backbone.readout=keypoints``).
+
 usage: python scripts/perception_variants.py RUN NAME[:field=value,...] [...] --out results.jsonl
        [--seed K] [--save DIR]   (RUN: a demo or study run folder with data/ and perception-frames/)
 """
@@ -38,6 +40,21 @@ def parse(spec: str) -> tuple[str, dict]:
     return name, fields
 
 
+def replaced(obj, fields: dict):
+    """``obj`` (a dataclass) with ``fields`` replaced; a dotted name replaces a nested field."""
+    top: dict = {}
+    nested: dict[str, dict] = {}
+    for key, value in fields.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            top[head] = value
+    for head, sub in nested.items():
+        top[head] = replaced(getattr(obj, head), sub)
+    return dataclasses.replace(obj, **top)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run")
@@ -54,7 +71,7 @@ def main() -> None:
     pval = load_frames(run / "perception-frames", "val")
     for spec in args.variants:
         name, fields = parse(spec)
-        cfg = dataclasses.replace(base, **fields)
+        cfg = replaced(base, fields)
         t0 = time.process_time()
         net, record, _ = fit(cfg, frames if cfg.frames else None, expert if cfg.data else None)
         cpu_s = time.process_time() - t0

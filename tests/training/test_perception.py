@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from attclf.data.config import perception_tiny_preset
-from attclf.data.perception import generate_perception, load_frames
+from attclf.data.perception import FrameSet, generate_perception, load_frames
 from attclf.policies.backbone import BackboneConfig
 from attclf.policies.heads import HeadConfig
 from attclf.policies.policies import PolicyConfig, build_policy
@@ -22,6 +22,7 @@ from attclf.training.perception import (
     estimates,
     estimator,
     fit,
+    frame_sampler,
     freeze_perceived,
     load_perception,
     perception_loss,
@@ -182,6 +183,27 @@ def test_windows_never_cross_a_road(frames):
     assert torch.all(fs.road[starts] == fs.road[starts + 3])
 
 
+def _frame_set(n: int, unmarked: int) -> FrameSet:
+    visible = torch.ones(n, dtype=torch.bool)
+    visible[:unmarked] = False
+    state = torch.zeros(n, 6)
+    state[:, TARGETS[0]] = torch.arange(n, dtype=torch.float32)  # the frame's index, to find it again
+    return FrameSet(torch.zeros(n, 3, 2, 2, dtype=torch.uint8), state, visible, torch.arange(n))
+
+
+def test_an_unmarked_share_draws_that_share_from_roads_without_a_line():
+    fs = _frame_set(1000, 50)
+    gen = torch.Generator().manual_seed(0)
+    for share, lo, hi in ((0.0, 0.035, 0.065), (0.3, 0.27, 0.33)):
+        _, target = frame_sampler(fs, share)(4000, gen)
+        rows = target[:, 0].long()
+        got = float((~fs.lane_visible[rows]).float().mean())
+        assert lo < got < hi, (share, got)
+        assert len(torch.unique(rows)) > 500  # uniform within each group, not a few frames
+    with pytest.raises(ValueError, match="without"):
+        frame_sampler(_frame_set(10, 0), 0.2)
+
+
 def test_bad_configs_are_errors():
     with pytest.raises(ValueError, match="sensors"):
         PerceptionConfig(frames="x", policy=PolicyConfig())
@@ -193,6 +215,8 @@ def test_bad_configs_are_errors():
         PerceptionConfig(frames="x", policy=POLICY, window_weight=-1.0)
     with pytest.raises(ValueError, match="windows_from"):
         PerceptionConfig(frames="x", policy=POLICY, windows_from=1.0)
+    with pytest.raises(ValueError, match="unmarked_share"):
+        PerceptionConfig(frames="x", policy=POLICY, unmarked_share=1.0)
     with pytest.raises(ValueError, match="variance_grad"):
         PerceptionConfig(frames="x", policy=POLICY, variance_grad="none")  # type: ignore[arg-type]
 

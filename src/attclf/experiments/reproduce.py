@@ -102,18 +102,27 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
     print(f"[reproduce] {'perception stages and ' * pretrained}state-policy trainings: {len(todo)} task(s) ...",
           flush=True)
 
+    from tqdm import tqdm
+
+    # A perception stage runs for minutes with nothing to print; the bar counts finished tasks.
+    bar = tqdm(total=len(todo), desc="stages", unit="task", disable=cfg.preset == "tiny")
+
     def record(task: tuple, info: dict) -> None:
         name = _task_stage(task)
         stages.finish(name, info.pop("seconds"), info)
-        print(f"[reproduce] {name}: {(stages.record(name) or {}).get('seconds')} s", flush=True)
+        bar.update(1)
+        bar.write(f"[reproduce] {name}: {(stages.record(name) or {}).get('seconds')} s")
 
-    if cfg.workers <= 1:
-        for t in todo:
-            record(t, _perception_task(t))
-        return
-    run_tasks(_perception_task, todo, init=torch.set_num_threads, init_args=(1,), workers=min(cfg.workers, len(todo)),
-              on_result=record, backend=cfg.backend, address=cfg.address or None, what="task",
-              label=_task_stage)
+    try:
+        if cfg.workers <= 1:
+            for t in todo:
+                record(t, _perception_task(t))
+            return
+        run_tasks(_perception_task, todo, init=torch.set_num_threads, init_args=(1,),
+                  workers=min(cfg.workers, len(todo)), on_result=record, backend=cfg.backend,
+                  address=cfg.address or None, what="task", label=_task_stage)
+    finally:
+        bar.close()
 
 
 def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:

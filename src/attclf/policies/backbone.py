@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import cast
+from typing import Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -40,6 +40,11 @@ class BackboneConfig:
         pool: rows and columns of the average pooling after the last convolution. A global
             average (1, 1) throws away *where* the lane lines are, which is what the lateral
             offset is (the networks then learn nothing about d); a coarse grid keeps it.
+        readout: how the last feature map becomes a vector: ``"pool"``, the average pooling
+            above (the paper's), ``channels[-1] * pool[0] * pool[1]`` features; ``"keypoints"``,
+            a spatial softmax per channel (Levine et al. 2016), the expected image position
+            ``(x, y)`` in ``[-1, 1]`` of each channel's activation, ``2 * channels[-1]``
+            features, with one learned softmax temperature.
         lstm_hidden: LSTM hidden units.
     """
 
@@ -51,6 +56,7 @@ class BackboneConfig:
     min_feature: int = 4
     groups: int = 4
     pool: tuple[int, int] = (2, 5)
+    readout: Literal["pool", "keypoints"] = "pool"
     lstm_hidden: int = 64
 
     def __post_init__(self) -> None:
@@ -70,6 +76,8 @@ class BackboneConfig:
             raise ValueError(f"BackboneConfig.groups={self.groups} must divide every channel count {self.channels}")
         if len(self.pool) != 2 or min(self.pool) < 1:
             raise ValueError(f"BackboneConfig.pool must be two positive sizes, got {self.pool}")
+        if self.readout not in ("pool", "keypoints"):
+            raise ValueError(f"BackboneConfig.readout must be 'pool' or 'keypoints', got {self.readout!r}")
         if self.lstm_hidden < 1:
             raise ValueError(f"BackboneConfig.lstm_hidden must be >= 1, got {self.lstm_hidden}")
 
@@ -124,7 +132,12 @@ class ConvEncoder(nn.Module):
             c_in = c_out
         self.layers = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(config.pool)
-        self.out_dim = c_in * config.pool[0] * config.pool[1]
+        if config.readout == "keypoints":
+            # log of the spatial softmax's inverse temperature (learned; 1 at start)
+            self.log_alpha = nn.Parameter(torch.zeros(()))
+            self.out_dim = 2 * c_in
+        else:
+            self.out_dim = c_in * config.pool[0] * config.pool[1]
         self.autocast_dtype: torch.dtype | None = None
         self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # Module.to takes memory_format; torch's overloads omit it
 
@@ -148,7 +161,20 @@ class ConvEncoder(nn.Module):
         for conv, norm, _ in blocks:
             x = F.conv2d(x, conv.weight, conv.bias, conv.stride, conv.padding)
             x = F.group_norm(x, norm.num_groups, norm.weight, norm.bias, norm.eps).relu_()
+        if cfg.readout == "keypoints":
+            return spatial_softmax(x, self.log_alpha.exp())
         return F.adaptive_avg_pool2d(x, self.config.pool).flatten(1)
+
+
+def spatial_softmax(x: Tensor, alpha: Tensor) -> Tensor:
+    """Keypoints of a feature map ``x (N, C, h, w)``: per channel the softmax of ``alpha * x``
+    over the ``h * w`` positions, and the expected position under it, ``(N, 2C)`` as
+    ``(x_1..x_C, y_1..y_C)`` in ``[-1, 1]`` (left/top -1; cell centres, so a 1-wide axis reads 0)."""
+    N, C, h, w = x.shape
+    prob = torch.softmax(alpha * x.reshape(N, C, h * w), dim=-1).view(N, C, h, w)
+    xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=prob.dtype) if w > 1 else prob.new_zeros(1)
+    ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=prob.dtype) if h > 1 else prob.new_zeros(1)
+    return torch.cat([(prob.sum(2) * xs).sum(-1), (prob.sum(3) * ys).sum(-1)], dim=1)
 
 
 class CNNLSTM(nn.Module):

@@ -63,6 +63,11 @@ class PerceptionConfig:
         steps: Adam steps.
         batch_size: single frames per step.
         expert_share: share of each batch's single frames drawn from the expert frames.
+        unmarked_share: share of the perception frames' draws taken from roads whose scene
+            draws no lane line (:func:`attclf.data.perception.lane_visibility`); 0 keeps their
+            share in the frames (about 7 % of roads). They are rare, and where the shoulder
+            differs from the asphalt the road edge is still in the image; a larger share trains
+            that cue (the test split is untouched).
         windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
             through the LSTM from the zero state like imitation's.
         seq_len: frames per window.
@@ -88,6 +93,7 @@ class PerceptionConfig:
     steps: int = 1200
     batch_size: int = 64
     expert_share: float = 0.25
+    unmarked_share: float = 0.0
     windows: int = 0
     seq_len: int = 8
     window_weight: float = 1.0
@@ -109,6 +115,8 @@ class PerceptionConfig:
             raise ValueError(f"PerceptionConfig.windows must be an integer >= 0, got {self.windows!r}")
         if not 0.0 <= self.expert_share <= 1.0:
             raise ValueError(f"PerceptionConfig.expert_share must be in [0, 1], got {self.expert_share!r}")
+        if not 0.0 <= self.unmarked_share < 1.0:
+            raise ValueError(f"PerceptionConfig.unmarked_share must be in [0, 1), got {self.unmarked_share!r}")
         if not self.frames and self.expert_share < 1.0:
             raise ValueError("PerceptionConfig: without perception frames, expert_share must be 1")
         if not self.data and (self.expert_share > 0.0 or self.windows):
@@ -233,6 +241,7 @@ def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
     n_expert = round(cfg.batch_size * cfg.expert_share) if frames is not None else cfg.batch_size
     n_expert = n_expert if expert is not None else 0
     n_frames = cfg.batch_size - n_expert
+    draw = frame_sampler(frames, cfg.unmarked_share) if frames is not None else None
     history: list[dict] = []
     t1 = time.perf_counter()
     for step in range(cfg.steps):
@@ -240,8 +249,8 @@ def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
         for g in opt.param_groups:
             g["lr"] = lr
         parts = []
-        if n_frames and frames is not None:
-            parts.append(_sample(frames, n_frames, gen))
+        if n_frames and draw is not None:
+            parts.append(draw(n_frames, gen))
         if n_expert and expert is not None:
             parts.append(_sample(expert, n_expert, gen))
         image = torch.cat([p[0] for p in parts])[:, None]
@@ -287,6 +296,29 @@ def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, rec
 def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
     idx = torch.randint(len(fs), (n,), generator=gen)
     return fs.image[idx], fs.state[idx][:, TARGETS]
+
+
+def frame_sampler(fs: FrameSet, unmarked_share: float):
+    """``draw(n, gen) -> (image, target)`` of ``n`` frames of ``fs``: uniform over its frames
+    (``unmarked_share`` 0), else each frame from a road without a lane line with probability
+    ``unmarked_share``, uniform within each group. Raises ``ValueError`` when a share is asked
+    of frames that have no such road."""
+    if not unmarked_share:
+        return lambda n, gen: _sample(fs, n, gen)
+    unmarked = torch.nonzero(~fs.lane_visible).flatten()
+    marked = torch.nonzero(fs.lane_visible).flatten()
+    if not len(unmarked) or not len(marked):
+        raise ValueError(f"PerceptionConfig.unmarked_share={unmarked_share} needs frames of roads with and "
+                         f"without a lane line; the perception frames have {len(unmarked)} without, "
+                         f"{len(marked)} with")
+
+    def draw(n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
+        pick = torch.rand(n, generator=gen) < unmarked_share
+        idx = torch.where(pick, unmarked[torch.randint(len(unmarked), (n,), generator=gen)],
+                          marked[torch.randint(len(marked), (n,), generator=gen)])
+        return fs.image[idx], fs.state[idx][:, TARGETS]
+
+    return draw
 
 
 # ---------------------------------------------------------------------- initialising policies
