@@ -9,13 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.data.config import perception_tiny_preset
-from attclf.data.perception import FrameSet, generate_perception, load_frames
-from attclf.policies.backbone import BackboneConfig
-from attclf.policies.heads import HeadConfig
-from attclf.policies.policies import PolicyConfig, build_policy
-from attclf.training.config import TrainingError
-from attclf.training.loop import start_from_perception
+from attclf.data.perception import FrameSet, load_frames
+from attclf.policies.policies import PolicyConfig
 from attclf.training.perception import (
     TARGETS,
     PerceptionConfig,
@@ -23,23 +18,12 @@ from attclf.training.perception import (
     estimator,
     fit,
     frame_sampler,
-    freeze_perceived,
-    load_perception,
     perception_loss,
     train_perception,
     window_starts,
 )
 
-POLICY = PolicyConfig(backbone=BackboneConfig(height=16, width=32, lstm_hidden=16),
-                      heads=HeadConfig(sensors_to_estimates=False, hidden=(8, 8)))
-
-
-@pytest.fixture(scope="module")
-def frames(tmp_path_factory) -> str:
-    cfg = dataclasses.replace(perception_tiny_preset(), output=str(tmp_path_factory.mktemp("p") / "frames"),
-                              roads=4, frames_per_road=16, split=(0.5, 0.5, 0.0), seed=500_004)
-    generate_perception(cfg)
-    return cfg.output
+from .conftest import POLICY
 
 
 def test_the_variance_term_never_pulls_on_the_mean():
@@ -108,72 +92,6 @@ def test_training_fits_the_frames_and_writes_its_record(frames, tmp_path):
     saved = json.loads((tmp_path / "pt" / "perception.json").read_text())
     assert saved["steps"] == 120 and saved["history"][-1]["lr"] < 1e-4  # cosine decay to 0
     assert record["val_expert"]["all"]["n"] > 0
-
-
-def test_a_policy_starts_with_the_estimators_backbone_and_heads(frames, tmp_path):
-    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
-                           steps=2, batch_size=4)
-    train_perception(cfg)
-    path = tmp_path / "pt" / "perception.pt"
-    src = estimator(cfg)
-    src.load_state_dict(torch.load(path, weights_only=True)["model"])
-    image = load_frames(frames, "all").image[:5, None]
-    want, _ = estimates(src, image)
-    for kind in ("e2e_clf", "e2e_clf_uref", "att_clf_image"):
-        torch.manual_seed(123)
-        net = build_policy(dataclasses.replace(POLICY, kind=kind))
-        assert load_perception(net, path) == ["d", "mu", "kappa"]
-        got, _ = estimates(net, image)
-        torch.testing.assert_close(got, want)
-    v = build_policy(dataclasses.replace(POLICY, kind="v_e2e"))
-    assert load_perception(v, path) == []
-    for k, t in v.backbone.state_dict().items():
-        assert torch.equal(t, src.backbone.state_dict()[k]), k
-    other = build_policy(dataclasses.replace(POLICY, kind="e2e_clf",
-                                             backbone=dataclasses.replace(POLICY.backbone, lstm_hidden=8)))
-    with pytest.raises(ValueError, match="does not fit"):
-        load_perception(other, path)
-    train_cfg = __import__("attclf.training.config", fromlist=["TrainConfig"]).TrainConfig(
-        perception=str(tmp_path / "missing.pt"))
-    with pytest.raises(TrainingError, match="no such perception.pt"):
-        start_from_perception(v, train_cfg, None, False)
-
-
-def test_a_frozen_stage_stays_fixed_while_the_other_heads_learn(frames):
-    torch.manual_seed(0)
-    net = build_policy(dataclasses.replace(POLICY, kind="att_clf_image"))
-    assert freeze_perceived(net) == ["d", "mu", "kappa"]
-    before = {k: v.clone() for k, v in net.state_dict().items()}
-    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
-    image = load_frames(frames, "all").image[:4, None]
-    from attclf.policies.policies import PolicyInputs
-
-    out = net(PolicyInputs(sensors=torch.ones(4, 1, 2), image=image))
-    (out.u.square().sum() + sum(getattr(out.heads, f).square().sum() for f in ("d_mean", "mu_mean", "kappa_mean"))
-     ).backward()
-    opt.step()
-    after = net.state_dict()
-    for k in before:
-        if k.startswith("backbone"):
-            assert torch.equal(before[k], after[k]), k
-    names, h0 = net.mlp.names, net.mlp.hidden[0]
-    moved = {name for i, name in enumerate(names)
-             if not torch.equal(before["mlp.first.weight"][i * h0:(i + 1) * h0],
-                                after["mlp.first.weight"][i * h0:(i + 1) * h0])}
-    assert moved and not moved & {"d", "mu", "kappa"}, moved
-    for k in ("mlp.weights.1", "mlp.biases.1"):
-        for name in ("d", "mu", "kappa"):
-            assert torch.equal(before[k][names.index(name)], after[k][names.index(name)]), (k, name)
-    assert freeze_perceived(build_policy(dataclasses.replace(POLICY, kind="v_e2e"))) == []
-
-
-def test_freezing_needs_a_stage_and_no_weight_decay():
-    from attclf.training.config import TrainConfig, TrainConfigError
-
-    with pytest.raises(TrainConfigError, match="needs --perception"):
-        TrainConfig(freeze_perception=True)
-    with pytest.raises(TrainConfigError, match="weight-decay"):
-        TrainConfig(freeze_perception=True, perception="p.pt", weight_decay=1e-4)
 
 
 def test_windows_never_cross_a_road(frames):

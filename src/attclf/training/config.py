@@ -74,7 +74,7 @@ class TrainConfig:
             then. Image policies only; ignored on resume (the weights are in ``last.pt``).
         freeze_perception: with ``perception``, what the stage trained stays fixed in the
             policies that estimate the state: the backbone (CNN + LSTM) and the d, mu, kappa
-            heads (:func:`attclf.training.perception.freeze_perceived`); imitation trains the
+            heads (:func:`attclf.training.perception_init.freeze_perceived`); imitation trains the
             other heads on the stage's features. V-E2E (no estimate heads) trains its backbone
             either way.
         teacher: an att-CLF (state) ``best.pt`` whose attention and u_ref at the true state

@@ -214,7 +214,7 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
                 print(f"[{cfg.policy.kind}] warm-up: {warm['steps']} steps, L2 {warm['loss']:.4f} "
                       f"({warm['seconds']:.0f} s)")
         if cfg.freeze_perception and cfg.policy.uses_image:
-            from attclf.training.perception import freeze_perceived
+            from attclf.training.perception_init import freeze_perceived
 
             freeze_perceived(net)
         for epoch in range(start_epoch, cfg.epochs):
@@ -275,8 +275,8 @@ def _train(cfg: TrainConfig, train_set: Windows, val_set: Windows, ranks: Ranks,
 
 
 def start_from_perception(net: PolicyNet, cfg: TrainConfig, logger: RunLogger | None, progress: bool) -> None:
-    """Load the perception stage's weights into ``net`` (:func:`attclf.training.perception.load_perception`)."""
-    from attclf.training.perception import load_perception
+    """Load the perception stage's weights into ``net`` (:func:`attclf.training.perception_init.load_perception`)."""
+    from attclf.training.perception_init import load_perception
 
     if not Path(cfg.perception).is_file():
         raise TrainingError(f"--perception {cfg.perception!r}: no such perception.pt (run the perception stage first)")
