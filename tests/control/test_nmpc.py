@@ -249,9 +249,9 @@ def test_ctrl_c_during_a_solve_is_delivered(sigint_raises):
 
 
 def test_deferred_interrupt_runs_the_previous_handler_after_the_block(sigint_raises):
-    from attclf.control.nmpc import _interrupts_deferred
+    from attclf.control.nmpc_problem import interrupts_deferred
 
-    with pytest.raises(KeyboardInterrupt), _interrupts_deferred():
+    with pytest.raises(KeyboardInterrupt), interrupts_deferred():
         signal.raise_signal(signal.SIGINT)  # recorded, not raised, inside the block
         reached = True
     assert reached

@@ -25,23 +25,24 @@ says so, so that a dataset never stores an unflagged failed label.
 
 from __future__ import annotations
 
-import contextlib
-import math
-import signal
-import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
 
-import casadi as ca
 import numpy as np
 
-from attclf.clf.barrier import OBSTACLE_DIM, POWER, Footprint, inflate
+from attclf.clf.barrier import OBSTACLE_DIM, Footprint, inflate
 from attclf.control.base import Observation
-from attclf.control.casadi_model import kappa_table, rk4
 from attclf.control.nmpc_config import FallbackName, NMPCConfig, NMPCCounters, NMPCStatus
-from attclf.dynamics import CONTROL_DIM, MU, STATE_DIM, U_A, U_OMEGA, D, S, V, VehicleParams
+from attclf.control.nmpc_problem import (
+    NO_OBSTACLE,
+    P_HEAD,
+    Workspace,
+    build_problem,
+    interrupts_deferred,
+    join_plan,
+    split_plan,
+)
+from attclf.dynamics import CONTROL_DIM, STATE_DIM, S, V, VehicleParams
 
 
 @dataclass
@@ -55,192 +56,7 @@ class _Plan:
     used: int = 0
 
 
-@dataclass
-class _Problem:
-    solver: ca.Function
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    window: int
-    ng_stage: int
-
-
-@contextlib.contextmanager
-def _interrupts_deferred() -> Iterator[None]:
-    """Hold SIGINT back while CasADi runs and deliver it afterwards.
-
-    CasADi runs Python's signal handlers from inside a solve or a build and then clears the
-    ``KeyboardInterrupt`` they raise, so a Ctrl-C there would be lost. Here the handler only
-    records the signal; the previous handler runs once CasADi has returned. Outside the main
-    thread, or where SIGINT is ignored or left to the OS, nothing changes.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.getsignal(signal.SIGINT)
-    if not callable(previous):
-        yield
-        return
-    pending: list = []
-    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(frame))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if pending:
-        previous(signal.SIGINT, pending[0])
-
-
-class _Workspace:
-    """The solver's inputs and outputs as NumPy arrays bound to a CasADi ``FunctionBuffer``.
-
-    Calling the solver with NumPy arrays converts every element to and from ``DM`` (about
-    0.5 ms a step for the ~600 numbers in and out); the buffer reads and writes these arrays
-    in place. Inputs are refilled completely before every call and outputs copied out after
-    it, so nothing here carries state from one step to the next.
-    """
-
-    def __init__(self, pb: _Problem) -> None:
-        f = pb.solver
-        self.inputs = {f.name_in(i): np.zeros(f.size1_in(i)) for i in range(f.n_in())}
-        self.outputs = {f.name_out(i): np.zeros(f.size1_out(i)) for i in range(f.n_out())}
-        self.inputs["lbg"][:], self.inputs["ubg"][:] = pb.lbg, pb.ubg
-        self.buffer, self._eval = f.buffer()
-        # (casadi's stub asks for a size the binding reads from the buffer, and for a Buffer
-        # where it takes any memoryview)
-        for i, a in enumerate(self.inputs.values()):
-            self.buffer.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
-        for i, a in enumerate(self.outputs.values()):
-            self.buffer.set_res(i, memoryview(a))  # type: ignore[call-arg, arg-type]
-
-    def solve(self) -> dict:
-        """Run the solver on :attr:`inputs`; returns its stats (``success`` false if it returned an error)."""
-        with _interrupts_deferred():
-            self._eval()
-        stats = self.buffer.stats()
-        if self.buffer.ret() != 0:
-            stats["success"] = False
-        return stats
-
-
-# Decision vector layout w = (x_0, u_0, x_1, u_1, ..., x_{N-1}, u_{N-1}, x_N): stage-interleaved,
-# so the KKT matrix is banded; x_0 is pinned to x(t) by its bounds. Constraints g, per k:
-# the shooting gap x_{k+1} - RK4(x_k, u_k) (5), the singularity margin at x_{k+1} (1), then one
-# collision row per obstacle slot at x_{k+1} (NMPCConfig.max_obstacles).
-_NXU = STATE_DIM + CONTROL_DIM
-_P_HEAD = CONTROL_DIM + 1
-# An unused obstacle slot: far behind the start of every road, unit size.
-_NO_OBSTACLE = np.array([-1e4, 0.0, 1.0, 1.0])
 _WINDOW_ATTEMPTS = 3
-
-
-def _split(w: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decision vector ``(n_w,)`` to ``X (N+1, 5)``, ``U (N, 2)``."""
-    body = w[: N * _NXU].reshape(N, _NXU)
-    X = np.vstack((body[:, :STATE_DIM], w[N * _NXU:][None, :]))
-    return X, body[:, STATE_DIM:].copy()
-
-
-def _join(X: np.ndarray, U: np.ndarray) -> np.ndarray:
-    return np.concatenate((np.hstack((X[:-1], U)).ravel(), X[-1]))
-
-
-def _window_size(cfg: NMPCConfig, params: VehicleParams) -> int:
-    # One step of the fastest car (sdot exceeds v by 1/(1 - d kappa) <= 1.25 on a 4 m road with
-    # |kappa| <= 0.1), plus the margin
-    # on both sides that the solution may move away from the guess the window was placed on.
-    reach = 1.3 * params.v_max * cfg.dt + 2 * cfg.kappa_margin
-    return int(math.ceil(reach / cfg.kappa_step)) + 2
-
-
-def _build(cfg: NMPCConfig, params: VehicleParams) -> _Problem:
-    N, dt = cfg.N, cfg.dt
-    m = _window_size(cfg, params)
-    w = ca.SX.sym("w", N * _NXU + STATE_DIM)
-    # p = (u_prev (2), v_target, origins (N), tables (N*m)): step k looks the
-    # curvature up in its own window of m samples, kappa(origin_k + j*h), j < m.
-    # ... then the grown obstacles (K*4) = (s_o, d_o, a_s, a_d) per slot.
-    K = cfg.max_obstacles
-    p = ca.SX.sym("p", _P_HEAD + N + N * m + K * OBSTACLE_DIM)
-    u_prev, v_ref = p[:CONTROL_DIM], p[CONTROL_DIM]
-    origins = p[_P_HEAD:_P_HEAD + N]
-    tables = p[_P_HEAD + N:_P_HEAD + N + N * m]
-    obstacles = p[_P_HEAD + N + N * m:]
-
-    xs = [w[k * _NXU:k * _NXU + STATE_DIM] for k in range(N + 1)]
-    us = [w[k * _NXU + STATE_DIM:(k + 1) * _NXU] for k in range(N)]
-    residuals = []  # r with cost = sum r^2; each r is linear in w
-    g = []
-    u_last = u_prev
-    sq = math.sqrt(dt)
-    for k in range(N):
-        x, u = xs[k], us[k]
-
-        def kappa_fn(s, k=k):
-            return kappa_table(s, origins[k], cfg.kappa_step, tables[k * m:(k + 1) * m])
-
-        residuals += [sq * math.sqrt(cfg.w_d) * x[D], sq * math.sqrt(cfg.w_mu) * x[MU],
-                      sq * math.sqrt(cfg.w_v) * (x[V] - v_ref),
-                      sq * math.sqrt(cfg.w_u_a) * u[U_A], sq * math.sqrt(cfg.w_u_omega) * u[U_OMEGA],
-                      sq * math.sqrt(cfg.w_du_a) * (u[U_A] - u_last[U_A]) / dt,
-                      sq * math.sqrt(cfg.w_du_omega) * (u[U_OMEGA] - u_last[U_OMEGA]) / dt]
-        u_last = u
-        nxt = xs[k + 1]
-        g.append(nxt - rk4(x, u, dt, kappa_fn, params))
-        g.append(1 - nxt[D] * kappa_fn(nxt[S]))
-        for j in range(K):
-            s_o, d_o, a_s, a_d = (obstacles[j * OBSTACLE_DIM + i] for i in range(OBSTACLE_DIM))
-            # b of attclf.clf.barrier; the 1e-12 keeps the root differentiable at the centre.
-            norm_p = ((nxt[S] - s_o) / a_s) ** POWER + ((nxt[D] - d_o) / a_d) ** POWER + 1e-12
-            g.append(norm_p ** (1.0 / POWER) - 1)
-    xN = xs[N]
-    residuals += [math.sqrt(cfg.wN_d) * xN[D], math.sqrt(cfg.wN_mu) * xN[MU],
-                  math.sqrt(cfg.wN_v) * (xN[V] - v_ref)]
-    r = ca.vertcat(*residuals)
-    f = ca.sumsqr(r)
-    g_all = ca.vertcat(*g)
-
-    inf = np.inf
-    d_max = cfg.d_max or inf
-    x_lo = np.array([-inf, -d_max, -inf, params.v_min, -params.delta_max])
-    x_hi = np.array([inf, d_max, inf, params.v_max, params.delta_max])
-    u_lo = np.array([-params.u_a_max, -params.u_omega_max])
-    u_hi = -u_lo
-    # x_0's bounds are set to x(t) at each step (see act).
-    lbx = np.concatenate([np.concatenate((x_lo, u_lo)) for k in range(N)] + [x_lo])
-    ubx = np.concatenate([np.concatenate((x_hi, u_hi)) for k in range(N)] + [x_hi])
-    lbg = np.tile(np.r_[np.zeros(STATE_DIM), params.singularity_margin, np.zeros(K)], N)
-    ubg = np.tile(np.r_[np.zeros(STATE_DIM), inf, np.full(K, inf)], N)
-
-    nlp = {"x": w, "p": p, "f": f, "g": g_all}
-    common: dict[str, Any] = {"print_time": False}
-    if cfg.jit:
-        # Compiles the NLP's functions (mostly the constraint Jacobian) to C with the system
-        # compiler; CasADi's SX virtual machine is otherwise about half the solve time.
-        common.update(jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False})
-    if cfg.solver == "ipopt":
-        opts: dict[str, Any] = {**common, "ipopt": {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": cfg.tol,
-                                    "warm_start_init_point": "yes" if cfg.warm_start else "no",
-                                    "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
-                                    "warm_start_slack_bound_push": 1e-9, "mu_init": 1e-3 if cfg.warm_start else 0.1}}
-        solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-    else:
-        # Gauss-Newton: Hessian of the Lagrangian ~ lam_f * 2 J_r' J_r, constant here.
-        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g_all.numel())
-        J = ca.jacobian(r, w)
-        H = lam_f * 2 * ca.mtimes(J.T, J)
-        hess = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [H],
-                           ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
-        qp = "qrqp" if cfg.solver == "sqp-qrqp" else "hpipm"
-        qp_opts = ({"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
-                   if qp == "qrqp" else {"error_on_fail": False, "hpipm": {"mode": "speed", "iter_max": 50}})
-        opts = {**common, "qpsol": qp, "qpsol_options": qp_opts, "hess_lag": hess,
-                "max_iter": cfg.max_iter, "tol_pr": cfg.tol, "tol_du": cfg.tol,
-                "print_header": False, "print_iteration": False, "print_status": False,
-                "error_on_fail": False}
-        solver = ca.nlpsol("nmpc", "sqpmethod", nlp, opts)
-    return _Problem(solver, lbx, ubx, lbg, ubg, m, STATE_DIM + 1 + K)
 
 
 class NMPCController:
@@ -261,14 +77,14 @@ class NMPCController:
 
     def __init__(self, config: NMPCConfig = NMPCConfig(), params: VehicleParams = VehicleParams()) -> None:
         self.config, self.params = config, params
-        with _interrupts_deferred():
-            self._problem = _build(config, params)
+        with interrupts_deferred():
+            self._problem = build_problem(config, params)
         self.total_counters = NMPCCounters()
         self.reset()
 
     def reset(self) -> None:
         # A fresh workspace per controller (shallow copies that call reset() get their own).
-        self._ws = _Workspace(self._problem)
+        self._ws = Workspace(self._problem)
         self._plan: _Plan | None = None
         self._u_prev = np.zeros(CONTROL_DIM)
         self.counters = NMPCCounters()
@@ -313,9 +129,9 @@ class NMPCController:
         solves = 0
         for _ in range(_WINDOW_ATTEMPTS):
             solves += 1
-            origins = self._window_origins(_split(w0, cfg.N)[0][:, S])
-            p[_P_HEAD:_P_HEAD + cfg.N] = origins
-            p[_P_HEAD + cfg.N:_P_HEAD + cfg.N + cfg.N * pb.window] = obs.road.kappa_np(origins[:, None] + offsets).ravel()
+            origins = self._window_origins(split_plan(w0, cfg.N)[0][:, S])
+            p[P_HEAD:P_HEAD + cfg.N] = origins
+            p[P_HEAD + cfg.N:P_HEAD + cfg.N + cfg.N * pb.window] = obs.road.kappa_np(origins[:, None] + offsets).ravel()
             inp["x0"][:] = w0
             if lam_x0 is None:
                 inp["lam_x0"][:], inp["lam_g0"][:] = 0.0, 0.0
@@ -337,13 +153,13 @@ class NMPCController:
             if not np.all(np.isfinite(w)):
                 success, status_text = False, "non-finite solution"
                 break
-            if self._inside_windows(_split(w, cfg.N)[0][:, S], origins):
+            if self._inside_windows(split_plan(w, cfg.N)[0][:, S], origins):
                 break
             success, status_text = False, "curvature window exceeded"
             w0, lam_x0, lam_g0 = w, out["lam_x"].copy(), out["lam_g"].copy()
         fallback: FallbackName
         if success:
-            X, U = _split(w, cfg.N)
+            X, U = split_plan(w, cfg.N)
             self._plan = _Plan(X, U, out["lam_x"].copy(), out["lam_g"].copy())
             self._origins = origins
             u, fallback = U[0].copy(), "none"
@@ -362,7 +178,7 @@ class NMPCController:
         grown ellipse reaches ``s`` or lies ahead), grown by the footprint and margin; the rest
         of the slots out of reach."""
         K = self.config.max_obstacles
-        slots = np.tile(_NO_OBSTACLE, (K, 1))
+        slots = np.tile(NO_OBSTACLE, (K, 1))
         if truths is None or not len(truths):
             return slots.ravel()
         t = np.asarray(truths, dtype=np.float64)
@@ -403,13 +219,13 @@ class NMPCController:
         if plan is None or not self.config.warm_start:
             X = np.tile(x, (N + 1, 1))
             X[:, S] = x[S] + x[V] * dt * np.arange(N + 1)
-            return _join(X, np.zeros((N, CONTROL_DIM))), None, None
+            return join_plan(X, np.zeros((N, CONTROL_DIM))), None, None
         shift = plan.used + 1
         idx_x = np.minimum(np.arange(N + 1) + shift, N)
         idx_u = np.minimum(np.arange(N) + shift, N - 1)
         X, U = plan.X[idx_x].copy(), plan.U[idx_u]
         X[0] = x
-        lam_X, lam_U = _split(plan.lam_x, N)
-        lam_x = _join(lam_X[idx_x], lam_U[idx_u])
+        lam_X, lam_U = split_plan(plan.lam_x, N)
+        lam_x = join_plan(lam_X[idx_x], lam_U[idx_u])
         lam_g = plan.lam_g.reshape(N, self._problem.ng_stage)[idx_u].ravel()
-        return _join(X, U), lam_x, lam_g
+        return join_plan(X, U), lam_x, lam_g
