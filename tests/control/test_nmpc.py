@@ -249,7 +249,7 @@ def test_ctrl_c_during_a_solve_is_delivered(sigint_raises):
 
 
 def test_deferred_interrupt_runs_the_previous_handler_after_the_block(sigint_raises):
-    from attclf.control.nmpc_problem import interrupts_deferred
+    from attclf.interrupts import interrupts_deferred
 
     with pytest.raises(KeyboardInterrupt), interrupts_deferred():
         signal.raise_signal(signal.SIGINT)  # recorded, not raised, inside the block

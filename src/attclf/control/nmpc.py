@@ -38,11 +38,11 @@ from attclf.control.nmpc_problem import (
     P_HEAD,
     Workspace,
     build_problem,
-    interrupts_deferred,
     join_plan,
     split_plan,
 )
 from attclf.dynamics import CONTROL_DIM, STATE_DIM, S, V, VehicleParams
+from attclf.interrupts import interrupts_deferred
 
 
 @dataclass

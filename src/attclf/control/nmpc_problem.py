@@ -4,11 +4,7 @@ controller calls it through."""
 
 from __future__ import annotations
 
-import contextlib
 import math
-import signal
-import threading
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +15,7 @@ from attclf.clf.barrier import OBSTACLE_DIM, POWER
 from attclf.control.casadi_model import kappa_table, rk4
 from attclf.control.nmpc_config import NMPCConfig
 from attclf.dynamics import CONTROL_DIM, MU, STATE_DIM, U_A, U_OMEGA, D, S, V, VehicleParams
+from attclf.interrupts import interrupts_deferred
 
 
 @dataclass
@@ -33,32 +30,6 @@ class NMPCProblem:
     ubg: np.ndarray
     window: int
     ng_stage: int
-
-
-@contextlib.contextmanager
-def interrupts_deferred() -> Iterator[None]:
-    """Hold SIGINT back while CasADi runs and deliver it afterwards.
-
-    CasADi runs Python's signal handlers from inside a solve or a build and then clears the
-    ``KeyboardInterrupt`` they raise, so a Ctrl-C there would be lost. Here the handler only
-    records the signal; the previous handler runs once CasADi has returned. Outside the main
-    thread, or where SIGINT is ignored or left to the OS, nothing changes.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.getsignal(signal.SIGINT)
-    if not callable(previous):
-        yield
-        return
-    pending: list = []
-    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(frame))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if pending:
-        previous(signal.SIGINT, pending[0])
 
 
 class Workspace:

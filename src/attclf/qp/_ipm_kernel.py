@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from attclf.interrupts import deferred_first_call
+
 try:
     import numba
 
@@ -372,7 +374,8 @@ if AVAILABLE:
     _kkt = numba.njit(cache=True, nogil=True)(_kkt)
     _polish_solve = numba.njit(cache=True, nogil=True)(_polish_solve)
     _one = numba.njit(cache=True, nogil=True)(_one)
-    _forward = numba.njit(cache=True, nogil=True)(_forward)
+    # The entry point Python calls: a Ctrl-C while numba compiles it would be lost.
+    _forward = deferred_first_call(numba.njit(cache=True, nogil=True)(_forward))
 
 
 def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, A: np.ndarray, b: np.ndarray,

@@ -26,6 +26,8 @@ import math
 
 import numpy as np
 
+from attclf.interrupts import deferred_first_call
+
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a dependency; without it "auto" takes the tensor path
@@ -299,8 +301,9 @@ def _backward(Qinv, Y, Mn, s, z, lam, best_node, subset, gz, glam, gQ, gp, gG, g
 
 if AVAILABLE:
     _residual = numba.njit(cache=True, nogil=True)(_residual)
-    _forward = numba.njit(cache=True, nogil=True)(_forward)
-    _backward = numba.njit(cache=True, nogil=True)(_backward)
+    # The entry points Python calls: a Ctrl-C while numba compiles them would be lost.
+    _forward = deferred_first_call(numba.njit(cache=True, nogil=True)(_forward))
+    _backward = deferred_first_call(numba.njit(cache=True, nogil=True)(_backward))
 
 
 def forward(Q: np.ndarray, p: np.ndarray, G: np.ndarray, h: np.ndarray, tol: tuple[float, float, float, float, float]) -> tuple:
