@@ -1,6 +1,8 @@
 """Where a perception stage's errors sit in time: per-road bias against frame-to-frame noise.
 
-Runs a stage's estimator over every test episode of a run's expert data as one sequence (the
+Prints the stage's test-split scores first (RMSE d, mu, kappa through the LSTM over 8-frame
+windows, as ``notes.md`` and ``scripts/perception_variants.py`` score it, with and without a
+lane line), then runs the estimator over every test episode of a run's expert data as one sequence (the
 LSTM carried through the episode, as in closed loop) and prints, per episode, the mean error in
 d (its bias), the RMSE, the heads' predicted standard deviation and the lag-1 autocorrelation of
 the error; then the RMSE split into the per-episode bias and the residual, and single-frame
@@ -21,6 +23,7 @@ import torch
 from attclf.data.perception import load_frames
 from attclf.policies.modular import load_perception_net
 from attclf.training.perception import TARGETS, estimates
+from attclf.training.perception_scores import score_windows
 
 
 def main() -> None:
@@ -32,6 +35,9 @@ def main() -> None:
     torch.set_num_threads(1)
     net = load_perception_net(args.stage or Path(args.run, "train", "perception", "perception.pt"))
     fs = load_frames(Path(args.run, "data"), args.split)
+    w = score_windows(net, fs, 8)
+    print(f"8-frame windows: RMSE d {w['all']['d']:.3f} m (lane line {w['lane_visible']['d']:.3f}, none "
+          f"{w['lane_not_visible']['d']:.3f}), mu {w['all']['mu']:.3f} rad, kappa {w['all']['kappa']:.4f} 1/m")
     seq, single = [], []
     print("episode | lane line | bias d [m] | RMSE d [m] | predicted sd d [m] | lag-1 autocorrelation")
     with torch.no_grad():
