@@ -110,7 +110,7 @@ def auto_strides(height: int, width: int, layers: int = 5, min_feature: int = 4)
 
 
 class ConvEncoder(nn.Module):
-    """``image (N, 3, H, W) uint8 -> (N, channels[-1] * pool[0] * pool[1])`` float32.
+    """``image (N, 3, H, W) uint8 -> (N, out_dim)`` float32 (``out_dim`` by ``BackboneConfig.readout``).
 
     Pixels are scaled to ``[-0.5, 0.5]`` inside the module so training and deployment cannot
     disagree on preprocessing. Runs in channels-last layout: on CPU that is 1.5-3x faster for

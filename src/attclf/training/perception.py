@@ -62,7 +62,7 @@ class PerceptionConfig:
         expert_share: share of each batch's single frames drawn from the expert frames.
         unmarked_share: share of the perception frames' draws taken from roads whose scene
             draws no lane line (:func:`attclf.data.perception.lane_visibility`); 0 keeps their
-            share in the frames (about 7 % of roads). They are rare, and where the shoulder
+            share in the frames (12 of the demo's 482 training roads). They are rare, and where the shoulder
             differs from the asphalt the road edge is still in the image; a larger share trains
             that cue (the test split is untouched).
         windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
