@@ -153,12 +153,8 @@ def test_it_refuses_a_policy_that_is_not_the_state_policy():
 
 
 def test_load_perception_net_reads_what_the_stage_writes(tmp_path):
-    from attclf.training.perception import (
-        PerceptionConfig,
-        estimator,
-        load_perception,
-        save_perception,
-    )
+    from attclf.training.perception import PerceptionConfig, estimator, save_perception
+    from attclf.training.perception_init import load_perception
 
     cfg = PerceptionConfig(policy=PERCEPTION, frames="f", data="d", seed=3)
     net = estimator(cfg)
