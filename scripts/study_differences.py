@@ -7,7 +7,10 @@ difference's mean, per-seed values and interval (``attclf.report.stats.differenc
 blocked on seeds for the image policies, which share each seed's perception stage, and with
 seeds drawn per method.
 
-usage: python scripts/study_differences.py RUN [--pair A:B ...]
+With ``--untaught``, the rows of ``RUN/results_untaught.json`` (``scripts/teacher_ablation.py``)
+join as ``att-clf-image-untaught``, with the teacher's pairs.
+
+usage: python scripts/study_differences.py RUN [--untaught] [--pair A:B ...]
 """
 
 from __future__ import annotations
@@ -22,17 +25,21 @@ from attclf.report.stats import Arm, difference_interval, mean_interval
 
 #: Rows that start from their seed's perception stage (paired on seeds with each other).
 IMAGE = ("v-e2e", "e2e-clf", "e2e-clf-uref", "att-clf-image", "att-clf-image+up", "att-clf-image+oracle",
-         "att-clf-state+perception")
+         "att-clf-state+perception", "att-clf-image-untaught")
 PAIRS = (("att-clf-image", "v-e2e"), ("att-clf-image", "e2e-clf"), ("att-clf-image", "e2e-clf-uref"),
          ("e2e-clf", "v-e2e"), ("att-clf-state+perception", "att-clf-image"), ("att-clf-state+perception", "v-e2e"),
-         ("att-clf-image", "att-clf-image+oracle"))
+         ("att-clf-image", "att-clf-image+oracle"), ("att-clf-image", "att-clf-image-untaught"),
+         ("att-clf-image-untaught", "v-e2e"), ("att-clf-image-untaught", "e2e-clf"))
 
 
-def arms(results: dict) -> dict[str, Arm]:
-    """One :class:`Arm` (seeds x episodes of mean |d|) per method of ``results["controllers"]``."""
+def arms(results: dict, rename: dict[str, str] | None = None) -> dict[str, Arm]:
+    """One :class:`Arm` (seeds x episodes of mean |d|) per method of ``results["controllers"]``
+    (a method named in ``rename`` under its new name)."""
+    rename = rename or {}
     rows: dict[str, dict[int, dict[int, float]]] = {}
     for name, c in results["controllers"].items():
         base, _, k = name.partition("@")
+        base = rename.get(base, base)
         rows.setdefault(base, {})[int(k or 0)] = {int(e["seed"]): e["mean_abs_d"] for e in c["episodes"]}
     out = {}
     for base, by_seed in rows.items():
@@ -46,9 +53,13 @@ def arms(results: dict) -> dict[str, Arm]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run")
+    ap.add_argument("--untaught", action="store_true", help="join RUN/results_untaught.json")
     ap.add_argument("--pair", action="append", default=[], help="A:B, the difference A - B (repeatable)")
     args = ap.parse_args()
     found = arms(json.loads(Path(args.run, "results.json").read_text()))
+    if args.untaught:
+        found.update(arms(json.loads(Path(args.run, "results_untaught.json").read_text()),
+                          {"att-clf-image": "att-clf-image-untaught"}))
     for name, a in found.items():
         m = mean_interval(a)
         print(f"{name:28s} {m.mean:.3f} [{m.lo:.3f}, {m.hi:.3f}]  per seed " + " ".join(f"{x:.3f}" for x in a.X.mean(1)))
