@@ -21,7 +21,7 @@ from attclf.policies import (
 )
 from attclf.policies.barrier import GAIN_FLOOR, SLOTS, barrier_qp_control, observation_slots
 from attclf.policies.checkpoint import load_net, save_checkpoint
-from attclf.policies.policies import qp_control
+from attclf.policies.heads_qp import qp_control
 from attclf.training.losses import LossConfig, imitation_loss
 
 H, W = 16, 32

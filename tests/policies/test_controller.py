@@ -7,7 +7,7 @@ import torch
 
 from attclf.control.base import Observation
 from attclf.policies import POLICY_KINDS, BackboneConfig, LearnedPolicy, PolicyConfig, build_policy
-from attclf.policies.policies import qp_control, qp_control_one
+from attclf.policies.heads_qp import qp_control, qp_control_one
 
 H, W = 16, 32
 

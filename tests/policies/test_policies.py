@@ -22,7 +22,7 @@ from attclf.policies import (
     build_policy,
     policy_inputs,
 )
-from attclf.policies.policies import qp_control
+from attclf.policies.heads_qp import qp_control
 from attclf.training.losses import imitation_loss
 
 H, W = 16, 32
