@@ -41,7 +41,7 @@ def interrupts_deferred() -> Iterator[None]:
 def deferred_first_call(dispatcher: Any) -> Callable[..., Any]:
     """``dispatcher`` (a numba ``njit`` function) called with SIGINT deferred until it holds a
     compiled signature: numba compiles, or loads its cache, on the first call. Later calls go
-    straight through (swapping the handler costs microseconds, a share of a small batched QP)."""
+    straight through, so the hot path pays one dictionary check, not a handler swap."""
 
     def call(*args: Any) -> Any:
         if dispatcher.overloads:
