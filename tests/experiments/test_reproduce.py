@@ -185,6 +185,37 @@ def test_state_policies_train_before_the_image_policies_they_teach(tmp_path, mon
                                                                  if perception == "pretrained" else [])
 
 
+def test_perception_threads_take_the_cores_fewer_stages_leave_idle():
+    from attclf.experiments.plan import perception_threads
+
+    assert perception_threads(2, 1) == 2  # the demo: one stage on two workers
+    assert perception_threads(2, 5) == 1 and perception_threads(2, 2) == 1  # the study: one each
+    assert perception_threads(8, 3) == 2 and perception_threads(1, 1) == 1 and perception_threads(4, 0) == 1
+
+
+@pytest.mark.parametrize(("seeds", "threads"), [(1, 2), (3, 1)])
+def test_each_perception_stage_trains_on_the_threads_its_workers_leave(tmp_path, monkeypatch, seeds, threads):
+    import importlib
+
+    import attclf.data.perception
+    import attclf.training.perception
+    import attclf.workers
+
+    rep = importlib.import_module("attclf.experiments.reproduce")
+    given: dict[str, int] = {}
+    frames = dataclasses.make_dataclass("Frames", [("total_frames", int), ("frames_per_s", float), ("frames", int)])
+    monkeypatch.setattr(attclf.data.perception, "generate_perception", lambda c: frames(0, 0.0, 0))
+    scores = {"all": {q: 0.0 for q in ("d", "mu", "kappa")}}
+    monkeypatch.setattr(attclf.training.perception, "train_perception", lambda c: given.setdefault(c.output, c.threads)
+                        and {"train_s": 0.0, "load_s": 0.0, "steps": 0, "val_expert": scores})
+    monkeypatch.setattr(rep, "stage_train", lambda c, kind, k=0, progress=True: {})
+    # the pool's tasks, run here in order (the monkeypatches do not reach worker processes)
+    monkeypatch.setattr(attclf.workers, "run_tasks", lambda fn, todo, on_result, **_: [on_result(t, fn(t)) for t in todo])
+    cfg = ReproduceConfig(preset="tiny", output=str(tmp_path), seeds=seeds, workers=2)
+    rep.stage_perception_all(cfg, Stages(tmp_path, cfg))
+    assert len(given) == seeds and set(given.values()) == {threads}
+
+
 def test_backend_and_address_reach_generation_and_evaluation_and_do_not_block_a_resume(tmp_path, monkeypatch):
     import dataclasses
     import importlib

@@ -29,8 +29,8 @@ from attclf.methods import (
 )
 
 __all__ = ["Plan", "controller_specs", "data_config", "make_plan", "perception_checkpoint", "perception_config",
-           "perception_data_config", "perception_dir", "perception_plan", "suite_config", "train_config",
-           "train_config_base", "train_dir", "with_perception", "with_teacher"]
+           "perception_data_config", "perception_dir", "perception_plan", "perception_threads", "suite_config",
+           "train_config", "train_config_base", "train_dir", "with_perception", "with_teacher"]
 
 
 def train_dir(cfg: ReproduceConfig, kind: str | None, k: int = 0) -> Path:
@@ -136,14 +136,27 @@ def perception_data_config(cfg: ReproduceConfig):
     return p
 
 
-def perception_config(cfg: ReproduceConfig, k: int = 0):
-    """The perception stage of the k-th seed: the image policies' backbone and heads config."""
+def perception_config(cfg: ReproduceConfig, k: int = 0, threads: int = 1):
+    """The perception stage of the k-th seed: the image policies' backbone and heads config,
+    trained on ``threads`` torch threads."""
     from attclf.training.perception import PRESETS as PERCEPTION
 
     policy = train_config_base(cfg).policy
     return PERCEPTION[cfg.base_preset](policy, frames=str(cfg.run_dir / "perception-frames"),
                                        data=str(cfg.run_dir / "data"), output=str(perception_dir(cfg, k)),
-                                       seed=cfg.seed + k, threads=1)
+                                       seed=cfg.seed + k, threads=threads)
+
+
+def perception_threads(workers: int, stages: int) -> int:
+    """Torch threads of each of ``stages`` perception stages run on ``workers`` processes.
+
+    A stage trains for minutes, the state policies beside it for seconds: the cores that fewer
+    stages than workers would leave idle (the demo's one stage on two workers) go to the stages
+    as intra-op threads (1.6x a stage's wall at two threads, docs/policies.md); with as many
+    stages as workers or more, one thread each."""
+    if workers <= 1 or stages <= 0:
+        return 1
+    return max(1, workers // stages)
 
 
 def perception_plan(cfg: ReproduceConfig) -> dict[int, object]:

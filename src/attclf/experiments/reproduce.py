@@ -43,6 +43,7 @@ from attclf.experiments.plan import (
     perception_checkpoint,
     perception_config,
     perception_data_config,
+    perception_threads,
     suite_config,
     train_config,
     train_dir,
@@ -62,7 +63,7 @@ def _perception_task(task: tuple) -> dict:
     if task[0] == "perception":
         from attclf.training.perception import train_perception
 
-        record = train_perception(perception_config(task[1], task[2]))
+        record = train_perception(perception_config(task[1], task[2], task[3]))
         info = {"train_s": record["train_s"], "load_s": record["load_s"], "steps": record["steps"],
                 **{f"val_rmse_{q}": record["val_expert"]["all"][q] for q in ("d", "mu", "kappa")}}
     else:
@@ -94,7 +95,9 @@ def stage_perception_all(cfg: ReproduceConfig, stages: Stages) -> None:
 
     if pretrained:
         stages.run("perception-data", frames)
-    tasks: list[tuple] = [("perception", cfg, k) for k in range(cfg.n_seeds) if pretrained]
+    stage_seeds = [k for k in range(cfg.n_seeds) if pretrained and not stages.done(seeded("perception", k))]
+    threads = perception_threads(cfg.workers, len(stage_seeds))
+    tasks: list[tuple] = [("perception", cfg, k, threads) for k in stage_seeds]
     tasks += [("train", cfg, kind, k) for k in range(cfg.n_seeds) for kind in cfg.kinds if kind not in IMAGE_KINDS]
     todo = [t for t in tasks if not stages.done(_task_stage(t))]
     if not todo:

@@ -323,14 +323,16 @@ def frame_sampler(fs: FrameSet, unmarked_share: float):
 
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """The demo's stage: 8,000 steps of 16 single frames (a quarter of them the expert's) and
-    two 8-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
-    weights after half the steps; about 5 minutes on one core (38 ms a step), which keeps
-    ``make demo`` within 12 minutes. The step count is what the estimate's accuracy follows most
-    at this scale, and the windows train the LSTM's recurrence that imitation uses
-    (docs/policies.md, "The perception stage", has the measured variants).
-    ``steps=1500, batch_size=64, variance_grad="shared"`` is the stage of the from-scratch-like
-    recipe those variants start from."""
-    return PerceptionConfig(policy=policy, steps=8_000, batch_size=16, expert_share=0.25, windows=2, **fields)
+    two 16-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
+    weights after half the steps; about 52 ms a step on one core, 32 ms on two (``reproduce``
+    gives a stage the cores it would leave idle), which keeps ``make demo`` within 12 minutes.
+    The step count is what the estimate's accuracy follows most at this scale, and the windows
+    train the LSTM's recurrence that imitation and the closed loop use: 16-frame windows drift
+    less over whole episodes than 8-frame ones (docs/policies.md, "The perception stage", has
+    the measured variants). ``steps=1500, batch_size=64, seq_len=8, variance_grad="shared"`` is
+    the stage of the from-scratch-like recipe those variants start from."""
+    return PerceptionConfig(policy=policy, steps=8_000, batch_size=16, expert_share=0.25, windows=2, seq_len=16,
+                            **fields)
 
 
 def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
