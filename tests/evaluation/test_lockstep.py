@@ -1,6 +1,6 @@
 """attclf.evaluation.lockstep against the per-episode runner (the reference): state controllers
 bit for bit, image policies to 1e-5 in u and within the metrics' intervals; episodes that end
-early; chunks on the process pool; the flags."""
+early; chunks on the process pool; the flags. Obstacle roads: test_lockstep_obstacles.py."""
 
 from __future__ import annotations
 
@@ -19,46 +19,10 @@ from attclf.evaluation import (
 )
 from attclf.evaluation.entries import controller_entries
 from attclf.evaluation.lockstep import batched, run_lockstep
-from attclf.policies import BackboneConfig, PolicyConfig, build_policy
+from attclf.policies import PolicyConfig, build_policy
 from attclf.policies.checkpoint import save_checkpoint
 
-TIMING = ("inference_ms_median", "inference_ms_p95")
-# A small CNN+LSTM at the camera's size: the runners' arithmetic is what is compared, not the net.
-SMALL = BackboneConfig(channels=(8, 8, 8, 8, 8), groups=4, lstm_hidden=16)
-IMAGE = {"v_e2e": "v-e2e", "e2e_clf": "e2e-clf", "e2e_clf_uref": "e2e-clf-uref", "att_clf_image": "att-clf-image",
-         "att_clf_cbf_image": "att-clf-cbf-image"}
-
-
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    """Untrained small image policies, ``{kind: path}`` (weights drawn with seed 1)."""
-    root = tmp_path_factory.mktemp("small")
-    paths = {}
-    for kind in IMAGE:
-        torch.manual_seed(1)
-        paths[kind] = root / f"{kind}.pt"
-        save_checkpoint(paths[kind], build_policy(PolicyConfig(kind=kind, backbone=SMALL)))
-    return paths
-
-
-def both(specs, suite, record=0, **kw):
-    """``(per-episode, lockstep)`` results of ``specs`` on ``suite``."""
-    run = lambda r: evaluate(specs, suite, EvaluateConfig(output="", workers=1, progress=False,  # noqa: E731
-                                                          record_episodes=record, runner=r, **kw))
-    return run("episode"), run("lockstep")
-
-
-def strip(results):
-    """The controllers' results without wall times (the runners time different things)."""
-    out = {}
-    for name, c in results["controllers"].items():
-        c = {k: v for k, v in c.items() if k not in TIMING}
-        out[name] = c
-    return out
-
-
-def records(results, name):
-    return results["controllers"][name]
+from .conftest import IMAGE, SMALL, both, records, strip
 
 
 @pytest.mark.parametrize("scenario", ["normal", "imperfect"])
@@ -69,52 +33,6 @@ def test_state_controllers_give_the_per_episode_results_exactly(checkpoints, sce
     assert strip(lock) == strip(ref)
     assert all(records(lock, n)["trajectories"] and records(lock, n)["interventions_per_episode"] >= 0
                for n in ("clf", "att-clf-state"))
-
-
-def _near(**kw) -> SuiteConfig:
-    """An obstacle suite with obstacles close ahead: lane keeping alone hits some within the episode."""
-    import dataclasses
-
-    from attclf.sim.obstacles import ObstacleConfig
-
-    near = ObstacleConfig(first_s=(25.0, 30.0), spacing=(20.0, 25.0), intrusion=(1.3, 1.6))
-
-    class Near(SuiteConfig):
-        obstacles = property(lambda self: near)
-
-        def env_config(self, render):
-            return dataclasses.replace(super().env_config(render), obstacles=near)
-
-    return Near(scenario="obstacles", **kw)
-
-
-def test_state_controllers_on_roads_with_obstacles_give_the_per_episode_results_exactly(checkpoints):
-    specs = parse_controllers(["clf", "cbf-clf", "att-clf-state", "att-clf-cbf-state"],
-                              [f"att-clf-state={checkpoints['att_clf_state']}",
-                               f"att-clf-cbf-state={checkpoints['att_clf_cbf_state']}"])
-    ref, lock = both(specs, _near(episodes=3, steps=40), record=3, batch=2)
-    assert strip(lock) == strip(ref)
-    # the barrier state policy read the obstacle truths: it hit fewer than lane keeping alone
-    assert records(lock, "att-clf-cbf-state")["collisions_per_episode"] < records(lock, "clf")["collisions_per_episode"]
-    for name in ("clf", "att-clf-state"):  # collisions ended episodes of the batched controllers
-        steps = [e["steps"] for e in records(lock, name)["episodes"]]
-        assert records(lock, name)["collisions_per_episode"] > 0 and min(steps) < 40, name
-
-
-def test_the_image_barrier_policy_and_its_oracle_probe_on_roads_with_obstacles(small):
-    """Untrained, the image barrier policy sees no obstacle (every presence logit 0) and keeps
-    its lane into them; its +oracle probe gets the true obstacle slots (the gate's
-    oracle-obstacles access) and its barrier rows keep it clear more often; both runners agree."""
-    path = small["att_clf_cbf_image"]
-    specs = parse_controllers(["att-clf-cbf-image", "att-clf-cbf-image+oracle"], [f"att-clf-cbf-image={path}"])
-    assert specs[1]().reads == "oracle-obstacles" and specs[0]().reads == "image"
-    ref, lock = both(specs, _near(episodes=3, steps=40), batch=3)
-    for res in (ref, lock):
-        plain, oracle = (records(res, n)["collisions_per_episode"] for n in ("att-clf-cbf-image", "att-clf-cbf-image+oracle"))
-        assert oracle < plain
-    for name in ("att-clf-cbf-image", "att-clf-cbf-image+oracle"):
-        assert [e["collisions"] for e in records(lock, name)["episodes"]] == \
-            [e["collisions"] for e in records(ref, name)["episodes"]]
 
 
 def replay(controller, suite, end=None):

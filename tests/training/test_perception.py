@@ -94,6 +94,25 @@ def test_training_fits_the_frames_and_writes_its_record(frames, tmp_path):
     assert record["val_expert"]["all"]["n"] > 0
 
 
+def test_restarts_keep_the_seed_with_the_best_validation_score(frames, tmp_path):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=30, batch_size=8, lr=3e-3, seed=3, restarts=3)
+    record = train_perception(cfg)
+    tried = record["restarts"]
+    assert [t["seed"] for t in tried] == [3, 1003, 2003]
+    assert len({t["val_loss"] for t in tried}) == 3  # three different networks
+    best = min(tried, key=lambda t: t["val_loss"])
+    assert record["seed"] == best["seed"] and record["val_expert"]["all"]["d"] == best["val_d"]
+    saved = torch.load(tmp_path / "pt" / "perception.pt", weights_only=False)
+    assert saved["config"]["seed"] == best["seed"] and saved["config"]["restarts"] == 1
+    # the kept network is that seed's own training, weight for weight
+    alone, _, _ = fit(dataclasses.replace(cfg, seed=best["seed"], restarts=1), load_frames(frames, "train"), None)
+    for name, w in alone.state_dict().items():
+        assert torch.equal(saved["model"][name], w), name
+    with pytest.raises(ValueError, match="restarts"):
+        dataclasses.replace(cfg, restarts=0)
+
+
 def test_windows_never_cross_a_road(frames):
     fs = load_frames(frames, "all")
     starts = window_starts(fs, 4)

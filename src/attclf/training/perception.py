@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal, cast
 
@@ -80,6 +80,12 @@ class PerceptionConfig:
         weight_decay: Adam weight decay.
         grad_clip: largest gradient norm (0: none).
         seed: initialisation and sampling seed.
+        restarts: networks trained from different seeds (``seed``, ``seed + 1000``, ...);
+            the one whose validation score (the expert data's validation split, RMSE of d, mu,
+            kappa in units of the training frames' spread, summed in squares) is lowest is
+            kept. Some seeds' stages err by a bias on the expert drives, and the validation
+            split shows which (docs/policies.md); the test split stays unseen. Costs
+            ``restarts`` times the steps.
         threads: torch CPU threads.
     """
 
@@ -102,10 +108,11 @@ class PerceptionConfig:
     weight_decay: float = 0.0
     grad_clip: float = 10.0
     seed: int = 0
+    restarts: int = 1
     threads: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "seq_len", "threads"):
+        for name in ("steps", "batch_size", "seq_len", "restarts", "threads"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"PerceptionConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         if not (isinstance(self.windows, int) and self.windows >= 0):
@@ -209,16 +216,33 @@ def _train(cfg: PerceptionConfig) -> dict:
     expert = load_frames(cfg.data, "train") if cfg.data else None
     frames = load_frames(cfg.frames, "train") if cfg.frames else None
     load_s = time.perf_counter() - t0
-    net, record, history = fit(cfg, frames, expert)
     from attclf.training.perception_scores import score
 
     # The expert data's validation split when there is one (what imitation validates on).
-    record = {**record, "load_s": round(load_s, 1), "val_expert": score(net, load_frames(cfg.data or cfg.frames, "val"))}
+    val = load_frames(cfg.data or cfg.frames, "val")
+    tried = []
+    for r in range(cfg.restarts):
+        run = replace(cfg, seed=cfg.seed + RESTART_STRIDE * r, restarts=1)
+        net, record, history = fit(run, frames, expert)
+        scores = score(net, val)
+        tried.append((validation_loss(scores, record["spread"]), run, net, record, history, scores))
+    _, run, net, record, history, scores = min(tried, key=lambda t: t[0])
+    record = {**record, "load_s": round(load_s, 1), "val_expert": scores, "seed": run.seed,
+              "restarts": [{"seed": t[1].seed, "val_loss": round(t[0], 6), "val_d": t[5]["all"]["d"]} for t in tried]}
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
-    save_perception(out / "perception.pt", net, cfg, record)
+    save_perception(out / "perception.pt", net, run, record)
     (out / "perception.json").write_text(json.dumps({**record, "history": history}, indent=2))
     return record
+
+
+RESTART_STRIDE = 1000  # seed step between restarts: restart r of seed k trains seed k + 1000 r
+
+
+def validation_loss(scores: dict, spread: list[float]) -> float:
+    """Standardized validation error of a stage: the sum over d, mu, kappa of (RMSE / spread)^2,
+    from :func:`attclf.training.perception_scores.score` and the record's ``spread``."""
+    return float(sum((scores["all"][q] / max(float(sp), 1e-12)) ** 2 for q, sp in zip(("d", "mu", "kappa"), spread)))
 
 
 def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
