@@ -5,7 +5,8 @@ policy config) with fields overridden per variant, then scores RMSE d, mu, kappa
 data's test (and validation) split, and the perception frames' validation split, single-frame and through the LSTM (8-frame windows), by |d|
 bin and road marking. One JSON line per variant is appended to ``--out``.
 
-A dotted field sets a nested config field (``policy.backbone.readout=keypoints``).
+A dotted field sets a nested config field (``policy.backbone.readout=keypoints``); ``threads=N``
+trains that variant on N torch threads (the printed wall time is its training's).
 
 usage: python scripts/perception_variants.py RUN NAME[:field=value,...] [...] --out results.jsonl
        [--seed K] [--save DIR]   (RUN: a demo or study run folder with data/ and perception-frames/)
@@ -24,7 +25,7 @@ import torch
 from attclf.data.perception import load_frames
 from attclf.experiments.config import ReproduceConfig
 from attclf.experiments.plan import perception_config
-from attclf.training.perception import fit, save_perception
+from attclf.training.perception import RESTART_STRIDE, fit, save_perception
 from attclf.training.perception_scores import score, score_windows
 
 
@@ -72,9 +73,14 @@ def main() -> None:
     for spec in args.variants:
         name, fields = parse(spec)
         cfg = replaced(base, fields)
+        if cfg.restarts != 1:  # fit trains one network; a restart is its own variant
+            raise SystemExit(f"{name}: restarts={cfg.restarts} is not a variant here; train restart r of "
+                             f"seed K as seed=K+{RESTART_STRIDE}*r")
+        torch.set_num_threads(cfg.threads)
         t0 = time.process_time()
         net, record, _ = fit(cfg, frames if cfg.frames else None, expert if cfg.data else None)
         cpu_s = time.process_time() - t0
+        torch.set_num_threads(1)
         if args.save:
             Path(args.save, name).mkdir(parents=True, exist_ok=True)
             save_perception(Path(args.save, name, "perception.pt"), net, cfg, record)
@@ -85,7 +91,7 @@ def main() -> None:
         with open(args.out, "a") as f:
             f.write(json.dumps(row) + "\n")
         one, win = row["test_single"], row["test_lstm8"]
-        print(f"{name}: {cpu_s:.0f} cpu-s; test single d {one['all']['d']:.3f} mu {one['all']['mu']:.3f} "
+        print(f"{name}: {cpu_s:.0f} cpu-s, {record['train_s']:.1f} s wall on {cfg.threads} thread(s); test single d {one['all']['d']:.3f} mu {one['all']['mu']:.3f} "
               f"kappa {one['all']['kappa']:.4f} (lane {one['lane_visible']['d']:.3f}); lstm8 d {win['all']['d']:.3f} "
               f"mu {win['all']['mu']:.3f} kappa {win['all']['kappa']:.4f} (lane {win['lane_visible']['d']:.3f}); "
               f"val single d {row['val_single']['d']:.3f}; perception val d {row['perception_val']['all']['d']:.3f}", flush=True)

@@ -152,7 +152,7 @@ def perception_threads(workers: int, stages: int) -> int:
 
     A stage trains for minutes, the state policies beside it for seconds: the cores that fewer
     stages than workers would leave idle (the demo's one stage on two workers) go to the stages
-    as intra-op threads (1.6x a stage's wall at two threads, docs/policies.md); with as many
+    as intra-op threads (about 1.5x a stage's wall at two threads, docs/policies.md); with as many
     stages as workers or more, one thread each."""
     if workers <= 1 or stages <= 0:
         return 1

@@ -348,7 +348,7 @@ def frame_sampler(fs: FrameSet, unmarked_share: float):
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """The demo's stage: 8,000 steps of 16 single frames (a quarter of them the expert's) and
     two 16-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
-    weights after half the steps; about 52 ms a step on one core, 32 ms on two (``reproduce``
+    weights after half the steps; about 53 ms a step on one core, 34 ms on two (``reproduce``
     gives a stage the cores it would leave idle), which keeps ``make demo`` within 12 minutes.
     The step count is what the estimate's accuracy follows most at this scale, and the windows
     train the LSTM's recurrence that imitation and the closed loop use: 16-frame windows drift
