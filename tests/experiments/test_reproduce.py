@@ -193,6 +193,17 @@ def test_perception_threads_take_the_cores_fewer_stages_leave_idle():
     assert perception_threads(8, 3) == 2 and perception_threads(1, 1) == 1 and perception_threads(4, 0) == 1
 
 
+def test_the_study_retries_a_stage_that_misses_the_d_target_and_the_demo_does_not(tmp_path):
+    from attclf.experiments.plan import perception_config
+
+    study = perception_config(ReproduceConfig(preset="study", output=str(tmp_path)), 2)
+    assert (study.restarts, study.accept_d, study.seed) == (3, 0.05, 2)
+    demo = perception_config(ReproduceConfig(preset="demo", output=str(tmp_path)))
+    assert demo.restarts == 1  # one network: the demo's 12 minutes
+    assert dataclasses.replace(study, restarts=1, accept_d=0.0) == dataclasses.replace(
+        perception_config(ReproduceConfig(preset="demo", output=str(tmp_path)), 2))  # otherwise the demo's stage
+
+
 @pytest.mark.parametrize(("seeds", "threads"), [(1, 2), (3, 1)])
 def test_each_perception_stage_trains_on_the_threads_its_workers_leave(tmp_path, monkeypatch, seeds, threads):
     import importlib

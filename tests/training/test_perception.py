@@ -113,6 +113,19 @@ def test_restarts_keep_the_seed_with_the_best_validation_score(frames, tmp_path)
         dataclasses.replace(cfg, restarts=0)
 
 
+def test_a_try_within_accept_d_ends_the_restarts(frames, tmp_path):
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=10, batch_size=8, lr=3e-3, seed=3, restarts=3, accept_d=100.0)
+    record = train_perception(cfg)
+    assert [t["seed"] for t in record["restarts"]] == [3] and record["seed"] == 3
+    # a bound no try meets trains all of them
+    missed = train_perception(dataclasses.replace(cfg, accept_d=1e-9, output=str(tmp_path / "all")))
+    assert [t["seed"] for t in missed["restarts"]] == [3, 1003, 2003]
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="accept_d"):
+            dataclasses.replace(cfg, accept_d=bad)
+
+
 def test_windows_never_cross_a_road(frames):
     fs = load_frames(frames, "all")
     starts = window_starts(fs, 4)

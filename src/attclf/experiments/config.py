@@ -38,6 +38,12 @@ PERCEPTION_MODES = ("pretrained", "none")
 # Imitation epochs of the image policies that start from a perception stage (the preset's
 # training epochs otherwise): their encoder already sees the lane.
 PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4, "obstacles": 4}
+# Per preset: networks a perception stage may train, and the validation RMSE of d [m] that ends
+# its tries early (attclf.training.perception.PerceptionConfig.restarts, accept_d; 0.05 m is the
+# perception target). The first networks of the study's five seeds met it on three seeds
+# (0.039-0.044 m) and missed it by far on two (0.077, 0.104 m); the demo's one stage keeps one
+# try to stay within its 12 minutes.
+PERCEPTION_TRIES = {"demo": (1, 0.0), "paper": (1, 0.0), "tiny": (1, 0.0), "study": (3, 0.05), "obstacles": (1, 0.0)}
 # Weight w of the privileged teacher's terms, w * (L_att + L_uref) (attclf.training.teacher), in
 # the image att-CLF's training of a run with ``teacher=True``.
 TEACHER_WEIGHT = 1.0

@@ -15,6 +15,7 @@ from pathlib import Path
 from attclf.experiments.config import (
     GLARE_METHODS,
     OBSTACLE_METHODS,
+    PERCEPTION_TRIES,
     PRETRAINED_EPOCHS,
     TEACHER_WEIGHT,
     ReproduceConfig,
@@ -138,13 +139,14 @@ def perception_data_config(cfg: ReproduceConfig):
 
 def perception_config(cfg: ReproduceConfig, k: int = 0, threads: int = 1):
     """The perception stage of the k-th seed: the image policies' backbone and heads config,
-    trained on ``threads`` torch threads."""
+    trained on ``threads`` torch threads, with the preset's :data:`PERCEPTION_TRIES`."""
     from attclf.training.perception import PRESETS as PERCEPTION
 
     policy = train_config_base(cfg).policy
+    restarts, accept_d = PERCEPTION_TRIES[cfg.preset]
     return PERCEPTION[cfg.base_preset](policy, frames=str(cfg.run_dir / "perception-frames"),
                                        data=str(cfg.run_dir / "data"), output=str(perception_dir(cfg, k)),
-                                       seed=cfg.seed + k, threads=threads)
+                                       seed=cfg.seed + k, threads=threads, restarts=restarts, accept_d=accept_d)
 
 
 def perception_threads(workers: int, stages: int) -> int:

@@ -85,7 +85,11 @@ class PerceptionConfig:
             kappa in units of the training frames' spread, summed in squares) is lowest is
             kept. Some seeds' stages err by a bias on the expert drives, and the validation
             split shows which (docs/policies.md); the test split stays unseen. Costs
-            ``restarts`` times the steps.
+            ``restarts`` times the steps at most (see ``accept_d``).
+        accept_d: a try whose validation RMSE of d [m] (single frames) is at most this ends the
+            restarts early: the weak stages miss it by far (0.077-0.104 m against 0.039-0.044 m
+            on the study's seeds, docs/policies.md), so the seeds that need no second network
+            pay for none. 0: every one of ``restarts`` is trained.
         threads: torch CPU threads.
     """
 
@@ -109,6 +113,7 @@ class PerceptionConfig:
     grad_clip: float = 10.0
     seed: int = 0
     restarts: int = 1
+    accept_d: float = 0.0
     threads: int = 1
 
     def __post_init__(self) -> None:
@@ -127,6 +132,8 @@ class PerceptionConfig:
             raise ValueError("PerceptionConfig: without expert data, expert_share and windows must be 0")
         if not (self.frames or self.data):
             raise ValueError("PerceptionConfig needs perception frames, expert data, or both")
+        if not (math.isfinite(self.accept_d) and self.accept_d >= 0):
+            raise ValueError(f"PerceptionConfig.accept_d must be a finite RMSE >= 0 [m], got {self.accept_d!r}")
         if not (math.isfinite(self.window_weight) and self.window_weight >= 0):
             raise ValueError(f"PerceptionConfig.window_weight must be >= 0, got {self.window_weight!r}")
         if not (0.0 <= self.windows_from < 1.0):
@@ -222,10 +229,12 @@ def _train(cfg: PerceptionConfig) -> dict:
     val = load_frames(cfg.data or cfg.frames, "val")
     tried = []
     for r in range(cfg.restarts):
-        run = replace(cfg, seed=cfg.seed + RESTART_STRIDE * r, restarts=1)
+        run = replace(cfg, seed=cfg.seed + RESTART_STRIDE * r, restarts=1, accept_d=0.0)
         net, record, history = fit(run, frames, expert)
         scores = score(net, val)
         tried.append((validation_loss(scores, record["spread"]), run, net, record, history, scores))
+        if scores["all"]["d"] <= cfg.accept_d:
+            break
     _, run, net, record, history, scores = min(tried, key=lambda t: t[0])
     record = {**record, "load_s": round(load_s, 1), "val_expert": scores, "seed": run.seed,
               "restarts": [{"seed": t[1].seed, "val_loss": round(t[0], 6), "val_d": t[5]["all"]["d"]} for t in tried]}
