@@ -8,6 +8,9 @@ d (its bias), the RMSE, the heads' predicted standard deviation and the lag-1 au
 the error; then the RMSE split into the per-episode bias and the residual, and single-frame
 estimates smoothed by an exponential filter ``f_t = a x_t + (1 - a) f_{t-1}`` at a few ``a``.
 Errors that are a road's bias (autocorrelation near 1) are what a filter over time cannot remove.
+Last, single-frame RMSE d (and its mean error) on the expert data's training split and on the
+perception frames' validation split (poses across and beyond the lane), by |d| bin: what the
+stage reads off the expert's poses.
 
 usage: python scripts/perception_errors.py RUN [--stage RUN/train/perception/perception.pt] [--split test]
 """
@@ -15,6 +18,7 @@ usage: python scripts/perception_errors.py RUN [--stage RUN/train/perception/per
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +27,7 @@ import torch
 from attclf.data.perception import load_frames
 from attclf.policies.modular import load_perception_net
 from attclf.training.perception import TARGETS, estimates
-from attclf.training.perception_scores import score_windows
+from attclf.training.perception_scores import D_BINS, score_windows
 
 
 def main() -> None:
@@ -66,6 +70,16 @@ def main() -> None:
                 f[t] = a * est[t] + (1 - a) * f[t - 1]
             out.append(f - truth)
         print(f"single frames, exponential filter a = {a}: RMSE d, mu, kappa {rmse(np.concatenate(out))}")
+    for name, other in (("expert data, train split", load_frames(Path(args.run, "data"), "train")),
+                        ("perception frames, val split", load_frames(Path(args.run, "perception-frames"), "val"))):
+        with torch.no_grad():
+            est = torch.cat([estimates(net, other.image[i:i + 256, None])[0][:, 0] for i in range(0, len(other), 256)])
+        e = (est - other.state[:, TARGETS]).numpy()[:, 0]
+        absd = other.state[:, TARGETS[0]].abs().numpy()
+        bins = ", ".join(f"|d| {lo:g}-{hi:g}: {np.sqrt((e[m] ** 2).mean()):.3f} ({m.sum()})"
+                         for lo, hi in itertools.pairwise(D_BINS) if (m := (absd >= lo) & (absd < hi)).any())
+        print(f"{name}, single frames: RMSE d {np.sqrt((e ** 2).mean()):.3f} m, mean error {e.mean():+.3f} m "
+              f"({len(e)} frames); {bins}")
 
 
 if __name__ == "__main__":
