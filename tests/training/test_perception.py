@@ -126,6 +126,20 @@ def test_a_try_within_accept_d_ends_the_restarts(frames, tmp_path):
             dataclasses.replace(cfg, accept_d=bad)
 
 
+def test_the_accepted_try_is_kept_even_where_an_earlier_score_is_lower(frames, tmp_path, monkeypatch):
+    import attclf.training.perception as perception
+    import attclf.training.perception_scores as scores
+
+    d = iter([0.06, 0.045, 0.01])  # the second try meets accept_d = 0.05; its score is the worse one
+    loss = iter([0.07, 0.075, 0.01])
+    monkeypatch.setattr(scores, "score", lambda net, fs: {"all": {"d": next(d), "mu": 0.0, "kappa": 0.0}})
+    monkeypatch.setattr(perception, "validation_loss", lambda s, spread: next(loss))
+    cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, output=str(tmp_path / "pt"), policy=POLICY,
+                           steps=2, batch_size=4, seed=3, restarts=3, accept_d=0.05)
+    record = train_perception(cfg)
+    assert [t["seed"] for t in record["restarts"]] == [3, 1003] and record["seed"] == 1003
+
+
 def test_windows_never_cross_a_road(frames):
     fs = load_frames(frames, "all")
     starts = window_starts(fs, 4)

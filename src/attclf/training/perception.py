@@ -87,7 +87,7 @@ class PerceptionConfig:
             split shows which (docs/policies.md); the test split stays unseen. Costs
             ``restarts`` times the steps at most (see ``accept_d``).
         accept_d: a try whose validation RMSE of d [m] (single frames) is at most this ends the
-            restarts early: the weak stages miss it by far (0.077-0.104 m against 0.039-0.044 m
+            restarts early and is kept: the weak stages miss it by far (0.077-0.104 m against 0.039-0.044 m
             on the study's seeds, docs/policies.md), so the seeds that need no second network
             pay for none. 0: every one of ``restarts`` is trained.
         threads: torch CPU threads.
@@ -233,9 +233,10 @@ def _train(cfg: PerceptionConfig) -> dict:
         net, record, history = fit(run, frames, expert)
         scores = score(net, val)
         tried.append((validation_loss(scores, record["spread"]), run, net, record, history, scores))
-        if scores["all"]["d"] <= cfg.accept_d:
+        if scores["all"]["d"] <= cfg.accept_d:  # accepted: kept, even where an earlier score is lower
             break
-    _, run, net, record, history, scores = min(tried, key=lambda t: t[0])
+    accepted = tried[-1][5]["all"]["d"] <= cfg.accept_d
+    _, run, net, record, history, scores = tried[-1] if accepted else min(tried, key=lambda t: t[0])
     record = {**record, "load_s": round(load_s, 1), "val_expert": scores, "seed": run.seed,
               "restarts": [{"seed": t[1].seed, "val_loss": round(t[0], 6), "val_d": t[5]["all"]["d"]} for t in tried]}
     out = Path(cfg.output)
