@@ -18,7 +18,6 @@ usage: python scripts/perception_errors.py RUN [--stage RUN/train/perception/per
 from __future__ import annotations
 
 import argparse
-import itertools
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ import torch
 from attclf.data.perception import load_frames
 from attclf.policies.modular import load_perception_net
 from attclf.training.perception import TARGETS, estimates
-from attclf.training.perception_scores import D_BINS, score_windows
+from attclf.training.perception_scores import frame_estimates, score_arrays, score_windows
 
 
 def main() -> None:
@@ -72,14 +71,12 @@ def main() -> None:
         print(f"single frames, exponential filter a = {a}: RMSE d, mu, kappa {rmse(np.concatenate(out))}")
     for name, other in (("expert data, train split", load_frames(Path(args.run, "data"), "train")),
                         ("perception frames, val split", load_frames(Path(args.run, "perception-frames"), "val"))):
-        with torch.no_grad():
-            est = torch.cat([estimates(net, other.image[i:i + 256, None])[0][:, 0] for i in range(0, len(other), 256)])
-        e = (est - other.state[:, TARGETS]).numpy()[:, 0]
-        absd = other.state[:, TARGETS[0]].abs().numpy()
-        bins = ", ".join(f"|d| {lo:g}-{hi:g}: {np.sqrt((e[m] ** 2).mean()):.3f} ({m.sum()})"
-                         for lo, hi in itertools.pairwise(D_BINS) if (m := (absd >= lo) & (absd < hi)).any())
-        print(f"{name}, single frames: RMSE d {np.sqrt((e ** 2).mean()):.3f} m, mean error {e.mean():+.3f} m "
-              f"({len(e)} frames); {bins}")
+        est = frame_estimates(net, other).double().numpy()
+        truth = other.state[:, TARGETS].double().numpy()
+        sc = score_arrays(est, truth, other.lane_visible.numpy())
+        bins = ", ".join(f"|d| {k}: {b['d']:.3f} ({b['n']})" for k, b in sc["d_bins"].items() if b["n"])
+        print(f"{name}, single frames: RMSE d {sc['all']['d']:.3f} m, mean error {(est - truth)[:, 0].mean():+.3f} m "
+              f"({len(est)} frames); {bins}")
 
 
 if __name__ == "__main__":

@@ -234,9 +234,11 @@ def _train(cfg: PerceptionConfig) -> dict:
         scores = score(net, val)
         tried.append((validation_loss(scores, record["spread"]), run, net, record, history, scores))
         if scores["all"]["d"] <= cfg.accept_d:  # accepted: kept, even where an earlier score is lower
+            kept = tried[-1]
             break
-    accepted = tried[-1][5]["all"]["d"] <= cfg.accept_d
-    _, run, net, record, history, scores = tried[-1] if accepted else min(tried, key=lambda t: t[0])
+    else:
+        kept = min(tried, key=lambda t: t[0])
+    _, run, net, record, history, scores = kept
     record = {**record, "load_s": round(load_s, 1), "val_expert": scores, "seed": run.seed,
               "restarts": [{"seed": t[1].seed, "val_loss": round(t[0], 6), "val_d": t[5]["all"]["d"]} for t in tried]}
     out = Path(cfg.output)

@@ -40,10 +40,16 @@ def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -
 
 
 @torch.inference_mode()
+def frame_estimates(net: PolicyNet, fs: FrameSet, batch: int = 256) -> torch.Tensor:
+    """``net``'s single-frame mean estimates ``(N, 3)`` of ``d, mu, kappa`` [m, rad, 1/m] on
+    the frames of ``fs`` (each frame from the LSTM's zero state), ``batch`` frames at a time."""
+    net.eval()
+    return torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
+
+
 def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
     """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
-    net.eval()
-    est = torch.cat([estimates(net, fs.image[i:i + batch, None])[0][:, 0] for i in range(0, len(fs), batch)])
+    est = frame_estimates(net, fs, batch)
     return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
 
 
