@@ -61,6 +61,22 @@ def test_an_output_variance_fit_moves_the_log_variance_weights_alone(frames):
                for k, p in net.named_parameters())  # the shared fit does reach the backbone
 
 
+def test_windows_without_encoder_gradient_train_the_lstm_and_heads_alone(frames):
+    net = estimator(PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY))
+    fs = load_frames(frames, "all")
+    rows = window_starts(fs, 4)[:3, None] + torch.arange(4)
+    image, target = fs.image[rows], fs.state[rows][..., TARGETS]
+    spread = torch.tensor([1.0, 0.2, 0.05])
+    for window in (image, image[:, :1]):  # the LSTM's sequence path and its one-step path
+        net.zero_grad()
+        full, frozen = estimates(net, window, True), estimates(net, window, True, encoder_grad=False)
+        for a, b in zip(full, frozen):
+            torch.testing.assert_close(a, b)
+        perception_loss(*frozen, target[:, :window.shape[1]], spread, variance=True)["loss"].backward()
+        moved = {k.split(".")[1] for k, p in net.named_parameters() if p.grad is not None and torch.any(p.grad != 0)}
+        assert "encoder" not in moved and {"lstm", "weights"} <= moved, moved
+
+
 def test_fit_takes_the_frame_sets_its_config_names(frames):
     cfg = PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY, steps=3, batch_size=4,
                            windows_from=0.5)

@@ -37,8 +37,9 @@ import torch
 from torch import Tensor
 
 from attclf.data.perception import FrameSet, load_frames
+from attclf.policies.backbone import CNNLSTM
 from attclf.policies.heads import MultiHeadMLP
-from attclf.policies.policies import PolicyConfig, PolicyInputs, PolicyNet, build_policy
+from attclf.policies.policies import PolicyConfig, PolicyNet, build_policy
 from attclf.state import DATASET, ESTIMATE
 
 #: Columns of the dataset's state the stage estimates: d [m], mu [rad], kappa [1/m].
@@ -69,6 +70,10 @@ class PerceptionConfig:
             through the LSTM from the zero state like imitation's.
         seq_len: frames per window.
         window_weight: weight of the windows' loss against the single frames' (1: equal).
+        window_encoder_grad: the windows' loss trains the CNN too; ``False``: their frames
+            pass the CNN without gradient (the CNN's backward pass is about two thirds of a
+            frame's cost, so a step of 16 frames and two 16-frame windows costs about half),
+            and the windows train the LSTM's recurrence and the heads on the CNN's features.
         windows_from: share of the steps after which the windows join the batches.
         lr: Adam's initial learning rate.
         lr_final: learning rate at the last step (cosine decay from ``lr``).
@@ -104,6 +109,7 @@ class PerceptionConfig:
     windows: int = 0
     seq_len: int = 8
     window_weight: float = 1.0
+    window_encoder_grad: bool = True
     windows_from: float = 0.0
     lr: float = 1e-3
     lr_final: float = 0.0
@@ -160,22 +166,33 @@ def estimator(cfg: PerceptionConfig) -> PolicyNet:
     return build_policy(replace(cfg.policy, kind="att_clf_image"))
 
 
-def estimates(net: PolicyNet, image: Tensor, detach_variance: bool = False) -> tuple[Tensor, Tensor]:
+def estimates(net: PolicyNet, image: Tensor, detach_variance: bool = False, encoder_grad: bool = True
+              ) -> tuple[Tensor, Tensor]:
     """``(mean, logvar)`` ``(B, T, 3)`` of ``d, mu, kappa`` [m, rad, 1/m] from ``image (B, T, 3, H, W)``
-    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads).
-    ``detach_variance``: the log-variance's gradient reaches its output weights alone (the
-    heads' last hidden layer enters it detached); the values are the same."""
+    through ``net``'s estimate path (LSTM from the zero state; sensors unused by those heads),
+    the values of ``net.heads``. ``detach_variance``: the log-variance's gradient reaches its
+    output weights alone (the heads' last hidden layer enters it detached). ``encoder_grad=False``:
+    the CNN runs without gradient (a forward pass is about a third of a forward and backward
+    pass), so the loss trains the LSTM and the heads alone; the values are the same."""
     sensors = torch.zeros(*image.shape[:2], 2, dtype=torch.float32, device=image.device)
+    backbone = cast(CNNLSTM, net.backbone)
+    if encoder_grad:
+        feats, _ = backbone(image)
+    else:
+        B, T = image.shape[:2]
+        with torch.no_grad():
+            cnn = backbone.encoder(image.reshape(B * T, *image.shape[2:]))
+        feats = backbone.lstm_step(cnn)[0] if T == 1 else backbone.lstm(cnn.reshape(B, T, -1))[0]
+    mlp = cast(MultiHeadMLP, net.mlp)
+    x = torch.cat((feats, net._standardized_sensors(sensors)), dim=-1)
     if detach_variance:
-        feats, _ = cast(torch.nn.Module, net.backbone)(image)
-        mlp = cast(MultiHeadMLP, net.mlp)
-        hidden = mlp.last_hidden(torch.cat((feats, net._standardized_sensors(sensors)), dim=-1))
+        hidden = mlp.last_hidden(x)
         raw_mean, raw_var = mlp.output(hidden), mlp.output(hidden.detach())
         # Column 1 of a Gaussian head is its log-variance (heads.gaussian).
         raw = torch.cat((raw_mean[..., :1], raw_var[..., 1:2], raw_mean[..., 2:]), -1)
-        h = net._decode(raw, *sensors.unbind(-1))
     else:
-        h, _ = net.heads(PolicyInputs(sensors=sensors, image=image))
+        raw = mlp.packed(x)
+    h = net._decode(raw, *sensors.unbind(-1))
     if h.d_mean is None or h.mu_mean is None or h.kappa_mean is None or h.d_logvar is None \
             or h.mu_logvar is None or h.kappa_logvar is None:
         raise ValueError(f"policy {net.kind!r} has no Gaussian state heads")
@@ -294,7 +311,7 @@ def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
         loss = terms["loss"]
         if len(starts) and expert is not None and step >= cfg.windows_from * cfg.steps:
             rows = starts[torch.randint(len(starts), (cfg.windows,), generator=gen)][:, None] + torch.arange(cfg.seq_len)
-            wm, wl = estimates(net, expert.image[rows], cfg.variance_grad == "output")
+            wm, wl = estimates(net, expert.image[rows], cfg.variance_grad == "output", cfg.window_encoder_grad)
             w_terms = perception_loss(wm, wl, expert.state[rows][..., TARGETS], spread, variance)
             loss = loss + cfg.window_weight * w_terms["loss"]
         if not torch.isfinite(loss):
