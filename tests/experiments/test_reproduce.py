@@ -193,14 +193,15 @@ def test_perception_threads_take_the_cores_fewer_stages_leave_idle():
     assert perception_threads(8, 3) == 2 and perception_threads(1, 1) == 1 and perception_threads(4, 0) == 1
 
 
-def test_the_study_retries_a_stage_that_misses_the_d_target_and_the_demo_does_not(tmp_path):
+def test_the_study_retries_a_longer_stage_that_misses_the_d_target_and_the_demo_does_not(tmp_path):
     from attclf.experiments.plan import perception_config
 
     study = perception_config(ReproduceConfig(preset="study", output=str(tmp_path)), 2)
-    assert (study.restarts, study.accept_d, study.seed) == (3, 0.05, 2)
+    assert (study.restarts, study.accept_d, study.seed, study.steps) == (3, 0.05, 2, 14_000)
     demo = perception_config(ReproduceConfig(preset="demo", output=str(tmp_path)))
-    assert demo.restarts == 1  # one network: the demo's 12 minutes
-    assert dataclasses.replace(study, restarts=1, accept_d=0.0) == dataclasses.replace(
+    assert (demo.restarts, demo.steps) == (1, 10_000)  # one network: the demo's 12 minutes
+    assert not demo.window_encoder_grad
+    assert dataclasses.replace(study, restarts=1, accept_d=0.0, steps=10_000) == dataclasses.replace(
         perception_config(ReproduceConfig(preset="demo", output=str(tmp_path)), 2))  # otherwise the demo's stage
 
 

@@ -44,6 +44,11 @@ PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4, "obstacles":
 # (0.039-0.044 m) and missed it by far on two (0.077, 0.104 m); the demo's one stage keeps one
 # try to stay within its 12 minutes.
 PERCEPTION_TRIES = {"demo": (1, 0.0), "paper": (1, 0.0), "tiny": (1, 0.0), "study": (3, 0.05), "obstacles": (1, 0.0)}
+# Stage steps of a preset that trains longer than its stage preset
+# (attclf.training.perception.PRESETS; the demo's 10,000): the study, which has no 12-minute
+# budget, 14,000 (at 16,000 the study's two weak seeds read d at 0.030 m on the validation split,
+# at 10,000 0.042-0.051 m; docs/policies.md, "The perception stage").
+PERCEPTION_STEPS = {"study": 14_000}
 # Weight w of the privileged teacher's terms, w * (L_att + L_uref) (attclf.training.teacher), in
 # the image att-CLF's training of a run with ``teacher=True``.
 TEACHER_WEIGHT = 1.0

@@ -15,6 +15,7 @@ from pathlib import Path
 from attclf.experiments.config import (
     GLARE_METHODS,
     OBSTACLE_METHODS,
+    PERCEPTION_STEPS,
     PERCEPTION_TRIES,
     PRETRAINED_EPOCHS,
     TEACHER_WEIGHT,
@@ -139,14 +140,17 @@ def perception_data_config(cfg: ReproduceConfig):
 
 def perception_config(cfg: ReproduceConfig, k: int = 0, threads: int = 1):
     """The perception stage of the k-th seed: the image policies' backbone and heads config,
-    trained on ``threads`` torch threads, with the preset's :data:`PERCEPTION_TRIES`."""
+    trained on ``threads`` torch threads, with the preset's :data:`PERCEPTION_TRIES` and
+    :data:`PERCEPTION_STEPS`."""
     from attclf.training.perception import PRESETS as PERCEPTION
 
     policy = train_config_base(cfg).policy
     restarts, accept_d = PERCEPTION_TRIES[cfg.preset]
+    steps = {"steps": PERCEPTION_STEPS[cfg.preset]} if cfg.preset in PERCEPTION_STEPS else {}
     return PERCEPTION[cfg.base_preset](policy, frames=str(cfg.run_dir / "perception-frames"),
                                        data=str(cfg.run_dir / "data"), output=str(perception_dir(cfg, k)),
-                                       seed=cfg.seed + k, threads=threads, restarts=restarts, accept_d=accept_d)
+                                       seed=cfg.seed + k, threads=threads, restarts=restarts, accept_d=accept_d,
+                                       **steps)
 
 
 def perception_threads(workers: int, stages: int) -> int:

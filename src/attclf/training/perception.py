@@ -375,27 +375,28 @@ def frame_sampler(fs: FrameSet, unmarked_share: float):
 
 
 def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
-    """The demo's stage: 8,000 steps of 16 single frames (a quarter of them the expert's) and
+    """The demo's stage: 10,000 steps of 16 single frames (a quarter of them the expert's) and
     two 16-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
-    weights after half the steps; about 53 ms a step on one core, 34 ms on two (``reproduce``
-    gives a stage the cores it would leave idle), which keeps ``make demo`` within 12 minutes.
-    The step count is what the estimate's accuracy follows most at this scale, and the windows
-    train the LSTM's recurrence that imitation and the closed loop use: 16-frame windows drift
-    less over whole episodes than 8-frame ones (docs/policies.md, "The perception stage", has
-    the measured variants). ``steps=1500, batch_size=64, seq_len=8, variance_grad="shared"`` is
-    the stage of the from-scratch-like recipe those variants start from."""
-    return PerceptionConfig(policy=policy, steps=8_000, batch_size=16, expert_share=0.25, windows=2, seq_len=16,
-                            **fields)
+    weights after half the steps; the windows' frames pass the CNN without gradient
+    (``window_encoder_grad=False``), which halves a step's cost (about 32 ms on two cores) and
+    keeps ``make demo`` within 12 minutes. The step count is what the estimate's accuracy
+    follows most at this scale; the windows train the LSTM's recurrence that imitation and the
+    closed loop use, and 16-frame windows drift less over whole episodes than 8-frame ones
+    (docs/policies.md, "The perception stage", has the measured variants). ``steps=1500,
+    batch_size=64, seq_len=8, variance_grad="shared"`` is the stage of the from-scratch-like
+    recipe those variants start from. ``fields`` replace any of these."""
+    return PerceptionConfig(**{"policy": policy, "steps": 10_000, "batch_size": 16, "expert_share": 0.25, "windows": 2,
+                               "seq_len": 16, "window_encoder_grad": False, **fields})
 
 
 def paper_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """The paper preset's stage: 20,000 steps of 64 frames at 200 x 320 (hours on a CPU)."""
-    return PerceptionConfig(policy=policy, steps=20_000, batch_size=64, expert_share=0.25, **fields)
+    return PerceptionConfig(**{"policy": policy, "steps": 20_000, "batch_size": 64, "expert_share": 0.25, **fields})
 
 
 def tiny_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """Two steps of four frames (smoke runs)."""
-    return PerceptionConfig(policy=policy, steps=2, batch_size=4, expert_share=0.5, **fields)
+    return PerceptionConfig(**{"policy": policy, "steps": 2, "batch_size": 4, "expert_share": 0.5, **fields})
 
 
 PRESETS = {"demo": demo_preset, "paper": paper_preset, "tiny": tiny_preset}
