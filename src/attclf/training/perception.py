@@ -378,7 +378,7 @@ def demo_preset(policy: PolicyConfig, **fields) -> PerceptionConfig:
     """The demo's stage: 10,000 steps of 16 single frames (a quarter of them the expert's) and
     two 16-frame expert windows at 1e-3, cosine-decayed to 0, the variance fitted in its output
     weights after half the steps; the windows' frames pass the CNN without gradient
-    (``window_encoder_grad=False``), which halves a step's cost (about 32 ms on two cores) and
+    (``window_encoder_grad=False``), which nearly halves a step's cost (32-36 ms on two cores) and
     keeps ``make demo`` within 12 minutes. The step count is what the estimate's accuracy
     follows most at this scale; the windows train the LSTM's recurrence that imitation and the
     closed loop use, and 16-frame windows drift less over whole episodes than 8-frame ones
