@@ -40,14 +40,15 @@ PERCEPTION_MODES = ("pretrained", "none")
 PRETRAINED_EPOCHS = {"demo": 4, "paper": 30, "tiny": 1, "study": 4, "obstacles": 4}
 # Per preset: networks a perception stage may train, and the validation RMSE of d [m] that ends
 # its tries early (attclf.training.perception.PerceptionConfig.restarts, accept_d; 0.05 m is the
-# perception target). The first networks of the study's five seeds met it on three seeds
-# (0.039-0.044 m) and missed it by far on two (0.077, 0.104 m); the demo's one stage keeps one
+# perception target). With 8,000-step stages the first networks of the study's five seeds
+# missed it by far on two seeds (0.077, 0.104 m); at the study's 14,000 steps all five met it
+# (0.027-0.042 m), so the tries guard against a weak network; the demo's one stage keeps one
 # try to stay within its 12 minutes.
 PERCEPTION_TRIES = {"demo": (1, 0.0), "paper": (1, 0.0), "tiny": (1, 0.0), "study": (3, 0.05), "obstacles": (1, 0.0)}
 # Stage steps of a preset that trains longer than its stage preset
 # (attclf.training.perception.PRESETS; the demo's 10,000): the study, which has no 12-minute
-# budget, 14,000 (at 16,000 the study's two weak seeds read d at 0.030 m on the validation split,
-# at 10,000 0.042-0.051 m; docs/policies.md, "The perception stage").
+# budget, 14,000 (at 16,000 the two seeds whose 8,000-step networks were weak read d at 0.030 m on
+# the validation split, at 10,000 0.042-0.051 m; docs/policies.md, "Results of the study preset").
 PERCEPTION_STEPS = {"study": 14_000}
 # Weight w of the privileged teacher's terms, w * (L_att + L_uref) (attclf.training.teacher), in
 # the image att-CLF's training of a run with ``teacher=True``.
