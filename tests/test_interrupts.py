@@ -9,6 +9,15 @@ import pytest
 from attclf.interrupts import deferred_first_call, interrupts_deferred
 
 
+@pytest.fixture(autouse=True)
+def _python_sigint_handler():
+    """Python's own SIGINT handler for each test: a process started in the background by a
+    shell without job control inherits SIGINT ignored, and then no Ctrl-C reaches Python."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 class _Dispatcher:
     """Stands in for a numba dispatcher: ``overloads`` fills on the first call, which is
     interrupted the way a Ctrl-C during a compile would be."""
