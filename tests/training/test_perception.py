@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.data.perception import FrameSet, load_frames
+from attclf.data.perception import load_frames
 from attclf.policies.policies import PolicyConfig
 from attclf.training.perception import (
     TARGETS,
@@ -17,11 +17,10 @@ from attclf.training.perception import (
     estimates,
     estimator,
     fit,
-    frame_sampler,
     perception_loss,
     train_perception,
-    window_starts,
 )
+from attclf.training.perception_batches import window_starts
 
 from .conftest import POLICY
 
@@ -154,34 +153,6 @@ def test_the_accepted_try_is_kept_even_where_an_earlier_score_is_lower(frames, t
                            steps=2, batch_size=4, seed=3, restarts=3, accept_d=0.05)
     record = train_perception(cfg)
     assert [t["seed"] for t in record["restarts"]] == [3, 1003] and record["seed"] == 1003
-
-
-def test_windows_never_cross_a_road(frames):
-    fs = load_frames(frames, "all")
-    starts = window_starts(fs, 4)
-    assert len(starts) == 4 * (16 - 3)
-    assert torch.all(fs.road[starts] == fs.road[starts + 3])
-
-
-def _frame_set(n: int, unmarked: int) -> FrameSet:
-    visible = torch.ones(n, dtype=torch.bool)
-    visible[:unmarked] = False
-    state = torch.zeros(n, 6)
-    state[:, TARGETS[0]] = torch.arange(n, dtype=torch.float32)  # the frame's index, to find it again
-    return FrameSet(torch.zeros(n, 3, 2, 2, dtype=torch.uint8), state, visible, torch.arange(n))
-
-
-def test_an_unmarked_share_draws_that_share_from_roads_without_a_line():
-    fs = _frame_set(1000, 50)
-    gen = torch.Generator().manual_seed(0)
-    for share, lo, hi in ((0.0, 0.035, 0.065), (0.3, 0.27, 0.33)):
-        _, target = frame_sampler(fs, share)(4000, gen)
-        rows = target[:, 0].long()
-        got = float((~fs.lane_visible[rows]).float().mean())
-        assert lo < got < hi, (share, got)
-        assert len(torch.unique(rows)) > 500  # uniform within each group, not a few frames
-    with pytest.raises(ValueError, match="without"):
-        frame_sampler(_frame_set(10, 0), 0.2)
 
 
 def test_bad_configs_are_errors():

@@ -40,10 +40,7 @@ from attclf.data.perception import FrameSet, load_frames
 from attclf.policies.backbone import CNNLSTM
 from attclf.policies.heads import MultiHeadMLP
 from attclf.policies.policies import PolicyConfig, PolicyNet, build_policy
-from attclf.state import DATASET, ESTIMATE
-
-#: Columns of the dataset's state the stage estimates: d [m], mu [rad], kappa [1/m].
-TARGETS = DATASET.take(ESTIMATE)
+from attclf.training.perception_batches import TARGETS, frame_sampler, sample, window_starts
 
 
 @dataclass(frozen=True)
@@ -212,15 +209,6 @@ def perception_loss(mean: Tensor, logvar: Tensor, target: Tensor, spread: Tensor
     return {"mean_l2": mean_l2, "nll": nll, "loss": mean_l2 + nll if variance else mean_l2}
 
 
-def window_starts(fs: FrameSet, seq_len: int) -> Tensor:
-    """First rows of every window of ``seq_len`` consecutive frames of one road (episode) in
-    ``fs`` (frames of an episode are stored in order, as :func:`load_frames` reads them)."""
-    if len(fs) < seq_len:
-        return torch.zeros(0, dtype=torch.int64)
-    starts = torch.arange(len(fs) - seq_len + 1)
-    return starts[fs.road[starts] == fs.road[starts + seq_len - 1]]
-
-
 def train_perception(cfg: PerceptionConfig) -> dict:
     """Run the stage; writes ``<output>/perception.pt`` (the estimator's weights and config)
     and returns (and writes to ``perception.json``) its record: losses, the validation
@@ -302,7 +290,7 @@ def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
         if n_frames and draw is not None:
             parts.append(draw(n_frames, gen))
         if n_expert and expert is not None:
-            parts.append(_sample(expert, n_expert, gen))
+            parts.append(sample(expert, n_expert, gen))
         image = torch.cat([p[0] for p in parts])[:, None]
         target = torch.cat([p[1] for p in parts])[:, None]
         variance = step >= cfg.variance_from * cfg.steps
@@ -341,34 +329,6 @@ def save_perception(path: str | Path, net: PolicyNet, cfg: PerceptionConfig, rec
     tmp = path.with_name(path.name + ".tmp")
     torch.save({"model": net.state_dict(), "config": asdict(cfg), "record": record or {}}, tmp)
     tmp.replace(path)
-
-
-def _sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
-    idx = torch.randint(len(fs), (n,), generator=gen)
-    return fs.image[idx], fs.state[idx][:, TARGETS]
-
-
-def frame_sampler(fs: FrameSet, unmarked_share: float):
-    """``draw(n, gen) -> (image, target)`` of ``n`` frames of ``fs``: uniform over its frames
-    (``unmarked_share`` 0), else each frame from a road without a lane line with probability
-    ``unmarked_share``, uniform within each group. Raises ``ValueError`` when a share is asked
-    of frames that have no such road."""
-    if not unmarked_share:
-        return lambda n, gen: _sample(fs, n, gen)
-    unmarked = torch.nonzero(~fs.lane_visible).flatten()
-    marked = torch.nonzero(fs.lane_visible).flatten()
-    if not len(unmarked) or not len(marked):
-        raise ValueError(f"PerceptionConfig.unmarked_share={unmarked_share} needs frames of roads with and "
-                         f"without a lane line; the perception frames have {len(unmarked)} without, "
-                         f"{len(marked)} with")
-
-    def draw(n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
-        pick = torch.rand(n, generator=gen) < unmarked_share
-        idx = torch.where(pick, unmarked[torch.randint(len(unmarked), (n,), generator=gen)],
-                          marked[torch.randint(len(marked), (n,), generator=gen)])
-        return fs.image[idx], fs.state[idx][:, TARGETS]
-
-    return draw
 
 
 # ---------------------------------------------------------------------------------- presets

@@ -13,7 +13,8 @@ import torch
 from attclf.data.perception import FrameSet
 from attclf.policies.policies import PolicyNet
 from attclf.state import ESTIMATE
-from attclf.training.perception import TARGETS, estimates, window_starts
+from attclf.training.perception import estimates
+from attclf.training.perception_batches import TARGETS, window_starts
 
 #: Edges of the |d| bins of :func:`score` [m].
 D_BINS = (0.0, 0.25, 0.5, 1.0, math.inf)
