@@ -90,6 +90,25 @@ def test_lane_records_match_each_roads_scene(tiny):
     np.testing.assert_array_equal(arrays["lane/visible"], per_frame)
 
 
+def test_p_unmarked_renders_roads_without_lines_and_zero_keeps_the_identity(tiny):
+    from attclf.data.folder import dataset_identity, stored_config
+
+    bare = dataclasses.replace(tiny, p_unmarked=1.0)
+    arrays = render_chunk(bare, 0)
+    assert not arrays["lane/visible"].any()
+    scenes = [json.loads(s) for s in arrays["episodes/scene"]]
+    assert all(s["edge_alpha"] == 0.0 and s["center_alpha"] == 0.0 for s in scenes)
+    # The poses and the rest of each scene are the drawn ones.
+    plain = render_chunk(tiny, 0)
+    np.testing.assert_array_equal(arrays["state"], plain["state"])
+    assert [json.loads(s)["asphalt_rgb"] for s in plain["episodes/scene"]] == [s["asphalt_rgb"] for s in scenes]
+    # Off, the field is not stored: the frames' identity is that of a config without it.
+    assert "p_unmarked" not in stored_config(tiny) and stored_config(bare)["p_unmarked"] == 1.0
+    assert dataset_identity(bare)["config_hash"] != dataset_identity(tiny)["config_hash"]
+    with pytest.raises(ValueError, match="p_unmarked"):
+        dataclasses.replace(tiny, p_unmarked=1.5)
+
+
 def test_load_frames_keeps_the_splits_apart(tiny):
     every = load_frames(tiny.output, "all")
     assert len(every) == tiny.roads * tiny.frames_per_road and every.image.dtype.is_floating_point is False

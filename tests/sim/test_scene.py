@@ -36,6 +36,30 @@ def test_glare_puts_a_low_sun_ahead_and_washes_out_the_image():
     assert saturated(img_g) > 0.05 and saturated(img_g) > 5 * saturated(img_p)
 
 
+def test_without_lines_removes_the_lines_and_keeps_the_rest():
+    from attclf.data.perception import lane_visibility
+    from attclf.sim.scene import PARAM_SLICES
+
+    road = Road.straight()
+    plain = draw_scene(1, road, SceneConfig(randomize=False))  # dashed centre line, edge lines drawn
+    bare = plain.without_lines()
+    assert plain.values["edge_alpha"] == 1.0 and plain.values["center_alpha"] == 1.0
+    assert bare.values["edge_alpha"] == bare.values["center_alpha"] == 0.0
+    assert bare.factors["center_line"] == "none" and plain.factors["center_line"] == "dashed"
+    assert lane_visibility(plain.describe())["visible"] and not lane_visibility(bare.describe())["visible"]
+    changed = torch.nonzero(bare.params != plain.params).flatten().tolist()
+    assert changed == sorted(PARAM_SLICES[k].start for k in ("edge_alpha", "center_alpha"))
+    assert torch.equal(bare.objects, plain.objects)
+    rend = Renderer(CameraConfig(height=32, width=80))
+    z = torch.zeros(1)
+    img_p = rend.render([road], [plain], torch.tensor([10.0]), z, z)[0].numpy().astype(float)
+    img_b = rend.render([road], [bare], torch.tensor([10.0]), z, z)[0].numpy().astype(float)
+    # The white lines are gone: the bare image is darker, on the road's rows only.
+    assert img_b.sum() < img_p.sum() and np.abs(img_b - img_p)[:8].max() == 0
+    single = next(s for s in (draw_scene(k, road) for k in range(200)) if s.factors["center_line"] == "single_lane")
+    assert single.without_lines().factors["center_line"] == "single_lane"
+
+
 def test_scene_config_validation():
     with pytest.raises(ValueError, match="p_time"):
         SceneConfig(p_time=(1.0, -1.0, 0.0))

@@ -258,6 +258,12 @@ class PerceptionDataConfig:
         delta_max: steering angle drawn in ``[-delta_max, delta_max]`` [rad] (labels only).
         s_margin: poses keep this distance from both road ends [m].
         p_glare: probability of the sun-glare scene (the driving data's is 0).
+        p_unmarked: probability that a road's scene is rendered without its edge and centre
+            lines (:meth:`attclf.sim.scene.Scene.without_lines`, drawn with the generator
+            ``[seed + r, 3]``), on top of the driving data's own share of such roads (~3.5 %:
+            no edge lines 15 %, times no centre line 23 %). Roads without a lane line are where
+            the estimator reads d from the asphalt's edge alone; the driving data has too few of
+            them for a network to learn that cue.
         render_batch: frames per renderer call.
         split, compression, compression_level, image_chunk, progress, backend, address:
             as :class:`GenerateConfig`.
@@ -279,6 +285,7 @@ class PerceptionDataConfig:
     delta_max: float = 0.3
     s_margin: float = 20.0
     p_glare: float = 0.0
+    p_unmarked: float = 0.0
     render_batch: int = 250
     split: tuple[float, float, float] = (0.8, 0.1, 0.1)
     compression: Literal["gzip", "lzf"] = "gzip"
@@ -316,6 +323,8 @@ class PerceptionDataConfig:
                              f"got {self.s_margin!r}")
         if not 0.0 <= self.p_glare <= 1.0:
             raise ValueError(f"PerceptionDataConfig.p_glare must be in [0, 1], got {self.p_glare!r}")
+        if not (isinstance(self.p_unmarked, (int, float)) and 0.0 <= self.p_unmarked <= 1.0):
+            raise ValueError(f"PerceptionDataConfig.p_unmarked must be in [0, 1], got {self.p_unmarked!r}")
         _check_storage(self)
 
     def env_config(self) -> EnvConfig:

@@ -46,11 +46,13 @@ def dataset_identity(cfg: Any) -> dict[str, Any]:
 
 def stored_config(cfg: Any) -> dict[str, Any]:
     """``cfg`` as the manifest stores it: tuples as lists, without how the run is executed (and
-    without ``obstacles`` when off, so a dataset without obstacles hashes as a config that lacks
-    the field does)."""
+    without ``obstacles`` when off and ``p_unmarked`` when 0, so such a dataset hashes as a config
+    that lacks the field does)."""
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_ONLY}
     if config.get("obstacles") is False:
         del config["obstacles"]
+    if config.get("p_unmarked") == 0.0:
+        del config["p_unmarked"]
     return json.loads(json.dumps(config))
 
 

@@ -102,6 +102,8 @@ def render_chunk(cfg: PerceptionDataConfig, chunk: int, renderer: Renderer | Non
         x = _poses(cfg, road, np.random.default_rng([seed, 2]))
         heading = float(road.centerline_np(x[0, 0])[2])
         scene = draw_scene(seed, road, ec.scene, heading=heading)
+        if cfg.p_unmarked and np.random.default_rng([seed, 3]).uniform() < cfg.p_unmarked:
+            scene = scene.without_lines()
         info = scene.describe()
         lane = lane_visibility(info)
         kappa = road.kappa_np(x[:, 0])

@@ -135,6 +135,19 @@ class Scene:
         """Factors and parameters as plain Python values (for ``info`` and logs)."""
         return {"seed": self.seed, **self.factors, **self.values, "n_objects": int(self.objects.shape[0])}
 
+    def without_lines(self) -> Scene:
+        """This scene with neither edge nor centre lines (``edge_alpha = center_alpha = 0``),
+        everything else as drawn: a two-lane road keeps its width (the ego lane the right half of
+        the asphalt, ``[-2, 2]`` of ``[-2, 6]``), and its ``center_line`` factor reads ``none``."""
+        values = {**self.values, "edge_alpha": 0.0, "center_alpha": 0.0}
+        params = self.params.clone()
+        for name in ("edge_alpha", "center_alpha"):
+            params[PARAM_SLICES[name]] = 0.0
+        factors = dict(self.factors)
+        if factors.get("center_line") != "single_lane":
+            factors["center_line"] = "none"
+        return Scene(seed=self.seed, factors=factors, values=values, params=params, objects=self.objects)
+
 
 def _choice(rng: np.random.Generator, names, p):
     p = np.asarray(p, dtype=np.float64)
