@@ -361,19 +361,16 @@ def perception_demo_preset() -> PerceptionDataConfig:
     the lane centre (the held-out suites start up to 1.5 m and 0.3 rad off). Building a road's
     field costs about as much as 200 renders, yet four times the roads and scenes cost no more
     wall time here than 200 poses per road, and the perception stage reads d finer on held-out
-    roads (docs/policies.md, "The perception stage"). A tenth of the roads are rendered without
-    their lines (``p_unmarked``): the driving data's 3.5 % of such roads leave the stage reading
-    d from the asphalt's edge far worse than from a line. ``roads=150, frames_per_road=200,
-    d_max=2.0, mu_max=0.35, p_unmarked=0`` is the earlier preset."""
+    roads (docs/policies.md, "The perception stage"). ``roads=150, frames_per_road=200,
+    d_max=2.0, mu_max=0.35`` is the earlier preset."""
     return PerceptionDataConfig(preset="demo", output="data/demo-perception", roads=600, frames_per_road=50,
-                                d_max=1.75, mu_max=0.3, p_unmarked=0.1)
+                                d_max=1.75, mu_max=0.3)
 
 
 def perception_paper_preset() -> PerceptionDataConfig:
-    """200,000 frames at the paper preset's 200 x 320 camera, a tenth of the roads without lines
-    as in the demo preset."""
+    """200,000 frames at the paper preset's 200 x 320 camera."""
     return PerceptionDataConfig(preset="paper", output="data/paper-perception", roads=2000, frames_per_road=100,
-                                height=200, width=320, p_unmarked=0.1)
+                                height=200, width=320)
 
 
 def perception_tiny_preset() -> PerceptionDataConfig:
