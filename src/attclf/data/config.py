@@ -261,9 +261,9 @@ class PerceptionDataConfig:
         p_unmarked: probability that a road's scene is rendered without its edge and centre
             lines (:meth:`attclf.sim.scene.Scene.without_lines`, drawn with the generator
             ``[seed + r, 3]``), on top of the driving data's own share of such roads (~3.5 %:
-            no edge lines 15 %, times no centre line 23 %). Roads without a lane line are where
-            the estimator reads d from the asphalt's edge alone; the driving data has too few of
-            them for a network to learn that cue.
+            no edge lines 15 %, times no centre line 23 %). On such roads the estimator reads d
+            from the asphalt's edge alone, which lies 0.25 m beyond an edge line's position
+            (docs/policies.md, "Roads rendered without their lines", has what 0.1-0.3 do).
         render_batch: frames per renderer call.
         split, compression, compression_level, image_chunk, progress, backend, address:
             as :class:`GenerateConfig`.

@@ -137,8 +137,8 @@ class Scene:
 
     def without_lines(self) -> Scene:
         """This scene with neither edge nor centre lines (``edge_alpha = center_alpha = 0``),
-        everything else as drawn: a two-lane road keeps its width (the ego lane the right half of
-        the asphalt, ``[-2, 2]`` of ``[-2, 6]``), and its ``center_line`` factor reads ``none``."""
+        everything else as drawn: a two-lane road keeps both lanes (the ego lane ``[-2, 2]`` m of
+        the road's ``[-2, 6]`` m), and its ``center_line`` factor reads ``none``."""
         values = {**self.values, "edge_alpha": 0.0, "center_alpha": 0.0}
         params = self.params.clone()
         for name in ("edge_alpha", "center_alpha"):
