@@ -92,8 +92,9 @@ def parse_only(argv: list[str], monkeypatch) -> None:
     pytest.fail(f"attclf {shlex.join(argv)} ran past its argument parse")
 
 
-def parser_of(name: str, monkeypatch) -> argparse.ArgumentParser:
-    """The argument parser subcommand ``name`` parses its flags with."""
+def parser_of(name: str, monkeypatch, argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser subcommand ``name`` parses its flags with, given ``argv`` (a flag such
+    as ``attclf generate --kind perception`` picks another parser)."""
     seen = []
 
     def capture(self, args=None, namespace=None):
@@ -102,7 +103,7 @@ def parser_of(name: str, monkeypatch) -> argparse.ArgumentParser:
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", capture)
     with contextlib.suppress(Parsed):
-        cli.run_subcommand(name, [])
+        cli.run_subcommand(name, list(argv or []))
     monkeypatch.undo()
     return seen[-1]
 
@@ -127,7 +128,8 @@ def test_the_docs_name_commands_at_all():
 def test_every_mentioned_subcommand_and_flag_exists(doc, mention, monkeypatch):
     words = mention.split()
     assert words[1] in cli.SUBCOMMANDS, f"{doc}: no subcommand {words[1]!r} in {mention!r}"
-    options = parser_of(words[1], monkeypatch)._option_string_actions
+    kind = words[words.index("--kind"):words.index("--kind") + 2] if "--kind" in words else []
+    options = parser_of(words[1], monkeypatch, kind)._option_string_actions
     for k, word in enumerate(words[2:], start=2):
         flag = re.split(r"[=\]]", word.strip("["))[0]
         if not flag.startswith("--") or flag == "--flag":  # "--flag value": the docs' placeholder
