@@ -17,7 +17,8 @@ from torch import Tensor
 
 from attclf.sim.batch import Params, frac
 from attclf.sim.camera import Camera
-from attclf.sim.scene import CONIFER, FENCE, OBJ_DIM, TREE, Scene
+from attclf.sim.roadside import CONIFER, FENCE, OBJ_DIM, TREE
+from attclf.sim.scene import Scene
 
 # Roadside objects considered per pose (a window in s).
 _OBJ_WINDOW = 32

@@ -28,7 +28,8 @@ import torch
 
 from attclf.clf.barrier import OBSTACLE_DIM, Footprint, inflate
 from attclf.road import Road
-from attclf.sim.scene import BUILDING, OBJ_DIM, POLE, Scene
+from attclf.sim.roadside import BUILDING, OBJ_DIM, POLE
+from attclf.sim.scene import Scene
 from attclf.state import MU, D, S
 
 __all__ = ["KINDS", "ObstacleConfig", "Obstacles", "clearance", "collides", "contact", "draw_obstacles",
