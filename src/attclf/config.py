@@ -73,8 +73,9 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, prefix: str =
         default = f.default if f.default is not dataclasses.MISSING else (
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         flag = "--" + name.replace("_", "-")
-        kwargs: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS,
-                                  "help": f"{helps.get(f.name, '')} (default: {default!r})"}
+        # argparse %-formats help strings: a literal percent sign in a docstring is doubled.
+        text = f"{helps.get(f.name, '')} (default: {default!r})".replace("%", "%%")
+        kwargs: dict[str, Any] = {"dest": name, "default": argparse.SUPPRESS, "help": text}
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
         if origin in (typing.Union, types.UnionType) and type(None) in args:  # Optional[X] and X | None
