@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from attclf.training.perception_scores import score_arrays
 
@@ -17,3 +18,26 @@ def test_scores_by_offset_bin_and_lane_marking():
     assert s["d_bins"]["0-0.25"]["d"] == pytest.approx(0.1) and s["d_bins"][">1"]["d"] == pytest.approx(0.4)
     assert s["lane_not_visible"] == {"n": 1, "d": pytest.approx(0.4), "mu": 0.0, "kappa": 0.0}
     assert s["lane_visible"]["n"] == 3
+
+
+def test_road_errors_are_the_frame_scores_split_by_road(frames):
+    from attclf.data.perception import load_frames
+    from attclf.training.perception import PerceptionConfig, estimator
+    from attclf.training.perception_scores import road_errors, score, score_windows
+
+    from .conftest import POLICY
+
+    torch.manual_seed(0)
+    net = estimator(PerceptionConfig(frames=frames, data="", expert_share=0.0, policy=POLICY))
+    fs = load_frames(frames, "all")
+    single = road_errors(net, fs)
+    assert single.road.tolist() == sorted(set(fs.road.tolist())) and single.n.tolist() == [16] * len(single.road)
+    # Equal frames per road: the mean of the roads' MSE is the MSE over all frames.
+    s = score(net, fs)["all"]
+    for j, k in enumerate(("d", "mu", "kappa")):
+        assert np.sqrt(single.mse[:, j].mean()) == pytest.approx(s[k], rel=1e-5)
+    windows = road_errors(net, fs, seq_len=4)
+    assert windows.n.tolist() == [16] * len(windows.road)
+    assert np.sqrt(windows.mse[:, 0].mean()) == pytest.approx(score_windows(net, fs, 4)["all"]["d"], rel=1e-5)
+    part = single.subset(single.road == single.road[1])
+    assert part.road.tolist() == [single.road[1]] and part.mse.shape == (1, 3)

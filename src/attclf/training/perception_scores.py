@@ -1,11 +1,13 @@
 """Scores of a perception estimator: RMSE of d, mu, kappa on held-out frames, single-frame
-and through the LSTM, over all frames, per |d| bin and by road marking
-(:mod:`attclf.training.perception` trains the estimator)."""
+and through the LSTM, over all frames, per |d| bin and by road marking, and per road
+(:func:`road_errors`, whose RMSE :func:`attclf.report.perception_stats.rmse_interval` puts an
+interval on; :mod:`attclf.training.perception` trains the estimator)."""
 
 from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -55,10 +57,11 @@ def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
 
 
 @torch.inference_mode()
-def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> dict:
-    """:func:`score_arrays` of an image policy's estimates as it runs them: through the LSTM
-    over non-overlapping windows of ``seq_len`` consecutive frames of one episode (from the
-    zero state, as in training and validation), every frame of every window scored."""
+def window_estimates(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+    """An image policy's estimates as it runs them: through the LSTM over non-overlapping
+    windows of ``seq_len`` consecutive frames of one episode (from the zero state, as in
+    training and validation). Returns the estimates ``(M, 3)`` of ``d, mu, kappa`` and the
+    frame index ``(M,)`` into ``fs`` of each (every frame of every window)."""
     net.eval()
     starts = window_starts(fs, seq_len)
     keep, last = [], -seq_len
@@ -68,9 +71,52 @@ def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -
             last = s
     rows = torch.tensor(keep, dtype=torch.int64)[:, None] + torch.arange(seq_len)
     est = torch.cat([estimates(net, fs.image[rows[i:i + batch]])[0] for i in range(0, len(rows), batch)])
-    flat = rows.reshape(-1)
-    return score_arrays(est.reshape(-1, 3).double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
+    return est.reshape(-1, 3), rows.reshape(-1)
+
+
+def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -> dict:
+    """:func:`score_arrays` of :func:`window_estimates` (every frame of every window scored)."""
+    est, flat = window_estimates(net, fs, seq_len, batch)
+    return score_arrays(est.double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
                         fs.lane_visible[flat].numpy())
+
+
+@dataclass(frozen=True)
+class RoadErrors:
+    """Per-road mean squared errors of an estimator on the frames of a split.
+
+    Attributes:
+        road: ``(R,)`` episode (road) ids, ascending.
+        mse: ``(R, 3)`` mean squared error of ``d, mu, kappa`` on each road [m^2, rad^2, 1/m^2].
+        n: ``(R,)`` frames scored per road.
+        lane_visible: ``(R,)`` the road's scene draws a lane line.
+    """
+
+    road: np.ndarray
+    mse: np.ndarray
+    n: np.ndarray
+    lane_visible: np.ndarray
+
+    def subset(self, keep: np.ndarray) -> RoadErrors:
+        """The roads where the ``(R,)`` bool ``keep`` holds."""
+        return RoadErrors(self.road[keep], self.mse[keep], self.n[keep], self.lane_visible[keep])
+
+
+def road_errors(net: PolicyNet, fs: FrameSet, seq_len: int = 0) -> RoadErrors:
+    """``net``'s :class:`RoadErrors` on ``fs``: through the LSTM over :func:`window_estimates`
+    windows of ``seq_len`` frames, or single frames with ``seq_len`` 0."""
+    if seq_len:
+        est, flat = window_estimates(net, fs, seq_len)
+    else:
+        est, flat = frame_estimates(net, fs), torch.arange(len(fs))
+    err2 = ((est.double() - fs.state[flat][:, TARGETS].double()) ** 2).numpy()
+    road = fs.road[flat].numpy()
+    ids, inv = np.unique(road, return_inverse=True)
+    n = np.bincount(inv, minlength=len(ids))
+    mse = np.stack([np.bincount(inv, weights=err2[:, j], minlength=len(ids)) for j in range(3)], axis=1) / n[:, None]
+    visible = np.zeros(len(ids), dtype=bool)
+    visible[inv] = fs.lane_visible[flat].numpy()
+    return RoadErrors(ids, mse, n, visible)
 
 
 def format_scores(rows: dict[str, dict], title: str) -> str:

@@ -1,0 +1,73 @@
+"""Perception stages scored on many held-out roads, with intervals over roads and seeds.
+
+A run's test split holds few roads (the demo data's 14, one of them without a lane line), and
+the stage's error is mostly a per-road bias, so its RMSE over all test roads is a noisy number.
+This scores perception stages on an expert dataset of its own (every episode, ``--split all``;
+generate it with seeds no training data uses, e.g. ``attclf generate --preset demo --seed
+300000 --episodes 300 --output DIR``) through the LSTM over non-overlapping 8-frame windows, as
+``notes.md`` scores the test split, and prints per group of stages (one method, one network per
+training seed) the RMSE of d, mu, kappa over all roads and by road marking with 95 % intervals
+over the roads and the group's seeds (:func:`attclf.report.perception_stats.rmse_interval`),
+then each network's RMSE d with its interval over roads.
+
+usage: python scripts/perception_heldout.py DATA GROUP=PATH[,PATH...] [...] [--split all] [--seq-len 8]
+       (PATH: a perception.pt of ``attclf reproduce`` or of ``scripts/perception_variants.py --save``)
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from attclf.data.perception import load_frames
+from attclf.policies.modular import load_perception_net
+from attclf.report.perception_stats import rmse_interval
+from attclf.training.perception_scores import RoadErrors, road_errors
+
+TARGETS = (("d", "m"), ("mu", "rad"), ("kappa", "1/m"))
+
+
+def interval_text(errors: list[RoadErrors], target: str, digits: int = 3) -> str:
+    if not len(errors[0].road):
+        return "—"
+    return rmse_interval(errors, target).text(digits)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data")
+    ap.add_argument("groups", nargs="+", help="NAME=PATH[,PATH...]")
+    ap.add_argument("--split", default="all")
+    ap.add_argument("--seq-len", type=int, default=8)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    fs = load_frames(args.data, args.split)
+    groups: dict[str, list[str]] = {}
+    for spec in args.groups:
+        name, sep, paths = spec.partition("=")
+        if not sep or not paths:
+            raise SystemExit(f"{spec!r}: expected NAME=PATH[,PATH...]")
+        groups[name] = paths.split(",")
+    errors = {name: [road_errors(load_perception_net(p), fs, args.seq_len) for p in paths]
+              for name, paths in groups.items()}
+    first = next(iter(errors.values()))[0]
+    marked, bare = int(first.lane_visible.sum()), int((~first.lane_visible).sum())
+    print(f"{args.data} ({args.split}): {len(fs)} frames, {len(first.road)} roads ({marked} with a lane line, "
+          f"{bare} without), through the LSTM over {args.seq_len}-frame windows; 95 % intervals over roads and seeds\n")
+    head = ["stages", "seeds"] + [f"RMSE {t} [{u}]" for t, u in TARGETS] + ["d, lane line", "d, no line"]
+    print("| " + " | ".join(head) + " |\n|---|---:|" + "---:|" * (len(head) - 2))
+    for name, errs in errors.items():
+        cells = [interval_text(errs, t, 4 if t == "kappa" else 3) for t, _ in TARGETS]
+        cells += [interval_text([e.subset(e.lane_visible) for e in errs], "d"),
+                  interval_text([e.subset(~e.lane_visible) for e in errs], "d")]
+        print(f"| {name} | {len(errs)} | " + " | ".join(cells) + " |")
+    print("\n| network | RMSE d [m], interval over roads | d, lane line | d, no line |\n|---|---:|---:|---:|")
+    for name, errs in errors.items():
+        for path, e in zip(groups[name], errs):
+            print(f"| {name}: {path} | {interval_text([e], 'd')} | {interval_text([e.subset(e.lane_visible)], 'd')} | "
+                  f"{interval_text([e.subset(~e.lane_visible)], 'd')} |")
+
+
+if __name__ == "__main__":
+    main()
