@@ -6,7 +6,7 @@ This scores perception stages on an expert dataset of its own (every episode, ``
 generate it with seeds no training data uses, e.g. ``attclf generate --preset demo --seed
 300000 --episodes 300 --output DIR``) through the LSTM over non-overlapping 8-frame windows, as
 ``notes.md`` scores the test split, and prints per group of stages (one method, one network per
-training seed) the RMSE of d, mu, kappa over all roads and by road marking with 95 % intervals
+training seed) the RMSE of d, mu, kappa over all roads and by road marking (a lane line; edge lines) with 95 % intervals
 over the roads and the group's seeds (:func:`attclf.report.perception_stats.rmse_interval`),
 then each network's RMSE d with its interval over roads.
 
@@ -29,9 +29,11 @@ TARGETS = (("d", "m"), ("mu", "rad"), ("kappa", "1/m"))
 
 
 def interval_text(errors: list[RoadErrors], target: str, digits: int = 3) -> str:
-    if not len(errors[0].road):
+    roads = len(errors[0].road)
+    if not roads:
         return "—"
-    return rmse_interval(errors, target).text(digits)
+    iv = rmse_interval(errors, target)
+    return iv.text(digits) if roads > 1 else f"{iv.mean:.{digits}f} (1 road)"
 
 
 def main() -> None:
@@ -54,19 +56,23 @@ def main() -> None:
     first = next(iter(errors.values()))[0]
     marked, bare = int(first.lane_visible.sum()), int((~first.lane_visible).sum())
     print(f"{args.data} ({args.split}): {len(fs)} frames, {len(first.road)} roads ({marked} with a lane line, "
-          f"{bare} without), through the LSTM over {args.seq_len}-frame windows; 95 % intervals over roads and seeds\n")
-    head = ["stages", "seeds"] + [f"RMSE {t} [{u}]" for t, u in TARGETS] + ["d, lane line", "d, no line"]
+          f"{bare} without; {int(first.edge_line.sum())} with edge lines), through the LSTM over {args.seq_len}-frame windows; 95 % intervals over roads and seeds\n")
+    head = (["stages", "seeds"] + [f"RMSE {t} [{u}]" for t, u in TARGETS]
+            + ["d, lane line", "d, no line", "d, edge lines", "d, no edge line"])
     print("| " + " | ".join(head) + " |\n|---|---:|" + "---:|" * (len(head) - 2))
     for name, errs in errors.items():
         cells = [interval_text(errs, t, 4 if t == "kappa" else 3) for t, _ in TARGETS]
         cells += [interval_text([e.subset(e.lane_visible) for e in errs], "d"),
-                  interval_text([e.subset(~e.lane_visible) for e in errs], "d")]
+                  interval_text([e.subset(~e.lane_visible) for e in errs], "d"),
+                  interval_text([e.subset(e.edge_line) for e in errs], "d"),
+                  interval_text([e.subset(~e.edge_line) for e in errs], "d")]
         print(f"| {name} | {len(errs)} | " + " | ".join(cells) + " |")
-    print("\n| network | RMSE d [m], interval over roads | d, lane line | d, no line |\n|---|---:|---:|---:|")
+    print("\n| network | RMSE d [m], interval over roads | d, lane line | d, no line | d, no edge line |\n"
+          "|---|---:|---:|---:|---:|")
     for name, errs in errors.items():
         for path, e in zip(groups[name], errs):
             print(f"| {name}: {path} | {interval_text([e], 'd')} | {interval_text([e.subset(e.lane_visible)], 'd')} | "
-                  f"{interval_text([e.subset(~e.lane_visible)], 'd')} |")
+                  f"{interval_text([e.subset(~e.lane_visible)], 'd')} | {interval_text([e.subset(~e.edge_line)], 'd')} |")
 
 
 if __name__ == "__main__":

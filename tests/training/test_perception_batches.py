@@ -21,7 +21,7 @@ def _frame_set(n: int, unmarked: int) -> FrameSet:
     visible[:unmarked] = False
     state = torch.zeros(n, 6)
     state[:, TARGETS[0]] = torch.arange(n, dtype=torch.float32)  # the frame's index, to find it again
-    return FrameSet(torch.zeros(n, 3, 2, 2, dtype=torch.uint8), state, visible, torch.arange(n))
+    return FrameSet(torch.zeros(n, 3, 2, 2, dtype=torch.uint8), state, visible, torch.arange(n), visible.clone())
 
 
 def test_an_unmarked_share_draws_that_share_from_roads_without_a_line():

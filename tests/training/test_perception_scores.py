@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from attclf.training.perception_scores import score_arrays
+from attclf.training.perception_scores import format_scores, score_arrays
 
 
 def test_scores_by_offset_bin_and_lane_marking():
@@ -17,7 +17,12 @@ def test_scores_by_offset_bin_and_lane_marking():
     assert s["all"]["n"] == 4 and s["all"]["d"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.16) / 4))
     assert s["d_bins"]["0-0.25"]["d"] == pytest.approx(0.1) and s["d_bins"][">1"]["d"] == pytest.approx(0.4)
     assert s["lane_not_visible"] == {"n": 1, "d": pytest.approx(0.4), "mu": 0.0, "kappa": 0.0}
-    assert s["lane_visible"]["n"] == 3
+    assert s["lane_visible"]["n"] == 3 and "edge_line" not in s
+    edged = score_arrays(est, truth, lane, edge_line=np.array([True, False, True, False]))
+    assert edged["edge_line"]["d"] == pytest.approx(np.sqrt(0.01 / 2))
+    assert edged["no_edge_line"] == {"n": 2, "d": pytest.approx(np.sqrt(0.2 / 2)), "mu": 0.0, "kappa": 0.0}
+    text = format_scores({"stage": edged}, "t")
+    assert "d, no edge line" in text and f"{np.sqrt(0.1):.3f} (2)" in text
 
 
 def test_road_errors_are_the_frame_scores_split_by_road(frames):
@@ -39,5 +44,6 @@ def test_road_errors_are_the_frame_scores_split_by_road(frames):
     windows = road_errors(net, fs, seq_len=4)
     assert windows.n.tolist() == [16] * len(windows.road)
     assert np.sqrt(windows.mse[:, 0].mean()) == pytest.approx(score_windows(net, fs, 4)["all"]["d"], rel=1e-5)
+    assert single.edge_line.tolist() == [bool(fs.edge_line[fs.road == r][0]) for r in single.road]
     part = single.subset(single.road == single.road[1])
     assert part.road.tolist() == [single.road[1]] and part.mse.shape == (1, 3)

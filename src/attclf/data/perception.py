@@ -223,19 +223,24 @@ class FrameSet:
         state: ``(N, 6)`` float32 ``(s, d, mu, v, delta, kappa)`` [m, m, rad, m/s, rad, 1/m].
         lane_visible: ``(N,)`` bool, :func:`lane_visibility`'s ``visible`` of the frame's scene.
         road: ``(N,)`` int64, the episode (road) id of each frame.
+        edge_line: ``(N,)`` bool, :func:`lane_visibility`'s ``edge_line`` (the scene draws edge
+            lines; without them the lane's outer edge shows only as the asphalt's edge, 0.25 m
+            beyond, and the stage reads such roads far coarser, docs/policies.md).
     """
 
     image: torch.Tensor
     state: torch.Tensor
     lane_visible: torch.Tensor
     road: torch.Tensor
+    edge_line: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
 
     @staticmethod
     def concat(sets: list[FrameSet]) -> FrameSet:
-        return FrameSet(*(torch.cat([getattr(s, k) for s in sets]) for k in ("image", "state", "lane_visible", "road")))
+        return FrameSet(*(torch.cat([getattr(s, k) for s in sets]) for k in ("image", "state", "lane_visible", "road",
+                                                                             "edge_line")))
 
 
 def dataset_kind(folder: str | os.PathLike) -> str:
@@ -246,7 +251,7 @@ def dataset_kind(folder: str | os.PathLike) -> str:
 def load_frames(folder: str | os.PathLike, split: str, every: int = 1) -> FrameSet:
     """Every ``every``-th frame of the episodes of ``split`` (``train``, ``val``, ``test`` or
     ``all``) of a dataset folder of either kind, with each frame's lane visibility from its
-    episode's scene record."""
+    episode's scene record (whether it draws a lane line, and edge lines)."""
     folder = Path(folder)
     manifest = read_manifest(folder)
     shares = tuple(manifest["config"]["split"])
@@ -273,11 +278,12 @@ def load_frames(folder: str | os.PathLike, split: str, every: int = 1) -> FrameS
                 if not np.isfinite(state).all():
                     raise DatasetError(f"{path}: non-finite state in episode {int(eid)}")
                 text = scene.decode() if isinstance(scene, bytes) else str(scene)
-                visible = lane_visibility(json.loads(text))["visible"]
+                lane = lane_visibility(json.loads(text))
                 n = image.shape[0]
                 parts.append(FrameSet(torch.from_numpy(np.ascontiguousarray(image)), torch.from_numpy(state.copy()),
-                                      torch.full((n,), visible, dtype=torch.bool),
-                                      torch.full((n,), int(eid), dtype=torch.int64)))
+                                      torch.full((n,), lane["visible"], dtype=torch.bool),
+                                      torch.full((n,), int(eid), dtype=torch.int64),
+                                      torch.full((n,), lane["edge_line"], dtype=torch.bool)))
     if not parts:
         raise DatasetError(f"{folder}: no frames in split {split!r}")
     return FrameSet.concat(parts)

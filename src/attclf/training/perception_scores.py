@@ -26,10 +26,12 @@ def _rmse(err: np.ndarray) -> float:
     return float(np.sqrt(np.mean(err**2))) if len(err) else math.nan
 
 
-def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -> dict:
+def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray,
+                 edge_line: np.ndarray | None = None) -> dict:
     """RMSE of ``d, mu, kappa`` estimates ``(N, 3)`` against the truth ``(N, 3)``: over all
-    frames, per |d| bin (:data:`D_BINS`) and for roads with and without a visible lane.
-    Every group records its frame count ``n``."""
+    frames, per |d| bin (:data:`D_BINS`), for roads with and without a visible lane line and,
+    given ``edge_line`` ``(N,)``, for roads with and without edge lines. Every group records
+    its frame count ``n``."""
     err = est - truth
 
     def group(mask: np.ndarray) -> dict:
@@ -38,8 +40,11 @@ def score_arrays(est: np.ndarray, truth: np.ndarray, lane_visible: np.ndarray) -
     absd = np.abs(truth[:, 0])
     bins = {f"{lo:g}-{hi:g}" if math.isfinite(hi) else f">{lo:g}": group((absd >= lo) & (absd < hi))
             for lo, hi in itertools.pairwise(D_BINS)}
-    return {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
-            "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
+    out = {"all": group(np.ones(len(err), dtype=bool)), "d_bins": bins,
+           "lane_visible": group(lane_visible), "lane_not_visible": group(~lane_visible)}
+    if edge_line is not None:
+        out |= {"edge_line": group(edge_line), "no_edge_line": group(~edge_line)}
+    return out
 
 
 @torch.inference_mode()
@@ -53,7 +58,8 @@ def frame_estimates(net: PolicyNet, fs: FrameSet, batch: int = 256) -> torch.Ten
 def score(net: PolicyNet, fs: FrameSet, batch: int = 256) -> dict:
     """:func:`score_arrays` of ``net``'s single-frame estimates on the frames of ``fs``."""
     est = frame_estimates(net, fs, batch)
-    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy())
+    return score_arrays(est.double().numpy(), fs.state[:, TARGETS].double().numpy(), fs.lane_visible.numpy(),
+                        fs.edge_line.numpy())
 
 
 @torch.inference_mode()
@@ -78,7 +84,7 @@ def score_windows(net: PolicyNet, fs: FrameSet, seq_len: int, batch: int = 32) -
     """:func:`score_arrays` of :func:`window_estimates` (every frame of every window scored)."""
     est, flat = window_estimates(net, fs, seq_len, batch)
     return score_arrays(est.double().numpy(), fs.state[flat][:, TARGETS].double().numpy(),
-                        fs.lane_visible[flat].numpy())
+                        fs.lane_visible[flat].numpy(), fs.edge_line[flat].numpy())
 
 
 @dataclass(frozen=True)
@@ -90,16 +96,18 @@ class RoadErrors:
         mse: ``(R, 3)`` mean squared error of ``d, mu, kappa`` on each road [m^2, rad^2, 1/m^2].
         n: ``(R,)`` frames scored per road.
         lane_visible: ``(R,)`` the road's scene draws a lane line.
+        edge_line: ``(R,)`` the road's scene draws edge lines.
     """
 
     road: np.ndarray
     mse: np.ndarray
     n: np.ndarray
     lane_visible: np.ndarray
+    edge_line: np.ndarray
 
     def subset(self, keep: np.ndarray) -> RoadErrors:
         """The roads where the ``(R,)`` bool ``keep`` holds."""
-        return RoadErrors(self.road[keep], self.mse[keep], self.n[keep], self.lane_visible[keep])
+        return RoadErrors(self.road[keep], self.mse[keep], self.n[keep], self.lane_visible[keep], self.edge_line[keep])
 
 
 def road_errors(net: PolicyNet, fs: FrameSet, seq_len: int = 0) -> RoadErrors:
@@ -114,22 +122,26 @@ def road_errors(net: PolicyNet, fs: FrameSet, seq_len: int = 0) -> RoadErrors:
     ids, inv = np.unique(road, return_inverse=True)
     n = np.bincount(inv, minlength=len(ids))
     mse = np.stack([np.bincount(inv, weights=err2[:, j], minlength=len(ids)) for j in range(3)], axis=1) / n[:, None]
-    visible = np.zeros(len(ids), dtype=bool)
-    visible[inv] = fs.lane_visible[flat].numpy()
-    return RoadErrors(ids, mse, n, visible)
+    visible, edge = np.zeros(len(ids), dtype=bool), np.zeros(len(ids), dtype=bool)
+    visible[inv], edge[inv] = fs.lane_visible[flat].numpy(), fs.edge_line[flat].numpy()
+    return RoadErrors(ids, mse, n, visible, edge)
 
 
 def format_scores(rows: dict[str, dict], title: str) -> str:
     """A markdown section: RMSE of d, mu, kappa per row (name -> :func:`score_arrays` result)
-    over all frames, by road marking and by |d| bin."""
+    over all frames, by road marking (a lane line, edge lines) and by |d| bin."""
+    first = next(iter(rows.values()))
+    edges = "edge_line" in first
     lines = [f"## {title}", "",
              "| estimator | frames | RMSE d [m] | mu [rad] | kappa [1/m] | d, lane visible | d, no line | "
-             + " | ".join(f"d, abs(d) {b} m" for b in next(iter(rows.values()))["d_bins"]) + " |",
-             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(next(iter(rows.values()))["d_bins"])]
+             + ("d, edge lines | d, no edge line | " if edges else "")
+             + " | ".join(f"d, abs(d) {b} m" for b in first["d_bins"]) + " |",
+             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * (len(first["d_bins"]) + 2 * edges)]
     fmt = lambda x: "—" if not math.isfinite(x) else f"{x:.3f}"  # noqa: E731
     for name, sc in rows.items():
-        a, vis, nov = sc["all"], sc["lane_visible"], sc["lane_not_visible"]
+        a = sc["all"]
+        groups = ("lane_visible", "lane_not_visible") + (("edge_line", "no_edge_line") if edges else ())
+        marks = " | ".join(f"{fmt(sc[g]['d'])} ({sc[g]['n']})" for g in groups)
         bins = " | ".join(f"{fmt(b['d'])} ({b['n']})" for b in sc["d_bins"].values())
-        lines.append(f"| {name} | {a['n']} | {fmt(a['d'])} | {fmt(a['mu'])} | {fmt(a['kappa'])} | "
-                     f"{fmt(vis['d'])} ({vis['n']}) | {fmt(nov['d'])} ({nov['n']}) | {bins} |")
+        lines.append(f"| {name} | {a['n']} | {fmt(a['d'])} | {fmt(a['mu'])} | {fmt(a['kappa'])} | {marks} | {bins} |")
     return "\n".join(lines) + "\n"
