@@ -144,12 +144,21 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
     rows = {controller_name(k): score_windows(net, test, seq_len) for k, net in nets.items()
             if k in ("e2e_clf", "e2e_clf_uref", "att_clf_image")}
     path = perception_checkpoint(cfg)
+    spread = ""
     if cfg.perception == "pretrained" and path.exists():
         from attclf.policies.modular import load_perception_net
+        from attclf.report.perception_stats import rmse_interval
+        from attclf.training.perception_scores import road_errors
 
-        rows["perception stage (single frame)"] = score(load_perception_net(path), test)
+        stage = load_perception_net(path)
+        rows["perception stage (single frame)"] = score(stage, test)
+        errors = road_errors(stage, test)
+        if len(errors.road) > 1:
+            spread = (f"\nThe stage's RMSE d over these {len(errors.road)} roads, 95 % interval over roads: "
+                      f"{rmse_interval([errors]).text()} m ({int((~errors.edge_line).sum())} of them without edge "
+                      "lines; few roads hold few of the rare kinds that read coarsest, docs/report.md).\n")
     return "\n" + format_scores(rows, f"Perception on the test split ({len(test)} frames, "
-                                       f"{len(set(test.road.tolist()))} episodes; seed 0)")
+                                       f"{len(set(test.road.tolist()))} episodes; seed 0)") + spread
 
 
 # ------------------------------------------------------------------------------ stages
