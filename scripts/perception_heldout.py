@@ -67,12 +67,13 @@ def main() -> None:
                   interval_text([e.subset(e.edge_line) for e in errs], "d"),
                   interval_text([e.subset(~e.edge_line) for e in errs], "d")]
         print(f"| {name} | {len(errs)} | " + " | ".join(cells) + " |")
-    print("\n| network | RMSE d [m], interval over roads | d, lane line | d, no line | d, no edge line |\n"
-          "|---|---:|---:|---:|---:|")
+    print("\n| network | RMSE d [m], interval over roads | d, lane line | d, no line | d, edge lines | d, no edge line |\n"
+          "|---|---:|---:|---:|---:|---:|")
     for name, errs in errors.items():
         for path, e in zip(groups[name], errs):
             print(f"| {name}: {path} | {interval_text([e], 'd')} | {interval_text([e.subset(e.lane_visible)], 'd')} | "
-                  f"{interval_text([e.subset(~e.lane_visible)], 'd')} | {interval_text([e.subset(~e.edge_line)], 'd')} |")
+                  f"{interval_text([e.subset(~e.lane_visible)], 'd')} | {interval_text([e.subset(e.edge_line)], 'd')} | "
+                  f"{interval_text([e.subset(~e.edge_line)], 'd')} |")
 
 
 if __name__ == "__main__":
