@@ -48,7 +48,7 @@ def test_tiny_reproduction_end_to_end_and_resume(tmp_path, capsys, monkeypatch):
     notes_md = (out / "notes.md").read_text()
     assert "| e2e-clf-uref |" in notes_md and "with the true d, mu, kappa in its QP" in notes_md
     assert "test split" in notes_md and "validation" not in notes_md
-    assert "| d, no edge line |" in notes_md and "The stage's RMSE d over these 2 roads, 95 % interval" in notes_md
+    assert "| d, no edge line |" in notes_md and "The stage's single-frame RMSE d over these 2 roads, 95 % interval" in notes_md
     assert "att-CLF (image) was trained with the privileged teacher" in notes_md  # the default --teacher true
     assert json.loads((out / "train" / "att_clf_image" / "config.json").read_text())["teacher"] == str(
         out / "train" / "att_clf_state" / "best.pt")

@@ -154,7 +154,7 @@ def perception_notes(cfg: ReproduceConfig, nets: dict) -> str:
         rows["perception stage (single frame)"] = score(stage, test)
         errors = road_errors(stage, test)
         if len(errors.road) > 1:
-            spread = (f"\nThe stage's RMSE d over these {len(errors.road)} roads, 95 % interval over roads: "
+            spread = (f"\nThe stage's single-frame RMSE d over these {len(errors.road)} roads, 95 % interval over roads: "
                       f"{rmse_interval([errors]).text()} m ({int((~errors.edge_line).sum())} of them without edge "
                       "lines; few roads hold few of the rare kinds that read coarsest, docs/report.md).\n")
     return "\n" + format_scores(rows, f"Perception on the test split ({len(test)} frames, "

@@ -2,8 +2,10 @@
 seeds (the per-road errors come from :func:`attclf.training.perception_scores.road_errors`).
 
 A test split holds few roads (the demo data's 14) and the error is mostly a per-road bias
-(docs/policies.md), so one road without a lane line moves the RMSE over all roads by more than
-a centimetre: the point estimate is given with the interval that says how far to trust it.
+(docs/policies.md), so a road or two more or fewer without edge lines (15 % of the roads, read
+about twice as coarse) move the RMSE over all roads by a centimetre: the point estimate is
+given with the interval that says how far to trust it, and few roads need a dataset of their own
+(``scripts/perception_heldout.py``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ def rmse_interval(errors: list[RoadErrors], target: str = "d", level: float = 0.
     MSE over the estimators (seed level) and the roads (episode level, paired across
     estimators) of :func:`attclf.report.stats.mean_interval`, its ends put through the square
     root (a monotone map keeps the coverage); one estimator gives the interval over roads alone.
-    ``se`` is the RMSE's delta-method standard error, ``se(MSE) / (2 RMSE)``. Raises ``ValueError`` when the estimators were scored on different roads."""
+    ``se`` is the RMSE's delta-method standard error, ``se(MSE) / (2 RMSE)``. Raises
+    ``ValueError`` when the estimators were scored on different roads."""
     if not errors:
         raise ValueError("rmse_interval needs the road errors of at least one estimator")
     if any(not np.array_equal(e.road, errors[0].road) for e in errors):
