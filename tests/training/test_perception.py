@@ -168,6 +168,10 @@ def test_bad_configs_are_errors():
         PerceptionConfig(frames="x", policy=POLICY, windows_from=1.0)
     with pytest.raises(ValueError, match="unmarked_share"):
         PerceptionConfig(frames="x", policy=POLICY, unmarked_share=1.0)
+    with pytest.raises(ValueError, match="edgeless_share"):
+        PerceptionConfig(frames="x", policy=POLICY, edgeless_share=-0.1)
+    with pytest.raises(ValueError, match="not both"):
+        PerceptionConfig(frames="x", policy=POLICY, unmarked_share=0.1, edgeless_share=0.1)
     with pytest.raises(ValueError, match="variance_grad"):
         PerceptionConfig(frames="x", policy=POLICY, variance_grad="none")  # type: ignore[arg-type]
 

@@ -63,6 +63,11 @@ class PerceptionConfig:
             share in the frames (12 of the demo's 482 training roads). They are rare, and where the shoulder
             differs from the asphalt the road edge is still in the image; a larger share trains
             that cue (the test split is untouched).
+        edgeless_share: share of the perception frames' draws taken from roads whose scene
+            draws no edge lines (:func:`attclf.data.perception.lane_visibility`'s
+            ``edge_line``; 79 of the demo's 482 training roads); 0 keeps their share. Such roads
+            show the lane's outer edge only as the asphalt's edge and read coarsest
+            (docs/policies.md). At most one of the two shares is set.
         windows: windows of ``seq_len`` consecutive expert frames per step (0: none), trained
             through the LSTM from the zero state like imitation's.
         seq_len: frames per window.
@@ -103,6 +108,7 @@ class PerceptionConfig:
     batch_size: int = 64
     expert_share: float = 0.25
     unmarked_share: float = 0.0
+    edgeless_share: float = 0.0
     windows: int = 0
     seq_len: int = 8
     window_weight: float = 1.0
@@ -129,6 +135,10 @@ class PerceptionConfig:
             raise ValueError(f"PerceptionConfig.expert_share must be in [0, 1], got {self.expert_share!r}")
         if not 0.0 <= self.unmarked_share < 1.0:
             raise ValueError(f"PerceptionConfig.unmarked_share must be in [0, 1), got {self.unmarked_share!r}")
+        if not 0.0 <= self.edgeless_share < 1.0:
+            raise ValueError(f"PerceptionConfig.edgeless_share must be in [0, 1), got {self.edgeless_share!r}")
+        if self.unmarked_share and self.edgeless_share:
+            raise ValueError("PerceptionConfig: set unmarked_share or edgeless_share, not both")
         if not self.frames and self.expert_share < 1.0:
             raise ValueError("PerceptionConfig: without perception frames, expert_share must be 1")
         if not self.data and (self.expert_share > 0.0 or self.windows):
@@ -279,7 +289,7 @@ def fit(cfg: PerceptionConfig, frames: FrameSet | None, expert: FrameSet | None
     n_expert = round(cfg.batch_size * cfg.expert_share) if frames is not None else cfg.batch_size
     n_expert = n_expert if expert is not None else 0
     n_frames = cfg.batch_size - n_expert
-    draw = frame_sampler(frames, cfg.unmarked_share) if frames is not None else None
+    draw = frame_sampler(frames, cfg.unmarked_share, cfg.edgeless_share) if frames is not None else None
     history: list[dict] = []
     t1 = time.perf_counter()
     for step in range(cfg.steps):

@@ -1,6 +1,6 @@
 """Batches of the perception stage (:mod:`attclf.training.perception`): single frames drawn
 from a :class:`~attclf.data.perception.FrameSet` (optionally weighted towards roads without a
-lane line) and the starts of windows of consecutive frames of one road."""
+lane line or without edge lines) and the starts of windows of consecutive frames of one road."""
 
 from __future__ import annotations
 
@@ -29,24 +29,28 @@ def sample(fs: FrameSet, n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
     return fs.image[idx], fs.state[idx][:, TARGETS]
 
 
-def frame_sampler(fs: FrameSet, unmarked_share: float):
+def frame_sampler(fs: FrameSet, unmarked_share: float = 0.0, edgeless_share: float = 0.0):
     """``draw(n, gen) -> (image, target)`` of ``n`` frames of ``fs``: uniform over its frames
-    (``unmarked_share`` 0), else each frame from a road without a lane line with probability
-    ``unmarked_share``, uniform within each group. Raises ``ValueError`` when a share is asked
-    of frames that have no such road."""
-    if not unmarked_share:
+    (both shares 0), else each frame from a road without a lane line with probability
+    ``unmarked_share`` (or from a road without edge lines with probability ``edgeless_share``),
+    uniform within each group. Raises ``ValueError`` when both shares are set, or when a share
+    is asked of frames that have no such road, or only such roads."""
+    if unmarked_share and edgeless_share:
+        raise ValueError(f"frame_sampler: unmarked_share={unmarked_share} and edgeless_share={edgeless_share} "
+                         "both set; roads without a lane line are roads without edge lines too, give one share")
+    if not unmarked_share and not edgeless_share:
         return lambda n, gen: sample(fs, n, gen)
-    unmarked = torch.nonzero(~fs.lane_visible).flatten()
-    marked = torch.nonzero(fs.lane_visible).flatten()
-    if not len(unmarked) or not len(marked):
-        raise ValueError(f"PerceptionConfig.unmarked_share={unmarked_share} needs frames of roads with and "
-                         f"without a lane line; the perception frames have {len(unmarked)} without, "
-                         f"{len(marked)} with")
+    share, rare, name, what = ((unmarked_share, ~fs.lane_visible, "unmarked_share", "a lane line") if unmarked_share
+                               else (edgeless_share, ~fs.edge_line, "edgeless_share", "edge lines"))
+    few, many = torch.nonzero(rare).flatten(), torch.nonzero(~rare).flatten()
+    if not len(few) or not len(many):
+        raise ValueError(f"PerceptionConfig.{name}={share} needs frames of roads with and without {what}; "
+                         f"the perception frames have {len(few)} without, {len(many)} with")
 
     def draw(n: int, gen: torch.Generator) -> tuple[Tensor, Tensor]:
-        pick = torch.rand(n, generator=gen) < unmarked_share
-        idx = torch.where(pick, unmarked[torch.randint(len(unmarked), (n,), generator=gen)],
-                          marked[torch.randint(len(marked), (n,), generator=gen)])
+        pick = torch.rand(n, generator=gen) < share
+        idx = torch.where(pick, few[torch.randint(len(few), (n,), generator=gen)],
+                          many[torch.randint(len(many), (n,), generator=gen)])
         return fs.image[idx], fs.state[idx][:, TARGETS]
 
     return draw
