@@ -8,9 +8,12 @@ generate it with seeds no training data uses, e.g. ``attclf generate --preset de
 ``notes.md`` scores the test split, and prints per group of stages (one method, one network per
 training seed) the RMSE of d, mu, kappa over all roads and by road marking (a lane line; edge lines) with 95 % intervals
 over the roads and the group's seeds (:func:`attclf.report.perception_stats.rmse_interval`),
-then each network's RMSE d with its interval over roads.
+then each network's RMSE d with its interval over roads. ``--against NAME`` adds each other
+group's RMSE d as a ratio to group NAME's, on the same roads
+(:func:`attclf.report.perception_stats.rmse_ratio_interval`; below 1: finer than NAME).
 
 usage: python scripts/perception_heldout.py DATA GROUP=PATH[,PATH...] [...] [--split all] [--seq-len 8]
+       [--against NAME]
        (PATH: a perception.pt of ``attclf reproduce`` or of ``scripts/perception_variants.py --save``)
 """
 
@@ -18,11 +21,12 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
 import torch
 
 from attclf.data.perception import load_frames
 from attclf.policies.modular import load_perception_net
-from attclf.report.perception_stats import rmse_interval
+from attclf.report.perception_stats import rmse_interval, rmse_ratio_interval
 from attclf.training.perception_scores import RoadErrors, road_errors
 
 TARGETS = (("d", "m"), ("mu", "rad"), ("kappa", "1/m"))
@@ -42,6 +46,7 @@ def main() -> None:
     ap.add_argument("groups", nargs="+", help="NAME=PATH[,PATH...]")
     ap.add_argument("--split", default="all")
     ap.add_argument("--seq-len", type=int, default=8)
+    ap.add_argument("--against", default="", help="a group's NAME: the others' RMSE d as a ratio to its")
     args = ap.parse_args()
     torch.set_num_threads(1)
     fs = load_frames(args.data, args.split)
@@ -51,6 +56,8 @@ def main() -> None:
         if not sep or not paths:
             raise SystemExit(f"{spec!r}: expected NAME=PATH[,PATH...]")
         groups[name] = paths.split(",")
+    if args.against and args.against not in groups:
+        raise SystemExit(f"--against {args.against!r}: no such group (groups: {', '.join(groups)})")
     errors = {name: [road_errors(load_perception_net(p), fs, args.seq_len) for p in paths]
               for name, paths in groups.items()}
     first = next(iter(errors.values()))[0]
@@ -74,6 +81,18 @@ def main() -> None:
             print(f"| {name}: {path} | {interval_text([e], 'd')} | {interval_text([e.subset(e.lane_visible)], 'd')} | "
                   f"{interval_text([e.subset(~e.lane_visible)], 'd')} | {interval_text([e.subset(e.edge_line)], 'd')} | "
                   f"{interval_text([e.subset(~e.edge_line)], 'd')} |")
+
+    if args.against:
+        ref = errors[args.against]
+        kinds = (("all roads", lambda e: np.ones(len(e.road), dtype=bool)), ("edge lines", lambda e: e.edge_line),
+                 ("no edge line", lambda e: ~e.edge_line))
+        print(f"\n| RMSE d as a ratio to {args.against}'s, 95 % interval | " + " | ".join(k for k, _ in kinds)
+              + " |\n|---|" + "---:|" * len(kinds))
+        for name, errs in errors.items():
+            if name != args.against:
+                cells = [rmse_ratio_interval([e.subset(f(e)) for e in errs], [e.subset(f(e)) for e in ref]).text()
+                         for _, f in kinds]
+                print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from attclf.report.perception_stats import rmse_interval
+from attclf.report.perception_stats import rmse_interval, rmse_ratio_interval
 from attclf.training.perception_scores import RoadErrors
 
 
@@ -40,3 +40,16 @@ def test_estimators_on_different_roads_are_an_error():
         rmse_interval([errors(np.ones(3)), errors(np.ones(3), roads=np.array([0, 1, 5]))])
     with pytest.raises(ValueError, match="at least one"):
         rmse_interval([])
+
+
+def test_the_rmse_ratio_is_the_root_of_the_mse_ratio_and_resolves_a_clearly_finer_method():
+    rng = np.random.default_rng(1)
+    base = [errors(rng.gamma(4.0, 0.06**2 / 4.0, size=200)) for _ in range(3)]
+    half = [errors(e.mse[:, 0] / 4 * rng.uniform(0.8, 1.2, size=200)) for e in base]  # half the RMSE
+    iv = rmse_ratio_interval(half, base)
+    assert iv.mean == pytest.approx(np.sqrt(np.mean([e.mse[:, 0] for e in half]) / np.mean([e.mse[:, 0] for e in base])))
+    assert 0.4 < iv.lo < iv.mean < iv.hi < 0.6 and iv.log and iv.p_value(1.0) < 0.05
+    same = rmse_ratio_interval(base, base)
+    assert same.mean == pytest.approx(1.0) and same.lo < 1.0 < same.hi
+    with pytest.raises(ValueError, match="same roads"):
+        rmse_ratio_interval([errors(np.ones(3))], [errors(np.ones(3), roads=np.array([0, 1, 5]))])
