@@ -10,9 +10,11 @@ training seed) the RMSE of d, mu, kappa over all roads and by road marking (a la
 over the roads and the group's seeds (:func:`attclf.report.perception_stats.rmse_interval`),
 then each network's RMSE d with its interval over roads. ``--against NAME`` adds each other
 group's RMSE d as a ratio to group NAME's, on the same roads
-(:func:`attclf.report.perception_stats.rmse_ratio_interval`; below 1: finer than NAME).
+(:func:`attclf.report.perception_stats.rmse_ratio_interval`; below 1: finer than NAME). A group
+given as ``NAME=PATH[,PATH...]@DATA2`` is scored on DATA2 instead: the same roads rendered
+another way (the same seeds and episodes, another renderer), compared road by road.
 
-usage: python scripts/perception_heldout.py DATA GROUP=PATH[,PATH...] [...] [--split all] [--seq-len 8]
+usage: python scripts/perception_heldout.py DATA GROUP=PATH[,PATH...][@DATA2] [...] [--split all] [--seq-len 8]
        [--against NAME]
        (PATH: a perception.pt of ``attclf reproduce`` or of ``scripts/perception_variants.py --save``)
 """
@@ -24,7 +26,7 @@ import argparse
 import numpy as np
 import torch
 
-from attclf.data.perception import load_frames
+from attclf.data.perception import FrameSet, load_frames
 from attclf.policies.modular import load_perception_net
 from attclf.report.perception_stats import rmse_interval, rmse_ratio_interval
 from attclf.training.perception_scores import RoadErrors, road_errors
@@ -43,22 +45,28 @@ def interval_text(errors: list[RoadErrors], target: str, digits: int = 3) -> str
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data")
-    ap.add_argument("groups", nargs="+", help="NAME=PATH[,PATH...]")
+    ap.add_argument("groups", nargs="+", help="NAME=PATH[,PATH...][@DATA2]")
     ap.add_argument("--split", default="all")
     ap.add_argument("--seq-len", type=int, default=8)
     ap.add_argument("--against", default="", help="a group's NAME: the others' RMSE d as a ratio to its")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    fs = load_frames(args.data, args.split)
+    sets = {args.data: load_frames(args.data, args.split)}
+    fs = sets[args.data]
     groups: dict[str, list[str]] = {}
+    where: dict[str, FrameSet] = {}
     for spec in args.groups:
         name, sep, paths = spec.partition("=")
         if not sep or not paths:
-            raise SystemExit(f"{spec!r}: expected NAME=PATH[,PATH...]")
+            raise SystemExit(f"{spec!r}: expected NAME=PATH[,PATH...][@DATA2]")
+        paths, _, data = paths.partition("@")
         groups[name] = paths.split(",")
+        if data and data not in sets:
+            sets[data] = load_frames(data, args.split)
+        where[name] = sets[data or args.data]
     if args.against and args.against not in groups:
         raise SystemExit(f"--against {args.against!r}: no such group (groups: {', '.join(groups)})")
-    errors = {name: [road_errors(load_perception_net(p), fs, args.seq_len) for p in paths]
+    errors = {name: [road_errors(load_perception_net(p), where[name], args.seq_len) for p in paths]
               for name, paths in groups.items()}
     first = next(iter(errors.values()))[0]
     marked, bare = int(first.lane_visible.sum()), int((~first.lane_visible).sum())
