@@ -1,8 +1,9 @@
 """Which roads a perception stage reads to one side: its per-road bias in d by what the road shows.
 
 Runs each network through the LSTM over non-overlapping 8-frame windows of every road of a
-dataset (as ``scripts/perception_heldout.py`` scores them) and splits each road's error in d into
-its bias (the road's mean error) and the residual around it. Prints, per group of roads (edge
+dataset (:func:`attclf.training.perception_scores.road_errors`, as ``scripts/perception_heldout.py``
+scores them) and splits each road's error in d into its bias (the road's mean error) and the
+residual around it. Prints, per group of roads (edge
 lines or not; without them, by centre line and by whether the shoulder's colour stands out from
 the asphalt's, :func:`attclf.data.perception.lane_visibility`), the mean bias with its 95 %
 interval over roads and networks (:func:`attclf.report.stats.mean_interval`; positive: the
@@ -27,8 +28,7 @@ from attclf.data.perception import lane_visibility, load_frames
 from attclf.data.schema import chunk_name, episode_table, open_chunk, read_manifest
 from attclf.policies.modular import load_perception_net
 from attclf.report.stats import Arm, mean_interval
-from attclf.training.perception_batches import TARGETS
-from attclf.training.perception_scores import window_estimates
+from attclf.training.perception_scores import road_errors
 
 
 def road_marks(folder: str) -> dict[int, dict[str, bool]]:
@@ -51,19 +51,12 @@ def main() -> None:
     torch.set_num_threads(1)
     fs = load_frames(args.data, args.split)
     marks = road_marks(args.data)
-    bias, resid2, mse = [], [], []
-    for path in args.paths.split(","):
-        est, flat = window_estimates(load_perception_net(path), fs, 8)
-        err = (est[:, 0].double() - fs.state[flat][:, TARGETS[0]].double()).numpy()
-        ids, inv = np.unique(fs.road[flat].numpy(), return_inverse=True)
-        n = np.bincount(inv)
-        b = np.bincount(inv, weights=err) / n
-        bias.append(b)
-        mse.append(np.bincount(inv, weights=err**2) / n)
-        resid2.append(mse[-1] - b**2)
-    B, M, R = np.stack(bias), np.stack(mse), np.stack(resid2)
-    mark = {k: np.array([marks[int(r)][k] for r in ids]) for k in ("edge_line", "center_line", "shoulder_contrast")}
-    edge, centre, contrast = mark["edge_line"], mark["center_line"], mark["shoulder_contrast"]
+    errors = [road_errors(load_perception_net(path), fs, 8) for path in args.paths.split(",")]
+    ids = errors[0].road
+    B, M = np.stack([e.bias[:, 0] for e in errors]), np.stack([e.mse[:, 0] for e in errors])
+    R = M - B**2  # the variance of a road's frames around its bias
+    edge, centre, contrast = (np.array([marks[int(r)][k] for r in ids]) for k in ("edge_line", "center_line",
+                                                                                   "shoulder_contrast"))
     groups = {"edge lines": edge, "no edge lines": ~edge,
               "no edge lines, centre line": ~edge & centre, "no edge lines, no centre line": ~edge & ~centre,
               "no edge lines, shoulder stands out": ~edge & contrast,

@@ -42,4 +42,5 @@ def test_attclf_generate_prints_the_help_of_either_kind(kind):
     with contextlib.redirect_stdout(out), contextlib.suppress(SystemExit):
         cli.run_subcommand("generate", ["--kind", kind, "--help"])
     assert out.getvalue().startswith("usage: attclf generate")
-    assert "--frames-per-road" in out.getvalue() if kind == "perception" else "--episodes" in out.getvalue()
+    own_flag = "--frames-per-road" if kind == "perception" else "--episodes"
+    assert own_flag in out.getvalue()

@@ -12,7 +12,8 @@ from attclf.training.perception_scores import RoadErrors
 def errors(mse_d: np.ndarray, roads: np.ndarray | None = None) -> RoadErrors:
     r = len(mse_d)
     roads = np.arange(r) if roads is None else roads
-    return RoadErrors(roads, np.column_stack([mse_d, mse_d / 100, mse_d / 1e4]), np.full(r, 96), np.ones(r, bool), np.ones(r, bool))
+    return RoadErrors(roads, np.column_stack([mse_d, mse_d / 100, mse_d / 1e4]), np.full(r, 96), np.ones(r, bool),
+                      np.ones(r, bool), np.zeros((r, 3)))
 
 
 def test_the_point_is_the_rmse_over_roads_and_seeds_and_a_constant_error_has_no_spread():

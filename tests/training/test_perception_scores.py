@@ -28,7 +28,8 @@ def test_scores_by_offset_bin_and_lane_marking():
 def test_road_errors_are_the_frame_scores_split_by_road(frames):
     from attclf.data.perception import load_frames
     from attclf.training.perception import PerceptionConfig, estimator
-    from attclf.training.perception_scores import road_errors, score, score_windows
+    from attclf.training.perception_batches import TARGETS
+    from attclf.training.perception_scores import frame_estimates, road_errors, score, score_windows
 
     from .conftest import POLICY
 
@@ -46,4 +47,10 @@ def test_road_errors_are_the_frame_scores_split_by_road(frames):
     assert np.sqrt(windows.mse[:, 0].mean()) == pytest.approx(score_windows(net, fs, 4)["all"]["d"], rel=1e-5)
     assert single.edge_line.tolist() == [bool(fs.edge_line[fs.road == r][0]) for r in single.road]
     part = single.subset(single.road == single.road[1])
-    assert part.road.tolist() == [single.road[1]] and part.mse.shape == (1, 3)
+    assert part.road.tolist() == [single.road[1]] and part.mse.shape == part.bias.shape == (1, 3)
+    # A road's bias is its frames' mean error, and no larger than its RMSE.
+    est = frame_estimates(net, fs).double()
+    first = (fs.road == single.road[0]).numpy()
+    err = (est - fs.state[:, TARGETS].double()).numpy()[first]
+    assert single.bias[0] == pytest.approx(err.mean(0), rel=1e-6, abs=1e-9)
+    assert np.all(single.bias**2 <= single.mse * (1 + 1e-9))

@@ -97,6 +97,8 @@ class RoadErrors:
         n: ``(R,)`` frames scored per road.
         lane_visible: ``(R,)`` the road's scene draws a lane line.
         edge_line: ``(R,)`` the road's scene draws edge lines.
+        bias: ``(R, 3)`` mean error (estimate - truth) of ``d, mu, kappa`` on each road
+            [m, rad, 1/m]; ``mse - bias**2`` is the variance around it.
     """
 
     road: np.ndarray
@@ -104,10 +106,12 @@ class RoadErrors:
     n: np.ndarray
     lane_visible: np.ndarray
     edge_line: np.ndarray
+    bias: np.ndarray
 
     def subset(self, keep: np.ndarray) -> RoadErrors:
         """The roads where the ``(R,)`` bool ``keep`` holds."""
-        return RoadErrors(self.road[keep], self.mse[keep], self.n[keep], self.lane_visible[keep], self.edge_line[keep])
+        return RoadErrors(self.road[keep], self.mse[keep], self.n[keep], self.lane_visible[keep], self.edge_line[keep],
+                          self.bias[keep])
 
 
 def road_errors(net: PolicyNet, fs: FrameSet, seq_len: int = 0) -> RoadErrors:
@@ -117,14 +121,16 @@ def road_errors(net: PolicyNet, fs: FrameSet, seq_len: int = 0) -> RoadErrors:
         est, flat = window_estimates(net, fs, seq_len)
     else:
         est, flat = frame_estimates(net, fs), torch.arange(len(fs))
-    err2 = ((est.double() - fs.state[flat][:, TARGETS].double()) ** 2).numpy()
-    road = fs.road[flat].numpy()
-    ids, inv = np.unique(road, return_inverse=True)
+    err = (est.double() - fs.state[flat][:, TARGETS].double()).numpy()
+    ids, inv = np.unique(fs.road[flat].numpy(), return_inverse=True)
     n = np.bincount(inv, minlength=len(ids))
-    mse = np.stack([np.bincount(inv, weights=err2[:, j], minlength=len(ids)) for j in range(3)], axis=1) / n[:, None]
+
+    def per_road(x: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(inv, weights=x[:, j], minlength=len(ids)) for j in range(3)], axis=1) / n[:, None]
+
     visible, edge = np.zeros(len(ids), dtype=bool), np.zeros(len(ids), dtype=bool)
     visible[inv], edge[inv] = fs.lane_visible[flat].numpy(), fs.edge_line[flat].numpy()
-    return RoadErrors(ids, mse, n, visible, edge)
+    return RoadErrors(ids, per_road(err**2), n, visible, edge, per_road(err))
 
 
 def format_scores(rows: dict[str, dict], title: str) -> str:
