@@ -18,13 +18,12 @@ usage: python scripts/perception_bias.py DATA PATH[,PATH...] [--split all]
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from attclf.data.perception import lane_visibility, load_frames
+from attclf.data.perception import load_frames, scene_lane
 from attclf.data.schema import chunk_name, episode_table, open_chunk, read_manifest
 from attclf.policies.modular import load_perception_net
 from attclf.report.stats import Arm, mean_interval
@@ -32,13 +31,13 @@ from attclf.training.perception_scores import road_errors
 
 
 def road_marks(folder: str) -> dict[int, dict[str, bool]]:
-    """:func:`lane_visibility` of every episode's scene, by episode id."""
+    """:func:`attclf.data.perception.lane_visibility` of every episode's scene, by episode id."""
     marks: dict[int, dict[str, bool]] = {}
     for c in range(int(read_manifest(Path(folder))["n_chunks"])):
         with open_chunk(Path(folder) / chunk_name(c)) as f:
             table = episode_table(f)
             for eid, scene in zip(table["id"], table["scene"]):
-                marks[int(eid)] = lane_visibility(json.loads(scene.decode() if isinstance(scene, bytes) else str(scene)))
+                marks[int(eid)] = scene_lane(scene)
     return marks
 
 

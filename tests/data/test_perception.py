@@ -20,6 +20,7 @@ from attclf.data.perception import (
     lane_visibility,
     load_frames,
     render_chunk,
+    scene_lane,
 )
 from attclf.data.schema import chunk_name, split_of
 from attclf.sim.core import cached_road
@@ -81,6 +82,9 @@ def test_lane_visibility_from_the_scene_parameters():
     assert lane_visibility({**base, "center_alpha": 0.2})["center_line"]
     only_shoulder = lane_visibility({**base, "shoulder_rgb": (0.6, 0.5, 0.4)})
     assert only_shoulder["shoulder_contrast"] and not only_shoulder["visible"]
+    # A stored scene record (JSON, as bytes or str) reads as its values do.
+    record = json.dumps({**base, "edge_alpha": 0.5})
+    assert scene_lane(record) == scene_lane(record.encode()) == lane_visibility({**base, "edge_alpha": 0.5})
 
 
 def test_lane_records_match_each_roads_scene(tiny):

@@ -64,6 +64,12 @@ def lane_visibility(values: dict[str, Any]) -> dict[str, bool]:
             "shoulder_contrast": gap >= SHOULDER_CONTRAST_MIN}
 
 
+def scene_lane(record: bytes | str) -> dict[str, bool]:
+    """:func:`lane_visibility` of an episode's stored scene record (the JSON of the episode
+    table's ``scene`` column, as h5py returns it: bytes or str)."""
+    return lane_visibility(json.loads(record.decode() if isinstance(record, bytes) else str(record)))
+
+
 def _jsonable(v: Any) -> Any:
     if isinstance(v, np.generic):
         return v.item()
@@ -277,8 +283,7 @@ def load_frames(folder: str | os.PathLike, split: str, every: int = 1) -> FrameS
                 image, state = images[rows], states[rows]
                 if not np.isfinite(state).all():
                     raise DatasetError(f"{path}: non-finite state in episode {int(eid)}")
-                text = scene.decode() if isinstance(scene, bytes) else str(scene)
-                lane = lane_visibility(json.loads(text))
+                lane = scene_lane(scene)
                 n = image.shape[0]
                 parts.append(FrameSet(torch.from_numpy(np.ascontiguousarray(image)), torch.from_numpy(state.copy()),
                                       torch.full((n,), lane["visible"], dtype=torch.bool),
